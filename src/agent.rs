@@ -1,0 +1,163 @@
+//! The agent: one decision method, its persisted state and its mission log, flying missions one
+//! after another through the mission executor.
+//!
+//! It owns what must survive a restart. Before each mission it keeps a snapshot of the method's
+//! state; a mission that fails half-way is logged with its reason and the method is rolled back to
+//! the snapshot, so only missions flown to the end are ever learned from or persisted.
+
+use std::path::Path;
+
+use serde::Serialize;
+
+use crate::decision::{self, DecisionError, DecisionMethod, Geometry, MethodParams};
+use crate::flight::FlightModel;
+use crate::mission::{self, MissionError, MissionReport};
+use crate::payload::Payload;
+use crate::plan::Route;
+use crate::state::{Loaded, StateError, StateStore};
+use crate::vehicle::Vehicle;
+
+/// Why the agent could not start or go on.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    #[error(transparent)]
+    State(#[from] StateError),
+    #[error("method: {0}")]
+    Method(#[from] DecisionError),
+    #[error("mission {mission} aborted: {source}")]
+    Aborted { mission: u64, source: MissionError },
+}
+
+/// One line of the mission log.
+#[derive(Debug, Serialize)]
+struct LogRecord<'a> {
+    #[serde(flatten)]
+    report: Option<&'a MissionReport>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    mission: Option<u64>,
+    plan: &'a str,
+    plan_fingerprint: String,
+    /// Wall-clock end of the mission, seconds since the Unix epoch.
+    finished_unix_s: u64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    aborted: Option<String>,
+}
+
+/// A decision method bound to its state directory.
+pub struct Agent {
+    route: Route,
+    store: StateStore,
+    method: Box<dyn DecisionMethod>,
+    missions_completed: u64,
+}
+
+impl Agent {
+    /// Builds `method_name` for `route` and restores what it learned before from `state_dir`. An
+    /// unusable state file is moved aside (with a warning) and the method starts fresh.
+    pub fn open(
+        route: Route,
+        flight: FlightModel,
+        method_name: &str,
+        params: &MethodParams,
+        state_dir: &Path,
+    ) -> Result<Self, AgentError> {
+        let mut method = decision::by_name(method_name, Geometry::from_route(&route, flight), params)?;
+        let store = StateStore::open(state_dir, &route, method_name)?;
+        let mut missions_completed = 0;
+        match store.load()? {
+            Loaded::Fresh => {
+                tracing::info!(state = %store.state_file().display(), "no learned state yet: starting fresh")
+            }
+            Loaded::MovedAside { to, reason } => tracing::warn!(
+                state = %store.state_file().display(), moved_to = %to.display(), %reason,
+                "unusable learned state moved aside: starting fresh"
+            ),
+            Loaded::State(stored) => match method.load(stored.learner) {
+                Ok(()) => {
+                    missions_completed = stored.missions_completed;
+                    tracing::info!(
+                        state = %store.state_file().display(), missions_completed,
+                        "restored learned state"
+                    );
+                }
+                Err(e) => {
+                    let Loaded::MovedAside { to, .. } = store.move_aside(&e.to_string())? else {
+                        unreachable!("move_aside always reports where it moved the file")
+                    };
+                    tracing::warn!(moved_to = %to.display(), reason = %e, "learned state does not fit: starting fresh");
+                }
+            },
+        }
+        Ok(Agent { route, store, method, missions_completed })
+    }
+
+    pub fn route(&self) -> &Route {
+        &self.route
+    }
+
+    pub fn method(&self) -> &dyn DecisionMethod {
+        self.method.as_ref()
+    }
+
+    pub fn store(&self) -> &StateStore {
+        &self.store
+    }
+
+    /// The number the next mission will have (missions are counted from 1 across runs).
+    pub fn next_mission(&self) -> u64 {
+        self.missions_completed + 1
+    }
+
+    /// Flies the next mission, then persists the learned state and logs the mission. A failed
+    /// mission is logged with its reason and leaves the learned state as it was.
+    pub async fn fly<V: Vehicle, P: Payload>(
+        &mut self,
+        vehicle: &mut V,
+        payload: &mut P,
+    ) -> Result<MissionReport, AgentError> {
+        let mission = self.next_mission();
+        let snapshot = self.method.save();
+        tracing::info!(mission, method = self.method.name(), "mission starting");
+        match mission::fly_mission(&self.route, vehicle, payload, self.method.as_mut(), mission).await {
+            Ok(report) => {
+                self.missions_completed = mission;
+                let state = self.store.envelope(self.missions_completed, self.method.save());
+                self.store.save(&state)?;
+                self.store.append_log(&self.log_record(Some(&report), mission, None))?;
+                tracing::info!(
+                    mission,
+                    time_s = report.mission_time_s,
+                    stays = report.stays(),
+                    goes = report.goes(),
+                    events = report.events(),
+                    returns = report.returns(),
+                    "mission complete"
+                );
+                Ok(report)
+            }
+            Err(source) => {
+                self.method.load(snapshot)?;
+                self.store.append_log(&self.log_record(None, mission, Some(source.to_string())))?;
+                Err(AgentError::Aborted { mission, source })
+            }
+        }
+    }
+
+    fn log_record<'a>(
+        &'a self,
+        report: Option<&'a MissionReport>,
+        mission: u64,
+        aborted: Option<String>,
+    ) -> LogRecord<'a> {
+        LogRecord {
+            mission: report.is_none().then_some(mission),
+            report,
+            plan: &self.route.name,
+            plan_fingerprint: self.route.fingerprint_hex(),
+            finished_unix_s: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs()),
+            aborted,
+        }
+    }
+}

@@ -1,0 +1,190 @@
+//! The agent's configuration file (TOML; `config/staygo.toml` documents every key).
+//!
+//! Every section and key is optional and defaults to the value in `config/staygo.toml`; unknown keys
+//! are rejected, so a typo cannot silently fall back to a default. Command-line flags override the
+//! file. Errors name the file, the line, the key and the problem on one line.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::decision::{self, MethodParams};
+use crate::flight::FlightModel;
+
+/// The whole configuration.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub agent: AgentConfig,
+    pub flight: FlightModel,
+    pub sim: SimConfig,
+    pub methods: MethodParams,
+    pub log: LogConfig,
+}
+
+/// `[agent]`: what to fly and where to keep what is learned.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AgentConfig {
+    /// Decision method (SPEC §5).
+    pub method: String,
+    /// Missions to fly in one run.
+    pub missions: u64,
+    /// Where learned state and mission logs live.
+    pub state_dir: PathBuf,
+}
+
+impl Default for AgentConfig {
+    fn default() -> Self {
+        AgentConfig { method: "perceptron".into(), missions: 1, state_dir: PathBuf::from("staygo-state") }
+    }
+}
+
+/// `[sim]`: the simulated payload's events.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    /// Seed of the event draws.
+    pub seed: u64,
+    /// Event probability at every point, unless `prob_map` or `events` is set.
+    pub event_prob: f64,
+    /// JSON file with one probability per point of interest, in route order.
+    pub prob_map: Option<PathBuf>,
+    /// Event trace (CSV) to replay instead of drawing events.
+    pub events: Option<PathBuf>,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig { seed: 1, event_prob: 0.3, prob_map: None, events: None }
+    }
+}
+
+/// `[log]`: how logs are written to stderr.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LogConfig {
+    /// `text` for a terminal, `json` for journald and log collectors.
+    pub format: LogFormat,
+    /// A `tracing` filter: `info`, `debug`, `staygo_agent=debug,warn`, …; `RUST_LOG` overrides it.
+    pub level: String,
+}
+
+impl Default for LogConfig {
+    fn default() -> Self {
+        LogConfig { format: LogFormat::Text, level: "info".into() }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+/// A configuration file that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{file}: cannot read: {source}")]
+    Io { file: PathBuf, source: std::io::Error },
+    #[error("{file}: {location}{field}: {problem}")]
+    Invalid { file: PathBuf, location: String, field: String, problem: String },
+}
+
+impl Config {
+    /// Reads and validates a configuration file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { file: path.into(), source })?;
+        Self::parse(path, &text)
+    }
+
+    /// Parses and validates TOML text; `path` is only used in error messages.
+    pub fn parse(path: &Path, text: &str) -> Result<Self, ConfigError> {
+        let invalid = |location: String, field: String, problem: String| ConfigError::Invalid {
+            file: path.into(),
+            location,
+            field,
+            problem,
+        };
+        let line_of = |span: Option<std::ops::Range<usize>>| {
+            span.map(|s| format!("line {}: ", text[..s.start.min(text.len())].matches('\n').count() + 1))
+                .unwrap_or_default()
+        };
+        let de = toml::Deserializer::parse(text)
+            .map_err(|e| invalid(line_of(e.span()), "syntax".into(), e.message().trim().to_string()))?;
+        let config: Config = serde_path_to_error::deserialize(de).map_err(|e| {
+            let field = e.path().to_string();
+            let inner = e.into_inner();
+            invalid(line_of(inner.span()), field, inner.message().trim().to_string())
+        })?;
+        config.validate().map_err(|(field, problem)| invalid(String::new(), field, problem))?;
+        Ok(config)
+    }
+
+    /// Checks values serde cannot; `Err` is `(key, problem)`.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        if !decision::METHODS.contains(&self.agent.method.as_str()) {
+            return Err((
+                "agent.method".into(),
+                format!("unknown method {:?}; choose one of {}", self.agent.method, decision::METHODS.join(", ")),
+            ));
+        }
+        if self.agent.missions == 0 {
+            return Err(("agent.missions".into(), "must be at least 1".into()));
+        }
+        if let Err((field, value)) = self.flight.validate() {
+            return Err((format!("flight.{field}"), format!("{value} must be a positive number")));
+        }
+        if !(0.0..=1.0).contains(&self.sim.event_prob) {
+            return Err(("sim.event_prob".into(), format!("{} is not a probability (0..=1)", self.sim.event_prob)));
+        }
+        if let Err((field, problem)) = self.methods.perceptron.validate() {
+            return Err((format!("methods.perceptron.{field}"), problem));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn err(text: &str) -> String {
+        Config::parse(Path::new("staygo.toml"), text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn the_shipped_config_is_the_default_and_valid() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/staygo.toml");
+        let shipped = Config::load(&path).unwrap();
+        assert_eq!(shipped, Config::default());
+    }
+
+    #[test]
+    fn errors_name_file_line_key_and_problem() {
+        let unknown = err("[agent]\nmethd = \"2bit\"\n");
+        assert!(unknown.starts_with("staygo.toml: line 2: agent.methd: unknown field `methd`"), "{unknown}");
+        let wrong_type = err("[flight]\ncruise_speed = \"fast\"\n");
+        assert!(wrong_type.starts_with("staygo.toml: line 2: flight.cruise_speed: invalid type"), "{wrong_type}");
+        assert_eq!(
+            err("[flight]\nacceleration = -1.0\n"),
+            "staygo.toml: flight.acceleration: -1 must be a positive number"
+        );
+        assert!(err("[agent]\nmethod = \"magic\"\n").contains("agent.method: unknown method \"magic\""));
+        assert!(err("[sim]\nevent_prob = 1.5\n").contains("sim.event_prob: 1.5 is not a probability"));
+        assert!(err("[methods.perceptron]\nhistory = 0\n").contains("methods.perceptron.history"));
+        assert!(err("[agent\n").starts_with("staygo.toml: line 1: syntax:"), "{}", err("[agent\n"));
+        for e in [unknown, wrong_type, err("[agent\n")] {
+            assert!(!e.contains('\n'), "{e}");
+        }
+    }
+
+    #[test]
+    fn sections_may_be_partial() {
+        let c = Config::parse(Path::new("c"), "[flight]\ncruise_speed = 5.0\n").unwrap();
+        assert_eq!(c.flight.cruise_speed, 5.0);
+        assert_eq!(c.flight.acceleration, 2.5);
+        assert_eq!(c.agent, AgentConfig::default());
+    }
+}

@@ -1,0 +1,101 @@
+//! `knowledgeable` (SPEC §5): the idealised reference. It is told each point's true current event
+//! probability `p` (simulation only) and applies SPEC §2's inequality: stay iff
+//! `p · retT ≥ (1 − p) · procT` (ties stay). It is not an oracle: it still loses when the coin falls
+//! the other way.
+
+use serde::{Deserialize, Serialize};
+
+use crate::decision::{
+    Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, check_points, load_versioned, save_versioned,
+};
+
+const VERSION: u32 = 1;
+
+/// Decides from the true probabilities of the current mission.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Knowledgeable {
+    geometry: Geometry,
+    p: Vec<f64>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct State {
+    p: Vec<f64>,
+}
+
+/// SPEC §2: stay iff `p · retT ≥ (1 − p) · procT`.
+pub fn decide_with(p: f64, proc_t: f64, ret_t: f64) -> Decision {
+    if p * ret_t >= (1.0 - p) * proc_t { Decision::Stay } else { Decision::Go }
+}
+
+impl Knowledgeable {
+    pub fn new(geometry: Geometry) -> Self {
+        let p = vec![1.0; geometry.len()];
+        Knowledgeable { geometry, p }
+    }
+}
+
+impl DecisionMethod for Knowledgeable {
+    fn name(&self) -> &'static str {
+        "knowledgeable"
+    }
+
+    fn needs_true_probabilities(&self) -> bool {
+        true
+    }
+
+    fn mission_begin(&mut self, brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
+        let p = brief.true_probabilities.ok_or(DecisionError::NeedsTruth("knowledgeable"))?;
+        check_points("the probability map", p.len(), self.geometry.len())?;
+        self.p = p.to_vec();
+        Ok(())
+    }
+
+    fn decide(&mut self, point: usize, proc_t: f64) -> Decision {
+        decide_with(self.p[point], proc_t, self.geometry.ret_t(point, proc_t))
+    }
+
+    fn feedback(&mut self, _point: usize, _decision: Decision, _event: bool) {}
+
+    fn mission_end(&mut self) {}
+
+    fn save(&self) -> serde_json::Value {
+        save_versioned(VERSION, &State { p: self.p.clone() })
+    }
+
+    fn load(&mut self, state: serde_json::Value) -> Result<(), DecisionError> {
+        let s: State = load_versioned(VERSION, state)?;
+        check_points("knowledgeable state", s.p.len(), self.geometry.len())?;
+        self.p = s.p;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::decision::test_support::line;
+
+    #[test]
+    fn threshold_is_proc_t_over_proc_t_plus_ret_t() {
+        // 50 m legs, procT 10 s: retT = 13.2 s, p* = 10 / 23.2 = 0.431
+        assert_eq!(decide_with(0.43, 10.0, 13.2), Decision::Go);
+        assert_eq!(decide_with(0.44, 10.0, 13.2), Decision::Stay);
+        assert_eq!(decide_with(0.2, 10.0, 13.2), Decision::Go);
+        assert_eq!(decide_with(0.8, 10.0, 13.2), Decision::Stay);
+        // A tie stays: p = 0.5, retT = procT.
+        assert_eq!(decide_with(0.5, 10.0, 10.0), Decision::Stay);
+    }
+
+    #[test]
+    fn uses_this_missions_probabilities() {
+        let mut m = Knowledgeable::new(line(2, 50.0));
+        let p = [0.2, 0.8];
+        m.mission_begin(&MissionBrief { mission: 1, true_probabilities: Some(&p) }).unwrap();
+        assert_eq!([m.decide(0, 10.0), m.decide(1, 10.0)], [Decision::Go, Decision::Stay]);
+        let none = MissionBrief { mission: 2, true_probabilities: None };
+        assert_eq!(m.mission_begin(&none), Err(DecisionError::NeedsTruth("knowledgeable")));
+        let short = MissionBrief { mission: 2, true_probabilities: Some(&[0.1]) };
+        assert!(m.mission_begin(&short).is_err());
+    }
+}

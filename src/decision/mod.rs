@@ -1,0 +1,250 @@
+//! The decision-method seam (SPEC §5): at each point of interest, stay or go.
+//!
+//! Every method sees the mission through the same five calls — `mission_begin`, `decide`,
+//! `feedback`, `mission_end` and save/load of its whole state — so the mission executor never knows
+//! which one it flies with, and heavier learners (regression, DQN, A2C, PPO) can do their training
+//! in `mission_end`, on the ground.
+
+pub mod fixed;
+pub mod knowledgeable;
+pub mod perceptron;
+pub mod two_bit;
+
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+use crate::flight::FlightModel;
+use crate::geo::Enu;
+use crate::plan::Route;
+
+pub use perceptron::PerceptronParams;
+
+/// What to do at a point of interest once processing has started.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Decision {
+    /// Hover until processing ends; act on an event, then fly on.
+    Stay,
+    /// Fly on while processing runs; come back only if it reports an event.
+    Go,
+}
+
+/// What every method knows of the mission: where the points are and the flight model, so it can
+/// compute each point's `retT`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Geometry {
+    pub flight: FlightModel,
+    /// Position of each point of interest in the local frame.
+    pub positions: Vec<Enu>,
+    /// Length of the leg leaving each point of interest, metres.
+    pub next_leg: Vec<f64>,
+}
+
+impl Geometry {
+    pub fn from_route(route: &Route, flight: FlightModel) -> Self {
+        Geometry {
+            flight,
+            positions: route.points.iter().map(|p| p.enu).collect(),
+            next_leg: (0..route.points.len()).map(|i| route.leg_after(i)).collect(),
+        }
+    }
+
+    /// Number of points of interest.
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+
+    /// `retT(i, procT)` of SPEC §3 for point of interest `i`.
+    pub fn ret_t(&self, i: usize, proc_t: f64) -> f64 {
+        self.flight.ret_t(self.next_leg[i], proc_t)
+    }
+}
+
+/// The start of a mission, as a method sees it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MissionBrief<'a> {
+    /// Mission number, counted from 1 across runs.
+    pub mission: u64,
+    /// The true event probability of each point, in simulation only (for `knowledgeable`).
+    pub true_probabilities: Option<&'a [f64]>,
+}
+
+/// Why a method cannot start, or cannot take a stored state.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DecisionError {
+    #[error("unknown method {0:?}; choose one of {list}", list = METHODS.join(", "))]
+    UnknownMethod(String),
+    #[error("method {0} needs the true event probabilities, which only the simulator has (use --event-prob)")]
+    NeedsTruth(&'static str),
+    #[error("stored state does not fit: {0}")]
+    Incompatible(String),
+}
+
+/// A way of choosing stay or go (SPEC §5).
+pub trait DecisionMethod: Send {
+    /// The method's name, as on the command line.
+    fn name(&self) -> &'static str;
+
+    /// Whether it needs [`MissionBrief::true_probabilities`].
+    fn needs_true_probabilities(&self) -> bool {
+        false
+    }
+
+    /// Called before take-off.
+    fn mission_begin(&mut self, brief: &MissionBrief<'_>) -> Result<(), DecisionError>;
+
+    /// Decides at point of interest `point`, processing being expected to take `proc_t` seconds.
+    fn decide(&mut self, point: usize, proc_t: f64) -> Decision;
+
+    /// The outcome at `point`: what was decided and whether processing found an event. Not called
+    /// when processing failed: failures are never learned from.
+    fn feedback(&mut self, point: usize, decision: Decision, event: bool);
+
+    /// Called after landing; learning that needs the whole mission happens here.
+    fn mission_end(&mut self);
+
+    /// The whole learned state, with its own schema version.
+    fn save(&self) -> serde_json::Value;
+
+    /// Restores a state written by [`DecisionMethod::save`].
+    fn load(&mut self, state: serde_json::Value) -> Result<(), DecisionError>;
+}
+
+/// Every method name [`by_name`] knows.
+pub const METHODS: &[&str] = &["stay", "go", "2bit", "perceptron", "knowledgeable"];
+
+/// Tunable parameters of the methods that have them (config `[methods.*]`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MethodParams {
+    pub perceptron: PerceptronParams,
+}
+
+/// Builds a fresh method by name.
+pub fn by_name(
+    name: &str,
+    geometry: Geometry,
+    params: &MethodParams,
+) -> Result<Box<dyn DecisionMethod>, DecisionError> {
+    Ok(match name {
+        "stay" => Box::new(fixed::Fixed::new(Decision::Stay)),
+        "go" => Box::new(fixed::Fixed::new(Decision::Go)),
+        "2bit" => Box::new(two_bit::TwoBit::new(geometry.len())),
+        "perceptron" => Box::new(perceptron::Perceptron::new(geometry, params.perceptron)),
+        "knowledgeable" => Box::new(knowledgeable::Knowledgeable::new(geometry)),
+        other => return Err(DecisionError::UnknownMethod(other.to_string())),
+    })
+}
+
+/// A method's state on disk: `{"version": N, …its fields…}`.
+#[derive(Serialize, Deserialize)]
+struct Versioned<T> {
+    version: u32,
+    #[serde(flatten)]
+    state: T,
+}
+
+/// Serialises `state` with its schema `version`.
+pub(crate) fn save_versioned<T: Serialize>(version: u32, state: &T) -> serde_json::Value {
+    serde_json::to_value(Versioned { version, state }).unwrap_or(serde_json::Value::Null)
+}
+
+/// Reads a state written by [`save_versioned`], refusing any other version.
+pub(crate) fn load_versioned<T: DeserializeOwned>(version: u32, value: serde_json::Value) -> Result<T, DecisionError> {
+    let found = value.get("version").and_then(serde_json::Value::as_u64);
+    if found != Some(u64::from(version)) {
+        return Err(DecisionError::Incompatible(format!(
+            "state version {}, this build reads version {version}",
+            found.map_or("missing".to_string(), |v| v.to_string())
+        )));
+    }
+    serde_json::from_value::<Versioned<T>>(value)
+        .map(|v| v.state)
+        .map_err(|e| DecisionError::Incompatible(e.to_string()))
+}
+
+/// Refuses per-point state whose length is not the plan's number of points.
+pub(crate) fn check_points(what: &str, found: usize, expected: usize) -> Result<(), DecisionError> {
+    if found == expected {
+        Ok(())
+    } else {
+        Err(DecisionError::Incompatible(format!("{what} has {found} points, the plan has {expected}")))
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod test_support {
+    use super::*;
+
+    /// A straight line of `n` points `spacing` metres apart, the last leg (to home) as long.
+    pub fn line(n: usize, spacing: f64) -> Geometry {
+        Geometry {
+            flight: FlightModel::default(),
+            positions: (0..n).map(|i| Enu::new(i as f64 * spacing, 0.0, 20.0)).collect(),
+            next_leg: vec![spacing; n],
+        }
+    }
+
+    /// Flies one mission of outcomes through `method` and returns its decisions.
+    pub fn fly(method: &mut dyn DecisionMethod, mission: u64, events: &[bool]) -> Vec<Decision> {
+        method.mission_begin(&MissionBrief { mission, true_probabilities: None }).unwrap();
+        let decisions = events
+            .iter()
+            .enumerate()
+            .map(|(i, &e)| {
+                let d = method.decide(i, 10.0);
+                method.feedback(i, d, e);
+                d
+            })
+            .collect();
+        method.mission_end();
+        decisions
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_listed_name_builds_and_unknown_names_are_refused() {
+        let g = test_support::line(3, 50.0);
+        for name in METHODS {
+            let m = by_name(name, g.clone(), &MethodParams::default()).unwrap();
+            assert_eq!(&m.name(), name);
+        }
+        let err = by_name("oracle", g, &MethodParams::default()).err().unwrap();
+        assert_eq!(
+            err.to_string(),
+            "unknown method \"oracle\"; choose one of stay, go, 2bit, perceptron, knowledgeable"
+        );
+    }
+
+    #[test]
+    fn every_method_restores_its_own_state_and_refuses_another_version() {
+        let g = test_support::line(4, 50.0);
+        for name in METHODS {
+            let mut a = by_name(name, g.clone(), &MethodParams::default()).unwrap();
+            if !a.needs_true_probabilities() {
+                test_support::fly(a.as_mut(), 1, &[true, false, true, false]);
+            }
+            let saved = a.save();
+            let mut b = by_name(name, g.clone(), &MethodParams::default()).unwrap();
+            b.load(saved.clone()).unwrap();
+            assert_eq!(b.save(), saved, "{name}");
+            let mut wrong = saved.clone();
+            wrong["version"] = serde_json::json!(999);
+            assert!(matches!(b.load(wrong), Err(DecisionError::Incompatible(_))), "{name}");
+        }
+    }
+
+    #[test]
+    fn ret_t_uses_the_leg_after_the_point() {
+        let g = test_support::line(2, 50.0);
+        assert!((g.ret_t(0, 10.0) - 13.2).abs() < 1e-9);
+    }
+}

@@ -1,0 +1,274 @@
+//! `perceptron` (SPEC §5): a spatial perceptron per point of interest.
+//!
+//! Point `i` looks at its neighbours `N_i = {j : dist(wp_i, wp_j) < D}` (itself included), each
+//! with its `H` most recent outcomes `x_{j,h}` (+1 event, −1 none, newest first):
+//!
+//! `y_i = B + Σ_j Σ_h x_{j,h} · q_{j,h} · w_{j,h}`, with `q = procT` if `x = −1` and
+//! `q = retT(i, procT)` if `x = +1`; stay if `y_i > 0`, else go.
+//!
+//! At every `mission_begin` each weight is reset to 1 and trained once on the stored outcomes:
+//! `+η` where `x_{j,h}` equals the point's own newest outcome `x_{i,1}`, `−η` otherwise. Outcomes of
+//! the mission being flown are committed in `mission_end`, so all decisions of a mission see the same
+//! history. With fewer than `H` missions of history, the terms that exist are used; with none,
+//! `y_i = B > 0` and the point stays.
+
+use std::collections::VecDeque;
+
+use serde::{Deserialize, Serialize};
+
+use crate::decision::{
+    Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, check_points, load_versioned, save_versioned,
+};
+
+const VERSION: u32 = 1;
+
+/// Plan coordinates are rounded, so a neighbour exactly `D` away (150 m on the study's 50 m grid)
+/// may come out a hair shorter; distances within this many metres of `D` count as not less than `D`.
+const RADIUS_TOLERANCE_M: f64 = 0.01;
+
+/// The perceptron's parameters (config `[methods.perceptron]`); defaults are SPEC §5's.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PerceptronParams {
+    /// Bias `B`: positive, so that with no history the point stays.
+    pub bias: f64,
+    /// Neighbourhood radius `D`, metres.
+    pub radius_m: f64,
+    /// Outcomes kept per point, `H`.
+    pub history: usize,
+    /// Training step `η`.
+    pub learning_rate: f64,
+}
+
+impl Default for PerceptronParams {
+    fn default() -> Self {
+        PerceptronParams { bias: 0.001, radius_m: 150.0, history: 2, learning_rate: 0.1 }
+    }
+}
+
+impl PerceptronParams {
+    /// `Err` is `(field, problem)`.
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+        if !self.bias.is_finite() {
+            return Err(("bias", format!("{} is not a number", self.bias)));
+        }
+        if !(self.radius_m.is_finite() && self.radius_m > 0.0) {
+            return Err(("radius_m", format!("{} must be a positive distance in metres", self.radius_m)));
+        }
+        if !(1..=64).contains(&self.history) {
+            return Err(("history", format!("{} must be 1..=64 missions", self.history)));
+        }
+        if !(self.learning_rate.is_finite() && (0.0..1.0).contains(&self.learning_rate)) {
+            return Err(("learning_rate", format!("{} must be in 0..1", self.learning_rate)));
+        }
+        Ok(())
+    }
+}
+
+/// The spatial perceptron of every point of interest.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Perceptron {
+    geometry: Geometry,
+    params: PerceptronParams,
+    /// `neighbours[i]`: the `j` with `dist(i, j) < D`, ascending, `i` included.
+    neighbours: Vec<Vec<usize>>,
+    /// `history[j]`: outcomes of point `j`, newest first, at most `H`; +1 event, −1 none.
+    history: Vec<VecDeque<i8>>,
+    /// `weights[i][k * H + h]`: weight of outcome `h` of neighbour `neighbours[i][k]`.
+    weights: Vec<Vec<f64>>,
+    /// Outcomes observed in the mission being flown, committed at `mission_end`.
+    pending: Vec<Option<bool>>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct State {
+    history: Vec<VecDeque<i8>>,
+}
+
+impl Perceptron {
+    pub fn new(geometry: Geometry, params: PerceptronParams) -> Self {
+        let n = geometry.len();
+        let neighbours = (0..n)
+            .map(|i| {
+                (0..n)
+                    .filter(|&j| {
+                        geometry.positions[i].distance(geometry.positions[j]) < params.radius_m - RADIUS_TOLERANCE_M
+                    })
+                    .collect::<Vec<_>>()
+            })
+            .collect::<Vec<_>>();
+        let weights = neighbours.iter().map(|nb| vec![1.0; nb.len() * params.history]).collect();
+        Perceptron { geometry, params, neighbours, history: vec![VecDeque::new(); n], weights, pending: vec![None; n] }
+    }
+
+    /// The neighbourhood `N_i`.
+    pub fn neighbours(&self, i: usize) -> &[usize] {
+        &self.neighbours[i]
+    }
+
+    /// Weight `w_{j,h}` of point `i`'s perceptron (`j` a neighbour, `h = 0` the newest outcome).
+    pub fn weight(&self, i: usize, j: usize, h: usize) -> Option<f64> {
+        let k = self.neighbours[i].iter().position(|&n| n == j)?;
+        self.weights[i].get(k * self.params.history + h).copied()
+    }
+
+    /// The perceptron's output `y_i` for processing time `proc_t`.
+    pub fn output(&self, i: usize, proc_t: f64) -> f64 {
+        let ret_t = self.geometry.ret_t(i, proc_t);
+        let h_max = self.params.history;
+        let mut y = self.params.bias;
+        for (k, &j) in self.neighbours[i].iter().enumerate() {
+            for (h, &x) in self.history[j].iter().take(h_max).enumerate() {
+                let q = if x > 0 { ret_t } else { proc_t };
+                y += f64::from(x) * q * self.weights[i][k * h_max + h];
+            }
+        }
+        y
+    }
+
+    /// Resets every weight to 1 and trains it once against the point's newest own outcome.
+    fn train(&mut self) {
+        let (h_max, eta) = (self.params.history, self.params.learning_rate);
+        for i in 0..self.neighbours.len() {
+            let own = self.history[i].front().copied();
+            for (k, &j) in self.neighbours[i].iter().enumerate() {
+                for h in 0..h_max {
+                    let w = &mut self.weights[i][k * h_max + h];
+                    *w = match (own, self.history[j].get(h)) {
+                        (Some(own), Some(&x)) if x == own => 1.0 + eta,
+                        (Some(_), Some(_)) => 1.0 - eta,
+                        _ => 1.0,
+                    };
+                }
+            }
+        }
+    }
+}
+
+impl DecisionMethod for Perceptron {
+    fn name(&self) -> &'static str {
+        "perceptron"
+    }
+
+    fn mission_begin(&mut self, _brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
+        self.pending.fill(None);
+        self.train();
+        Ok(())
+    }
+
+    fn decide(&mut self, point: usize, proc_t: f64) -> Decision {
+        if self.output(point, proc_t) > 0.0 { Decision::Stay } else { Decision::Go }
+    }
+
+    fn feedback(&mut self, point: usize, _decision: Decision, event: bool) {
+        self.pending[point] = Some(event);
+    }
+
+    fn mission_end(&mut self) {
+        for (hist, outcome) in self.history.iter_mut().zip(self.pending.iter_mut()) {
+            if let Some(event) = outcome.take() {
+                hist.push_front(if event { 1 } else { -1 });
+                hist.truncate(self.params.history);
+            }
+        }
+    }
+
+    fn save(&self) -> serde_json::Value {
+        save_versioned(VERSION, &State { history: self.history.clone() })
+    }
+
+    fn load(&mut self, state: serde_json::Value) -> Result<(), DecisionError> {
+        let mut s: State = load_versioned(VERSION, state)?;
+        check_points("perceptron state", s.history.len(), self.geometry.len())?;
+        if s.history.iter().flatten().any(|&x| x != 1 && x != -1) {
+            return Err(DecisionError::Incompatible("outcomes must be +1 or -1".into()));
+        }
+        for h in &mut s.history {
+            h.truncate(self.params.history);
+        }
+        self.history = s.history;
+        self.train();
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::decision::test_support::{fly, line};
+    use crate::flight::FlightModel;
+    use crate::geo::Enu;
+    use Decision::{Go, Stay};
+
+    /// The study's 9×9 grid, 50 m apart, in boustrophedon order.
+    fn grid9() -> Geometry {
+        let mut positions = Vec::new();
+        for row in 0..9 {
+            for k in 0..9 {
+                let col = if row % 2 == 0 { k } else { 8 - k };
+                positions.push(Enu::new(col as f64 * 50.0, row as f64 * 50.0, 20.0));
+            }
+        }
+        Geometry { flight: FlightModel::default(), positions, next_leg: vec![50.0; 81] }
+    }
+
+    #[test]
+    fn neighbourhood_of_a_corner_and_the_centre() {
+        let p = Perceptron::new(grid9(), PerceptronParams::default());
+        // Corner (0, 0): the 3×3 block; 150 m away (3 steps) is not < 150.
+        assert_eq!(p.neighbours(0), [0, 1, 2, 15, 16, 17, 18, 19, 20]);
+        // Centre (4, 4) is point 40: the 5×5 block (its corners are 141 m away).
+        assert_eq!(p.neighbours(40).len(), 25);
+        assert!(p.neighbours(40).contains(&40) && p.neighbours(40).contains(&20));
+        // A point 150.004 m away, as rounded coordinates give, is still outside.
+        let mut g = line(4, 50.0);
+        g.positions[3].east = 150.004;
+        assert_eq!(Perceptron::new(g, PerceptronParams::default()).neighbours(0), [0, 1, 2]);
+    }
+
+    #[test]
+    fn weights_after_training_and_the_decision() {
+        let mut p = Perceptron::new(line(3, 50.0), PerceptronParams::default());
+        // No history: y = B > 0, stay everywhere.
+        assert_eq!(fly(&mut p, 1, &[true, false, false]), [Stay, Stay, Stay]);
+        p.mission_begin(&MissionBrief { mission: 2, true_probabilities: None }).unwrap();
+        // Point 0's newest outcome is +1: its own weight and nobody else's are raised.
+        assert_eq!(p.weight(0, 0, 0), Some(1.1));
+        assert_eq!(p.weight(0, 1, 0), Some(0.9));
+        assert_eq!(p.weight(1, 0, 0), Some(0.9));
+        assert_eq!(p.weight(1, 2, 0), Some(1.1));
+        // y_0 = 0.001 + 13.2·1.1 − 10·0.9 − 10·0.9 = −3.479
+        assert!((p.output(0, 10.0) + 3.479).abs() < 1e-9, "{}", p.output(0, 10.0));
+        // y_1 = 0.001 + 13.2·0.9 − 10·1.1 − 10·1.1 = −10.119
+        assert!((p.output(1, 10.0) + 10.119).abs() < 1e-9);
+        assert_eq!(p.decide(0, 10.0), Go);
+    }
+
+    #[test]
+    fn two_missions_of_history_are_used_and_events_make_it_stay() {
+        let mut p = Perceptron::new(line(3, 50.0), PerceptronParams::default());
+        fly(&mut p, 1, &[true, true, true]);
+        fly(&mut p, 2, &[true, true, true]);
+        p.mission_begin(&MissionBrief { mission: 3, true_probabilities: None }).unwrap();
+        // Every outcome agrees with every point's own: y = 0.001 + 6 · 13.2 · 1.1
+        assert!((p.output(1, 10.0) - (0.001 + 6.0 * 13.2 * 1.1)).abs() < 1e-9);
+        assert_eq!(p.decide(1, 10.0), Stay);
+        // A third mission pushes the oldest outcome out (H = 2).
+        fly(&mut p, 3, &[false, false, false]);
+        assert_eq!(p.history[0], [-1, 1]);
+    }
+
+    #[test]
+    fn decisions_in_a_mission_use_only_earlier_missions() {
+        let mut p = Perceptron::new(line(2, 50.0), PerceptronParams::default());
+        // Point 0's event in this mission does not change point 1's decision in the same mission.
+        assert_eq!(fly(&mut p, 1, &[true, true]), [Stay, Stay]);
+    }
+
+    #[test]
+    fn params_are_validated() {
+        let bad = PerceptronParams { history: 0, ..PerceptronParams::default() };
+        assert_eq!(bad.validate().unwrap_err().0, "history");
+        assert!(PerceptronParams::default().validate().is_ok());
+    }
+}

@@ -1,0 +1,203 @@
+//! The kinematic flight model of SPEC §3, shared by the simulated vehicle, the mock autopilot and the
+//! decision methods' `retT`, so what the learners assume is what the simulated vehicle does.
+//!
+//! A multicopter flies straight legs with a trapezoidal speed profile: it accelerates at `a` up to the
+//! cruise speed `v`, cruises, and decelerates at `a` to stop on the target. Take-off and landing are
+//! vertical at constant climb and descent rates.
+
+use serde::{Deserialize, Serialize};
+
+/// Flight constants (SPEC §3). Every field is configuration (`[flight]` in the TOML config).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FlightModel {
+    /// Horizontal cruise speed `v`, m/s.
+    pub cruise_speed: f64,
+    /// Horizontal acceleration and deceleration `a`, m/s² (ArduPilot's WPNAV default is 2.5).
+    pub acceleration: f64,
+    /// Climb rate during take-off, m/s.
+    pub climb_rate: f64,
+    /// Descent rate during landing, m/s.
+    pub descent_rate: f64,
+    /// Distance from a target within which the vehicle counts as arrived, m.
+    pub arrival_tolerance: f64,
+}
+
+impl Default for FlightModel {
+    fn default() -> Self {
+        FlightModel { cruise_speed: 4.0, acceleration: 2.5, climb_rate: 2.5, descent_rate: 1.5, arrival_tolerance: 1.0 }
+    }
+}
+
+/// Where a vehicle is on a rest-to-rest leg: distance flown from the start and current speed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LegState {
+    pub distance: f64,
+    pub speed: f64,
+}
+
+impl FlightModel {
+    /// Checks every constant is a positive, finite number; `Err` names the field.
+    pub fn validate(&self) -> Result<(), (&'static str, f64)> {
+        let fields = [
+            ("cruise_speed", self.cruise_speed),
+            ("acceleration", self.acceleration),
+            ("climb_rate", self.climb_rate),
+            ("descent_rate", self.descent_rate),
+            ("arrival_tolerance", self.arrival_tolerance),
+        ];
+        match fields.into_iter().find(|(_, x)| !(x.is_finite() && *x > 0.0)) {
+            Some(bad) => Err(bad),
+            None => Ok(()),
+        }
+    }
+
+    /// Distance needed to reach cruise speed from rest and stop again: `v² / a`.
+    fn full_speed_distance(&self) -> f64 {
+        self.cruise_speed * self.cruise_speed / self.acceleration
+    }
+
+    /// Rest-to-rest time over `x` metres (SPEC §3):
+    /// `T(x) = 2·sqrt(x/a)` if `x < v²/a`, else `x/v + v/a`.
+    pub fn rest_to_rest_t(&self, x: f64) -> f64 {
+        let (v, a) = (self.cruise_speed, self.acceleration);
+        if x <= 0.0 {
+            0.0
+        } else if x < self.full_speed_distance() {
+            2.0 * (x / a).sqrt()
+        } else {
+            x / v + v / a
+        }
+    }
+
+    /// Position and speed `t` seconds into a rest-to-rest leg of length `leg`; at rest on the target
+    /// once the leg's time has passed.
+    pub fn leg_state(&self, leg: f64, t: f64) -> LegState {
+        let a = self.acceleration;
+        let total = self.rest_to_rest_t(leg);
+        if leg <= 0.0 || t >= total {
+            return LegState { distance: leg.max(0.0), speed: 0.0 };
+        }
+        if t <= 0.0 {
+            return LegState { distance: 0.0, speed: 0.0 };
+        }
+        // Peak speed: the cruise speed, or less on a leg too short to reach it (triangular profile).
+        let peak = if leg < self.full_speed_distance() { (a * leg).sqrt() } else { self.cruise_speed };
+        let t_accel = peak / a;
+        if t < t_accel {
+            LegState { distance: 0.5 * a * t * t, speed: a * t }
+        } else if t < total - t_accel {
+            LegState { distance: 0.5 * peak * t_accel + peak * (t - t_accel), speed: peak }
+        } else {
+            let left = total - t;
+            LegState { distance: leg - 0.5 * a * left * left, speed: a * left }
+        }
+    }
+
+    /// Time to stop from `speed`, s, and the distance covered meanwhile, m.
+    pub fn braking(&self, speed: f64) -> (f64, f64) {
+        let a = self.acceleration;
+        (speed / a, speed * speed / (2.0 * a))
+    }
+
+    /// `retT(i, procT)` of SPEC §3: the time, from the moment processing at `wp_i` reports an event,
+    /// for a drone that left `wp_i` on a leg of `leg` metres `proc_t` seconds earlier to be back at
+    /// `wp_i`: brake, then fly rest-to-rest back over `s + u²/2a`.
+    pub fn ret_t(&self, leg: f64, proc_t: f64) -> f64 {
+        let LegState { distance: s, speed: u } = self.leg_state(leg, proc_t);
+        let (t_brake, d_brake) = self.braking(u);
+        t_brake + self.rest_to_rest_t(s + d_brake)
+    }
+
+    /// Vertical take-off from the ground to `altitude` metres above home, s.
+    pub fn takeoff_t(&self, altitude: f64) -> f64 {
+        altitude.max(0.0) / self.climb_rate
+    }
+
+    /// Vertical landing from `altitude` metres above home, s.
+    pub fn land_t(&self, altitude: f64) -> f64 {
+        altitude.max(0.0) / self.descent_rate
+    }
+}
+
+/// The event probability above which staying is cheaper (SPEC §2): `procT / (procT + retT)`.
+pub fn stay_threshold(proc_t: f64, ret_t: f64) -> f64 {
+    proc_t / (proc_t + ret_t)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const EPS: f64 = 1e-9;
+
+    #[test]
+    fn rest_to_rest_long_leg_cruises() {
+        let m = FlightModel::default();
+        // 50 m: 50/4 + 4/2.5 = 12.5 + 1.6
+        assert!((m.rest_to_rest_t(50.0) - 14.1).abs() < EPS);
+    }
+
+    #[test]
+    fn rest_to_rest_short_leg_is_triangular() {
+        let m = FlightModel::default();
+        // v²/a = 6.4 m; 2.5 m: 2·sqrt(2.5/2.5) = 2
+        assert!((m.rest_to_rest_t(2.5) - 2.0).abs() < EPS);
+        // The two branches meet at v²/a: 2·sqrt(6.4/2.5) = 3.2 = 6.4/4 + 1.6
+        assert!((m.rest_to_rest_t(6.4 - 1e-12) - 3.2).abs() < 1e-6);
+        assert!((m.rest_to_rest_t(6.4) - 3.2).abs() < EPS);
+    }
+
+    #[test]
+    fn ret_t_of_the_study_case_is_13_2_s() {
+        let m = FlightModel::default();
+        let s = m.leg_state(50.0, 10.0);
+        assert!((s.distance - 36.8).abs() < EPS, "{s:?}");
+        assert!((s.speed - 4.0).abs() < EPS);
+        assert!((m.ret_t(50.0, 10.0) - 13.2).abs() < EPS);
+        let p = stay_threshold(10.0, m.ret_t(50.0, 10.0));
+        assert!((p - 10.0 / 23.2).abs() < EPS && (p - 0.43).abs() < 0.01);
+    }
+
+    #[test]
+    fn ret_t_after_arrival_is_the_whole_leg_back() {
+        let m = FlightModel::default();
+        // Processing longer than the 14.1 s leg: at rest on wp_{i+1}, so back is T(50).
+        assert!((m.ret_t(50.0, 20.0) - 14.1).abs() < EPS);
+    }
+
+    #[test]
+    fn ret_t_while_still_accelerating() {
+        let m = FlightModel::default();
+        // 1 s in: s = 1.25 m, u = 2.5; brake 1 s over 1.25 m; back 2.5 m takes 2 s.
+        assert!((m.ret_t(50.0, 1.0) - 3.0).abs() < EPS);
+    }
+
+    #[test]
+    fn leg_state_is_continuous_and_ends_at_rest() {
+        let m = FlightModel::default();
+        let total = m.rest_to_rest_t(50.0);
+        let mut last = 0.0;
+        for k in 0..=1410 {
+            let s = m.leg_state(50.0, k as f64 * 0.01);
+            assert!(s.distance + 1e-9 >= last, "moves backwards at step {k}");
+            assert!(s.distance - last < 0.05, "jumps at step {k}");
+            last = s.distance;
+        }
+        assert_eq!(m.leg_state(50.0, total), LegState { distance: 50.0, speed: 0.0 });
+    }
+
+    #[test]
+    fn takeoff_and_landing_are_vertical() {
+        let m = FlightModel::default();
+        assert!((m.takeoff_t(20.0) - 8.0).abs() < EPS);
+        assert!((m.land_t(20.0) - 40.0 / 3.0).abs() < EPS);
+    }
+
+    #[test]
+    fn validate_names_the_bad_field() {
+        let m = FlightModel { acceleration: 0.0, ..FlightModel::default() };
+        assert_eq!(m.validate(), Err(("acceleration", 0.0)));
+        assert!(FlightModel::default().validate().is_ok());
+    }
+}

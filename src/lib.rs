@@ -1,0 +1,20 @@
+//! `staygo-agent`: flies data-driven drone missions and learns, mission after mission, whether to
+//! wait at each point of interest for processing to finish (stay) or fly on and come back only if
+//! processing finds something (go).
+//!
+//! The mission loop ([`mission`]) is generic over three seams: the [`vehicle`], the [`payload`] and
+//! the [`decision`] method. The same core runs against a real autopilot and in the simulator.
+
+pub mod agent;
+pub mod clock;
+pub mod config;
+pub mod decision;
+pub mod flight;
+pub mod geo;
+pub mod mission;
+pub mod payload;
+pub mod plan;
+pub mod state;
+pub mod time_model;
+pub mod trace;
+pub mod vehicle;

@@ -1,0 +1,166 @@
+//! The mission executor: SPEC §4's control logic (the paper's Algorithm 1), written once.
+//!
+//! It is generic over the three seams — [`Vehicle`], [`Payload`] and [`DecisionMethod`] — and knows
+//! nothing of MAVLink, files or learning. It reads like the pseudo-code it implements.
+
+use serde::{Deserialize, Serialize};
+
+use crate::decision::{Decision, DecisionError, DecisionMethod, MissionBrief};
+use crate::payload::{Payload, PayloadError};
+use crate::plan::Route;
+use crate::vehicle::{Vehicle, VehicleError};
+
+/// What happened at one point of interest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PointRecord {
+    pub id: String,
+    pub decision: Option<Decision>,
+    /// Whether processing found an event; `None` when sensing or processing failed.
+    pub event: Option<bool>,
+    /// Whether the drone went, then had to fly back.
+    pub returned: bool,
+    /// Why sensing, processing or the action failed, if it did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub payload_error: Option<String>,
+    /// Seconds after the mission start the drone arrived at the point.
+    pub arrived_s: f64,
+    /// Seconds after the mission start the drone left the point for good.
+    pub left_s: f64,
+}
+
+/// The outcome of one mission, as recorded in the mission log.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MissionReport {
+    /// Mission number, counted from 1 across runs.
+    pub mission: u64,
+    pub method: String,
+    /// From the arming command to disarmed on the ground, seconds.
+    pub mission_time_s: f64,
+    pub points: Vec<PointRecord>,
+}
+
+impl MissionReport {
+    pub fn stays(&self) -> usize {
+        self.count(|p| p.decision == Some(Decision::Stay))
+    }
+
+    pub fn goes(&self) -> usize {
+        self.count(|p| p.decision == Some(Decision::Go))
+    }
+
+    pub fn events(&self) -> usize {
+        self.count(|p| p.event == Some(true))
+    }
+
+    pub fn returns(&self) -> usize {
+        self.count(|p| p.returned)
+    }
+
+    /// The decision at every point, `None` where none was taken.
+    pub fn decisions(&self) -> Vec<Option<Decision>> {
+        self.points.iter().map(|p| p.decision).collect()
+    }
+
+    fn count(&self, f: impl Fn(&PointRecord) -> bool) -> usize {
+        self.points.iter().filter(|p| f(p)).count()
+    }
+}
+
+/// Why a mission could not be flown to the end.
+#[derive(Debug, thiserror::Error)]
+pub enum MissionError {
+    #[error(transparent)]
+    Vehicle(#[from] VehicleError),
+    #[error(transparent)]
+    Method(#[from] DecisionError),
+    #[error("payload: {0}")]
+    Payload(#[from] PayloadError),
+}
+
+/// Flies mission number `mission` over `route` (SPEC §4).
+pub async fn fly_mission<V, P, M>(
+    route: &Route,
+    vehicle: &mut V,
+    payload: &mut P,
+    method: &mut M,
+    mission: u64,
+) -> Result<MissionReport, MissionError>
+where
+    V: Vehicle,
+    P: Payload,
+    M: DecisionMethod + ?Sized,
+{
+    payload.begin_mission(mission)?;
+    let truth = payload.true_probabilities();
+    method.mission_begin(&MissionBrief { mission, true_probabilities: truth.as_deref() })?;
+    let proc_t = route.timing.proc_t;
+
+    let start = vehicle.now();
+    vehicle.arm_and_takeoff(route.altitude).await?;
+    vehicle.goto(&route.points[0]).await?;
+    let mut points = Vec::with_capacity(route.points.len());
+    for (i, wp) in route.points.iter().enumerate() {
+        let next = route.next_after(i);
+        vehicle.wait_arrival().await?;
+        let mut record = PointRecord {
+            id: wp.id.clone(),
+            decision: None,
+            event: None,
+            returned: false,
+            payload_error: None,
+            arrived_s: vehicle.now() - start,
+            left_s: 0.0,
+        };
+        let capture = match payload.sense(i, wp).await {
+            Ok(capture) => capture,
+            Err(e) => {
+                tracing::warn!(point = %wp.id, error = %e, "sensing failed; flying on");
+                record.payload_error = Some(format!("sense: {e}"));
+                record.left_s = vehicle.now() - start;
+                vehicle.goto(next).await?;
+                points.push(record);
+                continue;
+            }
+        };
+        let processing = payload.start_processing(i, capture);
+        let d = method.decide(i, proc_t);
+        record.decision = Some(d);
+        if d == Decision::Go {
+            record.left_s = vehicle.now() - start;
+            vehicle.goto(next).await?;
+        }
+        let event = match processing.await {
+            Ok(e) => {
+                method.feedback(i, d, e);
+                record.event = Some(e);
+                e
+            }
+            Err(e) => {
+                tracing::warn!(point = %wp.id, error = %e, "processing failed; not learned from");
+                record.payload_error = Some(format!("process: {e}"));
+                false
+            }
+        };
+        if event {
+            if d == Decision::Go {
+                record.returned = true;
+                vehicle.goto(wp).await?;
+                vehicle.wait_arrival().await?;
+            }
+            if let Err(e) = payload.act(i, wp).await {
+                tracing::warn!(point = %wp.id, error = %e, "action failed; flying on");
+                record.payload_error = Some(format!("act: {e}"));
+            }
+        }
+        if d == Decision::Stay || event {
+            record.left_s = vehicle.now() - start;
+            vehicle.goto(next).await?;
+        }
+        points.push(record);
+    }
+    vehicle.wait_arrival().await?;
+    vehicle.land_and_disarm().await?;
+    let mission_time_s = vehicle.now() - start;
+    method.mission_end();
+    Ok(MissionReport { mission, method: method.name().to_string(), mission_time_s, points })
+}

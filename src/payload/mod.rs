@@ -1,0 +1,49 @@
+//! The payload seam of the mission executor (SPEC §4, §7): sense at a point, process the data
+//! concurrently with the flight, act on an event.
+//!
+//! Implementations: [`sim::SimPayload`] draws events from a probability map or replays an event
+//! trace in virtual time; the command payload runs the operator's programs.
+
+pub mod sim;
+
+use std::future::Future;
+use std::path::PathBuf;
+
+use crate::plan::Waypoint;
+
+/// Why a payload step failed. Processing failures are recorded but never learned from.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PayloadError {
+    /// The simulated events ran out (an event trace shorter than the missions flown).
+    #[error("{0}")]
+    NoEvents(String),
+}
+
+/// What sensing produced, handed to processing.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Capture {
+    /// Where the sensed data was written, when it was written to a file.
+    pub path: Option<PathBuf>,
+}
+
+/// The sensing, processing and action at points of interest.
+pub trait Payload: Send {
+    /// A processing run in flight; resolves to whether it found an event.
+    type Processing: Future<Output = Result<bool, PayloadError>> + Send + 'static;
+
+    /// Prepares for mission number `mission` (counted from 1 across runs).
+    fn begin_mission(&mut self, mission: u64) -> Result<(), PayloadError>;
+
+    /// The true event probability of each point this mission, when the payload is simulated from
+    /// them; used only by the knowledgeable reference.
+    fn true_probabilities(&self) -> Option<Vec<f64>>;
+
+    /// Senses at point of interest `point` (index into the route's points), while hovering there.
+    fn sense(&mut self, point: usize, at: &Waypoint) -> impl Future<Output = Result<Capture, PayloadError>> + Send;
+
+    /// Starts processing a capture; runs concurrently with whatever the vehicle does next.
+    fn start_processing(&mut self, point: usize, capture: Capture) -> Self::Processing;
+
+    /// Performs the follow-up action at `point` after an event, while hovering there.
+    fn act(&mut self, point: usize, at: &Waypoint) -> impl Future<Output = Result<(), PayloadError>> + Send;
+}

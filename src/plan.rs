@@ -1,0 +1,391 @@
+//! The mission plan: the JSON file an operator writes (SPEC §7), its validation, and the [`Route`]
+//! the rest of the agent flies, with every point placed in the local frame around home.
+//!
+//! Validation runs before anything flies, and each [`PlanError`] names the file, the field and the
+//! problem on one line, e.g. `plan.json: points[3].lat: 123 is not a latitude (-90..=90)`.
+
+use std::collections::HashMap;
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::geo::{Enu, LocalFrame, MAX_RANGE_M};
+
+/// A plan file as written on disk.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanFile {
+    /// Human-readable name, used in logs and state file names.
+    pub name: String,
+    /// Take-off and landing point. Optional in the file: a real autopilot reports its own home.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub home: Option<GeoPoint>,
+    /// Mission altitude above home, metres.
+    pub altitude: f64,
+    /// Expected durations at each point; defaults are the study's.
+    #[serde(default)]
+    pub timing: Timing,
+    /// Points of interest, in the order they are visited.
+    pub points: Vec<PlanPoint>,
+}
+
+/// A latitude/longitude in degrees, optionally with an altitude (AMSL for home).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GeoPoint {
+    pub lat: f64,
+    pub lon: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alt: Option<f64>,
+}
+
+/// A point of interest as written in the plan file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanPoint {
+    /// Stable name of the point; defaults to `p1`, `p2`, … by position.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub id: Option<String>,
+    pub lat: f64,
+    pub lon: f64,
+    /// Altitude above home, metres; defaults to the plan's `altitude`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alt: Option<f64>,
+}
+
+/// Durations at each point of interest, seconds (SPEC §2: `senseT`, `procT`, `actT`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Timing {
+    #[serde(rename = "senseT")]
+    pub sense_t: f64,
+    #[serde(rename = "procT")]
+    pub proc_t: f64,
+    #[serde(rename = "actT")]
+    pub act_t: f64,
+}
+
+impl Default for Timing {
+    /// The study's values (SPEC §6).
+    fn default() -> Self {
+        Timing { sense_t: 1.0, proc_t: 10.0, act_t: 10.0 }
+    }
+}
+
+/// A plan that cannot be used, and why.
+#[derive(Debug, thiserror::Error)]
+pub enum PlanError {
+    #[error("{file}: cannot read: {source}")]
+    Io { file: PathBuf, source: std::io::Error },
+    /// The JSON does not have the plan's shape; `field` is the path where it went wrong.
+    #[error("{file}: {}{problem}", field_prefix(.field))]
+    Syntax { file: PathBuf, field: String, problem: String },
+    /// The JSON has the right shape but a value is wrong.
+    #[error("{file}: {field}: {problem}")]
+    Invalid { file: PathBuf, field: String, problem: String },
+}
+
+fn field_prefix(field: &str) -> String {
+    if field.is_empty() || field == "." { String::new() } else { format!("{field}: ") }
+}
+
+/// One waypoint of a route, geographic and local.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Waypoint {
+    pub id: String,
+    pub lat: f64,
+    pub lon: f64,
+    /// Altitude above home, metres.
+    pub alt: f64,
+    /// Position in the local frame around home (`up` = `alt`).
+    pub enu: Enu,
+}
+
+/// A validated plan placed in the local frame: what the mission executor, the vehicles and the
+/// decision methods work with. `wp_1` and `wp_N` of SPEC §2 are `home` (at mission altitude),
+/// `wp_2 … wp_{N-1}` are `points`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Route {
+    pub name: String,
+    pub home: Waypoint,
+    /// Home altitude AMSL when the plan gives it (PX4 needs AMSL targets).
+    pub home_amsl: Option<f64>,
+    pub altitude: f64,
+    pub timing: Timing,
+    pub points: Vec<Waypoint>,
+    pub frame: LocalFrame,
+    /// Identifies the points (ids, positions, altitudes) so learned state is never applied to a
+    /// different survey. Home is left out: a vehicle's reported home drifts by a few metres.
+    pub fingerprint: u64,
+}
+
+impl Route {
+    /// Length of the leg from point of interest `i` to the next waypoint (the next point, or home
+    /// after the last), metres.
+    pub fn leg_after(&self, i: usize) -> f64 {
+        let next = self.points.get(i + 1).unwrap_or(&self.home);
+        self.points[i].enu.distance(next.enu)
+    }
+
+    /// The waypoint after point of interest `i`: the next point, or home after the last.
+    pub fn next_after(&self, i: usize) -> &Waypoint {
+        self.points.get(i + 1).unwrap_or(&self.home)
+    }
+
+    /// The fingerprint as the 16 hex digits used in file names.
+    pub fn fingerprint_hex(&self) -> String {
+        format!("{:016x}", self.fingerprint)
+    }
+}
+
+/// Reads, parses and validates a plan file.
+pub fn load(path: &Path) -> Result<PlanFile, PlanError> {
+    let text = std::fs::read_to_string(path).map_err(|source| PlanError::Io { file: path.into(), source })?;
+    parse(path, &text)
+}
+
+/// Parses and validates plan JSON; `path` is only used in error messages.
+pub fn parse(path: &Path, text: &str) -> Result<PlanFile, PlanError> {
+    let mut de = serde_json::Deserializer::from_str(text);
+    let plan: PlanFile = serde_path_to_error::deserialize(&mut de).map_err(|e| PlanError::Syntax {
+        file: path.into(),
+        field: e.path().to_string(),
+        problem: e.inner().to_string(),
+    })?;
+    de.end().map_err(|e| PlanError::Syntax { file: path.into(), field: String::new(), problem: e.to_string() })?;
+    plan.validate().map_err(|(field, problem)| PlanError::Invalid { file: path.into(), field, problem })?;
+    Ok(plan)
+}
+
+type FieldProblem = (String, String);
+
+fn check_lat(field: &str, lat: f64) -> Result<(), FieldProblem> {
+    if lat.is_finite() && (-90.0..=90.0).contains(&lat) {
+        Ok(())
+    } else {
+        Err((field.into(), format!("{lat} is not a latitude (-90..=90)")))
+    }
+}
+
+fn check_lon(field: &str, lon: f64) -> Result<(), FieldProblem> {
+    if lon.is_finite() && (-180.0..=180.0).contains(&lon) {
+        Ok(())
+    } else {
+        Err((field.into(), format!("{lon} is not a longitude (-180..=180)")))
+    }
+}
+
+/// Heights above home a multicopter survey can use, metres.
+const ALTITUDE_RANGE: std::ops::RangeInclusive<f64> = 1.0..=1000.0;
+
+fn check_altitude(field: &str, alt: f64) -> Result<(), FieldProblem> {
+    if alt.is_finite() && ALTITUDE_RANGE.contains(&alt) {
+        Ok(())
+    } else {
+        Err((field.into(), format!("{alt} m is not a usable altitude above home (1..=1000 m)")))
+    }
+}
+
+impl PlanFile {
+    /// Checks every value; `Err` is `(field path, problem)`.
+    pub fn validate(&self) -> Result<(), FieldProblem> {
+        if self.name.trim().is_empty() {
+            return Err(("name".into(), "must not be empty".into()));
+        }
+        check_altitude("altitude", self.altitude)?;
+        if let Some(home) = &self.home {
+            check_lat("home.lat", home.lat)?;
+            check_lon("home.lon", home.lon)?;
+            if let Some(alt) = home.alt.filter(|a| !a.is_finite() || a.abs() > 10_000.0) {
+                return Err(("home.alt".into(), format!("{alt} m is not an altitude AMSL")));
+            }
+        }
+        let t = &self.timing;
+        for (field, value, min) in
+            [("timing.senseT", t.sense_t, 0.0), ("timing.procT", t.proc_t, 0.0), ("timing.actT", t.act_t, 0.0)]
+        {
+            if !(value.is_finite() && value >= min && value <= 3600.0) {
+                return Err((field.into(), format!("{value} s is not a duration (0..=3600 s)")));
+            }
+        }
+        if self.points.is_empty() {
+            return Err(("points".into(), "a plan needs at least one point of interest".into()));
+        }
+        let mut seen: HashMap<String, usize> = HashMap::new();
+        for (i, p) in self.points.iter().enumerate() {
+            check_lat(&format!("points[{i}].lat"), p.lat)?;
+            check_lon(&format!("points[{i}].lon"), p.lon)?;
+            if let Some(alt) = p.alt {
+                check_altitude(&format!("points[{i}].alt"), alt)?;
+            }
+            let id = self.point_id(i);
+            if id.trim().is_empty() || id.len() > 64 || id.contains(|c: char| c.is_control() || c == ',') {
+                return Err((
+                    format!("points[{i}].id"),
+                    format!("{id:?} is not an id (1..=64 characters, no commas or control characters)"),
+                ));
+            }
+            if let Some(first) = seen.insert(id.clone(), i) {
+                return Err((
+                    format!("points[{i}].id"),
+                    format!("duplicate id {id:?} (first used by points[{first}])"),
+                ));
+            }
+        }
+        if let Some(home) = &self.home {
+            let frame = LocalFrame::new(home.lat, home.lon);
+            for (i, p) in self.points.iter().enumerate() {
+                let d = frame.to_enu(p.lat, p.lon, 0.0).norm();
+                if d > MAX_RANGE_M {
+                    return Err((
+                        format!("points[{i}]"),
+                        format!("{:.1} km from home; points must be within {} km", d / 1000.0, MAX_RANGE_M / 1000.0),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The id of point `i`: its own, or `p{i+1}`.
+    pub fn point_id(&self, i: usize) -> String {
+        self.points[i].id.clone().unwrap_or_else(|| format!("p{}", i + 1))
+    }
+
+    /// Places the plan in the local frame around `home` (the plan's own, unless overridden by the
+    /// vehicle's). `Err` when neither exists.
+    pub fn route(&self, home_override: Option<GeoPoint>) -> Result<Route, FieldProblem> {
+        let home = home_override.or(self.home).ok_or_else(|| {
+            ("home".to_string(), "missing: the simulated vehicle needs a home point to take off from".to_string())
+        })?;
+        let frame = LocalFrame::new(home.lat, home.lon);
+        let points: Vec<Waypoint> = (0..self.points.len())
+            .map(|i| {
+                let p = &self.points[i];
+                let alt = p.alt.unwrap_or(self.altitude);
+                Waypoint { id: self.point_id(i), lat: p.lat, lon: p.lon, alt, enu: frame.to_enu(p.lat, p.lon, alt) }
+            })
+            .collect();
+        let home_wp = Waypoint {
+            id: "home".into(),
+            lat: home.lat,
+            lon: home.lon,
+            alt: self.altitude,
+            enu: Enu::new(0.0, 0.0, self.altitude),
+        };
+        Ok(Route {
+            name: self.name.clone(),
+            home: home_wp,
+            home_amsl: home.alt,
+            altitude: self.altitude,
+            timing: self.timing,
+            fingerprint: self.fingerprint(),
+            points,
+            frame,
+        })
+    }
+
+    /// FNV-1a (64 bit) over a canonical text of the mission altitude and the points: stable across
+    /// platforms and Rust releases, unlike `std`'s hasher.
+    pub fn fingerprint(&self) -> u64 {
+        let mut canonical = format!("staygo-plan-v1;alt={:.3}", self.altitude);
+        for (i, p) in self.points.iter().enumerate() {
+            let alt = p.alt.unwrap_or(self.altitude);
+            canonical.push_str(&format!(";{}@{:.8},{:.8},{:.3}", self.point_id(i), p.lat, p.lon, alt));
+        }
+        fnv1a64(canonical.as_bytes())
+    }
+}
+
+/// The 64-bit FNV-1a hash.
+pub fn fnv1a64(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+impl fmt::Display for Waypoint {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{} ({:.7}, {:.7}, {:.1} m)", self.id, self.lat, self.lon, self.alt)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn demo() -> &'static str {
+        r#"{"name": "t", "home": {"lat": 52.0, "lon": 5.0}, "altitude": 20,
+            "points": [{"id": "a", "lat": 52.0005, "lon": 5.0}, {"lat": 52.0005, "lon": 5.001}]}"#
+    }
+
+    fn err(text: &str) -> String {
+        parse(Path::new("plan.json"), text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn a_good_plan_parses_with_defaults() {
+        let plan = parse(Path::new("plan.json"), demo()).unwrap();
+        assert_eq!(plan.point_id(1), "p2");
+        assert_eq!(plan.timing, Timing::default());
+        let route = plan.route(None).unwrap();
+        assert!((route.points[0].enu.north - 55.6).abs() < 0.1, "{:?}", route.points[0].enu);
+        assert!((route.leg_after(0) - 68.6).abs() < 0.1, "{}", route.leg_after(0));
+        assert_eq!(route.next_after(1).id, "home");
+    }
+
+    #[test]
+    fn errors_name_file_field_and_problem_on_one_line() {
+        let bad_lat = demo().replace("52.0005, \"lon\": 5.0}", "123, \"lon\": 5.0}");
+        assert_eq!(err(&bad_lat), "plan.json: points[0].lat: 123 is not a latitude (-90..=90)");
+        let dup = demo().replace(r#"{"lat": 52.0005"#, r#"{"id": "a", "lat": 52.0005"#);
+        assert_eq!(err(&dup), r#"plan.json: points[1].id: duplicate id "a" (first used by points[0])"#);
+        let missing = r#"{"name": "t", "altitude": 20}"#;
+        assert!(err(missing).starts_with("plan.json: missing field `points`"), "{}", err(missing));
+        let wrong_type = demo().replace("\"altitude\": 20", "\"altitude\": \"high\"");
+        assert!(err(&wrong_type).starts_with("plan.json: altitude: invalid type: string"), "{}", err(&wrong_type));
+        let unknown = demo().replace("\"altitude\"", "\"altitud\": 1, \"altitude\"");
+        assert!(err(&unknown).contains("unknown field `altitud`"), "{}", err(&unknown));
+        for e in [err(&bad_lat), err(missing), err(&wrong_type), err("{")] {
+            assert!(!e.contains('\n'), "{e}");
+        }
+    }
+
+    #[test]
+    fn empty_points_and_far_points_are_rejected() {
+        let empty = r#"{"name": "t", "altitude": 20, "points": []}"#;
+        assert!(err(empty).contains("points: a plan needs at least one point"));
+        let far = demo().replace("52.0005, \"lon\": 5.001", "52.5, \"lon\": 5.001");
+        assert!(err(&far).starts_with("plan.json: points[1]: 55.6 km from home"), "{}", err(&far));
+    }
+
+    #[test]
+    fn route_without_home_names_the_field() {
+        let no_home = demo().replace(r#""home": {"lat": 52.0, "lon": 5.0}, "#, "");
+        let plan = parse(Path::new("p.json"), &no_home).unwrap();
+        assert_eq!(plan.route(None).unwrap_err().0, "home");
+        let home = GeoPoint { lat: 52.0, lon: 5.0, alt: None };
+        assert!(plan.route(Some(home)).is_ok());
+    }
+
+    #[test]
+    fn fingerprint_follows_points_not_name_or_home() {
+        let a = parse(Path::new("p"), demo()).unwrap();
+        let mut b = a.clone();
+        b.name = "other".into();
+        b.home = Some(GeoPoint { lat: 52.00001, lon: 5.0, alt: None });
+        assert_eq!(a.fingerprint(), b.fingerprint());
+        b.points[1].lat += 1e-5;
+        assert_ne!(a.fingerprint(), b.fingerprint());
+    }
+
+    #[test]
+    fn fnv1a64_known_values() {
+        assert_eq!(fnv1a64(b""), 0xcbf2_9ce4_8422_2325);
+        assert_eq!(fnv1a64(b"a"), 0xaf63_dc4c_8601_ec8c);
+    }
+}

@@ -1,0 +1,29 @@
+//! SPEC §2's closed-form mission time, for given decisions and events.
+//!
+//! `missionT = Σ flyT(i, i+1) + Σ visitT_i`, with
+//! `visitT_i = senseT + procT + e·actT` for a stay and `senseT + e·(procT + retT + actT)` for a go.
+//! A go without an event waits at the next waypoint when processing outlasts the cruise there, so it
+//! gains `max(0, procT − cruiseT(i, i+1))` (the cruise only: landing comes after the loop).
+
+use crate::decision::Decision;
+use crate::flight::FlightModel;
+use crate::plan::Route;
+
+/// Mission time in seconds of `route` flown with `decisions` meeting `events` (one per point).
+pub fn mission_time(route: &Route, flight: &FlightModel, decisions: &[Decision], events: &[bool]) -> f64 {
+    let t = &route.timing;
+    let mut total = flight.takeoff_t(route.altitude)
+        + flight.rest_to_rest_t(route.home.enu.distance(route.points[0].enu))
+        + flight.land_t(route.altitude);
+    for (i, (&d, &e)) in decisions.iter().zip(events).enumerate() {
+        let leg = route.leg_after(i);
+        let cruise_t = flight.rest_to_rest_t(leg);
+        let visit_t = match (d, e) {
+            (Decision::Stay, e) => t.sense_t + t.proc_t + if e { t.act_t } else { 0.0 },
+            (Decision::Go, true) => t.sense_t + t.proc_t + flight.ret_t(leg, t.proc_t) + t.act_t,
+            (Decision::Go, false) => t.sense_t + (t.proc_t - cruise_t).max(0.0),
+        };
+        total += visit_t + cruise_t;
+    }
+    total
+}
