@@ -182,13 +182,14 @@ fn fly_simulated(config: &Config, route: plan::Route, summary: Summary) -> anyho
             agent.method().name()
         );
     }
-    let clock = VirtualClock::new();
-    let mut vehicle = SimVehicle::new(config.flight, clock.clone());
-    let mut payload = SimPayload::new(clock, timing, source);
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().context("cannot start tokio")?;
     let mut stdout = std::io::stdout().lock();
     for _ in 0..config.agent.missions {
-        vehicle.clear_track();
+        // A fresh vehicle on the ground and a clock at zero per mission: a mission's timings do not
+        // depend on how many missions this run flew before it.
+        let clock = VirtualClock::new();
+        let mut vehicle = SimVehicle::new(config.flight, clock.clone());
+        let mut payload = SimPayload::new(clock, timing, source.clone());
         let report = runtime.block_on(agent.fly(&mut vehicle, &mut payload))?;
         writeln!(stdout, "{}", summary_line(&report, summary)).context("cannot write to stdout")?;
     }

@@ -68,11 +68,6 @@ impl SimVehicle {
         &self.track
     }
 
-    /// Clears the track (between missions).
-    pub fn clear_track(&mut self) {
-        self.track.clear();
-    }
-
     /// Position and velocity at time `t`.
     pub fn state_at(&self, t: f64) -> (Enu, Enu) {
         match self.motion {

@@ -1,0 +1,247 @@
+//! The `staygo-agent` binary end to end in the simulator: summaries on stdout, learning kept
+//! across runs, one-line errors for bad input, a corrupt state file moved aside.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_staygo-agent");
+
+fn example(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("examples").join(name)
+}
+
+/// Runs the agent with `args`, killing it if it takes longer than a minute.
+fn agent(args: &[&str]) -> Output {
+    let mut child = Command::new(BIN)
+        .args(args)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("agent starts");
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while child.try_wait().expect("wait").is_none() {
+        if Instant::now() > deadline {
+            child.kill().ok();
+            panic!("staygo-agent {args:?} did not finish within 60 s");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    child.wait_with_output().expect("output")
+}
+
+fn stdout_json(out: &Output) -> Vec<serde_json::Value> {
+    assert!(out.status.success(), "failed: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("one JSON object per line"))
+        .collect()
+}
+
+fn fly(plan: &Path, state: &Path, method: &str, missions: u32) -> Vec<serde_json::Value> {
+    let (plan, state, missions) = (plan.to_str().unwrap(), state.to_str().unwrap(), missions.to_string());
+    stdout_json(&agent(&[
+        "--mission",
+        plan,
+        "--autopilot",
+        "sim",
+        "--method",
+        method,
+        "--missions",
+        &missions,
+        "--state-dir",
+        state,
+        "--summary",
+        "json",
+    ]))
+}
+
+#[test]
+fn perceptron_keeps_learning_across_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let plan = example("grid9x9.json");
+    let first = fly(&plan, dir.path(), "perceptron", 3);
+    assert_eq!(first.len(), 3);
+    for (k, m) in first.iter().enumerate() {
+        assert_eq!(m["mission"], k as u64 + 1);
+        assert_eq!(m["method"], "perceptron");
+        assert_eq!(m["stays"].as_u64().unwrap() + m["goes"].as_u64().unwrap(), 81);
+        assert!(m["mission_time_s"].as_f64().unwrap() > 1000.0);
+        assert!(m["events"].is_u64() && m["returns"].is_u64());
+    }
+    // Mission 1 knows nothing and stays everywhere; with p = 0.3 < 0.43 it then learns to go.
+    assert_eq!(first[0]["goes"], 0);
+    assert!(first[2]["goes"].as_u64().unwrap() > 60, "{}", first[2]);
+
+    let second = fly(&plan, dir.path(), "perceptron", 1);
+    assert_eq!(second.len(), 1);
+    assert_eq!(second[0]["mission"], 4);
+    // Continuing from the saved state is the same as flying four missions straight.
+    let straight_dir = tempfile::tempdir().unwrap();
+    let straight = fly(&plan, straight_dir.path(), "perceptron", 4);
+    assert_eq!(second[0], straight[3]);
+    assert_ne!(second[0]["decisions"], first[0]["decisions"]);
+
+    let log_dir = std::fs::read_dir(dir.path()).unwrap().next().unwrap().unwrap().path();
+    let log = std::fs::read_to_string(log_dir.join("perceptron.missions.jsonl")).unwrap();
+    let missions: Vec<u64> = log
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["mission"].as_u64().unwrap())
+        .collect();
+    assert_eq!(missions, [1, 2, 3, 4]);
+}
+
+#[test]
+fn two_bit_learns_to_go_and_the_log_has_decisions_events_and_timings() {
+    let dir = tempfile::tempdir().unwrap();
+    let plan = example("demo3x3.json");
+    let out = agent(&[
+        "--mission",
+        plan.to_str().unwrap(),
+        "--method",
+        "2bit",
+        "--missions",
+        "4",
+        "--event-prob",
+        "0",
+        "--state-dir",
+        dir.path().to_str().unwrap(),
+        "--summary",
+        "json",
+    ]);
+    let m = stdout_json(&out);
+    let decisions: Vec<&str> = m.iter().map(|m| m["decisions"].as_str().unwrap()).collect();
+    assert_eq!(decisions, ["SSSSSSSSS", "GGGGGGGGG", "GGGGGGGGG", "GGGGGGGGG"]);
+    let log_dir = std::fs::read_dir(dir.path()).unwrap().next().unwrap().unwrap().path();
+    let log = std::fs::read_to_string(log_dir.join("2bit.missions.jsonl")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
+    assert_eq!(first["points"].as_array().unwrap().len(), 9);
+    assert_eq!(first["points"][0]["decision"], "stay");
+    assert_eq!(first["points"][0]["event"], false);
+    assert!(first["points"][0]["arrived_s"].as_f64().unwrap() > 0.0);
+    assert_eq!(first["plan"], "demo3x3");
+    assert!(first["mission_time_s"].as_f64().unwrap() > 0.0);
+}
+
+/// Writes `text` as a plan and returns the agent's stderr and whether it failed.
+fn plan_error(dir: &Path, text: &str) -> String {
+    let path = dir.join("bad.json");
+    std::fs::write(&path, text).unwrap();
+    let out = agent(&["--mission", path.to_str().unwrap(), "--state-dir", dir.join("s").to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(out.stdout.is_empty());
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert_eq!(err.trim_end().lines().count(), 1, "not one line: {err}");
+    err
+}
+
+#[test]
+fn invalid_plans_fail_with_one_line_naming_file_field_and_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = std::fs::read_to_string(example("demo3x3.json")).unwrap();
+    let file = dir.path().join("bad.json").display().to_string();
+
+    let lat = plan_error(dir.path(), &good.replacen("\"lat\": 39.366450359", "\"lat\": 123", 1));
+    assert_eq!(lat.trim_end(), format!("error: {file}: points[0].lat: 123 is not a latitude (-90..=90)"));
+
+    let value: serde_json::Value = serde_json::from_str(&good).unwrap();
+    let mut no_points = value.clone();
+    no_points.as_object_mut().unwrap().remove("points");
+    let missing = plan_error(dir.path(), &no_points.to_string());
+    assert!(missing.starts_with(&format!("error: {file}: missing field `points`")), "{missing}");
+
+    let mut dup = value.clone();
+    dup["points"][4]["id"] = "r1c1".into();
+    let dup = plan_error(dir.path(), &dup.to_string());
+    assert!(dup.contains(&format!("{file}: points[4].id: duplicate id \"r1c1\"")), "{dup}");
+
+    let nothing = dir.path().join("absent.json");
+    let out = agent(&["--mission", nothing.to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("absent.json: cannot read"));
+}
+
+#[test]
+fn a_truncated_state_file_is_moved_aside_and_the_run_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let plan = example("demo3x3.json");
+    fly(&plan, dir.path(), "2bit", 2);
+    let state_dir = std::fs::read_dir(dir.path()).unwrap().next().unwrap().unwrap().path();
+    let state_file = state_dir.join("2bit.state.json");
+    let text = std::fs::read_to_string(&state_file).unwrap();
+    std::fs::write(&state_file, &text[..text.len() / 3]).unwrap();
+
+    let out = agent(&[
+        "--mission",
+        plan.to_str().unwrap(),
+        "--method",
+        "2bit",
+        "--state-dir",
+        dir.path().to_str().unwrap(),
+        "--summary",
+        "json",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(err.contains("unusable learned state moved aside"), "{err}");
+    let m = stdout_json(&out);
+    assert_eq!(m[0]["mission"], 1, "starts fresh");
+    assert_eq!(std::fs::read_to_string(state_dir.join("2bit.state.json.corrupt-1")).unwrap(), text[..text.len() / 3]);
+}
+
+#[test]
+fn bad_config_and_flags_fail_with_one_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("staygo.toml");
+    std::fs::write(&config, "[flight]\ncruise_sped = 4.0\n").unwrap();
+    let plan = example("demo3x3.json");
+    let out = agent(&["--mission", plan.to_str().unwrap(), "--config", config.to_str().unwrap()]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert!(err.contains("staygo.toml: line 2: flight.cruise_sped: unknown field `cruise_sped`"), "{err}");
+
+    let out = agent(&["--mission", plan.to_str().unwrap(), "--method", "oracle"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--method: unknown method \"oracle\""));
+}
+
+#[test]
+fn an_event_trace_is_replayed_and_knowledgeable_needs_probabilities() {
+    let dir = tempfile::tempdir().unwrap();
+    let plan = example("demo3x3.json");
+    let trace = dir.path().join("events.csv");
+    let header = "mission,r1c1,r1c2,r1c3,r2c3,r2c2,r2c1,r3c1,r3c2,r3c3\n";
+    std::fs::write(&trace, format!("{header}1,1,1,1,1,1,1,1,1,1\n2,0,0,0,0,0,0,0,0,0\n")).unwrap();
+    let args = |method: &'static str| {
+        vec![
+            "--mission".to_string(),
+            plan.display().to_string(),
+            "--events".into(),
+            trace.display().to_string(),
+            "--method".into(),
+            method.into(),
+            "--missions".into(),
+            "2".into(),
+            "--summary".into(),
+            "json".into(),
+            "--state-dir".into(),
+            dir.path().join(method).display().to_string(),
+        ]
+    };
+    let go: Vec<String> = args("go");
+    let m = stdout_json(&agent(&go.iter().map(String::as_str).collect::<Vec<_>>()));
+    assert_eq!((m[0]["events"].as_u64(), m[0]["returns"].as_u64()), (Some(9), Some(9)));
+    assert_eq!(m[1]["events"], 0);
+
+    let k = args("knowledgeable");
+    let out = agent(&k.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("needs the true event probabilities"));
+
+    // The next run flies mission 3 (missions count across runs), which has no row: a clear error.
+    std::fs::write(&trace, format!("{header}1,1,0,0,0,0,0,0,0,0\n")).unwrap();
+    let out = agent(&go.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("the event trace has 1 missions; mission 3 has no row"));
+}
