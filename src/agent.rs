@@ -14,8 +14,9 @@ use crate::flight::FlightModel;
 use crate::mission::{self, MissionError, MissionReport};
 use crate::payload::Payload;
 use crate::plan::Route;
+use crate::shutdown::Shutdown;
 use crate::state::{Loaded, StateError, StateStore};
-use crate::vehicle::Vehicle;
+use crate::vehicle::{AbortAction, Vehicle, VehicleError};
 
 /// Why the agent could not start or go on.
 #[derive(Debug, thiserror::Error)]
@@ -108,17 +109,27 @@ impl Agent {
         self.missions_completed + 1
     }
 
-    /// Flies the next mission, then persists the learned state and logs the mission. A failed
-    /// mission is logged with its reason and leaves the learned state as it was.
+    /// Flies the next mission, then persists the learned state and logs the mission.
+    ///
+    /// A mission that fails, or that `shutdown` interrupts, is logged with its reason and leaves the
+    /// learned state as it was; the vehicle is then told `abort` (hold, RTL or land) — unless the
+    /// failure was that somebody else took control or the link is gone, when the agent stops
+    /// commanding altogether (SPEC §9).
     pub async fn fly<V: Vehicle, P: Payload>(
         &mut self,
         vehicle: &mut V,
         payload: &mut P,
+        abort: AbortAction,
+        shutdown: &mut Shutdown,
     ) -> Result<MissionReport, AgentError> {
         let mission = self.next_mission();
         let snapshot = self.method.save();
         tracing::info!(mission, method = self.method.name(), "mission starting");
-        match mission::fly_mission(&self.route, vehicle, payload, self.method.as_mut(), mission).await {
+        let flown = tokio::select! {
+            result = mission::fly_mission(&self.route, vehicle, payload, self.method.as_mut(), mission) => result,
+            signal = shutdown.wait() => Err(MissionError::Stopped(signal)),
+        };
+        match flown {
             Ok(report) => {
                 self.missions_completed = mission;
                 let state = self.store.envelope(self.missions_completed, self.method.save());
@@ -137,7 +148,19 @@ impl Agent {
             }
             Err(source) => {
                 self.method.load(snapshot)?;
-                self.store.append_log(&self.log_record(None, mission, Some(source.to_string())))?;
+                tracing::error!(mission, reason = %source, "mission aborted; nothing learned from it");
+                let hands_off = matches!(
+                    source,
+                    MissionError::Vehicle(VehicleError::Overridden(_) | VehicleError::LinkLost { .. })
+                );
+                let action = if hands_off { None } else { Some(abort) };
+                if let Some(action) = action {
+                    if let Err(e) = vehicle.abort(action).await {
+                        tracing::error!(%action, error = %e, "abort action failed");
+                    }
+                }
+                let reason = format!("{source}{}", action.map(|a| format!(" (abort action: {a})")).unwrap_or_default());
+                self.store.append_log(&self.log_record(None, mission, Some(reason)))?;
                 Err(AgentError::Aborted { mission, source })
             }
         }

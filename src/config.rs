@@ -10,6 +10,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::decision::{self, MethodParams};
 use crate::flight::FlightModel;
+use crate::payload::command::PayloadConfig;
+use crate::vehicle::mavlink::MavlinkConfig;
 
 /// The whole configuration.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -18,6 +20,8 @@ pub struct Config {
     pub agent: AgentConfig,
     pub flight: FlightModel,
     pub sim: SimConfig,
+    pub mavlink: MavlinkConfig,
+    pub payload: PayloadConfig,
     pub methods: MethodParams,
     pub log: LogConfig,
 }
@@ -28,7 +32,7 @@ pub struct Config {
 pub struct AgentConfig {
     /// Decision method (SPEC §5).
     pub method: String,
-    /// Missions to fly in one run.
+    /// Missions to fly in one run; 0 = until stopped.
     pub missions: u64,
     /// Where learned state and mission logs live.
     pub state_dir: PathBuf,
@@ -130,14 +134,17 @@ impl Config {
                 format!("unknown method {:?}; choose one of {}", self.agent.method, decision::METHODS.join(", ")),
             ));
         }
-        if self.agent.missions == 0 {
-            return Err(("agent.missions".into(), "must be at least 1".into()));
-        }
         if let Err((field, value)) = self.flight.validate() {
             return Err((format!("flight.{field}"), format!("{value} must be a positive number")));
         }
         if !(0.0..=1.0).contains(&self.sim.event_prob) {
             return Err(("sim.event_prob".into(), format!("{} is not a probability (0..=1)", self.sim.event_prob)));
+        }
+        if let Err((field, problem)) = self.mavlink.validate() {
+            return Err((format!("mavlink.{field}"), problem));
+        }
+        if let Err((field, problem)) = self.payload.validate() {
+            return Err((format!("payload.{field}"), problem));
         }
         if let Err((field, problem)) = self.methods.perceptron.validate() {
             return Err((format!("methods.perceptron.{field}"), problem));

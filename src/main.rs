@@ -1,41 +1,100 @@
-//! `staygo-agent`: the command line. Reads the plan and the configuration, applies the flags, and
-//! flies missions one after another, printing one summary per mission on stdout (logs go to stderr).
+//! `staygo-agent`: the command line. Flies missions with the simulated vehicle or a real autopilot
+//! over MAVLink, printing one summary per mission on stdout (logs go to stderr), and offers the
+//! plan tools (`plan validate`, `plan import`).
 
 use std::io::Write as _;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{Context, bail};
-use clap::{Parser, ValueEnum};
+use clap::{Parser, Subcommand, ValueEnum};
 use serde_json::json;
 
-use staygo_agent::agent::Agent;
+use staygo_agent::agent::{Agent, AgentError};
 use staygo_agent::clock::VirtualClock;
-use staygo_agent::config::{Config, LogFormat};
+use staygo_agent::config::{Config, LogFormat, SimConfig};
 use staygo_agent::decision::Decision;
 use staygo_agent::mission::MissionReport;
+use staygo_agent::payload::command::CommandPayload;
 use staygo_agent::payload::sim::{self, EventSource, SimPayload};
-use staygo_agent::plan;
+use staygo_agent::plan::{self, PlanFile, Route};
+use staygo_agent::shutdown::Shutdown;
 use staygo_agent::trace::EventTrace;
+use staygo_agent::vehicle::AbortAction;
+use staygo_agent::vehicle::mavlink::{MavlinkVehicle, StartTrigger};
 use staygo_agent::vehicle::sim::SimVehicle;
+use staygo_agent::{plan_import, time_model};
 
 #[derive(Debug, Parser)]
-#[command(name = "staygo-agent", version, about = "Learns, mission after mission, whether a drone should stay or go")]
+#[command(
+    name = "staygo-agent",
+    version,
+    about = "Learns, mission after mission, whether a drone should stay or go",
+    args_conflicts_with_subcommands = true,
+    subcommand_negates_reqs = true
+)]
 struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Check or convert mission plans.
+    Plan {
+        #[command(subcommand)]
+        action: PlanCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum PlanCommand {
+    /// Check a plan file; prints a one-line summary, or the first error.
+    Validate {
+        file: PathBuf,
+        /// Configuration whose flight model estimates the mission time.
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+    },
+    /// Convert a QGroundControl .plan or Mission Planner .waypoints file into a plan.
+    Import {
+        file: PathBuf,
+        /// The plan's name (default: the file's stem).
+        #[arg(long)]
+        name: Option<String>,
+        /// Write the plan here instead of stdout.
+        #[arg(long, value_name = "FILE")]
+        out: Option<PathBuf>,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+struct RunArgs {
     /// The mission plan (JSON).
-    #[arg(long, value_name = "PLAN")]
-    mission: PathBuf,
+    #[arg(long, value_name = "PLAN", required = true)]
+    mission: Option<PathBuf>,
     /// Configuration file (TOML); defaults are those of config/staygo.toml.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
     /// Which vehicle to fly.
     #[arg(long, value_enum, default_value_t = Autopilot::Sim)]
     autopilot: Autopilot,
+    /// MAVLink connection: udpin:HOST:PORT, udpout:HOST:PORT, tcpout:HOST:PORT, serial:DEVICE:BAUD.
+    #[arg(long, value_name = "URL")]
+    connect: Option<String>,
+    /// What starts each mission with --autopilot mavlink.
+    #[arg(long, value_enum)]
+    start: Option<StartTrigger>,
+    /// What the vehicle does when a mission is given up.
+    #[arg(long, value_enum)]
+    abort_action: Option<AbortAction>,
     /// Decision method: stay, go, 2bit, perceptron, knowledgeable.
     #[arg(long, value_name = "NAME")]
     method: Option<String>,
-    /// Missions to fly in this run.
-    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    /// Missions to fly in this run; 0 = until stopped.
+    #[arg(long, value_name = "N")]
     missions: Option<u64>,
     /// Where learned state and mission logs are kept.
     #[arg(long, value_name = "DIR")]
@@ -64,6 +123,8 @@ struct Cli {
 enum Autopilot {
     /// The built-in simulated vehicle and payload, in virtual time.
     Sim,
+    /// A PX4 or ArduPilot autopilot over MAVLink, with the configured payload commands.
+    Mavlink,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -83,7 +144,11 @@ fn parse_probability(s: &str) -> Result<f64, String> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    match run(cli) {
+    let result = match cli.command {
+        Some(Command::Plan { action }) => plan_command(action),
+        None => run(cli.run),
+    };
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
@@ -92,36 +157,49 @@ fn main() -> ExitCode {
     }
 }
 
-/// The configuration file with the flags applied.
-fn configure(cli: &Cli) -> anyhow::Result<Config> {
-    let mut config = match &cli.config {
+fn load_config(path: Option<&Path>) -> anyhow::Result<Config> {
+    Ok(match path {
         Some(path) => Config::load(path)?,
         None => Config::default(),
-    };
-    if let Some(m) = &cli.method {
+    })
+}
+
+/// The configuration file with the flags applied.
+fn configure(args: &RunArgs) -> anyhow::Result<Config> {
+    let mut config = load_config(args.config.as_deref())?;
+    if let Some(m) = &args.method {
         config.agent.method = m.clone();
     }
-    if let Some(n) = cli.missions {
+    if let Some(n) = args.missions {
         config.agent.missions = n;
     }
-    if let Some(d) = &cli.state_dir {
+    if let Some(d) = &args.state_dir {
         config.agent.state_dir = d.clone();
     }
-    if let Some(s) = cli.seed {
+    if let Some(s) = args.seed {
         config.sim.seed = s;
     }
-    if let Some(p) = cli.event_prob {
-        config.sim = staygo_agent::config::SimConfig { event_prob: p, prob_map: None, events: None, ..config.sim };
+    if let Some(p) = args.event_prob {
+        config.sim = SimConfig { event_prob: p, prob_map: None, events: None, ..config.sim };
     }
-    if let Some(f) = &cli.prob_map {
+    if let Some(f) = &args.prob_map {
         config.sim.prob_map = Some(f.clone());
         config.sim.events = None;
     }
-    if let Some(f) = &cli.events {
+    if let Some(f) = &args.events {
         config.sim.events = Some(f.clone());
         config.sim.prob_map = None;
     }
-    if let Some(f) = cli.log_format {
+    if let Some(c) = &args.connect {
+        config.mavlink.connect = c.clone();
+    }
+    if let Some(s) = args.start {
+        config.mavlink.start = s;
+    }
+    if let Some(a) = args.abort_action {
+        config.mavlink.abort_action = a;
+    }
+    if let Some(f) = args.log_format {
         config.log.format = f;
     }
     config.validate().map_err(|(field, problem)| anyhow::anyhow!("--{}: {problem}", flag_of(&field)))?;
@@ -144,20 +222,24 @@ fn init_logs(config: &Config) {
     }
 }
 
-fn run(cli: Cli) -> anyhow::Result<()> {
-    let config = configure(&cli)?;
+fn run(args: RunArgs) -> anyhow::Result<()> {
+    let config = configure(&args)?;
     init_logs(&config);
-    let plan_file = plan::load(&cli.mission)?;
-    let route = plan_file
-        .route(None)
-        .map_err(|(field, problem)| anyhow::anyhow!("{}: {field}: {problem}", cli.mission.display()))?;
-    match cli.autopilot {
-        Autopilot::Sim => fly_simulated(&config, route, cli.summary),
+    let plan_path = args.mission.clone().context("--mission PLAN is required")?;
+    let plan_file = plan::load(&plan_path)?;
+    match args.autopilot {
+        Autopilot::Sim => {
+            let route = plan_file
+                .route(None)
+                .map_err(|(field, problem)| anyhow::anyhow!("{}: {field}: {problem}", plan_path.display()))?;
+            fly_simulated(&config, route, args.summary)
+        }
+        Autopilot::Mavlink => fly_mavlink(&config, &plan_path, &plan_file, args.summary),
     }
 }
 
 /// Where the simulated payload's events come from, per the configuration.
-fn event_source(config: &Config, route: &plan::Route) -> anyhow::Result<EventSource> {
+fn event_source(config: &Config, route: &Route) -> anyhow::Result<EventSource> {
     let seed = config.sim.seed;
     if let Some(path) = &config.sim.events {
         let trace = EventTrace::load(path)?;
@@ -172,7 +254,12 @@ fn event_source(config: &Config, route: &plan::Route) -> anyhow::Result<EventSou
     Ok(EventSource::Probabilities { p, seed })
 }
 
-fn fly_simulated(config: &Config, route: plan::Route, summary: Summary) -> anyhow::Result<()> {
+/// Missions to fly: `Some(n)`, or `None` for "until stopped".
+fn mission_count(config: &Config) -> Option<u64> {
+    (config.agent.missions > 0).then_some(config.agent.missions)
+}
+
+fn fly_simulated(config: &Config, route: Route, summary: Summary) -> anyhow::Result<()> {
     let source = event_source(config, &route)?;
     let timing = route.timing;
     let mut agent = Agent::open(route, config.flight, &config.agent.method, &config.methods, &config.agent.state_dir)?;
@@ -184,16 +271,144 @@ fn fly_simulated(config: &Config, route: plan::Route, summary: Summary) -> anyho
     }
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().context("cannot start tokio")?;
     let mut stdout = std::io::stdout().lock();
-    for _ in 0..config.agent.missions {
+    let mut shutdown = Shutdown::never();
+    let mut flown = 0;
+    while mission_count(config).is_none_or(|n| flown < n) {
         // A fresh vehicle on the ground and a clock at zero per mission: a mission's timings do not
         // depend on how many missions this run flew before it.
         let clock = VirtualClock::new();
         let mut vehicle = SimVehicle::new(config.flight, clock.clone());
         let mut payload = SimPayload::new(clock, timing, source.clone());
-        let report = runtime.block_on(agent.fly(&mut vehicle, &mut payload))?;
+        let report =
+            runtime.block_on(agent.fly(&mut vehicle, &mut payload, config.mavlink.abort_action, &mut shutdown))?;
         writeln!(stdout, "{}", summary_line(&report, summary)).context("cannot write to stdout")?;
+        flown += 1;
     }
     Ok(())
+}
+
+/// The daemon: flies missions through a real (or mock) autopilot until done or stopped.
+fn fly_mavlink(config: &Config, plan_path: &Path, plan_file: &PlanFile, summary: Summary) -> anyhow::Result<()> {
+    if config.payload.process.is_none() {
+        bail!("--config: payload.process: a processing command is required with --autopilot mavlink");
+    }
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("cannot start tokio")?;
+    runtime.block_on(async {
+        let mut shutdown = Shutdown::on_signals();
+        let mavlink = config.mavlink.clone();
+        let mut vehicle = tokio::select! {
+            v = MavlinkVehicle::connect(mavlink.clone(), config.flight) => v?,
+            signal = shutdown.wait() => bail!("stopped by {signal} before the autopilot was found"),
+        };
+        let home = match plan_file.home {
+            Some(_) => None,
+            None => Some(wait_home(&vehicle, &mut shutdown).await?),
+        };
+        let route = plan_file
+            .route(home)
+            .map_err(|(field, problem)| anyhow::anyhow!("{}: {field}: {problem}", plan_path.display()))?;
+        let mut agent =
+            Agent::open(route, config.flight, &config.agent.method, &config.methods, &config.agent.state_dir)?;
+        if agent.method().needs_true_probabilities() {
+            bail!("--method {}: only the simulator knows the true event probabilities", agent.method().name());
+        }
+        let mut payload = CommandPayload::new(config.payload.clone());
+        let mut flown = 0;
+        while mission_count(config).is_none_or(|n| flown < n) {
+            if mavlink.start == StartTrigger::MissionStart {
+                tokio::select! {
+                    started = vehicle.wait_mission_start(mavlink.gcs_system_id) => started?,
+                    signal = shutdown.wait() => {
+                        tracing::info!(signal, "stopping between missions");
+                        return Ok(());
+                    }
+                }
+            }
+            match agent.fly(&mut vehicle, &mut payload, mavlink.abort_action, &mut shutdown).await {
+                Ok(report) => {
+                    println!("{}", summary_line(&report, summary));
+                    let _ = std::io::stdout().flush();
+                }
+                Err(AgentError::Aborted { mission, source }) => {
+                    if let Some(signal) = shutdown.requested() {
+                        tracing::info!(mission, signal, "mission given up on request; exiting");
+                        return Ok(());
+                    }
+                    // Never resume blindly: without a ground station to say "go", stop here.
+                    if mavlink.start == StartTrigger::Now {
+                        bail!("mission {mission} aborted: {source}");
+                    }
+                    tracing::warn!(mission, reason = %source, "waiting for the next mission start");
+                }
+                Err(e) => return Err(e.into()),
+            }
+            flown += 1;
+        }
+        Ok(())
+    })
+}
+
+/// Waits for the vehicle to report its home (a plan without `home` takes the vehicle's).
+async fn wait_home(vehicle: &MavlinkVehicle, shutdown: &mut Shutdown) -> anyhow::Result<plan::GeoPoint> {
+    let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(120);
+    loop {
+        if let Some(home) = vehicle.home() {
+            return Ok(home);
+        }
+        if tokio::time::Instant::now() > deadline {
+            bail!("the vehicle reported no home position within 120 s, and the plan has no home");
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(std::time::Duration::from_millis(200)) => {}
+            signal = shutdown.wait() => bail!("stopped by {signal}"),
+        }
+    }
+}
+
+fn plan_command(action: PlanCommand) -> anyhow::Result<()> {
+    match action {
+        PlanCommand::Validate { file, config } => {
+            let config = load_config(config.as_deref())?;
+            let plan = plan::load(&file)?;
+            let mut line = format!("{}: ok: plan {:?}, {} points", file.display(), plan.name, plan.points.len());
+            match plan.route(None) {
+                Ok(route) => {
+                    let n = route.points.len();
+                    let legs: f64 =
+                        (0..n).map(|i| route.leg_after(i)).sum::<f64>() + route.home.enu.distance(route.points[0].enu);
+                    let stay =
+                        time_model::mission_time(&route, &config.flight, &vec![Decision::Stay; n], &vec![false; n]);
+                    let go = time_model::mission_time(&route, &config.flight, &vec![Decision::Go; n], &vec![false; n]);
+                    line.push_str(&format!(
+                        ", {:.0} m of legs, mission {:.0} s staying everywhere, {:.0} s going everywhere without events, fingerprint {}",
+                        legs,
+                        stay,
+                        go,
+                        route.fingerprint_hex()
+                    ));
+                }
+                Err(_) => line.push_str(", no home (the vehicle's will be used)"),
+            }
+            println!("{line}");
+            Ok(())
+        }
+        PlanCommand::Import { file, name, out } => {
+            let plan = plan_import::import(&file, name.as_deref())?;
+            let text = serde_json::to_string_pretty(&plan).context("cannot serialise the plan")? + "\n";
+            match out {
+                Some(path) => {
+                    std::fs::write(&path, text).with_context(|| format!("{}: cannot write", path.display()))?;
+                    eprintln!("{}: {} points imported into {}", file.display(), plan.points.len(), path.display());
+                }
+                None => print!("{text}"),
+            }
+            Ok(())
+        }
+    }
 }
 
 /// `S`/`G` per point (`-` where no decision was taken), in route order.

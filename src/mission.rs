@@ -75,6 +75,9 @@ pub enum MissionError {
     Method(#[from] DecisionError),
     #[error("payload: {0}")]
     Payload(#[from] PayloadError),
+    /// A stop was requested (the signal's name).
+    #[error("stopped by {0}")]
+    Stopped(&'static str),
 }
 
 /// Flies mission number `mission` over `route` (SPEC §4).
@@ -136,9 +139,9 @@ where
                 e
             }
             Err(e) => {
-                tracing::warn!(point = %wp.id, error = %e, "processing failed; not learned from");
+                tracing::warn!(point = %wp.id, error = %e, assume_event = e.assume_event(), "processing failed; not learned from");
                 record.payload_error = Some(format!("process: {e}"));
-                false
+                e.assume_event()
             }
         };
         if event {

@@ -2,8 +2,9 @@
 //! concurrently with the flight, act on an event.
 //!
 //! Implementations: [`sim::SimPayload`] draws events from a probability map or replays an event
-//! trace in virtual time; the command payload runs the operator's programs.
+//! trace in virtual time; [`command::CommandPayload`] runs the operator's programs.
 
+pub mod command;
 pub mod sim;
 
 use std::future::Future;
@@ -17,6 +18,22 @@ pub enum PayloadError {
     /// The simulated events ran out (an event trace shorter than the missions flown).
     #[error("{0}")]
     NoEvents(String),
+    /// An external sense/process/act command failed, hung, or printed something unreadable.
+    #[error("{step}: {why}")]
+    Command {
+        step: &'static str,
+        why: String,
+        /// Whether the mission should act as if processing had found an event (configured).
+        assume_event: bool,
+    },
+}
+
+impl PayloadError {
+    /// Whether the configured policy is to treat this failure as an event (act, to be safe). Either
+    /// way nothing is learned from it.
+    pub fn assume_event(&self) -> bool {
+        matches!(self, PayloadError::Command { assume_event: true, .. })
+    }
 }
 
 /// What sensing produced, handed to processing.

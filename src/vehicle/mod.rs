@@ -1,20 +1,61 @@
 //! The vehicle seam of the mission executor (SPEC §4): what the mission loop asks of a drone.
 //!
 //! Its methods read like the paper's pseudo-code. Implementations: [`sim::SimVehicle`] flies the
-//! flight model in virtual time; the MAVLink vehicle drives a PX4 or ArduPilot autopilot.
+//! flight model in virtual time; [`mavlink::MavlinkVehicle`] drives a PX4 or ArduPilot autopilot.
 
+pub mod mavlink;
 pub mod sim;
 
+use std::fmt;
 use std::future::Future;
+
+use serde::{Deserialize, Serialize};
 
 use crate::plan::Waypoint;
 
 /// Why a vehicle step failed. The mission is aborted with this as its reason.
-#[derive(Debug, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum VehicleError {
     /// The step is not possible in the vehicle's current state (e.g. goto while on the ground).
     #[error("vehicle cannot {step}: {why}")]
     InvalidState { step: &'static str, why: String },
+    /// The autopilot refused a command, or never answered it.
+    #[error("{step}: {why}")]
+    Refused { step: &'static str, why: String },
+    /// A step did not finish in the time the flight model allows.
+    #[error("{step}: not done after {secs:.0} s")]
+    Timeout { step: &'static str, secs: f64 },
+    /// No heartbeat from the autopilot for too long: stop commanding.
+    #[error("link lost: no autopilot heartbeat for {secs:.1} s")]
+    LinkLost { secs: f64 },
+    /// Somebody else took control (pilot, failsafe): never take it back in this mission.
+    #[error("control taken away: {0}")]
+    Overridden(String),
+    #[error("link: {0}")]
+    Link(String),
+}
+
+/// What to make the vehicle do when the agent gives up a mission (SPEC §9).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum AbortAction {
+    /// Stop and hover where it is.
+    Hold,
+    /// Return to launch and land.
+    #[default]
+    Rtl,
+    /// Land where it is.
+    Land,
+}
+
+impl fmt::Display for AbortAction {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            AbortAction::Hold => "hold",
+            AbortAction::Rtl => "rtl",
+            AbortAction::Land => "land",
+        })
+    }
 }
 
 /// A drone the mission executor can fly.
@@ -33,4 +74,7 @@ pub trait Vehicle: Send {
 
     /// Lands where it is and disarms; returns once disarmed on the ground.
     fn land_and_disarm(&mut self) -> impl Future<Output = Result<(), VehicleError>> + Send;
+
+    /// Gives up the mission: commands `action` if the agent still has control, and stops commanding.
+    fn abort(&mut self, action: AbortAction) -> impl Future<Output = Result<(), VehicleError>> + Send;
 }

@@ -1,36 +1,14 @@
-//! The simulated vehicle: flies SPEC §3's flight model in virtual time.
+//! The simulated vehicle: flies SPEC §3's flight model ([`Motion`]) in virtual time.
 //!
-//! Motion is computed in closed form rather than integrated: a new target while moving means
-//! "brake along the current velocity, then fly rest-to-rest to the target", which is exactly the
-//! manoeuvre behind `retT`. Arrival moves the shared [`VirtualClock`] to the arrival time, so no
-//! real time passes and the simulated mission time equals SPEC §2's closed form.
+//! Arrival moves the shared [`VirtualClock`] to the arrival time, so no real time passes and the
+//! simulated mission time equals SPEC §2's closed form.
 
 use crate::clock::VirtualClock;
 use crate::flight::FlightModel;
 use crate::geo::Enu;
+use crate::motion::Motion;
 use crate::plan::Waypoint;
-use crate::vehicle::{Vehicle, VehicleError};
-
-/// What the simulated vehicle is doing.
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Motion {
-    OnGround {
-        at: Enu,
-    },
-    Hovering {
-        at: Enu,
-    },
-    /// Started at `t0` from `start` with velocity `speed · dir`: braking first (if moving), then
-    /// rest-to-rest from `leg_from` to `to`.
-    Flying {
-        t0: f64,
-        start: Enu,
-        dir: Enu,
-        speed: f64,
-        leg_from: Enu,
-        to: Enu,
-    },
-}
+use crate::vehicle::{AbortAction, Vehicle, VehicleError};
 
 /// One line of the simulated track: what happened, when, and where.
 #[derive(Debug, Clone, PartialEq)]
@@ -57,7 +35,7 @@ impl SimVehicle {
         SimVehicle {
             flight,
             clock,
-            motion: Motion::OnGround { at: Enu::default() },
+            motion: Motion::Grounded { at: Enu::default() },
             target: String::new(),
             track: Vec::new(),
         }
@@ -70,42 +48,21 @@ impl SimVehicle {
 
     /// Position and velocity at time `t`.
     pub fn state_at(&self, t: f64) -> (Enu, Enu) {
-        match self.motion {
-            Motion::OnGround { at } | Motion::Hovering { at } => (at, Enu::default()),
-            Motion::Flying { t0, start, dir, speed, leg_from, to } => {
-                let (t_brake, _) = self.flight.braking(speed);
-                let tau = t - t0;
-                if tau < t_brake {
-                    let s = speed * tau - 0.5 * self.flight.acceleration * tau * tau;
-                    let u = speed - self.flight.acceleration * tau;
-                    (start + dir.scale(s), dir.scale(u))
-                } else {
-                    let leg = to - leg_from;
-                    let len = leg.norm();
-                    if len == 0.0 {
-                        return (to, Enu::default());
-                    }
-                    let unit = leg.scale(1.0 / len);
-                    let st = self.flight.leg_state(len, tau - t_brake);
-                    (leg_from + unit.scale(st.distance), unit.scale(st.speed))
-                }
-            }
-        }
-    }
-
-    fn arrival_time(&self) -> Option<f64> {
-        match self.motion {
-            Motion::Flying { t0, speed, leg_from, to, .. } => {
-                Some(t0 + self.flight.braking(speed).0 + self.flight.rest_to_rest_t(leg_from.distance(to)))
-            }
-            _ => None,
-        }
+        self.motion.state_at(t)
     }
 
     fn record(&mut self, what: &'static str) {
         let t = self.clock.now();
         let at = self.state_at(t).0;
         self.track.push(TrackPoint { t, what, target: self.target.clone(), at });
+    }
+
+    /// Lets the current manoeuvre run to its end.
+    fn finish_manoeuvre(&mut self) {
+        if let Some(end) = self.motion.ends_at() {
+            self.clock.advance_to(end);
+            self.motion = self.motion.settled(end);
+        }
     }
 }
 
@@ -115,36 +72,30 @@ impl Vehicle for SimVehicle {
     }
 
     async fn arm_and_takeoff(&mut self, altitude: f64) -> Result<(), VehicleError> {
-        let Motion::OnGround { at } = self.motion else {
+        if !self.motion.is_grounded() {
             return Err(VehicleError::InvalidState { step: "take off", why: "already flying".into() });
-        };
+        }
         self.target = "takeoff".into();
         self.record("takeoff");
-        self.clock.advance_by(self.flight.takeoff_t(altitude));
-        self.motion = Motion::Hovering { at: Enu::new(at.east, at.north, altitude) };
+        self.motion = self.motion.vertical_to(self.clock.now(), altitude, self.flight.climb_rate);
+        self.finish_manoeuvre();
         self.record("airborne");
         Ok(())
     }
 
     async fn goto(&mut self, target: &Waypoint) -> Result<(), VehicleError> {
-        if let Motion::OnGround { .. } = self.motion {
+        if self.motion.is_grounded() {
             return Err(VehicleError::InvalidState { step: "go to a waypoint", why: "on the ground".into() });
         }
-        let t0 = self.clock.now();
-        let (start, velocity) = self.state_at(t0);
-        let speed = velocity.norm();
-        let dir = if speed > 0.0 { velocity.scale(1.0 / speed) } else { Enu::default() };
-        let leg_from = start + dir.scale(self.flight.braking(speed).1);
-        self.motion = Motion::Flying { t0, start, dir, speed, leg_from, to: target.enu };
+        self.motion = self.motion.fly_to(self.clock.now(), target.enu, self.flight);
         self.target = target.id.clone();
         self.record("goto");
         Ok(())
     }
 
     async fn wait_arrival(&mut self) -> Result<(), VehicleError> {
-        if let (Some(t), Motion::Flying { to, .. }) = (self.arrival_time(), self.motion) {
-            self.clock.advance_to(t);
-            self.motion = Motion::Hovering { at: to };
+        if let Motion::Flying { .. } = self.motion {
+            self.finish_manoeuvre();
             self.record("arrive");
         }
         Ok(())
@@ -152,13 +103,19 @@ impl Vehicle for SimVehicle {
 
     async fn land_and_disarm(&mut self) -> Result<(), VehicleError> {
         self.wait_arrival().await?;
-        let Motion::Hovering { at } = self.motion else {
+        if self.motion.is_grounded() {
             return Err(VehicleError::InvalidState { step: "land", why: "not flying".into() });
-        };
+        }
         self.target = "land".into();
-        self.clock.advance_by(self.flight.land_t(at.up));
-        self.motion = Motion::OnGround { at: Enu::new(at.east, at.north, 0.0) };
+        self.motion = self.motion.vertical_to(self.clock.now(), 0.0, self.flight.descent_rate);
+        self.finish_manoeuvre();
         self.record("landed");
+        Ok(())
+    }
+
+    async fn abort(&mut self, action: AbortAction) -> Result<(), VehicleError> {
+        self.target = action.to_string();
+        self.record("abort");
         Ok(())
     }
 }

@@ -1,0 +1,143 @@
+//! `staygo-mock-autopilot`: the vehicle side of MAVLink, for trying and testing the daemon without
+//! a drone. It flies the same flight model as the simulator, `--speedup` times faster than real time.
+
+use std::io::Write as _;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Parser;
+
+use staygo_agent::flight::FlightModel;
+use staygo_agent::mock::{self, Faults, MockConfig};
+use staygo_agent::plan::GeoPoint;
+use staygo_agent::vehicle::mavlink::Flavour;
+
+#[derive(Debug, Parser)]
+#[command(name = "staygo-mock-autopilot", version, about = "A mock PX4 / ArduPilot multicopter over MAVLink")]
+struct Cli {
+    /// Which autopilot to behave like.
+    #[arg(long, value_enum, default_value_t = Flavour::ArduPilot)]
+    flavour: Flavour,
+    /// Where to listen: udpin:HOST:PORT (port 0 picks a free port, printed on stdout), tcpin:HOST:PORT, …
+    #[arg(long, default_value = "udpin:127.0.0.1:14550")]
+    listen: String,
+    /// Simulated seconds per real second.
+    #[arg(long, default_value_t = 1.0)]
+    speedup: f64,
+    /// Home as LAT,LON,ALT_AMSL.
+    #[arg(long, default_value = "39.366,22.928,85", value_parser = parse_home)]
+    home: GeoPoint,
+    /// MAVLink system id of the vehicle.
+    #[arg(long, default_value_t = 1)]
+    system_id: u8,
+    /// Simulated seconds until the position fix and home are there (arming is refused before).
+    #[arg(long, default_value_t = 2.0)]
+    ready_after: f64,
+    /// Write the flown track here (JSON lines).
+    #[arg(long)]
+    track: Option<PathBuf>,
+    /// Scripted faults (TOML; see the README).
+    #[arg(long)]
+    faults: Option<PathBuf>,
+    /// Drop this fraction of packets, each way.
+    #[arg(long)]
+    drop: Option<f64>,
+    /// Answer a command with a failure: CMD:RESULT[:COUNT], e.g. MAV_CMD_NAV_TAKEOFF:DENIED.
+    #[arg(long, value_parser = Faults::parse_deny)]
+    deny: Vec<mock::faults::Denial>,
+    /// Go silent: AT:DURATION, simulated seconds after first arming.
+    #[arg(long, value_parser = Faults::parse_heartbeat_stop)]
+    heartbeat_stop: Vec<mock::faults::HeartbeatStop>,
+    /// Switch mode as a pilot would: AT:MODE, simulated seconds after first arming.
+    #[arg(long, value_parser = Faults::parse_mode_change)]
+    mode_change: Vec<mock::faults::ModeChange>,
+    /// Act as the ground station too: send MAV_CMD_MISSION_START this many seconds after the
+    /// companion's first heartbeat.
+    #[arg(long)]
+    send_mission_start: Option<f64>,
+    /// Seed of the packet-drop fault.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+fn parse_home(s: &str) -> Result<GeoPoint, String> {
+    let v: Vec<f64> =
+        s.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|e| e.to_string())?;
+    match v[..] {
+        [lat, lon, alt] if (-90.0..=90.0).contains(&lat) && (-180.0..=180.0).contains(&lon) => {
+            Ok(GeoPoint { lat, lon, alt: Some(alt) })
+        }
+        _ => Err(format!("{s:?}: expected LAT,LON,ALT_AMSL")),
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<(), String> {
+    let mut faults = match &cli.faults {
+        Some(path) => Faults::load(path)?,
+        None => Faults::default(),
+    };
+    if let Some(d) = cli.drop {
+        faults.drop = d;
+    }
+    faults.deny.extend(cli.deny);
+    faults.heartbeat_stop.extend(cli.heartbeat_stop);
+    faults.mode_change.extend(cli.mode_change);
+    faults.validate().map_err(|e| format!("faults: {e}"))?;
+    if !(cli.speedup.is_finite() && cli.speedup > 0.0) {
+        return Err(format!("--speedup: {} must be a positive number", cli.speedup));
+    }
+    let config = MockConfig {
+        flavour: cli.flavour,
+        listen: cli.listen,
+        speedup: cli.speedup,
+        home: cli.home,
+        system_id: cli.system_id,
+        flight: FlightModel::default(),
+        ready_after_s: cli.ready_after,
+        track: cli.track,
+        faults,
+        seed: cli.seed,
+        mission_start_after_s: cli.send_mission_start,
+    };
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| e.to_string())?;
+    runtime.block_on(async {
+        let flavour = config.flavour;
+        let shutdown = async {
+            let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = async { match term.as_mut() { Some(t) => { t.recv().await; } None => std::future::pending::<()>().await } } => {}
+            }
+        };
+        mock::run(
+            config,
+            |addr| {
+                if let Some(addr) = addr {
+                    println!("listening on {addr}");
+                    let _ = std::io::stdout().flush();
+                }
+                tracing::info!(?flavour, "mock autopilot up");
+            },
+            shutdown,
+        )
+        .await
+    })
+}

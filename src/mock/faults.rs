@@ -1,0 +1,186 @@
+//! Scripted faults for the mock autopilot: what a real flight can throw at the agent, on cue.
+//!
+//! From a TOML file (`--faults FILE`) or flags. Times are seconds of *simulated* time after the
+//! vehicle first armed, so a script means the same thing at any `--speedup`.
+//!
+//! ```toml
+//! drop = 0.2                                   # fraction of packets lost, each way
+//! [[heartbeat_stop]]                           # the autopilot goes silent
+//! at_s = 30.0
+//! duration_s = 5.0
+//! [[deny]]                                     # answer a command with a failure
+//! command = "MAV_CMD_NAV_TAKEOFF"
+//! result = "DENIED"                            # DENIED, UNSUPPORTED, FAILED, TEMPORARILY_REJECTED
+//! count = 1                                    # how many times (default 1)
+//! [[ignore]]                                   # never answer a command
+//! command = "MAV_CMD_DO_CHANGE_SPEED"
+//! [[mode_change]]                              # the pilot switches mode
+//! at_s = 40.0
+//! mode = "LOITER"
+//! ```
+
+use std::path::Path;
+
+use mavlink::dialects::ardupilotmega::MavResult;
+use serde::{Deserialize, Serialize};
+
+/// The autopilot goes silent for a while.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HeartbeatStop {
+    pub at_s: f64,
+    pub duration_s: f64,
+}
+
+/// A command answered with a failure.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Denial {
+    /// The command's MAVLink name, e.g. `MAV_CMD_COMPONENT_ARM_DISARM`.
+    pub command: String,
+    /// `DENIED`, `UNSUPPORTED`, `FAILED` or `TEMPORARILY_REJECTED`.
+    pub result: String,
+    #[serde(default = "one")]
+    pub count: u32,
+}
+
+fn one() -> u32 {
+    1
+}
+
+/// A command never answered.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Ignore {
+    pub command: String,
+}
+
+/// A mode change nobody asked the agent about.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModeChange {
+    pub at_s: f64,
+    pub mode: String,
+}
+
+/// Every scripted fault.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Faults {
+    pub drop: f64,
+    pub heartbeat_stop: Vec<HeartbeatStop>,
+    pub deny: Vec<Denial>,
+    pub ignore: Vec<Ignore>,
+    pub mode_change: Vec<ModeChange>,
+}
+
+/// Parses a `MAV_RESULT_*` name, with or without its prefix.
+pub fn parse_result(name: &str) -> Option<MavResult> {
+    let bare = name.trim().trim_start_matches("MAV_RESULT_").to_ascii_uppercase();
+    Some(match bare.as_str() {
+        "DENIED" => MavResult::MAV_RESULT_DENIED,
+        "UNSUPPORTED" => MavResult::MAV_RESULT_UNSUPPORTED,
+        "FAILED" => MavResult::MAV_RESULT_FAILED,
+        "TEMPORARILY_REJECTED" => MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
+        "IN_PROGRESS" => MavResult::MAV_RESULT_IN_PROGRESS,
+        _ => return None,
+    })
+}
+
+impl Faults {
+    /// Reads a faults file; errors name the file and the key.
+    pub fn load(path: &Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+        let faults: Faults = toml::from_str(&text)
+            .map_err(|e| format!("{}: {}", path.display(), e.message().trim().replace('\n', " ")))?;
+        faults.validate().map_err(|e| format!("{}: {e}", path.display()))?;
+        Ok(faults)
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if !(0.0..1.0).contains(&self.drop) {
+            return Err(format!("drop: {} must be in 0..1", self.drop));
+        }
+        for (i, d) in self.deny.iter().enumerate() {
+            if parse_result(&d.result).is_none() {
+                return Err(format!(
+                    "deny[{i}].result: {:?} is not DENIED, UNSUPPORTED, FAILED or TEMPORARILY_REJECTED",
+                    d.result
+                ));
+            }
+            if !d.command.starts_with("MAV_CMD_") {
+                return Err(format!("deny[{i}].command: {:?} is not a MAV_CMD_ name", d.command));
+            }
+        }
+        Ok(())
+    }
+
+    /// `--deny CMD:RESULT[:COUNT]`.
+    pub fn parse_deny(s: &str) -> Result<Denial, String> {
+        let mut parts = s.split(':');
+        let command = parts.next().unwrap_or_default().to_string();
+        let result = parts.next().ok_or_else(|| format!("{s:?}: expected CMD:RESULT[:COUNT]"))?.to_string();
+        let count = match parts.next() {
+            Some(c) => c.parse().map_err(|_| format!("{s:?}: {c:?} is not a count"))?,
+            None => 1,
+        };
+        Ok(Denial { command, result, count })
+    }
+
+    /// `--heartbeat-stop AT:DURATION`.
+    pub fn parse_heartbeat_stop(s: &str) -> Result<HeartbeatStop, String> {
+        let (at, dur) = s.split_once(':').ok_or_else(|| format!("{s:?}: expected AT:DURATION (seconds)"))?;
+        let num = |x: &str| x.parse::<f64>().map_err(|_| format!("{s:?}: {x:?} is not a number of seconds"));
+        Ok(HeartbeatStop { at_s: num(at)?, duration_s: num(dur)? })
+    }
+
+    /// `--mode-change AT:MODE`.
+    pub fn parse_mode_change(s: &str) -> Result<ModeChange, String> {
+        let (at, mode) = s.split_once(':').ok_or_else(|| format!("{s:?}: expected AT:MODE"))?;
+        let at_s = at.parse().map_err(|_| format!("{s:?}: {at:?} is not a number of seconds"))?;
+        Ok(ModeChange { at_s, mode: mode.to_string() })
+    }
+
+    /// Whether the heartbeat is silenced `t` seconds after arming.
+    pub fn silent_at(&self, t: Option<f64>) -> bool {
+        t.is_some_and(|t| self.heartbeat_stop.iter().any(|h| t >= h.at_s && t < h.at_s + h.duration_s))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_faults_file_parses() {
+        let text = r#"
+            drop = 0.2
+            [[heartbeat_stop]]
+            at_s = 30.0
+            duration_s = 5.0
+            [[deny]]
+            command = "MAV_CMD_NAV_TAKEOFF"
+            result = "DENIED"
+            [[mode_change]]
+            at_s = 40.0
+            mode = "LOITER"
+        "#;
+        let f: Faults = toml::from_str(text).unwrap();
+        assert!(f.validate().is_ok());
+        assert_eq!(f.deny[0].count, 1);
+        assert!(f.silent_at(Some(32.0)) && !f.silent_at(Some(36.0)) && !f.silent_at(None));
+    }
+
+    #[test]
+    fn flags_parse_and_bad_ones_say_why() {
+        assert_eq!(Faults::parse_deny("MAV_CMD_NAV_TAKEOFF:FAILED:2").unwrap().count, 2);
+        assert!(Faults::parse_deny("MAV_CMD_NAV_TAKEOFF").is_err());
+        assert_eq!(Faults::parse_heartbeat_stop("10:3").unwrap(), HeartbeatStop { at_s: 10.0, duration_s: 3.0 });
+        assert!(Faults::parse_mode_change("x:LOITER").is_err());
+        let bad = Faults {
+            deny: vec![Denial { command: "MAV_CMD_X".into(), result: "NOPE".into(), count: 1 }],
+            ..Default::default()
+        };
+        assert!(bad.validate().unwrap_err().starts_with("deny[0].result"));
+    }
+}

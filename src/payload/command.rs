@@ -1,0 +1,287 @@
+//! The command payload (SPEC §7): sensing, processing and action are the operator's own programs.
+//!
+//! Each is a command line from the config, as a string (run by `sh -c`, placeholders shell-quoted)
+//! or an argument list (run directly). Placeholders: `{point}` (id), `{index}` (1-based), `{lat}`,
+//! `{lon}`, `{alt}` (m above home), `{mission}`, `{out}` (a fresh folder for this mission and point)
+//! and `{capture}` (what sensing produced). The same values are in the environment as
+//! `STAYGO_POINT`, `STAYGO_INDEX`, `STAYGO_LAT`, `STAYGO_LON`, `STAYGO_ALT`, `STAYGO_MISSION`,
+//! `STAYGO_OUT`, `STAYGO_CAPTURE`.
+//!
+//! Sensing may print `{"capture": "PATH"}`; otherwise the capture is `{out}`. Processing must print
+//! `{"event": true|false}` as its last line. A command that fails, hangs past its time-out (it is
+//! killed) or prints anything else is a [`PayloadError`]: the mission goes on as configured and
+//! nothing is learned from it.
+
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use tokio::io::AsyncReadExt;
+
+use crate::payload::{Capture, Payload, PayloadError};
+use crate::plan::Waypoint;
+
+/// A command line: a string for `sh -c`, or an argument vector.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum CommandLine {
+    Shell(String),
+    Argv(Vec<String>),
+}
+
+/// What to do when processing fails.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OnFailure {
+    /// Fly on as if nothing was found.
+    #[default]
+    NoEvent,
+    /// Act as if something was found (come back if gone): for actions that must not be missed.
+    Event,
+}
+
+/// `[payload]` configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PayloadConfig {
+    pub sense: Option<CommandLine>,
+    pub process: Option<CommandLine>,
+    pub act: Option<CommandLine>,
+    /// Parent of the per-mission, per-point output folders.
+    pub output_dir: PathBuf,
+    pub sense_timeout_s: f64,
+    pub process_timeout_s: f64,
+    pub act_timeout_s: f64,
+    pub on_process_failure: OnFailure,
+}
+
+impl Default for PayloadConfig {
+    fn default() -> Self {
+        PayloadConfig {
+            sense: None,
+            process: None,
+            act: None,
+            output_dir: PathBuf::from("staygo-data"),
+            sense_timeout_s: 30.0,
+            process_timeout_s: 120.0,
+            act_timeout_s: 60.0,
+            on_process_failure: OnFailure::NoEvent,
+        }
+    }
+}
+
+impl PayloadConfig {
+    /// `Err` is `(key, problem)`.
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+        for (key, t) in [
+            ("sense_timeout_s", self.sense_timeout_s),
+            ("process_timeout_s", self.process_timeout_s),
+            ("act_timeout_s", self.act_timeout_s),
+        ] {
+            if !(t.is_finite() && t > 0.0) {
+                return Err((key, format!("{t} must be a positive number of seconds")));
+            }
+        }
+        for (key, cmd) in [("sense", &self.sense), ("process", &self.process), ("act", &self.act)] {
+            match cmd {
+                Some(CommandLine::Shell(s)) if s.trim().is_empty() => return Err((key, "empty command".into())),
+                Some(CommandLine::Argv(v)) if v.first().is_none_or(|p| p.is_empty()) => {
+                    return Err((key, "empty argument list".into()));
+                }
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The values placeholders stand for at one point.
+#[derive(Debug, Clone)]
+struct Context {
+    pairs: Vec<(&'static str, String)>,
+}
+
+impl Context {
+    fn expand(&self, template: &str, quote: bool) -> String {
+        let mut out = template.to_string();
+        for (name, value) in &self.pairs {
+            let v = if quote { shell_quote(value) } else { value.clone() };
+            out = out.replace(&format!("{{{name}}}"), &v);
+        }
+        out
+    }
+
+    fn with_capture(&self, capture: &Path) -> Context {
+        let mut c = self.clone();
+        c.pairs.push(("capture", capture.display().to_string()));
+        c
+    }
+}
+
+/// `'…'` with embedded quotes escaped: safe in `sh -c` whatever the value holds.
+fn shell_quote(s: &str) -> String {
+    format!("'{}'", s.replace('\'', r"'\''"))
+}
+
+/// Runs `cmd` with `ctx`, killing it after `timeout`; returns its stdout.
+async fn run(step: &'static str, cmd: &CommandLine, ctx: &Context, timeout: Duration) -> Result<String, String> {
+    let mut command = match cmd {
+        CommandLine::Shell(s) => {
+            let mut c = tokio::process::Command::new("sh");
+            c.arg("-c").arg(ctx.expand(s, true));
+            c
+        }
+        CommandLine::Argv(argv) => {
+            let mut c = tokio::process::Command::new(ctx.expand(&argv[0], false));
+            c.args(argv[1..].iter().map(|a| ctx.expand(a, false)));
+            c
+        }
+    };
+    for (name, value) in &ctx.pairs {
+        command.env(format!("STAYGO_{}", name.to_ascii_uppercase()), value);
+    }
+    command.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::inherit()).kill_on_drop(true);
+    let mut child = command.spawn().map_err(|e| format!("cannot start: {e}"))?;
+    let mut stdout = child.stdout.take();
+    let finished = tokio::time::timeout(timeout, async {
+        let mut out = Vec::new();
+        if let Some(s) = stdout.as_mut() {
+            // Bounded: a runaway command cannot fill memory.
+            s.take(1 << 20).read_to_end(&mut out).await.map_err(|e| e.to_string())?;
+        }
+        let status = child.wait().await.map_err(|e| e.to_string())?;
+        Ok::<_, String>((status, out))
+    })
+    .await;
+    match finished {
+        Ok(Ok((status, out))) if status.success() => Ok(String::from_utf8_lossy(&out).into_owned()),
+        Ok(Ok((status, _))) => Err(format!("exited with {status}")),
+        Ok(Err(e)) => Err(e),
+        Err(_) => {
+            let _ = child.start_kill();
+            tracing::warn!(step, secs = timeout.as_secs_f64(), "command timed out and was killed");
+            Err(format!("no result within {:.0} s (killed)", timeout.as_secs_f64()))
+        }
+    }
+}
+
+/// The last non-empty line of a command's output, parsed as JSON.
+fn last_json_line(out: &str) -> Option<serde_json::Value> {
+    out.lines().rev().map(str::trim).find(|l| !l.is_empty()).and_then(|l| serde_json::from_str(l).ok())
+}
+
+/// Reads processing's `{"event": true|false}`.
+pub fn parse_process_output(out: &str) -> Result<bool, String> {
+    match last_json_line(out).as_ref().and_then(|v| v.get("event")).and_then(serde_json::Value::as_bool) {
+        Some(e) => Ok(e),
+        None => {
+            let shown: String = out.trim().chars().take(80).collect();
+            Err(format!("expected {{\"event\": true|false}} as the last line, got {shown:?}"))
+        }
+    }
+}
+
+/// Sense, process and act by running the configured commands.
+pub struct CommandPayload {
+    config: PayloadConfig,
+    mission: u64,
+    /// The placeholders of the point last sensed, for its processing.
+    sensed: Option<(usize, Context)>,
+}
+
+impl CommandPayload {
+    pub fn new(config: PayloadConfig) -> Self {
+        CommandPayload { config, mission: 0, sensed: None }
+    }
+
+    fn context(&self, point: usize, at: &Waypoint) -> Result<Context, PayloadError> {
+        let out = self.config.output_dir.join(format!("mission-{:06}", self.mission)).join(&at.id);
+        std::fs::create_dir_all(&out).map_err(|e| PayloadError::Command {
+            step: "sense",
+            why: format!("cannot create {}: {e}", out.display()),
+            assume_event: false,
+        })?;
+        Ok(Context {
+            pairs: vec![
+                ("point", at.id.clone()),
+                ("index", (point + 1).to_string()),
+                ("lat", format!("{:.7}", at.lat)),
+                ("lon", format!("{:.7}", at.lon)),
+                ("alt", format!("{:.2}", at.alt)),
+                ("mission", self.mission.to_string()),
+                ("out", out.display().to_string()),
+            ],
+        })
+    }
+
+    fn out_dir(ctx: &Context) -> PathBuf {
+        ctx.pairs.iter().find(|(n, _)| *n == "out").map(|(_, v)| PathBuf::from(v)).unwrap_or_default()
+    }
+}
+
+impl Payload for CommandPayload {
+    type Processing = std::pin::Pin<Box<dyn Future<Output = Result<bool, PayloadError>> + Send>>;
+
+    fn begin_mission(&mut self, mission: u64) -> Result<(), PayloadError> {
+        self.mission = mission;
+        Ok(())
+    }
+
+    fn true_probabilities(&self) -> Option<Vec<f64>> {
+        None
+    }
+
+    async fn sense(&mut self, point: usize, at: &Waypoint) -> Result<Capture, PayloadError> {
+        let ctx = self.context(point, at)?;
+        let default = Self::out_dir(&ctx);
+        self.sensed = Some((point, ctx.clone()));
+        let Some(cmd) = &self.config.sense else { return Ok(Capture { path: Some(default) }) };
+        let timeout = Duration::from_secs_f64(self.config.sense_timeout_s);
+        let out = run("sense", cmd, &ctx, timeout).await.map_err(|why| PayloadError::Command {
+            step: "sense",
+            why,
+            assume_event: false,
+        })?;
+        let path = last_json_line(&out)
+            .and_then(|v| v.get("capture").and_then(|c| c.as_str()).map(PathBuf::from))
+            .unwrap_or(default);
+        Ok(Capture { path: Some(path) })
+    }
+
+    fn start_processing(&mut self, point: usize, capture: Capture) -> Self::Processing {
+        let assume_event = self.config.on_process_failure == OnFailure::Event;
+        let fail = move |why: String| PayloadError::Command { step: "process", why, assume_event };
+        let Some(cmd) = self.config.process.clone() else {
+            return Box::pin(std::future::ready(Err(fail("no [payload] process command configured".into()))));
+        };
+        let timeout = Duration::from_secs_f64(self.config.process_timeout_s);
+        let capture_path = capture.path.unwrap_or_default();
+        let ctx = match self.sensed.take() {
+            Some((p, ctx)) if p == point => ctx,
+            _ => Context { pairs: vec![("index", (point + 1).to_string()), ("mission", self.mission.to_string())] },
+        }
+        .with_capture(&capture_path);
+        // Spawned, so that it runs while the vehicle flies whether or not anyone polls it yet.
+        let task = tokio::spawn(async move {
+            let out = run("process", &cmd, &ctx, timeout).await.map_err(fail)?;
+            parse_process_output(&out).map_err(fail)
+        });
+        Box::pin(async move {
+            task.await.unwrap_or_else(|e| {
+                Err(PayloadError::Command { step: "process", why: format!("task failed: {e}"), assume_event })
+            })
+        })
+    }
+
+    async fn act(&mut self, point: usize, at: &Waypoint) -> Result<(), PayloadError> {
+        let Some(cmd) = self.config.act.clone() else { return Ok(()) };
+        let ctx = self.context(point, at)?;
+        let timeout = Duration::from_secs_f64(self.config.act_timeout_s);
+        run("act", &cmd, &ctx, timeout).await.map(|_| ()).map_err(|why| PayloadError::Command {
+            step: "act",
+            why,
+            assume_event: false,
+        })
+    }
+}

@@ -1,0 +1,770 @@
+//! The MAVLink vehicle: drives a PX4 or ArduPilot multicopter through the same seam as the
+//! simulator (SPEC §8).
+//!
+//! A companion heartbeat goes out at 1 Hz as `MAV_TYPE_ONBOARD_CONTROLLER`, component 191, with the
+//! vehicle's system id. One reader task ([`link::Link`]) fans messages out; a telemetry task keeps the
+//! latest state in a `watch` channel; every wait checks the link and whether someone else took
+//! control, so the agent stops commanding at once when it should (SPEC §9).
+
+pub mod flavour;
+pub mod link;
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use mavlink::dialects::ardupilotmega::{
+    COMMAND_ACK_DATA, COMMAND_INT_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavFrame, MavMessage,
+    MavModeFlag, MavResult, MavState, MavType, PositionTargetTypemask, SET_POSITION_TARGET_GLOBAL_INT_DATA,
+};
+use serde::{Deserialize, Serialize};
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+
+use crate::flight::FlightModel;
+use crate::geo::LocalFrame;
+use crate::plan::{GeoPoint, Waypoint};
+use crate::vehicle::{AbortAction, Vehicle, VehicleError};
+pub use flavour::Flavour;
+use flavour::{copter, px4};
+use link::{Endpoint, Link};
+
+/// MAV_COMP_ID_ONBOARD_COMPUTER: the companion's component id.
+pub const COMPANION_COMPONENT: u8 = 191;
+
+/// Message ids for `MAV_CMD_SET_MESSAGE_INTERVAL`.
+const MSG_GLOBAL_POSITION_INT: f32 = 33.0;
+const MSG_POSITION_TARGET_GLOBAL_INT: f32 = 87.0;
+const MSG_HOME_POSITION: f32 = 242.0;
+const MSG_EXTENDED_SYS_STATE: f32 = 245.0;
+
+/// `SET_POSITION_TARGET_GLOBAL_INT` type mask: position only (ignore velocity, acceleration, yaw).
+const POSITION_ONLY: u16 = 0x0DF8;
+
+/// What starts a mission.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum StartTrigger {
+    /// At once, as soon as the vehicle is ready.
+    #[default]
+    Now,
+    /// When the ground station sends `MAV_CMD_MISSION_START` to the companion.
+    MissionStart,
+}
+
+/// `[mavlink]` configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MavlinkConfig {
+    /// Connection string (`--connect`).
+    pub connect: String,
+    /// The vehicle's system id; 0 = the first autopilot heard.
+    pub system_id: u8,
+    /// The ground station allowed to start missions.
+    pub gcs_system_id: u8,
+    /// What starts each mission (`--start`).
+    pub start: StartTrigger,
+    /// What the vehicle does when the agent gives a mission up (SPEC §9).
+    pub abort_action: AbortAction,
+    /// No autopilot heartbeat for this long means the link is lost, s.
+    pub heartbeat_timeout_s: f64,
+    /// How long to wait for the autopilot's first heartbeat, s.
+    pub connect_timeout_s: f64,
+    /// How long to wait for a position fix and a home position, s.
+    pub ready_timeout_s: f64,
+    /// How long to keep retrying arming while pre-arm checks fail, s.
+    pub arm_timeout_s: f64,
+    /// How long to wait for a COMMAND_ACK before resending, s.
+    pub command_timeout_s: f64,
+    /// Resends of an unanswered command (and retries of a temporarily rejected one).
+    pub command_retries: u32,
+    /// How long the vehicle must stay within tolerance and slow to count as arrived, s.
+    pub arrival_hold_s: f64,
+    /// Ground speed below which the vehicle counts as stopped, m/s.
+    pub arrival_speed: f64,
+    /// Rate of position telemetry requested from the autopilot, Hz.
+    pub telemetry_hz: f64,
+}
+
+impl Default for MavlinkConfig {
+    fn default() -> Self {
+        MavlinkConfig {
+            connect: "udpin:0.0.0.0:14540".into(),
+            system_id: 0,
+            gcs_system_id: 255,
+            start: StartTrigger::Now,
+            abort_action: AbortAction::Rtl,
+            heartbeat_timeout_s: 3.0,
+            connect_timeout_s: 30.0,
+            ready_timeout_s: 120.0,
+            arm_timeout_s: 60.0,
+            command_timeout_s: 1.0,
+            command_retries: 3,
+            arrival_hold_s: 1.0,
+            arrival_speed: 0.5,
+            telemetry_hz: 10.0,
+        }
+    }
+}
+
+impl MavlinkConfig {
+    /// `Err` is `(key, problem)`.
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+        Endpoint::parse(&self.connect).map_err(|e| ("connect", e))?;
+        let positive = [
+            ("heartbeat_timeout_s", self.heartbeat_timeout_s),
+            ("connect_timeout_s", self.connect_timeout_s),
+            ("ready_timeout_s", self.ready_timeout_s),
+            ("arm_timeout_s", self.arm_timeout_s),
+            ("command_timeout_s", self.command_timeout_s),
+            ("arrival_speed", self.arrival_speed),
+            ("telemetry_hz", self.telemetry_hz),
+        ];
+        if let Some((key, v)) = positive.into_iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+            return Err((key, format!("{v} must be a positive number")));
+        }
+        if !(self.arrival_hold_s.is_finite() && self.arrival_hold_s >= 0.0) {
+            return Err(("arrival_hold_s", format!("{} must be 0 or more", self.arrival_hold_s)));
+        }
+        Ok(())
+    }
+}
+
+/// A global position as the autopilot reports it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fix {
+    pub lat: f64,
+    pub lon: f64,
+    /// Metres AMSL.
+    pub alt_amsl: f64,
+    /// Metres above home.
+    pub rel_alt: f64,
+    /// Ground speed, m/s.
+    pub ground_speed: f64,
+}
+
+/// The latest of everything the autopilot said, kept by the telemetry task.
+#[derive(Debug, Clone, Default)]
+pub struct Telemetry {
+    pub autopilot: Option<(u8, u8, Flavour)>,
+    pub last_heartbeat: Option<Instant>,
+    pub armed: bool,
+    pub custom_mode: u32,
+    pub system_status: Option<MavState>,
+    /// `None` until the estimator has a fix (GLOBAL_POSITION_INT is all zeros before).
+    pub fix: Option<Fix>,
+    pub home: Option<GeoPoint>,
+    pub on_ground: Option<bool>,
+    pub status_text: Option<(Instant, String)>,
+    /// The last POSITION_TARGET_GLOBAL_INT (ArduPilot's echo of a position target).
+    pub target_echo: Option<(Instant, f64, f64)>,
+}
+
+/// The vehicle side of the MAVLink vehicle: which messages to trust and what they mean.
+fn track_telemetry(tel: &mut Telemetry, header: &mavlink::MavHeader, msg: &MavMessage, pinned_system: u8) {
+    let from_sys = u8::try_from(header.system_id).unwrap_or(0);
+    if let MavMessage::HEARTBEAT(hb) = msg {
+        let is_autopilot = hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID && hb.mavtype != MavType::MAV_TYPE_GCS;
+        if tel.autopilot.is_none() && is_autopilot && (pinned_system == 0 || pinned_system == from_sys) {
+            if let Some(flavour) = Flavour::from_autopilot(hb.autopilot) {
+                tel.autopilot = Some((from_sys, header.component_id, flavour));
+            }
+        }
+    }
+    let Some((sys, comp, _)) = tel.autopilot else { return };
+    if from_sys != sys {
+        return;
+    }
+    match msg {
+        MavMessage::HEARTBEAT(hb) if header.component_id == comp => {
+            tel.last_heartbeat = Some(Instant::now());
+            tel.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+            tel.custom_mode = hb.custom_mode;
+            tel.system_status = Some(hb.system_status);
+        }
+        MavMessage::GLOBAL_POSITION_INT(p) => {
+            tel.fix = (p.lat != 0 || p.lon != 0).then(|| Fix {
+                lat: f64::from(p.lat) * 1e-7,
+                lon: f64::from(p.lon) * 1e-7,
+                alt_amsl: f64::from(p.alt) * 1e-3,
+                rel_alt: f64::from(p.relative_alt) * 1e-3,
+                ground_speed: f64::from(p.vx).hypot(f64::from(p.vy)) * 0.01,
+            });
+        }
+        MavMessage::HOME_POSITION(h) if h.latitude != 0 || h.longitude != 0 => {
+            tel.home = Some(GeoPoint {
+                lat: f64::from(h.latitude) * 1e-7,
+                lon: f64::from(h.longitude) * 1e-7,
+                alt: Some(f64::from(h.altitude) * 1e-3),
+            });
+        }
+        MavMessage::EXTENDED_SYS_STATE(s) => {
+            use mavlink::dialects::ardupilotmega::MavLandedState::*;
+            tel.on_ground = match s.landed_state {
+                MAV_LANDED_STATE_ON_GROUND => Some(true),
+                MAV_LANDED_STATE_UNDEFINED => None,
+                _ => Some(false),
+            };
+        }
+        MavMessage::STATUSTEXT(t) => {
+            let text = t.text.to_str().unwrap_or("").trim_end_matches('\0').to_string();
+            tracing::info!(severity = ?t.severity, "autopilot: {text}");
+            tel.status_text = Some((Instant::now(), text));
+        }
+        MavMessage::POSITION_TARGET_GLOBAL_INT(p) => {
+            tel.target_echo = Some((Instant::now(), f64::from(p.lat_int) * 1e-7, f64::from(p.lon_int) * 1e-7));
+        }
+        _ => {}
+    }
+}
+
+/// Metres between a fix and a waypoint, horizontally and vertically.
+fn offset(fix: &Fix, wp: &Waypoint) -> (f64, f64) {
+    let frame = LocalFrame::new(wp.lat, wp.lon);
+    (frame.to_enu(fix.lat, fix.lon, 0.0).norm(), (fix.rel_alt - wp.alt).abs())
+}
+
+/// The target being flown to, and when arriving there is overdue.
+#[derive(Debug, Clone)]
+struct Target {
+    waypoint: Waypoint,
+    deadline: Instant,
+}
+
+/// A PX4 or ArduPilot multicopter over MAVLink.
+pub struct MavlinkVehicle {
+    link: Arc<Link>,
+    telemetry: watch::Receiver<Telemetry>,
+    tasks: Vec<JoinHandle<()>>,
+    config: MavlinkConfig,
+    flight: FlightModel,
+    flavour: Flavour,
+    autopilot: (u8, u8),
+    started: Instant,
+    home: Option<GeoPoint>,
+    target: Option<Target>,
+    /// Flight modes the agent expects the vehicle in: any other means someone else took over.
+    expected_modes: Vec<u32>,
+    /// Whether the agent has the vehicle armed and is commanding it.
+    in_control: bool,
+}
+
+impl Drop for MavlinkVehicle {
+    fn drop(&mut self) {
+        for t in &self.tasks {
+            t.abort();
+        }
+    }
+}
+
+fn heartbeat() -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+        base_mode: MavModeFlag::empty(),
+        system_status: MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    })
+}
+
+impl MavlinkVehicle {
+    /// Opens the link, sends the companion heartbeat, and waits for an autopilot.
+    pub async fn connect(config: MavlinkConfig, flight: FlightModel) -> Result<Self, VehicleError> {
+        let endpoint = Endpoint::parse(&config.connect).map_err(VehicleError::Link)?;
+        let initial_system = if config.system_id == 0 { 1 } else { config.system_id };
+        let link = Arc::new(
+            Link::open(&endpoint, initial_system, COMPANION_COMPONENT)
+                .await
+                .map_err(|e| VehicleError::Link(format!("{}: {e}", config.connect)))?,
+        );
+        let (tx, rx) = watch::channel(Telemetry::default());
+        let mut tasks = Vec::new();
+        let mut messages = link.subscribe();
+        let pinned = config.system_id;
+        tasks.push(tokio::spawn(async move {
+            loop {
+                match messages.recv().await {
+                    Ok((header, msg)) => tx.send_modify(|t| track_telemetry(t, &header, &msg, pinned)),
+                    Err(tokio::sync::broadcast::error::RecvError::Lagged(n)) => {
+                        tracing::warn!(missed = n, "telemetry fell behind")
+                    }
+                    Err(tokio::sync::broadcast::error::RecvError::Closed) => return,
+                }
+            }
+        }));
+        let hb_link = link.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_secs(1));
+            loop {
+                tick.tick().await;
+                if let Err(e) = hb_link.send(&heartbeat()).await {
+                    tracing::debug!(error = %e, "heartbeat not sent");
+                }
+            }
+        }));
+        let mut vehicle = MavlinkVehicle {
+            link,
+            telemetry: rx,
+            tasks,
+            flight,
+            flavour: Flavour::ArduPilot,
+            autopilot: (0, 0),
+            started: Instant::now(),
+            home: None,
+            target: None,
+            expected_modes: Vec::new(),
+            in_control: false,
+            config,
+        };
+        let wait = Duration::from_secs_f64(vehicle.config.connect_timeout_s);
+        let found = match tokio::time::timeout(wait, vehicle.telemetry.wait_for(|t| t.last_heartbeat.is_some())).await {
+            Ok(Ok(t)) => t.autopilot,
+            _ => None,
+        };
+        let Some((sys, comp, flavour)) = found else {
+            return Err(VehicleError::Link(format!(
+                "no autopilot heartbeat on {} within {:.0} s",
+                vehicle.config.connect, vehicle.config.connect_timeout_s
+            )));
+        };
+        vehicle.link.set_system_id(sys);
+        vehicle.flavour = flavour;
+        vehicle.autopilot = (sys, comp);
+        tracing::info!(system = sys, component = comp, ?flavour, "autopilot found");
+        let interval_us = 1e6 / vehicle.config.telemetry_hz;
+        let mut streams = vec![
+            (MSG_GLOBAL_POSITION_INT, interval_us),
+            (MSG_EXTENDED_SYS_STATE, 2.0 * interval_us),
+            (MSG_HOME_POSITION, 1e6),
+        ];
+        if flavour == Flavour::ArduPilot {
+            streams.push((MSG_POSITION_TARGET_GLOBAL_INT, 2.0 * interval_us));
+        }
+        for (id, us) in streams {
+            let u = vehicle.flavour.unused();
+            if let Err(e) = vehicle
+                .command_long(
+                    "request telemetry",
+                    MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+                    [id, us as f32, u, u, u, u, 0.0],
+                )
+                .await
+            {
+                tracing::warn!(message = id, error = %e, "telemetry rate not set");
+            }
+        }
+        Ok(vehicle)
+    }
+
+    pub fn flavour(&self) -> Flavour {
+        self.flavour
+    }
+
+    /// The vehicle's home, once it reported one.
+    pub fn home(&self) -> Option<GeoPoint> {
+        self.home.or(self.telemetry.borrow().home)
+    }
+
+    /// Waits until the ground station `gcs` sends `MAV_CMD_MISSION_START` to the companion, and
+    /// acknowledges it. Others' start commands are denied.
+    pub async fn wait_mission_start(&self, gcs: u8) -> Result<(), VehicleError> {
+        let mut messages = self.link.subscribe();
+        let us = self.link.system_id();
+        tracing::info!(gcs, "waiting for MAV_CMD_MISSION_START from the ground station");
+        loop {
+            let (header, msg) = match messages.recv().await {
+                Ok(m) => m,
+                Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+                Err(tokio::sync::broadcast::error::RecvError::Closed) => {
+                    return Err(VehicleError::Link("link closed".into()));
+                }
+            };
+            let MavMessage::COMMAND_LONG(cmd) = msg else { continue };
+            let for_us = (cmd.target_system == us || cmd.target_system == 0)
+                && (cmd.target_component == COMPANION_COMPONENT || cmd.target_component == 0);
+            if cmd.command != MavCmd::MAV_CMD_MISSION_START || !for_us {
+                continue;
+            }
+            let accepted = header.system_id == u32::from(gcs);
+            let result = if accepted { MavResult::MAV_RESULT_ACCEPTED } else { MavResult::MAV_RESULT_DENIED };
+            let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: cmd.command, result });
+            if let Err(e) = self.link.send(&ack).await {
+                tracing::warn!(error = %e, "mission start not acknowledged");
+            }
+            if accepted {
+                tracing::info!(gcs, "mission start received");
+                return Ok(());
+            }
+            tracing::warn!(from = header.system_id, gcs, "mission start from an unknown system ignored");
+        }
+    }
+
+    /// Fails if the link is lost or someone else took control (SPEC §9).
+    fn check(&self) -> Result<(), VehicleError> {
+        let t = self.telemetry.borrow();
+        let silent = t.last_heartbeat.map_or(f64::INFINITY, |h| h.elapsed().as_secs_f64());
+        if silent > self.config.heartbeat_timeout_s {
+            return Err(VehicleError::LinkLost { secs: silent });
+        }
+        if self.in_control {
+            if !t.armed {
+                return Err(VehicleError::Overridden("the vehicle disarmed".into()));
+            }
+            if !self.expected_modes.contains(&t.custom_mode) {
+                return Err(VehicleError::Overridden(format!(
+                    "flight mode changed to {} by someone else",
+                    self.flavour.mode_name(t.custom_mode)
+                )));
+            }
+            if matches!(t.system_status, Some(MavState::MAV_STATE_CRITICAL | MavState::MAV_STATE_EMERGENCY)) {
+                return Err(VehicleError::Overridden(format!("system status {:?}", t.system_status)));
+            }
+        }
+        Ok(())
+    }
+
+    /// Waits until `done` holds, checking the link and control on the way.
+    async fn wait_until(
+        &mut self,
+        step: &'static str,
+        timeout: Duration,
+        mut done: impl FnMut(&Telemetry) -> bool,
+    ) -> Result<(), VehicleError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            self.check()?;
+            if done(&self.telemetry.borrow()) {
+                return Ok(());
+            }
+            if Instant::now() > deadline {
+                return Err(VehicleError::Timeout { step, secs: timeout.as_secs_f64() });
+            }
+            // Wake on news, or after a while anyway so that silence is noticed.
+            let _ = tokio::time::timeout(Duration::from_millis(100), self.telemetry.changed()).await;
+        }
+    }
+
+    /// The last STATUSTEXT, if recent: the autopilot's own explanation of a refusal.
+    fn recent_status_text(&self) -> Option<String> {
+        let t = self.telemetry.borrow();
+        t.status_text.as_ref().filter(|(at, _)| at.elapsed() < Duration::from_secs(3)).map(|(_, s)| s.clone())
+    }
+
+    /// Sends a command and waits for its COMMAND_ACK (SPEC §8): resend with `confirmation`
+    /// incremented on silence, wait longer on IN_PROGRESS, back off and retry on
+    /// TEMPORARILY_REJECTED, give up on DENIED / UNSUPPORTED / FAILED.
+    async fn command(
+        &mut self,
+        step: &'static str,
+        command: MavCmd,
+        make: impl Fn(u8) -> MavMessage,
+    ) -> Result<(), VehicleError> {
+        let mut acks = self.link.subscribe();
+        let ack_wait = Duration::from_secs_f64(self.config.command_timeout_s);
+        let retries = self.config.command_retries;
+        let (mut sends, mut rejections) = (0u32, 0u32);
+        'send: loop {
+            self.check()?;
+            let confirmation = u8::try_from(sends.min(255)).unwrap_or(u8::MAX);
+            self.link.send(&make(confirmation)).await.map_err(|e| VehicleError::Link(format!("{step}: {e}")))?;
+            sends += 1;
+            let mut deadline = tokio::time::Instant::now() + ack_wait;
+            loop {
+                let next = tokio::time::timeout_at(deadline, acks.recv()).await;
+                let (header, msg) = match next {
+                    Ok(Ok(m)) => m,
+                    Ok(Err(tokio::sync::broadcast::error::RecvError::Lagged(_))) => continue,
+                    Ok(Err(tokio::sync::broadcast::error::RecvError::Closed)) => {
+                        return Err(VehicleError::Link("link closed".into()));
+                    }
+                    Err(_) if sends <= retries => {
+                        tracing::debug!(step, ?command, attempt = sends, "no COMMAND_ACK; resending");
+                        continue 'send;
+                    }
+                    Err(_) => {
+                        return Err(VehicleError::Refused {
+                            step,
+                            why: format!("no COMMAND_ACK for {command:?} after {sends} tries"),
+                        });
+                    }
+                };
+                let MavMessage::COMMAND_ACK(ack) = msg else { continue };
+                if ack.command != command || header.system_id != u32::from(self.autopilot.0) {
+                    continue;
+                }
+                match ack.result {
+                    MavResult::MAV_RESULT_ACCEPTED => return Ok(()),
+                    MavResult::MAV_RESULT_IN_PROGRESS => deadline = tokio::time::Instant::now() + 10 * ack_wait,
+                    MavResult::MAV_RESULT_TEMPORARILY_REJECTED if rejections < retries => {
+                        rejections += 1;
+                        let backoff = ack_wait.mul_f64(f64::from(1u32 << rejections.min(5)) / 2.0);
+                        tracing::info!(step, ?command, ?backoff, "temporarily rejected; retrying");
+                        tokio::time::sleep(backoff).await;
+                        sends = 0;
+                        continue 'send;
+                    }
+                    result => {
+                        let reason = self.recent_status_text().map(|s| format!(" ({s})")).unwrap_or_default();
+                        return Err(VehicleError::Refused { step, why: format!("{command:?}: {result:?}{reason}") });
+                    }
+                }
+            }
+        }
+    }
+
+    async fn command_long(&mut self, step: &'static str, command: MavCmd, p: [f32; 7]) -> Result<(), VehicleError> {
+        let (target_system, target_component) = self.autopilot;
+        self.command(step, command, |confirmation| {
+            MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+                param1: p[0],
+                param2: p[1],
+                param3: p[2],
+                param4: p[3],
+                param5: p[4],
+                param6: p[5],
+                param7: p[6],
+                command,
+                target_system,
+                target_component,
+                confirmation,
+            })
+        })
+        .await
+    }
+
+    async fn set_mode(&mut self, step: &'static str, custom: u32) -> Result<(), VehicleError> {
+        let u = self.flavour.unused();
+        let base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits() as f32;
+        let params = match self.flavour {
+            Flavour::ArduPilot => [base, custom as f32, 0.0, 0.0, 0.0, 0.0, 0.0],
+            Flavour::Px4 => {
+                let (main, sub) = px4::split(custom);
+                [base, main as f32, sub as f32, u, u, u, u]
+            }
+        };
+        if !self.expected_modes.contains(&custom) {
+            self.expected_modes.push(custom);
+        }
+        self.command_long(step, MavCmd::MAV_CMD_DO_SET_MODE, params).await
+    }
+
+    /// Home AMSL: PX4 takes AMSL altitudes.
+    fn home_amsl(&self) -> f64 {
+        self.home().and_then(|h| h.alt).unwrap_or(0.0)
+    }
+
+    /// Generous time for a manoeuvre the flight model says takes `t` seconds.
+    fn allowance(t: f64) -> Duration {
+        Duration::from_secs_f64(2.0 * t + 15.0)
+    }
+
+    async fn arm(&mut self) -> Result<(), VehicleError> {
+        let deadline = Instant::now() + Duration::from_secs_f64(self.config.arm_timeout_s);
+        let u = self.flavour.unused();
+        loop {
+            match self.command_long("arm", MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [1.0, 0.0, u, u, u, u, u]).await {
+                Ok(()) => break,
+                Err(VehicleError::Refused { why, .. }) if Instant::now() < deadline => {
+                    tracing::info!(reason = %why, "arming refused; retrying while pre-arm checks settle");
+                    tokio::time::sleep(Duration::from_secs(1)).await;
+                }
+                Err(VehicleError::Refused { why, .. }) => {
+                    return Err(VehicleError::Refused {
+                        step: "arm",
+                        why: format!("still refused after {:.0} s: {why}", self.config.arm_timeout_s),
+                    });
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        self.wait_until("arm", Duration::from_secs(5), |t| t.armed).await
+    }
+}
+
+impl Vehicle for MavlinkVehicle {
+    fn now(&self) -> f64 {
+        self.started.elapsed().as_secs_f64()
+    }
+
+    async fn arm_and_takeoff(&mut self, altitude: f64) -> Result<(), VehicleError> {
+        self.in_control = false;
+        let ready = Duration::from_secs_f64(self.config.ready_timeout_s);
+        tracing::info!("waiting for a position fix and a home position");
+        self.wait_until("wait for position fix and home", ready, |t| t.fix.is_some() && t.home.is_some()).await?;
+        self.home = self.telemetry.borrow().home;
+        let u = self.flavour.unused();
+        match self.flavour {
+            Flavour::ArduPilot => {
+                self.expected_modes = vec![copter::GUIDED];
+                self.set_mode("set GUIDED", copter::GUIDED).await?;
+                self.wait_until("enter GUIDED", Duration::from_secs(5), |t| t.custom_mode == copter::GUIDED).await?;
+            }
+            Flavour::Px4 => {
+                let current = self.telemetry.borrow().custom_mode;
+                self.expected_modes = vec![current, px4::TAKEOFF, px4::LOITER];
+            }
+        }
+        self.arm().await?;
+        // ArduCopter disarms ~10 s after arming without a take-off: send it right away.
+        self.in_control = true;
+        let takeoff_alt = match self.flavour {
+            Flavour::ArduPilot => altitude,
+            Flavour::Px4 => self.home_amsl() + altitude,
+        };
+        self.command_long("take off", MavCmd::MAV_CMD_NAV_TAKEOFF, [u, u, u, u, u, u, takeoff_alt as f32]).await?;
+        let climb = Self::allowance(self.flight.takeoff_t(altitude));
+        let reached = altitude - self.flight.arrival_tolerance.max(0.05 * altitude);
+        self.wait_until("take off", climb, |t| t.fix.is_some_and(|f| f.rel_alt >= reached)).await?;
+        if self.flavour == Flavour::Px4 {
+            self.expected_modes = vec![px4::LOITER];
+        }
+        let speed = self.flight.cruise_speed as f32;
+        self.command_long("set cruise speed", MavCmd::MAV_CMD_DO_CHANGE_SPEED, [1.0, speed, -1.0, u, u, u, u]).await?;
+        Ok(())
+    }
+
+    async fn goto(&mut self, target: &Waypoint) -> Result<(), VehicleError> {
+        self.check()?;
+        let (sys, comp) = self.autopilot;
+        let (lat, lon) = ((target.lat * 1e7).round() as i32, (target.lon * 1e7).round() as i32);
+        match self.flavour {
+            Flavour::ArduPilot => {
+                // No ACK for a position target: confirm it by ArduPilot's echo, resending if lost.
+                let msg = MavMessage::SET_POSITION_TARGET_GLOBAL_INT(SET_POSITION_TARGET_GLOBAL_INT_DATA {
+                    time_boot_ms: 0,
+                    lat_int: lat,
+                    lon_int: lon,
+                    alt: target.alt as f32,
+                    type_mask: PositionTargetTypemask::from_bits_truncate(POSITION_ONLY),
+                    target_system: sys,
+                    target_component: comp,
+                    coordinate_frame: MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                    ..Default::default()
+                });
+                let mut confirmed = false;
+                for _ in 0..=self.config.command_retries {
+                    let sent = Instant::now();
+                    self.link.send(&msg).await.map_err(|e| VehicleError::Link(format!("goto: {e}")))?;
+                    let wait = Duration::from_secs_f64(self.config.command_timeout_s);
+                    let echoed = |t: &Telemetry| {
+                        t.target_echo.is_some_and(|(at, la, lo)| {
+                            at > sent && (la - target.lat).abs() < 2e-7 && (lo - target.lon).abs() < 2e-7
+                        })
+                    };
+                    match self.wait_until("goto", wait, echoed).await {
+                        Ok(()) => {
+                            confirmed = true;
+                            break;
+                        }
+                        Err(VehicleError::Timeout { .. }) => continue,
+                        Err(e) => return Err(e),
+                    }
+                }
+                if !confirmed {
+                    return Err(VehicleError::Refused {
+                        step: "goto",
+                        why: "position target not echoed: is the vehicle in GUIDED?".into(),
+                    });
+                }
+            }
+            Flavour::Px4 => {
+                let z = (self.home_amsl() + target.alt) as f32;
+                let speed = self.flight.cruise_speed as f32;
+                self.command("goto", MavCmd::MAV_CMD_DO_REPOSITION, |_| {
+                    MavMessage::COMMAND_INT(COMMAND_INT_DATA {
+                        param1: speed,
+                        // MAV_DO_REPOSITION_FLAGS_CHANGE_MODE: switch to hold-at-position if needed.
+                        param2: 1.0,
+                        param3: f32::NAN,
+                        param4: f32::NAN,
+                        x: lat,
+                        y: lon,
+                        z,
+                        command: MavCmd::MAV_CMD_DO_REPOSITION,
+                        target_system: sys,
+                        target_component: comp,
+                        frame: MavFrame::MAV_FRAME_GLOBAL,
+                        current: 0,
+                        autocontinue: 0,
+                    })
+                })
+                .await?;
+            }
+        }
+        let distance = self.telemetry.borrow().fix.map_or(0.0, |f| offset(&f, target).0);
+        let deadline = Instant::now() + Self::allowance(self.flight.rest_to_rest_t(distance));
+        self.target = Some(Target { waypoint: target.clone(), deadline });
+        Ok(())
+    }
+
+    async fn wait_arrival(&mut self) -> Result<(), VehicleError> {
+        let Some(target) = self.target.clone() else { return Ok(()) };
+        let tolerance = self.flight.arrival_tolerance;
+        let slow = self.config.arrival_speed;
+        let hold = Duration::from_secs_f64(self.config.arrival_hold_s);
+        let mut since: Option<Instant> = None;
+        let timeout = target.deadline.saturating_duration_since(Instant::now());
+        let mut within = move |t: &Telemetry| {
+            let ok = t
+                .fix
+                .map(|f| (offset(&f, &target.waypoint), f.ground_speed))
+                .is_some_and(|((h, v), speed)| h <= tolerance && v <= tolerance.max(1.0) && speed <= slow);
+            match (ok, since) {
+                (false, _) => {
+                    since = None;
+                    false
+                }
+                (true, None) => {
+                    since = Some(Instant::now());
+                    hold.is_zero()
+                }
+                (true, Some(s)) => s.elapsed() >= hold,
+            }
+        };
+        self.wait_until("wait for arrival", timeout, &mut within).await?;
+        self.target = None;
+        Ok(())
+    }
+
+    async fn land_and_disarm(&mut self) -> Result<(), VehicleError> {
+        let u = self.flavour.unused();
+        match self.flavour {
+            Flavour::ArduPilot => self.set_mode("set LAND", copter::LAND).await?,
+            Flavour::Px4 => {
+                self.expected_modes.push(px4::LAND);
+                self.command_long("land", MavCmd::MAV_CMD_NAV_LAND, [u, u, u, u, u, u, u]).await?;
+            }
+        }
+        let altitude = self.telemetry.borrow().fix.map_or(0.0, |f| f.rel_alt);
+        // Both autopilots disarm by themselves once landed; disarming is checked, not commanded.
+        self.in_control = false;
+        self.wait_until("land and disarm", Self::allowance(self.flight.land_t(altitude)), |t| !t.armed).await
+    }
+
+    async fn abort(&mut self, action: AbortAction) -> Result<(), VehicleError> {
+        let was_in_control = std::mem::replace(&mut self.in_control, false);
+        self.target = None;
+        let (armed, link_ok) = {
+            let t = self.telemetry.borrow();
+            let silent = t.last_heartbeat.map_or(f64::INFINITY, |h| h.elapsed().as_secs_f64());
+            (t.armed, silent <= self.config.heartbeat_timeout_s)
+        };
+        if !was_in_control || !armed || !link_ok {
+            tracing::warn!(%action, was_in_control, armed, link_ok, "abort: not commanding the vehicle");
+            return Ok(());
+        }
+        tracing::warn!(%action, "abort: commanding the vehicle");
+        let u = self.flavour.unused();
+        match (self.flavour, action) {
+            (f, AbortAction::Hold) => self.set_mode("hold", f.hold_mode()).await,
+            (Flavour::ArduPilot, AbortAction::Rtl) => self.set_mode("return to launch", copter::RTL).await,
+            (Flavour::ArduPilot, AbortAction::Land) => self.set_mode("land", copter::LAND).await,
+            (Flavour::Px4, AbortAction::Rtl) => {
+                self.command_long("return to launch", MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH, [u; 7]).await
+            }
+            (Flavour::Px4, AbortAction::Land) => {
+                self.command_long("land", MavCmd::MAV_CMD_NAV_LAND, [u, u, u, u, u, u, u]).await
+            }
+        }
+    }
+}
