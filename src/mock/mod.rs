@@ -188,7 +188,8 @@ impl Mock {
             obj.extend(more);
         }
         if let Some(w) = &mut self.track {
-            let _ = writeln!(w, "{line}");
+            // Flushed per line: the track is read while the mock runs, and it may be killed.
+            let _ = writeln!(w, "{line}").and_then(|()| w.flush());
         }
     }
 

@@ -616,7 +616,8 @@ impl Vehicle for MavlinkVehicle {
         let reached = altitude - self.flight.arrival_tolerance.max(0.05 * altitude);
         self.wait_until("take off", climb, |t| t.fix.is_some_and(|f| f.rel_alt >= reached)).await?;
         if self.flavour == Flavour::Px4 {
-            self.expected_modes = vec![px4::LOITER];
+            // PX4 stays in AUTO.TAKEOFF until the climb has fully settled, then holds in AUTO.LOITER.
+            self.expected_modes = vec![px4::TAKEOFF, px4::LOITER];
         }
         let speed = self.flight.cruise_speed as f32;
         self.command_long("set cruise speed", MavCmd::MAV_CMD_DO_CHANGE_SPEED, [1.0, speed, -1.0, u, u, u, u]).await?;

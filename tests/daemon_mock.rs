@@ -1,0 +1,299 @@
+//! The daemon end to end: the real `staygo-agent` binary flies the 3×3 demo plan against
+//! `staygo-mock-autopilot` (both flavours) over real UDP sockets on 127.0.0.1, with external
+//! payload commands. What the drone did is read back from the mock's track.
+//!
+//! Every wait here is bounded: processes are killed after a deadline.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+const AGENT: &str = env!("CARGO_BIN_EXE_staygo-agent");
+const MOCK: &str = env!("CARGO_BIN_EXE_staygo-mock-autopilot");
+/// Simulated seconds per real second: a 50 m leg takes 0.56 s.
+const SPEEDUP: f64 = 25.0;
+/// Real seconds processing takes: 5 simulated seconds, well inside a 14.1 s leg.
+const PROCESS_S: f64 = 0.2;
+/// Real seconds the action takes.
+const ACT_S: f64 = 0.25;
+
+fn demo_plan() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/demo3x3.json")
+}
+
+/// A running mock autopilot, killed when dropped.
+struct Mock {
+    child: Child,
+    port: u16,
+    track: PathBuf,
+}
+
+impl Drop for Mock {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn start_mock(dir: &Path, flavour: &str, extra: &[&str]) -> Mock {
+    let track = dir.join(format!("track-{flavour}.jsonl"));
+    let mut child = Command::new(MOCK)
+        .args(["--flavour", flavour, "--listen", "udpin:127.0.0.1:0", "--speedup", &SPEEDUP.to_string()])
+        .arg("--track")
+        .arg(&track)
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("mock starts");
+    let stdout = child.stdout.take().expect("stdout");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut line = String::new();
+        let _ = BufReader::new(stdout).read_line(&mut line);
+        let _ = tx.send(line);
+    });
+    let line = rx.recv_timeout(Duration::from_secs(20)).expect("mock says where it listens within 20 s");
+    let port = line.trim().rsplit(':').next().and_then(|p| p.parse().ok()).unwrap_or_else(|| panic!("{line:?}"));
+    Mock { child, port, track }
+}
+
+/// Writes the payload scripts and a config using them; returns the config's path.
+fn write_config(dir: &Path, extra: &str) -> PathBuf {
+    let process = dir.join("process.sh");
+    std::fs::write(
+        &process,
+        format!(
+            "#!/bin/sh\nsleep {PROCESS_S}\nif [ \"$STAYGO_POINT\" = r2c2 ]; then echo '{{\"event\": true}}'; else echo '{{\"event\": false}}'; fi\n"
+        ),
+    )
+    .unwrap();
+    let mut perms = std::fs::metadata(&process).unwrap().permissions();
+    std::os::unix::fs::PermissionsExt::set_mode(&mut perms, 0o755);
+    std::fs::set_permissions(&process, perms).unwrap();
+    let config = dir.join("staygo.toml");
+    std::fs::write(
+        &config,
+        format!(
+            r#"
+[mavlink]
+arrival_hold_s = 0.05
+telemetry_hz = 20
+{extra}
+[payload]
+sense = "echo sensed > {{out}}/image.txt"
+process = ["{process}", "{{capture}}"]
+act = "sleep {ACT_S}; touch {{out}}/acted"
+output_dir = "{out}"
+"#,
+            process = process.display(),
+            out = dir.join("data").display(),
+        ),
+    )
+    .unwrap();
+    config
+}
+
+/// Runs the agent to the end, killing it after `limit`.
+fn agent(args: &[String], limit: Duration) -> Output {
+    let mut child = Command::new(AGENT).args(args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let deadline = Instant::now() + limit;
+    while child.try_wait().unwrap().is_none() {
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let out = child.wait_with_output().unwrap();
+            panic!("agent did not finish within {limit:?}: {}", String::from_utf8_lossy(&out.stderr));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.wait_with_output().unwrap()
+}
+
+fn agent_args(mock: &Mock, config: &Path, state: &Path, method: &str) -> Vec<String> {
+    [
+        "--mission",
+        &demo_plan().display().to_string(),
+        "--autopilot",
+        "mavlink",
+        "--connect",
+        &format!("udpout:127.0.0.1:{}", mock.port),
+        "--config",
+        &config.display().to_string(),
+        "--state-dir",
+        &state.display().to_string(),
+        "--method",
+        method,
+        "--summary",
+        "json",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect()
+}
+
+fn summaries(out: &Output) -> Vec<Value> {
+    assert!(out.status.success(), "agent failed: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+}
+
+fn track(mock: &Mock) -> Vec<Value> {
+    let text = std::fs::read_to_string(&mock.track).unwrap_or_default();
+    text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
+}
+
+/// Metres between two lat/lon pairs (small distances).
+fn metres(a: (f64, f64), b: (f64, f64)) -> f64 {
+    let dn = (a.0 - b.0).to_radians() * 6_371_000.0;
+    let de = (a.1 - b.1).to_radians() * 6_371_000.0 * a.0.to_radians().cos();
+    dn.hypot(de)
+}
+
+fn at(v: &Value) -> (f64, f64) {
+    (v["lat"].as_f64().unwrap(), v["lon"].as_f64().unwrap())
+}
+
+fn target(v: &Value) -> Option<(f64, f64)> {
+    Some((v["target"]["lat"].as_f64()?, v["target"]["lon"].as_f64()?))
+}
+
+fn point(id: &str) -> (f64, f64) {
+    let plan: Value = serde_json::from_str(&std::fs::read_to_string(demo_plan()).unwrap()).unwrap();
+    let p = plan["points"].as_array().unwrap().iter().find(|p| p["id"] == id).unwrap();
+    (p["lat"].as_f64().unwrap(), p["lon"].as_f64().unwrap())
+}
+
+/// The go-then-event sequence at r2c2: left for r2c1, broke off mid-leg, flew back, acted, went on.
+fn assert_broke_off_flew_back_acted_and_went_on(track: &[Value]) {
+    let (r2c2, r2c1) = (point("r2c2"), point("r2c1"));
+    let is_goto_to = |e: &Value, p| e["event"] == "goto" && target(e).is_some_and(|t| metres(t, p) < 0.5);
+    let leave = track.iter().position(|e| is_goto_to(e, r2c1)).expect("went on towards r2c1");
+    let back = leave + track[leave..].iter().position(|e| is_goto_to(e, r2c2)).expect("was sent back to r2c2");
+    let e = &track[back];
+    assert!(e["speed"].as_f64().unwrap() > 0.5, "broke off while flying: {e}");
+    let from_r2c2 = metres(at(e), r2c2);
+    assert!(from_r2c2 > 2.0 && from_r2c2 < 48.0, "broke off mid-leg, {from_r2c2:.1} m out: {e}");
+    let arrived = back + track[back..].iter().position(|e| e["event"] == "arrive").expect("arrived back");
+    assert!(metres(at(&track[arrived]), r2c2) < 1.0, "arrived back at r2c2: {}", track[arrived]);
+    let again = arrived + track[arrived..].iter().position(|e| is_goto_to(e, r2c1)).expect("went on again");
+    let hovered = track[again]["t"].as_f64().unwrap() - track[arrived]["t"].as_f64().unwrap();
+    assert!(hovered >= 0.8 * ACT_S * SPEEDUP, "hovered {hovered:.1} s at r2c2 while acting");
+    let reached = again + track[again..].iter().position(|e| e["event"] == "arrive").expect("reached r2c1");
+    assert!(metres(at(&track[reached]), r2c1) < 1.0);
+}
+
+fn go_with_an_event_breaks_off_and_returns(flavour: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let mock = start_mock(dir.path(), flavour, &[]);
+    let config = write_config(dir.path(), "");
+    let out = agent(&agent_args(&mock, &config, &dir.path().join("state"), "go"), Duration::from_secs(120));
+    let m = summaries(&out);
+    assert_eq!(m.len(), 1);
+    assert_eq!((m[0]["goes"].as_u64(), m[0]["events"].as_u64(), m[0]["returns"].as_u64()), (Some(9), Some(1), Some(1)));
+    let flown = track(&mock);
+    assert_broke_off_flew_back_acted_and_went_on(&flown);
+    let events: Vec<&str> = flown.iter().filter_map(|e| e["event"].as_str()).collect();
+    for step in ["arm", "takeoff", "land", "landed", "disarm"] {
+        assert!(events.contains(&step), "{flavour}: no {step} in the track");
+    }
+    let arrivals: Vec<&Value> = flown.iter().filter(|e| e["event"] == "arrive").collect();
+    assert!(arrivals.len() >= 11, "every point, the return and home: {}", arrivals.len());
+    assert!(arrivals.iter().all(|e| (e["alt"].as_f64().unwrap() - 20.0).abs() < 0.5), "at mission altitude");
+    let data = dir.path().join("data/mission-000001");
+    assert!(data.join("r2c2/acted").exists(), "the action ran at r2c2");
+    assert!(!data.join("r2c1/acted").exists(), "and nowhere else");
+    assert!(data.join("r1c1/image.txt").exists(), "sensing ran");
+}
+
+fn stays_then_learns_to_go_across_runs(flavour: &str, mission_start: bool) {
+    let dir = tempfile::tempdir().unwrap();
+    let state = dir.path().join("state");
+    let mock_extra: &[&str] = if mission_start { &["--send-mission-start", "0.5"] } else { &[] };
+    let config_extra = if mission_start { "start = \"mission-start\"" } else { "" };
+    let config = write_config(dir.path(), config_extra);
+    let first = {
+        let mock = start_mock(dir.path(), flavour, mock_extra);
+        let out = agent(&agent_args(&mock, &config, &state, "2bit"), Duration::from_secs(120));
+        let flown = track(&mock);
+        // Staying everywhere: every goto is sent with the drone at rest, nothing flies back.
+        let gotos: Vec<&Value> = flown.iter().filter(|e| e["event"] == "goto").collect();
+        assert!(gotos.len() >= 10, "{}", gotos.len());
+        assert!(gotos.iter().all(|e| e["speed"].as_f64().unwrap() < 0.1), "a goto while moving: {gotos:?}");
+        if mission_start {
+            let sent = flown.iter().position(|e| e["event"] == "mission_start_sent").expect("start sent");
+            let armed = flown.iter().position(|e| e["event"] == "arm").expect("armed");
+            assert!(sent < armed, "armed only after the ground station said start");
+        }
+        summaries(&out)
+    };
+    assert_eq!(first[0]["mission"], 1);
+    assert_eq!(first[0]["decisions"], "SSSSSSSSS");
+    // A second daemon run on the same state continues: quiet points now go, r2c2 (an event) stays.
+    let mock = start_mock(dir.path(), flavour, mock_extra);
+    let second = summaries(&agent(&agent_args(&mock, &config, &state, "2bit"), Duration::from_secs(120)));
+    assert_eq!(second[0]["mission"], 2);
+    assert_eq!(second[0]["decisions"], "GGGGSGGGG");
+    assert_eq!(second[0]["returns"], 0);
+    let log = std::fs::read_dir(&state).unwrap().next().unwrap().unwrap().path().join("2bit.missions.jsonl");
+    assert_eq!(std::fs::read_to_string(log).unwrap().lines().count(), 2);
+}
+
+#[test]
+fn ardupilot_go_with_an_event_breaks_off_and_returns() {
+    go_with_an_event_breaks_off_and_returns("ardupilot");
+}
+
+#[test]
+fn px4_go_with_an_event_breaks_off_and_returns() {
+    go_with_an_event_breaks_off_and_returns("px4");
+}
+
+#[test]
+fn ardupilot_stays_then_learns_to_go_across_runs() {
+    stays_then_learns_to_go_across_runs("ardupilot", false);
+}
+
+#[test]
+fn px4_waits_for_mission_start_and_learns_across_runs() {
+    stays_then_learns_to_go_across_runs("px4", true);
+}
+
+#[test]
+fn sigterm_mid_flight_returns_to_launch_and_exits_cleanly() {
+    let dir = tempfile::tempdir().unwrap();
+    let mock = start_mock(dir.path(), "ardupilot", &[]);
+    let config = write_config(dir.path(), "");
+    let state = dir.path().join("state");
+    let mut child = Command::new(AGENT)
+        .args(agent_args(&mock, &config, &state, "stay"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !track(&mock).iter().any(|e| e["event"] == "arrive") {
+        assert!(Instant::now() < deadline, "never arrived anywhere");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let killed = Command::new("kill").arg("-TERM").arg(child.id().to_string()).status().unwrap();
+    assert!(killed.success());
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("agent did not exit after SIGTERM");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(status.success(), "clean exit after SIGTERM");
+    let flown = track(&mock);
+    assert!(flown.iter().any(|e| e["event"] == "mode" && e["mode"] == "RTL"), "RTL commanded");
+    let log = std::fs::read_dir(&state).unwrap().next().unwrap().unwrap().path().join("stay.missions.jsonl");
+    let line: Value = serde_json::from_str(std::fs::read_to_string(log).unwrap().lines().next().unwrap()).unwrap();
+    assert!(line["aborted"].as_str().unwrap().starts_with("stopped by SIGTERM"), "{line}");
+}
