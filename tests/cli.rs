@@ -245,3 +245,29 @@ fn an_event_trace_is_replayed_and_knowledgeable_needs_probabilities() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("the event trace has 1 missions; mission 3 has no row"));
 }
+
+#[test]
+fn plan_import_and_validate() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("imported.json");
+    for source in ["qgc/demo.plan", "qgc/demo.waypoints"] {
+        let r = agent(&["plan", "import", example(source).to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        let plan: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        assert_eq!(plan["points"].as_array().unwrap().len(), 4);
+        assert_eq!(plan["home"]["alt"], 85.0);
+        let v = agent(&["plan", "validate", out.to_str().unwrap()]);
+        assert!(v.status.success());
+        let line = String::from_utf8_lossy(&v.stdout);
+        assert!(line.contains(": ok: plan \"demo\", 4 points"), "{line}");
+    }
+    let bad = dir.path().join("bad.waypoints");
+    std::fs::write(&bad, "QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t39.366\t22.928\t85\t1\n1\t0\t3\t16\t0\t0\n").unwrap();
+    let r = agent(&["plan", "import", bad.to_str().unwrap()]);
+    assert!(!r.status.success());
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert!(err.contains("bad.waypoints: line 3:"), "{err}");
+    let v = agent(&["plan", "validate", example("demo3x3.json").to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&v.stdout).contains("9 points"));
+}

@@ -141,8 +141,10 @@ async fn run(step: &'static str, cmd: &CommandLine, ctx: &Context, timeout: Dura
     for (name, value) in &ctx.pairs {
         command.env(format!("STAYGO_{}", name.to_ascii_uppercase()), value);
     }
-    command.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::inherit()).kill_on_drop(true);
+    // Its own process group, so that a time-out kills what a shell started too, not just the shell.
+    command.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::inherit()).kill_on_drop(true).process_group(0);
     let mut child = command.spawn().map_err(|e| format!("cannot start: {e}"))?;
+    let group = child.id().and_then(|id| i32::try_from(id).ok());
     let mut stdout = child.stdout.take();
     let finished = tokio::time::timeout(timeout, async {
         let mut out = Vec::new();
@@ -159,6 +161,12 @@ async fn run(step: &'static str, cmd: &CommandLine, ctx: &Context, timeout: Dura
         Ok(Ok((status, _))) => Err(format!("exited with {status}")),
         Ok(Err(e)) => Err(e),
         Err(_) => {
+            if let Some(pgid) = group {
+                // SAFETY: killpg only sends a signal; the group is the child's own, made above.
+                unsafe {
+                    libc::killpg(pgid, libc::SIGKILL);
+                }
+            }
             let _ = child.start_kill();
             tracing::warn!(step, secs = timeout.as_secs_f64(), "command timed out and was killed");
             Err(format!("no result within {:.0} s (killed)", timeout.as_secs_f64()))
@@ -283,5 +291,93 @@ impl Payload for CommandPayload {
             why,
             assume_event: false,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geo::Enu;
+
+    fn wp() -> Waypoint {
+        Waypoint { id: "it's r1c1".into(), lat: 39.5, lon: 22.9, alt: 20.0, enu: Enu::default() }
+    }
+
+    fn payload(dir: &Path, process: &str) -> CommandPayload {
+        let config = PayloadConfig {
+            process: Some(CommandLine::Shell(process.into())),
+            output_dir: dir.to_path_buf(),
+            process_timeout_s: 0.5,
+            on_process_failure: OnFailure::NoEvent,
+            ..PayloadConfig::default()
+        };
+        let mut p = CommandPayload::new(config);
+        p.begin_mission(3).unwrap();
+        p
+    }
+
+    async fn process(p: &mut CommandPayload) -> Result<bool, PayloadError> {
+        let capture = p.sense(0, &wp()).await?;
+        p.start_processing(0, capture).await
+    }
+
+    fn block_on<F: std::future::Future>(f: F) -> F::Output {
+        tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap().block_on(f)
+    }
+
+    #[test]
+    fn process_output_is_one_json_line_with_a_boolean_event() {
+        assert_eq!(parse_process_output("{\"event\": true}\n"), Ok(true));
+        assert_eq!(parse_process_output("loading model…\n{\"event\": false, \"score\": 0.1}\n\n"), Ok(false));
+        for garbage in ["", "yes", "{\"event\": 1}", "{\"found\": true}", "[true]"] {
+            assert!(parse_process_output(garbage).is_err(), "{garbage:?}");
+        }
+    }
+
+    #[test]
+    fn placeholders_and_environment_reach_the_command_safely_quoted() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut p =
+            payload(dir.path(), "test {point} = \"$STAYGO_POINT\" && test {mission} = 3 && echo '{\"event\": true}'");
+        assert_eq!(block_on(process(&mut p)), Ok(true));
+        assert!(dir.path().join("mission-000003").join("it's r1c1").is_dir());
+    }
+
+    #[test]
+    fn a_crash_garbage_or_a_hang_is_an_error_and_the_hang_is_killed() {
+        let dir = tempfile::tempdir().unwrap();
+        let crash = block_on(process(&mut payload(dir.path(), "exit 3"))).unwrap_err();
+        assert!(crash.to_string().contains("exited with"), "{crash}");
+        let garbage = block_on(process(&mut payload(dir.path(), "echo maybe"))).unwrap_err();
+        assert!(garbage.to_string().contains("expected {\"event\""), "{garbage}");
+        let started = std::time::Instant::now();
+        let hang = block_on(process(&mut payload(dir.path(), "sleep 30"))).unwrap_err();
+        assert!(hang.to_string().contains("killed"), "{hang}");
+        assert!(started.elapsed() < Duration::from_secs(10));
+        assert!(!hang.assume_event());
+    }
+
+    #[test]
+    fn the_failure_policy_can_assume_an_event() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut p = payload(dir.path(), "exit 1");
+        p.config.on_process_failure = OnFailure::Event;
+        assert!(block_on(process(&mut p)).unwrap_err().assume_event());
+    }
+
+    #[test]
+    fn sensing_can_name_its_capture() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut p = payload(dir.path(), "test \"$STAYGO_CAPTURE\" = /tmp/pic.jpg && echo '{\"event\": false}'");
+        p.config.sense = Some(CommandLine::Argv(vec!["echo".into(), "{\"capture\": \"/tmp/pic.jpg\"}".into()]));
+        assert_eq!(block_on(process(&mut p)), Ok(false));
+    }
+
+    #[test]
+    fn empty_commands_and_bad_timeouts_are_config_errors() {
+        let c = PayloadConfig { act: Some(CommandLine::Argv(vec![])), ..PayloadConfig::default() };
+        assert_eq!(c.validate().unwrap_err().0, "act");
+        let c = PayloadConfig { process_timeout_s: 0.0, ..PayloadConfig::default() };
+        assert_eq!(c.validate().unwrap_err().0, "process_timeout_s");
     }
 }
