@@ -149,6 +149,9 @@ impl Config {
         if let Err((field, problem)) = self.methods.perceptron.validate() {
             return Err((format!("methods.perceptron.{field}"), problem));
         }
+        if let Err((field, problem)) = self.methods.regression.validate() {
+            return Err((format!("methods.regression.{field}"), problem));
+        }
         Ok(())
     }
 }

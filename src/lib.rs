@@ -9,6 +9,7 @@ pub mod agent;
 pub mod clock;
 pub mod config;
 pub mod decision;
+pub mod eval;
 pub mod flight;
 pub mod geo;
 pub mod mission;

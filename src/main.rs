@@ -14,6 +14,7 @@ use staygo_agent::agent::{Agent, AgentError};
 use staygo_agent::clock::VirtualClock;
 use staygo_agent::config::{Config, LogFormat, SimConfig};
 use staygo_agent::decision::Decision;
+use staygo_agent::eval::scenarios;
 use staygo_agent::mission::MissionReport;
 use staygo_agent::payload::command::CommandPayload;
 use staygo_agent::payload::sim::{self, EventSource, SimPayload};
@@ -46,6 +47,65 @@ enum Command {
     Plan {
         #[command(subcommand)]
         action: PlanCommand,
+    },
+    /// Reproduce the study's evaluation: scenarios × runs × methods, table and plots.
+    Experiment(ExperimentArgs),
+    /// Parameter sweeps behind documented defaults.
+    Sweep {
+        #[command(subcommand)]
+        what: SweepCommand,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+struct ExperimentArgs {
+    /// all, study (A-fast,A-slow,B-fast,B-slow), or a comma-separated list of built-in scenarios.
+    #[arg(long, default_value = "all")]
+    scenarios: String,
+    /// A scenario from a file (JSON: name, description, missions); may be repeated.
+    #[arg(long, value_name = "FILE")]
+    scenario_file: Vec<PathBuf>,
+    /// all, or a comma-separated list of methods.
+    #[arg(long, default_value = "all")]
+    methods: String,
+    /// Runs per scenario (each with its own events).
+    #[arg(long, default_value_t = 20)]
+    runs: usize,
+    /// Seed of the event draws.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Where the outputs go.
+    #[arg(long, default_value = "results")]
+    out: PathBuf,
+    /// Threads (default: every core).
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Replay the traces stored under this folder (an earlier run's <out>/traces).
+    #[arg(long, value_name = "DIR")]
+    traces: Option<PathBuf>,
+    /// The plan (default: the study's 9×9 grid, examples/grid9x9.json).
+    #[arg(long, value_name = "PLAN")]
+    mission: Option<PathBuf>,
+    /// Configuration: flight model and method parameters.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+}
+
+#[derive(Debug, Subcommand)]
+enum SweepCommand {
+    /// The regression baseline's window, tree depth and anomaly threshold over the study's scenarios.
+    Regression {
+        #[arg(long, default_value_t = 20)]
+        runs: usize,
+        /// Seed of the sweep's events: not the evaluation's default (1), so the defaults are not
+        /// tuned on the very events they are then judged on.
+        #[arg(long, default_value_t = 2)]
+        seed: u64,
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Where the sweep's table goes (also printed).
+        #[arg(long, default_value = "sweep-regression.md")]
+        out: PathBuf,
     },
 }
 
@@ -146,6 +206,10 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Some(Command::Plan { action }) => plan_command(action),
+        Some(Command::Experiment(args)) => experiment(args),
+        Some(Command::Sweep { what: SweepCommand::Regression { runs, seed, jobs, out } }) => {
+            sweep_regression(runs, seed, jobs, &out)
+        }
         None => run(cli.run),
     };
     match result {
@@ -367,6 +431,171 @@ async fn wait_home(vehicle: &MavlinkVehicle, shutdown: &mut Shutdown) -> anyhow:
             signal = shutdown.wait() => bail!("stopped by {signal}"),
         }
     }
+}
+
+/// The study's plan, built in so the evaluation runs from any folder.
+const STUDY_PLAN: &str = include_str!("../examples/grid9x9.json");
+
+fn experiment_plan(path: Option<&Path>) -> anyhow::Result<Route> {
+    let (name, plan) = match path {
+        Some(p) => (p.to_path_buf(), plan::load(p)?),
+        None => (PathBuf::from("examples/grid9x9.json"), plan::parse(Path::new("examples/grid9x9.json"), STUDY_PLAN)?),
+    };
+    plan.route(None).map_err(|(field, problem)| anyhow::anyhow!("{}: {field}: {problem}", name.display()))
+}
+
+fn threads(jobs: Option<usize>) -> anyhow::Result<usize> {
+    match jobs {
+        Some(0) => bail!("--jobs: must be at least 1"),
+        Some(n) => Ok(n),
+        None => Ok(std::thread::available_parallelism().map_or(1, |n| n.get())),
+    }
+}
+
+fn init_plain_logs() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+}
+
+fn experiment(args: ExperimentArgs) -> anyhow::Result<()> {
+    init_plain_logs();
+    let config = load_config(args.config.as_deref())?;
+    let route = experiment_plan(args.mission.as_deref())?;
+    let geometry = staygo_agent::decision::Geometry::from_route(&route, config.flight);
+    let rings = scenarios::rings(&geometry.positions);
+    let names: Vec<&str> = match args.scenarios.as_str() {
+        "all" => scenarios::STUDY.iter().chain(scenarios::EXTRA).copied().collect(),
+        "study" => scenarios::STUDY.to_vec(),
+        "none" => Vec::new(),
+        list => list.split(',').map(str::trim).filter(|s| !s.is_empty()).collect(),
+    };
+    let mut chosen = Vec::new();
+    for name in names {
+        let s = scenarios::builtin(name, &rings, args.seed).with_context(|| {
+            let all: Vec<&str> = scenarios::STUDY.iter().chain(scenarios::EXTRA).copied().collect();
+            format!("--scenarios: unknown scenario {name:?}; choose from {}", all.join(", "))
+        })?;
+        chosen.push(s);
+    }
+    for file in &args.scenario_file {
+        chosen.push(scenarios::Scenario::load(file, route.points.len())?);
+    }
+    if chosen.is_empty() {
+        bail!("--scenarios: nothing to evaluate");
+    }
+    let methods: Vec<String> = match args.methods.as_str() {
+        "all" => staygo_agent::decision::METHODS.iter().map(|s| s.to_string()).collect(),
+        list => list.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect(),
+    };
+    for m in &methods {
+        if !staygo_agent::decision::METHODS.contains(&m.as_str()) {
+            bail!("--methods: unknown method {m:?}; choose from {}", staygo_agent::decision::METHODS.join(", "));
+        }
+    }
+    if args.runs == 0 {
+        bail!("--runs: must be at least 1");
+    }
+    let exp = staygo_agent::eval::Experiment {
+        route,
+        flight: config.flight,
+        params: config.methods.clone(),
+        scenarios: chosen,
+        methods,
+        runs: args.runs,
+        seed: args.seed,
+        threads: threads(args.jobs)?,
+        traces: args.traces.clone(),
+    };
+    let started = std::time::Instant::now();
+    let summary = exp.run(&args.out)?;
+    print!("{}", staygo_agent::eval::report::table(&summary));
+    eprintln!(
+        "{} scenarios × {} runs × {} methods in {:.1} s on {} threads; outputs in {}",
+        exp.scenarios.len(),
+        exp.runs,
+        exp.methods.len(),
+        started.elapsed().as_secs_f64(),
+        exp.threads,
+        args.out.display()
+    );
+    Ok(())
+}
+
+/// Sweeps the regression baseline's parameters over the study's four scenarios and ranks them by
+/// the mean, over the scenarios, of (max + median) increase.
+fn sweep_regression(runs: usize, seed: u64, jobs: Option<usize>, out: &Path) -> anyhow::Result<()> {
+    use staygo_agent::decision::{MethodParams, RegressionParams};
+    use staygo_agent::eval::{REFERENCE, metrics};
+    init_plain_logs();
+    let route = experiment_plan(None)?;
+    let flight = staygo_agent::flight::FlightModel::default();
+    let geometry = staygo_agent::decision::Geometry::from_route(&route, flight);
+    let rings = scenarios::rings(&geometry.positions);
+    let chosen: Vec<_> = scenarios::STUDY.iter().filter_map(|n| scenarios::builtin(n, &rings, seed)).collect();
+    let exp = staygo_agent::eval::Experiment {
+        route,
+        flight,
+        params: MethodParams::default(),
+        scenarios: chosen,
+        methods: vec!["regression".into()],
+        runs,
+        seed,
+        threads: threads(jobs)?,
+        traces: None,
+    };
+    let inputs = exp.inputs(None)?;
+    let reference = exp.fly(&inputs, &[REFERENCE.to_string()], &MethodParams::default())?;
+    let mut rows = Vec::new();
+    for window in [5, 10, 20, 40] {
+        for max_depth in [1, 2, 3, 5] {
+            for anomaly_threshold in [0.4, 0.5, 0.6, 2.0] {
+                let params = MethodParams {
+                    regression: RegressionParams { window, max_depth, anomaly_threshold },
+                    ..MethodParams::default()
+                };
+                let flown = exp.fly(&inputs, &["regression".to_string()], &params)?;
+                let figs: Vec<metrics::Figures> = (0..exp.scenarios.len())
+                    .map(|s| {
+                        let runs: Vec<&[_]> = flown[s][0].iter().map(Vec::as_slice).collect();
+                        let refr: Vec<&[_]> = reference[s][0].iter().map(Vec::as_slice).collect();
+                        metrics::figures(&metrics::series("regression", &runs, &refr))
+                    })
+                    .collect();
+                let score =
+                    figs.iter().map(|f| (f.max_increase + f.median_increase) / 2.0).sum::<f64>() / figs.len() as f64;
+                rows.push((score, window, max_depth, anomaly_threshold, figs));
+            }
+        }
+    }
+    rows.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut table = format!(
+        "# Regression baseline sweep: {runs} runs, seed {seed}, study scenarios\n\n\
+         Score: mean over the scenarios of (max + median) / 2 mission-time increase vs knowledgeable.\n\
+         Threshold 2.0 = the anomaly detector never fires.\n\n\
+         | rank | window | max_depth | anomaly_threshold | score | {} |\n|---|---|---|---|---|{}\n",
+        exp.scenarios.iter().map(|s| format!("{} max / median", s.name)).collect::<Vec<_>>().join(" | "),
+        "---|".repeat(exp.scenarios.len())
+    );
+    for (rank, (score, w, d, t, figs)) in rows.iter().enumerate() {
+        let cells: Vec<String> = figs
+            .iter()
+            .map(|f| format!("{:.1} % / {:.1} %", 100.0 * f.max_increase, 100.0 * f.median_increase))
+            .collect();
+        table.push_str(&format!(
+            "| {} | {w} | {d} | {t} | {:.2} % | {} |\n",
+            rank + 1,
+            100.0 * score,
+            cells.join(" | ")
+        ));
+    }
+    std::fs::write(out, &table).with_context(|| format!("{}: cannot write", out.display()))?;
+    print!("{table}");
+    Ok(())
 }
 
 fn plan_command(action: PlanCommand) -> anyhow::Result<()> {

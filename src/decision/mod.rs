@@ -8,6 +8,7 @@
 pub mod fixed;
 pub mod knowledgeable;
 pub mod perceptron;
+pub mod regression;
 pub mod two_bit;
 
 use serde::de::DeserializeOwned;
@@ -18,6 +19,7 @@ use crate::geo::Enu;
 use crate::plan::Route;
 
 pub use perceptron::PerceptronParams;
+pub use regression::RegressionParams;
 
 /// What to do at a point of interest once processing has started.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -115,13 +117,14 @@ pub trait DecisionMethod: Send {
 }
 
 /// Every method name [`by_name`] knows.
-pub const METHODS: &[&str] = &["stay", "go", "2bit", "perceptron", "knowledgeable"];
+pub const METHODS: &[&str] = &["stay", "go", "2bit", "regression", "perceptron", "knowledgeable"];
 
 /// Tunable parameters of the methods that have them (config `[methods.*]`).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MethodParams {
     pub perceptron: PerceptronParams,
+    pub regression: RegressionParams,
 }
 
 /// Builds a fresh method by name.
@@ -134,6 +137,7 @@ pub fn by_name(
         "stay" => Box::new(fixed::Fixed::new(Decision::Stay)),
         "go" => Box::new(fixed::Fixed::new(Decision::Go)),
         "2bit" => Box::new(two_bit::TwoBit::new(geometry.len())),
+        "regression" => Box::new(regression::Regression::new(geometry, params.regression)),
         "perceptron" => Box::new(perceptron::Perceptron::new(geometry, params.perceptron)),
         "knowledgeable" => Box::new(knowledgeable::Knowledgeable::new(geometry)),
         other => return Err(DecisionError::UnknownMethod(other.to_string())),
@@ -220,7 +224,7 @@ mod tests {
         let err = by_name("oracle", g, &MethodParams::default()).err().unwrap();
         assert_eq!(
             err.to_string(),
-            "unknown method \"oracle\"; choose one of stay, go, 2bit, perceptron, knowledgeable"
+            "unknown method \"oracle\"; choose one of stay, go, 2bit, regression, perceptron, knowledgeable"
         );
     }
 

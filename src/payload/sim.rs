@@ -5,6 +5,8 @@
 //! Draws are seeded by `(seed, mission index)`, so mission 4 has the same events whether it is flown
 //! in one run of 4 missions or in a second run after 3: a continued run is the same experiment.
 
+use std::sync::Arc;
+
 use rand::rngs::ChaCha8Rng;
 use rand::{RngExt, SeedableRng};
 
@@ -20,6 +22,9 @@ pub enum EventSource {
     Probabilities { p: Vec<f64>, seed: u64 },
     /// Mission `k` has exactly the events of row `k` of the trace.
     Trace(EventTrace),
+    /// The evaluation's replay: mission `k` has the events of row `k`, drawn from the probabilities
+    /// of row `k`, which the knowledgeable reference is told.
+    Replay { events: Arc<Vec<Vec<bool>>>, truth: Arc<Vec<Vec<f64>>> },
 }
 
 /// Mixes a seed and a mission index into an RNG seed (SplitMix64's finaliser), so neighbouring
@@ -71,6 +76,13 @@ pub fn check_trace(path: &std::path::Path, trace: &EventTrace, ids: &[String]) -
     Err(SimInputError { file: path.into(), problem })
 }
 
+/// Row `mission` (counted from 1) of per-mission data.
+fn row<T>(rows: &[T], mission: u64) -> Result<&T, PayloadError> {
+    usize::try_from(mission).ok().and_then(|m| m.checked_sub(1)).and_then(|k| rows.get(k)).ok_or_else(|| {
+        PayloadError::NoEvents(format!("the event trace has {} missions; mission {mission} has no row", rows.len()))
+    })
+}
+
 /// A payload simulated in virtual time.
 #[derive(Debug)]
 pub struct SimPayload {
@@ -78,11 +90,12 @@ pub struct SimPayload {
     timing: Timing,
     source: EventSource,
     events: Vec<bool>,
+    mission: u64,
 }
 
 impl SimPayload {
     pub fn new(clock: VirtualClock, timing: Timing, source: EventSource) -> Self {
-        SimPayload { clock, timing, source, events: Vec::new() }
+        SimPayload { clock, timing, source, events: Vec::new(), mission: 0 }
     }
 
     /// This mission's events (after [`Payload::begin_mission`]).
@@ -95,18 +108,11 @@ impl Payload for SimPayload {
     type Processing = std::pin::Pin<Box<dyn Future<Output = Result<bool, PayloadError>> + Send>>;
 
     fn begin_mission(&mut self, mission: u64) -> Result<(), PayloadError> {
+        self.mission = mission;
         self.events = match &self.source {
             EventSource::Probabilities { p, seed } => draw_events(p, *seed, mission),
-            EventSource::Trace(trace) => {
-                let row =
-                    usize::try_from(mission).ok().and_then(|m| m.checked_sub(1)).and_then(|k| trace.missions.get(k));
-                row.cloned().ok_or_else(|| {
-                    PayloadError::NoEvents(format!(
-                        "the event trace has {} missions; mission {mission} has no row",
-                        trace.missions.len()
-                    ))
-                })?
-            }
+            EventSource::Trace(trace) => row(&trace.missions, mission)?.clone(),
+            EventSource::Replay { events, .. } => row(events, mission)?.clone(),
         };
         Ok(())
     }
@@ -115,6 +121,7 @@ impl Payload for SimPayload {
         match &self.source {
             EventSource::Probabilities { p, .. } => Some(p.clone()),
             EventSource::Trace(_) => None,
+            EventSource::Replay { truth, .. } => row(truth, self.mission).ok().cloned(),
         }
     }
 

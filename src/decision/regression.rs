@@ -1,0 +1,260 @@
+//! `regression` (SPEC §5): the baseline of Polychronis, Koutsoubelias & Lalis ("Should I Stay or
+//! Should I Go", arXiv 2409.04764), as reconstructed here.
+//!
+//! Per point, a CART decision-tree regressor (squared error, one feature: the mission index) is fitted
+//! to the outcomes in a sliding memory of the last `window` missions and predicts the event
+//! probability of the next mission; SPEC §2's inequality decides. With one feature and a query
+//! beyond every training index, the prediction is the mean of the right-most leaf: the tree finds
+//! the most recent regime. An anomaly detector clears every point's memory (keeping the newest
+//! mission) when the mean absolute difference between a mission's outcomes and the probabilities
+//! predicted for it exceeds `anomaly_threshold`: after a sudden change the old regime is forgotten
+//! at once. First mission: stay everywhere (nothing to predict from).
+//!
+//! The paper's window, depth and threshold are not public; the defaults come from the sweep in
+//! `staygo-agent sweep regression` (README, "The regression baseline's parameters").
+
+use std::collections::VecDeque;
+
+use serde::{Deserialize, Serialize};
+
+use crate::decision::knowledgeable::decide_with;
+use crate::decision::{
+    Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, check_points, load_versioned, save_versioned,
+};
+
+const VERSION: u32 = 1;
+
+/// The regression baseline's parameters (config `[methods.regression]`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RegressionParams {
+    /// Missions kept in memory, `M`.
+    pub window: usize,
+    /// Maximum depth of each tree.
+    pub max_depth: usize,
+    /// Mean absolute prediction error of a mission above which memory is cleared; above 1 never.
+    pub anomaly_threshold: f64,
+}
+
+impl Default for RegressionParams {
+    fn default() -> Self {
+        RegressionParams { window: 10, max_depth: 3, anomaly_threshold: 0.6 }
+    }
+}
+
+impl RegressionParams {
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+        if !(1..=1000).contains(&self.window) {
+            return Err(("window", format!("{} must be 1..=1000 missions", self.window)));
+        }
+        if !(1..=32).contains(&self.max_depth) {
+            return Err(("max_depth", format!("{} must be 1..=32", self.max_depth)));
+        }
+        if !(self.anomaly_threshold.is_finite() && self.anomaly_threshold >= 0.0) {
+            return Err(("anomaly_threshold", format!("{} must be 0 or more", self.anomaly_threshold)));
+        }
+        Ok(())
+    }
+}
+
+/// Sum of squared errors around the mean of `s` ones among `n` binary outcomes, as the exact
+/// fraction `s·(n − s) / n` (numerator, denominator), so that ties are ties.
+fn sse(s: i64, n: i64) -> (i64, i64) {
+    (s * (n - s), n.max(1))
+}
+
+/// CART's prediction, at an index beyond all of `outcomes` (in mission order), of a tree of depth
+/// `max_depth`: follow the best squared-error split into the right child until the depth is spent,
+/// the node is pure or cannot be split.
+pub fn predict_next(outcomes: &[bool], max_depth: usize) -> Option<f64> {
+    let mut node = outcomes;
+    for _ in 0..max_depth {
+        let n = node.len() as i64;
+        let ones = node.iter().filter(|&&e| e).count() as i64;
+        if n < 2 || ones == 0 || ones == n {
+            break;
+        }
+        // The first split with the least total squared error (left + right), compared exactly.
+        let mut best: Option<(usize, i128, i128)> = None;
+        let mut left_ones = 0i64;
+        for cut in 1..node.len() {
+            left_ones += i64::from(node[cut - 1]);
+            let (a, b) = sse(left_ones, cut as i64);
+            let (c, d) = sse(ones - left_ones, n - cut as i64);
+            let (num, den) =
+                (i128::from(a) * i128::from(d) + i128::from(c) * i128::from(b), i128::from(b) * i128::from(d));
+            let better = best.is_none_or(|(_, bn, bd)| num * bd < bn * den);
+            if better {
+                best = Some((cut, num, den));
+            }
+        }
+        match best {
+            Some((cut, _, _)) => node = &node[cut..],
+            None => break,
+        }
+    }
+    (!node.is_empty()).then(|| node.iter().filter(|&&e| e).count() as f64 / node.len() as f64)
+}
+
+/// The regression baseline for every point of interest.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Regression {
+    geometry: Geometry,
+    params: RegressionParams,
+    state: State,
+    /// This mission's outcomes, committed at `mission_end`.
+    pending: Vec<Option<bool>>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct State {
+    /// `memory[i]`: point `i`'s outcomes of the last missions, oldest first.
+    memory: Vec<VecDeque<bool>>,
+    /// The probability predicted for each point this mission (`None`: nothing to predict from).
+    predicted: Vec<Option<f64>>,
+    /// Memory clears by the anomaly detector so far.
+    anomalies: u64,
+}
+
+impl Regression {
+    pub fn new(geometry: Geometry, params: RegressionParams) -> Self {
+        let n = geometry.len();
+        Regression {
+            geometry,
+            params,
+            state: State { memory: vec![VecDeque::new(); n], predicted: vec![None; n], anomalies: 0 },
+            pending: vec![None; n],
+        }
+    }
+
+    /// The probability predicted for point `i` this mission.
+    pub fn predicted(&self, i: usize) -> Option<f64> {
+        self.state.predicted[i]
+    }
+
+    /// How often the anomaly detector cleared the memory.
+    pub fn anomalies(&self) -> u64 {
+        self.state.anomalies
+    }
+}
+
+impl DecisionMethod for Regression {
+    fn name(&self) -> &'static str {
+        "regression"
+    }
+
+    fn mission_begin(&mut self, _brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
+        self.pending.fill(None);
+        let depth = self.params.max_depth;
+        for (p, mem) in self.state.predicted.iter_mut().zip(self.state.memory.iter_mut()) {
+            *p = predict_next(mem.make_contiguous(), depth);
+        }
+        Ok(())
+    }
+
+    fn decide(&mut self, point: usize, proc_t: f64) -> Decision {
+        match self.state.predicted[point] {
+            Some(p) => decide_with(p, proc_t, self.geometry.ret_t(point, proc_t)),
+            None => Decision::Stay,
+        }
+    }
+
+    fn feedback(&mut self, point: usize, _decision: Decision, event: bool) {
+        self.pending[point] = Some(event);
+    }
+
+    fn mission_end(&mut self) {
+        let errors: Vec<f64> = self
+            .state
+            .predicted
+            .iter()
+            .zip(&self.pending)
+            .filter_map(|(p, e)| Some((p.as_ref()? - if (*e)? { 1.0 } else { 0.0 }).abs()))
+            .collect();
+        let anomaly =
+            !errors.is_empty() && errors.iter().sum::<f64>() / errors.len() as f64 > self.params.anomaly_threshold;
+        if anomaly {
+            self.state.anomalies += 1;
+            for mem in &mut self.state.memory {
+                mem.clear();
+            }
+        }
+        for (mem, e) in self.state.memory.iter_mut().zip(self.pending.iter_mut()) {
+            if let Some(e) = e.take() {
+                mem.push_back(e);
+                while mem.len() > self.params.window {
+                    mem.pop_front();
+                }
+            }
+        }
+    }
+
+    fn save(&self) -> serde_json::Value {
+        save_versioned(VERSION, &self.state)
+    }
+
+    fn load(&mut self, state: serde_json::Value) -> Result<(), DecisionError> {
+        let s: State = load_versioned(VERSION, state)?;
+        check_points("regression memory", s.memory.len(), self.geometry.len())?;
+        check_points("regression predictions", s.predicted.len(), self.geometry.len())?;
+        self.state = s;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::decision::test_support::{fly, line};
+    use Decision::{Go, Stay};
+
+    #[test]
+    fn the_tree_finds_the_latest_regime() {
+        let t = true;
+        let f = false;
+        // Depth 1: best split of [0,0,0,0,1,1] is after the fourth: right leaf = 1.0.
+        assert_eq!(predict_next(&[f, f, f, f, t, t], 1), Some(1.0));
+        // Pure memory: no split needed.
+        assert_eq!(predict_next(&[f, f, f], 3), Some(0.0));
+        // [1,0,1,0,0,0]: depth 1 cuts after index 3 (SSE 2/3 + 0 beats the rest): right = 0.
+        assert_eq!(predict_next(&[t, f, t, f, f, f], 1), Some(0.0));
+        // Depth 0 would be the mean; depth 1 on [1,0] splits into pure leaves.
+        assert_eq!(predict_next(&[t, f], 1), Some(0.0));
+        assert_eq!(predict_next(&[], 2), None);
+        // A single noisy event in a quiet memory, depth 2: [0,0,0,1,0,0,0,0] → first cut isolates the
+        // tail after the event, whose mean is 0.
+        assert_eq!(predict_next(&[f, f, f, t, f, f, f, f], 2), Some(0.0));
+    }
+
+    #[test]
+    fn stays_first_then_follows_the_memory() {
+        let mut m = Regression::new(line(2, 50.0), RegressionParams::default());
+        assert_eq!(fly(&mut m, 1, &[true, false]), [Stay, Stay]);
+        assert_eq!(fly(&mut m, 2, &[true, false]), [Stay, Go]);
+        assert_eq!(m.predicted(0), Some(1.0));
+    }
+
+    #[test]
+    fn the_window_slides() {
+        let params = RegressionParams { window: 3, max_depth: 1, anomaly_threshold: 2.0 };
+        let mut m = Regression::new(line(1, 50.0), params);
+        for (k, e) in [true, true, true, false, false, false].into_iter().enumerate() {
+            fly(&mut m, k as u64 + 1, &[e]);
+        }
+        assert_eq!(m.state.memory[0], [false, false, false]);
+    }
+
+    #[test]
+    fn a_sudden_change_clears_the_memory() {
+        let params = RegressionParams { window: 10, max_depth: 1, anomaly_threshold: 0.5 };
+        let mut m = Regression::new(line(4, 50.0), params);
+        for k in 1..=5 {
+            fly(&mut m, k, &[false; 4]);
+        }
+        // Everything predicted 0, everything has an event: error 1 > 0.5.
+        fly(&mut m, 6, &[true; 4]);
+        assert_eq!(m.anomalies(), 1);
+        assert_eq!(m.state.memory[0], [true]);
+        assert_eq!(fly(&mut m, 7, &[true; 4]), [Stay; 4]);
+    }
+}

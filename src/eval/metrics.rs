@@ -1,0 +1,106 @@
+//! The study's metrics (SPEC §6): per mission, the decisions opposite to `knowledgeable`'s and the
+//! relative mission-time increase `(T_method − T_knowledgeable) / T_knowledgeable`, both averaged
+//! over the runs; per method and scenario, the maximum and the median of the per-mission increase,
+//! ignoring the first mission (when no method knows anything yet).
+
+use serde::Serialize;
+
+use crate::eval::runner::MissionOutcome;
+
+/// A method's per-mission averages in one scenario.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Series {
+    pub method: String,
+    /// Mean opposite decisions per mission.
+    pub opposite: Vec<f64>,
+    /// Mean relative time increase per mission (0.05 = 5 %).
+    pub increase: Vec<f64>,
+}
+
+/// What the table shows for one method in one scenario.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Figures {
+    pub max_increase: f64,
+    pub median_increase: f64,
+    pub mean_increase: f64,
+    pub mean_opposite: f64,
+}
+
+/// Averages over runs: `runs[r]` is run `r` of the method, `reference[r]` of knowledgeable.
+pub fn series(method: &str, runs: &[&[MissionOutcome]], reference: &[&[MissionOutcome]]) -> Series {
+    let missions = reference.first().map_or(0, |r| r.len());
+    let n = runs.len().max(1) as f64;
+    let mut opposite = vec![0.0; missions];
+    let mut increase = vec![0.0; missions];
+    for (run, refr) in runs.iter().zip(reference) {
+        for (k, (m, r)) in run.iter().zip(refr.iter()).enumerate() {
+            opposite[k] += m.went.iter().zip(&r.went).filter(|(a, b)| a != b).count() as f64 / n;
+            increase[k] += (m.time_s - r.time_s) / r.time_s / n;
+        }
+    }
+    Series { method: method.to_string(), opposite, increase }
+}
+
+/// The median of `xs` (mean of the middle two for an even count); 0 for none.
+pub fn median(xs: &[f64]) -> f64 {
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => 0.0,
+        n if n % 2 == 1 => v[n / 2],
+        n => (v[n / 2 - 1] + v[n / 2]) / 2.0,
+    }
+}
+
+/// The table's figures, ignoring the first mission.
+pub fn figures(s: &Series) -> Figures {
+    let inc = s.increase.get(1..).unwrap_or(&[]);
+    let opp = s.opposite.get(1..).unwrap_or(&[]);
+    let mean = |xs: &[f64]| if xs.is_empty() { 0.0 } else { xs.iter().sum::<f64>() / xs.len() as f64 };
+    Figures {
+        max_increase: if inc.is_empty() { 0.0 } else { inc.iter().copied().fold(f64::NEG_INFINITY, f64::max) },
+        median_increase: median(inc),
+        mean_increase: mean(inc),
+        mean_opposite: mean(opp),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn m(t: f64, went: &[bool]) -> MissionOutcome {
+        MissionOutcome { time_s: t, went: went.to_vec() }
+    }
+
+    #[test]
+    fn knowledgeable_against_itself_is_zero() {
+        let r = vec![m(100.0, &[true, false]), m(90.0, &[false, false])];
+        let s = series("knowledgeable", &[&r, &r], &[&r, &r]);
+        assert_eq!(s.opposite, [0.0, 0.0]);
+        assert_eq!(s.increase, [0.0, 0.0]);
+        let f = figures(&s);
+        assert_eq!((f.max_increase, f.median_increase, f.mean_opposite), (0.0, 0.0, 0.0));
+    }
+
+    #[test]
+    fn averages_over_runs_and_ignores_the_first_mission() {
+        let k = vec![m(100.0, &[true, true]), m(100.0, &[true, true]), m(100.0, &[true, true])];
+        let a = vec![m(200.0, &[false, false]), m(110.0, &[false, true]), m(100.0, &[true, true])];
+        let b = vec![m(200.0, &[false, false]), m(130.0, &[false, false]), m(104.0, &[true, true])];
+        let s = series("x", &[&a, &b], &[&k, &k]);
+        assert_eq!(s.opposite, [2.0, 1.5, 0.0]);
+        assert!((s.increase[1] - 0.2).abs() < 1e-12 && (s.increase[2] - 0.02).abs() < 1e-12);
+        let f = figures(&s);
+        assert!((f.max_increase - 0.2).abs() < 1e-12, "the first mission's 100 % is ignored");
+        assert!((f.median_increase - 0.11).abs() < 1e-12);
+        assert!((f.mean_opposite - 0.75).abs() < 1e-12);
+    }
+
+    #[test]
+    fn median_of_odd_and_even_counts() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
+        assert_eq!(median(&[]), 0.0);
+    }
+}

@@ -1,0 +1,179 @@
+//! The evaluation (SPEC §6): reproduces the study. Every (scenario, run, method) flies the mission
+//! loop against the simulated vehicle and payload with events drawn once per run and replayed to
+//! every method; the metrics compare each method with the knowledgeable reference.
+//!
+//! Output under `--out`: `scenarios/<name>.json` (the probability maps), `traces/<name>/run-NN.csv`
+//! (the events), `<name>.csv` (per-mission averages), `plots/<name>.png`, `table.md` and
+//! `summary.json`.
+
+pub mod metrics;
+pub mod plots;
+pub mod report;
+pub mod runner;
+pub mod scenarios;
+pub mod traces;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use crate::decision::MethodParams;
+use crate::flight::FlightModel;
+use crate::plan::Route;
+use report::{ScenarioResult, Summary};
+use runner::{Job, MissionOutcome};
+use scenarios::Scenario;
+
+/// The reference every method is measured against.
+pub const REFERENCE: &str = "knowledgeable";
+
+/// What to evaluate.
+#[derive(Debug, Clone)]
+pub struct Experiment {
+    pub route: Route,
+    pub flight: FlightModel,
+    pub params: MethodParams,
+    pub scenarios: Vec<Scenario>,
+    pub methods: Vec<String>,
+    pub runs: usize,
+    pub seed: u64,
+    pub threads: usize,
+    /// Replay traces from here instead of drawing them.
+    pub traces: Option<PathBuf>,
+}
+
+/// Why the evaluation could not finish.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{0}")]
+    Input(String),
+    #[error("{0}")]
+    Run(String),
+}
+
+fn write(path: &Path, text: &str) -> Result<(), EvalError> {
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent).map_err(|source| EvalError::Io { path: parent.into(), source })?;
+    }
+    std::fs::write(path, text).map_err(|source| EvalError::Io { path: path.into(), source })
+}
+
+/// Per scenario, per run: the events and the true probabilities.
+pub struct Inputs {
+    pub events: Vec<Vec<Arc<Vec<Vec<bool>>>>>,
+    pub truth: Vec<Arc<Vec<Vec<f64>>>>,
+}
+
+impl Experiment {
+    fn ids(&self) -> Vec<String> {
+        self.route.points.iter().map(|p| p.id.clone()).collect()
+    }
+
+    /// Draws (or loads) every run's events and writes the scenarios and traces under `out`.
+    pub fn inputs(&self, out: Option<&Path>) -> Result<Inputs, EvalError> {
+        let ids = self.ids();
+        let mut events = Vec::new();
+        for s in &self.scenarios {
+            s.validate(ids.len()).map_err(|e| EvalError::Input(format!("scenario {}: {e}", s.name)))?;
+            let mut runs = Vec::with_capacity(self.runs);
+            for r in 0..self.runs {
+                let e = match &self.traces {
+                    Some(dir) => traces::load(dir, s, r, &ids).map_err(EvalError::Input)?,
+                    None => traces::draw(s, self.seed, r),
+                };
+                if let Some(out) = out {
+                    let dir = out.join("traces");
+                    traces::write(&dir, &s.name, r, &ids, &e)
+                        .map_err(|source| EvalError::Io { path: traces::path(&dir, &s.name, r), source })?;
+                }
+                runs.push(Arc::new(e));
+            }
+            if let Some(out) = out {
+                write(&out.join("scenarios").join(format!("{}.json", s.name)), &s.to_json())?;
+            }
+            events.push(runs);
+        }
+        let truth = self.scenarios.iter().map(|s| Arc::new(s.missions.clone())).collect();
+        Ok(Inputs { events, truth })
+    }
+
+    /// Flies `methods` (with `params`) through every scenario and run; `out[s][m][r]`.
+    pub fn fly(
+        &self,
+        inputs: &Inputs,
+        methods: &[String],
+        params: &MethodParams,
+    ) -> Result<Vec<Vec<Vec<Vec<MissionOutcome>>>>, EvalError> {
+        let mut jobs = Vec::new();
+        for (s, runs) in inputs.events.iter().enumerate() {
+            for m in methods {
+                for (r, events) in runs.iter().enumerate() {
+                    jobs.push(Job {
+                        scenario: s,
+                        run: r,
+                        method: m.clone(),
+                        params: params.clone(),
+                        events: events.clone(),
+                        truth: inputs.truth[s].clone(),
+                    });
+                }
+            }
+        }
+        let flown = runner::run_all(&self.route, self.flight, &jobs, self.threads).map_err(EvalError::Run)?;
+        let mut out: Vec<Vec<Vec<Vec<MissionOutcome>>>> =
+            inputs.events.iter().map(|runs| methods.iter().map(|_| Vec::with_capacity(runs.len())).collect()).collect();
+        for (job, outcome) in jobs.iter().zip(flown) {
+            let m = methods.iter().position(|x| *x == job.method).unwrap_or(0);
+            out[job.scenario][m].push(outcome);
+        }
+        Ok(out)
+    }
+
+    /// Runs the whole evaluation and writes every output under `out`.
+    pub fn run(&self, out: &Path) -> Result<Summary, EvalError> {
+        let inputs = self.inputs(Some(out))?;
+        let mut methods = self.methods.clone();
+        if !methods.iter().any(|m| m == REFERENCE) {
+            methods.push(REFERENCE.to_string());
+        }
+        let flown = self.fly(&inputs, &methods, &self.params)?;
+        let k = methods.iter().position(|m| m == REFERENCE).unwrap_or(0);
+        let mut results = Vec::new();
+        for (s, scenario) in self.scenarios.iter().enumerate() {
+            let reference: Vec<&[MissionOutcome]> = flown[s][k].iter().map(Vec::as_slice).collect();
+            let series: Vec<metrics::Series> = self
+                .methods
+                .iter()
+                .map(|name| {
+                    let m = methods.iter().position(|x| x == name).unwrap_or(0);
+                    let runs: Vec<&[MissionOutcome]> = flown[s][m].iter().map(Vec::as_slice).collect();
+                    metrics::series(name, &runs, &reference)
+                })
+                .collect();
+            let figures = series.iter().map(|x| (x.method.clone(), metrics::figures(x))).collect();
+            results.push(ScenarioResult {
+                scenario: scenario.name.clone(),
+                description: scenario.description.clone(),
+                missions: scenario.missions.len(),
+                series,
+                figures,
+            });
+        }
+        let summary = report::summary(self.seed, self.runs, &self.route.name, &self.methods, &results);
+        for r in &results {
+            write(&out.join(format!("{}.csv", r.scenario)), &report::csv(r))?;
+            let png = out.join("plots").join(format!("{}.png", r.scenario));
+            if let Some(parent) = png.parent() {
+                std::fs::create_dir_all(parent).map_err(|source| EvalError::Io { path: parent.into(), source })?;
+            }
+            if let Err(e) = plots::draw(&png, r) {
+                tracing::warn!(scenario = %r.scenario, error = %e, "plot not drawn");
+            }
+        }
+        write(&out.join("table.md"), &report::table(&summary))?;
+        let json = serde_json::to_string_pretty(&summary).map_err(|e| EvalError::Run(e.to_string()))?;
+        write(&out.join("summary.json"), &(json + "\n"))?;
+        Ok(summary)
+    }
+}

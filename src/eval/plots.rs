@@ -1,0 +1,158 @@
+//! Per-scenario plots (SPEC §6): opposite decisions (top) and mission-time increase (bottom) per
+//! mission, one line per method, each with a box plot of its per-mission values (missions 2..N)
+//! beside it. PNG, drawn with `plotters`.
+//!
+//! Text needs a TrueType font: `STAYGO_FONT`, or DejaVu Sans where Debian, Fedora or Arch put it
+//! (Debian: `apt-get install fonts-dejavu-core`). Without one the plots are skipped with a warning.
+
+use std::path::Path;
+use std::sync::OnceLock;
+
+use plotters::prelude::*;
+
+use crate::eval::report::ScenarioResult;
+
+const FONT_PATHS: &[&str] = &[
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu-sans-fonts/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+];
+
+/// Registers a font for plotters once; `Err` says why plots cannot have text.
+fn font() -> Result<(), String> {
+    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
+    FONT.get_or_init(|| {
+        let candidates: Vec<String> =
+            std::env::var("STAYGO_FONT").into_iter().chain(FONT_PATHS.iter().map(|s| s.to_string())).collect();
+        let path = candidates.iter().find(|p| Path::new(p).is_file()).ok_or_else(|| {
+            "no TrueType font found (set STAYGO_FONT, or apt-get install fonts-dejavu-core)".to_string()
+        })?;
+        let bytes = std::fs::read(path).map_err(|e| format!("{path}: {e}"))?;
+        // Fonts live as long as the process: plotters keeps a reference.
+        let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+            .map_err(|_| format!("{path}: not a usable font"))
+    })
+    .clone()
+}
+
+/// A distinct colour per method, stable across plots.
+fn colour(i: usize) -> RGBColor {
+    const COLOURS: &[RGBColor] = &[
+        RGBColor(31, 119, 180),
+        RGBColor(255, 127, 14),
+        RGBColor(44, 160, 44),
+        RGBColor(214, 39, 40),
+        RGBColor(148, 103, 189),
+        RGBColor(140, 86, 75),
+        RGBColor(227, 119, 194),
+        RGBColor(127, 127, 127),
+        RGBColor(188, 189, 34),
+        RGBColor(23, 190, 207),
+    ];
+    COLOURS[i % COLOURS.len()]
+}
+
+type Panel<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// One metric: lines per mission on the left, box plots on the right.
+fn panel(
+    lines: &Panel<'_>,
+    boxes: &Panel<'_>,
+    title: &str,
+    y_label: &str,
+    data: &[(String, Vec<f64>)],
+    scale: f64,
+) -> Result<(), String> {
+    let e = |e: DrawingAreaErrorKind<_>| e.to_string();
+    let missions = data.first().map_or(1, |(_, v)| v.len()).max(2);
+    let values = data.iter().flat_map(|(_, v)| v.iter().map(|x| x * scale));
+    let (lo, hi) = values.fold((0.0f64, 0.0f64), |(lo, hi), x| (lo.min(x), hi.max(x)));
+    let (lo, hi) = (lo - 0.05 * (hi - lo + 1e-9), hi + 0.05 * (hi - lo + 1e-9) + 1e-9);
+    let mut chart = ChartBuilder::on(lines)
+        .caption(title, ("sans-serif", 20))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(55)
+        .build_cartesian_2d(1f64..missions as f64, lo..hi)
+        .map_err(e)?;
+    chart
+        .configure_mesh()
+        .x_desc("mission")
+        .y_desc(y_label)
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_label_formatter(&|y| format!("{y:.1}"))
+        .label_style(("sans-serif", 13))
+        .draw()
+        .map_err(e)?;
+    for (i, (method, v)) in data.iter().enumerate() {
+        let c = colour(i);
+        chart
+            .draw_series(LineSeries::new(
+                v.iter().enumerate().map(|(k, x)| ((k + 1) as f64, x * scale)),
+                c.stroke_width(2),
+            ))
+            .map_err(e)?
+            .label(method.as_str())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
+    }
+    chart
+        .configure_series_labels()
+        .label_font(("sans-serif", 13))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::UpperRight)
+        .draw()
+        .map_err(e)?;
+    let names: Vec<String> = data.iter().map(|(m, _)| m.clone()).collect();
+    let mut bx = ChartBuilder::on(boxes)
+        .caption("missions 2..N", ("sans-serif", 15))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(45)
+        .build_cartesian_2d((0..names.len() as i32 - 1).into_segmented(), lo as f32..hi as f32)
+        .map_err(e)?;
+    bx.configure_mesh()
+        .disable_x_mesh()
+        .label_style(("sans-serif", 10))
+        .y_label_formatter(&|y| format!("{y:.1}"))
+        .x_label_formatter(&|v| match v {
+            SegmentValue::CenterOf(i) => names.get(*i as usize).cloned().unwrap_or_default(),
+            _ => String::new(),
+        })
+        .draw()
+        .map_err(e)?;
+    for (i, (_, v)) in data.iter().enumerate() {
+        let tail: Vec<f64> = v.iter().skip(1).map(|x| x * scale).collect();
+        if tail.is_empty() {
+            continue;
+        }
+        let q = Quartiles::new(&tail);
+        bx.draw_series(std::iter::once(
+            Boxplot::new_vertical(SegmentValue::CenterOf(i as i32), &q).width(18).style(colour(i).stroke_width(2)),
+        ))
+        .map_err(e)?;
+    }
+    Ok(())
+}
+
+/// Draws `result` into `path` (PNG, 1400 × 900).
+pub fn draw(path: &Path, result: &ScenarioResult) -> Result<(), String> {
+    font()?;
+    let e = |e: DrawingAreaErrorKind<_>| e.to_string();
+    let root = BitMapBackend::new(path, (1400, 900)).into_drawing_area();
+    root.fill(&WHITE).map_err(e)?;
+    let (top, bottom) = root.split_vertically(450);
+    let (top_lines, top_boxes) = top.split_horizontally(1000);
+    let (bottom_lines, bottom_boxes) = bottom.split_horizontally(1000);
+    let opposite: Vec<(String, Vec<f64>)> =
+        result.series.iter().map(|s| (s.method.clone(), s.opposite.clone())).collect();
+    let increase: Vec<(String, Vec<f64>)> =
+        result.series.iter().map(|s| (s.method.clone(), s.increase.clone())).collect();
+    let title = format!("{}: decisions opposite to knowledgeable", result.scenario);
+    panel(&top_lines, &top_boxes, &title, "opposite decisions", &opposite, 1.0)?;
+    let title = format!("{}: mission-time increase vs knowledgeable", result.scenario);
+    panel(&bottom_lines, &bottom_boxes, &title, "increase (%)", &increase, 100.0)?;
+    root.present().map_err(e)
+}

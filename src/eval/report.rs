@@ -1,0 +1,156 @@
+//! The evaluation's outputs: the study-style table (`table.md`), every figure of it in
+//! `summary.json`, and one CSV per scenario with the per-mission averages.
+//!
+//! Nothing here depends on the machine or the number of threads (no timings, no paths), so the same
+//! seed gives byte-identical files.
+
+use std::fmt::Write as _;
+
+use serde::Serialize;
+
+use crate::eval::metrics::{Figures, Series};
+
+/// One scenario's results, every method.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScenarioResult {
+    pub scenario: String,
+    pub description: String,
+    pub missions: usize,
+    pub series: Vec<Series>,
+    pub figures: Vec<(String, Figures)>,
+}
+
+/// Everything `summary.json` holds.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub seed: u64,
+    pub runs: usize,
+    pub plan: String,
+    pub methods: Vec<String>,
+    pub scenarios: Vec<ScenarioSummary>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ScenarioSummary {
+    pub scenario: String,
+    pub missions: usize,
+    pub results: Vec<MethodFigures>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct MethodFigures {
+    pub method: String,
+    #[serde(flatten)]
+    pub figures: Figures,
+}
+
+pub fn summary(seed: u64, runs: usize, plan: &str, methods: &[String], results: &[ScenarioResult]) -> Summary {
+    Summary {
+        seed,
+        runs,
+        plan: plan.to_string(),
+        methods: methods.to_vec(),
+        scenarios: results
+            .iter()
+            .map(|r| ScenarioSummary {
+                scenario: r.scenario.clone(),
+                missions: r.missions,
+                results: r.figures.iter().map(|(m, f)| MethodFigures { method: m.clone(), figures: *f }).collect(),
+            })
+            .collect(),
+    }
+}
+
+fn pct(x: f64) -> String {
+    format!("{:.1} %", 100.0 * x)
+}
+
+/// Methods × scenarios, "max / median" time increase vs knowledgeable, like the study's table.
+pub fn table(summary: &Summary) -> String {
+    let mut out = format!(
+        "# Mission-time increase vs knowledgeable: max / median over missions 2..N\n\n\
+         {} runs per scenario, seed {}, plan {}.\n\n| method |",
+        summary.runs, summary.seed, summary.plan
+    );
+    for s in &summary.scenarios {
+        let _ = write!(out, " {} |", s.scenario);
+    }
+    out.push_str("\n|---|");
+    out.push_str(&"---|".repeat(summary.scenarios.len()));
+    out.push('\n');
+    for method in &summary.methods {
+        let _ = write!(out, "| {method} |");
+        for s in &summary.scenarios {
+            match s.results.iter().find(|r| &r.method == method) {
+                Some(r) => {
+                    let _ = write!(out, " {} / {} |", pct(r.figures.max_increase), pct(r.figures.median_increase));
+                }
+                None => out.push_str(" – |"),
+            }
+        }
+        out.push('\n');
+    }
+    out.push_str("\nMean opposite decisions per mission (of the points), missions 2..N:\n\n| method |");
+    for s in &summary.scenarios {
+        let _ = write!(out, " {} |", s.scenario);
+    }
+    out.push_str("\n|---|");
+    out.push_str(&"---|".repeat(summary.scenarios.len()));
+    out.push('\n');
+    for method in &summary.methods {
+        let _ = write!(out, "| {method} |");
+        for s in &summary.scenarios {
+            match s.results.iter().find(|r| &r.method == method) {
+                Some(r) => {
+                    let _ = write!(out, " {:.1} |", r.figures.mean_opposite);
+                }
+                None => out.push_str(" – |"),
+            }
+        }
+        out.push('\n');
+    }
+    out
+}
+
+/// Per mission: each method's mean opposite decisions and mean increase.
+pub fn csv(result: &ScenarioResult) -> String {
+    let mut out = String::from("mission");
+    for s in &result.series {
+        let _ = write!(out, ",{m}_opposite,{m}_increase", m = s.method);
+    }
+    out.push('\n');
+    for k in 0..result.missions {
+        let _ = write!(out, "{}", k + 1);
+        for s in &result.series {
+            let _ = write!(out, ",{:.4},{:.6}", s.opposite[k], s.increase[k]);
+        }
+        out.push('\n');
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_table_has_a_row_per_method_and_a_column_per_scenario() {
+        let f = Figures { max_increase: 0.123, median_increase: 0.0456, mean_increase: 0.05, mean_opposite: 3.25 };
+        let s = Summary {
+            seed: 1,
+            runs: 20,
+            plan: "grid9x9".into(),
+            methods: vec!["2bit".into(), "go".into()],
+            scenarios: vec![ScenarioSummary {
+                scenario: "A-fast".into(),
+                missions: 41,
+                results: vec![MethodFigures { method: "2bit".into(), figures: f }],
+            }],
+        };
+        let t = table(&s);
+        assert!(t.contains("| method | A-fast |"), "{t}");
+        assert!(t.contains("| 2bit | 12.3 % / 4.6 % |"), "{t}");
+        assert!(t.contains("| go | – |"), "{t}");
+        assert!(t.contains("| 2bit | 3.2 |") || t.contains("| 2bit | 3.3 |"), "{t}");
+    }
+}
