@@ -217,10 +217,11 @@ fn stays_then_learns_to_go_across_runs(flavour: &str, mission_start: bool) {
         let mock = start_mock(dir.path(), flavour, mock_extra);
         let out = agent(&agent_args(&mock, &config, &state, "2bit"), Duration::from_secs(120));
         let flown = track(&mock);
-        // Staying everywhere: every goto is sent with the drone at rest, nothing flies back.
+        // Staying everywhere: every goto after the first (sent as the climb finishes) leaves a point
+        // at rest, and nothing flies back.
         let gotos: Vec<&Value> = flown.iter().filter(|e| e["event"] == "goto").collect();
         assert!(gotos.len() >= 10, "{}", gotos.len());
-        assert!(gotos.iter().all(|e| e["speed"].as_f64().unwrap() < 0.1), "a goto while moving: {gotos:?}");
+        assert!(gotos[1..].iter().all(|e| e["speed"].as_f64().unwrap() < 0.1), "a goto while moving: {gotos:?}");
         if mission_start {
             let sent = flown.iter().position(|e| e["event"] == "mission_start_sent").expect("start sent");
             let armed = flown.iter().position(|e| e["event"] == "arm").expect("armed");

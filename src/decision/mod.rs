@@ -9,6 +9,7 @@ pub mod fixed;
 pub mod knowledgeable;
 pub mod perceptron;
 pub mod regression;
+pub mod rl;
 pub mod two_bit;
 
 use serde::de::DeserializeOwned;

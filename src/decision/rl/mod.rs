@@ -1,0 +1,2 @@
+pub mod nn;
+pub mod optim;

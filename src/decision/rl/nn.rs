@@ -1,0 +1,405 @@
+//! A small dense network of our own (SPEC §5.1): the agents' networks have ≈ 10–20 k parameters
+//! and one-hot inputs, where a general tensor library would spend its time on overhead.
+//!
+//! An [`Mlp`] is a layout, not the numbers: parameters and gradients live in flat `f32` slices
+//! owned by the caller, so one optimiser and one global gradient clip can span several networks
+//! (A2C/PPO's actor and critic). The first layer takes a one-hot observation, so its forward pass is
+//! a row lookup and its gradient touches one row. Weights are stored input-major (row `j` holds the
+//! weights from input `j` to every output), so the forward pass is a sum of AXPYs over the inputs
+//! that are not zero (ReLU makes many zero), and the backward pass a dot product per input.
+//!
+//! Arithmetic has a fixed order (8-lane partial sums for dot products, no fused multiply-add), so
+//! results are the same on every x86-64 and AArch64 machine, with or without AVX.
+
+use rand::RngExt;
+use serde::{Deserialize, Serialize};
+
+/// Hidden-layer activation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    Relu,
+    Tanh,
+}
+
+impl Activation {
+    #[inline(always)]
+    fn apply(self, x: f32) -> f32 {
+        match self {
+            Activation::Relu => x.max(0.0),
+            Activation::Tanh => x.tanh(),
+        }
+    }
+
+    /// Derivative, from the activation's output.
+    #[inline(always)]
+    fn derivative(self, y: f32) -> f32 {
+        match self {
+            Activation::Relu => {
+                if y > 0.0 {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+            Activation::Tanh => 1.0 - y * y,
+        }
+    }
+}
+
+/// `y += a · x`.
+#[inline(always)]
+fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
+    for (y, x) in y.iter_mut().zip(x) {
+        *y += a * x;
+    }
+}
+
+/// `x · y` with 8 partial sums combined in a fixed order: vectorises, and gives the same result on
+/// every machine.
+#[inline(always)]
+fn dot(x: &[f32], y: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let chunks = x.len() / 8;
+    for c in 0..chunks {
+        let (xs, ys) = (&x[c * 8..c * 8 + 8], &y[c * 8..c * 8 + 8]);
+        for l in 0..8 {
+            acc[l] += xs[l] * ys[l];
+        }
+    }
+    let mut tail = 0.0;
+    for i in chunks * 8..x.len() {
+        tail += x[i] * y[i];
+    }
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+}
+
+/// Where one layer's weights and biases are in the flat parameter vector.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+struct Layer {
+    inputs: usize,
+    outputs: usize,
+    /// Offset of the `inputs × outputs` weights (input-major), followed by the `outputs` biases.
+    offset: usize,
+}
+
+impl Layer {
+    fn weights(&self) -> std::ops::Range<usize> {
+        self.offset..self.offset + self.inputs * self.outputs
+    }
+
+    fn row(&self, j: usize) -> std::ops::Range<usize> {
+        let start = self.offset + j * self.outputs;
+        start..start + self.outputs
+    }
+
+    fn biases(&self) -> std::ops::Range<usize> {
+        let start = self.offset + self.inputs * self.outputs;
+        start..start + self.outputs
+    }
+
+    fn len(&self) -> usize {
+        (self.inputs + 1) * self.outputs
+    }
+}
+
+/// An MLP `one-hot(n_obs) → hidden… → n_out`, with `activation` after every hidden layer and a
+/// linear output.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Mlp {
+    layers: Vec<Layer>,
+    activation: Activation,
+    /// Where this network starts in the caller's flat vector.
+    start: usize,
+    len: usize,
+}
+
+/// The activations of one forward pass, kept for the backward pass.
+#[derive(Debug, Clone, Default)]
+pub struct Trace {
+    obs: usize,
+    /// `acts[l]`: output of layer `l` (after its activation, except for the last).
+    acts: Vec<Vec<f32>>,
+}
+
+impl Trace {
+    /// The network's output.
+    pub fn output(&self) -> &[f32] {
+        self.acts.last().map_or(&[], Vec::as_slice)
+    }
+}
+
+/// How a layer's weights are initialised.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Init {
+    /// PyTorch's `nn.Linear` default: weights and biases uniform in ±1/√fan_in.
+    PyTorchDefault,
+    /// Orthogonal weights with a gain per layer (hidden layers, then output), zero biases
+    /// (Stable-Baselines3's `ortho_init`).
+    Orthogonal { hidden_gain: f64, output_gain: f64 },
+}
+
+impl Mlp {
+    /// The layout of a network starting at `start` in a flat vector.
+    pub fn new(n_obs: usize, hidden: &[usize], n_out: usize, activation: Activation, start: usize) -> Mlp {
+        let mut widths = vec![n_obs];
+        widths.extend_from_slice(hidden);
+        widths.push(n_out);
+        let mut offset = start;
+        let layers = widths
+            .windows(2)
+            .map(|w| {
+                let layer = Layer { inputs: w[0], outputs: w[1], offset };
+                offset += layer.len();
+                layer
+            })
+            .collect();
+        Mlp { layers, activation, start, len: offset - start }
+    }
+
+    /// Number of parameters.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Where the network's parameters end in the flat vector.
+    pub fn end(&self) -> usize {
+        self.start + self.len
+    }
+
+    pub fn n_out(&self) -> usize {
+        self.layers.last().map_or(0, |l| l.outputs)
+    }
+
+    /// Fills this network's part of `params`.
+    pub fn init(&self, params: &mut [f32], init: Init, rng: &mut impl rand::Rng) {
+        let last = self.layers.len() - 1;
+        for (l, layer) in self.layers.iter().enumerate() {
+            match init {
+                Init::PyTorchDefault => {
+                    let bound = 1.0 / (layer.inputs as f64).sqrt();
+                    for p in &mut params[layer.offset..layer.offset + layer.len()] {
+                        *p = rng.random_range(-bound..bound) as f32;
+                    }
+                }
+                Init::Orthogonal { hidden_gain, output_gain } => {
+                    let gain = if l == last { output_gain } else { hidden_gain };
+                    // PyTorch's weight is outputs × inputs; ours is its transpose. Either way one
+                    // side is orthonormal, scaled by the gain.
+                    let q = orthonormal(layer.inputs, layer.outputs, rng);
+                    for (p, x) in params[layer.weights()].iter_mut().zip(q) {
+                        *p = (gain * x) as f32;
+                    }
+                    params[layer.biases()].fill(0.0);
+                }
+            }
+        }
+    }
+
+    /// Forward pass for observation `obs`, keeping the activations in `trace`.
+    pub fn forward(&self, params: &[f32], obs: usize, trace: &mut Trace) {
+        trace.obs = obs;
+        trace.acts.resize_with(self.layers.len(), Vec::new);
+        let last = self.layers.len() - 1;
+        for (l, layer) in self.layers.iter().enumerate() {
+            let (done, rest) = trace.acts.split_at_mut(l);
+            let out = &mut rest[0];
+            out.clear();
+            out.extend_from_slice(&params[layer.biases()]);
+            if l == 0 {
+                axpy(out, 1.0, &params[layer.row(obs)]);
+            } else {
+                for (j, &h) in done[l - 1].iter().enumerate() {
+                    if h != 0.0 {
+                        axpy(out, h, &params[layer.row(j)]);
+                    }
+                }
+            }
+            if l < last {
+                for x in out.iter_mut() {
+                    *x = self.activation.apply(*x);
+                }
+            }
+        }
+    }
+
+    /// Backward pass: adds to `grads` the gradient of a loss whose gradient with respect to the
+    /// output of `trace`'s forward pass is `d_out`.
+    pub fn backward(&self, params: &[f32], trace: &Trace, d_out: &[f32], grads: &mut [f32], scratch: &mut Vec<f32>) {
+        let mut delta: Vec<f32> = d_out.to_vec();
+        for l in (0..self.layers.len()).rev() {
+            let layer = self.layers[l];
+            axpy(&mut grads[layer.biases()], 1.0, &delta);
+            if l == 0 {
+                axpy(&mut grads[layer.row(trace.obs)], 1.0, &delta);
+                break;
+            }
+            let input = &trace.acts[l - 1];
+            scratch.clear();
+            scratch.resize(layer.inputs, 0.0);
+            for (j, &h) in input.iter().enumerate() {
+                let d = self.activation.derivative(h);
+                if d != 0.0 {
+                    scratch[j] = d * dot(&params[layer.row(j)], &delta);
+                }
+                if h != 0.0 {
+                    axpy(&mut grads[layer.row(j)], h, &delta);
+                }
+            }
+            std::mem::swap(&mut delta, scratch);
+        }
+    }
+}
+
+/// A standard normal sample (Box–Muller), f64.
+fn normal(rng: &mut impl rand::Rng) -> f64 {
+    let u1: f64 = 1.0 - rng.random::<f64>();
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+/// A random `rows × cols` matrix (row-major) with orthonormal columns if `rows ≥ cols`, orthonormal
+/// rows otherwise: modified Gram–Schmidt on Gaussian vectors, as `torch.nn.init.orthogonal_`'s QR
+/// with its sign correction.
+pub fn orthonormal(rows: usize, cols: usize, rng: &mut impl rand::Rng) -> Vec<f64> {
+    let (tall, short) = (rows.max(cols), rows.min(cols));
+    // `short` vectors of length `tall`.
+    let mut v: Vec<Vec<f64>> = (0..short).map(|_| (0..tall).map(|_| normal(rng)).collect()).collect();
+    for i in 0..short {
+        for j in 0..i {
+            let (a, b) = v.split_at_mut(i);
+            let proj: f64 = a[j].iter().zip(&b[0]).map(|(x, y)| x * y).sum();
+            for (x, y) in b[0].iter_mut().zip(&a[j]) {
+                *x -= proj * y;
+            }
+        }
+        let norm = v[i].iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+        for x in &mut v[i] {
+            *x /= norm;
+        }
+    }
+    let mut m = vec![0.0; rows * cols];
+    for r in 0..rows {
+        for c in 0..cols {
+            m[r * cols + c] = if rows >= cols { v[c][r] } else { v[r][c] };
+        }
+    }
+    m
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand::rngs::ChaCha8Rng;
+
+    /// The loss `Σ c_k · out_k` and its gradient by central finite differences (in f64 around f32).
+    fn check_gradients(activation: Activation) {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let net = Mlp::new(7, &[9, 6], 3, activation, 0);
+        let mut params = vec![0f32; net.len()];
+        net.init(&mut params, Init::PyTorchDefault, &mut rng);
+        let c = [0.7f32, -1.3, 0.4];
+        let loss = |p: &[f32]| {
+            let mut t = Trace::default();
+            net.forward(p, 4, &mut t);
+            t.output().iter().zip(&c).map(|(o, c)| f64::from(o * c)).sum::<f64>()
+        };
+        let mut trace = Trace::default();
+        net.forward(&params, 4, &mut trace);
+        let mut grads = vec![0f32; net.len()];
+        net.backward(&params, &trace, &c, &mut grads, &mut Vec::new());
+        let h = 1e-3f32;
+        let mut checked = 0;
+        for i in 0..params.len() {
+            let mut plus = params.clone();
+            plus[i] += h;
+            let mut minus = params.clone();
+            minus[i] -= h;
+            let numeric = (loss(&plus) - loss(&minus)) / (2.0 * f64::from(h));
+            let analytic = f64::from(grads[i]);
+            assert!((numeric - analytic).abs() < 2e-3 * (1.0 + numeric.abs()), "param {i}: {analytic} vs {numeric}");
+            if analytic != 0.0 {
+                checked += 1;
+            }
+        }
+        assert!(checked > 15, "only {checked} non-zero gradients");
+    }
+
+    #[test]
+    fn gradients_match_finite_differences_tanh() {
+        check_gradients(Activation::Tanh);
+    }
+
+    #[test]
+    fn gradients_match_finite_differences_relu() {
+        check_gradients(Activation::Relu);
+    }
+
+    #[test]
+    fn one_hot_rows_outside_the_observation_get_no_gradient() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let net = Mlp::new(5, &[4], 2, Activation::Tanh, 0);
+        let mut params = vec![0f32; net.len()];
+        net.init(&mut params, Init::PyTorchDefault, &mut rng);
+        let mut t = Trace::default();
+        net.forward(&params, 2, &mut t);
+        let mut g = vec![0f32; net.len()];
+        net.backward(&params, &t, &[1.0, 0.0], &mut g, &mut Vec::new());
+        let first = net.layers[0];
+        for obs in [0, 1, 3, 4] {
+            assert!(g[first.row(obs)].iter().all(|&x| x == 0.0));
+        }
+        assert!(g[first.row(2)].iter().any(|&x| x != 0.0));
+    }
+
+    #[test]
+    fn orthogonal_init_is_orthogonal_with_its_gain() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for (rows, cols) in [(81, 64), (64, 64), (64, 2)] {
+            let m = orthonormal(rows, cols, &mut rng);
+            let (n, along_rows) = if rows >= cols { (cols, false) } else { (rows, true) };
+            for a in 0..n {
+                for b in 0..n {
+                    let d: f64 = if along_rows {
+                        (0..cols).map(|k| m[a * cols + k] * m[b * cols + k]).sum()
+                    } else {
+                        (0..rows).map(|k| m[k * cols + a] * m[k * cols + b]).sum()
+                    };
+                    let expected = if a == b { 1.0 } else { 0.0 };
+                    assert!((d - expected).abs() < 1e-9, "{rows}x{cols} [{a},{b}] = {d}");
+                }
+            }
+        }
+        let net = Mlp::new(81, &[64, 64], 2, Activation::Tanh, 0);
+        let mut params = vec![1f32; net.len()];
+        net.init(&mut params, Init::Orthogonal { hidden_gain: 2f64.sqrt(), output_gain: 0.01 }, &mut rng);
+        let out = net.layers[2];
+        let norm: f32 = params[out.weights()].iter().map(|x| x * x).sum::<f32>();
+        assert!((norm - 2.0 * 0.0001).abs() < 1e-6, "two orthonormal columns scaled by 0.01: {norm}");
+        assert!(params[out.biases()].iter().all(|&b| b == 0.0));
+    }
+
+    #[test]
+    fn pytorch_default_init_is_bounded_by_one_over_sqrt_fan_in() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let net = Mlp::new(81, &[64, 64], 2, Activation::Relu, 0);
+        let mut params = vec![0f32; net.len()];
+        net.init(&mut params, Init::PyTorchDefault, &mut rng);
+        let l1 = net.layers[1];
+        let bound = 1.0 / 8.0;
+        assert!(params[l1.weights()].iter().all(|x| x.abs() <= bound));
+        assert!(params[l1.weights()].iter().any(|x| x.abs() > 0.9 * bound));
+        assert_eq!(net.len(), 81 * 64 + 64 + 64 * 64 + 64 + 64 * 2 + 2);
+    }
+
+    #[test]
+    fn dot_is_exact_on_small_integers_and_handles_tails() {
+        let x: Vec<f32> = (0..13).map(|i| i as f32).collect();
+        assert_eq!(dot(&x, &x), (0..13).map(|i| (i * i) as f32).sum::<f32>());
+    }
+}
