@@ -154,10 +154,10 @@ impl Agent {
                     MissionError::Vehicle(VehicleError::Overridden(_) | VehicleError::LinkLost { .. })
                 );
                 let action = if hands_off { None } else { Some(abort) };
-                if let Some(action) = action {
-                    if let Err(e) = vehicle.abort(action).await {
-                        tracing::error!(%action, error = %e, "abort action failed");
-                    }
+                if let Some(action) = action
+                    && let Err(e) = vehicle.abort(action).await
+                {
+                    tracing::error!(%action, error = %e, "abort action failed");
                 }
                 let reason = format!("{source}{}", action.map(|a| format!(" (abort action: {a})")).unwrap_or_default());
                 self.store.append_log(&self.log_record(None, mission, Some(reason)))?;

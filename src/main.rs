@@ -50,6 +50,11 @@ enum Command {
     },
     /// Reproduce the study's evaluation: scenarios × runs × methods, table and plots.
     Experiment(ExperimentArgs),
+    /// Benchmarks: per-mission re-training time and decide() latency, one core.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
     /// Parameter sweeps behind documented defaults.
     Sweep {
         #[command(subcommand)]
@@ -89,6 +94,22 @@ struct ExperimentArgs {
     /// Configuration: flight model and method parameters.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
+}
+
+#[derive(Debug, Subcommand)]
+enum BenchCommand {
+    /// Re-training time per mission (median and max) on the study's 81-point plan.
+    Train {
+        #[arg(long)]
+        method: String,
+        #[arg(long, default_value_t = 10)]
+        missions: u64,
+        /// Event probability at every point.
+        #[arg(long, default_value_t = 0.3)]
+        event_prob: f64,
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -207,6 +228,9 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Some(Command::Plan { action }) => plan_command(action),
         Some(Command::Experiment(args)) => experiment(args),
+        Some(Command::Bench { what: BenchCommand::Train { method, missions, event_prob, config } }) => {
+            bench_train(&method, missions, event_prob, config.as_deref())
+        }
         Some(Command::Sweep { what: SweepCommand::Regression { runs, seed, jobs, out } }) => {
             sweep_regression(runs, seed, jobs, &out)
         }
@@ -522,6 +546,26 @@ fn experiment(args: ExperimentArgs) -> anyhow::Result<()> {
         started.elapsed().as_secs_f64(),
         exp.threads,
         args.out.display()
+    );
+    Ok(())
+}
+
+fn bench_train(method: &str, missions: u64, p: f64, config: Option<&Path>) -> anyhow::Result<()> {
+    let config = load_config(config)?;
+    let route = experiment_plan(None)?;
+    if !(0.0..=1.0).contains(&p) {
+        bail!("--event-prob: {p} is not a probability (0..=1)");
+    }
+    let t = staygo_agent::bench::run(&route, config.flight, method, &config.methods, missions, p)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let (train_med, train_max) = staygo_agent::bench::median_max(&t.train_s);
+    let (dec_med, dec_max) = staygo_agent::bench::median_max(&t.decide_s);
+    println!(
+        "{method}: re-training per mission median {:.3} s, max {:.3} s over {missions} missions; decide() median {:.2} µs, max {:.2} µs (81 points, one core)",
+        train_med,
+        train_max,
+        dec_med * 1e6,
+        dec_max * 1e6
     );
     Ok(())
 }

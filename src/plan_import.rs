@@ -628,16 +628,16 @@ struct Sources {
 impl Sources {
     /// Turns a [`PlanFile::validate`] field path into a place in the imported file.
     fn locate(&self, field: &str) -> String {
-        if let Some((index, tail)) = field.strip_prefix("points[").and_then(|rest| rest.split_once(']')) {
-            if let Some(loc) = index.parse::<usize>().ok().and_then(|i| self.points.get(i)) {
-                let part = match tail {
-                    ".lat" => Part::Lat,
-                    ".lon" => Part::Lon,
-                    ".alt" => Part::Alt,
-                    _ => Part::Whole,
-                };
-                return loc.at(part);
-            }
+        if let Some((index, tail)) = field.strip_prefix("points[").and_then(|rest| rest.split_once(']'))
+            && let Some(loc) = index.parse::<usize>().ok().and_then(|i| self.points.get(i))
+        {
+            let part = match tail {
+                ".lat" => Part::Lat,
+                ".lon" => Part::Lon,
+                ".alt" => Part::Alt,
+                _ => Part::Whole,
+            };
+            return loc.at(part);
         }
         let home_part = match field {
             "home.lat" => Some(Part::Lat),

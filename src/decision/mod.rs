@@ -118,14 +118,32 @@ pub trait DecisionMethod: Send {
 }
 
 /// Every method name [`by_name`] knows.
-pub const METHODS: &[&str] = &["stay", "go", "2bit", "regression", "perceptron", "knowledgeable"];
+pub const METHODS: &[&str] = &[
+    "stay",
+    "go",
+    "2bit",
+    "regression",
+    "perceptron",
+    "dqn",
+    "a2c",
+    "ppo",
+    "dqn-fresh",
+    "a2c-fresh",
+    "ppo-fresh",
+    "knowledgeable",
+];
 
 /// Tunable parameters of the methods that have them (config `[methods.*]`).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MethodParams {
+    /// Seed of the methods that draw random numbers (the RL agents); the evaluation sets one per run.
+    pub seed: u64,
     pub perceptron: PerceptronParams,
     pub regression: RegressionParams,
+    pub dqn: rl::dqn::DqnParams,
+    pub a2c: rl::a2c::A2cParams,
+    pub ppo: rl::ppo::PpoParams,
 }
 
 /// Builds a fresh method by name.
@@ -141,8 +159,33 @@ pub fn by_name(
         "regression" => Box::new(regression::Regression::new(geometry, params.regression)),
         "perceptron" => Box::new(perceptron::Perceptron::new(geometry, params.perceptron)),
         "knowledgeable" => Box::new(knowledgeable::Knowledgeable::new(geometry)),
+        "dqn" => rl_method::<rl::dqn::Dqn>("dqn", geometry, params.dqn.clone(), params.dqn.mode, params.seed),
+        "a2c" => rl_method::<rl::a2c::A2c>("a2c", geometry, params.a2c.clone(), params.a2c.mode, params.seed),
+        "ppo" => rl_method::<rl::ppo::Ppo>("ppo", geometry, params.ppo.clone(), params.ppo.mode, params.seed),
+        "dqn-fresh" => {
+            rl_method::<rl::dqn::Dqn>("dqn-fresh", geometry, params.dqn.clone(), rl::Mode::Fresh, params.seed)
+        }
+        "a2c-fresh" => {
+            rl_method::<rl::a2c::A2c>("a2c-fresh", geometry, params.a2c.clone(), rl::Mode::Fresh, params.seed)
+        }
+        "ppo-fresh" => {
+            rl_method::<rl::ppo::Ppo>("ppo-fresh", geometry, params.ppo.clone(), rl::Mode::Fresh, params.seed)
+        }
         other => return Err(DecisionError::UnknownMethod(other.to_string())),
     })
+}
+
+fn rl_method<A: rl::Agent + 'static>(
+    name: &'static str,
+    geometry: Geometry,
+    params: A::Params,
+    mode: rl::Mode,
+    seed: u64,
+) -> Box<dyn DecisionMethod>
+where
+    A::Params: rl::Common + 'static,
+{
+    Box::new(rl::RlMethod::<A>::new(name, geometry, params, mode, seed))
 }
 
 /// A method's state on disk: `{"version": N, …its fields…}`.
@@ -225,20 +268,31 @@ mod tests {
         let err = by_name("oracle", g, &MethodParams::default()).err().unwrap();
         assert_eq!(
             err.to_string(),
-            "unknown method \"oracle\"; choose one of stay, go, 2bit, regression, perceptron, knowledgeable"
+            "unknown method \"oracle\"; choose one of stay, go, 2bit, regression, perceptron, dqn, a2c, ppo, dqn-fresh, a2c-fresh, ppo-fresh, knowledgeable"
         );
+    }
+
+    /// Parameters that keep the RL agents' training short.
+    pub(crate) fn quick() -> MethodParams {
+        let mut p = MethodParams::default();
+        p.dqn.timesteps = 400;
+        p.a2c.timesteps = 200;
+        p.ppo.timesteps = 100;
+        p.ppo.n_steps = 64;
+        p.ppo.n_epochs = 2;
+        p
     }
 
     #[test]
     fn every_method_restores_its_own_state_and_refuses_another_version() {
         let g = test_support::line(4, 50.0);
         for name in METHODS {
-            let mut a = by_name(name, g.clone(), &MethodParams::default()).unwrap();
+            let mut a = by_name(name, g.clone(), &quick()).unwrap();
             if !a.needs_true_probabilities() {
                 test_support::fly(a.as_mut(), 1, &[true, false, true, false]);
             }
             let saved = a.save();
-            let mut b = by_name(name, g.clone(), &MethodParams::default()).unwrap();
+            let mut b = by_name(name, g.clone(), &quick()).unwrap();
             b.load(saved.clone()).unwrap();
             assert_eq!(b.save(), saved, "{name}");
             let mut wrong = saved.clone();

@@ -109,11 +109,14 @@ impl Experiment {
         for (s, runs) in inputs.events.iter().enumerate() {
             for m in methods {
                 for (r, events) in runs.iter().enumerate() {
+                    // Each run's agents are seeded from the run, whatever else runs beside them.
+                    let mut params = params.clone();
+                    params.seed = crate::payload::sim::mission_seed(self.seed ^ 0xa6e7_5eed, r as u64 + 1);
                     jobs.push(Job {
                         scenario: s,
                         run: r,
                         method: m.clone(),
-                        params: params.clone(),
+                        params,
                         events: events.clone(),
                         truth: inputs.truth[s].clone(),
                     });

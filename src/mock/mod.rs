@@ -539,20 +539,19 @@ impl Mock {
         }
         if let (Some(after), Some(seen), false) =
             (self.cfg.mission_start_after_s, self.companion_seen, self.mission_start_sent)
+            && seen.elapsed().as_secs_f64() >= after
         {
-            if seen.elapsed().as_secs_f64() >= after {
-                self.mission_start_sent = true;
-                let start = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-                    command: MavCmd::MAV_CMD_MISSION_START,
-                    target_system: self.cfg.system_id,
-                    target_component: COMPANION_COMPONENT,
-                    ..Default::default()
-                });
-                if let Err(e) = self.link.send_as(GCS_SYSTEM, GCS_COMPONENT, &start).await {
-                    tracing::warn!(error = %e, "mission start not sent");
-                }
-                self.record("mission_start_sent", json!({}));
+            self.mission_start_sent = true;
+            let start = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+                command: MavCmd::MAV_CMD_MISSION_START,
+                target_system: self.cfg.system_id,
+                target_component: COMPANION_COMPONENT,
+                ..Default::default()
+            });
+            if let Err(e) = self.link.send_as(GCS_SYSTEM, GCS_COMPONENT, &start).await {
+                tracing::warn!(error = %e, "mission start not sent");
             }
+            self.record("mission_start_sent", json!({}));
         }
     }
 

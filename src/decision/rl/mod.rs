@@ -1,2 +1,268 @@
+//! Reinforcement-learning agents (SPEC §5.1): DQN, A2C and PPO, faithful to Stable-Baselines3 2.x,
+//! in the library's own shape — one module per algorithm, the shared parts (networks, optimisers,
+//! buffers, policies, the environment) beside them, hyper-parameters as one plain struct each with
+//! the published defaults.
+//!
+//! The environment is built from the last mission's outcomes: the observation is the index of the
+//! point of interest (one-hot), the actions are stay (0) and go (1), and the reward at point `i` is
+//! `−procT` for a stay without event, `+procT` for a go without event, `−retT` for a go with an
+//! event and `+retT` for a stay with an event. An episode is one pass over the points in mission
+//! order. After every mission the agent is re-trained for a fixed number of timesteps — continuing
+//! from its current weights (`continue`) or from scratch (`fresh`) — and decides greedily.
+
+pub mod a2c;
+pub mod buffers;
+pub mod dqn;
 pub mod nn;
 pub mod optim;
+pub mod policies;
+pub mod ppo;
+
+use rand::SeedableRng;
+use rand::rngs::ChaCha8Rng;
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+use crate::decision::{
+    Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, check_points, load_versioned, save_versioned,
+};
+use crate::payload::sim::mission_seed;
+
+/// Action indices.
+pub const STAY: usize = 0;
+pub const GO: usize = 1;
+
+/// How an agent is re-trained after each mission.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Weights, optimiser state and buffers carry over from mission to mission.
+    #[default]
+    Continue,
+    /// A freshly initialised agent (seeded from the run seed and the mission index) every mission.
+    Fresh,
+}
+
+/// The environment of one re-training: rewards per point and action, from the last outcomes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OutcomeEnv {
+    rewards: Vec<[f32; 2]>,
+}
+
+impl OutcomeEnv {
+    /// `outcomes[i]`: the last known outcome of point `i` (no reward where none is known).
+    pub fn new(outcomes: &[Option<bool>], proc_t: &[f64], ret_t: &[f64]) -> OutcomeEnv {
+        let rewards = outcomes
+            .iter()
+            .zip(proc_t.iter().zip(ret_t))
+            .map(|(e, (&p, &r))| {
+                let (p, r) = (p as f32, r as f32);
+                match e {
+                    Some(false) => [-p, p],
+                    Some(true) => [r, -r],
+                    None => [0.0, 0.0],
+                }
+            })
+            .collect();
+        OutcomeEnv { rewards }
+    }
+
+    /// Number of points (observations).
+    pub fn n(&self) -> usize {
+        self.rewards.len()
+    }
+
+    /// Reward of `action` at point `obs`.
+    pub fn reward(&self, obs: usize, action: usize) -> f32 {
+        self.rewards[obs][action]
+    }
+
+    /// One step from `obs`: `(reward, next observation, done)`; after the last point the episode
+    /// ends and the next observation is the first point again.
+    pub fn step(&self, obs: usize, action: usize) -> (f32, usize, bool) {
+        let done = obs + 1 >= self.n();
+        (self.reward(obs, action), if done { 0 } else { obs + 1 }, done)
+    }
+}
+
+/// What each algorithm provides, as Stable-Baselines3's `learn` and `predict`.
+pub trait Agent: Sized + Clone + Serialize + DeserializeOwned + Send {
+    type Params: Clone + Send;
+
+    /// A freshly initialised agent for `n_obs` observations.
+    fn new(n_obs: usize, params: &Self::Params, rng: &mut ChaCha8Rng) -> Self;
+
+    /// Trains for the configured number of timesteps on `env`.
+    fn learn(&mut self, env: &OutcomeEnv, params: &Self::Params, rng: &mut ChaCha8Rng);
+
+    /// The greedy action (`deterministic`), or one drawn as SB3's `predict(deterministic=False)`.
+    fn predict(&self, obs: usize, deterministic: bool, rng: &mut ChaCha8Rng) -> usize;
+}
+
+/// The parts of every agent's configuration the method wrapper needs.
+pub trait Common {
+    fn mode(&self) -> Mode;
+    fn deterministic(&self) -> bool;
+}
+
+const VERSION: u32 = 1;
+
+/// A decision method backed by an RL agent.
+#[derive(Debug, Clone)]
+pub struct RlMethod<A: Agent> {
+    name: &'static str,
+    geometry: Geometry,
+    params: A::Params,
+    mode: Mode,
+    seed: u64,
+    state: RlState<A>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(bound = "A: Agent")]
+struct RlState<A: Agent> {
+    /// The mission being flown (from `mission_begin`).
+    mission: u64,
+    /// The last known outcome of each point.
+    outcomes: Vec<Option<bool>>,
+    /// The processing time each point was decided with.
+    proc_t: Vec<f64>,
+    /// `None` until the first re-training: stay everywhere.
+    agent: Option<A>,
+}
+
+impl<A: Agent> RlMethod<A>
+where
+    A::Params: Common,
+{
+    pub fn new(name: &'static str, geometry: Geometry, params: A::Params, mode: Mode, seed: u64) -> Self {
+        let n = geometry.len();
+        RlMethod {
+            name,
+            geometry,
+            params,
+            mode,
+            seed,
+            state: RlState { mission: 0, outcomes: vec![None; n], proc_t: vec![10.0; n], agent: None },
+        }
+    }
+
+    /// The trained agent, if any.
+    pub fn agent(&self) -> Option<&A> {
+        self.state.agent.as_ref()
+    }
+
+    fn rng(&self, salt: u64) -> ChaCha8Rng {
+        ChaCha8Rng::seed_from_u64(mission_seed(self.seed ^ salt, self.state.mission))
+    }
+}
+
+impl<A: Agent> DecisionMethod for RlMethod<A>
+where
+    A::Params: Common,
+{
+    fn name(&self) -> &'static str {
+        self.name
+    }
+
+    fn mission_begin(&mut self, brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
+        self.state.mission = brief.mission;
+        Ok(())
+    }
+
+    fn decide(&mut self, point: usize, proc_t: f64) -> Decision {
+        self.state.proc_t[point] = proc_t;
+        let deterministic = self.params.deterministic();
+        let mut rng = self.rng(0xdec1_de00 + point as u64);
+        match &self.state.agent {
+            Some(agent) if agent.predict(point, deterministic, &mut rng) == GO => Decision::Go,
+            _ => Decision::Stay,
+        }
+    }
+
+    fn feedback(&mut self, point: usize, _decision: Decision, event: bool) {
+        self.state.outcomes[point] = Some(event);
+    }
+
+    fn mission_end(&mut self) {
+        let ret_t: Vec<f64> = (0..self.geometry.len()).map(|i| self.geometry.ret_t(i, self.state.proc_t[i])).collect();
+        let env = OutcomeEnv::new(&self.state.outcomes, &self.state.proc_t, &ret_t);
+        let mut rng = self.rng(0x7ea1_0000);
+        let n = self.geometry.len();
+        let agent = match (self.mode, self.state.agent.take()) {
+            (Mode::Continue, Some(agent)) => agent,
+            _ => A::new(n, &self.params, &mut rng),
+        };
+        let mut agent = agent;
+        agent.learn(&env, &self.params, &mut rng);
+        self.state.agent = Some(agent);
+    }
+
+    fn save(&self) -> serde_json::Value {
+        save_versioned(VERSION, &self.state)
+    }
+
+    fn load(&mut self, state: serde_json::Value) -> Result<(), DecisionError> {
+        let s: RlState<A> = load_versioned(VERSION, state)?;
+        check_points(self.name, s.outcomes.len(), self.geometry.len())?;
+        check_points(self.name, s.proc_t.len(), self.geometry.len())?;
+        self.state = s;
+        Ok(())
+    }
+}
+
+/// `n` seeded from the mission index, so `fresh` agents differ between missions but not between
+/// runs of the same seed.
+pub fn sample_categorical(probs: &[f32], rng: &mut ChaCha8Rng) -> usize {
+    use rand::RngExt;
+    let u: f32 = rng.random();
+    let mut acc = 0.0;
+    for (i, p) in probs.iter().enumerate() {
+        acc += p;
+        if u < acc {
+            return i;
+        }
+    }
+    probs.len() - 1
+}
+
+/// Softmax of logits, and the log-probability of each action.
+pub fn softmax(logits: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let sum: f32 = logits.iter().map(|z| (z - max).exp()).sum();
+    let log_sum = max + sum.ln();
+    let log_probs: Vec<f32> = logits.iter().map(|z| z - log_sum).collect();
+    (log_probs.iter().map(|l| l.exp()).collect(), log_probs)
+}
+
+/// Linear interpolation from `start` to `end` over the first `fraction` of training
+/// (SB3's `get_linear_fn`), as a function of the progress remaining (1 → 0).
+pub fn linear_schedule(start: f64, end: f64, fraction: f64, progress_remaining: f64) -> f64 {
+    let progress = 1.0 - progress_remaining;
+    if progress > fraction { end } else { start + progress * (end - start) / fraction }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rewards_follow_the_last_outcomes() {
+        let env = OutcomeEnv::new(&[Some(false), Some(true), None], &[10.0; 3], &[13.2; 3]);
+        assert_eq!((env.reward(0, STAY), env.reward(0, GO)), (-10.0, 10.0));
+        assert_eq!((env.reward(1, STAY), env.reward(1, GO)), (13.2, -13.2));
+        assert_eq!((env.reward(2, STAY), env.reward(2, GO)), (0.0, 0.0));
+        assert_eq!(env.step(1, GO), (-13.2, 2, false));
+        assert_eq!(env.step(2, GO), (0.0, 0, true));
+    }
+
+    #[test]
+    fn schedule_and_softmax() {
+        assert_eq!(linear_schedule(1.0, 0.05, 0.1, 1.0), 1.0);
+        assert!((linear_schedule(1.0, 0.05, 0.1, 0.95) - 0.525).abs() < 1e-12);
+        assert_eq!(linear_schedule(1.0, 0.05, 0.1, 0.5), 0.05);
+        let (p, lp) = softmax(&[0.0, 2f32.ln()]);
+        assert!((p[0] - 1.0 / 3.0).abs() < 1e-6 && (p[1] - 2.0 / 3.0).abs() < 1e-6);
+        assert!((lp[1] - (2.0f32 / 3.0).ln()).abs() < 1e-6);
+    }
+}

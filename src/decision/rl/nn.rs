@@ -8,8 +8,9 @@
 //! weights from input `j` to every output), so the forward pass is a sum of AXPYs over the inputs
 //! that are not zero (ReLU makes many zero), and the backward pass a dot product per input.
 //!
-//! Arithmetic has a fixed order (8-lane partial sums for dot products, no fused multiply-add), so
-//! results are the same on every x86-64 and AArch64 machine, with or without AVX.
+//! Arithmetic has a fixed order (8-lane partial sums for dot products) and uses fused multiply-add
+//! everywhere (one rounding, by the hardware where it has FMA, by `libm` otherwise), so results are
+//! the same on every x86-64 and AArch64 machine, with or without AVX2.
 
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
@@ -47,11 +48,18 @@ impl Activation {
     }
 }
 
-/// `y += a · x`.
+/// `y += a · x`, eight lanes at a time (vectorises with SSE or AVX alike).
 #[inline(always)]
 fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
-    for (y, x) in y.iter_mut().zip(x) {
-        *y += a * x;
+    let (yc, yr) = y.as_chunks_mut::<8>();
+    let (xc, xr) = x.as_chunks::<8>();
+    for (yv, xv) in yc.iter_mut().zip(xc) {
+        for l in 0..8 {
+            yv[l] = a.mul_add(xv[l], yv[l]);
+        }
+    }
+    for (y, x) in yr.iter_mut().zip(xr) {
+        *y = a.mul_add(*x, *y);
     }
 }
 
@@ -59,47 +67,59 @@ fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
 /// every machine.
 #[inline(always)]
 fn dot(x: &[f32], y: &[f32]) -> f32 {
+    let (xc, xr) = x.as_chunks::<8>();
+    let (yc, yr) = y.as_chunks::<8>();
     let mut acc = [0f32; 8];
-    let chunks = x.len() / 8;
-    for c in 0..chunks {
-        let (xs, ys) = (&x[c * 8..c * 8 + 8], &y[c * 8..c * 8 + 8]);
+    for (xv, yv) in xc.iter().zip(yc) {
         for l in 0..8 {
-            acc[l] += xs[l] * ys[l];
+            acc[l] = xv[l].mul_add(yv[l], acc[l]);
         }
     }
-    let mut tail = 0.0;
-    for i in chunks * 8..x.len() {
-        tail += x[i] * y[i];
+    let mut tail = 0.0f32;
+    for (a, b) in xr.iter().zip(yr) {
+        tail = a.mul_add(*b, tail);
     }
     ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
 }
 
-/// Where one layer's weights and biases are in the flat parameter vector.
+/// Whether this CPU can run the AVX2+FMA builds of the hot loops (same arithmetic, wider registers,
+/// hardware FMA).
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn has_avx2() -> bool {
+    static AVX2: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *AVX2.get_or_init(|| std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"))
+}
+
+/// Where one layer's weights and biases are in the flat parameter vector. Rows are padded to a
+/// multiple of 8 (`stride`) with weights that stay zero, so every loop runs whole 8-lane chunks: a
+/// 2-wide output layer would otherwise fall to masked loads and stores, slow on some CPUs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 struct Layer {
     inputs: usize,
     outputs: usize,
-    /// Offset of the `inputs × outputs` weights (input-major), followed by the `outputs` biases.
+    stride: usize,
+    /// Offset of the `inputs × stride` weights (input-major), followed by the `stride` biases.
     offset: usize,
 }
 
 impl Layer {
     fn weights(&self) -> std::ops::Range<usize> {
-        self.offset..self.offset + self.inputs * self.outputs
+        self.offset..self.offset + self.inputs * self.stride
     }
 
+    #[cfg(test)]
     fn row(&self, j: usize) -> std::ops::Range<usize> {
-        let start = self.offset + j * self.outputs;
-        start..start + self.outputs
+        let start = self.offset + j * self.stride;
+        start..start + self.stride
     }
 
     fn biases(&self) -> std::ops::Range<usize> {
-        let start = self.offset + self.inputs * self.outputs;
-        start..start + self.outputs
+        let start = self.offset + self.inputs * self.stride;
+        start..start + self.stride
     }
 
     fn len(&self) -> usize {
-        (self.inputs + 1) * self.outputs
+        (self.inputs + 1) * self.stride
     }
 }
 
@@ -120,6 +140,30 @@ pub struct Trace {
     obs: usize,
     /// `acts[l]`: output of layer `l` (after its activation, except for the last).
     acts: Vec<Vec<f32>>,
+    /// Scratch: indices of the non-zero inputs of a layer.
+    nonzero: Vec<u32>,
+}
+
+/// Reusable scratch space for [`Mlp::backward`].
+#[derive(Debug, Clone, Default)]
+pub struct Backprop {
+    deltas: Vec<f32>,
+    nonzero: Vec<u32>,
+}
+
+/// Writes the indices of the non-zero entries of `xs` to `out` without a data-dependent branch
+/// (ReLU zeros are unpredictable), returning how many there are.
+#[inline(always)]
+fn nonzero_indices(xs: &[f32], out: &mut Vec<u32>) -> usize {
+    if out.len() < xs.len() {
+        out.resize(xs.len(), 0);
+    }
+    let mut n = 0;
+    for (j, &x) in xs.iter().enumerate() {
+        out[n] = j as u32;
+        n += usize::from(x != 0.0);
+    }
+    n
 }
 
 impl Trace {
@@ -142,14 +186,18 @@ pub enum Init {
 impl Mlp {
     /// The layout of a network starting at `start` in a flat vector.
     pub fn new(n_obs: usize, hidden: &[usize], n_out: usize, activation: Activation, start: usize) -> Mlp {
+        let pad = |w: usize| w.div_ceil(8) * 8;
         let mut widths = vec![n_obs];
         widths.extend_from_slice(hidden);
         widths.push(n_out);
         let mut offset = start;
         let layers = widths
             .windows(2)
-            .map(|w| {
-                let layer = Layer { inputs: w[0], outputs: w[1], offset };
+            .enumerate()
+            .map(|(l, w)| {
+                // A layer's inputs are the previous layer's padded outputs (the one-hot input is not).
+                let inputs = if l == 0 { w[0] } else { pad(w[0]) };
+                let layer = Layer { inputs, outputs: w[1], stride: pad(w[1]), offset };
                 offset += layer.len();
                 layer
             })
@@ -175,26 +223,36 @@ impl Mlp {
         self.layers.last().map_or(0, |l| l.outputs)
     }
 
-    /// Fills this network's part of `params`.
+    /// Fills this network's part of `params` (the padding with zeros).
     pub fn init(&self, params: &mut [f32], init: Init, rng: &mut impl rand::Rng) {
         let last = self.layers.len() - 1;
         for (l, layer) in self.layers.iter().enumerate() {
+            params[layer.offset..layer.offset + layer.len()].fill(0.0);
+            // Real inputs: the previous layer's real width (the rest are padding rows).
+            let real_inputs = if l == 0 { layer.inputs } else { self.layers[l - 1].outputs };
+            let at = |j: usize, k: usize| layer.offset + j * layer.stride + k;
             match init {
                 Init::PyTorchDefault => {
-                    let bound = 1.0 / (layer.inputs as f64).sqrt();
-                    for p in &mut params[layer.offset..layer.offset + layer.len()] {
-                        *p = rng.random_range(-bound..bound) as f32;
+                    let bound = 1.0 / (real_inputs as f64).sqrt();
+                    for j in 0..real_inputs {
+                        for k in 0..layer.outputs {
+                            params[at(j, k)] = rng.random_range(-bound..bound) as f32;
+                        }
+                    }
+                    for k in 0..layer.outputs {
+                        params[layer.biases().start + k] = rng.random_range(-bound..bound) as f32;
                     }
                 }
                 Init::Orthogonal { hidden_gain, output_gain } => {
                     let gain = if l == last { output_gain } else { hidden_gain };
                     // PyTorch's weight is outputs × inputs; ours is its transpose. Either way one
-                    // side is orthonormal, scaled by the gain.
-                    let q = orthonormal(layer.inputs, layer.outputs, rng);
-                    for (p, x) in params[layer.weights()].iter_mut().zip(q) {
-                        *p = (gain * x) as f32;
+                    // side is orthonormal, scaled by the gain. Biases stay zero.
+                    let q = orthonormal(real_inputs, layer.outputs, rng);
+                    for j in 0..real_inputs {
+                        for k in 0..layer.outputs {
+                            params[at(j, k)] = (gain * q[j * layer.outputs + k]) as f32;
+                        }
                     }
-                    params[layer.biases()].fill(0.0);
                 }
             }
         }
@@ -202,6 +260,22 @@ impl Mlp {
 
     /// Forward pass for observation `obs`, keeping the activations in `trace`.
     pub fn forward(&self, params: &[f32], obs: usize, trace: &mut Trace) {
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2() {
+            // SAFETY: AVX2 was detected at run time.
+            return unsafe { self.forward_avx2(params, obs, trace) };
+        }
+        self.forward_generic(params, obs, trace)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn forward_avx2(&self, params: &[f32], obs: usize, trace: &mut Trace) {
+        self.forward_generic(params, obs, trace)
+    }
+
+    #[inline(always)]
+    fn forward_generic(&self, params: &[f32], obs: usize, trace: &mut Trace) {
         trace.obs = obs;
         trace.acts.resize_with(self.layers.len(), Vec::new);
         let last = self.layers.len() - 1;
@@ -210,47 +284,93 @@ impl Mlp {
             let out = &mut rest[0];
             out.clear();
             out.extend_from_slice(&params[layer.biases()]);
+            let weights = &params[layer.weights()];
+            let stride = layer.stride;
             if l == 0 {
-                axpy(out, 1.0, &params[layer.row(obs)]);
+                axpy(out, 1.0, &weights[obs * stride..(obs + 1) * stride]);
             } else {
-                for (j, &h) in done[l - 1].iter().enumerate() {
-                    if h != 0.0 {
-                        axpy(out, h, &params[layer.row(j)]);
-                    }
+                let input = &done[l - 1];
+                let n = nonzero_indices(input, &mut trace.nonzero);
+                for &j in &trace.nonzero[..n] {
+                    let j = j as usize;
+                    axpy(out, input[j], &weights[j * stride..(j + 1) * stride]);
                 }
             }
             if l < last {
                 for x in out.iter_mut() {
                     *x = self.activation.apply(*x);
                 }
+            } else {
+                out.truncate(layer.outputs);
             }
         }
     }
 
     /// Backward pass: adds to `grads` the gradient of a loss whose gradient with respect to the
     /// output of `trace`'s forward pass is `d_out`.
-    pub fn backward(&self, params: &[f32], trace: &Trace, d_out: &[f32], grads: &mut [f32], scratch: &mut Vec<f32>) {
-        let mut delta: Vec<f32> = d_out.to_vec();
+    pub fn backward(&self, params: &[f32], trace: &Trace, d_out: &[f32], grads: &mut [f32], scratch: &mut Backprop) {
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2() {
+            // SAFETY: AVX2 was detected at run time.
+            return unsafe { self.backward_avx2(params, trace, d_out, grads, scratch) };
+        }
+        self.backward_generic(params, trace, d_out, grads, scratch)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn backward_avx2(
+        &self,
+        params: &[f32],
+        trace: &Trace,
+        d_out: &[f32],
+        grads: &mut [f32],
+        scratch: &mut Backprop,
+    ) {
+        self.backward_generic(params, trace, d_out, grads, scratch)
+    }
+
+    #[inline(always)]
+    fn backward_generic(
+        &self,
+        params: &[f32],
+        trace: &Trace,
+        d_out: &[f32],
+        grads: &mut [f32],
+        scratch: &mut Backprop,
+    ) {
+        // `scratch` holds two halves: the current layer's delta and the one below.
+        let widest = self.layers.iter().map(|l| l.inputs.max(l.stride)).max().unwrap_or(0);
+        if scratch.deltas.len() < 2 * widest {
+            scratch.deltas.resize(2 * widest, 0.0);
+        }
+        let (mut delta, mut next) = scratch.deltas[..2 * widest].split_at_mut(widest);
+        delta.fill(0.0);
+        delta[..d_out.len()].copy_from_slice(d_out);
         for l in (0..self.layers.len()).rev() {
             let layer = self.layers[l];
-            axpy(&mut grads[layer.biases()], 1.0, &delta);
+            let d = &delta[..layer.stride];
+            axpy(&mut grads[layer.biases()], 1.0, d);
+            let (gw, weights) = (layer.weights(), &params[layer.weights()]);
             if l == 0 {
-                axpy(&mut grads[layer.row(trace.obs)], 1.0, &delta);
+                let row = layer.offset + trace.obs * layer.stride;
+                axpy(&mut grads[row..row + layer.stride], 1.0, d);
                 break;
             }
             let input = &trace.acts[l - 1];
-            scratch.clear();
-            scratch.resize(layer.inputs, 0.0);
-            for (j, &h) in input.iter().enumerate() {
-                let d = self.activation.derivative(h);
-                if d != 0.0 {
-                    scratch[j] = d * dot(&params[layer.row(j)], &delta);
-                }
-                if h != 0.0 {
-                    axpy(&mut grads[layer.row(j)], h, &delta);
-                }
+            let below = &mut next[..layer.inputs];
+            below.fill(0.0);
+            let stride = layer.stride;
+            let grads_w = &mut grads[gw];
+            let n = nonzero_indices(input, &mut scratch.nonzero);
+            for &j in &scratch.nonzero[..n] {
+                let j = j as usize;
+                let h = input[j];
+                let row = j * stride..(j + 1) * stride;
+                below[j] = self.activation.derivative(h) * dot(&weights[row.clone()], d);
+                axpy(&mut grads_w[row], h, d);
             }
-            std::mem::swap(&mut delta, scratch);
+            std::mem::swap(&mut delta, &mut next);
         }
     }
 }
@@ -312,7 +432,7 @@ mod tests {
         let mut trace = Trace::default();
         net.forward(&params, 4, &mut trace);
         let mut grads = vec![0f32; net.len()];
-        net.backward(&params, &trace, &c, &mut grads, &mut Vec::new());
+        net.backward(&params, &trace, &c, &mut grads, &mut Backprop::default());
         let h = 1e-3f32;
         let mut checked = 0;
         for i in 0..params.len() {
@@ -349,7 +469,7 @@ mod tests {
         let mut t = Trace::default();
         net.forward(&params, 2, &mut t);
         let mut g = vec![0f32; net.len()];
-        net.backward(&params, &t, &[1.0, 0.0], &mut g, &mut Vec::new());
+        net.backward(&params, &t, &[1.0, 0.0], &mut g, &mut Backprop::default());
         let first = net.layers[0];
         for obs in [0, 1, 3, 4] {
             assert!(g[first.row(obs)].iter().all(|&x| x == 0.0));
@@ -380,6 +500,7 @@ mod tests {
         net.init(&mut params, Init::Orthogonal { hidden_gain: 2f64.sqrt(), output_gain: 0.01 }, &mut rng);
         let out = net.layers[2];
         let norm: f32 = params[out.weights()].iter().map(|x| x * x).sum::<f32>();
+        assert_eq!(out.stride, 8);
         assert!((norm - 2.0 * 0.0001).abs() < 1e-6, "two orthonormal columns scaled by 0.01: {norm}");
         assert!(params[out.biases()].iter().all(|&b| b == 0.0));
     }
@@ -394,7 +515,10 @@ mod tests {
         let bound = 1.0 / 8.0;
         assert!(params[l1.weights()].iter().all(|x| x.abs() <= bound));
         assert!(params[l1.weights()].iter().any(|x| x.abs() > 0.9 * bound));
-        assert_eq!(net.len(), 81 * 64 + 64 + 64 * 64 + 64 + 64 * 2 + 2);
+        // The 2-wide output layer is padded to 8 columns of zeros.
+        assert_eq!(net.len(), 81 * 64 + 64 + 64 * 64 + 64 + 64 * 8 + 8);
+        let out = net.layers[2];
+        assert!((0..64).all(|j| params[out.row(j)][2..].iter().all(|&x| x == 0.0)));
     }
 
     #[test]

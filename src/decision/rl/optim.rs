@@ -22,17 +22,44 @@ impl Adam {
 
     /// `p -= lr / (1 − β1^t) · m / (√v / √(1 − β2^t) + ε)`.
     pub fn update(&mut self, params: &mut [f32], grads: &[f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if crate::decision::rl::nn::has_avx2() {
+            // SAFETY: AVX2 and FMA were detected at run time.
+            return unsafe { self.update_avx2(params, grads) };
+        }
+        self.update_generic(params, grads)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn update_avx2(&mut self, params: &mut [f32], grads: &[f32]) {
+        self.update_generic(params, grads)
+    }
+
+    #[inline(always)]
+    fn update_generic(&mut self, params: &mut [f32], grads: &[f32]) {
         self.step += 1;
         let t = self.step as i32;
         let bc1 = 1.0 - self.beta1.powi(t);
         let bc2_sqrt = (1.0 - self.beta2.powi(t)).sqrt();
         let step_size = self.lr / bc1;
         let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
-        for (((p, g), m), v) in params.iter_mut().zip(grads).zip(&mut self.m).zip(&mut self.v) {
+        // In chunks of 8 so that it vectorises; the arithmetic per element is the same.
+        let (pc, pr) = params.as_chunks_mut::<8>();
+        let (gc, gr) = grads.as_chunks::<8>();
+        let (mc, mr) = self.m.as_chunks_mut::<8>();
+        let (vc, vr) = self.v.as_chunks_mut::<8>();
+        for (((p, g), m), v) in pc.iter_mut().zip(gc).zip(mc.iter_mut()).zip(vc.iter_mut()) {
+            for l in 0..8 {
+                m[l] = b1 * m[l] + (1.0 - b1) * g[l];
+                v[l] = b2 * v[l] + (1.0 - b2) * g[l] * g[l];
+                p[l] -= step_size * m[l] / (v[l].sqrt() / bc2_sqrt + eps);
+            }
+        }
+        for (((p, g), m), v) in pr.iter_mut().zip(gr).zip(mr.iter_mut()).zip(vr.iter_mut()) {
             *m = b1 * *m + (1.0 - b1) * g;
             *v = b2 * *v + (1.0 - b2) * g * g;
-            let denom = v.sqrt() / bc2_sqrt + eps;
-            *p -= step_size * *m / denom;
+            *p -= step_size * *m / (v.sqrt() / bc2_sqrt + eps);
         }
     }
 }
@@ -53,8 +80,33 @@ impl RmsProp {
 
     /// `v = α·v + (1 − α)·g²; p -= lr · g / (√v + ε)`.
     pub fn update(&mut self, params: &mut [f32], grads: &[f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if crate::decision::rl::nn::has_avx2() {
+            // SAFETY: AVX2 and FMA were detected at run time.
+            return unsafe { self.update_avx2(params, grads) };
+        }
+        self.update_generic(params, grads)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn update_avx2(&mut self, params: &mut [f32], grads: &[f32]) {
+        self.update_generic(params, grads)
+    }
+
+    #[inline(always)]
+    fn update_generic(&mut self, params: &mut [f32], grads: &[f32]) {
         let (lr, a, eps) = (self.lr, self.alpha, self.eps);
-        for ((p, g), v) in params.iter_mut().zip(grads).zip(&mut self.square_avg) {
+        let (pc, pr) = params.as_chunks_mut::<8>();
+        let (gc, gr) = grads.as_chunks::<8>();
+        let (vc, vr) = self.square_avg.as_chunks_mut::<8>();
+        for ((p, g), v) in pc.iter_mut().zip(gc).zip(vc.iter_mut()) {
+            for l in 0..8 {
+                v[l] = a * v[l] + (1.0 - a) * g[l] * g[l];
+                p[l] -= lr * g[l] / (v[l].sqrt() + eps);
+            }
+        }
+        for ((p, g), v) in pr.iter_mut().zip(gr).zip(vr.iter_mut()) {
             *v = a * *v + (1.0 - a) * g * g;
             *p -= lr * g / (v.sqrt() + eps);
         }

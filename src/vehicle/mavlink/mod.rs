@@ -164,10 +164,12 @@ fn track_telemetry(tel: &mut Telemetry, header: &mavlink::MavHeader, msg: &MavMe
     let from_sys = u8::try_from(header.system_id).unwrap_or(0);
     if let MavMessage::HEARTBEAT(hb) = msg {
         let is_autopilot = hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID && hb.mavtype != MavType::MAV_TYPE_GCS;
-        if tel.autopilot.is_none() && is_autopilot && (pinned_system == 0 || pinned_system == from_sys) {
-            if let Some(flavour) = Flavour::from_autopilot(hb.autopilot) {
-                tel.autopilot = Some((from_sys, header.component_id, flavour));
-            }
+        if tel.autopilot.is_none()
+            && is_autopilot
+            && (pinned_system == 0 || pinned_system == from_sys)
+            && let Some(flavour) = Flavour::from_autopilot(hb.autopilot)
+        {
+            tel.autopilot = Some((from_sys, header.component_id, flavour));
         }
     }
     let Some((sys, comp, _)) = tel.autopilot else { return };

@@ -1,0 +1,228 @@
+//! A2C as Stable-Baselines3 2.x implements it (SPEC §5.1): rollouts of `n_steps` with actions
+//! sampled from the policy, GAE(λ = 1) returns, one gradient step per rollout on
+//! `−mean(A·log π(a)) + vf_coef·MSE(R, V)` (entropy coefficient 0, no advantage normalisation),
+//! global gradient clipping, PyTorch RMSprop (α = 0.99, ε = 1e-5 outside the square root).
+
+use rand::rngs::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::decision::rl::buffers::Rollout;
+use crate::decision::rl::nn::Backprop;
+use crate::decision::rl::optim::{RmsProp, clip_grad_norm};
+use crate::decision::rl::policies::{ActorCritic, Evaluation};
+use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, sample_categorical, softmax};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct A2cParams {
+    pub learning_rate: f32,
+    pub n_steps: usize,
+    pub gamma: f32,
+    pub gae_lambda: f32,
+    pub ent_coef: f32,
+    pub vf_coef: f32,
+    pub max_grad_norm: f32,
+    pub rms_prop_eps: f32,
+    pub alpha: f32,
+    pub normalize_advantage: bool,
+    pub net_arch: Vec<usize>,
+    pub timesteps: u64,
+    pub mode: Mode,
+    pub deterministic: bool,
+}
+
+impl Default for A2cParams {
+    fn default() -> Self {
+        A2cParams {
+            learning_rate: 7e-4,
+            n_steps: 5,
+            gamma: 0.99,
+            gae_lambda: 1.0,
+            ent_coef: 0.0,
+            vf_coef: 0.5,
+            max_grad_norm: 0.5,
+            rms_prop_eps: 1e-5,
+            alpha: 0.99,
+            normalize_advantage: false,
+            net_arch: vec![64, 64],
+            timesteps: 100_000,
+            mode: Mode::Continue,
+            deterministic: true,
+        }
+    }
+}
+
+impl Common for A2cParams {
+    fn mode(&self) -> Mode {
+        self.mode
+    }
+    fn deterministic(&self) -> bool {
+        self.deterministic
+    }
+}
+
+/// An A2C agent: the actor-critic policy and its RMSprop state.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct A2c {
+    policy: ActorCritic,
+    optim: RmsProp,
+    pub updates: u64,
+}
+
+/// One sample's share of the actor-critic loss
+/// `−mean(w·A·log π(a)) + vf_coef·mean((R − V)²) − ent_coef·mean(H)` over a batch of `n`.
+#[derive(Debug, Clone, Copy)]
+pub struct LossTerm {
+    pub action: usize,
+    pub advantage: f32,
+    pub value: f32,
+    pub ret: f32,
+    /// `w`: 1 for A2C; PPO's clipped-surrogate weight.
+    pub policy_weight: f32,
+    pub vf_coef: f32,
+    pub ent_coef: f32,
+    pub n: f32,
+}
+
+/// The gradient of a [`LossTerm`] with respect to the logits and the value.
+pub fn actor_critic_gradient(logits: &[f32], t: &LossTerm) -> (Vec<f32>, f32) {
+    let (probs, log_probs) = softmax(logits);
+    // d log π(a) / dz = onehot(a) − π; the loss has −w·A·(that) / n.
+    let scale = t.policy_weight * t.advantage / t.n;
+    let mut d_logits: Vec<f32> = probs.iter().map(|p| scale * p).collect();
+    d_logits[t.action] -= scale;
+    if t.ent_coef != 0.0 {
+        // H = −Σ π log π; dH/dz_k = −π_k (log π_k + H); the loss has −ent_coef·H / n.
+        let h: f32 = -probs.iter().zip(&log_probs).map(|(p, l)| p * l).sum::<f32>();
+        for (k, d) in d_logits.iter_mut().enumerate() {
+            *d += t.ent_coef * probs[k] * (log_probs[k] + h) / t.n;
+        }
+    }
+    (d_logits, t.vf_coef * 2.0 * (t.value - t.ret) / t.n)
+}
+
+impl Agent for A2c {
+    type Params = A2cParams;
+
+    fn new(n_obs: usize, p: &A2cParams, rng: &mut ChaCha8Rng) -> A2c {
+        let policy = ActorCritic::new(n_obs, &p.net_arch, 2, rng);
+        A2c { optim: RmsProp::new(policy.len(), p.learning_rate, p.alpha, p.rms_prop_eps), policy, updates: 0 }
+    }
+
+    fn learn(&mut self, env: &OutcomeEnv, p: &A2cParams, rng: &mut ChaCha8Rng) {
+        let mut obs = 0;
+        let mut episode_start = true;
+        let mut num_timesteps = 0u64;
+        let mut evals: Vec<Evaluation> = vec![Evaluation::default(); p.n_steps];
+        let mut last = Evaluation::default();
+        let mut grads = vec![0f32; self.policy.len()];
+        let mut scratch = Backprop::default();
+        while num_timesteps < p.timesteps {
+            let mut rollout = Rollout::default();
+            let mut done = false;
+            for eval in evals.iter_mut() {
+                self.policy.evaluate(obs, eval);
+                let (probs, log_probs) = softmax(eval.logits());
+                let action = sample_categorical(&probs, rng);
+                let (reward, next, d) = env.step(obs, action);
+                rollout.push(obs, action, reward, episode_start, eval.value(), log_probs[action]);
+                (obs, done, episode_start) = (next, d, d);
+                num_timesteps += 1;
+            }
+            self.policy.evaluate(obs, &mut last);
+            rollout.compute_returns_and_advantage(last.value(), done, p.gamma, p.gae_lambda);
+            let mut adv = rollout.advantages.clone();
+            if p.normalize_advantage && adv.len() > 1 {
+                normalize(&mut adv);
+            }
+            grads.fill(0.0);
+            let n = rollout.len() as f32;
+            for (i, eval) in evals.iter().enumerate() {
+                // The parameters have not changed since the rollout: its forward passes are the
+                // loss's forward passes.
+                let term = LossTerm {
+                    action: rollout.actions[i],
+                    advantage: adv[i],
+                    value: eval.value(),
+                    ret: rollout.returns[i],
+                    policy_weight: 1.0,
+                    vf_coef: p.vf_coef,
+                    ent_coef: p.ent_coef,
+                    n,
+                };
+                let (d_logits, d_value) = actor_critic_gradient(eval.logits(), &term);
+                self.policy.backward(eval, &d_logits, d_value, &mut grads, &mut scratch);
+            }
+            clip_grad_norm(&mut grads, p.max_grad_norm);
+            self.optim.update(&mut self.policy.params, &grads);
+            self.updates += 1;
+        }
+    }
+
+    fn predict(&self, obs: usize, deterministic: bool, rng: &mut ChaCha8Rng) -> usize {
+        if deterministic { self.policy.greedy(obs) } else { sample_categorical(&self.policy.probabilities(obs), rng) }
+    }
+}
+
+/// `(x − mean) / (std + 1e-8)` with the unbiased standard deviation (`torch.std`).
+pub fn normalize(x: &mut [f32]) {
+    let n = x.len() as f32;
+    let mean = x.iter().sum::<f32>() / n;
+    let var = x.iter().map(|a| (a - mean) * (a - mean)).sum::<f32>() / (n - 1.0).max(1.0);
+    let std = var.sqrt();
+    for a in x.iter_mut() {
+        *a = (*a - mean) / (std + 1e-8);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::decision::rl::{GO, STAY};
+    use rand::SeedableRng;
+
+    #[test]
+    fn the_loss_gradient_matches_finite_differences() {
+        let logits = [0.3f32, -0.2];
+        let (adv, v, ret, n) = (1.7f32, 0.4f32, 2.0f32, 5.0f32);
+        let loss = |z: &[f32], v: f32| {
+            let (p, lp) = softmax(z);
+            let h: f32 = -p.iter().zip(&lp).map(|(a, b)| a * b).sum::<f32>();
+            (-adv * lp[1] + 0.5 * (ret - v).powi(2) - 0.1 * h) / n
+        };
+        let term =
+            LossTerm { action: 1, advantage: adv, value: v, ret, policy_weight: 1.0, vf_coef: 0.5, ent_coef: 0.1, n };
+        let (d, dv) = actor_critic_gradient(&logits, &term);
+        let h = 1e-3;
+        for k in 0..2 {
+            let mut a = logits;
+            a[k] += h;
+            let mut b = logits;
+            b[k] -= h;
+            let numeric = (loss(&a, v) - loss(&b, v)) / (2.0 * h);
+            assert!((numeric - d[k]).abs() < 1e-3, "logit {k}: {} vs {numeric}", d[k]);
+        }
+        let numeric = (loss(&logits, v + h) - loss(&logits, v - h)) / (2.0 * h);
+        assert!((numeric - dv).abs() < 1e-3);
+    }
+
+    #[test]
+    fn learns_the_better_action_per_point() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let p = A2cParams { timesteps: 30_000, ..A2cParams::default() };
+        let mut agent = A2c::new(4, &p, &mut rng);
+        let env = OutcomeEnv::new(&[Some(false), Some(true), Some(true), Some(false)], &[10.0; 4], &[13.2; 4]);
+        agent.learn(&env, &p, &mut rng);
+        let decisions: Vec<usize> = (0..4).map(|o| agent.predict(o, true, &mut rng)).collect();
+        assert_eq!(decisions, [GO, STAY, STAY, GO]);
+        assert_eq!(agent.updates, 30_000 / 5);
+    }
+
+    #[test]
+    fn normalize_uses_the_unbiased_std() {
+        let mut x = [1.0f32, 3.0];
+        normalize(&mut x);
+        // mean 2, unbiased std √2
+        assert!((x[0] + 1.0 / 2f32.sqrt()).abs() < 1e-6);
+    }
+}

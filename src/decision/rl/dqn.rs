@@ -1,0 +1,244 @@
+//! DQN as Stable-Baselines3 2.x implements it (SPEC §5.1): `learning_starts` random steps, then
+//! ε-greedy collection with one gradient step every `train_freq` steps on a minibatch sampled
+//! uniformly from the replay buffer, Huber loss against `r + γ·(1 − done)·max Q_target(s')`, global
+//! gradient clipping, Adam, and a hard target copy every `target_update_interval` steps (a counter
+//! never reset). ε decays linearly over the first `exploration_fraction` of *each* `learn` call;
+//! each call also restarts the warm-up. The replay buffer, weights and Adam moments persist.
+
+use rand::RngExt;
+use rand::rngs::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::decision::rl::buffers::ReplayBuffer;
+use crate::decision::rl::nn::{Activation, Backprop, Init, Mlp, Trace};
+use crate::decision::rl::optim::{Adam, clip_grad_norm};
+use crate::decision::rl::policies::argmax;
+use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, linear_schedule};
+
+/// DQN's hyper-parameters; defaults are the study's (and SB3's where it published none).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DqnParams {
+    pub learning_rate: f32,
+    pub gamma: f32,
+    pub buffer_size: usize,
+    pub learning_starts: u64,
+    pub batch_size: usize,
+    pub train_freq: u64,
+    pub gradient_steps: u64,
+    pub target_update_interval: u64,
+    pub exploration_fraction: f64,
+    pub exploration_initial_eps: f64,
+    pub exploration_final_eps: f64,
+    pub max_grad_norm: f32,
+    pub adam_eps: f32,
+    pub net_arch: Vec<usize>,
+    /// Timesteps of re-training after each mission.
+    pub timesteps: u64,
+    pub mode: Mode,
+    /// Greedy decisions (`true`), or SB3's stochastic `predict` (ε-greedy).
+    pub deterministic: bool,
+}
+
+impl Default for DqnParams {
+    fn default() -> Self {
+        DqnParams {
+            learning_rate: 1e-4,
+            gamma: 0.99,
+            buffer_size: 1_000_000,
+            learning_starts: 100,
+            batch_size: 32,
+            train_freq: 4,
+            gradient_steps: 1,
+            target_update_interval: 10_000,
+            exploration_fraction: 0.1,
+            exploration_initial_eps: 1.0,
+            exploration_final_eps: 0.05,
+            max_grad_norm: 10.0,
+            adam_eps: 1e-8,
+            net_arch: vec![64, 64],
+            timesteps: 100_000,
+            mode: Mode::Continue,
+            deterministic: true,
+        }
+    }
+}
+
+impl Common for DqnParams {
+    fn mode(&self) -> Mode {
+        self.mode
+    }
+    fn deterministic(&self) -> bool {
+        self.deterministic
+    }
+}
+
+/// A DQN agent: Q-network, target network, Adam, replay buffer and counters.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Dqn {
+    q: Mlp,
+    params: Vec<f32>,
+    target: Vec<f32>,
+    optim: Adam,
+    buffer: ReplayBuffer,
+    /// SB3's `_n_calls`: steps ever taken; the target is copied when it divides by the interval.
+    n_calls: u64,
+    exploration_rate: f64,
+    /// Gradient steps ever taken.
+    pub updates: u64,
+}
+
+/// Per-training scratch space, so the hot loop allocates nothing.
+#[derive(Default)]
+struct Scratch {
+    trace: Trace,
+    grads: Vec<f32>,
+    back: Backprop,
+    d_out: Vec<f32>,
+    /// `max_a Q_target(s, a)` for every state: the target only changes every 10 000 steps.
+    target_max: Vec<f32>,
+}
+
+impl Dqn {
+    /// Q-values at `obs` under `params`.
+    fn q_values(&self, params: &[f32], obs: usize, trace: &mut Trace) -> usize {
+        self.q.forward(params, obs, trace);
+        argmax(trace.output())
+    }
+
+    fn refresh_target_max(&self, n_obs: usize, s: &mut Scratch) {
+        s.target_max.clear();
+        for obs in 0..n_obs {
+            self.q.forward(&self.target, obs, &mut s.trace);
+            s.target_max.push(s.trace.output().iter().copied().fold(f32::NEG_INFINITY, f32::max));
+        }
+    }
+
+    /// One gradient step on a minibatch (SB3's `DQN.train` with `gradient_steps = 1`).
+    fn train_step(&mut self, p: &DqnParams, rng: &mut ChaCha8Rng, s: &mut Scratch) {
+        s.grads.clear();
+        s.grads.resize(self.params.len(), 0.0);
+        let n = self.buffer.len();
+        let batch = p.batch_size as f32;
+        for _ in 0..p.batch_size {
+            let (obs, action, reward, next, done) = self.buffer.get(rng.random_range(0..n));
+            let target = reward + if done { 0.0 } else { p.gamma * s.target_max[next] };
+            self.q.forward(&self.params, obs, &mut s.trace);
+            let x = s.trace.output()[action] - target;
+            // Smooth L1 (β = 1), mean over the batch.
+            let g = x.clamp(-1.0, 1.0) / batch;
+            s.d_out.clear();
+            s.d_out.resize(self.q.n_out(), 0.0);
+            s.d_out[action] = g;
+            self.q.backward(&self.params, &s.trace, &s.d_out, &mut s.grads, &mut s.back);
+        }
+        clip_grad_norm(&mut s.grads, p.max_grad_norm);
+        self.optim.update(&mut self.params, &s.grads);
+        self.updates += 1;
+    }
+}
+
+impl Agent for Dqn {
+    type Params = DqnParams;
+
+    fn new(n_obs: usize, p: &DqnParams, rng: &mut ChaCha8Rng) -> Dqn {
+        let q = Mlp::new(n_obs, &p.net_arch, 2, Activation::Relu, 0);
+        let mut params = vec![0f32; q.len()];
+        q.init(&mut params, Init::PyTorchDefault, rng);
+        Dqn {
+            optim: Adam::new(params.len(), p.learning_rate, p.adam_eps),
+            target: params.clone(),
+            params,
+            q,
+            buffer: ReplayBuffer::new(p.buffer_size),
+            n_calls: 0,
+            exploration_rate: p.exploration_initial_eps,
+            updates: 0,
+        }
+    }
+
+    fn learn(&mut self, env: &OutcomeEnv, p: &DqnParams, rng: &mut ChaCha8Rng) {
+        let mut s = Scratch::default();
+        self.refresh_target_max(env.n(), &mut s);
+        let mut obs = 0;
+        let mut num_timesteps = 0u64;
+        while num_timesteps < p.timesteps {
+            for _ in 0..p.train_freq {
+                let action = if num_timesteps < p.learning_starts || rng.random::<f64>() < self.exploration_rate {
+                    rng.random_range(0..2)
+                } else {
+                    self.q_values(&self.params, obs, &mut s.trace)
+                };
+                let (reward, next, done) = env.step(obs, action);
+                num_timesteps += 1;
+                // The terminal transition's next state is never used (1 − done = 0).
+                self.buffer.add(obs, action, reward, next, done);
+                let progress_remaining = 1.0 - num_timesteps as f64 / p.timesteps as f64;
+                self.n_calls += 1;
+                if self.n_calls.is_multiple_of(p.target_update_interval.max(1)) {
+                    self.target.copy_from_slice(&self.params);
+                    self.refresh_target_max(env.n(), &mut s);
+                }
+                self.exploration_rate = linear_schedule(
+                    p.exploration_initial_eps,
+                    p.exploration_final_eps,
+                    p.exploration_fraction,
+                    progress_remaining,
+                );
+                obs = next;
+            }
+            if num_timesteps > p.learning_starts {
+                for _ in 0..p.gradient_steps {
+                    self.train_step(p, rng, &mut s);
+                }
+            }
+        }
+    }
+
+    fn predict(&self, obs: usize, deterministic: bool, rng: &mut ChaCha8Rng) -> usize {
+        if !deterministic && rng.random::<f64>() < self.exploration_rate {
+            return rng.random_range(0..2);
+        }
+        self.q_values(&self.params, obs, &mut Trace::default())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::decision::rl::{GO, STAY};
+    use rand::SeedableRng;
+
+    fn small() -> DqnParams {
+        DqnParams { timesteps: 20_000, target_update_interval: 1000, learning_rate: 1e-3, ..DqnParams::default() }
+    }
+
+    #[test]
+    fn learns_the_better_action_per_point() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let p = small();
+        let mut agent = Dqn::new(6, &p, &mut rng);
+        let outcomes = [Some(false), Some(true), Some(false), Some(true), Some(false), Some(false)];
+        let env = OutcomeEnv::new(&outcomes, &[10.0; 6], &[13.2; 6]);
+        agent.learn(&env, &p, &mut rng);
+        let decisions: Vec<usize> = (0..6).map(|o| agent.predict(o, true, &mut rng)).collect();
+        assert_eq!(decisions, [GO, STAY, GO, STAY, GO, GO]);
+        // ≈ (timesteps − learning_starts) / train_freq gradient steps.
+        assert_eq!(agent.updates, (20_000 - 100) / 4);
+        assert_eq!(agent.n_calls, 20_000);
+        assert!((agent.exploration_rate - 0.05).abs() < 1e-12);
+    }
+
+    #[test]
+    fn training_is_deterministic_for_a_seed() {
+        let p = DqnParams { timesteps: 2_000, ..small() };
+        let env = OutcomeEnv::new(&[Some(true), Some(false)], &[10.0; 2], &[13.2; 2]);
+        let run = || {
+            let mut rng = ChaCha8Rng::seed_from_u64(7);
+            let mut a = Dqn::new(2, &p, &mut rng);
+            a.learn(&env, &p, &mut rng);
+            a.params
+        };
+        assert_eq!(run(), run());
+    }
+}

@@ -1,0 +1,189 @@
+//! PPO as Stable-Baselines3 2.x implements it (SPEC §5.1): rollouts of `n_steps` (2048), GAE(0.95),
+//! then `n_epochs` passes over shuffled minibatches of `batch_size` with per-minibatch advantage
+//! normalisation, the clipped surrogate `−min(A·r, A·clip(r, 1 ± ε))`, an unclipped value loss,
+//! global gradient clipping and Adam (ε = 1e-5).
+
+use rand::rngs::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::decision::rl::a2c::{LossTerm, actor_critic_gradient, normalize};
+use crate::decision::rl::buffers::Rollout;
+use crate::decision::rl::nn::Backprop;
+use crate::decision::rl::optim::{Adam, clip_grad_norm};
+use crate::decision::rl::policies::{ActorCritic, Evaluation};
+use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, sample_categorical, softmax};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoParams {
+    pub learning_rate: f32,
+    pub n_steps: usize,
+    pub batch_size: usize,
+    pub n_epochs: usize,
+    pub gamma: f32,
+    pub gae_lambda: f32,
+    pub clip_range: f32,
+    pub normalize_advantage: bool,
+    pub ent_coef: f32,
+    pub vf_coef: f32,
+    pub max_grad_norm: f32,
+    pub adam_eps: f32,
+    pub net_arch: Vec<usize>,
+    pub timesteps: u64,
+    pub mode: Mode,
+    pub deterministic: bool,
+}
+
+impl Default for PpoParams {
+    fn default() -> Self {
+        PpoParams {
+            learning_rate: 5e-5,
+            n_steps: 2048,
+            batch_size: 64,
+            n_epochs: 10,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip_range: 0.2,
+            normalize_advantage: true,
+            ent_coef: 0.0,
+            vf_coef: 0.5,
+            max_grad_norm: 0.5,
+            adam_eps: 1e-5,
+            net_arch: vec![64, 64],
+            timesteps: 10_000,
+            mode: Mode::Continue,
+            deterministic: true,
+        }
+    }
+}
+
+impl Common for PpoParams {
+    fn mode(&self) -> Mode {
+        self.mode
+    }
+    fn deterministic(&self) -> bool {
+        self.deterministic
+    }
+}
+
+/// A PPO agent: the actor-critic policy and its Adam state.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Ppo {
+    policy: ActorCritic,
+    optim: Adam,
+    pub updates: u64,
+}
+
+/// The weight the clipped surrogate puts on `A·log π` for ratio `r`: `r` where the unclipped term
+/// is the minimum, 0 where clipping holds it constant.
+fn surrogate_weight(ratio: f32, advantage: f32, clip: f32) -> f32 {
+    let clipped = ratio.clamp(1.0 - clip, 1.0 + clip);
+    if advantage * ratio <= advantage * clipped || (1.0 - clip..=1.0 + clip).contains(&ratio) { ratio } else { 0.0 }
+}
+
+impl Agent for Ppo {
+    type Params = PpoParams;
+
+    fn new(n_obs: usize, p: &PpoParams, rng: &mut ChaCha8Rng) -> Ppo {
+        let policy = ActorCritic::new(n_obs, &p.net_arch, 2, rng);
+        Ppo { optim: Adam::new(policy.len(), p.learning_rate, p.adam_eps), policy, updates: 0 }
+    }
+
+    fn learn(&mut self, env: &OutcomeEnv, p: &PpoParams, rng: &mut ChaCha8Rng) {
+        use rand::seq::SliceRandom;
+        let mut obs = 0;
+        let mut episode_start = true;
+        let mut num_timesteps = 0u64;
+        let mut eval = Evaluation::default();
+        let mut grads = vec![0f32; self.policy.len()];
+        let mut scratch = Backprop::default();
+        let mut indices: Vec<usize> = (0..p.n_steps).collect();
+        let mut batch_evals: Vec<Evaluation> = vec![Evaluation::default(); p.batch_size];
+        while num_timesteps < p.timesteps {
+            let mut rollout = Rollout::default();
+            let mut done = false;
+            for _ in 0..p.n_steps {
+                self.policy.evaluate(obs, &mut eval);
+                let (probs, log_probs) = softmax(eval.logits());
+                let action = sample_categorical(&probs, rng);
+                let (reward, next, d) = env.step(obs, action);
+                rollout.push(obs, action, reward, episode_start, eval.value(), log_probs[action]);
+                (obs, done, episode_start) = (next, d, d);
+                num_timesteps += 1;
+            }
+            self.policy.evaluate(obs, &mut eval);
+            rollout.compute_returns_and_advantage(eval.value(), done, p.gamma, p.gae_lambda);
+            for _ in 0..p.n_epochs {
+                indices.shuffle(rng);
+                for batch in indices.chunks(p.batch_size) {
+                    let mut adv: Vec<f32> = batch.iter().map(|&i| rollout.advantages[i]).collect();
+                    if p.normalize_advantage && adv.len() > 1 {
+                        normalize(&mut adv);
+                    }
+                    grads.fill(0.0);
+                    let n = batch.len() as f32;
+                    for (k, &i) in batch.iter().enumerate() {
+                        let e = &mut batch_evals[k];
+                        self.policy.evaluate(rollout.obs[i], e);
+                        let (_, log_probs) = softmax(e.logits());
+                        let a = rollout.actions[i];
+                        let ratio = (log_probs[a] - rollout.log_probs[i]).exp();
+                        let weight = surrogate_weight(ratio, adv[k], p.clip_range);
+                        let term = LossTerm {
+                            action: a,
+                            advantage: adv[k],
+                            value: e.value(),
+                            ret: rollout.returns[i],
+                            policy_weight: weight,
+                            vf_coef: p.vf_coef,
+                            ent_coef: p.ent_coef,
+                            n,
+                        };
+                        let (d_logits, d_value) = actor_critic_gradient(e.logits(), &term);
+                        self.policy.backward(e, &d_logits, d_value, &mut grads, &mut scratch);
+                    }
+                    clip_grad_norm(&mut grads, p.max_grad_norm);
+                    self.optim.update(&mut self.policy.params, &grads);
+                    self.updates += 1;
+                }
+            }
+        }
+    }
+
+    fn predict(&self, obs: usize, deterministic: bool, rng: &mut ChaCha8Rng) -> usize {
+        if deterministic { self.policy.greedy(obs) } else { sample_categorical(&self.policy.probabilities(obs), rng) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::decision::rl::{GO, STAY};
+    use rand::SeedableRng;
+
+    #[test]
+    fn the_clipped_surrogate_stops_the_gradient_outside_the_range() {
+        // Inside the range: the ratio itself.
+        assert_eq!(surrogate_weight(1.1, 1.0, 0.2), 1.1);
+        // A > 0 and r > 1 + ε: the clipped term is the minimum, constant in θ.
+        assert_eq!(surrogate_weight(1.5, 1.0, 0.2), 0.0);
+        // A > 0 and r < 1 − ε: the unclipped term is smaller, the gradient flows.
+        assert_eq!(surrogate_weight(0.5, 1.0, 0.2), 0.5);
+        // A < 0 and r < 1 − ε: clipped is the minimum.
+        assert_eq!(surrogate_weight(0.5, -1.0, 0.2), 0.0);
+        assert_eq!(surrogate_weight(1.5, -1.0, 0.2), 1.5);
+    }
+
+    #[test]
+    fn learns_the_better_action_per_point() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let p = PpoParams { timesteps: 20_000, learning_rate: 3e-4, ..PpoParams::default() };
+        let mut agent = Ppo::new(4, &p, &mut rng);
+        let env = OutcomeEnv::new(&[Some(true), Some(false), Some(false), Some(true)], &[10.0; 4], &[13.2; 4]);
+        agent.learn(&env, &p, &mut rng);
+        let decisions: Vec<usize> = (0..4).map(|o| agent.predict(o, true, &mut rng)).collect();
+        assert_eq!(decisions, [STAY, GO, GO, STAY]);
+        // 20 000 timesteps = 10 rollouts of 2048, each 10 epochs × 32 minibatches.
+        assert_eq!(agent.updates, 10 * 10 * 32);
+    }
+}
