@@ -82,6 +82,55 @@ fn dot(x: &[f32], y: &[f32]) -> f32 {
     ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
 }
 
+/// The same kernels with AVX2/FMA intrinsics: lane `l` of the accumulator sums exactly the
+/// products the portable kernels' `acc[l]` sums, with the same fused rounding, so both give
+/// identical results.
+#[cfg(target_arch = "x86_64")]
+mod avx {
+    use std::arch::x86_64::*;
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
+        let n = y.len().min(x.len());
+        let chunks = n / 8;
+        let va = _mm256_set1_ps(a);
+        for c in 0..chunks {
+            // SAFETY: c·8 + 8 ≤ n ≤ both lengths.
+            unsafe {
+                let yp = y.as_mut_ptr().add(c * 8);
+                let v = _mm256_fmadd_ps(va, _mm256_loadu_ps(x.as_ptr().add(c * 8)), _mm256_loadu_ps(yp));
+                _mm256_storeu_ps(yp, v);
+            }
+        }
+        for i in chunks * 8..n {
+            y[i] = a.mul_add(x[i], y[i]);
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub fn dot(x: &[f32], y: &[f32]) -> f32 {
+        let n = x.len().min(y.len());
+        let chunks = n / 8;
+        let mut acc = _mm256_setzero_ps();
+        for c in 0..chunks {
+            // SAFETY: c·8 + 8 ≤ n ≤ both lengths.
+            unsafe {
+                acc = _mm256_fmadd_ps(_mm256_loadu_ps(x.as_ptr().add(c * 8)), _mm256_loadu_ps(y.as_ptr().add(c * 8)), acc);
+            }
+        }
+        let mut lanes = [0f32; 8];
+        // SAFETY: `lanes` holds 8 floats.
+        unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), acc) };
+        let mut tail = 0.0f32;
+        for i in chunks * 8..n {
+            tail = x[i].mul_add(y[i], tail);
+        }
+        ((lanes[0] + lanes[4]) + (lanes[1] + lanes[5])) + ((lanes[2] + lanes[6]) + (lanes[3] + lanes[7])) + tail
+    }
+}
+
 /// Whether this CPU can run the AVX2+FMA builds of the hot loops (same arithmetic, wider registers,
 /// hardware FMA).
 #[cfg(target_arch = "x86_64")]
@@ -265,17 +314,17 @@ impl Mlp {
             // SAFETY: AVX2 was detected at run time.
             return unsafe { self.forward_avx2(params, obs, trace) };
         }
-        self.forward_generic(params, obs, trace)
+        self.forward_with(params, obs, trace, axpy)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn forward_avx2(&self, params: &[f32], obs: usize, trace: &mut Trace) {
-        self.forward_generic(params, obs, trace)
+        self.forward_with(params, obs, trace, |y, a, x| avx::axpy(y, a, x))
     }
 
     #[inline(always)]
-    fn forward_generic(&self, params: &[f32], obs: usize, trace: &mut Trace) {
+    fn forward_with(&self, params: &[f32], obs: usize, trace: &mut Trace, axpy: impl Fn(&mut [f32], f32, &[f32])) {
         trace.obs = obs;
         trace.acts.resize_with(self.layers.len(), Vec::new);
         let last = self.layers.len() - 1;
@@ -314,7 +363,7 @@ impl Mlp {
             // SAFETY: AVX2 was detected at run time.
             return unsafe { self.backward_avx2(params, trace, d_out, grads, scratch) };
         }
-        self.backward_generic(params, trace, d_out, grads, scratch)
+        self.backward_with(params, trace, d_out, grads, scratch, axpy, dot)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -327,17 +376,20 @@ impl Mlp {
         grads: &mut [f32],
         scratch: &mut Backprop,
     ) {
-        self.backward_generic(params, trace, d_out, grads, scratch)
+        self.backward_with(params, trace, d_out, grads, scratch, |y, a, x| avx::axpy(y, a, x), |x, y| avx::dot(x, y))
     }
 
     #[inline(always)]
-    fn backward_generic(
+    #[allow(clippy::too_many_arguments)]
+    fn backward_with(
         &self,
         params: &[f32],
         trace: &Trace,
         d_out: &[f32],
         grads: &mut [f32],
         scratch: &mut Backprop,
+        axpy: impl Fn(&mut [f32], f32, &[f32]),
+        dot: impl Fn(&[f32], &[f32]) -> f32,
     ) {
         // `scratch` holds two halves: the current layer's delta and the one below.
         let widest = self.layers.iter().map(|l| l.inputs.max(l.stride)).max().unwrap_or(0);
