@@ -65,13 +65,9 @@ fn pct(x: f64) -> String {
     format!("{:.1} %", 100.0 * x)
 }
 
-/// Methods × scenarios, "max / median" time increase vs knowledgeable, like the study's table.
-pub fn table(summary: &Summary) -> String {
-    let mut out = format!(
-        "# Mission-time increase vs knowledgeable: max / median over missions 2..N\n\n\
-         {} runs per scenario, seed {}, plan {}.\n\n| method |",
-        summary.runs, summary.seed, summary.plan
-    );
+/// A Markdown table: one row per method, one column per scenario, `cell` of each figure.
+fn method_table(summary: &Summary, cell: impl Fn(&Figures) -> String) -> String {
+    let mut out = String::from("| method |");
     for s in &summary.scenarios {
         let _ = write!(out, " {} |", s.scenario);
     }
@@ -83,26 +79,7 @@ pub fn table(summary: &Summary) -> String {
         for s in &summary.scenarios {
             match s.results.iter().find(|r| &r.method == method) {
                 Some(r) => {
-                    let _ = write!(out, " {} / {} |", pct(r.figures.max_increase), pct(r.figures.median_increase));
-                }
-                None => out.push_str(" – |"),
-            }
-        }
-        out.push('\n');
-    }
-    out.push_str("\nMean opposite decisions per mission (of the points), missions 2..N:\n\n| method |");
-    for s in &summary.scenarios {
-        let _ = write!(out, " {} |", s.scenario);
-    }
-    out.push_str("\n|---|");
-    out.push_str(&"---|".repeat(summary.scenarios.len()));
-    out.push('\n');
-    for method in &summary.methods {
-        let _ = write!(out, "| {method} |");
-        for s in &summary.scenarios {
-            match s.results.iter().find(|r| &r.method == method) {
-                Some(r) => {
-                    let _ = write!(out, " {:.1} |", r.figures.mean_opposite);
+                    let _ = write!(out, " {} |", cell(&r.figures));
                 }
                 None => out.push_str(" – |"),
             }
@@ -110,6 +87,21 @@ pub fn table(summary: &Summary) -> String {
         out.push('\n');
     }
     out
+}
+
+/// Methods × scenarios, "max / median" time increase vs knowledgeable, like the study's table, then
+/// the mean opposite decisions.
+pub fn table(summary: &Summary) -> String {
+    format!(
+        "# Mission-time increase vs knowledgeable: max / median over missions 2..N\n\n\
+         {} runs per scenario, seed {}, plan {}.\n\n{}\n\
+         Mean opposite decisions per mission (of the points), missions 2..N:\n\n{}",
+        summary.runs,
+        summary.seed,
+        summary.plan,
+        method_table(summary, |f| format!("{} / {}", pct(f.max_increase), pct(f.median_increase))),
+        method_table(summary, |f| format!("{:.1}", f.mean_opposite)),
+    )
 }
 
 /// Per mission: each method's mean opposite decisions and mean increase.

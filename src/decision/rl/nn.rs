@@ -117,7 +117,11 @@ mod avx {
         for c in 0..chunks {
             // SAFETY: c·8 + 8 ≤ n ≤ both lengths.
             unsafe {
-                acc = _mm256_fmadd_ps(_mm256_loadu_ps(x.as_ptr().add(c * 8)), _mm256_loadu_ps(y.as_ptr().add(c * 8)), acc);
+                acc = _mm256_fmadd_ps(
+                    _mm256_loadu_ps(x.as_ptr().add(c * 8)),
+                    _mm256_loadu_ps(y.as_ptr().add(c * 8)),
+                    acc,
+                );
             }
         }
         let mut lanes = [0f32; 8];

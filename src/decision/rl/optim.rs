@@ -101,6 +101,14 @@ impl RmsProp {
         let (gc, gr) = grads.as_chunks::<8>();
         let (vc, vr) = self.square_avg.as_chunks_mut::<8>();
         for ((p, g), v) in pc.iter_mut().zip(gc).zip(vc.iter_mut()) {
+            if g.iter().all(|&x| x == 0.0) {
+                // A zero gradient (one-hot rows of unvisited states) only decays the average:
+                // `α·v + 0` and `p − 0` are exactly what the full update computes.
+                for l in 0..8 {
+                    v[l] *= a;
+                }
+                continue;
+            }
             for l in 0..8 {
                 v[l] = a * v[l] + (1.0 - a) * g[l] * g[l];
                 p[l] -= lr * g[l] / (v[l].sqrt() + eps);
@@ -156,6 +164,13 @@ mod tests {
         assert!((opt.square_avg[0] - 0.04).abs() < 1e-7);
         // A zero gradient only decays the average.
         opt.update(&mut p, &[0.0]);
+        let mut chunked = RmsProp::new(8, 7e-4, 0.99, 1e-5);
+        let mut q = [1.0f32; 8];
+        chunked.update(&mut q, &[2.0; 8]);
+        let before = q;
+        chunked.update(&mut q, &[0.0; 8]);
+        assert_eq!(q, before);
+        assert!((chunked.square_avg[0] - 0.0396).abs() < 1e-7);
         assert!((p[0] - expected).abs() < 1e-8);
         assert!((opt.square_avg[0] - 0.0396).abs() < 1e-7);
     }
