@@ -104,8 +104,8 @@ impl RmsProp {
             if g.iter().all(|&x| x == 0.0) {
                 // A zero gradient (one-hot rows of unvisited states) only decays the average:
                 // `α·v + 0` and `p − 0` are exactly what the full update computes.
-                for l in 0..8 {
-                    v[l] *= a;
+                for x in v.iter_mut() {
+                    *x *= a;
                 }
                 continue;
             }
