@@ -108,6 +108,75 @@ mod avx {
         }
     }
 
+    /// `out += Σ_j input[j] · weights[j]` over the rows `j` in `rows`, for rows of `C` 8-lane
+    /// chunks: `out` stays in registers across the rows instead of being stored and reloaded by
+    /// every AXPY. Lane by lane the same fused operations in the same order as repeated `axpy`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub fn accumulate_rows<const C: usize>(out: &mut [f32], weights: &[f32], input: &[f32], rows: &[u32]) {
+        let stride = C * 8;
+        assert!(out.len() >= stride);
+        let mut acc = [_mm256_setzero_ps(); C];
+        for (c, a) in acc.iter_mut().enumerate() {
+            // SAFETY: c·8 + 8 ≤ stride ≤ out.len().
+            *a = unsafe { _mm256_loadu_ps(out.as_ptr().add(c * 8)) };
+        }
+        for &j in rows {
+            let j = j as usize;
+            let row = &weights[j * stride..(j + 1) * stride];
+            let h = _mm256_set1_ps(input[j]);
+            for (c, a) in acc.iter_mut().enumerate() {
+                // SAFETY: `row` has `stride` elements.
+                *a = _mm256_fmadd_ps(h, unsafe { _mm256_loadu_ps(row.as_ptr().add(c * 8)) }, *a);
+            }
+        }
+        for (c, a) in acc.iter().enumerate() {
+            // SAFETY: as above.
+            unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(c * 8), *a) };
+        }
+    }
+
+    /// `out[j] = weights[j] · d` for the rows `j` in `rows` (rows of `stride`, a multiple of 8),
+    /// four rows at a time so that their FMA chains overlap. Each dot is computed exactly as [`dot`].
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub fn dot_rows(out: &mut [f32], weights: &[f32], stride: usize, rows: &[u32], d: &[f32]) {
+        let chunks = stride / 8;
+        let d = &d[..stride];
+        let mut groups = rows.chunks_exact(4);
+        for g in &mut groups {
+            let r = [g[0] as usize, g[1] as usize, g[2] as usize, g[3] as usize];
+            let rows4 = r.map(|j| &weights[j * stride..(j + 1) * stride]);
+            let mut acc = [_mm256_setzero_ps(); 4];
+            for c in 0..chunks {
+                // SAFETY: c·8 + 8 ≤ stride = every slice's length.
+                unsafe {
+                    let dv = _mm256_loadu_ps(d.as_ptr().add(c * 8));
+                    for (a, row) in acc.iter_mut().zip(&rows4) {
+                        *a = _mm256_fmadd_ps(_mm256_loadu_ps(row.as_ptr().add(c * 8)), dv, *a);
+                    }
+                }
+            }
+            for (a, &j) in acc.iter().zip(&r) {
+                out[j] = reduce(*a);
+            }
+        }
+        for &j in groups.remainder() {
+            let j = j as usize;
+            out[j] = dot(&weights[j * stride..(j + 1) * stride], d);
+        }
+    }
+
+    /// The fixed-order sum of a register's lanes, as the portable `dot` combines its partial sums.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn reduce(acc: __m256) -> f32 {
+        let mut lanes = [0f32; 8];
+        // SAFETY: `lanes` holds 8 floats.
+        unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), acc) };
+        ((lanes[0] + lanes[4]) + (lanes[1] + lanes[5])) + ((lanes[2] + lanes[6]) + (lanes[3] + lanes[7]))
+    }
+
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     pub fn dot(x: &[f32], y: &[f32]) -> f32 {
@@ -318,17 +387,37 @@ impl Mlp {
             // SAFETY: AVX2 was detected at run time.
             return unsafe { self.forward_avx2(params, obs, trace) };
         }
-        self.forward_with(params, obs, trace, axpy)
+        self.forward_with(params, obs, trace, |out, weights, input, rows, stride| {
+            for &j in rows {
+                let j = j as usize;
+                axpy(out, input[j], &weights[j * stride..(j + 1) * stride]);
+            }
+        })
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn forward_avx2(&self, params: &[f32], obs: usize, trace: &mut Trace) {
-        self.forward_with(params, obs, trace, |y, a, x| avx::axpy(y, a, x))
+        self.forward_with(params, obs, trace, |out, weights, input, rows, stride| match stride {
+            64 => avx::accumulate_rows::<8>(out, weights, input, rows),
+            8 => avx::accumulate_rows::<1>(out, weights, input, rows),
+            _ => {
+                for &j in rows {
+                    let j = j as usize;
+                    avx::axpy(out, input[j], &weights[j * stride..(j + 1) * stride]);
+                }
+            }
+        })
     }
 
     #[inline(always)]
-    fn forward_with(&self, params: &[f32], obs: usize, trace: &mut Trace, axpy: impl Fn(&mut [f32], f32, &[f32])) {
+    fn forward_with(
+        &self,
+        params: &[f32],
+        obs: usize,
+        trace: &mut Trace,
+        rows: impl Fn(&mut [f32], &[f32], &[f32], &[u32], usize),
+    ) {
         trace.obs = obs;
         trace.acts.resize_with(self.layers.len(), Vec::new);
         let last = self.layers.len() - 1;
@@ -340,14 +429,13 @@ impl Mlp {
             let weights = &params[layer.weights()];
             let stride = layer.stride;
             if l == 0 {
-                axpy(out, 1.0, &weights[obs * stride..(obs + 1) * stride]);
+                for (o, w) in out.iter_mut().zip(&weights[obs * stride..(obs + 1) * stride]) {
+                    *o += w;
+                }
             } else {
                 let input = &done[l - 1];
                 let n = nonzero_indices(input, &mut trace.nonzero);
-                for &j in &trace.nonzero[..n] {
-                    let j = j as usize;
-                    axpy(out, input[j], &weights[j * stride..(j + 1) * stride]);
-                }
+                rows(out, weights, input, &trace.nonzero[..n], stride);
             }
             if l < last {
                 for x in out.iter_mut() {
@@ -367,7 +455,12 @@ impl Mlp {
             // SAFETY: AVX2 was detected at run time.
             return unsafe { self.backward_avx2(params, trace, d_out, grads, scratch) };
         }
-        self.backward_with(params, trace, d_out, grads, scratch, axpy, dot)
+        self.backward_with(params, trace, d_out, grads, scratch, axpy, |out, weights, stride, rows, d| {
+            for &j in rows {
+                let j = j as usize;
+                out[j] = dot(&weights[j * stride..(j + 1) * stride], &d[..stride]);
+            }
+        })
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -380,7 +473,15 @@ impl Mlp {
         grads: &mut [f32],
         scratch: &mut Backprop,
     ) {
-        self.backward_with(params, trace, d_out, grads, scratch, |y, a, x| avx::axpy(y, a, x), |x, y| avx::dot(x, y))
+        self.backward_with(
+            params,
+            trace,
+            d_out,
+            grads,
+            scratch,
+            |y, a, x| avx::axpy(y, a, x),
+            |out, weights, stride, rows, d| avx::dot_rows(out, weights, stride, rows, d),
+        )
     }
 
     #[inline(always)]
@@ -393,7 +494,7 @@ impl Mlp {
         grads: &mut [f32],
         scratch: &mut Backprop,
         axpy: impl Fn(&mut [f32], f32, &[f32]),
-        dot: impl Fn(&[f32], &[f32]) -> f32,
+        dots: impl Fn(&mut [f32], &[f32], usize, &[u32], &[f32]),
     ) {
         // `scratch` holds two halves: the current layer's delta and the one below.
         let widest = self.layers.iter().map(|l| l.inputs.max(l.stride)).max().unwrap_or(0);
@@ -419,12 +520,22 @@ impl Mlp {
             let stride = layer.stride;
             let grads_w = &mut grads[gw];
             let n = nonzero_indices(input, &mut scratch.nonzero);
-            for &j in &scratch.nonzero[..n] {
+            let rows = &scratch.nonzero[..n];
+            if layer.outputs < 8 {
+                // A narrow layer (the output heads) has zero padding lanes: summing only the real
+                // outputs, in order, beats an 8-lane reduction.
+                for &j in rows {
+                    let w = &weights[j as usize * stride..];
+                    below[j as usize] = (0..layer.outputs).fold(0.0f32, |acc, k| w[k].mul_add(d[k], acc));
+                }
+            } else {
+                dots(below, weights, stride, rows, d);
+            }
+            for &j in rows {
                 let j = j as usize;
                 let h = input[j];
-                let row = j * stride..(j + 1) * stride;
-                below[j] = self.activation.derivative(h) * dot(&weights[row.clone()], d);
-                axpy(&mut grads_w[row], h, d);
+                below[j] *= self.activation.derivative(h);
+                axpy(&mut grads_w[j * stride..(j + 1) * stride], h, d);
             }
             std::mem::swap(&mut delta, &mut next);
         }
