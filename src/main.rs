@@ -394,7 +394,7 @@ fn fly_mavlink(config: &Config, plan_path: &Path, plan_file: &PlanFile, summary:
         };
         let home = match plan_file.home {
             Some(_) => None,
-            None => Some(wait_home(&vehicle, &mut shutdown).await?),
+            None => Some(wait_home(&vehicle, mavlink.ready_timeout_s, &mut shutdown).await?),
         };
         let route = plan_file
             .route(home)
@@ -441,14 +441,20 @@ fn fly_mavlink(config: &Config, plan_path: &Path, plan_file: &PlanFile, summary:
 }
 
 /// Waits for the vehicle to report its home (a plan without `home` takes the vehicle's).
-async fn wait_home(vehicle: &MavlinkVehicle, shutdown: &mut Shutdown) -> anyhow::Result<plan::GeoPoint> {
-    let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(120);
+async fn wait_home(
+    vehicle: &MavlinkVehicle,
+    timeout_s: f64,
+    shutdown: &mut Shutdown,
+) -> anyhow::Result<plan::GeoPoint> {
+    let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs_f64(timeout_s);
     loop {
         if let Some(home) = vehicle.home() {
             return Ok(home);
         }
         if tokio::time::Instant::now() > deadline {
-            bail!("the vehicle reported no home position within 120 s, and the plan has no home");
+            bail!(
+                "the vehicle reported no home position within {timeout_s:.0} s (mavlink.ready_timeout_s), and the plan has no home"
+            );
         }
         tokio::select! {
             _ = tokio::time::sleep(std::time::Duration::from_millis(200)) => {}

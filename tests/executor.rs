@@ -4,7 +4,10 @@
 use std::pin::Pin;
 
 use staygo_agent::clock::VirtualClock;
-use staygo_agent::decision::{Decision, DecisionError, DecisionMethod, MissionBrief};
+mod common;
+
+use common::Scripted;
+use staygo_agent::decision::Decision;
 use staygo_agent::flight::FlightModel;
 use staygo_agent::mission::fly_mission;
 use staygo_agent::payload::sim::{EventSource, SimPayload};
@@ -12,37 +15,6 @@ use staygo_agent::payload::{Capture, Payload, PayloadError};
 use staygo_agent::plan::{self, Route, Waypoint};
 use staygo_agent::trace::EventTrace;
 use staygo_agent::vehicle::sim::SimVehicle;
-
-/// Decides from a script and remembers every feedback it was given.
-struct Scripted {
-    decisions: Vec<Decision>,
-    feedback: Vec<(usize, Decision, bool)>,
-    ended: bool,
-}
-
-impl DecisionMethod for Scripted {
-    fn name(&self) -> &'static str {
-        "scripted"
-    }
-    fn mission_begin(&mut self, _: &MissionBrief<'_>) -> Result<(), DecisionError> {
-        Ok(())
-    }
-    fn decide(&mut self, point: usize, _: f64) -> Decision {
-        self.decisions[point]
-    }
-    fn feedback(&mut self, point: usize, d: Decision, e: bool) {
-        self.feedback.push((point, d, e));
-    }
-    fn mission_end(&mut self) {
-        self.ended = true;
-    }
-    fn save(&self) -> serde_json::Value {
-        serde_json::Value::Null
-    }
-    fn load(&mut self, _: serde_json::Value) -> Result<(), DecisionError> {
-        Ok(())
-    }
-}
 
 fn demo() -> Route {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/demo3x3.json");
@@ -63,8 +35,7 @@ fn a_go_followed_by_an_event_breaks_off_flies_back_acts_and_goes_on() {
     let events = vec![false, true, false, true, false, false, false, false, false];
     let trace = EventTrace { points: ids, missions: vec![events.clone()] };
     let mut payload = SimPayload::new(clock, route.timing, EventSource::Trace(trace));
-    let mut method =
-        Scripted { decisions: vec![Stay, Go, Go, Stay, Go, Go, Go, Go, Go], feedback: vec![], ended: false };
+    let mut method = Scripted::new(vec![Stay, Go, Go, Stay, Go, Go, Go, Go, Go]);
     let report = block_on(fly_mission(&route, &mut vehicle, &mut payload, &mut method, 1)).unwrap();
 
     assert!(method.ended);
@@ -117,7 +88,7 @@ fn failed_processing_is_recorded_not_learned_from_and_the_mission_goes_on() {
     let mut vehicle = SimVehicle::new(FlightModel::default(), clock.clone());
     let source = EventSource::Probabilities { p: vec![1.0; 9], seed: 1 };
     let mut payload = FailingAt { inner: SimPayload::new(clock, route.timing, source), point: 4 };
-    let mut method = Scripted { decisions: vec![Decision::Go; 9], feedback: vec![], ended: false };
+    let mut method = Scripted::new(vec![Decision::Go; 9]);
     let report = block_on(fly_mission(&route, &mut vehicle, &mut payload, &mut method, 1)).unwrap();
     assert_eq!(method.feedback.len(), 8);
     assert!(method.feedback.iter().all(|&(i, _, e)| i != 4 && e));

@@ -4,7 +4,10 @@
 use proptest::prelude::*;
 
 use staygo_agent::clock::VirtualClock;
-use staygo_agent::decision::{Decision, DecisionError, DecisionMethod, MissionBrief};
+mod common;
+
+use common::Scripted;
+use staygo_agent::decision::Decision;
 use staygo_agent::flight::FlightModel;
 use staygo_agent::geo::{Enu, LocalFrame};
 use staygo_agent::mission::fly_mission;
@@ -13,29 +16,6 @@ use staygo_agent::plan::{GeoPoint, PlanFile, PlanPoint, Route, Timing};
 use staygo_agent::time_model;
 use staygo_agent::trace::EventTrace;
 use staygo_agent::vehicle::sim::SimVehicle;
-
-/// Decides from a script, so the test chooses every decision.
-struct Scripted(Vec<Decision>);
-
-impl DecisionMethod for Scripted {
-    fn name(&self) -> &'static str {
-        "scripted"
-    }
-    fn mission_begin(&mut self, _: &MissionBrief<'_>) -> Result<(), DecisionError> {
-        Ok(())
-    }
-    fn decide(&mut self, point: usize, _: f64) -> Decision {
-        self.0[point]
-    }
-    fn feedback(&mut self, _: usize, _: Decision, _: bool) {}
-    fn mission_end(&mut self) {}
-    fn save(&self) -> serde_json::Value {
-        serde_json::Value::Null
-    }
-    fn load(&mut self, _: serde_json::Value) -> Result<(), DecisionError> {
-        Ok(())
-    }
-}
 
 fn route(offsets: &[(f64, f64)], altitude: f64, timing: Timing) -> Route {
     let frame = LocalFrame::new(47.4, 8.5);
@@ -63,7 +43,7 @@ fn fly(route: &Route, flight: FlightModel, decisions: Vec<Decision>, events: Vec
     let ids = route.points.iter().map(|p| p.id.clone()).collect();
     let trace = EventTrace { points: ids, missions: vec![events] };
     let mut payload = SimPayload::new(clock, route.timing, EventSource::Trace(trace));
-    let mut method = Scripted(decisions);
+    let mut method = Scripted::new(decisions);
     let rt = tokio::runtime::Builder::new_current_thread().build().expect("runtime");
     let report = rt.block_on(fly_mission(route, &mut vehicle, &mut payload, &mut method, 1)).expect("mission flies");
     report.mission_time_s
