@@ -298,3 +298,79 @@ fn sigterm_mid_flight_returns_to_launch_and_exits_cleanly() {
     let line: Value = serde_json::from_str(std::fs::read_to_string(log).unwrap().lines().next().unwrap()).unwrap();
     assert!(line["aborted"].as_str().unwrap().starts_with("stopped by SIGTERM"), "{line}");
 }
+
+/// Runs the agent (go everywhere) against a mock with `faults`; returns the output and the track.
+fn fly_with_faults(flavour: &str, faults: &[&str], config: &str) -> (Output, Vec<Value>, tempfile::TempDir) {
+    let dir = tempfile::tempdir().unwrap();
+    let mock = start_mock(dir.path(), flavour, faults);
+    let config = write_config(dir.path(), config);
+    let out = agent(&agent_args(&mock, &config, &dir.path().join("state"), "go"), Duration::from_secs(120));
+    let flown = track(&mock);
+    (out, flown, dir)
+}
+
+fn mission_log(dir: &Path) -> Vec<Value> {
+    let state = dir.join("state");
+    let Some(Ok(folder)) = std::fs::read_dir(&state).ok().and_then(|mut d| d.next()) else { return Vec::new() };
+    let text = std::fs::read_to_string(folder.path().join("go.missions.jsonl")).unwrap_or_default();
+    text.lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+}
+
+#[test]
+fn a_pilot_mode_change_aborts_and_the_agent_sends_no_further_target() {
+    let (out, flown, dir) = fly_with_faults("ardupilot", &["--mode-change", "40:LOITER"], "");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("flight mode changed to LOITER by someone else"), "{err}");
+    let changed = flown.iter().position(|e| e["event"] == "mode" && e["mode"] == "LOITER").expect("mode changed");
+    assert!(
+        !flown[changed..].iter().any(|e| e["event"] == "goto" || e["event"] == "rtl"),
+        "commanded after the pilot took over"
+    );
+    let log = mission_log(dir.path());
+    assert_eq!(log.len(), 1);
+    assert!(log[0]["aborted"].as_str().unwrap().starts_with("control taken away"), "{}", log[0]);
+    let state_files = std::fs::read_dir(dir.path().join("state")).unwrap().next().unwrap().unwrap().path();
+    assert!(!state_files.join("go.state.json").exists(), "an aborted mission is not learned from");
+}
+
+#[test]
+fn link_loss_stops_commanding_within_the_heartbeat_timeout() {
+    // Silent from 40 simulated seconds for 250 (10 s real): the agent gives up after 3 s real.
+    let (out, flown, dir) = fly_with_faults("px4", &["--heartbeat-stop", "40:250"], "");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("link lost"));
+    let armed = flown.iter().find(|e| e["event"] == "arm").unwrap()["t"].as_f64().unwrap();
+    let deadline = armed + 40.0 + (3.0 + 1.5) * SPEEDUP;
+    let late: Vec<&Value> = flown
+        .iter()
+        .filter(|e| e["event"] == "command" || e["event"] == "goto")
+        .filter(|e| e["t"].as_f64().unwrap() > deadline)
+        .collect();
+    assert!(late.is_empty(), "commands after the link was lost: {late:?}");
+    assert!(mission_log(dir.path())[0]["aborted"].as_str().unwrap().contains("link lost"));
+}
+
+#[test]
+fn a_denied_command_aborts_with_the_autopilots_answer() {
+    let (out, _, _dir) = fly_with_faults("ardupilot", &["--deny", "MAV_CMD_NAV_TAKEOFF:DENIED"], "");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("take off: MAV_CMD_NAV_TAKEOFF: MAV_RESULT_DENIED"), "{err}");
+}
+
+#[test]
+fn temporary_rejections_and_a_lossy_link_still_complete_the_mission() {
+    // PX4: ArduCopter's 10 s idle disarm would fire during the back-off at this speed-up, as it
+    // would on a real vehicle whose take-off stays rejected for 10 s.
+    let faults = ["--deny", "MAV_CMD_NAV_TAKEOFF:TEMPORARILY_REJECTED:2", "--drop", "0.2"];
+    // Each try survives both ways with p = 0.64: allow ten resends (the default is 3).
+    let (out, flown, _dir) = fly_with_faults("px4", &faults, "command_timeout_s = 0.2\ncommand_retries = 10");
+    let m = summaries(&out);
+    assert_eq!((m[0]["goes"].as_u64(), m[0]["returns"].as_u64()), (Some(9), Some(1)));
+    let rejected = flown
+        .iter()
+        .filter(|e| e["command"] == "MAV_CMD_NAV_TAKEOFF" && e["result"] == "MAV_RESULT_TEMPORARILY_REJECTED")
+        .count();
+    assert_eq!(rejected, 2);
+}

@@ -395,6 +395,10 @@ impl Mock {
                 MAV_RESULT_ACCEPTED
             }
             MavCmd::MAV_CMD_NAV_TAKEOFF => {
+                // A resent take-off (its ACK was lost) while already climbing is no error.
+                if self.armed && self.took_off && self.landed_at.is_none() {
+                    return MAV_RESULT_ACCEPTED;
+                }
                 if !self.armed || !self.motion.is_grounded() {
                     return MAV_RESULT_FAILED;
                 }
