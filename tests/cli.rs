@@ -271,3 +271,20 @@ fn plan_import_and_validate() {
     let v = agent(&["plan", "validate", example("demo3x3.json").to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&v.stdout).contains("9 points"));
 }
+
+#[test]
+fn bench_train_reports_median_and_max_per_mission() {
+    let out = agent(&["bench", "train", "--method", "2bit", "--missions", "3"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let line = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(line.starts_with("2bit: re-training per mission median "), "{line}");
+    assert!(line.contains("over 3 missions") && line.contains("(81 points, one core)"), "{line}");
+    let seconds: Vec<f64> = line.split_whitespace().filter_map(|w| w.parse::<f64>().ok()).collect();
+    // median, max (s), missions, decide() median, max (µs)
+    assert_eq!(seconds.len(), 5, "{line}");
+    assert_eq!(seconds[2], 3.0);
+    assert!(seconds[0] <= seconds[1] && seconds[3] <= seconds[4], "{line}");
+    let bad = agent(&["bench", "train", "--method", "oracle"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown method \"oracle\""));
+}

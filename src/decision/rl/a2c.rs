@@ -6,10 +6,9 @@
 use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::decision::rl::buffers::Rollout;
 use crate::decision::rl::nn::Backprop;
 use crate::decision::rl::optim::{RmsProp, clip_grad_norm};
-use crate::decision::rl::policies::{ActorCritic, Evaluation};
+use crate::decision::rl::policies::{ActorCritic, Cursor, Evaluation};
 use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, sample_categorical, softmax};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -110,27 +109,14 @@ impl Agent for A2c {
     }
 
     fn learn(&mut self, env: &OutcomeEnv, p: &A2cParams, rng: &mut ChaCha8Rng) {
-        let mut obs = 0;
-        let mut episode_start = true;
+        let mut cursor = Cursor::default();
         let mut num_timesteps = 0u64;
         let mut evals: Vec<Evaluation> = vec![Evaluation::default(); p.n_steps];
-        let mut last = Evaluation::default();
         let mut grads = vec![0f32; self.policy.len()];
         let mut scratch = Backprop::default();
         while num_timesteps < p.timesteps {
-            let mut rollout = Rollout::default();
-            let mut done = false;
-            for eval in evals.iter_mut() {
-                self.policy.evaluate(obs, eval);
-                let (probs, log_probs) = softmax(eval.logits());
-                let action = sample_categorical(&probs, rng);
-                let (reward, next, d) = env.step(obs, action);
-                rollout.push(obs, action, reward, episode_start, eval.value(), log_probs[action]);
-                (obs, done, episode_start) = (next, d, d);
-                num_timesteps += 1;
-            }
-            self.policy.evaluate(obs, &mut last);
-            rollout.compute_returns_and_advantage(last.value(), done, p.gamma, p.gae_lambda);
+            let rollout = self.policy.collect(env, &mut cursor, &mut evals, p.gamma, p.gae_lambda, rng);
+            num_timesteps += p.n_steps as u64;
             let mut adv = rollout.advantages.clone();
             if p.normalize_advantage && adv.len() > 1 {
                 normalize(&mut adv);

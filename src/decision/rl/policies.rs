@@ -6,8 +6,23 @@
 use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::decision::rl::buffers::Rollout;
 use crate::decision::rl::nn::{Activation, Backprop, Init, Mlp, Trace};
-use crate::decision::rl::softmax;
+use crate::decision::rl::{OutcomeEnv, sample_categorical, softmax};
+
+/// Where the environment stands between rollouts of one `learn` call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Cursor {
+    pub obs: usize,
+    pub episode_start: bool,
+}
+
+impl Default for Cursor {
+    /// `learn` starts from a reset environment: the first point, a new episode.
+    fn default() -> Self {
+        Cursor { obs: 0, episode_start: true }
+    }
+}
 
 /// Actor and critic over one parameter vector.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -69,6 +84,33 @@ impl ActorCritic {
     ) {
         self.actor.backward(&self.params, &eval.actor, d_logits, grads, scratch);
         self.critic.backward(&self.params, &eval.critic, &[d_value], grads, scratch);
+    }
+
+    /// SB3's `collect_rollouts` for A2C and PPO: `evals.len()` steps with actions sampled from the
+    /// policy, each step's forward pass kept in `evals`, then GAE(λ) with the last state's value.
+    pub fn collect(
+        &self,
+        env: &OutcomeEnv,
+        cursor: &mut Cursor,
+        evals: &mut [Evaluation],
+        gamma: f32,
+        lambda: f32,
+        rng: &mut ChaCha8Rng,
+    ) -> Rollout {
+        let mut rollout = Rollout::default();
+        let mut done = false;
+        for eval in evals.iter_mut() {
+            self.evaluate(cursor.obs, eval);
+            let (probs, log_probs) = softmax(eval.logits());
+            let action = sample_categorical(&probs, rng);
+            let (reward, next, d) = env.step(cursor.obs, action);
+            rollout.push(cursor.obs, action, reward, cursor.episode_start, eval.value(), log_probs[action]);
+            (cursor.obs, cursor.episode_start, done) = (next, d, d);
+        }
+        let mut last = Evaluation::default();
+        self.evaluate(cursor.obs, &mut last);
+        rollout.compute_returns_and_advantage(last.value(), done, gamma, lambda);
+        rollout
     }
 
     /// The most likely action.

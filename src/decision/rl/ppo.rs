@@ -7,10 +7,9 @@ use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::decision::rl::a2c::{LossTerm, actor_critic_gradient, normalize};
-use crate::decision::rl::buffers::Rollout;
 use crate::decision::rl::nn::Backprop;
 use crate::decision::rl::optim::{Adam, clip_grad_norm};
-use crate::decision::rl::policies::{ActorCritic, Evaluation};
+use crate::decision::rl::policies::{ActorCritic, Cursor, Evaluation};
 use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, sample_categorical, softmax};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -91,28 +90,16 @@ impl Agent for Ppo {
 
     fn learn(&mut self, env: &OutcomeEnv, p: &PpoParams, rng: &mut ChaCha8Rng) {
         use rand::seq::SliceRandom;
-        let mut obs = 0;
-        let mut episode_start = true;
+        let mut cursor = Cursor::default();
         let mut num_timesteps = 0u64;
-        let mut eval = Evaluation::default();
+        let mut rollout_evals: Vec<Evaluation> = vec![Evaluation::default(); p.n_steps];
         let mut grads = vec![0f32; self.policy.len()];
         let mut scratch = Backprop::default();
         let mut indices: Vec<usize> = (0..p.n_steps).collect();
         let mut batch_evals: Vec<Evaluation> = vec![Evaluation::default(); p.batch_size];
         while num_timesteps < p.timesteps {
-            let mut rollout = Rollout::default();
-            let mut done = false;
-            for _ in 0..p.n_steps {
-                self.policy.evaluate(obs, &mut eval);
-                let (probs, log_probs) = softmax(eval.logits());
-                let action = sample_categorical(&probs, rng);
-                let (reward, next, d) = env.step(obs, action);
-                rollout.push(obs, action, reward, episode_start, eval.value(), log_probs[action]);
-                (obs, done, episode_start) = (next, d, d);
-                num_timesteps += 1;
-            }
-            self.policy.evaluate(obs, &mut eval);
-            rollout.compute_returns_and_advantage(eval.value(), done, p.gamma, p.gae_lambda);
+            let rollout = self.policy.collect(env, &mut cursor, &mut rollout_evals, p.gamma, p.gae_lambda, rng);
+            num_timesteps += p.n_steps as u64;
             for _ in 0..p.n_epochs {
                 indices.shuffle(rng);
                 for batch in indices.chunks(p.batch_size) {
