@@ -212,6 +212,16 @@ pub(crate) fn has_avx2() -> bool {
     *AVX2.get_or_init(|| std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"))
 }
 
+/// `Σ x²` with the network's fixed-order dot product: the same bits with or without AVX2.
+pub(crate) fn sum_of_squares(xs: &[f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: AVX2 and FMA were detected at run time.
+        return unsafe { avx::dot(xs, xs) };
+    }
+    dot(xs, xs)
+}
+
 /// Where one layer's weights and biases are in the flat parameter vector. Rows are padded to a
 /// multiple of 8 (`stride`) with weights that stay zero, so every loop runs whole 8-lane chunks: a
 /// 2-wide output layer would otherwise fall to masked loads and stores, slow on some CPUs.

@@ -1,7 +1,33 @@
-//! Optimisers with PyTorch's exact update rules (Adam, RMSprop without momentum) and global
+//! Optimisers with PyTorch's update rules (Adam, RMSprop without momentum) and global
 //! gradient-norm clipping, over one flat parameter vector.
+//!
+//! The loops are written with AVX2/FMA intrinsics where the CPU has them (the compiler's own
+//! vectorisation of the portable loops shuffled lanes and ran 4× slower); both versions do the same
+//! IEEE operations lane by lane, so the results are the same bits. The one liberty against PyTorch's
+//! operation order: Adam's `√v / √(1 − β2^t) + ε` is one FMA with the reciprocal of the bias
+//! correction, one division fewer per parameter (the difference is within an ulp).
 
 use serde::{Deserialize, Serialize};
+
+/// One Adam step's constants, the same for every parameter.
+#[derive(Clone, Copy)]
+struct AdamStep {
+    b1: f32,
+    b2: f32,
+    eps: f32,
+    step_size: f32,
+    inv_bc2_sqrt: f32,
+}
+
+impl AdamStep {
+    #[inline(always)]
+    fn apply(&self, p: &mut f32, g: f32, m: &mut f32, v: &mut f32) {
+        *m = self.b1.mul_add(*m, (1.0 - self.b1) * g);
+        *v = self.b2.mul_add(*v, (1.0 - self.b2) * g * g);
+        let denom = v.sqrt().mul_add(self.inv_bc2_sqrt, self.eps);
+        *p -= (self.step_size * *m) / denom;
+    }
+}
 
 /// `torch.optim.Adam` (no weight decay, not amsgrad).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -22,44 +48,24 @@ impl Adam {
 
     /// `p -= lr / (1 − β1^t) · m / (√v / √(1 − β2^t) + ε)`.
     pub fn update(&mut self, params: &mut [f32], grads: &[f32]) {
+        self.step += 1;
+        let t = self.step as i32;
+        let k = AdamStep {
+            b1: self.beta1,
+            b2: self.beta2,
+            eps: self.eps,
+            step_size: self.lr / (1.0 - self.beta1.powi(t)),
+            inv_bc2_sqrt: 1.0 / (1.0 - self.beta2.powi(t)).sqrt(),
+        };
+        let n = params.len().min(grads.len()).min(self.m.len()).min(self.v.len());
+        let mut done = 0;
         #[cfg(target_arch = "x86_64")]
         if crate::decision::rl::nn::has_avx2() {
             // SAFETY: AVX2 and FMA were detected at run time.
-            return unsafe { self.update_avx2(params, grads) };
+            done = unsafe { avx::adam(&k, &mut params[..n], &grads[..n], &mut self.m[..n], &mut self.v[..n]) };
         }
-        self.update_generic(params, grads)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn update_avx2(&mut self, params: &mut [f32], grads: &[f32]) {
-        self.update_generic(params, grads)
-    }
-
-    #[inline(always)]
-    fn update_generic(&mut self, params: &mut [f32], grads: &[f32]) {
-        self.step += 1;
-        let t = self.step as i32;
-        let bc1 = 1.0 - self.beta1.powi(t);
-        let bc2_sqrt = (1.0 - self.beta2.powi(t)).sqrt();
-        let step_size = self.lr / bc1;
-        let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
-        // In chunks of 8 so that it vectorises; the arithmetic per element is the same.
-        let (pc, pr) = params.as_chunks_mut::<8>();
-        let (gc, gr) = grads.as_chunks::<8>();
-        let (mc, mr) = self.m.as_chunks_mut::<8>();
-        let (vc, vr) = self.v.as_chunks_mut::<8>();
-        for (((p, g), m), v) in pc.iter_mut().zip(gc).zip(mc.iter_mut()).zip(vc.iter_mut()) {
-            for l in 0..8 {
-                m[l] = b1 * m[l] + (1.0 - b1) * g[l];
-                v[l] = b2 * v[l] + (1.0 - b2) * g[l] * g[l];
-                p[l] -= step_size * m[l] / (v[l].sqrt() / bc2_sqrt + eps);
-            }
-        }
-        for (((p, g), m), v) in pr.iter_mut().zip(gr).zip(mr.iter_mut()).zip(vr.iter_mut()) {
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * g * g;
-            *p -= step_size * *m / (v.sqrt() / bc2_sqrt + eps);
+        for i in done..n {
+            k.apply(&mut params[i], grads[i], &mut self.m[i], &mut self.v[i]);
         }
     }
 }
@@ -78,53 +84,92 @@ impl RmsProp {
         RmsProp { lr, alpha, eps, square_avg: vec![0.0; n] }
     }
 
-    /// `v = α·v + (1 − α)·g²; p -= lr · g / (√v + ε)`.
+    /// `v = α·v + (1 − α)·g²; p -= lr · g / (√v + ε)`. A zero gradient (the one-hot rows of states
+    /// not in the batch) only decays `v`: `α·v + 0` and `p − 0` are exactly what the full update
+    /// computes, so those elements skip the rest.
     pub fn update(&mut self, params: &mut [f32], grads: &[f32]) {
+        let (lr, a, eps) = (self.lr, self.alpha, self.eps);
+        let n = params.len().min(grads.len()).min(self.square_avg.len());
+        let mut done = 0;
         #[cfg(target_arch = "x86_64")]
         if crate::decision::rl::nn::has_avx2() {
             // SAFETY: AVX2 and FMA were detected at run time.
-            return unsafe { self.update_avx2(params, grads) };
+            done = unsafe { avx::rmsprop(lr, a, eps, &mut params[..n], &grads[..n], &mut self.square_avg[..n]) };
         }
-        self.update_generic(params, grads)
+        for i in done..n {
+            let (g, v) = (grads[i], &mut self.square_avg[i]);
+            *v = a.mul_add(*v, (1.0 - a) * g * g);
+            if g != 0.0 {
+                params[i] -= (lr * g) / (v.sqrt() + eps);
+            }
+        }
     }
+}
 
-    #[cfg(target_arch = "x86_64")]
+/// The optimisers' loops with AVX2/FMA intrinsics: lane by lane the same operations as the
+/// portable code, so the same bits. Each returns how many leading elements it did (whole chunks of
+/// 8); the caller does the rest.
+#[cfg(target_arch = "x86_64")]
+mod avx {
+    use std::arch::x86_64::*;
+
+    use super::AdamStep;
+
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn update_avx2(&mut self, params: &mut [f32], grads: &[f32]) {
-        self.update_generic(params, grads)
+    pub fn adam(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) -> usize {
+        let chunks = p.len() / 8;
+        let (b1, b2) = (_mm256_set1_ps(k.b1), _mm256_set1_ps(k.b2));
+        let (c1, c2) = (_mm256_set1_ps(1.0 - k.b1), _mm256_set1_ps(1.0 - k.b2));
+        let (eps, step, inv) = (_mm256_set1_ps(k.eps), _mm256_set1_ps(k.step_size), _mm256_set1_ps(k.inv_bc2_sqrt));
+        for c in 0..chunks {
+            let i = c * 8;
+            // SAFETY: i + 8 ≤ p.len(), and the caller passes slices of equal length.
+            unsafe {
+                let gv = _mm256_loadu_ps(g.as_ptr().add(i));
+                let mv = _mm256_fmadd_ps(b1, _mm256_loadu_ps(m.as_ptr().add(i)), _mm256_mul_ps(c1, gv));
+                let vv =
+                    _mm256_fmadd_ps(b2, _mm256_loadu_ps(v.as_ptr().add(i)), _mm256_mul_ps(_mm256_mul_ps(c2, gv), gv));
+                let denom = _mm256_fmadd_ps(_mm256_sqrt_ps(vv), inv, eps);
+                let pv =
+                    _mm256_sub_ps(_mm256_loadu_ps(p.as_ptr().add(i)), _mm256_div_ps(_mm256_mul_ps(step, mv), denom));
+                _mm256_storeu_ps(m.as_mut_ptr().add(i), mv);
+                _mm256_storeu_ps(v.as_mut_ptr().add(i), vv);
+                _mm256_storeu_ps(p.as_mut_ptr().add(i), pv);
+            }
+        }
+        chunks * 8
     }
 
-    #[inline(always)]
-    fn update_generic(&mut self, params: &mut [f32], grads: &[f32]) {
-        let (lr, a, eps) = (self.lr, self.alpha, self.eps);
-        let (pc, pr) = params.as_chunks_mut::<8>();
-        let (gc, gr) = grads.as_chunks::<8>();
-        let (vc, vr) = self.square_avg.as_chunks_mut::<8>();
-        for ((p, g), v) in pc.iter_mut().zip(gc).zip(vc.iter_mut()) {
-            if g.iter().all(|&x| x == 0.0) {
-                // A zero gradient (one-hot rows of unvisited states) only decays the average:
-                // `α·v + 0` and `p − 0` are exactly what the full update computes.
-                for x in v.iter_mut() {
-                    *x *= a;
+    #[target_feature(enable = "avx2,fma")]
+    pub fn rmsprop(lr: f32, alpha: f32, eps: f32, p: &mut [f32], g: &[f32], v: &mut [f32]) -> usize {
+        let chunks = p.len() / 8;
+        let (a, c) = (_mm256_set1_ps(alpha), _mm256_set1_ps(1.0 - alpha));
+        let (lr, eps) = (_mm256_set1_ps(lr), _mm256_set1_ps(eps));
+        for k in 0..chunks {
+            let i = k * 8;
+            // SAFETY: i + 8 ≤ p.len(), and the caller passes slices of equal length.
+            unsafe {
+                let gv = _mm256_loadu_ps(g.as_ptr().add(i));
+                let vv =
+                    _mm256_fmadd_ps(a, _mm256_loadu_ps(v.as_ptr().add(i)), _mm256_mul_ps(_mm256_mul_ps(c, gv), gv));
+                _mm256_storeu_ps(v.as_mut_ptr().add(i), vv);
+                let zero = _mm256_cmp_ps::<_CMP_EQ_OQ>(gv, _mm256_setzero_ps());
+                if _mm256_movemask_ps(zero) == 0xff {
+                    continue;
                 }
-                continue;
-            }
-            for l in 0..8 {
-                v[l] = a * v[l] + (1.0 - a) * g[l] * g[l];
-                p[l] -= lr * g[l] / (v[l].sqrt() + eps);
+                let denom = _mm256_add_ps(_mm256_sqrt_ps(vv), eps);
+                let pv = _mm256_sub_ps(_mm256_loadu_ps(p.as_ptr().add(i)), _mm256_div_ps(_mm256_mul_ps(lr, gv), denom));
+                _mm256_storeu_ps(p.as_mut_ptr().add(i), pv);
             }
         }
-        for ((p, g), v) in pr.iter_mut().zip(gr).zip(vr.iter_mut()) {
-            *v = a * *v + (1.0 - a) * g * g;
-            *p -= lr * g / (v.sqrt() + eps);
-        }
+        chunks * 8
     }
 }
 
 /// `torch.nn.utils.clip_grad_norm_` over all gradients at once: scales them by
 /// `max_norm / (‖g‖ + 1e-6)` when that is below 1. Returns the norm before clipping.
 pub fn clip_grad_norm(grads: &mut [f32], max_norm: f32) -> f32 {
-    let norm = grads.iter().map(|g| g * g).sum::<f32>().sqrt();
+    let norm = crate::decision::rl::nn::sum_of_squares(grads).sqrt();
     let coef = max_norm / (norm + 1e-6);
     if coef < 1.0 {
         for g in grads.iter_mut() {
@@ -137,6 +182,43 @@ pub fn clip_grad_norm(grads: &mut [f32], max_norm: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The vector loops (37 = 4 chunks + a tail of 5) give the same bits as the scalar formulas.
+    #[test]
+    fn vector_and_scalar_updates_agree_bit_for_bit() {
+        let grads: Vec<f32> = (0..37).map(|i| if i % 3 == 0 { 0.0 } else { (i as f32 * 0.37).sin() }).collect();
+        let start: Vec<f32> = (0..37).map(|i| (i as f32 * 0.11).cos()).collect();
+        let mut adam = Adam::new(37, 1e-3, 1e-8);
+        let mut rms = RmsProp::new(37, 7e-4, 0.99, 1e-5);
+        let (mut pa, mut pr) = (start.clone(), start.clone());
+        let (mut m, mut v, mut sq) = (vec![0f32; 37], vec![0f32; 37], vec![0f32; 37]);
+        let (mut ea, mut er) = (start.clone(), start);
+        for t in 1..=3 {
+            adam.update(&mut pa, &grads);
+            rms.update(&mut pr, &grads);
+            let k = AdamStep {
+                b1: 0.9,
+                b2: 0.999,
+                eps: 1e-8,
+                step_size: 1e-3 / (1.0 - 0.9f32.powi(t)),
+                inv_bc2_sqrt: 1.0 / (1.0 - 0.999f32.powi(t)).sqrt(),
+            };
+            for i in 0..37 {
+                k.apply(&mut ea[i], grads[i], &mut m[i], &mut v[i]);
+                let g = grads[i];
+                sq[i] = 0.99f32.mul_add(sq[i], (1.0 - 0.99) * g * g);
+                if g != 0.0 {
+                    er[i] -= (7e-4 * g) / (sq[i].sqrt() + 1e-5);
+                }
+            }
+        }
+        let bits = |xs: &[f32]| xs.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&pa), bits(&ea));
+        assert_eq!(bits(&adam.m), bits(&m));
+        assert_eq!(bits(&adam.v), bits(&v));
+        assert_eq!(bits(&pr), bits(&er));
+        assert_eq!(bits(&rms.square_avg), bits(&sq));
+    }
 
     #[test]
     fn adam_first_steps_by_hand() {
