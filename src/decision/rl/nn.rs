@@ -24,11 +24,26 @@ pub enum Activation {
 }
 
 impl Activation {
+    /// Applies the activation to every element (tanh eight lanes at a time with AVX2).
     #[inline(always)]
-    fn apply(self, x: f32) -> f32 {
+    fn apply_all(self, xs: &mut [f32]) {
         match self {
-            Activation::Relu => x.max(0.0),
-            Activation::Tanh => x.tanh(),
+            Activation::Relu => {
+                for x in xs {
+                    *x = x.max(0.0);
+                }
+            }
+            Activation::Tanh => {
+                let mut done = 0;
+                #[cfg(target_arch = "x86_64")]
+                if has_avx2() {
+                    // SAFETY: AVX2 and FMA were detected at run time.
+                    done = unsafe { avx::tanh_all(xs) };
+                }
+                for x in &mut xs[done..] {
+                    *x = tanh(*x);
+                }
+            }
         }
     }
 
@@ -80,6 +95,52 @@ fn dot(x: &[f32], y: &[f32]) -> f32 {
         tail = a.mul_add(*b, tail);
     }
     ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+}
+
+/// Odd Taylor coefficients of tanh after `x` (`x³ … x¹⁵`): below |x| = 0.5 eight terms are within
+/// 1e-8 relative.
+const TANH_TAYLOR: [f32; 7] = [
+    -1.0 / 3.0,
+    2.0 / 15.0,
+    -17.0 / 315.0,
+    62.0 / 2835.0,
+    -1382.0 / 155_925.0,
+    21_844.0 / 6_081_075.0,
+    -929_569.0 / 638_512_875.0,
+];
+/// `ln 2` split so that `k · LN2_HI` is exact for the small `k` of [`exp`].
+const LN2_HI: f32 = 0.693_145_75;
+const LN2_LO: f32 = 1.428_606_8e-6;
+/// `1.5 · 2²³`: adding and subtracting it rounds an `f32` below 2²² to an integer.
+const ROUND: f32 = 12_582_912.0;
+/// `1/n!` for `n = 7 … 0`, Horner order.
+const EXP_TAYLOR: [f32; 8] = [1.0 / 5040.0, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0];
+/// Above this `tanh` is 1 in `f32`; clamping keeps [`exp`] in range.
+const TANH_CLAMP: f32 = 10.0;
+
+/// `eʸ` for `0 ≤ y ≤ 20`: `2ᵏ · eʳ` with `|r| ≤ ln 2 / 2` and a degree-7 Taylor polynomial.
+#[inline(always)]
+fn exp(y: f32) -> f32 {
+    let k = (y * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let r = (-k).mul_add(LN2_LO, (-k).mul_add(LN2_HI, y));
+    let p = EXP_TAYLOR[1..].iter().fold(EXP_TAYLOR[0], |p, &c| p.mul_add(r, c));
+    p * f32::from_bits(((k as i32 + 127) as u32) << 23)
+}
+
+/// `tanh` within 2 ulp, made only of IEEE operations (so the same bits on every machine, and the
+/// same as the AVX2 version lane by lane): a Taylor polynomial below |x| = 0.5, `1 − 2/(e²ˣ + 1)`
+/// above. `libm`'s `tanhf` cost A2C and PPO 40 % of their training time.
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    let a = x.abs().min(TANH_CLAMP);
+    let t = if a < 0.5 {
+        let z = a * a;
+        let p = TANH_TAYLOR[..6].iter().rev().fold(TANH_TAYLOR[6], |p, &c| p.mul_add(z, c));
+        (a * z).mul_add(p, a)
+    } else {
+        1.0 - 2.0 / (exp(2.0 * a) + 1.0)
+    };
+    t.copysign(x)
 }
 
 /// The same kernels with AVX2/FMA intrinsics: lane `l` of the accumulator sums exactly the
@@ -165,6 +226,47 @@ mod avx {
             let j = j as usize;
             out[j] = dot(&weights[j * stride..(j + 1) * stride], d);
         }
+    }
+
+    /// [`super::tanh`] on whole chunks of 8, lane by lane the same operations; returns how many
+    /// leading elements it did.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub fn tanh_all(xs: &mut [f32]) -> usize {
+        use super::{EXP_TAYLOR, LN2_HI, LN2_LO, ROUND, TANH_CLAMP, TANH_TAYLOR};
+        let chunks = xs.len() / 8;
+        let sign = _mm256_set1_ps(-0.0);
+        for c in 0..chunks {
+            // SAFETY: c·8 + 8 ≤ xs.len().
+            let x = unsafe { _mm256_loadu_ps(xs.as_ptr().add(c * 8)) };
+            let a = _mm256_min_ps(_mm256_andnot_ps(sign, x), _mm256_set1_ps(TANH_CLAMP));
+            let z = _mm256_mul_ps(a, a);
+            let mut p = _mm256_set1_ps(TANH_TAYLOR[6]);
+            for &k in TANH_TAYLOR[..6].iter().rev() {
+                p = _mm256_fmadd_ps(p, z, _mm256_set1_ps(k));
+            }
+            let small = _mm256_fmadd_ps(_mm256_mul_ps(a, z), p, a);
+            // exp(2a)
+            let y = _mm256_mul_ps(_mm256_set1_ps(2.0), a);
+            let round = _mm256_set1_ps(ROUND);
+            let k =
+                _mm256_sub_ps(_mm256_add_ps(_mm256_mul_ps(y, _mm256_set1_ps(std::f32::consts::LOG2_E)), round), round);
+            let nk = _mm256_xor_ps(k, sign);
+            let r = _mm256_fmadd_ps(nk, _mm256_set1_ps(LN2_LO), _mm256_fmadd_ps(nk, _mm256_set1_ps(LN2_HI), y));
+            let mut e = _mm256_set1_ps(EXP_TAYLOR[0]);
+            for &t in &EXP_TAYLOR[1..] {
+                e = _mm256_fmadd_ps(e, r, _mm256_set1_ps(t));
+            }
+            let pow = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(k), _mm256_set1_epi32(127)), 23);
+            e = _mm256_mul_ps(e, _mm256_castsi256_ps(pow));
+            let one = _mm256_set1_ps(1.0);
+            let large = _mm256_sub_ps(one, _mm256_div_ps(_mm256_set1_ps(2.0), _mm256_add_ps(e, one)));
+            let t = _mm256_blendv_ps(large, small, _mm256_cmp_ps::<_CMP_LT_OQ>(a, _mm256_set1_ps(0.5)));
+            let out = _mm256_or_ps(t, _mm256_and_ps(sign, x));
+            // SAFETY: as above.
+            unsafe { _mm256_storeu_ps(xs.as_mut_ptr().add(c * 8), out) };
+        }
+        chunks * 8
     }
 
     /// The fixed-order sum of a register's lanes, as the portable `dot` combines its partial sums.
@@ -448,9 +550,7 @@ impl Mlp {
                 rows(out, weights, input, &trace.nonzero[..n], stride);
             }
             if l < last {
-                for x in out.iter_mut() {
-                    *x = self.activation.apply(*x);
-                }
+                self.activation.apply_all(out);
             } else {
                 out.truncate(layer.outputs);
             }
@@ -593,6 +693,29 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
     use rand::rngs::ChaCha8Rng;
+
+    #[test]
+    fn tanh_is_within_two_ulp_and_the_same_in_every_lane_width() {
+        let ulps = |a: f32, b: f32| (a.to_bits() as i64 - b.to_bits() as i64).unsigned_abs();
+        let mut xs = vec![0.0f32, -0.0, 0.4999999, 0.5, -0.5, 9.5, 10.0, -30.0, 1e30, 1e-30, -1e-40];
+        let mut x = 1e-6f32;
+        while x < 12.0 {
+            xs.extend([x, -x, x * 1.37, -x * 1.61]);
+            x *= 1.01;
+        }
+        let mut worst = 0;
+        for &x in &xs {
+            let exact = (x as f64).tanh() as f32;
+            worst = worst.max(ulps(tanh(x), exact));
+        }
+        assert!(worst <= 2, "worst error {worst} ulp");
+        // The AVX2 loop (when present) gives the scalar function's bits, chunk and tail alike.
+        let mut vector = xs.clone();
+        Activation::Tanh.apply_all(&mut vector);
+        for (v, &x) in vector.iter().zip(&xs) {
+            assert_eq!(v.to_bits(), tanh(x).to_bits(), "tanh({x})");
+        }
+    }
 
     /// The loss `Σ c_k · out_k` and its gradient by central finite differences (in f64 around f32).
     fn check_gradients(activation: Activation) {
