@@ -6,7 +6,7 @@
 use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::decision::rl::nn::Backprop;
+use crate::decision::rl::nn::BatchBackprop;
 use crate::decision::rl::optim::{RmsProp, clip_grad_norm};
 use crate::decision::rl::policies::{ActorCritic, Cursor, Evaluation};
 use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, sample_categorical, softmax};
@@ -113,7 +113,8 @@ impl Agent for A2c {
         let mut num_timesteps = 0u64;
         let mut evals: Vec<Evaluation> = vec![Evaluation::default(); p.n_steps];
         let mut grads = vec![0f32; self.policy.len()];
-        let mut scratch = Backprop::default();
+        let mut scratch = BatchBackprop::default();
+        let (mut d_logits, mut d_values) = (Vec::new(), Vec::new());
         while num_timesteps < p.timesteps {
             let rollout = self.policy.collect(env, &mut cursor, &mut evals, p.gamma, p.gae_lambda, rng);
             num_timesteps += p.n_steps as u64;
@@ -122,6 +123,8 @@ impl Agent for A2c {
                 normalize(&mut adv);
             }
             grads.fill(0.0);
+            d_logits.clear();
+            d_values.clear();
             let n = rollout.len() as f32;
             for (i, eval) in evals.iter().enumerate() {
                 // The parameters have not changed since the rollout: its forward passes are the
@@ -136,9 +139,11 @@ impl Agent for A2c {
                     ent_coef: p.ent_coef,
                     n,
                 };
-                let (d_logits, d_value) = actor_critic_gradient(eval.logits(), &term);
-                self.policy.backward(eval, &d_logits, d_value, &mut grads, &mut scratch);
+                let (d_l, d_v) = actor_critic_gradient(eval.logits(), &term);
+                d_logits.extend_from_slice(&d_l);
+                d_values.push(d_v);
             }
+            self.policy.backward_batch(&evals, &d_logits, &d_values, &mut grads, &mut scratch);
             clip_grad_norm(&mut grads, p.max_grad_norm);
             self.optim.update(&mut self.policy.params, &grads);
             self.updates += 1;

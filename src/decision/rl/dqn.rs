@@ -10,7 +10,7 @@ use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::decision::rl::buffers::ReplayBuffer;
-use crate::decision::rl::nn::{Activation, Backprop, Init, Mlp, Trace};
+use crate::decision::rl::nn::{Activation, BatchBackprop, Init, Mlp, Trace};
 use crate::decision::rl::optim::{Adam, clip_grad_norm};
 use crate::decision::rl::policies::argmax;
 use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, linear_schedule};
@@ -93,7 +93,9 @@ pub struct Dqn {
 struct Scratch {
     trace: Trace,
     grads: Vec<f32>,
-    back: Backprop,
+    /// One forward pass per minibatch sample.
+    batch: Vec<Trace>,
+    back: BatchBackprop,
     d_out: Vec<f32>,
     /// `max_a Q_target(s, a)` for every state: the target only changes every 10 000 steps.
     target_max: Vec<f32>,
@@ -120,18 +122,19 @@ impl Dqn {
         s.grads.resize(self.params.len(), 0.0);
         let n = self.buffer.len();
         let batch = p.batch_size as f32;
-        for _ in 0..p.batch_size {
+        let n_out = self.q.n_out();
+        s.batch.resize_with(p.batch_size, Trace::default);
+        s.d_out.clear();
+        s.d_out.resize(p.batch_size * n_out, 0.0);
+        for (k, trace) in s.batch.iter_mut().enumerate() {
             let (obs, action, reward, next, done) = self.buffer.get(rng.random_range(0..n));
             let target = reward + if done { 0.0 } else { p.gamma * s.target_max[next] };
-            self.q.forward(&self.params, obs, &mut s.trace);
-            let x = s.trace.output()[action] - target;
+            self.q.forward(&self.params, obs, trace);
+            let x = trace.output()[action] - target;
             // Smooth L1 (β = 1), mean over the batch.
-            let g = x.clamp(-1.0, 1.0) / batch;
-            s.d_out.clear();
-            s.d_out.resize(self.q.n_out(), 0.0);
-            s.d_out[action] = g;
-            self.q.backward(&self.params, &s.trace, &s.d_out, &mut s.grads, &mut s.back);
+            s.d_out[k * n_out + action] = x.clamp(-1.0, 1.0) / batch;
         }
+        self.q.backward_batch(&self.params, s.batch.iter(), &s.d_out, &mut s.grads, &mut s.back);
         clip_grad_norm(&mut s.grads, p.max_grad_norm);
         self.optim.update(&mut self.params, &s.grads);
         self.updates += 1;

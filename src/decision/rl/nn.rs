@@ -269,6 +269,24 @@ mod avx {
         chunks * 8
     }
 
+    /// [`super::sum_of_squares`], lane by lane the same.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub fn sum_of_squares(xs: &[f32]) -> f32 {
+        let blocks = xs.len() / 32;
+        let mut acc = [_mm256_setzero_ps(); 4];
+        for b in 0..blocks {
+            for (k, a) in acc.iter_mut().enumerate() {
+                // SAFETY: b·32 + k·8 + 8 ≤ blocks·32 ≤ xs.len().
+                let x = unsafe { _mm256_loadu_ps(xs.as_ptr().add(b * 32 + k * 8)) };
+                *a = _mm256_fmadd_ps(x, x, *a);
+            }
+        }
+        let lanes = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
+        let tail = xs[blocks * 32..].iter().fold(0f32, |t, x| x.mul_add(*x, t));
+        reduce(lanes) + tail
+    }
+
     /// The fixed-order sum of a register's lanes, as the portable `dot` combines its partial sums.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
@@ -314,14 +332,29 @@ pub(crate) fn has_avx2() -> bool {
     *AVX2.get_or_init(|| std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"))
 }
 
-/// `Σ x²` with the network's fixed-order dot product: the same bits with or without AVX2.
+/// `Σ x²` for the gradient norm: four 8-lane accumulators over blocks of 32 (one FMA chain would
+/// wait on its own latency), combined in a fixed order, so the same bits with or without AVX2.
 pub(crate) fn sum_of_squares(xs: &[f32]) -> f32 {
     #[cfg(target_arch = "x86_64")]
     if has_avx2() {
         // SAFETY: AVX2 and FMA were detected at run time.
-        return unsafe { avx::dot(xs, xs) };
+        return unsafe { avx::sum_of_squares(xs) };
     }
-    dot(xs, xs)
+    let (blocks, rest) = xs.as_chunks::<32>();
+    let mut acc = [[0f32; 8]; 4];
+    for block in blocks {
+        for (a, lanes) in acc.iter_mut().zip(block.as_chunks::<8>().0) {
+            for l in 0..8 {
+                a[l] = lanes[l].mul_add(lanes[l], a[l]);
+            }
+        }
+    }
+    let mut lanes = [0f32; 8];
+    for l in 0..8 {
+        lanes[l] = (acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l]);
+    }
+    let tail = rest.iter().fold(0f32, |t, x| x.mul_add(*x, t));
+    ((lanes[0] + lanes[4]) + (lanes[1] + lanes[5])) + ((lanes[2] + lanes[6]) + (lanes[3] + lanes[7])) + tail
 }
 
 /// Where one layer's weights and biases are in the flat parameter vector. Rows are padded to a
@@ -382,6 +415,18 @@ pub struct Trace {
 #[derive(Debug, Clone, Default)]
 pub struct Backprop {
     deltas: Vec<f32>,
+    nonzero: Vec<u32>,
+}
+
+/// Reusable scratch space for [`Mlp::backward_batch`].
+#[derive(Debug, Clone, Default)]
+pub struct BatchBackprop {
+    /// The current layer's deltas, one row of the layer's stride per sample.
+    deltas: Vec<f32>,
+    /// The deltas of the layer below, the same way.
+    below: Vec<f32>,
+    /// The layer's inputs transposed: row `j` holds input `j` of every sample.
+    inputs_t: Vec<f32>,
     nonzero: Vec<u32>,
 }
 
@@ -652,6 +697,165 @@ impl Mlp {
     }
 }
 
+impl Mlp {
+    /// Backward pass for a batch: adds to `grads` the gradients of every sample of `traces`, sample
+    /// `b`'s output gradient being `d_outs[b·n_out..]`. The same sums in the same order as calling
+    /// [`Mlp::backward`] for each sample in turn, so the same bits, but each weight-gradient row
+    /// is summed over the batch in registers and stored once instead of once per sample.
+    pub fn backward_batch<'t, I>(
+        &self,
+        params: &[f32],
+        traces: I,
+        d_outs: &[f32],
+        grads: &mut [f32],
+        scratch: &mut BatchBackprop,
+    ) where
+        I: ExactSizeIterator<Item = &'t Trace> + Clone,
+    {
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2() {
+            // SAFETY: AVX2 was detected at run time.
+            return unsafe { self.backward_batch_avx2(params, traces, d_outs, grads, scratch) };
+        }
+        self.backward_batch_with(
+            params,
+            traces,
+            d_outs,
+            grads,
+            scratch,
+            axpy,
+            |out, weights, input, rows, stride| {
+                for &j in rows {
+                    let j = j as usize;
+                    axpy(out, input[j], &weights[j * stride..(j + 1) * stride]);
+                }
+            },
+            |out, weights, stride, rows, d| {
+                for &j in rows {
+                    let j = j as usize;
+                    out[j] = dot(&weights[j * stride..(j + 1) * stride], &d[..stride]);
+                }
+            },
+        )
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn backward_batch_avx2<'t, I>(
+        &self,
+        params: &[f32],
+        traces: I,
+        d_outs: &[f32],
+        grads: &mut [f32],
+        scratch: &mut BatchBackprop,
+    ) where
+        I: ExactSizeIterator<Item = &'t Trace> + Clone,
+    {
+        self.backward_batch_with(
+            params,
+            traces,
+            d_outs,
+            grads,
+            scratch,
+            |y, a, x| avx::axpy(y, a, x),
+            |out, weights, input, rows, stride| match stride {
+                64 => avx::accumulate_rows::<8>(out, weights, input, rows),
+                8 => avx::accumulate_rows::<1>(out, weights, input, rows),
+                _ => {
+                    for &j in rows {
+                        let j = j as usize;
+                        avx::axpy(out, input[j], &weights[j * stride..(j + 1) * stride]);
+                    }
+                }
+            },
+            |out, weights, stride, rows, d| avx::dot_rows(out, weights, stride, rows, d),
+        )
+    }
+
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn backward_batch_with<'t, I>(
+        &self,
+        params: &[f32],
+        traces: I,
+        d_outs: &[f32],
+        grads: &mut [f32],
+        scratch: &mut BatchBackprop,
+        axpy: impl Fn(&mut [f32], f32, &[f32]),
+        accumulate: impl Fn(&mut [f32], &[f32], &[f32], &[u32], usize),
+        dots: impl Fn(&mut [f32], &[f32], usize, &[u32], &[f32]),
+    ) where
+        I: ExactSizeIterator<Item = &'t Trace> + Clone,
+    {
+        let batch = traces.len();
+        let n_out = self.n_out();
+        let widest = self.layers.iter().map(|l| l.inputs.max(l.stride)).max().unwrap_or(0);
+        let s = scratch;
+        for v in [&mut s.deltas, &mut s.below, &mut s.inputs_t] {
+            if v.len() < batch * widest {
+                v.resize(batch * widest, 0.0);
+            }
+        }
+        if s.nonzero.len() < widest.max(batch) {
+            s.nonzero.resize(widest.max(batch), 0);
+        }
+        let top = self.layers.last().map_or(0, |l| l.stride);
+        let (mut delta, mut below) = (&mut s.deltas, &mut s.below);
+        for b in 0..batch {
+            let row = &mut delta[b * top..(b + 1) * top];
+            row.fill(0.0);
+            row[..n_out].copy_from_slice(&d_outs[b * n_out..(b + 1) * n_out]);
+        }
+        for l in (0..self.layers.len()).rev() {
+            let layer = self.layers[l];
+            let stride = layer.stride;
+            for b in 0..batch {
+                axpy(&mut grads[layer.biases()], 1.0, &delta[b * stride..(b + 1) * stride]);
+            }
+            if l == 0 {
+                for (b, trace) in traces.clone().enumerate() {
+                    let row = layer.offset + trace.obs * stride;
+                    axpy(&mut grads[row..row + stride], 1.0, &delta[b * stride..(b + 1) * stride]);
+                }
+                break;
+            }
+            let weights = &params[layer.weights()];
+            let inputs = layer.inputs;
+            for (b, trace) in traces.clone().enumerate() {
+                let input = &trace.acts[l - 1];
+                let d = &delta[b * stride..(b + 1) * stride];
+                let below_b = &mut below[b * inputs..(b + 1) * inputs];
+                below_b.fill(0.0);
+                let n = nonzero_indices(input, &mut s.nonzero);
+                let rows = &s.nonzero[..n];
+                if layer.outputs < 8 {
+                    for &j in rows {
+                        let w = &weights[j as usize * stride..];
+                        below_b[j as usize] = (0..layer.outputs).fold(0.0f32, |acc, k| w[k].mul_add(d[k], acc));
+                    }
+                } else {
+                    dots(below_b, weights, stride, rows, d);
+                }
+                for &j in rows {
+                    below_b[j as usize] *= self.activation.derivative(input[j as usize]);
+                }
+                for (j, &x) in input[..inputs].iter().enumerate() {
+                    s.inputs_t[j * batch + b] = x;
+                }
+            }
+            let grads_w = &mut grads[layer.weights()];
+            for j in 0..inputs {
+                let column = &s.inputs_t[j * batch..(j + 1) * batch];
+                let n = nonzero_indices(column, &mut s.nonzero);
+                if n > 0 {
+                    accumulate(&mut grads_w[j * stride..(j + 1) * stride], &delta[..], column, &s.nonzero[..n], stride);
+                }
+            }
+            std::mem::swap(&mut delta, &mut below);
+        }
+    }
+}
+
 /// A standard normal sample (Box–Muller), f64.
 fn normal(rng: &mut impl rand::Rng) -> f64 {
     let u1: f64 = 1.0 - rng.random::<f64>();
@@ -714,6 +918,46 @@ mod tests {
         Activation::Tanh.apply_all(&mut vector);
         for (v, &x) in vector.iter().zip(&xs) {
             assert_eq!(v.to_bits(), tanh(x).to_bits(), "tanh({x})");
+        }
+    }
+
+    #[test]
+    fn sum_of_squares_is_exact_on_integers_and_the_same_everywhere() {
+        // 1² + … + 77² = 77·78·155/6, exactly representable: every order gives it.
+        let xs: Vec<f32> = (1..=77).map(|i| i as f32).collect();
+        assert_eq!(sum_of_squares(&xs), 155_155.0);
+        let ys: Vec<f32> = (0..1003).map(|i| (i as f32 * 0.731).sin()).collect();
+        let exact: f64 = ys.iter().map(|&y| f64::from(y) * f64::from(y)).sum();
+        assert!((f64::from(sum_of_squares(&ys)) - exact).abs() < 1e-4);
+    }
+
+    #[test]
+    fn batched_backward_gives_the_bits_of_sample_by_sample() {
+        for activation in [Activation::Relu, Activation::Tanh] {
+            let mut rng = ChaCha8Rng::seed_from_u64(5);
+            let net = Mlp::new(11, &[64, 64], 2, activation, 3);
+            let mut params = vec![0f32; net.end()];
+            net.init(&mut params, Init::PyTorchDefault, &mut rng);
+            let obs = [3usize, 7, 3, 0, 10, 7, 7, 1, 5];
+            let traces: Vec<Trace> = obs
+                .iter()
+                .map(|&o| {
+                    let mut t = Trace::default();
+                    net.forward(&params, o, &mut t);
+                    t
+                })
+                .collect();
+            let d_outs: Vec<f32> = (0..obs.len() * 2).map(|i| ((i as f32) * 0.7).sin() * 0.1).collect();
+            let mut one_by_one = vec![0f32; net.end()];
+            let mut scratch = Backprop::default();
+            for (b, t) in traces.iter().enumerate() {
+                net.backward(&params, t, &d_outs[b * 2..b * 2 + 2], &mut one_by_one, &mut scratch);
+            }
+            let mut batched = vec![0f32; net.end()];
+            net.backward_batch(&params, traces.iter(), &d_outs, &mut batched, &mut BatchBackprop::default());
+            let bits = |xs: &[f32]| xs.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&batched), bits(&one_by_one), "{activation:?}");
+            assert!(batched.iter().filter(|g| **g != 0.0).count() > 1000);
         }
     }
 

@@ -7,7 +7,7 @@ use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::decision::rl::buffers::Rollout;
-use crate::decision::rl::nn::{Activation, Backprop, Init, Mlp, Trace};
+use crate::decision::rl::nn::{Activation, Backprop, BatchBackprop, Init, Mlp, Trace};
 use crate::decision::rl::{OutcomeEnv, sample_categorical, softmax};
 
 /// Where the environment stands between rollouts of one `learn` call.
@@ -84,6 +84,21 @@ impl ActorCritic {
     ) {
         self.actor.backward(&self.params, &eval.actor, d_logits, grads, scratch);
         self.critic.backward(&self.params, &eval.critic, &[d_value], grads, scratch);
+    }
+
+    /// [`ActorCritic::backward`] for a batch: sample `b` has `d_logits[b·n_actions..]` and
+    /// `d_values[b]`. The same bits as sample by sample.
+    pub fn backward_batch(
+        &self,
+        evals: &[Evaluation],
+        d_logits: &[f32],
+        d_values: &[f32],
+        grads: &mut [f32],
+        scratch: &mut BatchBackprop,
+    ) {
+        let n = d_values.len();
+        self.actor.backward_batch(&self.params, evals[..n].iter().map(|e| &e.actor), d_logits, grads, scratch);
+        self.critic.backward_batch(&self.params, evals[..n].iter().map(|e| &e.critic), d_values, grads, scratch);
     }
 
     /// SB3's `collect_rollouts` for A2C and PPO: `evals.len()` steps with actions sampled from the

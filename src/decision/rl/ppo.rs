@@ -7,7 +7,7 @@ use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::decision::rl::a2c::{LossTerm, actor_critic_gradient, normalize};
-use crate::decision::rl::nn::Backprop;
+use crate::decision::rl::nn::BatchBackprop;
 use crate::decision::rl::optim::{Adam, clip_grad_norm};
 use crate::decision::rl::policies::{ActorCritic, Cursor, Evaluation};
 use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, sample_categorical, softmax};
@@ -94,7 +94,8 @@ impl Agent for Ppo {
         let mut num_timesteps = 0u64;
         let mut rollout_evals: Vec<Evaluation> = vec![Evaluation::default(); p.n_steps];
         let mut grads = vec![0f32; self.policy.len()];
-        let mut scratch = Backprop::default();
+        let mut scratch = BatchBackprop::default();
+        let (mut d_logits, mut d_values) = (Vec::new(), Vec::new());
         let mut indices: Vec<usize> = (0..p.n_steps).collect();
         let mut batch_evals: Vec<Evaluation> = vec![Evaluation::default(); p.batch_size];
         while num_timesteps < p.timesteps {
@@ -108,6 +109,8 @@ impl Agent for Ppo {
                         normalize(&mut adv);
                     }
                     grads.fill(0.0);
+                    d_logits.clear();
+                    d_values.clear();
                     let n = batch.len() as f32;
                     for (k, &i) in batch.iter().enumerate() {
                         let e = &mut batch_evals[k];
@@ -126,9 +129,11 @@ impl Agent for Ppo {
                             ent_coef: p.ent_coef,
                             n,
                         };
-                        let (d_logits, d_value) = actor_critic_gradient(e.logits(), &term);
-                        self.policy.backward(e, &d_logits, d_value, &mut grads, &mut scratch);
+                        let (d_l, d_v) = actor_critic_gradient(e.logits(), &term);
+                        d_logits.extend_from_slice(&d_l);
+                        d_values.push(d_v);
                     }
+                    self.policy.backward_batch(&batch_evals, &d_logits, &d_values, &mut grads, &mut scratch);
                     clip_grad_norm(&mut grads, p.max_grad_norm);
                     self.optim.update(&mut self.policy.params, &grads);
                     self.updates += 1;
