@@ -5,6 +5,52 @@ use base64::Engine as _;
 use base64::engine::general_purpose::STANDARD as B64;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
+/// The distinct observations of a minibatch, in order of first appearance. The networks are
+/// functions of the observation alone, so a minibatch needs one forward and one backward pass per
+/// distinct observation — with its samples' output gradients summed — not one per sample: the
+/// same gradient up to the order of the additions, with ≈ 20–30 % fewer passes on the study's
+/// 81 points.
+#[derive(Debug, Clone, Default)]
+pub struct Distinct {
+    slot: Vec<u32>,
+    pub obs: Vec<usize>,
+}
+
+impl Distinct {
+    const NONE: u32 = u32::MAX;
+
+    /// Forgets the last minibatch.
+    pub fn clear(&mut self) {
+        for &o in &self.obs {
+            self.slot[o] = Self::NONE;
+        }
+        self.obs.clear();
+    }
+
+    /// The slot of `obs`, and whether it is new.
+    pub fn insert(&mut self, obs: usize) -> (usize, bool) {
+        if self.slot.len() <= obs {
+            self.slot.resize(obs + 1, Self::NONE);
+        }
+        match self.slot[obs] {
+            Self::NONE => {
+                self.slot[obs] = self.obs.len() as u32;
+                self.obs.push(obs);
+                (self.obs.len() - 1, true)
+            }
+            s => (s as usize, false),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.obs.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.obs.is_empty()
+    }
+}
+
 /// Transitions `(obs, action, reward, next_obs, done)`, overwritten oldest first once full.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct ReplayBuffer {
@@ -163,6 +209,18 @@ impl Rollout {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn distinct_observations_get_slots_in_order_of_first_appearance() {
+        let mut d = Distinct::default();
+        let slots: Vec<(usize, bool)> = [5, 2, 5, 9, 2].iter().map(|&o| d.insert(o)).collect();
+        assert_eq!(slots, [(0, true), (1, true), (0, false), (2, true), (1, false)]);
+        assert_eq!(d.obs, [5, 2, 9]);
+        d.clear();
+        assert!(d.is_empty());
+        assert_eq!(d.insert(9), (0, true));
+        assert_eq!(d.insert(5), (1, true));
+    }
 
     #[test]
     fn replay_buffer_wraps_and_round_trips() {

@@ -9,7 +9,7 @@ use rand::RngExt;
 use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::decision::rl::buffers::ReplayBuffer;
+use crate::decision::rl::buffers::{Distinct, ReplayBuffer};
 use crate::decision::rl::nn::{Activation, BatchBackprop, Init, Mlp, Trace};
 use crate::decision::rl::optim::{Adam, clip_grad_norm};
 use crate::decision::rl::policies::argmax;
@@ -93,8 +93,9 @@ pub struct Dqn {
 struct Scratch {
     trace: Trace,
     grads: Vec<f32>,
-    /// One forward pass per minibatch sample.
+    /// One forward pass per distinct observation of the minibatch.
     batch: Vec<Trace>,
+    distinct: Distinct,
     back: BatchBackprop,
     d_out: Vec<f32>,
     /// `max_a Q_target(s, a)` for every state: the target only changes every 10 000 steps.
@@ -123,18 +124,25 @@ impl Dqn {
         let n = self.buffer.len();
         let batch = p.batch_size as f32;
         let n_out = self.q.n_out();
-        s.batch.resize_with(p.batch_size, Trace::default);
+        s.distinct.clear();
         s.d_out.clear();
-        s.d_out.resize(p.batch_size * n_out, 0.0);
-        for (k, trace) in s.batch.iter_mut().enumerate() {
+        for _ in 0..p.batch_size {
             let (obs, action, reward, next, done) = self.buffer.get(rng.random_range(0..n));
             let target = reward + if done { 0.0 } else { p.gamma * s.target_max[next] };
-            self.q.forward(&self.params, obs, trace);
-            let x = trace.output()[action] - target;
+            let (slot, new) = s.distinct.insert(obs);
+            if new {
+                if s.batch.len() <= slot {
+                    s.batch.push(Trace::default());
+                }
+                self.q.forward(&self.params, obs, &mut s.batch[slot]);
+                s.d_out.resize((slot + 1) * n_out, 0.0);
+            }
+            let x = s.batch[slot].output()[action] - target;
             // Smooth L1 (β = 1), mean over the batch.
-            s.d_out[k * n_out + action] = x.clamp(-1.0, 1.0) / batch;
+            s.d_out[slot * n_out + action] += x.clamp(-1.0, 1.0) / batch;
         }
-        self.q.backward_batch(&self.params, s.batch.iter(), &s.d_out, &mut s.grads, &mut s.back);
+        let traces = s.batch[..s.distinct.len()].iter();
+        self.q.backward_batch(&self.params, traces, &s.d_out, &mut s.grads, &mut s.back);
         clip_grad_norm(&mut s.grads, p.max_grad_norm);
         self.optim.update(&mut self.params, &s.grads);
         self.updates += 1;

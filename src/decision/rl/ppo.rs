@@ -7,6 +7,7 @@ use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::decision::rl::a2c::{LossTerm, actor_critic_gradient, normalize};
+use crate::decision::rl::buffers::Distinct;
 use crate::decision::rl::nn::BatchBackprop;
 use crate::decision::rl::optim::{Adam, clip_grad_norm};
 use crate::decision::rl::policies::{ActorCritic, Cursor, Evaluation};
@@ -97,7 +98,9 @@ impl Agent for Ppo {
         let mut scratch = BatchBackprop::default();
         let (mut d_logits, mut d_values) = (Vec::new(), Vec::new());
         let mut indices: Vec<usize> = (0..p.n_steps).collect();
-        let mut batch_evals: Vec<Evaluation> = vec![Evaluation::default(); p.batch_size];
+        // One evaluation per distinct observation of a minibatch.
+        let mut batch_evals: Vec<Evaluation> = Vec::new();
+        let mut distinct = Distinct::default();
         while num_timesteps < p.timesteps {
             let rollout = self.policy.collect(env, &mut cursor, &mut rollout_evals, p.gamma, p.gae_lambda, rng);
             num_timesteps += p.n_steps as u64;
@@ -109,12 +112,21 @@ impl Agent for Ppo {
                         normalize(&mut adv);
                     }
                     grads.fill(0.0);
+                    distinct.clear();
                     d_logits.clear();
                     d_values.clear();
                     let n = batch.len() as f32;
                     for (k, &i) in batch.iter().enumerate() {
-                        let e = &mut batch_evals[k];
-                        self.policy.evaluate(rollout.obs[i], e);
+                        let (slot, new) = distinct.insert(rollout.obs[i]);
+                        if new {
+                            if batch_evals.len() <= slot {
+                                batch_evals.push(Evaluation::default());
+                            }
+                            self.policy.evaluate(rollout.obs[i], &mut batch_evals[slot]);
+                            d_logits.resize((slot + 1) * 2, 0.0);
+                            d_values.push(0.0);
+                        }
+                        let e = &batch_evals[slot];
                         let (_, log_probs) = softmax(e.logits());
                         let a = rollout.actions[i];
                         let ratio = (log_probs[a] - rollout.log_probs[i]).exp();
@@ -130,10 +142,13 @@ impl Agent for Ppo {
                             n,
                         };
                         let (d_l, d_v) = actor_critic_gradient(e.logits(), &term);
-                        d_logits.extend_from_slice(&d_l);
-                        d_values.push(d_v);
+                        for (d, g) in d_logits[slot * 2..slot * 2 + 2].iter_mut().zip(&d_l) {
+                            *d += g;
+                        }
+                        d_values[slot] += d_v;
                     }
-                    self.policy.backward_batch(&batch_evals, &d_logits, &d_values, &mut grads, &mut scratch);
+                    let evals = &batch_evals[..distinct.len()];
+                    self.policy.backward_batch(evals, &d_logits, &d_values, &mut grads, &mut scratch);
                     clip_grad_norm(&mut grads, p.max_grad_norm);
                     self.optim.update(&mut self.policy.params, &grads);
                     self.updates += 1;
