@@ -47,6 +47,18 @@ impl Activation {
         }
     }
 
+    /// `delta[j] *= f'(x_j)` given the outputs `ys`, for a `delta` that is zero wherever `ys` is: for
+    /// ReLU every non-zero output has derivative 1, so there is nothing to do; for tanh a dense,
+    /// vectorised loop (`0 · (1 − 0²)` leaves the zeros as they are).
+    #[inline(always)]
+    fn scale_by_derivative(self, delta: &mut [f32], ys: &[f32]) {
+        if self == Activation::Tanh {
+            for (d, &y) in delta.iter_mut().zip(ys) {
+                *d *= 1.0 - y * y;
+            }
+        }
+    }
+
     /// Derivative, from the activation's output.
     #[inline(always)]
     fn derivative(self, y: f32) -> f32 {
@@ -836,9 +848,7 @@ impl Mlp {
                 } else {
                     dots(below_b, weights, stride, rows, d);
                 }
-                for &j in rows {
-                    below_b[j as usize] *= self.activation.derivative(input[j as usize]);
-                }
+                self.activation.scale_by_derivative(below_b, input);
                 for (j, &x) in input[..inputs].iter().enumerate() {
                     s.inputs_t[j * batch + b] = x;
                 }
