@@ -374,3 +374,111 @@ fn temporary_rejections_and_a_lossy_link_still_complete_the_mission() {
         .count();
     assert_eq!(rejected, 2);
 }
+
+/// Simulated time of the first arming in a track.
+fn armed_at(flown: &[Value]) -> f64 {
+    flown.iter().find(|e| e["event"] == "arm").expect("armed")["t"].as_f64().unwrap()
+}
+
+/// Movement commands (targets, repositions, RTL) after simulated time `t`.
+fn movement_after(flown: &[Value], t: f64) -> Vec<&Value> {
+    flown
+        .iter()
+        .filter(|e| e["t"].as_f64().unwrap_or(0.0) > t)
+        .filter(|e| e["event"] == "goto" || e["event"] == "rtl" || e["command"] == "MAV_CMD_DO_REPOSITION")
+        .collect()
+}
+
+#[test]
+fn an_unexpected_disarm_aborts_and_the_agent_takes_no_control_back() {
+    let (out, flown, dir) = fly_with_faults("ardupilot", &["--disarm-at", "40"], "");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("control taken away: the vehicle disarmed"), "{err}");
+    let disarmed = flown.iter().find(|e| e["event"] == "disarm").expect("disarmed")["t"].as_f64().unwrap();
+    assert!(movement_after(&flown, disarmed).is_empty(), "commanded after the disarm");
+    let log = mission_log(dir.path());
+    assert!(log[0]["aborted"].as_str().unwrap().contains("the vehicle disarmed"), "{}", log[0]);
+    assert!(!log[0]["aborted"].as_str().unwrap().contains("abort action"), "no abort action when hands off");
+}
+
+#[test]
+fn a_critical_system_status_aborts_the_mission() {
+    let (out, flown, dir) = fly_with_faults("px4", &["--critical-at", "40"], "");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("control taken away: system status Some(MAV_STATE_CRITICAL)"), "{err}");
+    // The next heartbeat says so (1 simulated second) and the agent polls at telemetry rate.
+    let noticed = armed_at(&flown) + 40.0 + 1.0 + 1.0 * SPEEDUP;
+    assert!(movement_after(&flown, noticed).is_empty(), "commanded after the critical status");
+    assert!(mission_log(dir.path())[0]["aborted"].as_str().unwrap().contains("MAV_STATE_CRITICAL"));
+}
+
+#[test]
+fn unsupported_and_failed_commands_abort_the_step_with_the_autopilots_answer() {
+    // Before take-off: the mission never leaves the ground.
+    let (out, flown, _dir) = fly_with_faults("px4", &["--deny", "MAV_CMD_NAV_TAKEOFF:UNSUPPORTED"], "");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("take off: MAV_CMD_NAV_TAKEOFF: MAV_RESULT_UNSUPPORTED"), "{err}");
+    let tries = flown.iter().filter(|e| e["command"] == "MAV_CMD_NAV_TAKEOFF").count();
+    assert_eq!(tries, 1, "a final answer is not retried");
+    // In the air: the step fails, the mission is given up and the abort action (RTL) flies home.
+    let (out, flown, dir) = fly_with_faults("ardupilot", &["--deny", "MAV_CMD_DO_CHANGE_SPEED:FAILED"], "");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("MAV_CMD_DO_CHANGE_SPEED: MAV_RESULT_FAILED"), "{err}");
+    assert!(flown.iter().any(|e| e["event"] == "mode" && e["mode"] == "RTL"), "abort action flown");
+    assert!(mission_log(dir.path())[0]["aborted"].as_str().unwrap().contains("(abort action: rtl)"));
+}
+
+#[test]
+fn an_unanswered_command_is_resent_a_bounded_number_of_times() {
+    let config = "command_timeout_s = 0.2\ncommand_retries = 3";
+    let (out, flown, _dir) = fly_with_faults("px4", &["--ignore", "MAV_CMD_NAV_TAKEOFF"], config);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no COMMAND_ACK for MAV_CMD_NAV_TAKEOFF after 4 tries"), "{err}");
+    let ignored = flown.iter().filter(|e| e["event"] == "command_ignored").count();
+    assert_eq!(ignored, 4, "one send and three resends");
+}
+
+#[test]
+fn hostile_traffic_on_the_link_changes_nothing() {
+    // Bad checksums, unknown message ids, and heartbeats, positions, acknowledgements and
+    // emergencies from another system and from another component of the vehicle.
+    let (out, flown, _dir) = fly_with_faults("ardupilot", &["--junk"], "system_id = 1");
+    let m = summaries(&out);
+    assert_eq!((m[0]["goes"].as_u64(), m[0]["returns"].as_u64()), (Some(9), Some(1)));
+    assert_broke_off_flew_back_acted_and_went_on(&flown);
+}
+
+#[test]
+fn mission_start_from_another_system_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let mock = start_mock(dir.path(), "px4", &["--send-mission-start", "0.3", "--gcs-system-id", "200"]);
+    let config = write_config(dir.path(), "start = \"mission-start\"\ngcs_system_id = 255");
+    let mut child = Command::new(AGENT)
+        .args(agent_args(&mock, &config, &dir.path().join("state"), "stay"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let ack = loop {
+        if let Some(ack) = track(&mock).into_iter().find(|e| e["event"] == "mission_start_ack") {
+            break ack;
+        }
+        assert!(Instant::now() < deadline, "the mission start was never answered");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert_eq!(ack["result"], "MAV_RESULT_DENIED");
+    // Still waiting, and nothing flown.
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(child.try_wait().unwrap().is_none(), "the agent is still waiting for a valid start");
+    let _ = child.kill();
+    let out = child.wait_with_output().unwrap();
+    assert!(!track(&mock).iter().any(|e| e["event"] == "arm"), "armed on a refused start");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("mission start from an unknown system ignored"), "{err}");
+}

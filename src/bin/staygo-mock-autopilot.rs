@@ -51,6 +51,21 @@ struct Cli {
     /// Switch mode as a pilot would: AT:MODE, simulated seconds after first arming.
     #[arg(long, value_parser = Faults::parse_mode_change)]
     mode_change: Vec<mock::faults::ModeChange>,
+    /// Never answer this command: MAV_CMD_…
+    #[arg(long, value_parser = Faults::parse_ignore)]
+    ignore: Vec<mock::faults::Ignore>,
+    /// Disarm by itself (a motor failure) at AT simulated seconds after first arming.
+    #[arg(long, value_parser = Faults::parse_at)]
+    disarm_at: Vec<mock::faults::At>,
+    /// Report system status CRITICAL from AT simulated seconds after first arming.
+    #[arg(long, value_parser = Faults::parse_at)]
+    critical_at: Vec<mock::faults::At>,
+    /// Send hostile traffic with every heartbeat: bad frames and messages from other systems.
+    #[arg(long)]
+    junk: bool,
+    /// The system id the mock's ground station sends MAV_CMD_MISSION_START from.
+    #[arg(long, default_value_t = mock::GCS_SYSTEM)]
+    gcs_system_id: u8,
     /// Act as the ground station too: send MAV_CMD_MISSION_START this many seconds after the
     /// companion's first heartbeat.
     #[arg(long)]
@@ -100,6 +115,10 @@ fn run(cli: Cli) -> Result<(), String> {
     faults.deny.extend(cli.deny);
     faults.heartbeat_stop.extend(cli.heartbeat_stop);
     faults.mode_change.extend(cli.mode_change);
+    faults.ignore.extend(cli.ignore);
+    faults.disarm.extend(cli.disarm_at);
+    faults.critical.extend(cli.critical_at);
+    faults.junk |= cli.junk;
     faults.validate().map_err(|e| format!("faults: {e}"))?;
     if !(cli.speedup.is_finite() && cli.speedup > 0.0) {
         return Err(format!("--speedup: {} must be a positive number", cli.speedup));
@@ -116,6 +135,7 @@ fn run(cli: Cli) -> Result<(), String> {
         faults,
         seed: cli.seed,
         mission_start_after_s: cli.send_mission_start,
+        gcs_system_id: cli.gcs_system_id,
     };
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| e.to_string())?;
     runtime.block_on(async {

@@ -17,6 +17,11 @@
 //! [[mode_change]]                              # the pilot switches mode
 //! at_s = 40.0
 //! mode = "LOITER"
+//! [[disarm]]                                   # the vehicle disarms by itself (a motor failure)
+//! at_s = 50.0
+//! [[critical]]                                 # system status CRITICAL from then on
+//! at_s = 60.0
+//! junk = true                                  # hostile traffic: bad frames, other systems
 //! ```
 
 use std::path::Path;
@@ -63,6 +68,13 @@ pub struct ModeChange {
     pub mode: String,
 }
 
+/// Something that happens once, at a time after the first arming.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct At {
+    pub at_s: f64,
+}
+
 /// Every scripted fault.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -72,6 +84,12 @@ pub struct Faults {
     pub deny: Vec<Denial>,
     pub ignore: Vec<Ignore>,
     pub mode_change: Vec<ModeChange>,
+    pub disarm: Vec<At>,
+    pub critical: Vec<At>,
+    /// Every heartbeat also sends hostile traffic: frames with a bad checksum, an unknown message
+    /// id, and plausible messages (heartbeats, acknowledgements, positions) from another system and
+    /// from another component of the vehicle.
+    pub junk: bool,
 }
 
 /// Parses a `MAV_RESULT_*` name, with or without its prefix.
@@ -139,6 +157,24 @@ impl Faults {
         let (at, mode) = s.split_once(':').ok_or_else(|| format!("{s:?}: expected AT:MODE"))?;
         let at_s = at.parse().map_err(|_| format!("{s:?}: {at:?} is not a number of seconds"))?;
         Ok(ModeChange { at_s, mode: mode.to_string() })
+    }
+
+    /// `--disarm-at AT` / `--critical-at AT`.
+    pub fn parse_at(s: &str) -> Result<At, String> {
+        s.parse().map(|at_s| At { at_s }).map_err(|_| format!("{s:?} is not a number of seconds"))
+    }
+
+    /// `--ignore CMD`.
+    pub fn parse_ignore(s: &str) -> Result<Ignore, String> {
+        if !s.starts_with("MAV_CMD_") {
+            return Err(format!("{s:?} is not a MAV_CMD_ name"));
+        }
+        Ok(Ignore { command: s.to_string() })
+    }
+
+    /// Whether the system status is critical `t` seconds after arming.
+    pub fn critical_at(&self, t: Option<f64>) -> bool {
+        t.is_some_and(|t| self.critical.iter().any(|c| t >= c.at_s))
     }
 
     /// Whether the heartbeat is silenced `t` seconds after arming.

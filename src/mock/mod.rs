@@ -56,6 +56,8 @@ pub struct MockConfig {
     /// Play a ground station: send `MAV_CMD_MISSION_START` to the companion this many real seconds
     /// after its first heartbeat.
     pub mission_start_after_s: Option<f64>,
+    /// The system id that ground station sends from.
+    pub gcs_system_id: u8,
 }
 
 /// The ground station the mock plays when it sends a mission start.
@@ -91,6 +93,7 @@ struct Mock {
     mission_start_sent: bool,
     deny_left: Vec<u32>,
     mode_changes_done: Vec<bool>,
+    disarms_done: Vec<bool>,
     rng: ChaCha8Rng,
     track: Option<BufWriter<File>>,
     last_sample: f64,
@@ -134,6 +137,7 @@ pub async fn run(
         mission_start_sent: false,
         deny_left: cfg.faults.deny.iter().map(|d| d.count).collect(),
         mode_changes_done: vec![false; cfg.faults.mode_change.len()],
+        disarms_done: vec![false; cfg.faults.disarm.len()],
         rng: ChaCha8Rng::seed_from_u64(cfg.seed),
         track,
         last_sample: f64::NEG_INFINITY,
@@ -221,6 +225,9 @@ impl Mock {
         match msg {
             MavMessage::HEARTBEAT(_) if from_comp == COMPANION_COMPONENT => {
                 self.companion_seen.get_or_insert_with(Instant::now);
+            }
+            MavMessage::COMMAND_ACK(a) if a.command == MavCmd::MAV_CMD_MISSION_START => {
+                self.record("mission_start_ack", json!({"result": format!("{:?}", a.result)}));
             }
             MavMessage::COMMAND_LONG(c) if ours(c.target_system) && c.command != MavCmd::MAV_CMD_MISSION_START => {
                 let p = [c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7];
@@ -518,6 +525,14 @@ impl Mock {
                 }
             }
         }
+        if let Some(since) = self.since_armed() {
+            for i in 0..self.cfg.faults.disarm.len() {
+                if !self.disarms_done[i] && since >= self.cfg.faults.disarm[i].at_s {
+                    self.disarms_done[i] = true;
+                    self.disarm("scripted fault");
+                }
+            }
+        }
         let real = Instant::now();
         if real >= self.next_heartbeat {
             // 1 Hz of simulated time: at a speed-up the autopilot's own timers (ArduCopter's idle
@@ -526,6 +541,9 @@ impl Mock {
             if !self.cfg.faults.silent_at(self.since_armed()) {
                 let hb = self.heartbeat();
                 self.send(hb).await;
+                if self.cfg.faults.junk {
+                    self.send_junk().await;
+                }
             }
         }
         let due: Vec<u32> = self.streams.iter().filter(|(_, (_, next))| real >= *next).map(|(&id, _)| id).collect();
@@ -552,10 +570,69 @@ impl Mock {
                 target_component: COMPANION_COMPONENT,
                 ..Default::default()
             });
-            if let Err(e) = self.link.send_as(GCS_SYSTEM, GCS_COMPONENT, &start).await {
+            if let Err(e) = self.link.send_as(self.cfg.gcs_system_id, GCS_COMPONENT, &start).await {
                 tracing::warn!(error = %e, "mission start not sent");
             }
             self.record("mission_start_sent", json!({}));
+        }
+    }
+
+    /// Hostile traffic (the `junk` fault): what a shared radio link can carry besides our vehicle.
+    async fn send_junk(&mut self) {
+        use mavlink::{MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavHeader};
+        const OTHER_SYSTEM: u8 = 42;
+        let us = self.cfg.system_id;
+        let impostor = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: 0,
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: self.cfg.flavour.autopilot(),
+            base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            system_status: MavState::MAV_STATE_CRITICAL,
+            mavlink_version: 3,
+        });
+        let far = MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
+            lat: 100_000_000,
+            lon: 100_000_000,
+            relative_alt: 500_000,
+            ..Default::default()
+        });
+        let mut plausible = vec![
+            (OTHER_SYSTEM, 1, impostor.clone()),
+            // Another component of our own vehicle: not the autopilot.
+            (us, 2, impostor),
+            (OTHER_SYSTEM, 1, far.clone()),
+            (us, 2, far),
+            (
+                OTHER_SYSTEM,
+                1,
+                MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+                    severity: MavSeverity::MAV_SEVERITY_EMERGENCY,
+                    text: "junk from another system".into(),
+                }),
+            ),
+        ];
+        for command in
+            [MavCmd::MAV_CMD_NAV_TAKEOFF, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, MavCmd::MAV_CMD_DO_CHANGE_SPEED]
+        {
+            let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command, result: MavResult::MAV_RESULT_DENIED });
+            plausible.push((OTHER_SYSTEM, 1, ack));
+        }
+        for (sys, comp, msg) in &plausible {
+            let _ = self.link.send_as(*sys, *comp, msg).await;
+        }
+        // A frame of ours with its checksum broken, and one with an id no dialect has.
+        let header = MavHeader { system_id: u32::from(us), component_id: 1, sequence: 0 };
+        let mut broken = MAVLinkV2MessageRaw::new();
+        broken.serialize_message(header, &self.heartbeat());
+        let len = broken.raw_bytes().len();
+        broken.as_mut_slice()[len - 1] ^= 0x5a;
+        let mut unknown = MAVLinkV2MessageRaw::new();
+        unknown.serialize_message(header, &self.heartbeat());
+        // Message id 0x00_ff_fe.
+        unknown.as_mut_slice()[7] = 0xfe;
+        unknown.as_mut_slice()[8] = 0xff;
+        for raw in [broken, unknown] {
+            let _ = self.link.send_raw(&MAVLinkMessageRaw::V2(raw)).await;
         }
     }
 
@@ -570,7 +647,13 @@ impl Mock {
             mavtype: MavType::MAV_TYPE_QUADROTOR,
             autopilot: self.cfg.flavour.autopilot(),
             base_mode,
-            system_status: if self.armed { MavState::MAV_STATE_ACTIVE } else { MavState::MAV_STATE_STANDBY },
+            system_status: if self.cfg.faults.critical_at(self.since_armed()) {
+                MavState::MAV_STATE_CRITICAL
+            } else if self.armed {
+                MavState::MAV_STATE_ACTIVE
+            } else {
+                MavState::MAV_STATE_STANDBY
+            },
             mavlink_version: 3,
         })
     }

@@ -141,6 +141,12 @@ impl Link {
         conn.send(&header, msg).await.map(|_| ()).map_err(|e| e.to_string())
     }
 
+    /// Sends a frame as it is (the mock's hostile traffic).
+    pub async fn send_raw(&self, raw: &mavlink::MAVLinkMessageRaw) -> Result<(), String> {
+        let conn = self.connection.read().map(|c| c.clone()).map_err(|_| "link lock poisoned".to_string())?;
+        conn.send_raw(raw).await.map(|_| ()).map_err(|e| e.to_string())
+    }
+
     /// Our system id (the vehicle's, once known).
     pub fn system_id(&self) -> u8 {
         self.system_id.load(Ordering::Relaxed)

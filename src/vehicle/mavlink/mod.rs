@@ -173,11 +173,13 @@ fn track_telemetry(tel: &mut Telemetry, header: &mavlink::MavHeader, msg: &MavMe
         }
     }
     let Some((sys, comp, _)) = tel.autopilot else { return };
-    if from_sys != sys {
+    // Only the autopilot itself: other systems on the link, and other components of the vehicle
+    // (a camera, a gimbal, a second GPS), may send the same messages with other meanings.
+    if from_sys != sys || header.component_id != comp {
         return;
     }
     match msg {
-        MavMessage::HEARTBEAT(hb) if header.component_id == comp => {
+        MavMessage::HEARTBEAT(hb) => {
             tel.last_heartbeat = Some(Instant::now());
             tel.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
             tel.custom_mode = hb.custom_mode;
