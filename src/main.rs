@@ -15,15 +15,15 @@ use staygo_agent::clock::VirtualClock;
 use staygo_agent::config::{Config, LogFormat, SimConfig};
 use staygo_agent::decision::Decision;
 use staygo_agent::eval::scenarios;
-use staygo_agent::mission::MissionReport;
+use staygo_agent::mission::{MissionError, MissionReport};
 use staygo_agent::payload::command::CommandPayload;
 use staygo_agent::payload::sim::{self, EventSource, SimPayload};
 use staygo_agent::plan::{self, PlanFile, Route};
 use staygo_agent::shutdown::Shutdown;
 use staygo_agent::trace::EventTrace;
-use staygo_agent::vehicle::AbortAction;
 use staygo_agent::vehicle::mavlink::{MavlinkVehicle, StartTrigger};
 use staygo_agent::vehicle::sim::SimVehicle;
+use staygo_agent::vehicle::{AbortAction, VehicleError};
 use staygo_agent::{plan_import, time_model};
 
 #[derive(Debug, Parser)]
@@ -426,11 +426,21 @@ fn fly_mavlink(config: &Config, plan_path: &Path, plan_file: &PlanFile, summary:
                         tracing::info!(mission, signal, "mission given up on request; exiting");
                         return Ok(());
                     }
+                    let mut reason = source.to_string();
+                    if matches!(source, MissionError::Vehicle(VehicleError::LinkLost { .. })) {
+                        let back = tokio::select! {
+                            back = vehicle.wait_link_back() => back,
+                            signal = shutdown.wait() => bail!("mission {mission} aborted: {reason}; stopped by {signal} while waiting for the link"),
+                        };
+                        let news = back.unwrap_or_else(|| format!("the link is still down after {:.0} s", mavlink.link_wait_s));
+                        tracing::warn!(mission, "{news}; the mission is not resumed");
+                        reason = format!("{reason}; {news}; not resumed");
+                    }
                     // Never resume blindly: without a ground station to say "go", stop here.
                     if mavlink.start == StartTrigger::Now {
-                        bail!("mission {mission} aborted: {source}");
+                        bail!("mission {mission} aborted: {reason}");
                     }
-                    tracing::warn!(mission, reason = %source, "waiting for the next mission start");
+                    tracing::warn!(mission, %reason, "waiting for the next mission start");
                 }
                 Err(e) => return Err(e.into()),
             }

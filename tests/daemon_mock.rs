@@ -335,20 +335,32 @@ fn a_pilot_mode_change_aborts_and_the_agent_sends_no_further_target() {
 }
 
 #[test]
-fn link_loss_stops_commanding_within_the_heartbeat_timeout() {
-    // Silent from 40 simulated seconds for 250 (10 s real): the agent gives up after 3 s real.
-    let (out, flown, dir) = fly_with_faults("px4", &["--heartbeat-stop", "40:250"], "");
+fn link_loss_stops_commanding_and_a_returning_link_does_not_resume_the_mission() {
+    // Silent from 40 simulated seconds for 125 (5 s real): the agent gives up after 3 s real,
+    // then hears the vehicle again and only reports what it is doing.
+    let (out, flown, dir) = fly_with_faults("px4", &["--heartbeat-stop", "40:125"], "link_wait_s = 20");
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("link lost"));
-    let armed = flown.iter().find(|e| e["event"] == "arm").unwrap()["t"].as_f64().unwrap();
-    let deadline = armed + 40.0 + (3.0 + 1.5) * SPEEDUP;
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("link lost"), "{err}");
+    assert!(err.contains("link back after"), "{err}");
+    assert!(err.contains("the vehicle is armed in"), "{err}");
+    let deadline = armed_at(&flown) + 40.0 + (3.0 + 1.5) * SPEEDUP;
     let late: Vec<&Value> = flown
         .iter()
         .filter(|e| e["event"] == "command" || e["event"] == "goto")
         .filter(|e| e["t"].as_f64().unwrap() > deadline)
         .collect();
-    assert!(late.is_empty(), "commands after the link was lost: {late:?}");
-    assert!(mission_log(dir.path())[0]["aborted"].as_str().unwrap().contains("link lost"));
+    assert!(late.is_empty(), "commands after the link was lost, or after it came back: {late:?}");
+    let aborted = mission_log(dir.path())[0]["aborted"].as_str().unwrap().to_string();
+    assert!(aborted.contains("link lost") && !aborted.contains("abort action"), "{aborted}");
+}
+
+#[test]
+fn a_link_that_stays_down_is_reported_after_the_wait() {
+    let (out, _, _dir) = fly_with_faults("ardupilot", &["--heartbeat-stop", "40:100000"], "link_wait_s = 1");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("the link is still down after 1 s; not resumed"), "{err}");
 }
 
 #[test]

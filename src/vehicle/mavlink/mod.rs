@@ -67,6 +67,9 @@ pub struct MavlinkConfig {
     pub abort_action: AbortAction,
     /// No autopilot heartbeat for this long means the link is lost, s.
     pub heartbeat_timeout_s: f64,
+    /// After a link loss, how long to wait for the link to come back to report the vehicle's
+    /// state (the mission is never resumed), s.
+    pub link_wait_s: f64,
     /// How long to wait for the autopilot's first heartbeat, s.
     pub connect_timeout_s: f64,
     /// How long to wait for a position fix and a home position, s.
@@ -94,6 +97,7 @@ impl Default for MavlinkConfig {
             start: StartTrigger::Now,
             abort_action: AbortAction::Rtl,
             heartbeat_timeout_s: 3.0,
+            link_wait_s: 30.0,
             connect_timeout_s: 30.0,
             ready_timeout_s: 120.0,
             arm_timeout_s: 60.0,
@@ -112,6 +116,7 @@ impl MavlinkConfig {
         Endpoint::parse(&self.connect).map_err(|e| ("connect", e))?;
         let positive = [
             ("heartbeat_timeout_s", self.heartbeat_timeout_s),
+            ("link_wait_s", self.link_wait_s),
             ("connect_timeout_s", self.connect_timeout_s),
             ("ready_timeout_s", self.ready_timeout_s),
             ("arm_timeout_s", self.arm_timeout_s),
@@ -389,8 +394,15 @@ impl MavlinkVehicle {
             if cmd.command != MavCmd::MAV_CMD_MISSION_START || !for_us {
                 continue;
             }
-            let accepted = header.system_id == u32::from(gcs);
-            let result = if accepted { MavResult::MAV_RESULT_ACCEPTED } else { MavResult::MAV_RESULT_DENIED };
+            let from_gcs = header.system_id == u32::from(gcs);
+            // A vehicle still armed (after a link loss or a pilot takeover) is the pilot's.
+            let armed = self.telemetry.borrow().armed;
+            let accepted = from_gcs && !armed;
+            let result = match (from_gcs, armed) {
+                (true, false) => MavResult::MAV_RESULT_ACCEPTED,
+                (true, true) => MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
+                (false, _) => MavResult::MAV_RESULT_DENIED,
+            };
             let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: cmd.command, result });
             if let Err(e) = self.link.send(&ack).await {
                 tracing::warn!(error = %e, "mission start not acknowledged");
@@ -399,8 +411,44 @@ impl MavlinkVehicle {
                 tracing::info!(gcs, "mission start received");
                 return Ok(());
             }
-            tracing::warn!(from = header.system_id, gcs, "mission start from an unknown system ignored");
+            if from_gcs {
+                tracing::warn!("mission start refused: the vehicle is armed; land and disarm first");
+            } else {
+                tracing::warn!(from = header.system_id, gcs, "mission start from an unknown system ignored");
+            }
         }
+    }
+
+    /// After a link loss (SPEC §9): waits up to `mavlink.link_wait_s` for the autopilot's heartbeat
+    /// to come back, sending nothing but the companion's heartbeat, and says what the vehicle is
+    /// doing then — it may have failsafed, so the mission is not resumed. `None` if the link stays
+    /// down.
+    pub async fn wait_link_back(&mut self) -> Option<String> {
+        self.in_control = false;
+        self.target = None;
+        let lost = Instant::now();
+        let deadline = lost + Duration::from_secs_f64(self.config.link_wait_s);
+        tracing::warn!(wait_s = self.config.link_wait_s, "link lost: commanding nothing, waiting for the link");
+        while Instant::now() < deadline {
+            {
+                let t = self.telemetry.borrow();
+                if t.last_heartbeat.is_some_and(|h| h > lost) {
+                    let state = if t.armed { "armed" } else { "disarmed" };
+                    let height = match (t.on_ground, &t.fix) {
+                        (Some(true), _) => "on the ground".to_string(),
+                        (_, Some(fix)) => format!("{:.0} m above home", fix.rel_alt),
+                        _ => "at an unknown height".to_string(),
+                    };
+                    let mode = self.flavour.mode_name(t.custom_mode);
+                    return Some(format!(
+                        "link back after {:.1} s: the vehicle is {state} in {mode}, {height}",
+                        lost.elapsed().as_secs_f64()
+                    ));
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        None
     }
 
     /// Fails if the link is lost or someone else took control (SPEC §9).
