@@ -494,3 +494,54 @@ fn mission_start_from_another_system_is_refused() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("mission start from an unknown system ignored"), "{err}");
 }
+
+/// The first array under `key` anywhere in `v`.
+fn find_array<'a>(v: &'a Value, key: &str) -> Option<&'a Vec<Value>> {
+    match v {
+        Value::Object(map) => {
+            map.get(key).and_then(Value::as_array).or_else(|| map.values().find_map(|x| find_array(x, key)))
+        }
+        Value::Array(xs) => xs.iter().find_map(|x| find_array(x, key)),
+        _ => None,
+    }
+}
+
+#[test]
+fn a_hanging_crashing_or_babbling_processing_command_is_not_learned_from() {
+    let dir = tempfile::tempdir().unwrap();
+    let mock = start_mock(dir.path(), "ardupilot", &[]);
+    let config = write_config(dir.path(), "");
+    // Replace the processing script: r1c1 hangs, r1c2 crashes, r1c3 prints garbage.
+    std::fs::write(
+        dir.path().join("process.sh"),
+        "#!/bin/sh\ncase \"$STAYGO_POINT\" in\n  r1c1) sleep 60 ;;\n  r1c2) echo oops >&2; exit 3 ;;\n  r1c3) echo 'event: maybe {' ;;\n  r2c2) sleep 0.2; echo '{\"event\": true}' ;;\n  *) sleep 0.2; echo '{\"event\": false}' ;;\nesac\n",
+    )
+    .unwrap();
+    let mut text = std::fs::read_to_string(&config).unwrap();
+    text.push_str("process_timeout_s = 1.0\non_process_failure = \"no-event\"\n");
+    std::fs::write(&config, text).unwrap();
+    let state = dir.path().join("state");
+    let started = Instant::now();
+    let out = agent(&agent_args(&mock, &config, &state, "2bit"), Duration::from_secs(120));
+    let m = summaries(&out);
+    assert_eq!(m.len(), 1, "the mission went on to the end");
+    let folder = std::fs::read_dir(&state).unwrap().next().unwrap().unwrap().path();
+    let log: Value =
+        serde_json::from_str(std::fs::read_to_string(folder.join("2bit.missions.jsonl")).unwrap().lines().next().unwrap())
+            .unwrap();
+    let points = log["points"].as_array().unwrap();
+    for p in &points[..3] {
+        assert!(p["event"].is_null(), "{p}");
+        assert!(p["payload_error"].as_str().unwrap().starts_with("process:"), "{p}");
+    }
+    assert_eq!(points[4]["event"], true);
+    assert!(points[3]["payload_error"].is_null());
+    // The hang was cut at the time-out, not waited for.
+    assert!(started.elapsed() < Duration::from_secs(50));
+    // Learned: every point but the three failures moved its counter.
+    let stored: Value = serde_json::from_str(&std::fs::read_to_string(folder.join("2bit.state.json")).unwrap()).unwrap();
+    let c: Vec<u64> = find_array(&stored, "counters").unwrap().iter().map(|x| x.as_u64().unwrap()).collect();
+    let fresh = c[0];
+    assert_eq!((c[1], c[2]), (fresh, fresh), "failed points learned something: {c:?}");
+    assert!(c[3..].iter().all(|&x| x != fresh), "the other points learned: {c:?}");
+}
