@@ -89,7 +89,29 @@ impl Agent {
                 }
             },
         }
-        Ok(Agent { route, store, method, missions_completed })
+        let mut agent = Agent { route, store, method, missions_completed };
+        agent.report_interrupted()?;
+        Ok(agent)
+    }
+
+    /// A previous run that was killed mid-mission left its in-flight note: say so, and log that
+    /// mission as interrupted. Its learned state is untouched by construction (it is only written
+    /// after a mission completes).
+    fn report_interrupted(&mut self) -> Result<(), AgentError> {
+        let Some(mission) = self.store.interrupted() else { return Ok(()) };
+        if mission > self.missions_completed {
+            tracing::warn!(
+                mission,
+                missions_completed = self.missions_completed,
+                "the last run stopped during mission {mission} without finishing it (killed or crashed): \
+                 nothing was learned from it; the learned state is as after mission {}",
+                self.missions_completed
+            );
+            let reason = "interrupted: the agent stopped without finishing this mission (found at the next start)";
+            self.store.append_log(&self.log_record(None, mission, Some(reason.to_string())))?;
+        }
+        self.store.landed()?;
+        Ok(())
     }
 
     pub fn route(&self) -> &Route {
@@ -124,6 +146,7 @@ impl Agent {
     ) -> Result<MissionReport, AgentError> {
         let mission = self.next_mission();
         let snapshot = self.method.save();
+        self.store.taking_off(mission)?;
         tracing::info!(mission, method = self.method.name(), "mission starting");
         let flown = tokio::select! {
             result = mission::fly_mission(&self.route, vehicle, payload, self.method.as_mut(), mission) => result,
@@ -135,6 +158,7 @@ impl Agent {
                 let state = self.store.envelope(self.missions_completed, self.method.save());
                 self.store.save(&state)?;
                 self.store.append_log(&self.log_record(Some(&report), mission, None))?;
+                self.store.landed()?;
                 tracing::info!(
                     mission,
                     time_s = report.mission_time_s,
@@ -161,6 +185,7 @@ impl Agent {
                 }
                 let reason = format!("{source}{}", action.map(|a| format!(" (abort action: {a})")).unwrap_or_default());
                 self.store.append_log(&self.log_record(None, mission, Some(reason)))?;
+                self.store.landed()?;
                 Err(AgentError::Aborted { mission, source })
             }
         }

@@ -61,6 +61,8 @@ pub struct StateStore {
     dir: PathBuf,
     state_file: PathBuf,
     log_file: PathBuf,
+    /// Present while a mission is being flown: found at start, it means the last run was killed.
+    in_flight_file: PathBuf,
     method: String,
     plan_name: String,
     fingerprint: String,
@@ -83,6 +85,7 @@ impl StateStore {
         Ok(StateStore {
             state_file: dir.join(format!("{method_part}.state.json")),
             log_file: dir.join(format!("{method_part}.missions.jsonl")),
+            in_flight_file: dir.join(format!("{method_part}.in-flight.json")),
             dir,
             method: method.to_string(),
             plan_name: route.name.clone(),
@@ -151,15 +154,45 @@ impl StateStore {
 
     /// Replaces the state file atomically.
     pub fn save(&self, state: &StoredState) -> Result<(), StateError> {
-        let tmp = self.state_file.with_extension("json.tmp");
         let mut text = serde_json::to_string_pretty(state).unwrap_or_default();
         text.push('\n');
+        self.write_atomically(&self.state_file, &text)
+    }
+
+    /// Writes `text` to `path` through a temporary file, fsync and rename (and fsync of the
+    /// folder): after a crash the file is either the old one or the new one, never half of each.
+    fn write_atomically(&self, path: &Path, text: &str) -> Result<(), StateError> {
+        let tmp = path.with_extension("json.tmp");
         let mut f = File::create(&tmp).map_err(io_err(&tmp, "cannot create"))?;
         f.write_all(text.as_bytes()).map_err(io_err(&tmp, "cannot write"))?;
         f.sync_all().map_err(io_err(&tmp, "cannot fsync"))?;
         drop(f);
-        fs::rename(&tmp, &self.state_file).map_err(io_err(&self.state_file, "cannot replace"))?;
+        fs::rename(&tmp, path).map_err(io_err(path, "cannot replace"))?;
         sync_dir(&self.dir)
+    }
+
+    /// Notes that `mission` is being flown, until [`StateStore::landed`].
+    pub fn taking_off(&self, mission: u64) -> Result<(), StateError> {
+        let started = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+        let note = serde_json::json!({"mission": mission, "started_unix_s": started, "pid": std::process::id()});
+        self.write_atomically(&self.in_flight_file, &format!("{note}\n"))
+    }
+
+    /// The mission is over (learned from or logged as aborted).
+    pub fn landed(&self) -> Result<(), StateError> {
+        match fs::remove_file(&self.in_flight_file) {
+            Ok(()) => sync_dir(&self.dir),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+            Err(e) => Err(io_err(&self.in_flight_file, "cannot remove")(e)),
+        }
+    }
+
+    /// The mission a previous run was flying when it stopped without finishing it (killed, power
+    /// lost): `Some(0)` if the note is unreadable. The note is left for [`StateStore::landed`].
+    pub fn interrupted(&self) -> Option<u64> {
+        let text = fs::read_to_string(&self.in_flight_file).ok()?;
+        let note: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
+        Some(note["mission"].as_u64().unwrap_or(0))
     }
 
     /// Appends one record as a JSON line to the mission log, and flushes it to disk.
@@ -194,6 +227,20 @@ mod tests {
         let text = r#"{"name": "t 1", "home": {"lat": 52.0, "lon": 5.0}, "altitude": 20,
             "points": [{"lat": 52.0005, "lon": 5.0}]}"#;
         plan::parse(Path::new("p"), text).unwrap().route(None).unwrap()
+    }
+
+    #[test]
+    fn the_in_flight_note_tells_an_interrupted_mission() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = StateStore::open(dir.path(), &route(), "2bit").unwrap();
+        assert_eq!(store.interrupted(), None);
+        store.taking_off(7).unwrap();
+        assert_eq!(store.interrupted(), Some(7));
+        store.landed().unwrap();
+        assert_eq!(store.interrupted(), None);
+        store.landed().unwrap();
+        std::fs::write(&store.in_flight_file, "{garbage").unwrap();
+        assert_eq!(store.interrupted(), Some(0), "an unreadable note still means interrupted");
     }
 
     #[test]

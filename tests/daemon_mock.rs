@@ -526,9 +526,10 @@ fn a_hanging_crashing_or_babbling_processing_command_is_not_learned_from() {
     let m = summaries(&out);
     assert_eq!(m.len(), 1, "the mission went on to the end");
     let folder = std::fs::read_dir(&state).unwrap().next().unwrap().unwrap().path();
-    let log: Value =
-        serde_json::from_str(std::fs::read_to_string(folder.join("2bit.missions.jsonl")).unwrap().lines().next().unwrap())
-            .unwrap();
+    let log: Value = serde_json::from_str(
+        std::fs::read_to_string(folder.join("2bit.missions.jsonl")).unwrap().lines().next().unwrap(),
+    )
+    .unwrap();
     let points = log["points"].as_array().unwrap();
     for p in &points[..3] {
         assert!(p["event"].is_null(), "{p}");
@@ -539,9 +540,59 @@ fn a_hanging_crashing_or_babbling_processing_command_is_not_learned_from() {
     // The hang was cut at the time-out, not waited for.
     assert!(started.elapsed() < Duration::from_secs(50));
     // Learned: every point but the three failures moved its counter.
-    let stored: Value = serde_json::from_str(&std::fs::read_to_string(folder.join("2bit.state.json")).unwrap()).unwrap();
+    let stored: Value =
+        serde_json::from_str(&std::fs::read_to_string(folder.join("2bit.state.json")).unwrap()).unwrap();
     let c: Vec<u64> = find_array(&stored, "counters").unwrap().iter().map(|x| x.as_u64().unwrap()).collect();
     let fresh = c[0];
     assert_eq!((c[1], c[2]), (fresh, fresh), "failed points learned something: {c:?}");
     assert!(c[3..].iter().all(|&x| x != fresh), "the other points learned: {c:?}");
+}
+
+#[test]
+fn kill_9_mid_mission_leaves_the_state_of_the_last_completed_mission_and_the_next_start_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = write_config(dir.path(), "");
+    let state = dir.path().join("state");
+    let first = start_mock(dir.path(), "ardupilot", &[]);
+    let m = summaries(&agent(&agent_args(&first, &config, &state, "2bit"), Duration::from_secs(60)));
+    assert_eq!(m.len(), 1);
+    let folder = std::fs::read_dir(&state).unwrap().next().unwrap().unwrap().path();
+    let learned = std::fs::read(folder.join("2bit.state.json")).unwrap();
+    drop(first);
+
+    // Mission 2, killed with SIGKILL once the drone has reached a point.
+    let second = start_mock(dir.path(), "ardupilot", &[]);
+    let mut child = Command::new(AGENT)
+        .args(agent_args(&second, &config, &state, "2bit"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !track(&second).iter().any(|e| e["event"] == "arrive") {
+        assert!(Instant::now() < deadline, "never arrived anywhere");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert_eq!(std::fs::read(folder.join("2bit.state.json")).unwrap(), learned, "state changed by a killed mission");
+    assert!(folder.join("2bit.in-flight.json").exists());
+    drop(second);
+
+    // The next start reports it, logs it, and flies mission 2 again from the same state.
+    let third = start_mock(dir.path(), "ardupilot", &[]);
+    let out = agent(&agent_args(&third, &config, &state, "2bit"), Duration::from_secs(60));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("the last run stopped during mission 2 without finishing it"), "{err}");
+    let m = summaries(&out);
+    assert_eq!(m[0]["mission"], 2);
+    let log: Vec<Value> = std::fs::read_to_string(folder.join("2bit.missions.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(log.len(), 3);
+    assert_eq!(log[1]["mission"], 2);
+    assert!(log[1]["aborted"].as_str().unwrap().starts_with("interrupted"), "{}", log[1]);
+    assert!(!folder.join("2bit.in-flight.json").exists());
 }
