@@ -596,3 +596,34 @@ fn kill_9_mid_mission_leaves_the_state_of_the_last_completed_mission_and_the_nex
     assert!(log[1]["aborted"].as_str().unwrap().starts_with("interrupted"), "{}", log[1]);
     assert!(!folder.join("2bit.in-flight.json").exists());
 }
+
+fn key_file(dir: &Path, name: &str, mode: u32) -> PathBuf {
+    let path = dir.join(name);
+    std::fs::write(&path, "a1".repeat(32)).unwrap();
+    std::fs::set_permissions(&path, std::os::unix::fs::PermissionsExt::from_mode(mode)).unwrap();
+    path
+}
+
+#[test]
+fn mavlink_signing_flies_with_the_shared_key_and_hears_nothing_without_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let key = key_file(dir.path(), "mavlink.key", 0o600);
+    let key_line = format!("signing_key = \"{}\"\nconnect_timeout_s = 2", key.display());
+    // Both sides signed: the mission flies.
+    let (out, flown, _d) = fly_with_faults("px4", &["--signing-key", &key.display().to_string()], &key_line);
+    let m = summaries(&out);
+    assert_eq!((m[0]["goes"].as_u64(), m[0]["returns"].as_u64()), (Some(9), Some(1)));
+    assert_broke_off_flew_back_acted_and_went_on(&flown);
+    // The agent signed, the autopilot not: its unsigned heartbeats are dropped.
+    let (out, flown, _d) = fly_with_faults("px4", &[], &key_line);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no autopilot heartbeat"), "{err}");
+    assert!(!flown.iter().any(|e| e["event"] == "command"), "the autopilot obeyed an unsigned peer");
+    // A key others can read is refused before anything is sent.
+    let open = key_file(dir.path(), "open.key", 0o644);
+    let line = format!("signing_key = \"{}\"", open.display());
+    let (out, _, _d) = fly_with_faults("px4", &[], &line);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("mavlink.signing_key:") && err.contains("(mode 0644); run chmod 600"), "{err}");
+}

@@ -66,6 +66,9 @@ struct Cli {
     /// The system id the mock's ground station sends MAV_CMD_MISSION_START from.
     #[arg(long, default_value_t = mock::GCS_SYSTEM)]
     gcs_system_id: u8,
+    /// Sign with this MAVLink 2 key file and accept only signed messages.
+    #[arg(long)]
+    signing_key: Option<PathBuf>,
     /// Act as the ground station too: send MAV_CMD_MISSION_START this many seconds after the
     /// companion's first heartbeat.
     #[arg(long)]
@@ -136,6 +139,7 @@ fn run(cli: Cli) -> Result<(), String> {
         seed: cli.seed,
         mission_start_after_s: cli.send_mission_start,
         gcs_system_id: cli.gcs_system_id,
+        signing_key: cli.signing_key,
     };
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| e.to_string())?;
     runtime.block_on(async {

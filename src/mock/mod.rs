@@ -58,6 +58,8 @@ pub struct MockConfig {
     pub mission_start_after_s: Option<f64>,
     /// The system id that ground station sends from.
     pub gcs_system_id: u8,
+    /// MAVLink 2 signing key file (the agent's must hold the same secret).
+    pub signing_key: Option<PathBuf>,
 }
 
 /// The ground station the mock plays when it sends a mission start.
@@ -107,7 +109,11 @@ pub async fn run(
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<(), String> {
     let endpoint = Endpoint::parse(&cfg.listen)?;
-    let link = Link::open(&endpoint, cfg.system_id, 1).await.map_err(|e| format!("{}: {e}", cfg.listen))?;
+    let key = match &cfg.signing_key {
+        Some(path) => Some(crate::vehicle::mavlink::signing::load_key(path)?),
+        None => None,
+    };
+    let link = Link::open(&endpoint, cfg.system_id, 1, key).await.map_err(|e| format!("{}: {e}", cfg.listen))?;
     on_listening(link.local_addr());
     let track = match &cfg.track {
         Some(path) => Some(BufWriter::new(File::create(path).map_err(|e| format!("{}: {e}", path.display()))?)),

@@ -99,15 +99,19 @@ pub struct Link {
 }
 
 impl Link {
-    /// Opens the link and starts its reader task. Messages go out as `system_id`/`component_id`.
-    pub async fn open(endpoint: &Endpoint, system_id: u8, component_id: u8) -> std::io::Result<Link> {
-        let (conn, local_addr) = open(endpoint).await?;
-        let mut conn = conn;
-        conn.set_protocol_version(mavlink::MavlinkVersion::V2);
-        conn.set_allow_recv_any_version(true);
+    /// Opens the link and starts its reader task. Messages go out as `system_id`/`component_id`;
+    /// with a signing key they are signed, and only signed messages are accepted.
+    pub async fn open(
+        endpoint: &Endpoint,
+        system_id: u8,
+        component_id: u8,
+        signing_key: Option<[u8; 32]>,
+    ) -> std::io::Result<Link> {
+        let (mut conn, local_addr) = open(endpoint).await?;
+        configure(&mut conn, signing_key);
         let connection = Arc::new(RwLock::new(Arc::new(conn)));
         let (fan_out, _) = broadcast::channel(FAN_OUT_CAPACITY);
-        let reader = tokio::spawn(read_loop(endpoint.clone(), connection.clone(), fan_out.clone()));
+        let reader = tokio::spawn(read_loop(endpoint.clone(), connection.clone(), fan_out.clone(), signing_key));
         Ok(Link {
             connection,
             fan_out,
@@ -163,11 +167,19 @@ impl Drop for Link {
     }
 }
 
+/// MAVLink 2 out, either version in (unless signing, which needs version 2), signing if keyed.
+fn configure(conn: &mut Connection, signing_key: Option<[u8; 32]>) {
+    conn.set_protocol_version(mavlink::MavlinkVersion::V2);
+    conn.set_allow_recv_any_version(signing_key.is_none());
+    conn.setup_signing(signing_key.map(super::signing::config));
+}
+
 /// Reads forever, fanning messages out; rebuilds a TCP client link after EOF or an I/O error.
 async fn read_loop(
     endpoint: Endpoint,
     connection: Arc<RwLock<Arc<Connection>>>,
     fan_out: broadcast::Sender<(MavHeader, MavMessage)>,
+    signing_key: Option<[u8; 32]>,
 ) {
     let mut backoff = Duration::from_millis(200);
     loop {
@@ -187,7 +199,8 @@ async fn read_loop(
                     tokio::time::sleep(backoff).await;
                     backoff = (backoff * 2).min(Duration::from_secs(5));
                     match open(&endpoint).await {
-                        Ok((new, _)) => {
+                        Ok((mut new, _)) => {
+                            configure(&mut new, signing_key);
                             if let Ok(mut slot) = connection.write() {
                                 *slot = Arc::new(new);
                             }

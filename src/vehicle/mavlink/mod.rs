@@ -8,6 +8,7 @@
 
 pub mod flavour;
 pub mod link;
+pub mod signing;
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -61,6 +62,9 @@ pub struct MavlinkConfig {
     pub system_id: u8,
     /// The ground station allowed to start missions.
     pub gcs_system_id: u8,
+    /// MAVLink 2 signing: a key file (32 bytes, raw or hex) readable by its owner only. Unset: no
+    /// signing.
+    pub signing_key: Option<std::path::PathBuf>,
     /// What starts each mission (`--start`).
     pub start: StartTrigger,
     /// What the vehicle does when the agent gives a mission up (SPEC §9).
@@ -94,6 +98,7 @@ impl Default for MavlinkConfig {
             connect: "udpin:0.0.0.0:14540".into(),
             system_id: 0,
             gcs_system_id: 255,
+            signing_key: None,
             start: StartTrigger::Now,
             abort_action: AbortAction::Rtl,
             heartbeat_timeout_s: 3.0,
@@ -281,8 +286,14 @@ impl MavlinkVehicle {
     pub async fn connect(config: MavlinkConfig, flight: FlightModel) -> Result<Self, VehicleError> {
         let endpoint = Endpoint::parse(&config.connect).map_err(VehicleError::Link)?;
         let initial_system = if config.system_id == 0 { 1 } else { config.system_id };
+        let key = match &config.signing_key {
+            Some(path) => {
+                Some(signing::load_key(path).map_err(|e| VehicleError::Link(format!("mavlink.signing_key: {e}")))?)
+            }
+            None => None,
+        };
         let link = Arc::new(
-            Link::open(&endpoint, initial_system, COMPANION_COMPONENT)
+            Link::open(&endpoint, initial_system, COMPANION_COMPONENT, key)
                 .await
                 .map_err(|e| VehicleError::Link(format!("{}: {e}", config.connect)))?,
         );
