@@ -261,11 +261,11 @@ fn px4_waits_for_mission_start_and_learns_across_runs() {
     stays_then_learns_to_go_across_runs("px4", true);
 }
 
-#[test]
-fn sigterm_mid_flight_returns_to_launch_and_exits_cleanly() {
+/// SIGTERM mid-flight commands `action`, which shows in the mock's track as `mode`.
+fn sigterm_mid_flight_commands_the_abort_action(flavour: &str, action: &str, mode: &str) {
     let dir = tempfile::tempdir().unwrap();
-    let mock = start_mock(dir.path(), "ardupilot", &[]);
-    let config = write_config(dir.path(), "");
+    let mock = start_mock(dir.path(), flavour, &[]);
+    let config = write_config(dir.path(), &format!("abort_action = \"{action}\""));
     let state = dir.path().join("state");
     let mut child = Command::new(AGENT)
         .args(agent_args(&mock, &config, &state, "stay"))
@@ -293,10 +293,21 @@ fn sigterm_mid_flight_returns_to_launch_and_exits_cleanly() {
     };
     assert!(status.success(), "clean exit after SIGTERM");
     let flown = track(&mock);
-    assert!(flown.iter().any(|e| e["event"] == "mode" && e["mode"] == "RTL"), "RTL commanded");
+    assert!(flown.iter().any(|e| e["mode"] == mode), "{mode} commanded: {flown:?}");
     let log = std::fs::read_dir(&state).unwrap().next().unwrap().unwrap().path().join("stay.missions.jsonl");
     let line: Value = serde_json::from_str(std::fs::read_to_string(log).unwrap().lines().next().unwrap()).unwrap();
     assert!(line["aborted"].as_str().unwrap().starts_with("stopped by SIGTERM"), "{line}");
+}
+
+#[test]
+fn sigterm_mid_flight_returns_to_launch_and_exits_cleanly() {
+    sigterm_mid_flight_commands_the_abort_action("ardupilot", "rtl", "RTL");
+}
+
+#[test]
+fn sigterm_mid_flight_lands_or_holds_as_configured() {
+    sigterm_mid_flight_commands_the_abort_action("px4", "land", "AUTO.LAND");
+    sigterm_mid_flight_commands_the_abort_action("ardupilot", "hold", "LOITER");
 }
 
 /// Runs the agent (go everywhere) against a mock with `faults`; returns the output and the track.
