@@ -564,7 +564,9 @@ fn kill_9_mid_mission_leaves_the_state_of_the_last_completed_mission_and_the_nex
     let dir = tempfile::tempdir().unwrap();
     let config = write_config(dir.path(), "");
     let state = dir.path().join("state");
-    let first = start_mock(dir.path(), "ardupilot", &[]);
+    let first_dir = dir.path().join("mock1");
+    std::fs::create_dir_all(&first_dir).unwrap();
+    let first = start_mock(&first_dir, "ardupilot", &[]);
     let m = summaries(&agent(&agent_args(&first, &config, &state, "2bit"), Duration::from_secs(60)));
     assert_eq!(m.len(), 1);
     let folder = std::fs::read_dir(&state).unwrap().next().unwrap().unwrap().path();
@@ -572,7 +574,9 @@ fn kill_9_mid_mission_leaves_the_state_of_the_last_completed_mission_and_the_nex
     drop(first);
 
     // Mission 2, killed with SIGKILL once the drone has reached a point.
-    let second = start_mock(dir.path(), "ardupilot", &[]);
+    let second_dir = dir.path().join("mock2");
+    std::fs::create_dir_all(&second_dir).unwrap();
+    let second = start_mock(&second_dir, "ardupilot", &[]);
     let mut child = Command::new(AGENT)
         .args(agent_args(&second, &config, &state, "2bit"))
         .stdout(Stdio::null())
@@ -591,7 +595,9 @@ fn kill_9_mid_mission_leaves_the_state_of_the_last_completed_mission_and_the_nex
     drop(second);
 
     // The next start reports it, logs it, and flies mission 2 again from the same state.
-    let third = start_mock(dir.path(), "ardupilot", &[]);
+    let third_dir = dir.path().join("mock3");
+    std::fs::create_dir_all(&third_dir).unwrap();
+    let third = start_mock(&third_dir, "ardupilot", &[]);
     let out = agent(&agent_args(&third, &config, &state, "2bit"), Duration::from_secs(60));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("the last run stopped during mission 2 without finishing it"), "{err}");

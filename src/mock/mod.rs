@@ -114,11 +114,12 @@ pub async fn run(
         None => None,
     };
     let link = Link::open(&endpoint, cfg.system_id, 1, key).await.map_err(|e| format!("{}: {e}", cfg.listen))?;
-    on_listening(link.local_addr());
+    // The track exists (empty) before anyone is told where to connect.
     let track = match &cfg.track {
         Some(path) => Some(BufWriter::new(File::create(path).map_err(|e| format!("{}: {e}", path.display()))?)),
         None => None,
     };
+    on_listening(link.local_addr());
     let now = Instant::now();
     let mut mock = Mock {
         frame: LocalFrame::new(cfg.home.lat, cfg.home.lon),
