@@ -152,6 +152,9 @@ impl Config {
         if let Err((field, problem)) = self.methods.regression.validate() {
             return Err((format!("methods.regression.{field}"), problem));
         }
+        if let Err((field, problem)) = self.methods.bayes.validate() {
+            return Err((format!("methods.bayes.{field}"), problem));
+        }
         Ok(())
     }
 }

@@ -5,6 +5,7 @@
 //! which one it flies with, and heavier learners (regression, DQN, A2C, PPO) can do their training
 //! in `mission_end`, on the ground.
 
+pub mod bayes;
 pub mod fixed;
 pub mod knowledgeable;
 pub mod perceptron;
@@ -124,6 +125,7 @@ pub const METHODS: &[&str] = &[
     "2bit",
     "regression",
     "perceptron",
+    "bayes",
     "dqn",
     "a2c",
     "ppo",
@@ -141,6 +143,7 @@ pub struct MethodParams {
     pub seed: u64,
     pub perceptron: PerceptronParams,
     pub regression: RegressionParams,
+    pub bayes: bayes::BayesParams,
     pub dqn: rl::dqn::DqnParams,
     pub a2c: rl::a2c::A2cParams,
     pub ppo: rl::ppo::PpoParams,
@@ -158,6 +161,7 @@ pub fn by_name(
         "2bit" => Box::new(two_bit::TwoBit::new(geometry.len())),
         "regression" => Box::new(regression::Regression::new(geometry, params.regression)),
         "perceptron" => Box::new(perceptron::Perceptron::new(geometry, params.perceptron)),
+        "bayes" => Box::new(bayes::Bayes::new(geometry, params.bayes)),
         "knowledgeable" => Box::new(knowledgeable::Knowledgeable::new(geometry)),
         "dqn" => rl_method::<rl::dqn::Dqn>("dqn", geometry, params.dqn.clone(), params.dqn.mode, params.seed),
         "a2c" => rl_method::<rl::a2c::A2c>("a2c", geometry, params.a2c.clone(), params.a2c.mode, params.seed),
@@ -268,7 +272,7 @@ mod tests {
         let err = by_name("oracle", g, &MethodParams::default()).err().unwrap();
         assert_eq!(
             err.to_string(),
-            "unknown method \"oracle\"; choose one of stay, go, 2bit, regression, perceptron, dqn, a2c, ppo, dqn-fresh, a2c-fresh, ppo-fresh, knowledgeable"
+            "unknown method \"oracle\"; choose one of stay, go, 2bit, regression, perceptron, bayes, dqn, a2c, ppo, dqn-fresh, a2c-fresh, ppo-fresh, knowledgeable"
         );
     }
 

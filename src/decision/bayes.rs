@@ -1,0 +1,417 @@
+//! `bayes`: a change-aware, spatially pooled Bayesian estimate of each point's event probability,
+//! decided with SPEC §2's inequality (see `docs/bayes.md` for the idea and the maths).
+//!
+//! For point `i` the evidence is the outcomes `x_{j,a}` (1 event, 0 none) of its neighbours `j`
+//! (distance `d_ij < radius_m`) in the `a`-th most recent mission (`a = 0` the newest), weighted
+//! `w = K(d_ij) · λ^a` with a Gaussian kernel `K(d) = exp(−d² / 2σ²)`, over the newest `r_i`
+//! missions (the point's *run*):
+//!
+//! `α_i = α₀ + Σ w·x`, `β_i = β₀ + Σ w·(1 − x)`, and the estimate is the posterior mean
+//! `p̂_i = α_i / (α_i + β_i)`, moved along the run's weighted least-squares trend towards the next
+//! mission where that trend is significant. Stay iff `p̂_i · retT(i) ≥ (1 − p̂_i) · procT`.
+//!
+//! Change detection by prediction: after each mission, every run length `r = 1 … memory` is scored
+//! on how well its estimate predicted that mission's outcomes around `i` (kernel-weighted log loss,
+//! decayed over missions), and the point continues with the best one. While the probability stays
+//! put the longest memory predicts best and noise averages out; after a jump the short runs that
+//! start after it win within a mission or two, and the old regime is forgotten.
+
+use std::collections::VecDeque;
+
+use serde::{Deserialize, Serialize};
+
+use crate::decision::{
+    Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, check_points, load_versioned, save_versioned,
+};
+
+const VERSION: u32 = 1;
+
+/// The estimator's parameters (config `[methods.bayes]`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BayesParams {
+    /// Neighbours closer than this pool their outcomes, metres.
+    pub radius_m: f64,
+    /// Width σ of the Gaussian spatial kernel, metres.
+    pub sigma_m: f64,
+    /// Missions remembered (the longest run).
+    pub memory: usize,
+    /// Weight of each older mission relative to the next newer one, `λ` in (0, 1].
+    pub forgetting: f64,
+    /// Decay of each run length's running prediction loss, in [0, 1): how many recent missions
+    /// decide which memory predicts best (0: the newest alone).
+    pub selection_decay: f64,
+    /// How far the estimate follows the run's trend into the next mission, 0 (not at all) to 1.
+    pub trend: f64,
+    /// A shorter run is taken only if its prediction loss beats the longest run within this many
+    /// nats of the best (0: always the best), so that noise does not cut the memory.
+    pub selection_margin: f64,
+    /// The trend is followed only where it is significant: `|slope| > trend_z · se(slope)`.
+    pub trend_z: f64,
+    /// Prior pseudo-counts `α₀ = β₀`.
+    pub prior: f64,
+}
+
+impl Default for BayesParams {
+    fn default() -> Self {
+        BayesParams {
+            radius_m: 150.0,
+            sigma_m: 110.0,
+            memory: 8,
+            forgetting: 0.8,
+            selection_decay: 0.0,
+            selection_margin: 3.0,
+            trend: 1.0,
+            trend_z: 1.5,
+            prior: 0.5,
+        }
+    }
+}
+
+impl BayesParams {
+    /// `Err` is `(field, problem)`.
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+        let positive = [("radius_m", self.radius_m), ("sigma_m", self.sigma_m), ("prior", self.prior)];
+        if let Some((key, v)) = positive.into_iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+            return Err((key, format!("{v} must be a positive number")));
+        }
+        if !(1..=64).contains(&self.memory) {
+            return Err(("memory", format!("{} must be 1..=64 missions", self.memory)));
+        }
+        if !(self.forgetting > 0.0 && self.forgetting <= 1.0) {
+            return Err(("forgetting", format!("{} must be in (0, 1]", self.forgetting)));
+        }
+        if !(self.selection_margin.is_finite() && self.selection_margin >= 0.0) {
+            return Err(("selection_margin", format!("{} must be 0 or more nats", self.selection_margin)));
+        }
+        if !(0.0..1.0).contains(&self.selection_decay) {
+            return Err(("selection_decay", format!("{} must be in [0, 1)", self.selection_decay)));
+        }
+        if !(self.trend_z.is_finite() && self.trend_z >= 0.0) {
+            return Err(("trend_z", format!("{} must be 0 (always) or a positive number", self.trend_z)));
+        }
+        if !(0.0..=1.0).contains(&self.trend) {
+            return Err(("trend", format!("{} must be in 0..=1", self.trend)));
+        }
+        Ok(())
+    }
+}
+
+/// The estimator of every point of interest.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Bayes {
+    geometry: Geometry,
+    params: BayesParams,
+    /// `neighbours[i]`: `(j, K(d_ij))` for the `j` within the radius, `i` included.
+    neighbours: Vec<Vec<(usize, f64)>>,
+    /// Outcomes per mission, newest first; `None` where processing failed.
+    missions: VecDeque<Vec<Option<bool>>>,
+    /// The run length each point uses now (at least 1 once there is a mission).
+    run: Vec<usize>,
+    /// `losses[i][r − 1]`: decayed prediction loss of run length `r` around point `i`.
+    losses: Vec<Vec<f64>>,
+    /// The estimates the current mission is flown with.
+    estimates: Vec<f64>,
+    /// Outcomes of the mission being flown, committed at `mission_end`.
+    pending: Vec<Option<bool>>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct State {
+    missions: VecDeque<Vec<Option<bool>>>,
+    run: Vec<usize>,
+    losses: Vec<Vec<f64>>,
+}
+
+impl Bayes {
+    pub fn new(geometry: Geometry, params: BayesParams) -> Self {
+        let n = geometry.len();
+        let neighbours = (0..n)
+            .map(|i| {
+                (0..n)
+                    .filter_map(|j| {
+                        let d = geometry.positions[i].distance(geometry.positions[j]);
+                        (d < params.radius_m).then(|| (j, (-(d * d) / (2.0 * params.sigma_m * params.sigma_m)).exp()))
+                    })
+                    .collect()
+            })
+            .collect();
+        let mut b = Bayes {
+            geometry,
+            params,
+            neighbours,
+            missions: VecDeque::new(),
+            run: vec![0; n],
+            losses: vec![vec![0.0; params.memory]; n],
+            estimates: vec![0.0; n],
+            pending: vec![None; n],
+        };
+        b.refresh();
+        b
+    }
+
+    /// The event probability point `i` is estimated to have in the next mission.
+    pub fn estimate(&self, i: usize) -> f64 {
+        self.estimates[i]
+    }
+
+    /// Missions in point `i`'s current run.
+    pub fn run(&self, i: usize) -> usize {
+        self.run[i]
+    }
+
+    /// `p̂_i` from the newest `run` missions: the posterior mean, moved along the trend.
+    fn posterior(&self, i: usize, run: usize) -> f64 {
+        let BayesParams { prior, forgetting, trend, .. } = self.params;
+        let trend_z = self.params.trend_z;
+        // Weighted sums over (mission age a, neighbour j): Σw, Σw·x, Σw·t, Σw·t², Σw·t·x with t = −a,
+        // and Σw², Σw²·t, Σw²·t² for the slope's standard error.
+        let (mut sw, mut swx, mut swt, mut swtt, mut swtx) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        let (mut sww, mut swwt, mut swwtt) = (0.0, 0.0, 0.0);
+        let mut decay = 1.0;
+        for (a, row) in self.missions.iter().take(run).enumerate() {
+            let t = -(a as f64);
+            for &(j, k) in &self.neighbours[i] {
+                if let Some(event) = row[j] {
+                    let (w, x) = (k * decay, f64::from(u8::from(event)));
+                    sw += w;
+                    swx += w * x;
+                    swt += w * t;
+                    swtt += w * t * t;
+                    swtx += w * t * x;
+                    sww += w * w;
+                    swwt += w * w * t;
+                    swwtt += w * w * t * t;
+                }
+            }
+            decay *= forgetting;
+        }
+        let mean = (prior + swx) / (2.0 * prior + sw);
+        if trend == 0.0 || sw == 0.0 {
+            return mean;
+        }
+        let (t_bar, x_bar) = (swt / sw, swx / sw);
+        let var_t = swtt / sw - t_bar * t_bar;
+        if var_t < 1e-9 {
+            return mean;
+        }
+        let slope = (swtx / sw - t_bar * x_bar) / var_t;
+        // Var(slope) = σ² · Σw²(t − t̄)² / (Σw(t − t̄)²)², with σ² = x̄(1 − x̄) for 0/1 outcomes.
+        let spread = swwtt - 2.0 * t_bar * swwt + t_bar * t_bar * sww;
+        let se = (x_bar * (1.0 - x_bar) * spread).max(0.0).sqrt() / (var_t * sw);
+        if slope.abs() <= trend_z * se {
+            return mean;
+        }
+        // From the posterior mean (at the data's mean time t̄) to the next mission (t = 1).
+        (mean + trend * slope * (1.0 - t_bar)).clamp(0.01, 0.99)
+    }
+
+    /// Recomputes every estimate from the stored missions and runs.
+    fn refresh(&mut self) {
+        for i in 0..self.estimates.len() {
+            self.estimates[i] = self.posterior(i, self.run[i]);
+        }
+    }
+
+    /// The kernel-weighted log loss of predicting `row`'s outcomes around `i` with probability `p`.
+    fn log_loss(&self, i: usize, row: &[Option<bool>], p: f64) -> f64 {
+        let p = p.clamp(1e-3, 1.0 - 1e-3);
+        self.neighbours[i]
+            .iter()
+            .filter_map(|&(j, k)| row[j].map(|event| -k * if event { p.ln() } else { (1.0 - p).ln() }))
+            .sum()
+    }
+}
+
+impl DecisionMethod for Bayes {
+    fn name(&self) -> &'static str {
+        "bayes"
+    }
+
+    fn mission_begin(&mut self, _brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
+        self.pending.fill(None);
+        Ok(())
+    }
+
+    fn decide(&mut self, point: usize, proc_t: f64) -> Decision {
+        let p = self.estimates[point];
+        if self.run[point] > 0 && p * self.geometry.ret_t(point, proc_t) < (1.0 - p) * proc_t {
+            Decision::Go
+        } else {
+            // No evidence yet, or an event likely enough: stay (SPEC §4's first mission stays too).
+            Decision::Stay
+        }
+    }
+
+    fn feedback(&mut self, point: usize, _decision: Decision, event: bool) {
+        self.pending[point] = Some(event);
+    }
+
+    fn mission_end(&mut self) {
+        let row = std::mem::replace(&mut self.pending, vec![None; self.run.len()]);
+        if row.iter().all(Option::is_none) {
+            return;
+        }
+        let (memory, decay) = (self.params.memory, self.params.selection_decay);
+        let known = self.missions.len().min(memory);
+        for i in 0..self.run.len() {
+            for r in 1..=known {
+                let loss = self.log_loss(i, &row, self.posterior(i, r));
+                let l = &mut self.losses[i][r - 1];
+                *l = decay * *l + (1.0 - decay) * loss;
+            }
+            // A run length that becomes possible starts with the score of the longest one so far.
+            if (1..memory).contains(&known) {
+                self.losses[i][known] = self.losses[i][known - 1];
+            }
+        }
+        self.missions.push_front(row);
+        self.missions.truncate(memory);
+        let candidates = self.missions.len();
+        for i in 0..self.run.len() {
+            // The longest run that predicts within the margin of the best one.
+            let losses = &self.losses[i][..candidates];
+            let best = losses.iter().copied().fold(f64::INFINITY, f64::min);
+            let margin = self.params.selection_margin;
+            self.run[i] = (1..=candidates).rev().find(|&r| losses[r - 1] <= best + margin).unwrap_or(1);
+        }
+        self.refresh();
+    }
+
+    fn save(&self) -> serde_json::Value {
+        save_versioned(
+            VERSION,
+            &State { missions: self.missions.clone(), run: self.run.clone(), losses: self.losses.clone() },
+        )
+    }
+
+    fn load(&mut self, state: serde_json::Value) -> Result<(), DecisionError> {
+        let mut s: State = load_versioned(VERSION, state)?;
+        let n = self.geometry.len();
+        check_points("bayes state", s.run.len(), n)?;
+        check_points("bayes losses", s.losses.len(), n)?;
+        if s.losses.iter().flatten().any(|l| !l.is_finite()) {
+            return Err(DecisionError::Incompatible("bayes losses must be finite numbers".into()));
+        }
+        for l in &mut s.losses {
+            l.resize(self.params.memory, 0.0);
+        }
+        if let Some(row) = s.missions.iter().find(|r| r.len() != n) {
+            check_points("bayes mission", row.len(), n)?;
+        }
+        s.missions.truncate(self.params.memory);
+        for r in &mut s.run {
+            *r = (*r).min(s.missions.len());
+        }
+        self.missions = s.missions;
+        self.run = s.run;
+        self.losses = s.losses;
+        self.refresh();
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::decision::test_support::{fly, line};
+
+    fn params(selection_decay: f64, trend: f64) -> BayesParams {
+        BayesParams {
+            radius_m: 1.0,
+            sigma_m: 1.0,
+            memory: 8,
+            forgetting: 1.0,
+            selection_decay,
+            selection_margin: 0.0,
+            trend,
+            trend_z: 0.0,
+            prior: 0.5,
+        }
+    }
+
+    #[test]
+    fn the_posterior_mean_by_hand() {
+        // One point, no neighbours (radius 1 m on a 50 m line), no forgetting, no trend:
+        // events 1, 0, 1 → α = 0.5 + 2, β = 0.5 + 1 → p̂ = 2.5 / 4 = 0.625.
+        let mut b = Bayes::new(line(1, 50.0), params(0.0, 0.0));
+        for (m, e) in [true, false, true].into_iter().enumerate() {
+            fly(&mut b, m as u64 + 1, &[e]);
+        }
+        assert!((b.estimate(0) - 0.625).abs() < 1e-12, "{}", b.estimate(0));
+        // Forgetting λ = 0.5, newest first 1, 0, 1: Σw·x = 1 + 0.25, Σw = 1.75 → (0.5 + 1.25) / 2.75.
+        let mut b = Bayes::new(line(1, 50.0), BayesParams { forgetting: 0.5, ..params(0.0, 0.0) });
+        for (m, e) in [true, false, true].into_iter().enumerate() {
+            fly(&mut b, m as u64 + 1, &[e]);
+        }
+        assert!((b.estimate(0) - 1.75 / 2.75).abs() < 1e-12, "{}", b.estimate(0));
+    }
+
+    #[test]
+    fn neighbours_pool_with_the_kernel() {
+        // Two points 50 m apart, σ = 50 m: K = exp(−1/2). Point 0 saw an event, point 1 none:
+        // p̂_0 = (0.5 + 1) / (1 + 1 + K).
+        let p = BayesParams { radius_m: 60.0, sigma_m: 50.0, ..params(0.0, 0.0) };
+        let mut b = Bayes::new(line(2, 50.0), p);
+        fly(&mut b, 1, &[true, false]);
+        let k = (-0.5f64).exp();
+        assert!((b.estimate(0) - 1.5 / (2.0 + k)).abs() < 1e-12);
+        assert!((b.estimate(1) - (0.5 + k) / (2.0 + k)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_step_is_detected_and_the_old_regime_forgotten() {
+        // 20 points pooled together (the radius covers the line), p = 0.1 for 6 missions: the
+        // longest memory predicts best. Then every point has events: after the first such mission
+        // the run that starts there predicts the second best, and the old regime is dropped.
+        let p = BayesParams { radius_m: 2000.0, sigma_m: 1e6, ..params(0.0, 0.0) };
+        let mut b = Bayes::new(line(20, 50.0), p);
+        for m in 1..=6 {
+            let events: Vec<bool> = (0..20).map(|i| (i + m) % 10 == 0).collect();
+            fly(&mut b, m as u64, &events);
+        }
+        assert_eq!(b.run(0), 6);
+        assert!(b.estimate(0) < 0.15);
+        fly(&mut b, 7, &[true; 20]);
+        fly(&mut b, 8, &[true; 20]);
+        assert!(b.run(0) <= 2, "run {}", b.run(0));
+        assert!(b.estimate(0) > 0.9, "{}", b.estimate(0));
+    }
+
+    #[test]
+    fn the_prediction_loss_by_hand() {
+        // One point: p = 0.25 predicting an event costs −ln 0.25; no event −ln 0.75.
+        let b = Bayes::new(line(1, 50.0), params(0.0, 0.0));
+        assert!((b.log_loss(0, &[Some(true)], 0.25) - 4f64.ln()).abs() < 1e-12);
+        assert!((b.log_loss(0, &[Some(false)], 0.25) + 0.75f64.ln()).abs() < 1e-12);
+        assert_eq!(b.log_loss(0, &[None], 0.25), 0.0);
+    }
+
+    #[test]
+    fn the_trend_extrapolates_a_ramp() {
+        // One point whose pooled frequency rises 0.2, 0.4, 0.6 (20 pooled points): the least-squares
+        // line says 0.8 next; with trend 1 the estimate is the posterior mean moved along it.
+        let p = BayesParams { radius_m: 2000.0, sigma_m: 1e6, prior: 1e-9, ..params(0.0, 1.0) };
+        let mut b = Bayes::new(line(20, 50.0), p);
+        for (m, k) in [4, 8, 12].into_iter().enumerate() {
+            let events: Vec<bool> = (0..20).map(|i| i < k).collect();
+            fly(&mut b, m as u64 + 1, &events);
+        }
+        assert!((b.estimate(0) - 0.8).abs() < 1e-6, "{}", b.estimate(0));
+    }
+
+    #[test]
+    fn stays_without_evidence_goes_when_events_are_rare_and_round_trips_its_state() {
+        let mut b = Bayes::new(line(3, 50.0), BayesParams::default());
+        assert_eq!(fly(&mut b, 1, &[false, false, false]), [Decision::Stay; 3]);
+        for m in 2..6 {
+            fly(&mut b, m, &[false, false, false]);
+        }
+        assert_eq!(fly(&mut b, 6, &[false, false, false]), [Decision::Go; 3]);
+        let mut copy = Bayes::new(line(3, 50.0), BayesParams::default());
+        copy.load(b.save()).unwrap();
+        assert_eq!(copy, b);
+        assert!(copy.load(Bayes::new(line(4, 50.0), BayesParams::default()).save()).is_err());
+        assert!(BayesParams { trend: 2.0, ..BayesParams::default() }.validate().is_err());
+    }
+}
