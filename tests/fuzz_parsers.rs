@@ -128,8 +128,8 @@ proptest! {
     /// A damaged state file is moved aside or rejected, never half-trusted or a panic; the agent
     /// then starts (fresh or restored).
     #[test]
-    fn learned_state_files(e in edits(), which in 0usize..3) {
-        let method = ["2bit", "perceptron", "regression"][which];
+    fn learned_state_files(e in edits(), which in 0usize..4) {
+        let method = ["2bit", "perceptron", "regression", "bayes"][which];
         let route = demo_route();
         let dir = tempfile::tempdir().unwrap();
         let store = staygo_agent::state::StateStore::open(dir.path(), &route, method).unwrap();
@@ -149,7 +149,7 @@ fn the_corpus_is_valid() {
     assert!(Scenario::load(&repo("tests/corpus/scenario.json"), 9).is_ok());
     assert!(Faults::load(&repo("tests/corpus/faults.toml")).is_ok());
     assert_eq!(parse_process_output(&text("tests/corpus/process-output.txt")), Ok(true));
-    for method in ["2bit", "perceptron", "regression"] {
+    for method in ["2bit", "perceptron", "regression", "bayes"] {
         let dir = tempfile::tempdir().unwrap();
         let store = staygo_agent::state::StateStore::open(dir.path(), &demo_route(), method).unwrap();
         std::fs::copy(repo(&format!("tests/corpus/{method}.state.json")), store.state_file()).unwrap();
