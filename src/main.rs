@@ -171,7 +171,7 @@ struct RunArgs {
     /// What the vehicle does when a mission is given up.
     #[arg(long, value_enum)]
     abort_action: Option<AbortAction>,
-    /// Decision method: stay, go, 2bit, perceptron, knowledgeable.
+    /// Decision method: stay, go, 2bit, regression, perceptron, bayes, dqn, a2c, ppo (and their -fresh forms), knowledgeable (simulator only).
     #[arg(long, value_name = "NAME")]
     method: Option<String>,
     /// Missions to fly in this run; 0 = until stopped.
