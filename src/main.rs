@@ -437,7 +437,8 @@ fn fly_mavlink(config: &Config, plan_path: &Path, plan_file: &PlanFile, summary:
                         reason = format!("{reason}; {news}; not resumed");
                     }
                     // Never resume blindly: without a ground station to say "go", stop here.
-                    if mavlink.start == StartTrigger::Now {
+                    let last = mission_count(config).is_some_and(|n| flown + 1 >= n);
+                    if mavlink.start == StartTrigger::Now || last {
                         bail!("mission {mission} aborted: {reason}");
                     }
                     tracing::warn!(mission, %reason, "waiting for the next mission start");

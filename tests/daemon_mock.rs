@@ -481,10 +481,11 @@ fn mission_start_from_another_system_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let mock = start_mock(dir.path(), "px4", &["--send-mission-start", "0.3", "--gcs-system-id", "200"]);
     let config = write_config(dir.path(), "start = \"mission-start\"\ngcs_system_id = 255");
+    let log = dir.path().join("agent.log");
     let mut child = Command::new(AGENT)
         .args(agent_args(&mock, &config, &dir.path().join("state"), "stay"))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
         .spawn()
         .unwrap();
     let deadline = Instant::now() + Duration::from_secs(30);
@@ -500,9 +501,9 @@ fn mission_start_from_another_system_is_refused() {
     std::thread::sleep(Duration::from_millis(500));
     assert!(child.try_wait().unwrap().is_none(), "the agent is still waiting for a valid start");
     let _ = child.kill();
-    let out = child.wait_with_output().unwrap();
+    let _ = child.wait();
     assert!(!track(&mock).iter().any(|e| e["event"] == "arm"), "armed on a refused start");
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = std::fs::read_to_string(&log).unwrap();
     assert!(err.contains("mission start from an unknown system ignored"), "{err}");
 }
 
@@ -643,4 +644,39 @@ fn mavlink_signing_flies_with_the_shared_key_and_hears_nothing_without_it() {
     let (out, _, _d) = fly_with_faults("px4", &[], &line);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("mavlink.signing_key:") && err.contains("(mode 0644); run chmod 600"), "{err}");
+}
+
+#[test]
+fn after_a_takeover_a_new_mission_start_is_refused_while_the_vehicle_is_armed() {
+    let dir = tempfile::tempdir().unwrap();
+    let faults = ["--send-mission-start", "0.3", "--mission-start-every", "1.0", "--mode-change", "40:POSCTL"];
+    let mock = start_mock(dir.path(), "px4", &faults);
+    let config = write_config(dir.path(), "start = \"mission-start\"");
+    // The agent's log goes to a file: a pipe nobody reads would fill up and block it.
+    let log = dir.path().join("agent.log");
+    let mut child = Command::new(AGENT)
+        .args(agent_args(&mock, &config, &dir.path().join("state"), "go"))
+        .args(["--missions", "0"])
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let refused = loop {
+        let flown = track(&mock);
+        let refused =
+            flown.iter().any(|e| e["event"] == "mission_start_ack" && e["result"] == "MAV_RESULT_TEMPORARILY_REJECTED");
+        if refused || Instant::now() > deadline {
+            break refused;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let _ = child.kill();
+    let _ = child.wait();
+    let err = std::fs::read_to_string(&log).unwrap();
+    assert!(refused, "no refused mission start: {err}");
+    assert!(err.contains("mission start refused: the vehicle is armed"), "{err}");
+    let flown = track(&mock);
+    let arms = flown.iter().filter(|e| e["event"] == "arm").count();
+    assert_eq!(arms, 1, "armed again after the takeover");
 }

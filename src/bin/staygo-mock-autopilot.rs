@@ -73,6 +73,9 @@ struct Cli {
     /// companion's first heartbeat.
     #[arg(long)]
     send_mission_start: Option<f64>,
+    /// Send the mission start again every this many seconds.
+    #[arg(long, requires = "send_mission_start")]
+    mission_start_every: Option<f64>,
     /// Seed of the packet-drop fault.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -138,6 +141,7 @@ fn run(cli: Cli) -> Result<(), String> {
         faults,
         seed: cli.seed,
         mission_start_after_s: cli.send_mission_start,
+        mission_start_every_s: cli.mission_start_every,
         gcs_system_id: cli.gcs_system_id,
         signing_key: cli.signing_key,
     };

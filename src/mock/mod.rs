@@ -56,6 +56,9 @@ pub struct MockConfig {
     /// Play a ground station: send `MAV_CMD_MISSION_START` to the companion this many real seconds
     /// after its first heartbeat.
     pub mission_start_after_s: Option<f64>,
+    /// Send it again every this many real seconds (a ground station operator pressing "start"
+    /// again).
+    pub mission_start_every_s: Option<f64>,
     /// The system id that ground station sends from.
     pub gcs_system_id: u8,
     /// MAVLink 2 signing key file (the agent's must hold the same secret).
@@ -93,6 +96,7 @@ struct Mock {
     next_heartbeat: Instant,
     companion_seen: Option<Instant>,
     mission_start_sent: bool,
+    next_mission_start: Option<Instant>,
     deny_left: Vec<u32>,
     mode_changes_done: Vec<bool>,
     disarms_done: Vec<bool>,
@@ -142,6 +146,7 @@ pub async fn run(
         next_heartbeat: now,
         companion_seen: None,
         mission_start_sent: false,
+        next_mission_start: None,
         deny_left: cfg.faults.deny.iter().map(|d| d.count).collect(),
         mode_changes_done: vec![false; cfg.faults.mode_change.len()],
         disarms_done: vec![false; cfg.faults.disarm.len()],
@@ -566,11 +571,14 @@ impl Mock {
             self.last_sample = now;
             self.record("pos", json!({}));
         }
-        if let (Some(after), Some(seen), false) =
-            (self.cfg.mission_start_after_s, self.companion_seen, self.mission_start_sent)
-            && seen.elapsed().as_secs_f64() >= after
-        {
+        let first = matches!(
+            (self.cfg.mission_start_after_s, self.companion_seen, self.mission_start_sent),
+            (Some(after), Some(seen), false) if seen.elapsed().as_secs_f64() >= after
+        );
+        let again = self.next_mission_start.is_some_and(|t| real >= t);
+        if first || again {
             self.mission_start_sent = true;
+            self.next_mission_start = self.cfg.mission_start_every_s.map(|s| real + Duration::from_secs_f64(s));
             let start = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
                 command: MavCmd::MAV_CMD_MISSION_START,
                 target_system: self.cfg.system_id,
