@@ -58,21 +58,6 @@ impl Activation {
             }
         }
     }
-
-    /// Derivative, from the activation's output.
-    #[inline(always)]
-    fn derivative(self, y: f32) -> f32 {
-        match self {
-            Activation::Relu => {
-                if y > 0.0 {
-                    1.0
-                } else {
-                    0.0
-                }
-            }
-            Activation::Tanh => 1.0 - y * y,
-        }
-    }
 }
 
 /// `y += a · x`, eight lanes at a time (vectorises with SSE or AVX alike).
@@ -614,6 +599,37 @@ impl Mlp {
         }
     }
 
+    /// The delta of the layer below `layer` for one sample: `below = (Wᵀ·d) ⊙ f'(input)` over the
+    /// non-zero inputs (the others stay 0). Leaves their indices in `nonzero` and returns how many.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn delta_below(
+        &self,
+        layer: Layer,
+        weights: &[f32],
+        input: &[f32],
+        d: &[f32],
+        below: &mut [f32],
+        nonzero: &mut Vec<u32>,
+        dots: &impl Fn(&mut [f32], &[f32], usize, &[u32], &[f32]),
+    ) -> usize {
+        let stride = layer.stride;
+        let n = nonzero_indices(input, nonzero);
+        let rows = &nonzero[..n];
+        if layer.outputs < 8 {
+            // A narrow layer (the output heads) has zero padding lanes: summing only the real
+            // outputs, in order, beats an 8-lane reduction.
+            for &j in rows {
+                let w = &weights[j as usize * stride..];
+                below[j as usize] = (0..layer.outputs).fold(0.0f32, |acc, k| w[k].mul_add(d[k], acc));
+            }
+        } else {
+            dots(below, weights, stride, rows, d);
+        }
+        self.activation.scale_by_derivative(below, input);
+        n
+    }
+
     /// Backward pass: adds to `grads` the gradient of a loss whose gradient with respect to the
     /// output of `trace`'s forward pass is `d_out`.
     pub fn backward(&self, params: &[f32], trace: &Trace, d_out: &[f32], grads: &mut [f32], scratch: &mut Backprop) {
@@ -686,23 +702,10 @@ impl Mlp {
             below.fill(0.0);
             let stride = layer.stride;
             let grads_w = &mut grads[gw];
-            let n = nonzero_indices(input, &mut scratch.nonzero);
-            let rows = &scratch.nonzero[..n];
-            if layer.outputs < 8 {
-                // A narrow layer (the output heads) has zero padding lanes: summing only the real
-                // outputs, in order, beats an 8-lane reduction.
-                for &j in rows {
-                    let w = &weights[j as usize * stride..];
-                    below[j as usize] = (0..layer.outputs).fold(0.0f32, |acc, k| w[k].mul_add(d[k], acc));
-                }
-            } else {
-                dots(below, weights, stride, rows, d);
-            }
-            for &j in rows {
+            let n = self.delta_below(layer, weights, input, d, below, &mut scratch.nonzero, &dots);
+            for &j in &scratch.nonzero[..n] {
                 let j = j as usize;
-                let h = input[j];
-                below[j] *= self.activation.derivative(h);
-                axpy(&mut grads_w[j * stride..(j + 1) * stride], h, d);
+                axpy(&mut grads_w[j * stride..(j + 1) * stride], input[j], d);
             }
             std::mem::swap(&mut delta, &mut next);
         }
@@ -838,17 +841,7 @@ impl Mlp {
                 let d = &delta[b * stride..(b + 1) * stride];
                 let below_b = &mut below[b * inputs..(b + 1) * inputs];
                 below_b.fill(0.0);
-                let n = nonzero_indices(input, &mut s.nonzero);
-                let rows = &s.nonzero[..n];
-                if layer.outputs < 8 {
-                    for &j in rows {
-                        let w = &weights[j as usize * stride..];
-                        below_b[j as usize] = (0..layer.outputs).fold(0.0f32, |acc, k| w[k].mul_add(d[k], acc));
-                    }
-                } else {
-                    dots(below_b, weights, stride, rows, d);
-                }
-                self.activation.scale_by_derivative(below_b, input);
+                self.delta_below(layer, weights, input, d, below_b, &mut s.nonzero, &dots);
                 for (j, &x) in input[..inputs].iter().enumerate() {
                     s.inputs_t[j * batch + b] = x;
                 }
