@@ -116,11 +116,11 @@ impl Config {
                 .unwrap_or_default()
         };
         let de = toml::Deserializer::parse(text)
-            .map_err(|e| invalid(line_of(e.span()), "syntax".into(), e.message().trim().to_string()))?;
+            .map_err(|e| invalid(line_of(e.span()), "syntax".into(), crate::one_line(e.message().trim())))?;
         let config: Config = serde_path_to_error::deserialize(de).map_err(|e| {
-            let field = e.path().to_string();
+            let field = crate::one_line(&e.path().to_string());
             let inner = e.into_inner();
-            invalid(line_of(inner.span()), field, inner.message().trim().to_string())
+            invalid(line_of(inner.span()), field, crate::one_line(inner.message().trim()))
         })?;
         config.validate().map_err(|(field, problem)| invalid(String::new(), field, problem))?;
         Ok(config)

@@ -24,3 +24,17 @@ pub mod state;
 pub mod time_model;
 pub mod trace;
 pub mod vehicle;
+
+/// Makes a message one line: control characters (a newline inside a bad key of a file, say) are
+/// written as escapes, so every error stays the one line SPEC §9 asks for.
+pub fn one_line(s: &str) -> String {
+    s.chars().map(|c| if c.is_control() { c.escape_default().to_string() } else { c.to_string() }).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn one_line_escapes_control_characters_only() {
+        assert_eq!(super::one_line("key \"a\nb\"\t: é"), "key \"a\\nb\"\\t: é");
+    }
+}

@@ -150,8 +150,8 @@ pub fn parse(path: &Path, text: &str) -> Result<PlanFile, PlanError> {
     let mut de = serde_json::Deserializer::from_str(text);
     let plan: PlanFile = serde_path_to_error::deserialize(&mut de).map_err(|e| PlanError::Syntax {
         file: path.into(),
-        field: e.path().to_string(),
-        problem: e.inner().to_string(),
+        field: crate::one_line(&e.path().to_string()),
+        problem: crate::one_line(&e.inner().to_string()),
     })?;
     de.end().map_err(|e| PlanError::Syntax { file: path.into(), field: String::new(), problem: e.to_string() })?;
     plan.validate().map_err(|(field, problem)| PlanError::Invalid { file: path.into(), field, problem })?;

@@ -440,8 +440,11 @@ fn parse_qgc_plan(text: &str) -> Result<Mission, Fault> {
         None => return Err(Fault::invalid("fileType", "missing: a QGroundControl plan has \"fileType\": \"Plan\"")),
     }
     let file: QgcFile = serde_path_to_error::deserialize(value).map_err(|e| {
-        let path = e.path().to_string();
-        Fault::invalid(if path == "." { "top level".to_string() } else { path }, e.inner().to_string())
+        let path = crate::one_line(&e.path().to_string());
+        Fault::invalid(
+            if path == "." { "top level".to_string() } else { path },
+            crate::one_line(&e.inner().to_string()),
+        )
     })?;
 
     let home = match file.mission.planned_home.as_deref() {

@@ -110,7 +110,7 @@ impl Faults {
     pub fn load(path: &Path) -> Result<Self, String> {
         let text = std::fs::read_to_string(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
         let faults: Faults = toml::from_str(&text)
-            .map_err(|e| format!("{}: {}", path.display(), e.message().trim().replace('\n', " ")))?;
+            .map_err(|e| format!("{}: {}", path.display(), crate::one_line(&e.message().trim().replace('\n', " "))))?;
         faults.validate().map_err(|e| format!("{}: {e}", path.display()))?;
         Ok(faults)
     }
