@@ -94,6 +94,24 @@ fn dot(x: &[f32], y: &[f32]) -> f32 {
     ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
 }
 
+/// `out += Σ_j input[j] · weights[j]` over the rows `j` in `rows` (rows of `stride`).
+#[inline(always)]
+fn accumulate_rows(out: &mut [f32], weights: &[f32], input: &[f32], rows: &[u32], stride: usize) {
+    for &j in rows {
+        let j = j as usize;
+        axpy(out, input[j], &weights[j * stride..(j + 1) * stride]);
+    }
+}
+
+/// `out[j] = weights[j] · d` for the rows `j` in `rows` (rows of `stride`).
+#[inline(always)]
+fn dot_rows(out: &mut [f32], weights: &[f32], stride: usize, rows: &[u32], d: &[f32]) {
+    for &j in rows {
+        let j = j as usize;
+        out[j] = dot(&weights[j * stride..(j + 1) * stride], &d[..stride]);
+    }
+}
+
 /// Odd Taylor coefficients of tanh after `x` (`x³ … x¹⁵`): below |x| = 0.5 eight terms are within
 /// 1e-8 relative.
 const TANH_TAYLOR: [f32; 7] = [
@@ -191,6 +209,22 @@ mod avx {
         for (c, a) in acc.iter().enumerate() {
             // SAFETY: as above.
             unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(c * 8), *a) };
+        }
+    }
+
+    /// [`accumulate_rows`] for any stride: registers kept across rows for the study's widths.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub fn accumulate_any(out: &mut [f32], weights: &[f32], input: &[f32], rows: &[u32], stride: usize) {
+        match stride {
+            64 => accumulate_rows::<8>(out, weights, input, rows),
+            8 => accumulate_rows::<1>(out, weights, input, rows),
+            _ => {
+                for &j in rows {
+                    let j = j as usize;
+                    axpy(out, input[j], &weights[j * stride..(j + 1) * stride]);
+                }
+            }
         }
     }
 
@@ -541,26 +575,14 @@ impl Mlp {
             // SAFETY: AVX2 was detected at run time.
             return unsafe { self.forward_avx2(params, obs, trace) };
         }
-        self.forward_with(params, obs, trace, |out, weights, input, rows, stride| {
-            for &j in rows {
-                let j = j as usize;
-                axpy(out, input[j], &weights[j * stride..(j + 1) * stride]);
-            }
-        })
+        self.forward_with(params, obs, trace, accumulate_rows)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn forward_avx2(&self, params: &[f32], obs: usize, trace: &mut Trace) {
-        self.forward_with(params, obs, trace, |out, weights, input, rows, stride| match stride {
-            64 => avx::accumulate_rows::<8>(out, weights, input, rows),
-            8 => avx::accumulate_rows::<1>(out, weights, input, rows),
-            _ => {
-                for &j in rows {
-                    let j = j as usize;
-                    avx::axpy(out, input[j], &weights[j * stride..(j + 1) * stride]);
-                }
-            }
+        self.forward_with(params, obs, trace, |out, weights, input, rows, stride| {
+            avx::accumulate_any(out, weights, input, rows, stride)
         })
     }
 
@@ -638,12 +660,7 @@ impl Mlp {
             // SAFETY: AVX2 was detected at run time.
             return unsafe { self.backward_avx2(params, trace, d_out, grads, scratch) };
         }
-        self.backward_with(params, trace, d_out, grads, scratch, axpy, |out, weights, stride, rows, d| {
-            for &j in rows {
-                let j = j as usize;
-                out[j] = dot(&weights[j * stride..(j + 1) * stride], &d[..stride]);
-            }
-        })
+        self.backward_with(params, trace, d_out, grads, scratch, axpy, dot_rows)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -732,26 +749,7 @@ impl Mlp {
             // SAFETY: AVX2 was detected at run time.
             return unsafe { self.backward_batch_avx2(params, traces, d_outs, grads, scratch) };
         }
-        self.backward_batch_with(
-            params,
-            traces,
-            d_outs,
-            grads,
-            scratch,
-            axpy,
-            |out, weights, input, rows, stride| {
-                for &j in rows {
-                    let j = j as usize;
-                    axpy(out, input[j], &weights[j * stride..(j + 1) * stride]);
-                }
-            },
-            |out, weights, stride, rows, d| {
-                for &j in rows {
-                    let j = j as usize;
-                    out[j] = dot(&weights[j * stride..(j + 1) * stride], &d[..stride]);
-                }
-            },
-        )
+        self.backward_batch_with(params, traces, d_outs, grads, scratch, axpy, accumulate_rows, dot_rows)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -773,16 +771,7 @@ impl Mlp {
             grads,
             scratch,
             |y, a, x| avx::axpy(y, a, x),
-            |out, weights, input, rows, stride| match stride {
-                64 => avx::accumulate_rows::<8>(out, weights, input, rows),
-                8 => avx::accumulate_rows::<1>(out, weights, input, rows),
-                _ => {
-                    for &j in rows {
-                        let j = j as usize;
-                        avx::axpy(out, input[j], &weights[j * stride..(j + 1) * stride]);
-                    }
-                }
-            },
+            |out, weights, input, rows, stride| avx::accumulate_any(out, weights, input, rows, stride),
             |out, weights, stride, rows, d| avx::dot_rows(out, weights, stride, rows, d),
         )
     }
