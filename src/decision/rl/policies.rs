@@ -7,7 +7,7 @@ use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::decision::rl::buffers::Rollout;
-use crate::decision::rl::nn::{Activation, Backprop, BatchBackprop, Init, Mlp, Trace};
+use crate::decision::rl::nn::{Activation, BatchBackprop, Init, Mlp, Trace};
 use crate::decision::rl::{OutcomeEnv, sample_categorical, softmax};
 
 /// Where the environment stands between rollouts of one `learn` call.
@@ -73,21 +73,8 @@ impl ActorCritic {
         self.critic.forward(&self.params, obs, &mut out.critic);
     }
 
-    /// Adds the gradient of a loss with `d_logits` at the action logits and `d_value` at the value.
-    pub fn backward(
-        &self,
-        eval: &Evaluation,
-        d_logits: &[f32],
-        d_value: f32,
-        grads: &mut [f32],
-        scratch: &mut Backprop,
-    ) {
-        self.actor.backward(&self.params, &eval.actor, d_logits, grads, scratch);
-        self.critic.backward(&self.params, &eval.critic, &[d_value], grads, scratch);
-    }
-
-    /// [`ActorCritic::backward`] for a batch: sample `b` has `d_logits[b·n_actions..]` and
-    /// `d_values[b]`. The same bits as sample by sample.
+    /// Adds the gradient of a loss whose gradient for sample `b` is `d_logits[b·n_actions..]` at
+    /// the action logits and `d_values[b]` at the value (the same bits as sample by sample).
     pub fn backward_batch(
         &self,
         evals: &[Evaluation],
