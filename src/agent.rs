@@ -164,6 +164,7 @@ impl Agent {
                     time_s = report.mission_time_s,
                     stays = report.stays(),
                     goes = report.goes(),
+                    slow_goes = report.slow_goes(),
                     events = report.events(),
                     returns = report.returns(),
                     "mission complete"

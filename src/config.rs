@@ -155,6 +155,9 @@ impl Config {
         if let Err((field, problem)) = self.methods.bayes.validate() {
             return Err((format!("methods.bayes.{field}"), problem));
         }
+        if let Err((field, problem)) = self.methods.go_slow.validate(self.flight.cruise_speed) {
+            return Err((format!("methods.go_slow.{field}"), problem));
+        }
         Ok(())
     }
 }
@@ -187,6 +190,10 @@ mod tests {
         assert!(err("[agent]\nmethod = \"magic\"\n").contains("agent.method: unknown method \"magic\""));
         assert!(err("[sim]\nevent_prob = 1.5\n").contains("sim.event_prob: 1.5 is not a probability"));
         assert!(err("[methods.perceptron]\nhistory = 0\n").contains("methods.perceptron.history"));
+        assert_eq!(
+            err("[flight]\ncruise_speed = 3.0\n[methods.go_slow]\nspeeds = [1.0, 3.0]\n"),
+            "staygo.toml: methods.go_slow.speeds: 3 m/s must be at least 0.01 and below the cruise speed 3"
+        );
         assert!(err("[agent\n").starts_with("staygo.toml: line 1: syntax:"), "{}", err("[agent\n"));
         for e in [unknown, wrong_type, err("[agent\n")] {
             assert!(!e.contains('\n'), "{e}");

@@ -36,6 +36,27 @@ pub struct LegState {
     pub speed: f64,
 }
 
+/// The phases of flying on from speed `u` to a target ahead (see [`FlightModel::onward_state`]).
+#[derive(Debug, Clone, Copy)]
+struct Onward {
+    u: f64,
+    peak: f64,
+    change_t: f64,
+    change_d: f64,
+    cruise_t: f64,
+    stop_t: f64,
+}
+
+/// What a go at a slower speed costs on one leg (see [`FlightModel::slow_leg`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SlowLeg {
+    /// Seconds later at the next point than a vehicle that flew the leg at cruise speed, when
+    /// processing finds nothing.
+    pub lost: f64,
+    /// Seconds from the event report to being back at the point, as `retT` for a plain go.
+    pub ret_t: f64,
+}
+
 impl FlightModel {
     /// Checks every constant is a positive, finite number; `Err` names the field.
     pub fn validate(&self) -> Result<(), (&'static str, f64)> {
@@ -92,6 +113,72 @@ impl FlightModel {
             let left = total - t;
             LegState { distance: leg - 0.5 * a * left * left, speed: a * left }
         }
+    }
+
+    /// The profile of flying on towards a target `d` metres ahead from speed `u` (at or below it, or
+    /// above it after a speed change): change speed at `a` to the cruise speed (or less, on a leg too
+    /// short to reach it), cruise, and stop on the target. Needs room to stop: `d ≥ u²/2a`.
+    fn onward_profile(&self, u: f64, d: f64) -> Onward {
+        let a = self.acceleration;
+        let v = self.cruise_speed;
+        let u = u.max(0.0);
+        // Peak speed w: the cruise speed, or on a short leg the speed at which accelerating from u
+        // and braking to 0 exactly fill d: (w² − u²)/2a + w²/2a = d.
+        let peak = if u > v { v } else { v.min((a * d + 0.5 * u * u).sqrt()).max(u) };
+        let change_t = (peak - u).abs() / a;
+        let change_d = (peak * peak - u * u).abs() / (2.0 * a);
+        let stop_d = peak * peak / (2.0 * a);
+        let cruise_d = (d - change_d - stop_d).max(0.0);
+        let cruise_t = if peak > 0.0 { cruise_d / peak } else { 0.0 };
+        Onward { u, peak, change_t, change_d, cruise_t, stop_t: peak / a }
+    }
+
+    /// Time to fly on from speed `u` to a target `d` metres ahead and stop on it (see
+    /// [`FlightModel::onward_state`]).
+    pub fn onward_t(&self, u: f64, d: f64) -> f64 {
+        let o = self.onward_profile(u, d);
+        o.change_t + o.cruise_t + o.stop_t
+    }
+
+    /// Distance flown and speed `t` seconds after flying on from speed `u` towards a target `d` metres
+    /// ahead: the speed changes at `a` towards the cruise speed, holds, and falls to stop on the target.
+    /// With `u = 0` this is the rest-to-rest leg of [`FlightModel::leg_state`].
+    pub fn onward_state(&self, u: f64, d: f64, t: f64) -> LegState {
+        let a = self.acceleration;
+        let o = self.onward_profile(u, d);
+        let total = o.change_t + o.cruise_t + o.stop_t;
+        if t >= total {
+            return LegState { distance: d.max(0.0), speed: 0.0 };
+        }
+        let t = t.max(0.0);
+        let sign = if o.peak >= o.u { 1.0 } else { -1.0 };
+        if t < o.change_t {
+            LegState { distance: o.u * t + 0.5 * sign * a * t * t, speed: o.u + sign * a * t }
+        } else if t < o.change_t + o.cruise_t {
+            LegState { distance: o.change_d + o.peak * (t - o.change_t), speed: o.peak }
+        } else {
+            let left = total - t;
+            LegState { distance: d - 0.5 * a * left * left, speed: a * left }
+        }
+    }
+
+    /// A go at the slower cruise speed `speed` (SPEC §2's third decision, "go slowly") on a leg of
+    /// `leg` metres while processing takes `proc_t` seconds: what it costs if processing finds
+    /// nothing (the vehicle speeds up to the cruise speed for the rest of the leg) and the time to be
+    /// back if it finds an event (brake from the slower speed, fly back at the cruise speed).
+    /// At the cruise speed itself this is a plain go: no time lost, `ret_t` of [`FlightModel::ret_t`].
+    pub fn slow_leg(&self, leg: f64, proc_t: f64, speed: f64) -> SlowLeg {
+        let slow = FlightModel { cruise_speed: speed.clamp(f64::MIN_POSITIVE, self.cruise_speed), ..*self };
+        let LegState { distance: s, speed: u } = slow.leg_state(leg, proc_t);
+        let on_time = self.rest_to_rest_t(leg);
+        let lost = if s >= leg {
+            // Arrived before processing ended: it waits there, as after a plain go.
+            (proc_t - on_time).max(0.0)
+        } else {
+            (proc_t + self.onward_t(u, leg - s) - on_time).max(0.0)
+        };
+        let (t_brake, d_brake) = self.braking(u);
+        SlowLeg { lost, ret_t: t_brake + self.rest_to_rest_t(s + d_brake) }
     }
 
     /// Time to stop from `speed`, s, and the distance covered meanwhile, m.
@@ -185,6 +272,51 @@ mod tests {
             last = s.distance;
         }
         assert_eq!(m.leg_state(50.0, total), LegState { distance: 50.0, speed: 0.0 });
+    }
+
+    #[test]
+    fn flying_on_from_rest_is_the_rest_to_rest_leg() {
+        let m = FlightModel::default();
+        for leg in [2.5, 6.4, 50.0] {
+            assert!((m.onward_t(0.0, leg) - m.rest_to_rest_t(leg)).abs() < EPS, "{leg}");
+            for k in 0..=150 {
+                let t = k as f64 * 0.1;
+                let (a, b) = (m.onward_state(0.0, leg, t), m.leg_state(leg, t));
+                assert!((a.distance - b.distance).abs() < 1e-9 && (a.speed - b.speed).abs() < 1e-9, "{leg} m at {t} s");
+            }
+        }
+    }
+
+    #[test]
+    fn flying_on_speeds_up_or_slows_down_to_the_cruise_speed() {
+        let m = FlightModel::default();
+        // From 2 m/s over 30.8 m: 0.8 s to reach 4 m/s (2.4 m), 6.3 s at 4 m/s, 1.6 s to stop (3.2 m).
+        assert!((m.onward_t(2.0, 30.8) - 8.7).abs() < EPS);
+        let s = m.onward_state(2.0, 30.8, 0.8);
+        assert!((s.distance - 2.4).abs() < EPS && (s.speed - 4.0).abs() < EPS);
+        // From 6 m/s, above the cruise speed, over 50 m: 0.8 s down to 4 m/s (4 m), 42.8 m at 4, stop.
+        assert!((m.onward_t(6.0, 50.0) - (0.8 + (50.0 - 4.0 - 3.2) / 4.0 + 1.6)).abs() < EPS);
+        assert_eq!(m.onward_state(6.0, 50.0, 100.0), LegState { distance: 50.0, speed: 0.0 });
+    }
+
+    #[test]
+    fn a_slow_go_trades_a_later_arrival_for_a_shorter_return() {
+        let m = FlightModel::default();
+        // At 2 m/s: 0.8 s to reach it, 19.2 m flown after 10 s. No event: 0.8 s up to 4 m/s, 6.3 s
+        // cruise, 1.6 s stop, so at wp_{i+1} after 18.7 s instead of 14.1. Event: brake 0.8 s
+        // (0.8 m), back over 20 m in 6.6 s.
+        let slow = m.slow_leg(50.0, 10.0, 2.0);
+        assert!((slow.lost - 4.6).abs() < EPS && (slow.ret_t - 7.4).abs() < EPS, "{slow:?}");
+        // At 3 m/s: 28.2 m after 10 s; 16.3 s to wp_{i+1}; back in 1.2 + 7.5 + 1.6 s.
+        let slow = m.slow_leg(50.0, 10.0, 3.0);
+        assert!((slow.lost - 2.2).abs() < EPS && (slow.ret_t - 10.3).abs() < EPS, "{slow:?}");
+        // At the cruise speed it is a plain go.
+        let plain = m.slow_leg(50.0, 10.0, 4.0);
+        assert!(plain.lost.abs() < EPS && (plain.ret_t - m.ret_t(50.0, 10.0)).abs() < EPS, "{plain:?}");
+        // Arriving before processing ends, it waits there like a plain go.
+        let short = m.slow_leg(10.0, 10.0, 3.0);
+        assert!((short.lost - (10.0 - m.rest_to_rest_t(10.0))).abs() < EPS);
+        assert!((short.ret_t - m.rest_to_rest_t(10.0)).abs() < EPS);
     }
 
     #[test]

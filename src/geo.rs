@@ -45,6 +45,10 @@ impl Enu {
     pub fn scale(self, k: f64) -> Enu {
         Enu::new(self.east * k, self.north * k, self.up * k)
     }
+
+    pub fn dot(self, o: Enu) -> f64 {
+        self.east * o.east + self.north * o.north + self.up * o.up
+    }
 }
 
 impl std::ops::Add for Enu {

@@ -701,7 +701,7 @@ fn plan_command(action: PlanCommand) -> anyhow::Result<()> {
     }
 }
 
-/// `S`/`G` per point (`-` where no decision was taken), in route order.
+/// `S`/`G`/`g` (stay, go, go slowly) per point (`-` where no decision was taken), in route order.
 fn decision_string(report: &MissionReport) -> String {
     report
         .decisions()
@@ -709,6 +709,7 @@ fn decision_string(report: &MissionReport) -> String {
         .map(|d| match d {
             Some(Decision::Stay) => 'S',
             Some(Decision::Go) => 'G',
+            Some(Decision::GoSlow(_)) => 'g',
             None => '-',
         })
         .collect()
@@ -722,18 +723,23 @@ fn summary_line(report: &MissionReport, summary: Summary) -> String {
             "mission_time_s": report.mission_time_s,
             "stays": report.stays(),
             "goes": report.goes(),
+            "slow_goes": report.slow_goes(),
             "events": report.events(),
             "returns": report.returns(),
             "decisions": decision_string(report),
         })
         .to_string(),
         Summary::Text => format!(
-            "mission {} ({}): {:.1} s, {} stays, {} goes, {} events, {} returns  {}",
+            "mission {} ({}): {:.1} s, {} stays, {} goes{}, {} events, {} returns  {}",
             report.mission,
             report.method,
             report.mission_time_s,
             report.stays(),
             report.goes(),
+            match report.slow_goes() {
+                0 => String::new(),
+                n => format!(" ({n} more slowly)"),
+            },
             report.events(),
             report.returns(),
             decision_string(report)

@@ -48,6 +48,11 @@ impl MissionReport {
         self.count(|p| p.decision == Some(Decision::Go))
     }
 
+    /// Goes at a slower speed (the third decision).
+    pub fn slow_goes(&self) -> usize {
+        self.count(|p| matches!(p.decision, Some(Decision::GoSlow(_))))
+    }
+
     pub fn events(&self) -> usize {
         self.count(|p| p.event == Some(true))
     }
@@ -128,7 +133,10 @@ where
         let processing = payload.start_processing(i, capture);
         let d = method.decide(i, proc_t);
         record.decision = Some(d);
-        if d == Decision::Go {
+        if let Decision::GoSlow(speed) = d {
+            vehicle.set_speed(Some(speed.m_s())).await?;
+        }
+        if d.leaves() {
             record.left_s = vehicle.now() - start;
             vehicle.goto(next).await?;
         }
@@ -144,8 +152,12 @@ where
                 e.assume_event()
             }
         };
+        if let Decision::GoSlow(_) = d {
+            // Processing is over: back to the cruise speed, on to wp_{i+1} or back to wp_i.
+            vehicle.set_speed(None).await?;
+        }
         if event {
-            if d == Decision::Go {
+            if d.leaves() {
                 record.returned = true;
                 vehicle.goto(wp).await?;
                 vehicle.wait_arrival().await?;

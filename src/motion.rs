@@ -36,6 +36,16 @@ pub enum Motion {
         to: Enu,
         flight: FlightModel,
     },
+    /// From time `t0` at `start`, moving at `speed` along `unit` straight at `to`: flying on after a
+    /// change of the cruise speed (to `flight`'s), then stopping on `to`.
+    Onward {
+        t0: f64,
+        start: Enu,
+        unit: Enu,
+        speed: f64,
+        to: Enu,
+        flight: FlightModel,
+    },
 }
 
 impl Motion {
@@ -70,6 +80,10 @@ impl Motion {
                 let st = flight.leg_state(len, tau - t_brake);
                 (leg_from + unit.scale(st.distance), unit.scale(st.speed))
             }
+            Motion::Onward { t0, start, unit, speed, to, flight } => {
+                let st = flight.onward_state(speed, start.distance(to), t - t0);
+                (start + unit.scale(st.distance), unit.scale(st.speed))
+            }
         }
     }
 
@@ -81,6 +95,9 @@ impl Motion {
             Motion::Flying { t0, speed, leg_from, to, flight, .. } => {
                 Some(t0 + flight.braking(speed).0 + flight.rest_to_rest_t(leg_from.distance(to)))
             }
+            Motion::Onward { t0, start, speed, to, flight, .. } => {
+                Some(t0 + flight.onward_t(speed, start.distance(to)))
+            }
         }
     }
 
@@ -88,7 +105,9 @@ impl Motion {
     /// ground after a descent to height 0; unchanged while it is still under way.
     pub fn settled(self, t: f64) -> Motion {
         match (self, self.ends_at()) {
-            (Motion::Flying { to, .. }, Some(end)) if t >= end => Motion::Hovering { at: to },
+            (Motion::Flying { to, .. } | Motion::Onward { to, .. }, Some(end)) if t >= end => {
+                Motion::Hovering { at: to }
+            }
             (Motion::Vertical { from, to_up, .. }, Some(end)) if t >= end => {
                 let at = Enu::new(from.east, from.north, to_up);
                 if to_up <= 0.0 { Motion::Grounded { at } } else { Motion::Hovering { at } }
@@ -104,6 +123,28 @@ impl Motion {
         let dir = if speed > 0.0 { velocity.scale(1.0 / speed) } else { Enu::default() };
         let leg_from = start + dir.scale(flight.braking(speed).1);
         Motion::Flying { t0: t, start, dir, speed, leg_from, to: target, flight }
+    }
+
+    /// Changes the cruise speed at time `t` to `flight`'s, keeping the target. Moving straight at the
+    /// target with room to stop, the vehicle speeds up or slows down and flies on; otherwise (still
+    /// braking out of an earlier leg, or too close to stop) it flies the manoeuvre again under the new
+    /// speed. A vehicle not flying to a target is unchanged.
+    pub fn with_speed(self, t: f64, flight: FlightModel) -> Motion {
+        let to = match self.settled(t) {
+            Motion::Flying { to, .. } | Motion::Onward { to, .. } => to,
+            other => return other,
+        };
+        let (start, velocity) = self.state_at(t);
+        let speed = velocity.norm();
+        let ahead = to - start;
+        let d = ahead.norm();
+        let straight =
+            speed > 0.0 && d > 0.0 && (ahead.scale(1.0 / d).dot(velocity) - speed).abs() < 1e-6 * speed.max(1.0);
+        if straight && d >= flight.braking(speed).1 {
+            Motion::Onward { t0: t, start, unit: ahead.scale(1.0 / d), speed, to, flight }
+        } else {
+            self.fly_to(t, to, flight)
+        }
     }
 
     /// Starts climbing or descending, from wherever the vehicle is at time `t`, to height `to_up`.
@@ -139,6 +180,38 @@ mod tests {
         let (pos, vel) = back.state_at(10.0 + 1.6);
         assert!((pos.east - 40.0).abs() < 1e-9 && vel.norm() < 1e-9);
         assert!((back.ends_at().unwrap() - 10.0 - 13.2).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_speed_change_mid_leg_flies_on_at_the_new_speed() {
+        let slow = FlightModel { cruise_speed: 2.0, ..FlightModel::default() };
+        let fast = FlightModel::default();
+        let out = Motion::Hovering { at: Enu::new(0.0, 0.0, 20.0) }.fly_to(0.0, Enu::new(50.0, 0.0, 20.0), slow);
+        let (pos, vel) = out.state_at(10.0);
+        assert!((pos.east - 19.2).abs() < 1e-9 && (vel.east - 2.0).abs() < 1e-9);
+        let on = out.with_speed(10.0, fast);
+        assert!(matches!(on, Motion::Onward { .. }));
+        // Unchanged at the moment of the change, then 8.7 s to the target (see flight.rs).
+        assert!(on.state_at(10.0).0.distance(pos) < 1e-9);
+        assert!((on.ends_at().unwrap() - 18.7).abs() < 1e-9);
+        assert_eq!(on.settled(18.7 + 1e-9), Motion::Hovering { at: Enu::new(50.0, 0.0, 20.0) });
+        // Breaking off from the slower speed brakes in 0.8 s and is back in 7.4 s.
+        let back = out.with_speed(10.0, fast).fly_to(10.0, Enu::new(0.0, 0.0, 20.0), fast);
+        assert!((back.ends_at().unwrap() - 17.4).abs() < 1e-9);
+        // Hovering, a speed change changes nothing; the next leg flies at the new speed.
+        let hover = Motion::Hovering { at: Enu::default() };
+        assert_eq!(hover.with_speed(0.0, slow), hover);
+    }
+
+    #[test]
+    fn a_speed_change_while_braking_flies_the_manoeuvre_again() {
+        let f = FlightModel::default();
+        let out = Motion::Hovering { at: Enu::new(0.0, 0.0, 20.0) }.fly_to(0.0, Enu::new(50.0, 0.0, 20.0), f);
+        let back = out.fly_to(10.0, Enu::new(0.0, 0.0, 20.0), f);
+        let changed = back.with_speed(10.5, FlightModel { cruise_speed: 2.0, ..f });
+        assert!(matches!(changed, Motion::Flying { .. }));
+        assert!(changed.state_at(10.5).0.distance(back.state_at(10.5).0) < 1e-9);
+        assert_eq!(changed.settled(1e6), Motion::Hovering { at: Enu::new(0.0, 0.0, 20.0) });
     }
 
     #[test]

@@ -4,6 +4,8 @@
 //! `visitT_i = senseT + procT + e·actT` for a stay and `senseT + e·(procT + retT + actT)` for a go.
 //! A go without an event waits at the next waypoint when processing outlasts the cruise there, so it
 //! gains `max(0, procT − cruiseT(i, i+1))` (the cruise only: landing comes after the loop).
+//! A slow go (the third decision) costs `lost` without an event and `procT + retT(v') + actT` with
+//! one, from [`FlightModel::slow_leg`].
 
 use crate::decision::Decision;
 use crate::flight::FlightModel;
@@ -22,6 +24,10 @@ pub fn mission_time(route: &Route, flight: &FlightModel, decisions: &[Decision],
             (Decision::Stay, e) => t.sense_t + t.proc_t + if e { t.act_t } else { 0.0 },
             (Decision::Go, true) => t.sense_t + t.proc_t + flight.ret_t(leg, t.proc_t) + t.act_t,
             (Decision::Go, false) => t.sense_t + (t.proc_t - cruise_t).max(0.0),
+            (Decision::GoSlow(v), true) => {
+                t.sense_t + t.proc_t + flight.slow_leg(leg, t.proc_t, v.m_s()).ret_t + t.act_t
+            }
+            (Decision::GoSlow(v), false) => t.sense_t + flight.slow_leg(leg, t.proc_t, v.m_s()).lost,
         };
         total += visit_t + cruise_t;
     }

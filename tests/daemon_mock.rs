@@ -207,6 +207,68 @@ fn go_with_an_event_breaks_off_and_returns(flavour: &str) {
     assert!(data.join("r1c1/image.txt").exists(), "sensing ran");
 }
 
+/// `go-slow` at 2 m/s: every leg starts at 2 m/s and speeds up to 4 once processing is done; at
+/// r2c2 (an event) it breaks off nearer than a 4 m/s go would be.
+fn a_slow_go_changes_speed_mid_leg(flavour: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let mock = start_mock(dir.path(), flavour, &[]);
+    let config = write_config(dir.path(), "[methods.go_slow]\nspeeds = [2.0]\n");
+    let out = agent(&agent_args(&mock, &config, &dir.path().join("state"), "go-slow"), Duration::from_secs(120));
+    let m = summaries(&out);
+    assert_eq!((m[0]["slow_goes"].as_u64(), m[0]["returns"].as_u64()), (Some(9), Some(1)), "{}", m[0]);
+    assert_eq!(m[0]["decisions"], "ggggggggg");
+    let flown = track(&mock);
+    assert_broke_off_flew_back_acted_and_went_on(&flown);
+    let changes: Vec<(usize, f64)> = flown
+        .iter()
+        .enumerate()
+        .filter(|(_, e)| e["event"] == "speed")
+        .map(|(k, e)| (k, e["cruise_speed"].as_f64().unwrap()))
+        .collect();
+    let slow: Vec<usize> = changes.iter().filter(|c| c.1 == 2.0).map(|c| c.0).collect();
+    assert_eq!(slow.len(), 9, "a slow-down at every point: {changes:?}");
+    for &k in &slow {
+        // Slowed down at the point, then sped up again mid-leg, before arriving anywhere.
+        let next = flown[k + 1..].iter().position(|e| e["event"] == "speed" || e["event"] == "arrive").unwrap();
+        let e = &flown[k + 1 + next];
+        assert_eq!((e["event"].as_str(), e["cruise_speed"].as_f64()), (Some("speed"), Some(4.0)), "{e}");
+        let moving = e["speed"].as_f64().unwrap();
+        assert!(moving > 1.0 && moving < 2.1, "sped up from about 2 m/s mid-leg: {e}");
+    }
+    let r2c2 = point("r2c2");
+    let back = flown
+        .iter()
+        .position(|e| {
+            e["event"] == "goto"
+                && target(e).is_some_and(|t| metres(t, r2c2) < 0.5)
+                && e["speed"].as_f64().unwrap() > 0.5
+        })
+        .expect("sent back to r2c2");
+    // Out at 2 m/s for the processing time dt (about 5 simulated seconds): 0.8 s to reach 2 m/s,
+    // then 2 m/s; a 4 m/s go would be 1.6 s accelerating, then 4 m/s, much further out.
+    let r2c1 = point("r2c1");
+    let left = flown[..back]
+        .iter()
+        .rposition(|e| e["event"] == "goto" && target(e).is_some_and(|t| metres(t, r2c1) < 0.5))
+        .expect("left r2c2 for r2c1");
+    let dt = flown[back]["t"].as_f64().unwrap() - flown[left]["t"].as_f64().unwrap();
+    assert!(dt > 1.6, "processing took {dt:.1} s");
+    let (at_2, at_4) = (0.8 + 2.0 * (dt - 0.8), 3.2 + 4.0 * (dt - 1.6));
+    let out_m = metres(at(&flown[back]), r2c2);
+    assert!((out_m - at_2).abs() < 1.0, "broke off {out_m:.1} m out after {dt:.1} s, expected {at_2:.1}");
+    assert!(at_4 > out_m + 2.5, "nearer than a 4 m/s go ({at_4:.1} m)");
+}
+
+#[test]
+fn ardupilot_slow_go_changes_speed_mid_leg() {
+    a_slow_go_changes_speed_mid_leg("ardupilot");
+}
+
+#[test]
+fn px4_slow_go_changes_speed_mid_leg() {
+    a_slow_go_changes_speed_mid_leg("px4");
+}
+
 fn stays_then_learns_to_go_across_runs(flavour: &str, mission_start: bool) {
     let dir = tempfile::tempdir().unwrap();
     let state = dir.path().join("state");

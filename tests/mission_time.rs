@@ -8,6 +8,7 @@ mod common;
 
 use common::Scripted;
 use staygo_agent::decision::Decision;
+use staygo_agent::decision::go_slow::SlowSpeed;
 use staygo_agent::flight::FlightModel;
 use staygo_agent::geo::{Enu, LocalFrame};
 use staygo_agent::mission::fly_mission;
@@ -49,8 +50,16 @@ fn fly(route: &Route, flight: FlightModel, decisions: Vec<Decision>, events: Vec
     report.mission_time_s
 }
 
-fn decision() -> impl Strategy<Value = Decision> {
-    prop_oneof![Just(Decision::Stay), Just(Decision::Go)]
+/// Stay, go, or go slowly at a fraction of the cruise speed (resolved once the speed is drawn).
+fn decision() -> impl Strategy<Value = (Decision, f64)> {
+    prop_oneof![Just((Decision::Stay, 0.0)), Just((Decision::Go, 0.0)), (0.05..0.95f64).prop_map(|f| (Decision::Go, f))]
+}
+
+fn resolve((d, fraction): (Decision, f64), cruise_speed: f64) -> Decision {
+    match SlowSpeed::from_m_s(fraction * cruise_speed) {
+        Some(v) if fraction > 0.0 => Decision::GoSlow(v),
+        _ => d,
+    }
 }
 
 proptest! {
@@ -71,7 +80,7 @@ proptest! {
         let flight = FlightModel { cruise_speed, acceleration, ..FlightModel::default() };
         let r = route(&offsets, altitude, timing);
         let n = offsets.len();
-        let decisions: Vec<Decision> = outcome[..n].iter().map(|o| o.0).collect();
+        let decisions: Vec<Decision> = outcome[..n].iter().map(|o| resolve(o.0, cruise_speed)).collect();
         let events: Vec<bool> = outcome[..n].iter().map(|o| o.1).collect();
         let expected = time_model::mission_time(&r, &flight, &decisions, &events);
         let simulated = fly(&r, flight, decisions, events);
@@ -104,4 +113,18 @@ fn a_go_whose_processing_outlasts_the_leg_waits_at_the_next_point() {
     let stay = fly(&r, flight, vec![Decision::Stay, Decision::Stay], vec![false, false]);
     // Staying costs procT, then the leg; going costs max(leg, procT) = procT: it saves only the leg.
     assert!((stay - go - 4.1).abs() < 1e-6, "go {go} s, stay {stay} s");
+}
+
+#[test]
+fn a_slow_go_hand_computed() {
+    // The study leg gone at 2 m/s: without an event at home 4.6 s later than at 4 m/s (18.7 s for the
+    // 50 m); with one, back after 7.4 s instead of 13.2 (see flight.rs).
+    let r = route(&[(0.0, 50.0)], 20.0, Timing::default());
+    let slow = Decision::GoSlow(SlowSpeed::from_m_s(2.0).unwrap());
+    let t = fly(&r, FlightModel::default(), vec![slow], vec![false]);
+    let expected = 8.0 + 14.1 + 1.0 + 18.7 + 40.0 / 3.0;
+    assert!((t - expected).abs() < 1e-6, "{t} vs {expected}");
+    let t = fly(&r, FlightModel::default(), vec![slow], vec![true]);
+    let expected = 8.0 + 14.1 + 1.0 + 10.0 + 7.4 + 10.0 + 14.1 + 40.0 / 3.0;
+    assert!((t - expected).abs() < 1e-6, "{t} vs {expected}");
 }

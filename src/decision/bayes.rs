@@ -20,6 +20,7 @@ use std::collections::VecDeque;
 
 use serde::{Deserialize, Serialize};
 
+use crate::decision::go_slow::{SlowSpeed, best_of_three};
 use crate::decision::{
     Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, check_points, load_versioned, save_versioned,
 };
@@ -114,6 +115,8 @@ pub struct Bayes {
     estimates: Vec<f64>,
     /// Outcomes of the mission being flown, committed at `mission_end`.
     pending: Vec<Option<bool>>,
+    /// Slower speeds to choose from (`bayes-slow`); empty for the two-way `bayes`.
+    slow_speeds: Vec<SlowSpeed>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -124,6 +127,12 @@ struct State {
 }
 
 impl Bayes {
+    /// The three-way `bayes-slow`: also chooses a slow go, at one of `speeds` (see [`crate::decision::go_slow`]).
+    pub fn with_slow_speeds(mut self, speeds: Vec<SlowSpeed>) -> Self {
+        self.slow_speeds = speeds;
+        self
+    }
+
     pub fn new(geometry: Geometry, params: BayesParams) -> Self {
         let n = geometry.len();
         let neighbours = (0..n)
@@ -145,6 +154,7 @@ impl Bayes {
             losses: vec![vec![0.0; params.memory]; n],
             estimates: vec![0.0; n],
             pending: vec![None; n],
+            slow_speeds: Vec::new(),
         };
         b.refresh();
         b
@@ -225,7 +235,7 @@ impl Bayes {
 
 impl DecisionMethod for Bayes {
     fn name(&self) -> &'static str {
-        "bayes"
+        if self.slow_speeds.is_empty() { "bayes" } else { "bayes-slow" }
     }
 
     fn mission_begin(&mut self, _brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
@@ -235,7 +245,9 @@ impl DecisionMethod for Bayes {
 
     fn decide(&mut self, point: usize, proc_t: f64) -> Decision {
         let p = self.estimates[point];
-        if self.run[point] > 0 && p * self.geometry.ret_t(point, proc_t) < (1.0 - p) * proc_t {
+        if self.run[point] > 0 && !self.slow_speeds.is_empty() {
+            best_of_three(&self.geometry, point, p, proc_t, &self.slow_speeds)
+        } else if self.run[point] > 0 && p * self.geometry.ret_t(point, proc_t) < (1.0 - p) * proc_t {
             Decision::Go
         } else {
             // No evidence yet, or an event likely enough: stay (SPEC §4's first mission stays too).

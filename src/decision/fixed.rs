@@ -28,6 +28,7 @@ impl DecisionMethod for Fixed {
         match self.decision {
             Decision::Stay => "stay",
             Decision::Go => "go",
+            Decision::GoSlow(_) => "go-slow",
         }
     }
 

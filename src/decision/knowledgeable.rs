@@ -5,6 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::decision::go_slow::{SlowSpeed, best_of_three};
 use crate::decision::{
     Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, check_points, load_versioned, save_versioned,
 };
@@ -16,6 +17,8 @@ const VERSION: u32 = 1;
 pub struct Knowledgeable {
     geometry: Geometry,
     p: Vec<f64>,
+    /// Slower speeds to choose from (`knowledgeable-slow`); empty for the two-way reference.
+    slow_speeds: Vec<SlowSpeed>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -31,13 +34,20 @@ pub fn decide_with(p: f64, proc_t: f64, ret_t: f64) -> Decision {
 impl Knowledgeable {
     pub fn new(geometry: Geometry) -> Self {
         let p = vec![1.0; geometry.len()];
-        Knowledgeable { geometry, p }
+        Knowledgeable { geometry, p, slow_speeds: Vec::new() }
+    }
+
+    /// The three-way `knowledgeable-slow`: the cheapest of stay, go and a slow go at one of `speeds`
+    /// in expectation (see [`crate::decision::go_slow`]).
+    pub fn with_slow_speeds(mut self, speeds: Vec<SlowSpeed>) -> Self {
+        self.slow_speeds = speeds;
+        self
     }
 }
 
 impl DecisionMethod for Knowledgeable {
     fn name(&self) -> &'static str {
-        "knowledgeable"
+        if self.slow_speeds.is_empty() { "knowledgeable" } else { "knowledgeable-slow" }
     }
 
     fn needs_true_probabilities(&self) -> bool {
@@ -45,14 +55,18 @@ impl DecisionMethod for Knowledgeable {
     }
 
     fn mission_begin(&mut self, brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
-        let p = brief.true_probabilities.ok_or(DecisionError::NeedsTruth("knowledgeable"))?;
+        let p = brief.true_probabilities.ok_or(DecisionError::NeedsTruth(self.name()))?;
         check_points("the probability map", p.len(), self.geometry.len())?;
         self.p = p.to_vec();
         Ok(())
     }
 
     fn decide(&mut self, point: usize, proc_t: f64) -> Decision {
-        decide_with(self.p[point], proc_t, self.geometry.ret_t(point, proc_t))
+        if self.slow_speeds.is_empty() {
+            decide_with(self.p[point], proc_t, self.geometry.ret_t(point, proc_t))
+        } else {
+            best_of_three(&self.geometry, point, self.p[point], proc_t, &self.slow_speeds)
+        }
     }
 
     fn feedback(&mut self, _point: usize, _decision: Decision, _event: bool) {}

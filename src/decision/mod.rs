@@ -7,6 +7,7 @@
 
 pub mod bayes;
 pub mod fixed;
+pub mod go_slow;
 pub mod knowledgeable;
 pub mod perceptron;
 pub mod regression;
@@ -31,6 +32,17 @@ pub enum Decision {
     Stay,
     /// Fly on while processing runs; come back only if it reports an event.
     Go,
+    /// Fly on at a slower cruise speed while processing runs, so that coming back costs less; speed
+    /// up once processing finds nothing (see [`go_slow`]).
+    #[serde(rename = "go-slow")]
+    GoSlow(go_slow::SlowSpeed),
+}
+
+impl Decision {
+    /// Whether the drone leaves the point before processing ends (a go at any speed).
+    pub fn leaves(self) -> bool {
+        !matches!(self, Decision::Stay)
+    }
 }
 
 /// What every method knows of the mission: where the points are and the flight model, so it can
@@ -122,10 +134,12 @@ pub trait DecisionMethod: Send {
 pub const METHODS: &[&str] = &[
     "stay",
     "go",
+    "go-slow",
     "2bit",
     "regression",
     "perceptron",
     "bayes",
+    "bayes-slow",
     "dqn",
     "a2c",
     "ppo",
@@ -133,6 +147,7 @@ pub const METHODS: &[&str] = &[
     "a2c-fresh",
     "ppo-fresh",
     "knowledgeable",
+    "knowledgeable-slow",
 ];
 
 /// Tunable parameters of the methods that have them (config `[methods.*]`).
@@ -144,6 +159,7 @@ pub struct MethodParams {
     pub perceptron: PerceptronParams,
     pub regression: RegressionParams,
     pub bayes: bayes::BayesParams,
+    pub go_slow: go_slow::GoSlowParams,
     pub dqn: rl::dqn::DqnParams,
     pub a2c: rl::a2c::A2cParams,
     pub ppo: rl::ppo::PpoParams,
@@ -158,11 +174,21 @@ pub fn by_name(
     Ok(match name {
         "stay" => Box::new(fixed::Fixed::new(Decision::Stay)),
         "go" => Box::new(fixed::Fixed::new(Decision::Go)),
+        "go-slow" => match params.go_slow.slow_speeds().last() {
+            Some(&slowest) => Box::new(fixed::Fixed::new(Decision::GoSlow(slowest))),
+            None => return Err(DecisionError::Incompatible("methods.go_slow.speeds is empty".into())),
+        },
         "2bit" => Box::new(two_bit::TwoBit::new(geometry.len())),
         "regression" => Box::new(regression::Regression::new(geometry, params.regression)),
         "perceptron" => Box::new(perceptron::Perceptron::new(geometry, params.perceptron)),
         "bayes" => Box::new(bayes::Bayes::new(geometry, params.bayes)),
+        "bayes-slow" => {
+            Box::new(bayes::Bayes::new(geometry, params.bayes).with_slow_speeds(params.go_slow.slow_speeds()))
+        }
         "knowledgeable" => Box::new(knowledgeable::Knowledgeable::new(geometry)),
+        "knowledgeable-slow" => {
+            Box::new(knowledgeable::Knowledgeable::new(geometry).with_slow_speeds(params.go_slow.slow_speeds()))
+        }
         "dqn" => rl_method::<rl::dqn::Dqn>("dqn", geometry, params.dqn.clone(), params.dqn.mode, params.seed),
         "a2c" => rl_method::<rl::a2c::A2c>("a2c", geometry, params.a2c.clone(), params.a2c.mode, params.seed),
         "ppo" => rl_method::<rl::ppo::Ppo>("ppo", geometry, params.ppo.clone(), params.ppo.mode, params.seed),
@@ -272,7 +298,7 @@ mod tests {
         let err = by_name("oracle", g, &MethodParams::default()).err().unwrap();
         assert_eq!(
             err.to_string(),
-            "unknown method \"oracle\"; choose one of stay, go, 2bit, regression, perceptron, bayes, dqn, a2c, ppo, dqn-fresh, a2c-fresh, ppo-fresh, knowledgeable"
+            "unknown method \"oracle\"; choose one of stay, go, go-slow, 2bit, regression, perceptron, bayes, bayes-slow, dqn, a2c, ppo, dqn-fresh, a2c-fresh, ppo-fresh, knowledgeable, knowledgeable-slow"
         );
     }
 

@@ -34,7 +34,7 @@ pub fn series(method: &str, runs: &[&[MissionOutcome]], reference: &[&[MissionOu
     let mut increase = vec![0.0; missions];
     for (run, refr) in runs.iter().zip(reference) {
         for (k, (m, r)) in run.iter().zip(refr.iter()).enumerate() {
-            opposite[k] += m.went.iter().zip(&r.went).filter(|(a, b)| a != b).count() as f64 / n;
+            opposite[k] += m.decisions.iter().zip(&r.decisions).filter(|(a, b)| a != b).count() as f64 / n;
             increase[k] += (m.time_s - r.time_s) / r.time_s / n;
         }
     }
@@ -69,8 +69,11 @@ pub fn figures(s: &Series) -> Figures {
 mod tests {
     use super::*;
 
+    use crate::decision::Decision;
+
     fn m(t: f64, went: &[bool]) -> MissionOutcome {
-        MissionOutcome { time_s: t, went: went.to_vec() }
+        let decisions = went.iter().map(|&g| Some(if g { Decision::Go } else { Decision::Stay })).collect();
+        MissionOutcome { time_s: t, decisions }
     }
 
     #[test]

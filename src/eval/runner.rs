@@ -19,8 +19,8 @@ use crate::vehicle::sim::SimVehicle;
 #[derive(Debug, Clone, PartialEq)]
 pub struct MissionOutcome {
     pub time_s: f64,
-    /// Per point: whether the method went.
-    pub went: Vec<bool>,
+    /// Per point: what the method decided (`None` where it could not decide).
+    pub decisions: Vec<Option<Decision>>,
 }
 
 /// One run of a method through a scenario's missions.
@@ -49,8 +49,7 @@ pub fn fly(route: &Route, flight: FlightModel, job: &Job) -> Result<Vec<MissionO
         let report = runtime
             .block_on(mission::fly_mission(route, &mut vehicle, &mut payload, method.as_mut(), k))
             .map_err(|e| format!("{} mission {k}: {e}", job.method))?;
-        let went = report.points.iter().map(|p| p.decision == Some(Decision::Go)).collect();
-        outcomes.push(MissionOutcome { time_s: report.mission_time_s, went });
+        outcomes.push(MissionOutcome { time_s: report.mission_time_s, decisions: report.decisions() });
     }
     Ok(outcomes)
 }

@@ -441,9 +441,15 @@ impl Mock {
                 MAV_RESULT_ACCEPTED
             }
             MavCmd::MAV_CMD_DO_CHANGE_SPEED => {
-                if p[1] > 0.0 && p[1].is_finite() {
-                    self.flight.cruise_speed = f64::from(p[1]);
+                if !(p[1] > 0.0 && p[1].is_finite()) {
+                    // -1 (or 0 for PX4) means "no change".
+                    return MAV_RESULT_ACCEPTED;
                 }
+                self.flight.cruise_speed = f64::from(p[1]);
+                // Like both autopilots, apply it to the target being flown to, mid-leg.
+                let now = self.now();
+                self.motion = self.motion.with_speed(now, self.flight);
+                self.record("speed", json!({"cruise_speed": p[1]}));
                 MAV_RESULT_ACCEPTED
             }
             MavCmd::MAV_CMD_NAV_LAND => {
@@ -503,7 +509,7 @@ impl Mock {
                     }
                     self.record("airborne", json!({}));
                 }
-                (Motion::Flying { .. }, Motion::Hovering { .. }) => {
+                (Motion::Flying { .. } | Motion::Onward { .. }, Motion::Hovering { .. }) => {
                     self.record("arrive", json!({}));
                     if self.returning {
                         self.returning = false;

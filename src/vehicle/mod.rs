@@ -69,6 +69,11 @@ pub trait Vehicle: Send {
     /// Starts flying to `target`, replacing any target being flown to; returns at once.
     fn goto(&mut self, target: &Waypoint) -> impl Future<Output = Result<(), VehicleError>> + Send;
 
+    /// Changes the horizontal cruise speed to `speed` m/s (`None`: back to the configured cruise
+    /// speed), at once, also in the middle of a leg: the vehicle keeps its target and speeds up or
+    /// slows down. Later legs fly at that speed too.
+    fn set_speed(&mut self, speed: Option<f64>) -> impl Future<Output = Result<(), VehicleError>> + Send;
+
     /// Returns once the vehicle has arrived at the last target given to [`Vehicle::goto`].
     fn wait_arrival(&mut self) -> impl Future<Output = Result<(), VehicleError>> + Send;
 

@@ -23,6 +23,8 @@ pub struct TrackPoint {
 #[derive(Debug)]
 pub struct SimVehicle {
     flight: FlightModel,
+    /// The cruise speed set by [`Vehicle::set_speed`], if not the configured one.
+    speed: Option<f64>,
     clock: VirtualClock,
     motion: Motion,
     target: String,
@@ -34,6 +36,7 @@ impl SimVehicle {
     pub fn new(flight: FlightModel, clock: VirtualClock) -> Self {
         SimVehicle {
             flight,
+            speed: None,
             clock,
             motion: Motion::Grounded { at: Enu::default() },
             target: String::new(),
@@ -55,6 +58,11 @@ impl SimVehicle {
         let t = self.clock.now();
         let at = self.state_at(t).0;
         self.track.push(TrackPoint { t, what, target: self.target.clone(), at });
+    }
+
+    /// The flight model at the cruise speed currently set.
+    fn flying_with(&self) -> FlightModel {
+        FlightModel { cruise_speed: self.speed.unwrap_or(self.flight.cruise_speed), ..self.flight }
     }
 
     /// Lets the current manoeuvre run to its end.
@@ -87,14 +95,24 @@ impl Vehicle for SimVehicle {
         if self.motion.is_grounded() {
             return Err(VehicleError::InvalidState { step: "go to a waypoint", why: "on the ground".into() });
         }
-        self.motion = self.motion.fly_to(self.clock.now(), target.enu, self.flight);
+        self.motion = self.motion.fly_to(self.clock.now(), target.enu, self.flying_with());
         self.target = target.id.clone();
         self.record("goto");
         Ok(())
     }
 
+    async fn set_speed(&mut self, speed: Option<f64>) -> Result<(), VehicleError> {
+        if let Some(v) = speed.filter(|v| !(v.is_finite() && *v > 0.0)) {
+            return Err(VehicleError::InvalidState { step: "change speed", why: format!("{v} m/s is not a speed") });
+        }
+        self.speed = speed;
+        self.motion = self.motion.with_speed(self.clock.now(), self.flying_with());
+        self.record("speed");
+        Ok(())
+    }
+
     async fn wait_arrival(&mut self) -> Result<(), VehicleError> {
-        if let Motion::Flying { .. } = self.motion {
+        if let Motion::Flying { .. } | Motion::Onward { .. } = self.motion {
             self.finish_manoeuvre();
             self.record("arrive");
         }

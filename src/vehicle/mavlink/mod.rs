@@ -251,6 +251,8 @@ pub struct MavlinkVehicle {
     tasks: Vec<JoinHandle<()>>,
     config: MavlinkConfig,
     flight: FlightModel,
+    /// The cruise speed set by [`Vehicle::set_speed`], if not the configured one.
+    speed: Option<f64>,
     flavour: Flavour,
     autopilot: (u8, u8),
     started: Instant,
@@ -260,6 +262,13 @@ pub struct MavlinkVehicle {
     expected_modes: Vec<u32>,
     /// Whether the agent has the vehicle armed and is commanding it.
     in_control: bool,
+}
+
+impl MavlinkVehicle {
+    /// The flight model at the cruise speed currently set.
+    fn flying_with(&self) -> FlightModel {
+        FlightModel { cruise_speed: self.speed.unwrap_or(self.flight.cruise_speed), ..self.flight }
+    }
 }
 
 impl Drop for MavlinkVehicle {
@@ -327,6 +336,7 @@ impl MavlinkVehicle {
             telemetry: rx,
             tasks,
             flight,
+            speed: None,
             flavour: Flavour::ArduPilot,
             autopilot: (0, 0),
             started: Instant::now(),
@@ -733,7 +743,7 @@ impl Vehicle for MavlinkVehicle {
             }
             Flavour::Px4 => {
                 let z = (self.home_amsl() + target.alt) as f32;
-                let speed = self.flight.cruise_speed as f32;
+                let speed = self.flying_with().cruise_speed as f32;
                 self.command("goto", MavCmd::MAV_CMD_DO_REPOSITION, |_| {
                     MavMessage::COMMAND_INT(COMMAND_INT_DATA {
                         param1: speed,
@@ -756,9 +766,22 @@ impl Vehicle for MavlinkVehicle {
             }
         }
         let distance = self.telemetry.borrow().fix.map_or(0.0, |f| offset(&f, target).0);
-        let deadline = Instant::now() + Self::allowance(self.flight.rest_to_rest_t(distance));
+        let deadline = Instant::now() + Self::allowance(self.flying_with().rest_to_rest_t(distance));
         self.target = Some(Target { waypoint: target.clone(), deadline });
         Ok(())
+    }
+
+    async fn set_speed(&mut self, speed: Option<f64>) -> Result<(), VehicleError> {
+        self.check()?;
+        if let Some(v) = speed.filter(|v| !(v.is_finite() && *v > 0.0)) {
+            return Err(VehicleError::InvalidState { step: "change speed", why: format!("{v} m/s is not a speed") });
+        }
+        self.speed = speed;
+        let u = self.flavour.unused();
+        let v = self.flying_with().cruise_speed as f32;
+        // Ground speed (param 1 = 1), throttle unchanged (-1); both autopilots apply it to the
+        // current target at once.
+        self.command_long("change speed", MavCmd::MAV_CMD_DO_CHANGE_SPEED, [1.0, v, -1.0, u, u, u, u]).await
     }
 
     async fn wait_arrival(&mut self) -> Result<(), VehicleError> {
