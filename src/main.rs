@@ -128,6 +128,25 @@ enum SweepCommand {
         #[arg(long, default_value = "sweep-regression.md")]
         out: PathBuf,
     },
+    /// What the third decision, go slowly, saves over the better of stay and go, by event
+    /// probability, under the configured flight model.
+    GoSlow {
+        /// Length of the leg after the point, m (the study's grid: 50).
+        #[arg(long, default_value_t = 50.0)]
+        leg: f64,
+        /// Processing time, s (the study: 10).
+        #[arg(long, default_value_t = 10.0)]
+        proc_t: f64,
+        /// Try every multiple of this speed (m/s) below the cruise speed, instead of
+        /// `methods.go_slow.speeds`.
+        #[arg(long, value_name = "M_S")]
+        speed_step: Option<f64>,
+        /// Step of the event probability in the table.
+        #[arg(long, default_value_t = 0.01)]
+        p_step: f64,
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -233,6 +252,9 @@ fn main() -> ExitCode {
         }
         Some(Command::Sweep { what: SweepCommand::Regression { runs, seed, jobs, out } }) => {
             sweep_regression(runs, seed, jobs, &out)
+        }
+        Some(Command::Sweep { what: SweepCommand::GoSlow { leg, proc_t, speed_step, p_step, config } }) => {
+            sweep_go_slow(leg, proc_t, speed_step, p_step, config.as_deref())
         }
         None => run(cli.run),
     };
@@ -584,6 +606,83 @@ fn bench_train(method: &str, missions: u64, p: f64, config: Option<&Path>) -> an
         dec_med * 1e6,
         dec_max * 1e6
     );
+    Ok(())
+}
+
+/// Prints, by event probability, the expected cost of stay, go and the best slow go, and what the
+/// three-way choice saves over the two-way one (docs/go-slow.md).
+fn sweep_go_slow(
+    leg: f64,
+    proc_t: f64,
+    speed_step: Option<f64>,
+    p_step: f64,
+    config: Option<&Path>,
+) -> anyhow::Result<()> {
+    use staygo_agent::decision::go_slow::{self, SlowSpeed};
+    let config = load_config(config)?;
+    let flight = config.flight;
+    if !(leg.is_finite() && leg > 0.0) {
+        bail!("--leg: {leg} must be a positive number of metres");
+    }
+    if !(proc_t.is_finite() && proc_t > 0.0) {
+        bail!("--proc-t: {proc_t} must be a positive number of seconds");
+    }
+    if !(p_step.is_finite() && p_step >= 1e-4 && p_step <= 0.5) {
+        bail!("--p-step: {p_step} must be between 0.0001 and 0.5");
+    }
+    let speeds: Vec<SlowSpeed> = match speed_step {
+        Some(step) if step.is_finite() && step >= 0.01 && step < flight.cruise_speed => {
+            let n = (flight.cruise_speed / step).ceil() as usize;
+            let mut v: Vec<SlowSpeed> = (1..n)
+                .filter_map(|k| SlowSpeed::from_m_s(k as f64 * step))
+                .filter(|v| v.m_s() < flight.cruise_speed)
+                .collect();
+            v.reverse();
+            v
+        }
+        Some(step) => {
+            bail!("--speed-step: {step} must be at least 0.01 and below the cruise speed {}", flight.cruise_speed)
+        }
+        None => config.methods.go_slow.slow_speeds(),
+    };
+    let steps = (1.0 / p_step).round() as usize;
+    let ps: Vec<f64> = (0..=steps).map(|k| (k as f64 * p_step).min(1.0)).collect();
+    let rows = go_slow::sweep(flight, leg, proc_t, &speeds, &ps);
+    println!(
+        "# Go slowly: expected cost per point, {leg} m leg, procT {proc_t} s, cruise {} m/s, a = {} m/s², {} slow speeds\n",
+        flight.cruise_speed,
+        flight.acceleration,
+        speeds.len()
+    );
+    println!("| p | stay s | go s | best slow go | three-way | saves s |\n|---|---|---|---|---|---|");
+    for r in &rows {
+        let best = match r.best {
+            Decision::Stay => "stay".to_string(),
+            Decision::Go => "go".to_string(),
+            Decision::GoSlow(v) => format!("go at {} m/s", v.m_s()),
+        };
+        println!(
+            "| {:.4} | {:.4} | {:.4} | {} m/s: {:.4} | {best} | {:.4} |",
+            r.p,
+            r.stay,
+            r.go,
+            r.slow.0.m_s(),
+            r.slow.1,
+            r.gain
+        );
+    }
+    let wins: Vec<_> = rows.iter().filter(|r| r.gain > 0.0).collect();
+    match (wins.first(), wins.last(), wins.iter().max_by(|a, b| a.gain.total_cmp(&b.gain))) {
+        (Some(lo), Some(hi), Some(top)) => println!(
+            "\nA slow go is the cheapest for p in [{:.4}, {:.4}]; at most {:.4} s saved per point (p = {:.4}, {:.3} % of the two-way cost).",
+            lo.p,
+            hi.p,
+            top.gain,
+            top.p,
+            100.0 * top.gain / top.stay.min(top.go)
+        ),
+        _ => println!("\nA slow go is never the cheapest at these probabilities."),
+    }
     Ok(())
 }
 

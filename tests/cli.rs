@@ -288,3 +288,48 @@ fn bench_train_reports_median_and_max_per_mission() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown method \"oracle\""));
 }
+
+#[test]
+fn sweep_go_slow_finds_the_window_and_a_fast_sluggish_drone_goes_slowly() {
+    let out = agent(&["sweep", "go-slow", "--p-step", "0.001"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(text.contains("| 0.4300 | 10.0000 | 9.9760 | 3.5 m/s: 9.9652 | go at 3.5 m/s | 0.0108 |"), "{text}");
+    assert!(text.trim_end().ends_with(
+        "A slow go is the cheapest for p in [0.4260, 0.4310]; at most 0.0133 s saved per point (p = 0.4310, 0.133 % of the two-way cost)."
+    ));
+    let config = example("fast-sluggish.toml");
+    let config = config.to_str().unwrap();
+    let out = agent(&["sweep", "go-slow", "--config", config, "--leg", "100", "--p-step", "0.05"]);
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(text.contains("| 0.2500 | 10.0000 | 10.0000 | 6 m/s: 8.9497 | go at 6 m/s | 1.0503 |"), "{text}");
+    let bad = agent(&["sweep", "go-slow", "--leg=-1"]);
+    assert!(!bad.status.success());
+    assert_eq!(String::from_utf8_lossy(&bad.stderr).trim(), "error: --leg: -1 must be a positive number of metres");
+
+    // With p = 0.25 everywhere, right at this drone's stay/go threshold, the three-way reference
+    // goes slowly at every point of the 100 m grid and is faster than the two-way one.
+    let dir = tempfile::tempdir().unwrap();
+    let plan = example("grid9x9-100m.json");
+    let run = |method: &str| {
+        let out = agent(&[
+            "--mission",
+            plan.to_str().unwrap(),
+            "--config",
+            config,
+            "--method",
+            method,
+            "--event-prob",
+            "0.25",
+            "--state-dir",
+            dir.path().to_str().unwrap(),
+            "--summary",
+            "json",
+        ]);
+        stdout_json(&out).remove(0)
+    };
+    let (three, two) = (run("knowledgeable-slow"), run("knowledgeable"));
+    assert_eq!(three["slow_goes"], 81, "{three}");
+    assert_eq!(two["slow_goes"], 0, "{two}");
+    assert!(three["decisions"].as_str().unwrap().chars().all(|c| c == 'g'));
+}

@@ -17,6 +17,8 @@
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
 use crate::decision::{Decision, Geometry};
+use crate::flight::FlightModel;
+use crate::geo::Enu;
 
 /// A slower cruise speed, in whole centimetres per second, so that decisions compare exactly.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -118,6 +120,41 @@ pub fn best_of_three(geometry: &Geometry, point: usize, p: f64, proc_t: f64, spe
     best.0
 }
 
+/// One line of `staygo-agent sweep go-slow`: the expected cost of each decision at probability `p`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SweepRow {
+    pub p: f64,
+    pub stay: f64,
+    pub go: f64,
+    /// The cheapest slow go: its speed and cost.
+    pub slow: (SlowSpeed, f64),
+    /// What the three-way choice decides.
+    pub best: Decision,
+    /// Seconds the three-way choice saves over the two-way one (0 where it is the same decision).
+    pub gain: f64,
+}
+
+/// The expected costs of stay, go and the best slow go at `speeds` for each probability in `ps`, on a
+/// leg of `leg` metres with processing taking `proc_t` seconds.
+pub fn sweep(flight: FlightModel, leg: f64, proc_t: f64, speeds: &[SlowSpeed], ps: &[f64]) -> Vec<SweepRow> {
+    let g = Geometry { flight, positions: vec![Enu::default()], next_leg: vec![leg] };
+    ps.iter()
+        .filter_map(|&p| {
+            let cost = |d| expected_cost(&g, 0, p, proc_t, d);
+            let slow = speeds.iter().map(|&v| (v, cost(Decision::GoSlow(v)))).fold(
+                None,
+                |best: Option<(SlowSpeed, f64)>, c| match best {
+                    Some(b) if b.1 <= c.1 => Some(b),
+                    _ => Some(c),
+                },
+            )?;
+            let (stay, go) = (cost(Decision::Stay), cost(Decision::Go));
+            let best = best_of_three(&g, 0, p, proc_t, speeds);
+            Some(SweepRow { p, stay, go, slow, best, gain: stay.min(go) - cost(best) })
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -153,6 +190,19 @@ mod tests {
         assert!((expected_cost(&g, 0, 0.43, 10.0, fast_slow) - 9.96525).abs() < 1e-9);
         assert_eq!(best_of_three(&g, 0, 0.425, 10.0, &s), Decision::Go);
         assert_eq!(best_of_three(&g, 0, 0.432, 10.0, &s), Decision::Stay);
+    }
+
+    #[test]
+    fn the_sweep_finds_the_narrow_window_where_a_slow_go_pays() {
+        let ps: Vec<f64> = (0..=1000).map(|k| f64::from(k) / 1000.0).collect();
+        let rows = sweep(FlightModel::default(), 50.0, 10.0, &speeds(&[1.0, 2.0, 3.0, 3.5]), &ps);
+        let wins: Vec<&SweepRow> = rows.iter().filter(|r| matches!(r.best, Decision::GoSlow(_))).collect();
+        assert_eq!(wins.first().map(|r| r.p), Some(0.426));
+        assert_eq!(wins.last().map(|r| r.p), Some(0.431));
+        let best = wins.iter().map(|r| r.gain).fold(0.0, f64::max);
+        // Largest at p = 0.431: go 0.431·23.2 = 9.9992 s, 3.5 m/s 0.569·1.075 + 0.431·21.75 = 9.985925.
+        assert!((best - 0.013275).abs() < 1e-9, "{best}");
+        assert!(rows.iter().all(|r| r.gain >= 0.0 && (r.gain > 0.0) == matches!(r.best, Decision::GoSlow(_))));
     }
 
     #[test]
