@@ -627,7 +627,7 @@ fn sweep_go_slow(
     if !(proc_t.is_finite() && proc_t > 0.0) {
         bail!("--proc-t: {proc_t} must be a positive number of seconds");
     }
-    if !(p_step.is_finite() && p_step >= 1e-4 && p_step <= 0.5) {
+    if !((1e-4..=0.5).contains(&p_step)) {
         bail!("--p-step: {p_step} must be between 0.0001 and 0.5");
     }
     let speeds: Vec<SlowSpeed> = match speed_step {
