@@ -51,20 +51,24 @@ pub struct BayesParams {
     pub trend_z: f64,
     /// Prior pseudo-counts `α₀ = β₀`.
     pub prior: f64,
+    /// The trend is followed only over runs of at least this many missions: a line through two or
+    /// three missions of coin flips extrapolates noise.
+    pub trend_min_run: usize,
 }
 
 impl Default for BayesParams {
     fn default() -> Self {
         BayesParams {
-            radius_m: 150.0,
+            radius_m: 160.0,
             sigma_m: 110.0,
             memory: 8,
             forgetting: 0.8,
             selection_decay: 0.0,
             selection_margin: 3.0,
             trend: 1.0,
-            trend_z: 1.5,
+            trend_z: 1.0,
             prior: 0.5,
+            trend_min_run: 4,
         }
     }
 }
@@ -197,7 +201,7 @@ impl Bayes {
             decay *= forgetting;
         }
         let mean = (prior + swx) / (2.0 * prior + sw);
-        if trend == 0.0 || sw == 0.0 {
+        if trend == 0.0 || sw == 0.0 || run < self.params.trend_min_run {
             return mean;
         }
         let (t_bar, x_bar) = (swt / sw, swx / sw);
@@ -339,6 +343,7 @@ mod tests {
             trend,
             trend_z: 0.0,
             prior: 0.5,
+            trend_min_run: 0,
         }
     }
 
@@ -410,6 +415,19 @@ mod tests {
             fly(&mut b, m as u64 + 1, &events);
         }
         assert!((b.estimate(0) - 0.8).abs() < 1e-6, "{}", b.estimate(0));
+        // Over three missions the line is not trusted with a minimum run of 4: the posterior mean
+        // (4 + 8 + 12) / 60 = 0.4 stands. A fourth mission at 0.8 makes the run long enough: the
+        // line through 0.2, 0.4, 0.6, 0.8 says 1.0, clamped to 0.99.
+        // (A large selection margin keeps the whole run.)
+        let p = BayesParams { trend_min_run: 4, selection_margin: 100.0, ..p };
+        let mut b = Bayes::new(line(20, 50.0), p);
+        for (m, k) in [4, 8, 12].into_iter().enumerate() {
+            let events: Vec<bool> = (0..20).map(|i| i < k).collect();
+            fly(&mut b, m as u64 + 1, &events);
+        }
+        assert!((b.estimate(0) - 0.4).abs() < 1e-6, "{}", b.estimate(0));
+        fly(&mut b, 4, &(0..20).map(|i| i < 16).collect::<Vec<_>>());
+        assert!((b.estimate(0) - 0.99).abs() < 1e-6, "{}", b.estimate(0));
     }
 
     #[test]
