@@ -1,0 +1,80 @@
+//! What this machine's core can do at best, for the RL agents' floor (README, "The floor on this
+//! machine"): the f32 fused multiply-add rate with every FMA pipe busy, and the rate of the
+//! square root + division that every exact Adam or RMSprop step needs per parameter.
+//! `cargo run --release --example peak`
+
+use std::time::Instant;
+
+#[cfg(target_arch = "x86_64")]
+mod avx {
+    use std::arch::x86_64::*;
+
+    /// `n` rounds of 12 independent 8-lane FMA chains (enough to cover the FMA latency).
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn fma_chains(n: usize) -> f32 {
+        let mut acc = [_mm256_set1_ps(0.0); 12];
+        let (a, b) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-6));
+        for _ in 0..n {
+            for x in &mut acc {
+                *x = _mm256_fmadd_ps(*x, a, b);
+            }
+        }
+        let mut s = _mm256_setzero_ps();
+        for x in acc {
+            s = _mm256_add_ps(s, x);
+        }
+        let mut out = [0f32; 8];
+        // SAFETY: `out` holds 8 floats.
+        unsafe { _mm256_storeu_ps(out.as_mut_ptr(), s) };
+        out.iter().sum()
+    }
+
+    /// `p −= lr / (sqrt(v) + eps)` over `p`, `reps` times: the divider-bound core of an exact
+    /// Adam/RMSprop step.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn sqrt_div(p: &mut [f32], v: &[f32], reps: usize) {
+        let (lr, eps) = (_mm256_set1_ps(1e-4), _mm256_set1_ps(1e-8));
+        for _ in 0..reps {
+            for (pc, vc) in p.chunks_exact_mut(8).zip(v.chunks_exact(8)) {
+                // SAFETY: both chunks hold exactly 8 floats.
+                unsafe {
+                    let d = _mm256_add_ps(_mm256_sqrt_ps(_mm256_loadu_ps(vc.as_ptr())), eps);
+                    let x = _mm256_sub_ps(_mm256_loadu_ps(pc.as_ptr()), _mm256_div_ps(lr, d));
+                    _mm256_storeu_ps(pc.as_mut_ptr(), x);
+                }
+            }
+        }
+    }
+}
+
+fn main() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !(is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")) {
+            println!("no AVX2/FMA on this machine: nothing to measure");
+            return;
+        }
+        let rounds = 100_000_000;
+        let start = Instant::now();
+        // SAFETY: AVX2 and FMA were detected above.
+        let check = unsafe { avx::fma_chains(rounds) };
+        let secs = start.elapsed().as_secs_f64();
+        println!("f32 FMA: {:.1} G per second on one core (checksum {check:.3})", (rounds * 96) as f64 / secs / 1e9);
+        // The DQN network's parameter count, padded to whole lanes.
+        let n = 9_544;
+        let (mut p, v) = (vec![1.0f32; n], vec![2.0f32; n]);
+        let reps = 20_000;
+        let start = Instant::now();
+        // SAFETY: AVX2 and FMA were detected above.
+        unsafe { avx::sqrt_div(&mut p, &v, reps) };
+        let secs = start.elapsed().as_secs_f64();
+        println!(
+            "sqrt + division: {:.2} ns per parameter ({} parameters × {reps} steps, checksum {:.3})",
+            secs / (n * reps) as f64 * 1e9,
+            n,
+            p[0]
+        );
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    println!("this example measures x86-64 AVX2 units only");
+}
