@@ -1,9 +1,11 @@
 //! The agent: one decision method, its persisted state and its mission log, flying missions one
 //! after another through the mission executor.
 //!
-//! It owns what must survive a restart. Before each mission it keeps a snapshot of the method's
-//! state; a mission that fails half-way is logged with its reason and the method is rolled back to
-//! the snapshot, so only missions flown to the end are ever learned from or persisted.
+//! It owns what must survive a restart. The state file always holds the method as it was after the
+//! last completed mission; a mission that fails half-way is logged with its reason and the method is
+//! rolled back to that file (or to a fresh method if there is none yet), so only missions flown to
+//! the end are ever learned from or persisted. Rolling back from the file rather than from a copy
+//! kept in memory spares the daemon a second copy of a large learner (a DQN replay buffer).
 
 use std::path::Path;
 
@@ -50,6 +52,8 @@ pub struct Agent {
     store: StateStore,
     method: Box<dyn DecisionMethod>,
     missions_completed: u64,
+    /// How to build the method afresh: its name, geometry and parameters.
+    fresh: (String, Geometry, MethodParams),
 }
 
 impl Agent {
@@ -62,7 +66,8 @@ impl Agent {
         params: &MethodParams,
         state_dir: &Path,
     ) -> Result<Self, AgentError> {
-        let mut method = decision::by_name(method_name, Geometry::from_route(&route, flight), params)?;
+        let geometry = Geometry::from_route(&route, flight);
+        let mut method = decision::by_name(method_name, geometry.clone(), params)?;
         let store = StateStore::open(state_dir, &route, method_name)?;
         let mut missions_completed = 0;
         match store.load()? {
@@ -89,7 +94,8 @@ impl Agent {
                 }
             },
         }
-        let mut agent = Agent { route, store, method, missions_completed };
+        let fresh = (method_name.to_string(), geometry, params.clone());
+        let mut agent = Agent { route, store, method, missions_completed, fresh };
         agent.report_interrupted()?;
         Ok(agent)
     }
@@ -145,7 +151,6 @@ impl Agent {
         shutdown: &mut Shutdown,
     ) -> Result<MissionReport, AgentError> {
         let mission = self.next_mission();
-        let snapshot = self.method.save();
         self.store.taking_off(mission)?;
         tracing::info!(mission, method = self.method.name(), "mission starting");
         let flown = tokio::select! {
@@ -159,8 +164,13 @@ impl Agent {
                 self.store.save(&state)?;
                 self.store.append_log(&self.log_record(Some(&report), mission, None))?;
                 self.store.landed()?;
+                crate::resources::release_free_memory();
+                let usage = crate::resources::usage();
                 tracing::info!(
                     mission,
+                    peak_rss_mb = usage.map(|u| (u.peak_rss_mb * 10.0).round() / 10.0),
+                    rss_mb = usage.and_then(|u| u.rss_mb).map(|r| (r * 10.0).round() / 10.0),
+                    cpu_s = usage.map(|u| (u.cpu_s() * 100.0).round() / 100.0),
                     time_s = report.mission_time_s,
                     stays = report.stays(),
                     goes = report.goes(),
@@ -172,7 +182,7 @@ impl Agent {
                 Ok(report)
             }
             Err(source) => {
-                self.method.load(snapshot)?;
+                self.roll_back()?;
                 tracing::error!(mission, reason = %source, "mission aborted; nothing learned from it");
                 let hands_off = matches!(
                     source,
@@ -190,6 +200,17 @@ impl Agent {
                 Err(AgentError::Aborted { mission, source })
             }
         }
+    }
+
+    /// Puts the method back as it was after the last completed mission: as saved, or fresh if
+    /// nothing was saved yet.
+    fn roll_back(&mut self) -> Result<(), AgentError> {
+        let (name, geometry, params) = &self.fresh;
+        self.method = decision::by_name(name, geometry.clone(), params)?;
+        if let Loaded::State(stored) = self.store.load()? {
+            self.method.load(stored.learner)?;
+        }
+        Ok(())
     }
 
     fn log_record<'a>(

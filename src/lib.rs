@@ -19,6 +19,7 @@ pub mod motion;
 pub mod payload;
 pub mod plan;
 pub mod plan_import;
+pub mod resources;
 pub mod shutdown;
 pub mod state;
 pub mod time_model;

@@ -826,6 +826,10 @@ fn summary_line(report: &MissionReport, summary: Summary) -> String {
             "events": report.events(),
             "returns": report.returns(),
             "decisions": decision_string(report),
+            // Of the whole process so far (SPEC §10: under 20 MB resident while flying).
+            "peak_rss_mb": staygo_agent::resources::usage().map(|u| (u.peak_rss_mb * 10.0).round() / 10.0),
+            "rss_mb": staygo_agent::resources::usage().and_then(|u| u.rss_mb).map(|r| (r * 10.0).round() / 10.0),
+            "cpu_s": staygo_agent::resources::usage().map(|u| (u.cpu_s() * 1000.0).round() / 1000.0),
         })
         .to_string(),
         Summary::Text => format!(

@@ -154,17 +154,31 @@ impl StateStore {
 
     /// Replaces the state file atomically.
     pub fn save(&self, state: &StoredState) -> Result<(), StateError> {
-        let mut text = serde_json::to_string_pretty(state).unwrap_or_default();
-        text.push('\n');
-        self.write_atomically(&self.state_file, &text)
+        // Streamed to the file: a DQN state with a full replay buffer is megabytes, and the daemon
+        // should not hold a second copy of it as text (SPEC §10: 20 MB resident).
+        self.write_atomically_with(&self.state_file, |w| {
+            serde_json::to_writer_pretty(&mut *w, state).map_err(std::io::Error::other)?;
+            w.write_all(b"\n")
+        })
     }
 
     /// Writes `text` to `path` through a temporary file, fsync and rename (and fsync of the
     /// folder): after a crash the file is either the old one or the new one, never half of each.
     fn write_atomically(&self, path: &Path, text: &str) -> Result<(), StateError> {
+        self.write_atomically_with(path, |w| w.write_all(text.as_bytes()))
+    }
+
+    /// [`StateStore::write_atomically`] for content written by `write`.
+    fn write_atomically_with(
+        &self,
+        path: &Path,
+        write: impl FnOnce(&mut std::io::BufWriter<File>) -> std::io::Result<()>,
+    ) -> Result<(), StateError> {
         let tmp = path.with_extension("json.tmp");
-        let mut f = File::create(&tmp).map_err(io_err(&tmp, "cannot create"))?;
-        f.write_all(text.as_bytes()).map_err(io_err(&tmp, "cannot write"))?;
+        let f = File::create(&tmp).map_err(io_err(&tmp, "cannot create"))?;
+        let mut w = std::io::BufWriter::new(f);
+        write(&mut w).map_err(io_err(&tmp, "cannot write"))?;
+        let f = w.into_inner().map_err(|e| io_err(&tmp, "cannot write")(e.into_error()))?;
         f.sync_all().map_err(io_err(&tmp, "cannot fsync"))?;
         drop(f);
         fs::rename(&tmp, path).map_err(io_err(path, "cannot replace"))?;

@@ -80,7 +80,14 @@ fn perceptron_keeps_learning_across_runs() {
     // Continuing from the saved state is the same as flying four missions straight.
     let straight_dir = tempfile::tempdir().unwrap();
     let straight = fly(&plan, straight_dir.path(), "perceptron", 4);
-    assert_eq!(second[0], straight[3]);
+    let learned = |m: &serde_json::Value| {
+        let mut m = m.clone();
+        for resource in ["peak_rss_mb", "rss_mb", "cpu_s"] {
+            m.as_object_mut().unwrap().remove(resource);
+        }
+        m
+    };
+    assert_eq!(learned(&second[0]), learned(&straight[3]));
     assert_ne!(second[0]["decisions"], first[0]["decisions"]);
 
     let log_dir = std::fs::read_dir(dir.path()).unwrap().next().unwrap().unwrap().path();
@@ -332,4 +339,18 @@ fn sweep_go_slow_finds_the_window_and_a_fast_sluggish_drone_goes_slowly() {
     assert_eq!(three["slow_goes"], 81, "{three}");
     assert_eq!(two["slow_goes"], 0, "{two}");
     assert!(three["decisions"].as_str().unwrap().chars().all(|c| c == 'g'));
+}
+
+#[test]
+fn the_summary_reports_the_process_memory_and_cpu() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = fly(&example("demo3x3.json"), &dir.path().join("state"), "perceptron", 2);
+    for s in &m {
+        let (peak, now, cpu) = (s["peak_rss_mb"].as_f64(), s["rss_mb"].as_f64(), s["cpu_s"].as_f64());
+        if cfg!(target_os = "linux") {
+            let (peak, now, cpu) = (peak.unwrap(), now.unwrap(), cpu.unwrap());
+            // SPEC §10's budget for the daemon is 20 MB resident.
+            assert!(peak > 1.0 && peak < 20.0 && now > 0.0 && now <= peak + 0.5 && cpu >= 0.0, "{s}");
+        }
+    }
 }

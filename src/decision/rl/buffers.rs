@@ -4,6 +4,9 @@
 use base64::Engine as _;
 use base64::engine::general_purpose::STANDARD as B64;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
+use std::collections::VecDeque;
+
+use crate::decision::rl::OutcomeEnv;
 
 /// The distinct observations of a minibatch, in order of first appearance. The networks are
 /// functions of the observation alone, so a minibatch needs one forward and one backward pass per
@@ -52,16 +55,34 @@ impl Distinct {
 }
 
 /// Transitions `(obs, action, reward, next_obs, done)`, overwritten oldest first once full.
+///
+/// Stored compactly: the walk is fixed (point `i` leads to `i + 1`; the last point ends the
+/// episode) and the reward is a function of the mission's outcomes, the point and the action. So a
+/// transition is its observation and action in two bytes, and the buffer keeps the reward table of
+/// every mission whose transitions it still holds. A full buffer of a million transitions is 2 MB,
+/// not 10: the daemon stays well inside SPEC §10's 20 MB, and its state file is small enough to
+/// rewrite after every mission.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct ReplayBuffer {
     pub capacity: usize,
-    obs: Vec<u16>,
-    next_obs: Vec<u16>,
-    actions: Vec<u8>,
-    rewards: Vec<f32>,
-    dones: Vec<bool>,
+    /// `obs << 1 | action` per slot.
+    steps: Vec<u16>,
     pos: usize,
+    /// Transitions ever added.
+    added: u64,
+    /// The reward tables of the missions still in the buffer, oldest first.
+    tables: VecDeque<RewardTable>,
 }
+
+/// The rewards of one mission's environment, for the transitions from number `first` on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct RewardTable {
+    first: u64,
+    rewards: Vec<[f32; 2]>,
+}
+
+/// The most points a transition can name (`obs` takes 15 bits).
+pub const MAX_OBS: usize = 1 << 15;
 
 impl ReplayBuffer {
     pub fn new(capacity: usize) -> ReplayBuffer {
@@ -69,64 +90,72 @@ impl ReplayBuffer {
     }
 
     pub fn len(&self) -> usize {
-        self.obs.len()
+        self.steps.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.obs.is_empty()
+        self.steps.is_empty()
     }
 
-    pub fn add(&mut self, obs: usize, action: usize, reward: f32, next_obs: usize, done: bool) {
-        let (o, n, a) = (obs as u16, next_obs as u16, action as u8);
-        if self.obs.len() < self.capacity {
-            self.obs.push(o);
-            self.next_obs.push(n);
-            self.actions.push(a);
-            self.rewards.push(reward);
-            self.dones.push(done);
-        } else {
-            let i = self.pos;
-            (self.obs[i], self.next_obs[i], self.actions[i], self.rewards[i], self.dones[i]) = (o, n, a, reward, done);
+    /// The transitions added from now on come from `env` (one call per training run).
+    pub fn begin(&mut self, env: &OutcomeEnv) {
+        let rewards = env.rewards().to_vec();
+        match self.tables.back_mut() {
+            // Nothing added from the previous table: replace it.
+            Some(t) if t.first == self.added => t.rewards = rewards,
+            _ => self.tables.push_back(RewardTable { first: self.added, rewards }),
+        }
+        // Drop the tables every transition of which has been overwritten.
+        let oldest = self.added - self.steps.len() as u64;
+        while self.tables.len() > 1 && self.tables[1].first <= oldest {
+            self.tables.pop_front();
+        }
+    }
+
+    /// Adds a transition from `obs` with `action`, of the environment given to [`Self::begin`].
+    pub fn add(&mut self, obs: usize, action: usize) {
+        debug_assert!(obs < MAX_OBS && action < 2 && !self.tables.is_empty());
+        let step = ((obs as u16) << 1) | (action as u16 & 1);
+        if self.steps.len() < self.capacity {
+            self.steps.push(step);
+        } else if self.capacity > 0 {
+            self.steps[self.pos] = step;
         }
         self.pos = (self.pos + 1) % self.capacity.max(1);
+        self.added += 1;
     }
 
     /// Transition `i`: `(obs, action, reward, next_obs, done)`.
     pub fn get(&self, i: usize) -> (usize, usize, f32, usize, bool) {
-        (
-            usize::from(self.obs[i]),
-            usize::from(self.actions[i]),
-            self.rewards[i],
-            usize::from(self.next_obs[i]),
-            self.dones[i],
-        )
+        let (len, cap) = (self.steps.len() as u64, self.capacity as u64);
+        // Slot `i` holds transition number `g`: slots fill in order, then wrap at `pos`.
+        let g = if self.added <= cap { i as u64 } else { self.added - len + (i as u64 + cap - self.pos as u64) % cap };
+        let t = &self.tables[self.tables.partition_point(|t| t.first <= g).saturating_sub(1)];
+        let step = self.steps[i];
+        let (obs, action) = (usize::from(step >> 1), usize::from(step & 1));
+        let done = obs + 1 >= t.rewards.len();
+        (obs, action, t.rewards[obs][action], if done { 0 } else { obs + 1 }, done)
     }
 }
 
-/// The replay buffer on disk: base64 of little-endian arrays (a million transitions in JSON numbers
-/// would be tens of megabytes).
+/// The replay buffer on disk: the steps as base64 of little-endian `u16`s, and the reward tables.
 #[derive(Serialize, Deserialize)]
 struct ReplayOnDisk {
     capacity: usize,
     pos: usize,
-    obs: String,
-    next_obs: String,
-    actions: String,
-    rewards: String,
-    dones: String,
+    added: u64,
+    steps: String,
+    tables: VecDeque<RewardTable>,
 }
 
 impl Serialize for ReplayBuffer {
     fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        let u16s = |v: &[u16]| B64.encode(v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>());
         ReplayOnDisk {
             capacity: self.capacity,
             pos: self.pos,
-            obs: u16s(&self.obs),
-            next_obs: u16s(&self.next_obs),
-            actions: B64.encode(&self.actions),
-            rewards: B64.encode(self.rewards.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>()),
-            dones: B64.encode(self.dones.iter().map(|&d| u8::from(d)).collect::<Vec<u8>>()),
+            added: self.added,
+            steps: B64.encode(self.steps.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>()),
+            tables: self.tables.clone(),
         }
         .serialize(s)
     }
@@ -136,22 +165,39 @@ impl<'de> Deserialize<'de> for ReplayBuffer {
     fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
         use serde::de::Error;
         let disk = ReplayOnDisk::deserialize(d)?;
-        let bytes = |s: &str| B64.decode(s).map_err(D::Error::custom);
-        let obs: Vec<u16> = bytes(&disk.obs)?.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect();
-        let next_obs: Vec<u16> =
-            bytes(&disk.next_obs)?.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect();
-        let actions = bytes(&disk.actions)?;
-        let rewards: Vec<f32> =
-            bytes(&disk.rewards)?.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-        let dones: Vec<bool> = bytes(&disk.dones)?.into_iter().map(|b| b != 0).collect();
-        let n = obs.len();
-        if [next_obs.len(), actions.len(), rewards.len(), dones.len()].iter().any(|&l| l != n)
-            || n > disk.capacity
-            || (disk.capacity > 0 && disk.pos >= disk.capacity)
-        {
-            return Err(D::Error::custom("replay buffer arrays of different lengths"));
+        let bytes = B64.decode(&disk.steps).map_err(D::Error::custom)?;
+        if bytes.len() % 2 != 0 {
+            return Err(D::Error::custom("replay buffer steps: odd number of bytes"));
         }
-        Ok(ReplayBuffer { capacity: disk.capacity, obs, next_obs, actions, rewards, dones, pos: disk.pos })
+        let steps: Vec<u16> = bytes.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect();
+        let (n, cap) = (steps.len(), disk.capacity);
+        let wrapped = disk.added > cap as u64;
+        let consistent = n <= cap
+            && (cap == 0 || disk.pos < cap)
+            && if wrapped { n == cap } else { disk.added == n as u64 && disk.pos == n % cap.max(1) }
+            && (n == 0 || !disk.tables.is_empty())
+            && disk.tables.iter().all(|t| t.first <= disk.added && !t.rewards.is_empty())
+            && disk.tables.iter().zip(disk.tables.iter().skip(1)).all(|(a, b)| a.first <= b.first);
+        if !consistent {
+            return Err(D::Error::custom("replay buffer: positions and lengths do not fit together"));
+        }
+        let buffer = ReplayBuffer { capacity: cap, steps, pos: disk.pos, added: disk.added, tables: disk.tables };
+        // Every step must name a point of its mission's table, and every reward must be a number.
+        for i in 0..n {
+            let g = if wrapped {
+                buffer.added - n as u64 + (i as u64 + cap as u64 - buffer.pos as u64) % cap as u64
+            } else {
+                i as u64
+            };
+            let k = buffer.tables.partition_point(|t| t.first <= g);
+            if k == 0 || usize::from(buffer.steps[i] >> 1) >= buffer.tables[k - 1].rewards.len() {
+                return Err(D::Error::custom("replay buffer: a step names no point of its mission"));
+            }
+        }
+        if buffer.tables.iter().flat_map(|t| t.rewards.iter().flatten()).any(|r| !r.is_finite()) {
+            return Err(D::Error::custom("replay buffer: a reward is not a finite number"));
+        }
+        Ok(buffer)
     }
 }
 
@@ -224,18 +270,53 @@ mod tests {
 
     #[test]
     fn replay_buffer_wraps_and_round_trips() {
-        let mut b = ReplayBuffer::new(3);
-        for i in 0..5 {
-            b.add(i, i % 2, i as f32 * 0.5, i + 1, i == 4);
+        // Three points; mission 1 (no events) adds 4 transitions, mission 2 (an event at point 1)
+        // adds 2 more; capacity 5: the oldest is overwritten.
+        let m1 = OutcomeEnv::new(&[Some(false); 3], &[10.0; 3], &[13.2; 3]);
+        let m2 = OutcomeEnv::new(&[Some(false), Some(true), None], &[10.0; 3], &[13.2; 3]);
+        let mut b = ReplayBuffer::new(5);
+        b.begin(&m1);
+        for (obs, action) in [(0, 0), (1, 1), (2, 0), (0, 1)] {
+            b.add(obs, action);
         }
-        assert_eq!(b.len(), 3);
-        assert_eq!(b.get(0), (3, 1, 1.5, 4, false));
-        assert_eq!(b.get(1), (4, 0, 2.0, 5, true));
+        assert_eq!(b.get(1), (1, 1, 10.0, 2, false));
+        assert_eq!(b.get(2), (2, 0, -10.0, 0, true), "the last point ends the episode");
+        b.begin(&m2);
+        b.add(1, 1);
+        b.add(1, 0);
+        assert_eq!(b.len(), 5);
+        assert_eq!(b.get(0), (1, 0, 13.2, 2, false), "slot 0 now holds mission 2's second step");
+        assert_eq!(b.get(4), (1, 1, -13.2, 2, false));
+        assert_eq!(b.get(3), (0, 1, 10.0, 1, false), "still mission 1's");
+        assert_eq!(b.get(1), (1, 1, 10.0, 2, false));
         let text = serde_json::to_string(&b).unwrap();
         let back: ReplayBuffer = serde_json::from_str(&text).unwrap();
         assert_eq!(back, b);
-        let broken = text.replace("\"pos\":2", "\"pos\":7");
-        assert!(serde_json::from_str::<ReplayBuffer>(&broken).is_err());
+        // Once mission 1's transitions are all overwritten, its table goes.
+        for _ in 0..4 {
+            b.add(2, 1);
+        }
+        b.begin(&m1);
+        assert_eq!(b.tables.len(), 2);
+        assert_eq!(b.get(b.pos), (1, 0, 13.2, 2, false), "the oldest left: mission 2's second step");
+        for broken in [text.replace("\"pos\":1", "\"pos\":7"), text.replace("\"added\":6", "\"added\":3")] {
+            assert!(serde_json::from_str::<ReplayBuffer>(&broken).is_err(), "{broken}");
+        }
+    }
+
+    #[test]
+    fn a_full_buffer_of_a_million_transitions_is_two_megabytes() {
+        let env = OutcomeEnv::new(&[Some(true); 81], &[10.0; 81], &[13.2; 81]);
+        let mut b = ReplayBuffer::new(1_000_000);
+        for mission in 0..11 {
+            b.begin(&env);
+            for k in 0..100_000 {
+                b.add((k + mission) % 81, k % 2);
+            }
+        }
+        assert_eq!(b.len(), 1_000_000);
+        assert!(b.steps.capacity() * 2 <= 2_100_000, "{}", b.steps.capacity());
+        assert!(b.tables.len() <= 11, "{}", b.tables.len());
     }
 
     #[test]

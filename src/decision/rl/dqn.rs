@@ -152,6 +152,9 @@ impl Dqn {
 impl Agent for Dqn {
     type Params = DqnParams;
 
+    /// 2: the compact replay buffer (steps and reward tables instead of full transitions).
+    const STATE_VERSION: u32 = 2;
+
     fn new(n_obs: usize, p: &DqnParams, rng: &mut ChaCha8Rng) -> Dqn {
         let q = Mlp::new(n_obs, &p.net_arch, 2, Activation::Relu, 0);
         let mut params = vec![0f32; q.len()];
@@ -171,6 +174,7 @@ impl Agent for Dqn {
     fn learn(&mut self, env: &OutcomeEnv, p: &DqnParams, rng: &mut ChaCha8Rng) {
         let mut s = Scratch::default();
         self.refresh_target_max(env.n(), &mut s);
+        self.buffer.begin(env);
         let mut obs = 0;
         let mut num_timesteps = 0u64;
         while num_timesteps < p.timesteps {
@@ -180,10 +184,10 @@ impl Agent for Dqn {
                 } else {
                     self.q_values(&self.params, obs, &mut s.trace)
                 };
-                let (reward, next, done) = env.step(obs, action);
+                let (_, next, _) = env.step(obs, action);
                 num_timesteps += 1;
-                // The terminal transition's next state is never used (1 − done = 0).
-                self.buffer.add(obs, action, reward, next, done);
+                // The buffer knows the reward and the next state from the environment.
+                self.buffer.add(obs, action);
                 let progress_remaining = 1.0 - num_timesteps as f64 / p.timesteps as f64;
                 self.n_calls += 1;
                 if self.n_calls.is_multiple_of(p.target_update_interval.max(1)) {

@@ -72,6 +72,11 @@ impl OutcomeEnv {
         self.rewards.len()
     }
 
+    /// The reward of each action at each point.
+    pub fn rewards(&self) -> &[[f32; 2]] {
+        &self.rewards
+    }
+
     /// Reward of `action` at point `obs`.
     pub fn reward(&self, obs: usize, action: usize) -> f32 {
         self.rewards[obs][action]
@@ -89,6 +94,9 @@ impl OutcomeEnv {
 pub trait Agent: Sized + Clone + Serialize + DeserializeOwned + Send {
     type Params: Clone + Send;
 
+    /// Schema version of the saved learner state, raised when the agent's own part changes.
+    const STATE_VERSION: u32 = 1;
+
     /// A freshly initialised agent for `n_obs` observations.
     fn new(n_obs: usize, params: &Self::Params, rng: &mut ChaCha8Rng) -> Self;
 
@@ -104,8 +112,6 @@ pub trait Common {
     fn mode(&self) -> Mode;
     fn deterministic(&self) -> bool;
 }
-
-const VERSION: u32 = 1;
 
 /// A decision method backed by an RL agent.
 #[derive(Debug, Clone)]
@@ -199,11 +205,11 @@ where
     }
 
     fn save(&self) -> serde_json::Value {
-        save_versioned(VERSION, &self.state)
+        save_versioned(A::STATE_VERSION, &self.state)
     }
 
     fn load(&mut self, state: serde_json::Value) -> Result<(), DecisionError> {
-        let s: RlState<A> = load_versioned(VERSION, state)?;
+        let s: RlState<A> = load_versioned(A::STATE_VERSION, state)?;
         check_points(self.name, s.outcomes.len(), self.geometry.len())?;
         check_points(self.name, s.proc_t.len(), self.geometry.len())?;
         self.state = s;

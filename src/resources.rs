@@ -1,0 +1,93 @@
+//! What this process has used so far: peak resident memory and CPU time (SPEC §10 asks the daemon to
+//! stay under 20 MB resident while flying, and to measure it).
+
+/// Resource use of the whole process since it started.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Usage {
+    /// Peak resident set size, MB (10⁶ bytes).
+    pub peak_rss_mb: f64,
+    /// Resident set size now, MB (Linux only).
+    pub rss_mb: Option<f64>,
+    /// CPU time in user mode, s.
+    pub user_s: f64,
+    /// CPU time in the kernel, s.
+    pub system_s: f64,
+}
+
+impl Usage {
+    /// User plus system CPU time, s.
+    pub fn cpu_s(&self) -> f64 {
+        self.user_s + self.system_s
+    }
+}
+
+/// The process's usage now, from `getrusage`; `None` where the platform does not say.
+#[cfg(unix)]
+pub fn usage() -> Option<Usage> {
+    // SAFETY: `getrusage` fills the zeroed struct we own; RUSAGE_SELF is always valid.
+    let ru = unsafe {
+        let mut ru: libc::rusage = std::mem::zeroed();
+        if libc::getrusage(libc::RUSAGE_SELF, &mut ru) != 0 {
+            return None;
+        }
+        ru
+    };
+    let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    // Linux reports ru_maxrss in KiB, macOS in bytes.
+    let bytes = if cfg!(target_os = "macos") { ru.ru_maxrss as f64 } else { ru.ru_maxrss as f64 * 1024.0 };
+    Some(Usage {
+        peak_rss_mb: bytes / 1e6,
+        rss_mb: resident_now(),
+        user_s: secs(ru.ru_utime),
+        system_s: secs(ru.ru_stime),
+    })
+}
+
+/// The resident set now, MB: the second field of `/proc/self/statm`, in pages.
+#[cfg(unix)]
+fn resident_now() -> Option<f64> {
+    let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
+    let pages: f64 = statm.split_whitespace().nth(1)?.parse().ok()?;
+    // SAFETY: sysconf has no preconditions.
+    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
+    (page > 0).then(|| pages * page as f64 / 1e6)
+}
+
+#[cfg(not(unix))]
+pub fn usage() -> Option<Usage> {
+    None
+}
+
+/// Hands memory freed after a peak (saving a large learner state, training) back to the system, so
+/// the daemon's resident size while flying is what it holds, not its last peak. glibc keeps freed
+/// heap memory otherwise; other allocators and platforms return it themselves or not at all.
+pub fn release_free_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only walks glibc's own heap; any pad value is valid.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    #[cfg(unix)]
+    fn usage_grows_with_what_the_process_does() {
+        let before = super::usage().unwrap();
+        // Touch 8 MB and spin a little: the peak and the CPU time cannot go down.
+        let block = vec![1u8; 8_000_000];
+        let mut x = 0u64;
+        for (i, b) in block.iter().enumerate().step_by(4096) {
+            x = x.wrapping_add(u64::from(*b) * i as u64);
+        }
+        let after = super::usage().unwrap();
+        assert!(x > 0);
+        assert!(after.peak_rss_mb >= before.peak_rss_mb && after.peak_rss_mb > 1.0, "{after:?}");
+        assert!(after.cpu_s() >= before.cpu_s());
+        if cfg!(target_os = "linux") {
+            let now = after.rss_mb.unwrap();
+            assert!(now > 0.0 && now <= after.peak_rss_mb * 1.05 + 0.5, "{after:?}");
+        }
+    }
+}
