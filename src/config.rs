@@ -155,7 +155,10 @@ impl Config {
         if let Err((field, problem)) = self.methods.bayes.validate() {
             return Err((format!("methods.bayes.{field}"), problem));
         }
-        if let Err((field, problem)) = self.methods.go_slow.validate(self.flight.cruise_speed) {
+        // The speeds must fit the cruise speed only for the methods that fly them: lowering the
+        // cruise speed must not break a configuration that never goes slowly.
+        let slow_method = ["go-slow", "bayes-slow", "knowledgeable-slow"].contains(&self.agent.method.as_str());
+        if slow_method && let Err((field, problem)) = self.methods.go_slow.validate(self.flight.cruise_speed) {
             return Err((format!("methods.go_slow.{field}"), problem));
         }
         Ok(())
@@ -191,9 +194,13 @@ mod tests {
         assert!(err("[sim]\nevent_prob = 1.5\n").contains("sim.event_prob: 1.5 is not a probability"));
         assert!(err("[methods.perceptron]\nhistory = 0\n").contains("methods.perceptron.history"));
         assert_eq!(
-            err("[flight]\ncruise_speed = 3.0\n[methods.go_slow]\nspeeds = [1.0, 3.0]\n"),
+            err(
+                "[agent]\nmethod = \"bayes-slow\"\n[flight]\ncruise_speed = 3.0\n[methods.go_slow]\nspeeds = [1.0, 3.0]\n"
+            ),
             "staygo.toml: methods.go_slow.speeds: 3 m/s must be at least 0.01 and below the cruise speed 3"
         );
+        // Not flying slowly, the speeds need not fit a lower cruise speed.
+        assert!(Config::parse(Path::new("staygo.toml"), "[flight]\ncruise_speed = 3.0\n").is_ok());
         assert!(err("[agent\n").starts_with("staygo.toml: line 1: syntax:"), "{}", err("[agent\n"));
         for e in [unknown, wrong_type, err("[agent\n")] {
             assert!(!e.contains('\n'), "{e}");

@@ -643,7 +643,7 @@ fn sweep_go_slow(
         Some(step) => {
             bail!("--speed-step: {step} must be at least 0.01 and below the cruise speed {}", flight.cruise_speed)
         }
-        None => config.methods.go_slow.slow_speeds(),
+        None => config.methods.go_slow.slow_speeds(flight.cruise_speed),
     };
     let steps = (1.0 / p_step).round() as usize;
     let ps: Vec<f64> = (0..=steps).map(|k| (k as f64 * p_step).min(1.0)).collect();

@@ -80,9 +80,11 @@ impl GoSlowParams {
         }
     }
 
-    /// The speeds as decisions can carry them, fastest first (ties keep the faster one).
-    pub fn slow_speeds(&self) -> Vec<SlowSpeed> {
-        let mut v: Vec<SlowSpeed> = self.speeds.iter().filter_map(|&s| SlowSpeed::from_m_s(s)).collect();
+    /// The speeds below `cruise_speed` as decisions can carry them, fastest first (ties keep the
+    /// faster one).
+    pub fn slow_speeds(&self, cruise_speed: f64) -> Vec<SlowSpeed> {
+        let mut v: Vec<SlowSpeed> =
+            self.speeds.iter().filter_map(|&s| SlowSpeed::from_m_s(s)).filter(|v| v.m_s() < cruise_speed).collect();
         v.sort_unstable_by(|a, b| b.cmp(a));
         v.dedup();
         v
@@ -161,7 +163,7 @@ mod tests {
     use crate::decision::test_support::line;
 
     fn speeds(list: &[f64]) -> Vec<SlowSpeed> {
-        GoSlowParams { speeds: list.to_vec() }.slow_speeds()
+        GoSlowParams { speeds: list.to_vec() }.slow_speeds(4.0)
     }
 
     #[test]
@@ -211,7 +213,7 @@ mod tests {
         assert_eq!(GoSlowParams { speeds: vec![] }.validate(4.0).unwrap_err().0, "speeds");
         let err = GoSlowParams { speeds: vec![2.0, 4.0] }.validate(4.0).unwrap_err().1;
         assert_eq!(err, "4 m/s must be at least 0.01 and below the cruise speed 4");
-        assert_eq!(speeds(&[1.0, 3.0, 3.0, 2.0]).iter().map(|v| v.m_s()).collect::<Vec<_>>(), [3.0, 2.0, 1.0]);
+        assert_eq!(speeds(&[1.0, 3.0, 3.0, 2.0, 4.5]).iter().map(|v| v.m_s()).collect::<Vec<_>>(), [3.0, 2.0, 1.0]);
         let json = serde_json::to_string(&Decision::GoSlow(SlowSpeed::from_m_s(2.5).unwrap())).unwrap();
         assert_eq!(json, r#"{"go-slow":2.5}"#);
         assert_eq!(

@@ -98,6 +98,9 @@ pub enum DecisionError {
     NeedsTruth(&'static str),
     #[error("stored state does not fit: {0}")]
     Incompatible(String),
+    /// The method's parameters do not allow it (the key and the problem).
+    #[error("{0}")]
+    Params(String),
 }
 
 /// A way of choosing stay or go (SPEC §5).
@@ -174,20 +177,22 @@ pub fn by_name(
     Ok(match name {
         "stay" => Box::new(fixed::Fixed::new(Decision::Stay)),
         "go" => Box::new(fixed::Fixed::new(Decision::Go)),
-        "go-slow" => match params.go_slow.slow_speeds().last() {
-            Some(&slowest) => Box::new(fixed::Fixed::new(Decision::GoSlow(slowest))),
-            None => return Err(DecisionError::Incompatible("methods.go_slow.speeds is empty".into())),
-        },
+        "go-slow" => {
+            let slowest = slow_speeds(&geometry, params)?.last().copied();
+            Box::new(fixed::Fixed::new(slowest.map_or(Decision::Go, Decision::GoSlow)))
+        }
         "2bit" => Box::new(two_bit::TwoBit::new(geometry.len())),
         "regression" => Box::new(regression::Regression::new(geometry, params.regression)),
         "perceptron" => Box::new(perceptron::Perceptron::new(geometry, params.perceptron)),
         "bayes" => Box::new(bayes::Bayes::new(geometry, params.bayes)),
         "bayes-slow" => {
-            Box::new(bayes::Bayes::new(geometry, params.bayes).with_slow_speeds(params.go_slow.slow_speeds()))
+            let speeds = slow_speeds(&geometry, params)?;
+            Box::new(bayes::Bayes::new(geometry, params.bayes).with_slow_speeds(speeds))
         }
         "knowledgeable" => Box::new(knowledgeable::Knowledgeable::new(geometry)),
         "knowledgeable-slow" => {
-            Box::new(knowledgeable::Knowledgeable::new(geometry).with_slow_speeds(params.go_slow.slow_speeds()))
+            let speeds = slow_speeds(&geometry, params)?;
+            Box::new(knowledgeable::Knowledgeable::new(geometry).with_slow_speeds(speeds))
         }
         "dqn" => rl_method::<rl::dqn::Dqn>("dqn", geometry, params.dqn.clone(), params.dqn.mode, params.seed),
         "a2c" => rl_method::<rl::a2c::A2c>("a2c", geometry, params.a2c.clone(), params.a2c.mode, params.seed),
@@ -203,6 +208,20 @@ pub fn by_name(
         }
         other => return Err(DecisionError::UnknownMethod(other.to_string())),
     })
+}
+
+/// The configured slow speeds below the flight model's cruise speed; refuses a method that would have
+/// none.
+fn slow_speeds(geometry: &Geometry, params: &MethodParams) -> Result<Vec<go_slow::SlowSpeed>, DecisionError> {
+    let cruise = geometry.flight.cruise_speed;
+    let speeds = params.go_slow.slow_speeds(cruise);
+    if speeds.is_empty() {
+        return Err(DecisionError::Params(format!(
+            "methods.go_slow.speeds: none of {:?} m/s is below the cruise speed {cruise} m/s",
+            params.go_slow.speeds
+        )));
+    }
+    Ok(speeds)
 }
 
 fn rl_method<A: rl::Agent + 'static>(
@@ -329,6 +348,25 @@ mod tests {
             wrong["version"] = serde_json::json!(999);
             assert!(matches!(b.load(wrong), Err(DecisionError::Incompatible(_))), "{name}");
         }
+    }
+
+    #[test]
+    fn the_slow_methods_need_a_speed_below_the_cruise_speed() {
+        let mut g = test_support::line(3, 50.0);
+        g.flight.cruise_speed = 0.9;
+        for name in ["go-slow", "bayes-slow", "knowledgeable-slow"] {
+            let err = by_name(name, g.clone(), &MethodParams::default()).err().unwrap();
+            assert_eq!(
+                err.to_string(),
+                "methods.go_slow.speeds: none of [1.0, 1.5, 2.0, 2.5, 3.0, 3.5] m/s is below the cruise speed 0.9 m/s"
+            );
+        }
+        g.flight.cruise_speed = 2.2;
+        let mut m = by_name("go-slow", g, &MethodParams::default()).unwrap();
+        assert_eq!(
+            test_support::fly(m.as_mut(), 1, &[false]),
+            [Decision::GoSlow(go_slow::SlowSpeed::from_m_s(1.0).unwrap())]
+        );
     }
 
     #[test]
