@@ -33,14 +33,23 @@ pub fn usage() -> Option<Usage> {
         ru
     };
     let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
-    // Linux reports ru_maxrss in KiB, macOS in bytes.
-    let bytes = if cfg!(target_os = "macos") { ru.ru_maxrss as f64 } else { ru.ru_maxrss as f64 * 1024.0 };
-    Some(Usage {
-        peak_rss_mb: bytes / 1e6,
-        rss_mb: resident_now(),
-        user_s: secs(ru.ru_utime),
-        system_s: secs(ru.ru_stime),
-    })
+    // Linux's ru_maxrss (KiB) also counts the pages a forking parent shared before the exec, so a
+    // process started by a large one (a test harness) reports the parent's size: prefer this
+    // program's own high-water mark. macOS reports ru_maxrss in bytes.
+    let peak = match peak_of_this_image() {
+        Some(mb) => mb,
+        None if cfg!(target_os = "macos") => ru.ru_maxrss as f64 / 1e6,
+        None => ru.ru_maxrss as f64 * 1024.0 / 1e6,
+    };
+    Some(Usage { peak_rss_mb: peak, rss_mb: resident_now(), user_s: secs(ru.ru_utime), system_s: secs(ru.ru_stime) })
+}
+
+/// `VmHWM` of `/proc/self/status`, MB: the peak resident size since this program was loaded.
+#[cfg(unix)]
+fn peak_of_this_image() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kib: f64 = status.lines().find_map(|l| l.strip_prefix("VmHWM:"))?.split_whitespace().next()?.parse().ok()?;
+    Some(kib * 1024.0 / 1e6)
 }
 
 /// The resident set now, MB: the second field of `/proc/self/statm`, in pages.
@@ -86,6 +95,8 @@ mod tests {
         assert!(after.peak_rss_mb >= before.peak_rss_mb && after.peak_rss_mb > 1.0, "{after:?}");
         assert!(after.cpu_s() >= before.cpu_s());
         if cfg!(target_os = "linux") {
+            // Both from this program's own pages: the peak bounds the present.
+            assert!(super::peak_of_this_image().is_some());
             let now = after.rss_mb.unwrap();
             assert!(now > 0.0 && now <= after.peak_rss_mb * 1.05 + 0.5, "{after:?}");
         }
