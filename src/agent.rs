@@ -165,12 +165,12 @@ impl Agent {
                 self.store.append_log(&self.log_record(Some(&report), mission, None))?;
                 self.store.landed()?;
                 crate::resources::release_free_memory();
-                let usage = crate::resources::usage();
+                let usage = crate::resources::usage().map(|u| u.reported());
                 tracing::info!(
                     mission,
-                    peak_rss_mb = usage.map(|u| (u.peak_rss_mb * 10.0).round() / 10.0),
-                    rss_mb = usage.and_then(|u| u.rss_mb).map(|r| (r * 10.0).round() / 10.0),
-                    cpu_s = usage.map(|u| (u.cpu_s() * 100.0).round() / 100.0),
+                    peak_rss_mb = usage.map(|u| u.0),
+                    rss_mb = usage.and_then(|u| u.1),
+                    cpu_s = usage.map(|u| u.2),
                     time_s = report.mission_time_s,
                     stays = report.stays(),
                     goes = report.goes(),

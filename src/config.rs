@@ -157,7 +157,7 @@ impl Config {
         }
         // The speeds must fit the cruise speed only for the methods that fly them: lowering the
         // cruise speed must not break a configuration that never goes slowly.
-        let slow_method = ["go-slow", "bayes-slow", "knowledgeable-slow"].contains(&self.agent.method.as_str());
+        let slow_method = decision::SLOW_METHODS.contains(&self.agent.method.as_str());
         if slow_method && let Err((field, problem)) = self.methods.go_slow.validate(self.flight.cruise_speed) {
             return Err((format!("methods.go_slow.{field}"), problem));
         }

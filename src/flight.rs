@@ -73,6 +73,11 @@ impl FlightModel {
         }
     }
 
+    /// The same vehicle flying at cruise speed `speed` (`None`: unchanged).
+    pub fn with_cruise_speed(self, speed: Option<f64>) -> FlightModel {
+        FlightModel { cruise_speed: speed.unwrap_or(self.cruise_speed), ..self }
+    }
+
     /// Distance needed to reach cruise speed from rest and stop again: `v² / a`.
     fn full_speed_distance(&self) -> f64 {
         self.cruise_speed * self.cruise_speed / self.acceleration
@@ -168,7 +173,7 @@ impl FlightModel {
     /// back if it finds an event (brake from the slower speed, fly back at the cruise speed).
     /// At the cruise speed itself this is a plain go: no time lost, `ret_t` of [`FlightModel::ret_t`].
     pub fn slow_leg(&self, leg: f64, proc_t: f64, speed: f64) -> SlowLeg {
-        let slow = FlightModel { cruise_speed: speed.clamp(f64::MIN_POSITIVE, self.cruise_speed), ..*self };
+        let slow = self.with_cruise_speed(Some(speed.clamp(f64::MIN_POSITIVE, self.cruise_speed)));
         let LegState { distance: s, speed: u } = slow.leg_state(leg, proc_t);
         let on_time = self.rest_to_rest_t(leg);
         let lost = if s >= leg {

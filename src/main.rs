@@ -618,7 +618,7 @@ fn sweep_go_slow(
     p_step: f64,
     config: Option<&Path>,
 ) -> anyhow::Result<()> {
-    use staygo_agent::decision::go_slow::{self, SlowSpeed};
+    use staygo_agent::decision::go_slow::{self, GoSlowParams, SlowSpeed};
     let config = load_config(config)?;
     let flight = config.flight;
     if !(leg.is_finite() && leg > 0.0) {
@@ -633,12 +633,7 @@ fn sweep_go_slow(
     let speeds: Vec<SlowSpeed> = match speed_step {
         Some(step) if step.is_finite() && step >= 0.01 && step < flight.cruise_speed => {
             let n = (flight.cruise_speed / step).ceil() as usize;
-            let mut v: Vec<SlowSpeed> = (1..n)
-                .filter_map(|k| SlowSpeed::from_m_s(k as f64 * step))
-                .filter(|v| v.m_s() < flight.cruise_speed)
-                .collect();
-            v.reverse();
-            v
+            GoSlowParams { speeds: (1..n).map(|k| k as f64 * step).collect() }.slow_speeds(flight.cruise_speed)
         }
         Some(step) => {
             bail!("--speed-step: {step} must be at least 0.01 and below the cruise speed {}", flight.cruise_speed)
@@ -815,6 +810,7 @@ fn decision_string(report: &MissionReport) -> String {
 }
 
 fn summary_line(report: &MissionReport, summary: Summary) -> String {
+    let usage = staygo_agent::resources::usage().map(|u| u.reported());
     match summary {
         Summary::Json => json!({
             "mission": report.mission,
@@ -827,9 +823,9 @@ fn summary_line(report: &MissionReport, summary: Summary) -> String {
             "returns": report.returns(),
             "decisions": decision_string(report),
             // Of the whole process so far (SPEC §10: under 20 MB resident while flying).
-            "peak_rss_mb": staygo_agent::resources::usage().map(|u| (u.peak_rss_mb * 10.0).round() / 10.0),
-            "rss_mb": staygo_agent::resources::usage().and_then(|u| u.rss_mb).map(|r| (r * 10.0).round() / 10.0),
-            "cpu_s": staygo_agent::resources::usage().map(|u| (u.cpu_s() * 1000.0).round() / 1000.0),
+            "peak_rss_mb": usage.map(|u| u.0),
+            "rss_mb": usage.and_then(|u| u.1),
+            "cpu_s": usage.map(|u| u.2),
         })
         .to_string(),
         Summary::Text => format!(

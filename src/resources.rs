@@ -19,6 +19,12 @@ impl Usage {
     pub fn cpu_s(&self) -> f64 {
         self.user_s + self.system_s
     }
+
+    /// `(peak_rss_mb, rss_mb, cpu_s)` as reported: memory to 0.1 MB, CPU time to the millisecond.
+    pub fn reported(&self) -> (f64, Option<f64>, f64) {
+        let tenth = |x: f64| (x * 10.0).round() / 10.0;
+        (tenth(self.peak_rss_mb), self.rss_mb.map(tenth), (self.cpu_s() * 1000.0).round() / 1000.0)
+    }
 }
 
 /// The process's usage now, from `getrusage`; `None` where the platform does not say.

@@ -165,10 +165,14 @@ fn point(id: &str) -> (f64, f64) {
     (p["lat"].as_f64().unwrap(), p["lon"].as_f64().unwrap())
 }
 
+/// Whether track entry `e` sends the vehicle to `p`.
+fn is_goto_to(e: &Value, p: (f64, f64)) -> bool {
+    e["event"] == "goto" && target(e).is_some_and(|t| metres(t, p) < 0.5)
+}
+
 /// The go-then-event sequence at r2c2: left for r2c1, broke off mid-leg, flew back, acted, went on.
 fn assert_broke_off_flew_back_acted_and_went_on(track: &[Value]) {
     let (r2c2, r2c1) = (point("r2c2"), point("r2c1"));
-    let is_goto_to = |e: &Value, p| e["event"] == "goto" && target(e).is_some_and(|t| metres(t, p) < 0.5);
     let leave = track.iter().position(|e| is_goto_to(e, r2c1)).expect("went on towards r2c1");
     let back = leave + track[leave..].iter().position(|e| is_goto_to(e, r2c2)).expect("was sent back to r2c2");
     let e = &track[back];
@@ -238,19 +242,12 @@ fn a_slow_go_changes_speed_mid_leg(flavour: &str) {
     let r2c2 = point("r2c2");
     let back = flown
         .iter()
-        .position(|e| {
-            e["event"] == "goto"
-                && target(e).is_some_and(|t| metres(t, r2c2) < 0.5)
-                && e["speed"].as_f64().unwrap() > 0.5
-        })
+        .position(|e| is_goto_to(e, r2c2) && e["speed"].as_f64().unwrap() > 0.5)
         .expect("sent back to r2c2");
     // Out at 2 m/s for the processing time dt (about 5 simulated seconds): 0.8 s to reach 2 m/s,
     // then 2 m/s; a 4 m/s go would be 1.6 s accelerating, then 4 m/s, much further out.
     let r2c1 = point("r2c1");
-    let left = flown[..back]
-        .iter()
-        .rposition(|e| e["event"] == "goto" && target(e).is_some_and(|t| metres(t, r2c1) < 0.5))
-        .expect("left r2c2 for r2c1");
+    let left = flown[..back].iter().rposition(|e| is_goto_to(e, r2c1)).expect("left r2c2 for r2c1");
     let dt = flown[back]["t"].as_f64().unwrap() - flown[left]["t"].as_f64().unwrap();
     assert!(dt > 1.6, "processing took {dt:.1} s");
     let (at_2, at_4) = (0.8 + 2.0 * (dt - 0.8), 3.2 + 4.0 * (dt - 1.6));

@@ -143,13 +143,8 @@ pub fn sweep(flight: FlightModel, leg: f64, proc_t: f64, speeds: &[SlowSpeed], p
     ps.iter()
         .filter_map(|&p| {
             let cost = |d| expected_cost(&g, 0, p, proc_t, d);
-            let slow = speeds.iter().map(|&v| (v, cost(Decision::GoSlow(v)))).fold(
-                None,
-                |best: Option<(SlowSpeed, f64)>, c| match best {
-                    Some(b) if b.1 <= c.1 => Some(b),
-                    _ => Some(c),
-                },
-            )?;
+            // The first of equally cheap speeds: the faster one.
+            let slow = speeds.iter().map(|&v| (v, cost(Decision::GoSlow(v)))).min_by(|a, b| a.1.total_cmp(&b.1))?;
             let (stay, go) = (cost(Decision::Stay), cost(Decision::Go));
             let best = best_of_three(&g, 0, p, proc_t, speeds);
             Some(SweepRow { p, stay, go, slow, best, gain: stay.min(go) - cost(best) })

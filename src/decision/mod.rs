@@ -153,6 +153,9 @@ pub const METHODS: &[&str] = &[
     "knowledgeable-slow",
 ];
 
+/// The methods that fly the third decision, with `[methods.go_slow]`'s speeds.
+pub const SLOW_METHODS: &[&str] = &["go-slow", "bayes-slow", "knowledgeable-slow"];
+
 /// Tunable parameters of the methods that have them (config `[methods.*]`).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -354,7 +357,7 @@ mod tests {
     fn the_slow_methods_need_a_speed_below_the_cruise_speed() {
         let mut g = test_support::line(3, 50.0);
         g.flight.cruise_speed = 0.9;
-        for name in ["go-slow", "bayes-slow", "knowledgeable-slow"] {
+        for name in SLOW_METHODS {
             let err = by_name(name, g.clone(), &MethodParams::default()).err().unwrap();
             assert_eq!(
                 err.to_string(),

@@ -58,6 +58,14 @@ impl fmt::Display for AbortAction {
     }
 }
 
+/// Refuses a cruise speed for [`Vehicle::set_speed`] that is not a positive number of m/s.
+pub(crate) fn check_speed(speed: Option<f64>) -> Result<(), VehicleError> {
+    match speed.filter(|v| !(v.is_finite() && *v > 0.0)) {
+        Some(v) => Err(VehicleError::InvalidState { step: "change speed", why: format!("{v} m/s is not a speed") }),
+        None => Ok(()),
+    }
+}
+
 /// A drone the mission executor can fly.
 pub trait Vehicle: Send {
     /// Seconds on the mission clock: virtual in the simulator, monotonic wall time on a real vehicle.

@@ -8,7 +8,7 @@ use crate::flight::FlightModel;
 use crate::geo::Enu;
 use crate::motion::Motion;
 use crate::plan::Waypoint;
-use crate::vehicle::{AbortAction, Vehicle, VehicleError};
+use crate::vehicle::{AbortAction, Vehicle, VehicleError, check_speed};
 
 /// One line of the simulated track: what happened, when, and where.
 #[derive(Debug, Clone, PartialEq)]
@@ -60,11 +60,6 @@ impl SimVehicle {
         self.track.push(TrackPoint { t, what, target: self.target.clone(), at });
     }
 
-    /// The flight model at the cruise speed currently set.
-    fn flying_with(&self) -> FlightModel {
-        FlightModel { cruise_speed: self.speed.unwrap_or(self.flight.cruise_speed), ..self.flight }
-    }
-
     /// Lets the current manoeuvre run to its end.
     fn finish_manoeuvre(&mut self) {
         if let Some(end) = self.motion.ends_at() {
@@ -95,18 +90,16 @@ impl Vehicle for SimVehicle {
         if self.motion.is_grounded() {
             return Err(VehicleError::InvalidState { step: "go to a waypoint", why: "on the ground".into() });
         }
-        self.motion = self.motion.fly_to(self.clock.now(), target.enu, self.flying_with());
+        self.motion = self.motion.fly_to(self.clock.now(), target.enu, self.flight.with_cruise_speed(self.speed));
         self.target = target.id.clone();
         self.record("goto");
         Ok(())
     }
 
     async fn set_speed(&mut self, speed: Option<f64>) -> Result<(), VehicleError> {
-        if let Some(v) = speed.filter(|v| !(v.is_finite() && *v > 0.0)) {
-            return Err(VehicleError::InvalidState { step: "change speed", why: format!("{v} m/s is not a speed") });
-        }
+        check_speed(speed)?;
         self.speed = speed;
-        self.motion = self.motion.with_speed(self.clock.now(), self.flying_with());
+        self.motion = self.motion.with_speed(self.clock.now(), self.flight.with_cruise_speed(self.speed));
         self.record("speed");
         Ok(())
     }

@@ -125,12 +125,17 @@ impl ReplayBuffer {
         self.added += 1;
     }
 
+    /// The reward table of the transition in slot `i`: slots fill in order, then wrap at `pos`.
+    fn table_of(&self, i: usize) -> Option<&RewardTable> {
+        let (len, cap) = (self.steps.len() as u64, self.capacity as u64);
+        let number =
+            if self.added <= cap { i as u64 } else { self.added - len + (i as u64 + cap - self.pos as u64) % cap };
+        self.tables.partition_point(|t| t.first <= number).checked_sub(1).map(|k| &self.tables[k])
+    }
+
     /// Transition `i`: `(obs, action, reward, next_obs, done)`.
     pub fn get(&self, i: usize) -> (usize, usize, f32, usize, bool) {
-        let (len, cap) = (self.steps.len() as u64, self.capacity as u64);
-        // Slot `i` holds transition number `g`: slots fill in order, then wrap at `pos`.
-        let g = if self.added <= cap { i as u64 } else { self.added - len + (i as u64 + cap - self.pos as u64) % cap };
-        let t = &self.tables[self.tables.partition_point(|t| t.first <= g).saturating_sub(1)];
+        let t = self.table_of(i).expect("every stored transition has its mission's table");
         let step = self.steps[i];
         let (obs, action) = (usize::from(step >> 1), usize::from(step & 1));
         let done = obs + 1 >= t.rewards.len();
@@ -184,13 +189,7 @@ impl<'de> Deserialize<'de> for ReplayBuffer {
         let buffer = ReplayBuffer { capacity: cap, steps, pos: disk.pos, added: disk.added, tables: disk.tables };
         // Every step must name a point of its mission's table, and every reward must be a number.
         for i in 0..n {
-            let g = if wrapped {
-                buffer.added - n as u64 + (i as u64 + cap as u64 - buffer.pos as u64) % cap as u64
-            } else {
-                i as u64
-            };
-            let k = buffer.tables.partition_point(|t| t.first <= g);
-            if k == 0 || usize::from(buffer.steps[i] >> 1) >= buffer.tables[k - 1].rewards.len() {
+            if buffer.table_of(i).is_none_or(|t| usize::from(buffer.steps[i] >> 1) >= t.rewards.len()) {
                 return Err(D::Error::custom("replay buffer: a step names no point of its mission"));
             }
         }

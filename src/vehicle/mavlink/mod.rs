@@ -24,7 +24,7 @@ use tokio::task::JoinHandle;
 use crate::flight::FlightModel;
 use crate::geo::LocalFrame;
 use crate::plan::{GeoPoint, Waypoint};
-use crate::vehicle::{AbortAction, Vehicle, VehicleError};
+use crate::vehicle::{AbortAction, Vehicle, VehicleError, check_speed};
 pub use flavour::Flavour;
 use flavour::{copter, px4};
 use link::{Endpoint, Link};
@@ -262,13 +262,6 @@ pub struct MavlinkVehicle {
     expected_modes: Vec<u32>,
     /// Whether the agent has the vehicle armed and is commanding it.
     in_control: bool,
-}
-
-impl MavlinkVehicle {
-    /// The flight model at the cruise speed currently set.
-    fn flying_with(&self) -> FlightModel {
-        FlightModel { cruise_speed: self.speed.unwrap_or(self.flight.cruise_speed), ..self.flight }
-    }
 }
 
 impl Drop for MavlinkVehicle {
@@ -585,6 +578,14 @@ impl MavlinkVehicle {
         }
     }
 
+    /// `MAV_CMD_DO_CHANGE_SPEED` to the cruise speed currently set: ground speed (param 1 = 1),
+    /// throttle unchanged (-1). Both autopilots apply it to the target being flown to at once.
+    async fn send_cruise_speed(&mut self, step: &'static str) -> Result<(), VehicleError> {
+        let u = self.flavour.unused();
+        let v = self.flight.with_cruise_speed(self.speed).cruise_speed as f32;
+        self.command_long(step, MavCmd::MAV_CMD_DO_CHANGE_SPEED, [1.0, v, -1.0, u, u, u, u]).await
+    }
+
     async fn command_long(&mut self, step: &'static str, command: MavCmd, p: [f32; 7]) -> Result<(), VehicleError> {
         let (target_system, target_component) = self.autopilot;
         self.command(step, command, |confirmation| {
@@ -692,9 +693,9 @@ impl Vehicle for MavlinkVehicle {
             // PX4 stays in AUTO.TAKEOFF until the climb has fully settled, then holds in AUTO.LOITER.
             self.expected_modes = vec![px4::TAKEOFF, px4::LOITER];
         }
-        let speed = self.flight.cruise_speed as f32;
-        self.command_long("set cruise speed", MavCmd::MAV_CMD_DO_CHANGE_SPEED, [1.0, speed, -1.0, u, u, u, u]).await?;
-        Ok(())
+        // A new mission starts at the configured speed, whatever an aborted one left set.
+        self.speed = None;
+        self.send_cruise_speed("set cruise speed").await
     }
 
     async fn goto(&mut self, target: &Waypoint) -> Result<(), VehicleError> {
@@ -743,7 +744,7 @@ impl Vehicle for MavlinkVehicle {
             }
             Flavour::Px4 => {
                 let z = (self.home_amsl() + target.alt) as f32;
-                let speed = self.flying_with().cruise_speed as f32;
+                let speed = self.flight.with_cruise_speed(self.speed).cruise_speed as f32;
                 self.command("goto", MavCmd::MAV_CMD_DO_REPOSITION, |_| {
                     MavMessage::COMMAND_INT(COMMAND_INT_DATA {
                         param1: speed,
@@ -766,22 +767,17 @@ impl Vehicle for MavlinkVehicle {
             }
         }
         let distance = self.telemetry.borrow().fix.map_or(0.0, |f| offset(&f, target).0);
-        let deadline = Instant::now() + Self::allowance(self.flying_with().rest_to_rest_t(distance));
+        let deadline =
+            Instant::now() + Self::allowance(self.flight.with_cruise_speed(self.speed).rest_to_rest_t(distance));
         self.target = Some(Target { waypoint: target.clone(), deadline });
         Ok(())
     }
 
     async fn set_speed(&mut self, speed: Option<f64>) -> Result<(), VehicleError> {
         self.check()?;
-        if let Some(v) = speed.filter(|v| !(v.is_finite() && *v > 0.0)) {
-            return Err(VehicleError::InvalidState { step: "change speed", why: format!("{v} m/s is not a speed") });
-        }
+        check_speed(speed)?;
         self.speed = speed;
-        let u = self.flavour.unused();
-        let v = self.flying_with().cruise_speed as f32;
-        // Ground speed (param 1 = 1), throttle unchanged (-1); both autopilots apply it to the
-        // current target at once.
-        self.command_long("change speed", MavCmd::MAV_CMD_DO_CHANGE_SPEED, [1.0, v, -1.0, u, u, u, u]).await
+        self.send_cruise_speed("change speed").await
     }
 
     async fn wait_arrival(&mut self) -> Result<(), VehicleError> {
