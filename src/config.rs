@@ -194,6 +194,10 @@ mod tests {
         assert!(err("[sim]\nevent_prob = 1.5\n").contains("sim.event_prob: 1.5 is not a probability"));
         assert!(err("[methods.perceptron]\nhistory = 0\n").contains("methods.perceptron.history"));
         assert_eq!(
+            err("[methods.bayes]\nglobal_share = 1.0\n"),
+            "staygo.toml: methods.bayes.global_share: 1 must be in [0, 1)"
+        );
+        assert_eq!(
             err(
                 "[agent]\nmethod = \"bayes-slow\"\n[flight]\ncruise_speed = 3.0\n[methods.go_slow]\nspeeds = [1.0, 3.0]\n"
             ),

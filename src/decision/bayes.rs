@@ -15,6 +15,14 @@
 //! decayed over missions), and the point continues with the best one. While the probability stays
 //! put the longest memory predicts best and noise averages out; after a jump the short runs that
 //! start after it win within a mission or two, and the old regime is forgotten.
+//!
+//! The whole plan as one pool: where the probability is the same everywhere, every point's
+//! neighbourhood estimate is a noisier copy of the plan-wide one, and the few that stray across the
+//! decision threshold are noise. So after each mission the plan-wide estimate (every point weighted
+//! alike, its own run length chosen the same way) is compared with the neighbourhood estimates *by
+//! the decision they give*: if at most `global_share` of the points would decide otherwise, every
+//! point uses the plan-wide estimate for the next mission. A change that moves a region moves many
+//! points together across the threshold and switches back to the neighbourhoods.
 
 use std::collections::VecDeque;
 
@@ -54,6 +62,9 @@ pub struct BayesParams {
     /// The trend is followed only over runs of at least this many missions: a line through two or
     /// three missions of coin flips extrapolates noise.
     pub trend_min_run: usize,
+    /// Use the plan-wide estimate everywhere when the neighbourhood estimates of at most this share
+    /// of the points decide otherwise (0 turns the plan-wide pool off).
+    pub global_share: f64,
 }
 
 impl Default for BayesParams {
@@ -69,6 +80,7 @@ impl Default for BayesParams {
             trend_z: 1.0,
             prior: 0.5,
             trend_min_run: 4,
+            global_share: 0.1,
         }
     }
 }
@@ -98,6 +110,9 @@ impl BayesParams {
         if !(0.0..=1.0).contains(&self.trend) {
             return Err(("trend", format!("{} must be in 0..=1", self.trend)));
         }
+        if !(0.0..1.0).contains(&self.global_share) {
+            return Err(("global_share", format!("{} must be in [0, 1)", self.global_share)));
+        }
         Ok(())
     }
 }
@@ -115,6 +130,15 @@ pub struct Bayes {
     run: Vec<usize>,
     /// `losses[i][r − 1]`: decayed prediction loss of run length `r` around point `i`.
     losses: Vec<Vec<f64>>,
+    /// The whole-plan pool (every point, weight 1).
+    everyone: Vec<(usize, f64)>,
+    /// Its run length and the decayed prediction loss of each run length over the whole plan.
+    plan_run: usize,
+    plan_losses: Vec<f64>,
+    /// Whether the next mission is flown with the plan-wide estimate everywhere.
+    plan_wide: bool,
+    /// The processing time each point was decided with in the mission being flown.
+    proc_t: Vec<Option<f64>>,
     /// The estimates the current mission is flown with.
     estimates: Vec<f64>,
     /// Outcomes of the mission being flown, committed at `mission_end`.
@@ -128,6 +152,13 @@ struct State {
     missions: VecDeque<Vec<Option<bool>>>,
     run: Vec<usize>,
     losses: Vec<Vec<f64>>,
+    // Absent from states saved before the plan-wide pool: it starts unscored and unused.
+    #[serde(default)]
+    plan_run: usize,
+    #[serde(default)]
+    plan_losses: Vec<f64>,
+    #[serde(default)]
+    plan_wide: bool,
 }
 
 impl Bayes {
@@ -156,6 +187,11 @@ impl Bayes {
             missions: VecDeque::new(),
             run: vec![0; n],
             losses: vec![vec![0.0; params.memory]; n],
+            everyone: (0..n).map(|j| (j, 1.0)).collect(),
+            plan_run: 0,
+            plan_losses: vec![0.0; params.memory],
+            plan_wide: false,
+            proc_t: vec![None; n],
             estimates: vec![0.0; n],
             pending: vec![None; n],
             slow_speeds: Vec::new(),
@@ -174,8 +210,14 @@ impl Bayes {
         self.run[i]
     }
 
-    /// `p̂_i` from the newest `run` missions: the posterior mean, moved along the trend.
-    fn posterior(&self, i: usize, run: usize) -> f64 {
+    /// Whether the current mission is flown with the plan-wide estimate at every point.
+    pub fn plan_wide(&self) -> bool {
+        self.plan_wide
+    }
+
+    /// `p̂` of a pool (`(point, kernel weight)`) from the newest `run` missions: the posterior
+    /// mean, moved along the trend.
+    fn posterior(&self, pool: &[(usize, f64)], run: usize) -> f64 {
         let BayesParams { prior, forgetting, trend, .. } = self.params;
         let trend_z = self.params.trend_z;
         // Weighted sums over (mission age a, neighbour j): Σw, Σw·x, Σw·t, Σw·t², Σw·t·x with t = −a,
@@ -185,7 +227,7 @@ impl Bayes {
         let mut decay = 1.0;
         for (a, row) in self.missions.iter().take(run).enumerate() {
             let t = -(a as f64);
-            for &(j, k) in &self.neighbours[i] {
+            for &(j, k) in pool {
                 if let Some(event) = row[j] {
                     let (w, x) = (k * decay, f64::from(u8::from(event)));
                     sw += w;
@@ -220,20 +262,34 @@ impl Bayes {
         (mean + trend * slope * (1.0 - t_bar)).clamp(0.01, 0.99)
     }
 
-    /// Recomputes every estimate from the stored missions and runs.
+    /// Recomputes every estimate from the stored missions, runs and pool.
     fn refresh(&mut self) {
+        let plan = self.posterior(&self.everyone, self.plan_run);
         for i in 0..self.estimates.len() {
-            self.estimates[i] = self.posterior(i, self.run[i]);
+            self.estimates[i] = if self.plan_wide { plan } else { self.posterior(&self.neighbours[i], self.run[i]) };
         }
     }
 
-    /// The kernel-weighted log loss of predicting `row`'s outcomes around `i` with probability `p`.
-    fn log_loss(&self, i: usize, row: &[Option<bool>], p: f64) -> f64 {
+    /// Whether at most `global_share` of the points' neighbourhood estimates decide unlike the
+    /// plan-wide one, at the processing times of the mission just flown (points not decided in it
+    /// count as agreeing).
+    fn plan_agrees(&self) -> bool {
+        let plan = self.posterior(&self.everyone, self.plan_run);
+        let differ = (0..self.run.len())
+            .filter(|&i| {
+                self.proc_t[i].is_some_and(|proc_t| {
+                    let go = |p: f64| p * self.geometry.ret_t(i, proc_t) < (1.0 - p) * proc_t;
+                    go(plan) != go(self.posterior(&self.neighbours[i], self.run[i]))
+                })
+            })
+            .count();
+        differ as f64 <= self.params.global_share * self.run.len() as f64
+    }
+
+    /// The weighted log loss of predicting the outcomes in `row` of a pool's points with probability `p`.
+    fn log_loss(&self, pool: &[(usize, f64)], row: &[Option<bool>], p: f64) -> f64 {
         let p = p.clamp(1e-3, 1.0 - 1e-3);
-        self.neighbours[i]
-            .iter()
-            .filter_map(|&(j, k)| row[j].map(|event| -k * if event { p.ln() } else { (1.0 - p).ln() }))
-            .sum()
+        pool.iter().filter_map(|&(j, k)| row[j].map(|event| -k * if event { p.ln() } else { (1.0 - p).ln() })).sum()
     }
 }
 
@@ -244,10 +300,12 @@ impl DecisionMethod for Bayes {
 
     fn mission_begin(&mut self, _brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
         self.pending.fill(None);
+        self.proc_t.fill(None);
         Ok(())
     }
 
     fn decide(&mut self, point: usize, proc_t: f64) -> Decision {
+        self.proc_t[point] = Some(proc_t);
         let p = self.estimates[point];
         if self.run[point] > 0 && !self.slow_speeds.is_empty() {
             best_of_three(&self.geometry, point, p, proc_t, &self.slow_speeds)
@@ -270,34 +328,46 @@ impl DecisionMethod for Bayes {
         }
         let (memory, decay) = (self.params.memory, self.params.selection_decay);
         let known = self.missions.len().min(memory);
+        let score = |l: &mut f64, loss: f64| *l = decay * *l + (1.0 - decay) * loss;
         for i in 0..self.run.len() {
             for r in 1..=known {
-                let loss = self.log_loss(i, &row, self.posterior(i, r));
-                let l = &mut self.losses[i][r - 1];
-                *l = decay * *l + (1.0 - decay) * loss;
+                let loss = self.log_loss(&self.neighbours[i], &row, self.posterior(&self.neighbours[i], r));
+                score(&mut self.losses[i][r - 1], loss);
             }
-            // A run length that becomes possible starts with the score of the longest one so far.
-            if (1..memory).contains(&known) {
-                self.losses[i][known] = self.losses[i][known - 1];
+        }
+        for r in 1..=known {
+            let loss = self.log_loss(&self.everyone, &row, self.posterior(&self.everyone, r));
+            score(&mut self.plan_losses[r - 1], loss);
+        }
+        // A run length that becomes possible starts with the score of the longest one so far.
+        if (1..memory).contains(&known) {
+            for losses in self.losses.iter_mut().chain([&mut self.plan_losses]) {
+                losses[known] = losses[known - 1];
             }
         }
         self.missions.push_front(row);
         self.missions.truncate(memory);
-        let candidates = self.missions.len();
+        let (candidates, margin) = (self.missions.len(), self.params.selection_margin);
         for i in 0..self.run.len() {
-            // The longest run that predicts within the margin of the best one.
-            let losses = &self.losses[i][..candidates];
-            let best = losses.iter().copied().fold(f64::INFINITY, f64::min);
-            let margin = self.params.selection_margin;
-            self.run[i] = (1..=candidates).rev().find(|&r| losses[r - 1] <= best + margin).unwrap_or(1);
+            self.run[i] = longest_within(&self.losses[i][..candidates], margin);
         }
+        self.plan_run = longest_within(&self.plan_losses[..candidates], margin);
+        self.plan_wide = self.params.global_share > 0.0 && self.plan_agrees();
+        self.proc_t.fill(None);
         self.refresh();
     }
 
     fn save(&self) -> serde_json::Value {
         save_versioned(
             VERSION,
-            &State { missions: self.missions.clone(), run: self.run.clone(), losses: self.losses.clone() },
+            &State {
+                missions: self.missions.clone(),
+                run: self.run.clone(),
+                losses: self.losses.clone(),
+                plan_run: self.plan_run,
+                plan_losses: self.plan_losses.clone(),
+                plan_wide: self.plan_wide,
+            },
         )
     }
 
@@ -306,25 +376,34 @@ impl DecisionMethod for Bayes {
         let n = self.geometry.len();
         check_points("bayes state", s.run.len(), n)?;
         check_points("bayes losses", s.losses.len(), n)?;
-        if s.losses.iter().flatten().any(|l| !l.is_finite()) {
+        if s.losses.iter().flatten().chain(&s.plan_losses).any(|l| !l.is_finite()) {
             return Err(DecisionError::Incompatible("bayes losses must be finite numbers".into()));
         }
-        for l in &mut s.losses {
+        for l in s.losses.iter_mut().chain([&mut s.plan_losses]) {
             l.resize(self.params.memory, 0.0);
         }
         if let Some(row) = s.missions.iter().find(|r| r.len() != n) {
             check_points("bayes mission", row.len(), n)?;
         }
         s.missions.truncate(self.params.memory);
-        for r in &mut s.run {
+        for r in s.run.iter_mut().chain([&mut s.plan_run]) {
             *r = (*r).min(s.missions.len());
         }
         self.missions = s.missions;
         self.run = s.run;
         self.losses = s.losses;
+        self.plan_run = s.plan_run;
+        self.plan_losses = s.plan_losses;
+        self.plan_wide = s.plan_wide && self.params.global_share > 0.0 && self.plan_run > 0;
         self.refresh();
         Ok(())
     }
+}
+
+/// The longest run (1-based) whose loss is within `margin` of the best of `losses`.
+fn longest_within(losses: &[f64], margin: f64) -> usize {
+    let best = losses.iter().copied().fold(f64::INFINITY, f64::min);
+    (1..=losses.len()).rev().find(|&r| losses[r - 1] <= best + margin).unwrap_or(1)
 }
 
 #[cfg(test)]
@@ -344,6 +423,7 @@ mod tests {
             trend_z: 0.0,
             prior: 0.5,
             trend_min_run: 0,
+            global_share: 0.0,
         }
     }
 
@@ -399,9 +479,9 @@ mod tests {
     fn the_prediction_loss_by_hand() {
         // One point: p = 0.25 predicting an event costs −ln 0.25; no event −ln 0.75.
         let b = Bayes::new(line(1, 50.0), params(0.0, 0.0));
-        assert!((b.log_loss(0, &[Some(true)], 0.25) - 4f64.ln()).abs() < 1e-12);
-        assert!((b.log_loss(0, &[Some(false)], 0.25) + 0.75f64.ln()).abs() < 1e-12);
-        assert_eq!(b.log_loss(0, &[None], 0.25), 0.0);
+        assert!((b.log_loss(&b.neighbours[0], &[Some(true)], 0.25) - 4f64.ln()).abs() < 1e-12);
+        assert!((b.log_loss(&b.neighbours[0], &[Some(false)], 0.25) + 0.75f64.ln()).abs() < 1e-12);
+        assert_eq!(b.log_loss(&b.neighbours[0], &[None], 0.25), 0.0);
     }
 
     #[test]
@@ -428,6 +508,70 @@ mod tests {
         assert!((b.estimate(0) - 0.4).abs() < 1e-6, "{}", b.estimate(0));
         fly(&mut b, 4, &(0..20).map(|i| i < 16).collect::<Vec<_>>());
         assert!((b.estimate(0) - 0.99).abs() < 1e-6, "{}", b.estimate(0));
+    }
+
+    /// 40 points 50 m apart, each pooled with its two neighbours (K = exp(−1/2)), no forgetting.
+    fn pooled_line(global_share: f64) -> Bayes {
+        Bayes::new(line(40, 50.0), BayesParams { radius_m: 60.0, sigma_m: 50.0, global_share, ..params(0.0, 0.0) })
+    }
+
+    #[test]
+    fn stray_neighbourhoods_give_way_to_the_plan_wide_estimate() {
+        // Events at points 0 and 20 only. Their neighbourhood estimates are (0.5 + 1) / (2 + K) and
+        // (0.5 + 1) / (2 + 2K), above the stay threshold; every other point's is below it. Two points
+        // of 40 (5 %) deciding unlike the plan-wide estimate are within a 10 % share: the whole plan
+        // is one pool, p̂ = (0.5 + 2) / (1 + 40) everywhere, and every point goes.
+        let events: Vec<bool> = (0..40).map(|i| i % 20 == 0).collect();
+        let mut local = pooled_line(0.0);
+        fly(&mut local, 1, &events);
+        let k = (-0.5f64).exp();
+        assert!((local.estimate(0) - 1.5 / (2.0 + k)).abs() < 1e-12);
+        assert!((local.estimate(20) - 1.5 / (2.0 + 2.0 * k)).abs() < 1e-12);
+        let strays: Vec<usize> =
+            (0..40).filter(|&i| fly(&mut local.clone(), 2, &events)[i] == Decision::Stay).collect();
+        assert_eq!(strays, [0, 20], "without the plan-wide pool the two neighbourhoods stay");
+        assert!(!local.plan_wide());
+
+        let mut b = pooled_line(0.1);
+        fly(&mut b, 1, &events);
+        assert!(b.plan_wide());
+        assert!((0..40).all(|i| (b.estimate(i) - 2.5 / 41.0).abs() < 1e-12), "{}", b.estimate(0));
+        assert_eq!(fly(&mut b, 2, &events), [Decision::Go; 40]);
+    }
+
+    #[test]
+    fn a_region_that_differs_keeps_its_neighbourhoods() {
+        // Events at points 0..10 (a quarter of the plan, together): about ten neighbourhoods stay
+        // while the plan-wide estimate (0.5 + 10) / 41 ≈ 0.26 would go. That is more than 10 % of
+        // the points, so each keeps its own estimate: the region stays, the rest goes.
+        let events: Vec<bool> = (0..40).map(|i| i < 10).collect();
+        let mut b = pooled_line(0.1);
+        fly(&mut b, 1, &events);
+        assert!(!b.plan_wide());
+        let decisions = fly(&mut b, 2, &events);
+        assert!(decisions[..9].iter().all(|d| *d == Decision::Stay), "{decisions:?}");
+        assert!(decisions[11..].iter().all(|d| *d == Decision::Go), "{decisions:?}");
+    }
+
+    #[test]
+    fn a_state_saved_before_the_plan_wide_pool_still_loads() {
+        let mut b = pooled_line(0.1);
+        let events: Vec<bool> = (0..40).map(|i| i % 20 == 0).collect();
+        fly(&mut b, 1, &events);
+        let mut old = b.save();
+        let state = old.as_object_mut().unwrap();
+        for key in ["plan_run", "plan_losses", "plan_wide"] {
+            assert!(state.remove(key).is_some(), "{key}");
+        }
+        let mut copy = pooled_line(0.1);
+        copy.load(old).unwrap();
+        assert!(!copy.plan_wide());
+        let mut local = pooled_line(0.0);
+        fly(&mut local, 1, &events);
+        assert_eq!(copy.estimate(0), local.estimate(0), "the neighbourhood estimate, as before");
+        // It scores the plan-wide pool from the next mission on.
+        fly(&mut copy, 2, &events);
+        assert!(copy.plan_wide());
     }
 
     #[test]
