@@ -94,6 +94,10 @@ struct ExperimentArgs {
     /// Configuration: flight model and method parameters.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
+    /// Continue a stopped experiment: reuse the runs it finished under <out>/runs (only those
+    /// flown with the same version, seed, parameters, plan and events), fly the rest.
+    #[arg(long)]
+    resume: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -573,6 +577,7 @@ fn experiment(args: ExperimentArgs) -> anyhow::Result<()> {
         seed: args.seed,
         threads: threads(args.jobs)?,
         traces: args.traces.clone(),
+        resume: args.resume,
     };
     let started = std::time::Instant::now();
     let summary = exp.run(&args.out)?;
@@ -702,9 +707,10 @@ fn sweep_regression(runs: usize, seed: u64, jobs: Option<usize>, out: &Path) -> 
         seed,
         threads: threads(jobs)?,
         traces: None,
+        resume: false,
     };
     let inputs = exp.inputs(None)?;
-    let reference = exp.fly(&inputs, &[REFERENCE.to_string()], &MethodParams::default())?;
+    let reference = exp.fly(&inputs, &[REFERENCE.to_string()], &MethodParams::default(), None)?;
     let mut rows = Vec::new();
     for window in [5, 10, 20, 40] {
         for max_depth in [1, 2, 3, 5] {
@@ -713,7 +719,7 @@ fn sweep_regression(runs: usize, seed: u64, jobs: Option<usize>, out: &Path) -> 
                     regression: RegressionParams { window, max_depth, anomaly_threshold },
                     ..MethodParams::default()
                 };
-                let flown = exp.fly(&inputs, &["regression".to_string()], &params)?;
+                let flown = exp.fly(&inputs, &["regression".to_string()], &params, None)?;
                 let figs: Vec<metrics::Figures> = (0..exp.scenarios.len())
                     .map(|s| {
                         let runs: Vec<&[_]> = flown[s][0].iter().map(Vec::as_slice).collect();

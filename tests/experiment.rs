@@ -27,13 +27,14 @@ fn study(methods: &[&str], scenario: &str, runs: usize) -> Experiment {
         seed: 1,
         threads: 2,
         traces: None,
+        resume: false,
     }
 }
 
 fn figures(exp: &Experiment, method: &str) -> metrics::Figures {
     let inputs = exp.inputs(None).unwrap();
     let names = [method.to_string(), REFERENCE.to_string()];
-    let flown = exp.fly(&inputs, &names, &exp.params).unwrap();
+    let flown = exp.fly(&inputs, &names, &exp.params, None).unwrap();
     let runs: Vec<&[_]> = flown[0][0].iter().map(Vec::as_slice).collect();
     let refr: Vec<&[_]> = flown[0][1].iter().map(Vec::as_slice).collect();
     metrics::figures(&metrics::series(method, &runs, &refr))
@@ -100,6 +101,49 @@ fn the_same_seed_gives_the_same_summary_whatever_the_threads_and_traces_replay()
     let summary: serde_json::Value = serde_json::from_slice(&read(&two, "summary.json")).unwrap();
     assert_eq!(summary["scenarios"][0]["results"].as_array().unwrap().len(), 3);
     assert!(summary["scenarios"][1]["results"][2]["max_increase"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn a_stopped_experiment_resumes_from_the_runs_it_finished() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out").display().to_string();
+    let args = ["experiment", "--scenarios", "stationary-low", "--methods", "2bit,bayes", "--runs", "2", "--jobs", "1"];
+    let first = run(&[&args[..], &["--out", &out]].concat());
+    let runs = Path::new(&out).join("runs/stationary-low");
+    let saved = |method: &str, run: usize| runs.join(method).join(format!("run-{run:02}.json"));
+    for method in ["2bit", "bayes", REFERENCE] {
+        assert!(saved(method, 1).is_file() && saved(method, 2).is_file(), "{method}'s runs saved");
+    }
+    // Resumed with nothing lost, every run is reused and the results are byte for byte the same.
+    let summary = std::fs::read(Path::new(&out).join("summary.json")).unwrap();
+    let all = run(&[&args[..], &["--out", &out, "--resume"]].concat());
+    assert!(String::from_utf8_lossy(&all.stderr).contains("resuming: 6 of 6 runs reused"));
+    assert_eq!(std::fs::read(Path::new(&out).join("summary.json")).unwrap(), summary);
+    // Doctor one saved run (every mission ten times as long) and lose another, as a kill would:
+    // resuming reuses the doctored one as it is and flies the lost one again.
+    let path = saved("2bit", 1);
+    let mut run1: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    for m in run1["missions"].as_array_mut().unwrap() {
+        m["time_s"] = serde_json::json!(m["time_s"].as_f64().unwrap() * 10.0);
+    }
+    std::fs::write(&path, run1.to_string()).unwrap();
+    std::fs::remove_file(saved("bayes", 2)).unwrap();
+    let resumed = run(&[&args[..], &["--out", &out, "--resume"]].concat());
+    let note = String::from_utf8_lossy(&resumed.stderr);
+    assert!(note.contains("resuming: 5 of 6 runs reused"), "{note}");
+    let row = |o: &Output, method: &str| {
+        let table = String::from_utf8_lossy(&o.stdout).to_string();
+        table.lines().find(|l| l.starts_with(&format!("| {method} |"))).unwrap_or_default().to_string()
+    };
+    assert_ne!(row(&resumed, "2bit"), row(&first, "2bit"), "the doctored run was reused");
+    assert_eq!(row(&resumed, "bayes"), row(&first, "bayes"), "the lost run was flown again, the same");
+    assert!(saved("bayes", 2).is_file());
+    // Another seed draws other events: no saved run matches, all six are flown.
+    let other = run(&[&args[..], &["--out", &out, "--resume", "--seed", "2"]].concat());
+    assert!(String::from_utf8_lossy(&other.stderr).contains("resuming: 0 of 6 runs reused"));
+    // Without --resume nothing is reused: the first table again.
+    let again = run(&[&args[..], &["--out", &out]].concat());
+    assert_eq!(row(&again, "2bit"), row(&first, "2bit"));
 }
 
 #[test]

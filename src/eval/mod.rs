@@ -39,6 +39,8 @@ pub struct Experiment {
     pub threads: usize,
     /// Replay traces from here instead of drawing them.
     pub traces: Option<PathBuf>,
+    /// Reuse the runs an earlier, stopped invocation finished under the same output folder.
+    pub resume: bool,
 }
 
 /// Why the evaluation could not finish.
@@ -98,12 +100,14 @@ impl Experiment {
         Ok(Inputs { events, truth })
     }
 
-    /// Flies `methods` (with `params`) through every scenario and run; `out[s][m][r]`.
+    /// Flies `methods` (with `params`) through every scenario and run; `out[s][m][r]`. Finished
+    /// runs are kept under `saved/<scenario>/<method>/` when `saved` is given.
     pub fn fly(
         &self,
         inputs: &Inputs,
         methods: &[String],
         params: &MethodParams,
+        saved: Option<&Path>,
     ) -> Result<Vec<Vec<Vec<Vec<MissionOutcome>>>>, EvalError> {
         let mut jobs = Vec::new();
         for (s, runs) in inputs.events.iter().enumerate() {
@@ -112,18 +116,29 @@ impl Experiment {
                     // Each run's agents are seeded from the run, whatever else runs beside them.
                     let mut params = params.clone();
                     params.seed = crate::payload::sim::mission_seed(self.seed ^ 0xa6e7_5eed, r as u64 + 1);
-                    jobs.push(Job {
+                    let mut job = Job {
                         scenario: s,
                         run: r,
                         method: m.clone(),
                         params,
                         events: events.clone(),
                         truth: inputs.truth[s].clone(),
-                    });
+                        saved: None,
+                    };
+                    if let Some(dir) = saved {
+                        let path = dir.join(&self.scenarios[s].name).join(m).join(format!("run-{:02}.json", r + 1));
+                        job.saved = Some((path, job.key(self.seed, &self.route, self.flight)));
+                    }
+                    jobs.push(job);
                 }
             }
         }
-        let flown = runner::run_all(&self.route, self.flight, &jobs, self.threads).map_err(EvalError::Run)?;
+        let (flown, reused) =
+            runner::run_all(&self.route, self.flight, &jobs, self.threads, self.resume).map_err(EvalError::Run)?;
+        if self.resume {
+            let dir = saved.map_or_else(String::new, |d| format!(" from {}", d.display()));
+            eprintln!("resuming: {reused} of {} runs reused{dir}, {} flown", jobs.len(), jobs.len() - reused);
+        }
         let mut out: Vec<Vec<Vec<Vec<MissionOutcome>>>> =
             inputs.events.iter().map(|runs| methods.iter().map(|_| Vec::with_capacity(runs.len())).collect()).collect();
         for (job, outcome) in jobs.iter().zip(flown) {
@@ -140,7 +155,7 @@ impl Experiment {
         if !methods.iter().any(|m| m == REFERENCE) {
             methods.push(REFERENCE.to_string());
         }
-        let flown = self.fly(&inputs, &methods, &self.params)?;
+        let flown = self.fly(&inputs, &methods, &self.params, Some(&out.join("runs")))?;
         let k = methods.iter().position(|m| m == REFERENCE).unwrap_or(0);
         let mut results = Vec::new();
         for (s, scenario) in self.scenarios.iter().enumerate() {

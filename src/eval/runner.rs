@@ -1,13 +1,21 @@
 //! Runs every (scenario, run, method) through the real mission loop against the simulated vehicle
 //! and payload — no shortcut implementation of the mission — in parallel over a fixed number of
 //! threads. Results come back in job order, so they do not depend on the number of threads.
+//!
+//! Each finished run is also written to `<out>/runs/<scenario>/<method>/run-NN.json` with a key
+//! naming everything it was flown from (version, seed, run, method, and a digest of the parameters,
+//! flight model, plan, events and probabilities). With `--resume` an experiment that was stopped
+//! reuses the runs whose key matches and flies only the rest.
 
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
 use crate::clock::VirtualClock;
+use crate::decision::go_slow::SlowSpeed;
 use crate::decision::{self, Decision, Geometry, MethodParams};
 use crate::flight::FlightModel;
 use crate::mission;
@@ -32,6 +40,104 @@ pub struct Job {
     pub params: MethodParams,
     pub events: Arc<Vec<Vec<bool>>>,
     pub truth: Arc<Vec<Vec<f64>>>,
+    /// Where the finished run is kept, and what it must have been flown from to be reused.
+    pub saved: Option<(PathBuf, String)>,
+}
+
+impl Job {
+    /// The key of a saved run: everything the outcomes depend on, the inputs as a digest.
+    pub fn key(&self, seed: u64, route: &Route, flight: FlightModel) -> String {
+        let inputs = format!("{:?}|{flight:?}|{route:?}|{:?}|{:?}", self.params, self.events, self.truth);
+        format!(
+            "staygo-agent {} seed {seed} run {} method {} inputs {:016x}",
+            env!("CARGO_PKG_VERSION"),
+            self.run,
+            self.method,
+            fnv1a(inputs.as_bytes())
+        )
+    }
+}
+
+/// 64-bit FNV-1a: a digest that is the same on every build and platform.
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// A finished run on disk.
+#[derive(Serialize, Deserialize)]
+struct SavedRun {
+    key: String,
+    missions: Vec<SavedMission>,
+}
+
+/// A mission with its decisions as one letter a point: `S` stay, `G` go, `-` none, and a slow go as
+/// `g` with its speed in m/s and a `;` (`g2.5;`).
+#[derive(Serialize, Deserialize)]
+struct SavedMission {
+    time_s: f64,
+    decisions: String,
+}
+
+impl SavedMission {
+    fn new(m: &MissionOutcome) -> SavedMission {
+        let mut decisions = String::with_capacity(m.decisions.len());
+        for d in &m.decisions {
+            match d {
+                Some(Decision::Stay) => decisions.push('S'),
+                Some(Decision::Go) => decisions.push('G'),
+                Some(Decision::GoSlow(v)) => decisions.push_str(&format!("g{};", v.m_s())),
+                None => decisions.push('-'),
+            }
+        }
+        SavedMission { time_s: m.time_s, decisions }
+    }
+
+    fn outcome(&self) -> Option<MissionOutcome> {
+        let mut decisions = Vec::new();
+        let mut rest = self.decisions.as_str();
+        while let Some(c) = rest.chars().next() {
+            rest = &rest[1..];
+            decisions.push(match c {
+                'S' => Some(Decision::Stay),
+                'G' => Some(Decision::Go),
+                '-' => None,
+                'g' => {
+                    let (speed, after) = rest.split_once(';')?;
+                    rest = after;
+                    Some(Decision::GoSlow(SlowSpeed::from_m_s(speed.parse().ok()?)?))
+                }
+                _ => return None,
+            });
+        }
+        Some(MissionOutcome { time_s: self.time_s, decisions })
+    }
+}
+
+/// The run saved at `path` if its key is `key` (anything else, unreadable included, is flown again).
+fn load_saved(path: &Path, key: &str) -> Option<Vec<MissionOutcome>> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let saved: SavedRun = serde_json::from_str(&text).ok()?;
+    if saved.key != key {
+        return None;
+    }
+    saved.missions.iter().map(SavedMission::outcome).collect()
+}
+
+/// Writes a finished run through a temporary file and a rename, so that a kill never leaves half a
+/// run that looks whole.
+fn save(path: &Path, key: &str, missions: &[MissionOutcome]) -> Result<(), String> {
+    let fail = |e: std::io::Error| format!("{}: {e}", path.display());
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(fail)?;
+    }
+    let json = serde_json::to_string(&SavedRun {
+        key: key.to_string(),
+        missions: missions.iter().map(SavedMission::new).collect(),
+    })
+    .map_err(|e| format!("{}: {e}", path.display()))?;
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, json + "\n").map_err(fail)?;
+    std::fs::rename(&tmp, path).map_err(fail)
 }
 
 /// Flies every mission of `job` with a fresh method, learning from mission to mission.
@@ -54,14 +160,25 @@ pub fn fly(route: &Route, flight: FlightModel, job: &Job) -> Result<Vec<MissionO
     Ok(outcomes)
 }
 
-/// Runs `jobs` on `threads` threads with a progress bar on a terminal; results in job order.
+/// Runs `jobs` on `threads` threads with a progress bar on a terminal; results in job order. With
+/// `resume`, jobs whose run is saved with a matching key are not flown again; how many is the
+/// second value.
 pub fn run_all(
     route: &Route,
     flight: FlightModel,
     jobs: &[Job],
     threads: usize,
-) -> Result<Vec<Vec<MissionOutcome>>, String> {
-    let bar = ProgressBar::new(jobs.len() as u64);
+    resume: bool,
+) -> Result<(Vec<Vec<MissionOutcome>>, usize), String> {
+    let reused: Vec<Option<Vec<MissionOutcome>>> = jobs
+        .iter()
+        .map(|job| match &job.saved {
+            Some((path, key)) if resume => load_saved(path, key),
+            _ => None,
+        })
+        .collect();
+    let count = reused.iter().flatten().count();
+    let bar = ProgressBar::new((jobs.len() - count) as u64);
     bar.set_style(
         ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} runs, {eta} left")
             .unwrap_or_else(|_| ProgressStyle::default_bar())
@@ -70,13 +187,48 @@ pub fn run_all(
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads.max(1)).build().map_err(|e| e.to_string())?;
     let results: Vec<Result<Vec<MissionOutcome>, String>> = pool.install(|| {
         jobs.par_iter()
-            .map(|job| {
-                let r = fly(route, flight, job);
+            .zip(reused)
+            .map(|(job, reused)| {
+                if let Some(missions) = reused {
+                    return Ok(missions);
+                }
+                let missions = fly(route, flight, job)?;
+                if let Some((path, key)) = &job.saved {
+                    save(path, key, &missions)?;
+                }
                 bar.inc(1);
-                r
+                Ok(missions)
             })
             .collect()
     });
     bar.finish_and_clear();
-    results.into_iter().collect()
+    Ok((results.into_iter().collect::<Result<_, _>>()?, count))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn saved_missions_read_back_exactly() {
+        let slow = |v: f64| Some(Decision::GoSlow(SlowSpeed::from_m_s(v).unwrap()));
+        let m = MissionOutcome {
+            time_s: 1234.5678901234,
+            decisions: vec![Some(Decision::Stay), slow(2.5), None, Some(Decision::Go), slow(0.01), slow(3.33)],
+        };
+        let saved = SavedMission::new(&m);
+        assert_eq!(saved.decisions, "Sg2.5;-Gg0.01;g3.33;");
+        assert_eq!(saved.outcome(), Some(m));
+        for bad in ["SX", "g2.5", "gfast;", "g0;"] {
+            assert_eq!(SavedMission { time_s: 1.0, decisions: bad.into() }.outcome(), None, "{bad}");
+        }
+    }
+
+    #[test]
+    fn the_digest_is_fnv1a() {
+        // Published test vectors of 64-bit FNV-1a.
+        assert_eq!(fnv1a(b""), 0xcbf2_9ce4_8422_2325);
+        assert_eq!(fnv1a(b"a"), 0xaf63_dc4c_8601_ec8c);
+        assert_eq!(fnv1a(b"foobar"), 0x8594_4171_f739_67e8);
+    }
 }
