@@ -263,27 +263,29 @@ impl Bayes {
     }
 
     /// Recomputes every estimate from the stored missions, runs and pool.
-    fn refresh(&mut self) {
+    /// With `choose_pool`, first decides whether the plan-wide pool is used (at most
+    /// `global_share` of the points' neighbourhood estimates decide unlike the plan-wide one at the
+    /// processing times of the mission just flown; points not decided in it count as agreeing).
+    fn refresh_choosing(&mut self, choose_pool: bool) {
         let plan = self.posterior(&self.everyone, self.plan_run);
-        for i in 0..self.estimates.len() {
-            self.estimates[i] = if self.plan_wide { plan } else { self.posterior(&self.neighbours[i], self.run[i]) };
+        let local: Vec<f64> = (0..self.run.len()).map(|i| self.posterior(&self.neighbours[i], self.run[i])).collect();
+        if choose_pool {
+            let differ = (0..local.len())
+                .filter(|&i| {
+                    self.proc_t[i].is_some_and(|proc_t| {
+                        let go = |p: f64| p * self.geometry.ret_t(i, proc_t) < (1.0 - p) * proc_t;
+                        go(plan) != go(local[i])
+                    })
+                })
+                .count();
+            self.plan_wide =
+                self.params.global_share > 0.0 && differ as f64 <= self.params.global_share * local.len() as f64;
         }
+        self.estimates = if self.plan_wide { vec![plan; local.len()] } else { local };
     }
 
-    /// Whether at most `global_share` of the points' neighbourhood estimates decide unlike the
-    /// plan-wide one, at the processing times of the mission just flown (points not decided in it
-    /// count as agreeing).
-    fn plan_agrees(&self) -> bool {
-        let plan = self.posterior(&self.everyone, self.plan_run);
-        let differ = (0..self.run.len())
-            .filter(|&i| {
-                self.proc_t[i].is_some_and(|proc_t| {
-                    let go = |p: f64| p * self.geometry.ret_t(i, proc_t) < (1.0 - p) * proc_t;
-                    go(plan) != go(self.posterior(&self.neighbours[i], self.run[i]))
-                })
-            })
-            .count();
-        differ as f64 <= self.params.global_share * self.run.len() as f64
+    fn refresh(&mut self) {
+        self.refresh_choosing(false);
     }
 
     /// The weighted log loss of predicting the outcomes in `row` of a pool's points with probability `p`.
@@ -352,9 +354,8 @@ impl DecisionMethod for Bayes {
             self.run[i] = longest_within(&self.losses[i][..candidates], margin);
         }
         self.plan_run = longest_within(&self.plan_losses[..candidates], margin);
-        self.plan_wide = self.params.global_share > 0.0 && self.plan_agrees();
+        self.refresh_choosing(true);
         self.proc_t.fill(None);
-        self.refresh();
     }
 
     fn save(&self) -> serde_json::Value {
