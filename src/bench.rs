@@ -56,6 +56,9 @@ impl DecisionMethod for Timed {
 pub struct Timings {
     pub train_s: Vec<f64>,
     pub decide_s: Vec<f64>,
+    /// FNV-1a of the learned state after the last mission (its JSON): the same on every machine
+    /// and build for a deterministic method, so a faster kernel can be checked to change no bit.
+    pub state_digest: u64,
 }
 
 /// Flies `missions` missions of `route` with events at probability `p` everywhere, timing `method`.
@@ -79,7 +82,8 @@ pub fn run(
             .block_on(mission::fly_mission(route, &mut vehicle, &mut payload, &mut timed, k))
             .map_err(|e| e.to_string())?;
     }
-    Ok(Timings { train_s: timed.train_s, decide_s: timed.decide_s })
+    let state = serde_json::to_string(&timed.save()).map_err(|e| e.to_string())?;
+    Ok(Timings { train_s: timed.train_s, decide_s: timed.decide_s, state_digest: crate::plan::fnv1a64(state.as_bytes()) })
 }
 
 /// Median and maximum.

@@ -605,11 +605,12 @@ fn bench_train(method: &str, missions: u64, p: f64, config: Option<&Path>) -> an
     let (train_med, train_max) = staygo_agent::bench::median_max(&t.train_s);
     let (dec_med, dec_max) = staygo_agent::bench::median_max(&t.decide_s);
     println!(
-        "{method}: re-training per mission median {:.3} s, max {:.3} s over {missions} missions; decide() median {:.2} µs, max {:.2} µs (81 points, one core)",
+        "{method}: re-training per mission median {:.3} s, max {:.3} s over {missions} missions; decide() median {:.2} µs, max {:.2} µs (81 points, one core); state digest {:016x}",
         train_med,
         train_max,
         dec_med * 1e6,
-        dec_max * 1e6
+        dec_max * 1e6,
+        t.state_digest
     );
     Ok(())
 }

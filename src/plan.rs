@@ -385,7 +385,9 @@ mod tests {
 
     #[test]
     fn fnv1a64_known_values() {
+        // Published test vectors of 64-bit FNV-1a.
         assert_eq!(fnv1a64(b""), 0xcbf2_9ce4_8422_2325);
         assert_eq!(fnv1a64(b"a"), 0xaf63_dc4c_8601_ec8c);
+        assert_eq!(fnv1a64(b"foobar"), 0x8594_4171_f739_67e8);
     }
 }

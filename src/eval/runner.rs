@@ -20,7 +20,7 @@ use crate::decision::{self, Decision, Geometry, MethodParams};
 use crate::flight::FlightModel;
 use crate::mission;
 use crate::payload::sim::{EventSource, SimPayload};
-use crate::plan::Route;
+use crate::plan::{Route, fnv1a64};
 use crate::vehicle::sim::SimVehicle;
 
 /// One mission as the evaluation sees it.
@@ -53,14 +53,9 @@ impl Job {
             env!("CARGO_PKG_VERSION"),
             self.run,
             self.method,
-            fnv1a(inputs.as_bytes())
+            fnv1a64(inputs.as_bytes())
         )
     }
-}
-
-/// 64-bit FNV-1a: a digest that is the same on every build and platform.
-fn fnv1a(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
 }
 
 /// A finished run on disk.
@@ -222,13 +217,5 @@ mod tests {
         for bad in ["SX", "g2.5", "gfast;", "g0;"] {
             assert_eq!(SavedMission { time_s: 1.0, decisions: bad.into() }.outcome(), None, "{bad}");
         }
-    }
-
-    #[test]
-    fn the_digest_is_fnv1a() {
-        // Published test vectors of 64-bit FNV-1a.
-        assert_eq!(fnv1a(b""), 0xcbf2_9ce4_8422_2325);
-        assert_eq!(fnv1a(b"a"), 0xaf63_dc4c_8601_ec8c);
-        assert_eq!(fnv1a(b"foobar"), 0x8594_4171_f739_67e8);
     }
 }
