@@ -83,7 +83,11 @@ pub fn run(
             .map_err(|e| e.to_string())?;
     }
     let state = serde_json::to_string(&timed.save()).map_err(|e| e.to_string())?;
-    Ok(Timings { train_s: timed.train_s, decide_s: timed.decide_s, state_digest: crate::plan::fnv1a64(state.as_bytes()) })
+    Ok(Timings {
+        train_s: timed.train_s,
+        decide_s: timed.decide_s,
+        state_digest: crate::plan::fnv1a64(state.as_bytes()),
+    })
 }
 
 /// Median and maximum.

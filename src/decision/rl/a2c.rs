@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::decision::rl::nn::BatchBackprop;
 use crate::decision::rl::optim::{RmsProp, clip_grad_norm};
-use crate::decision::rl::policies::{ActorCritic, Cursor, Evaluation};
+use crate::decision::rl::policies::{ActorCritic, Cursor, RolloutPasses};
 use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, sample_categorical, softmax};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -111,39 +111,44 @@ impl Agent for A2c {
     fn learn(&mut self, env: &OutcomeEnv, p: &A2cParams, rng: &mut ChaCha8Rng) {
         let mut cursor = Cursor::default();
         let mut num_timesteps = 0u64;
-        let mut evals: Vec<Evaluation> = vec![Evaluation::default(); p.n_steps];
+        let mut passes = RolloutPasses::default();
         let mut grads = vec![0f32; self.policy.len()];
         let mut scratch = BatchBackprop::default();
         let (mut d_logits, mut d_values) = (Vec::new(), Vec::new());
         while num_timesteps < p.timesteps {
-            let rollout = self.policy.collect(env, &mut cursor, &mut evals, p.gamma, p.gae_lambda, rng);
+            let rollout = self.policy.collect(env, &mut cursor, p.n_steps, &mut passes, p.gamma, p.gae_lambda, rng);
             num_timesteps += p.n_steps as u64;
             let mut adv = rollout.advantages.clone();
             if p.normalize_advantage && adv.len() > 1 {
                 normalize(&mut adv);
             }
             grads.fill(0.0);
+            // The rollout's own forward passes are the loss's (the parameters have not changed);
+            // the gradient goes through the steps' samples, not the bootstrap one after them.
+            let used = passes.slots[..rollout.len()].iter().max().map_or(0, |s| s + 1);
             d_logits.clear();
+            d_logits.resize(used * 2, 0.0);
             d_values.clear();
+            d_values.resize(used, 0.0);
             let n = rollout.len() as f32;
-            for (i, eval) in evals.iter().enumerate() {
-                // The parameters have not changed since the rollout: its forward passes are the
-                // loss's forward passes.
+            for (i, &slot) in passes.slots[..rollout.len()].iter().enumerate() {
                 let term = LossTerm {
                     action: rollout.actions[i],
                     advantage: adv[i],
-                    value: eval.value(),
+                    value: passes.evals.value(slot),
                     ret: rollout.returns[i],
                     policy_weight: 1.0,
                     vf_coef: p.vf_coef,
                     ent_coef: p.ent_coef,
                     n,
                 };
-                let (d_l, d_v) = actor_critic_gradient(eval.logits(), &term);
-                d_logits.extend_from_slice(&d_l);
-                d_values.push(d_v);
+                let (d_l, d_v) = actor_critic_gradient(passes.evals.logits(slot), &term);
+                for (d, g) in d_logits[slot * 2..slot * 2 + 2].iter_mut().zip(&d_l) {
+                    *d += g;
+                }
+                d_values[slot] += d_v;
             }
-            self.policy.backward_batch(&evals, &d_logits, &d_values, &mut grads, &mut scratch);
+            self.policy.backward_batch(&passes.evals, &d_logits, &d_values, &mut grads, &mut scratch);
             clip_grad_norm(&mut grads, p.max_grad_norm);
             self.optim.update(&mut self.policy.params, &grads);
             self.updates += 1;

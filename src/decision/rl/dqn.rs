@@ -10,7 +10,7 @@ use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::decision::rl::buffers::{Distinct, ReplayBuffer};
-use crate::decision::rl::nn::{Activation, BatchBackprop, Init, Mlp, Trace};
+use crate::decision::rl::nn::{Activation, BatchBackprop, BatchTrace, Init, Mlp, Trace};
 use crate::decision::rl::optim::{Adam, clip_grad_norm};
 use crate::decision::rl::policies::argmax;
 use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, linear_schedule};
@@ -93,9 +93,11 @@ pub struct Dqn {
 struct Scratch {
     trace: Trace,
     grads: Vec<f32>,
-    /// One forward pass per distinct observation of the minibatch.
-    batch: Vec<Trace>,
+    /// The forward passes of the minibatch's distinct observations.
+    batch: BatchTrace,
     distinct: Distinct,
+    /// The minibatch: slot of the observation, action, TD target.
+    samples: Vec<(usize, usize, f32)>,
     back: BatchBackprop,
     d_out: Vec<f32>,
     /// `max_a Q_target(s, a)` for every state: the target only changes every 10 000 steps.
@@ -125,24 +127,23 @@ impl Dqn {
         let batch = p.batch_size as f32;
         let n_out = self.q.n_out();
         s.distinct.clear();
-        s.d_out.clear();
+        s.samples.clear();
         for _ in 0..p.batch_size {
             let (obs, action, reward, next, done) = self.buffer.get(rng.random_range(0..n));
             let target = reward + if done { 0.0 } else { p.gamma * s.target_max[next] };
-            let (slot, new) = s.distinct.insert(obs);
-            if new {
-                if s.batch.len() <= slot {
-                    s.batch.push(Trace::default());
-                }
-                self.q.forward(&self.params, obs, &mut s.batch[slot]);
-                s.d_out.resize((slot + 1) * n_out, 0.0);
-            }
-            let x = s.batch[slot].output()[action] - target;
+            let (slot, _) = s.distinct.insert(obs);
+            s.samples.push((slot, action, target));
+        }
+        // One forward pass per distinct observation, the whole minibatch at once.
+        self.q.forward_batch(&self.params, &s.distinct.obs, &mut s.batch);
+        s.d_out.clear();
+        s.d_out.resize(s.distinct.len() * n_out, 0.0);
+        for &(slot, action, target) in &s.samples {
+            let x = s.batch.output(slot)[action] - target;
             // Smooth L1 (β = 1), mean over the batch.
             s.d_out[slot * n_out + action] += x.clamp(-1.0, 1.0) / batch;
         }
-        let traces = s.batch[..s.distinct.len()].iter();
-        self.q.backward_batch(&self.params, traces, &s.d_out, &mut s.grads, &mut s.back);
+        self.q.backward_batch(&self.params, &s.batch, &s.d_out, &mut s.grads, &mut s.back);
         clip_grad_norm(&mut s.grads, p.max_grad_norm);
         self.optim.update(&mut self.params, &s.grads);
         self.updates += 1;

@@ -86,7 +86,13 @@ impl OutcomeEnv {
     /// ends and the next observation is the first point again.
     pub fn step(&self, obs: usize, action: usize) -> (f32, usize, bool) {
         let done = obs + 1 >= self.n();
-        (self.reward(obs, action), if done { 0 } else { obs + 1 }, done)
+        (self.reward(obs, action), self.next(obs), done)
+    }
+
+    /// The observation after `obs`, whatever the action: the walk goes through the points in
+    /// mission order and starts again after the last (the reset after a termination).
+    pub fn next(&self, obs: usize) -> usize {
+        if obs + 1 >= self.n() { 0 } else { obs + 1 }
     }
 }
 

@@ -112,6 +112,35 @@ fn dot_rows(out: &mut [f32], weights: &[f32], stride: usize, rows: &[u32], d: &[
     }
 }
 
+/// `c[r] += Σ_t a(r, t) · b[t]` for the rows `r < rows` of `c` and `t < inner` of `b` (rows of
+/// `stride` floats), with `a(r, t) = a[r·ars + t·ats]`: each element sums its `inner` products in
+/// increasing `t`, one fused multiply-add each, as repeated [`axpy`] would. A product with a zero
+/// coefficient adds ±0, which leaves every sum that starts from +0 or a non-zero value as it is,
+/// so this dense form gives the bits of [`accumulate_rows`] over the non-zero coefficients only.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn gemm_acc(c: &mut [f32], a: &[f32], ars: usize, ats: usize, b: &[f32], rows: usize, inner: usize, stride: usize) {
+    for r in 0..rows {
+        let cr = &mut c[r * stride..(r + 1) * stride];
+        for t in 0..inner {
+            axpy(cr, a[r * ars + t * ats], &b[t * stride..(t + 1) * stride]);
+        }
+    }
+}
+
+/// `out[b·os + j] = w[j] · d[b]` for the rows `j < n_rows` of `w` and `b < batch` of `d` (both
+/// rows of `stride` floats), each dot computed exactly as [`dot`].
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn dots(out: &mut [f32], os: usize, w: &[f32], n_rows: usize, d: &[f32], batch: usize, stride: usize) {
+    for b in 0..batch {
+        let db = &d[b * stride..(b + 1) * stride];
+        for j in 0..n_rows {
+            out[b * os + j] = dot(&w[j * stride..(j + 1) * stride], db);
+        }
+    }
+}
+
 /// Odd Taylor coefficients of tanh after `x` (`x³ … x¹⁵`): below |x| = 0.5 eight terms are within
 /// 1e-8 relative.
 const TANH_TAYLOR: [f32; 7] = [
@@ -256,6 +285,161 @@ mod avx {
         for &j in groups.remainder() {
             let j = j as usize;
             out[j] = dot(&weights[j * stride..(j + 1) * stride], d);
+        }
+    }
+
+    /// One block of [`gemm_acc`]: `R` rows of `c` × `C` 8-lane chunks from `col`, kept in
+    /// registers over the whole sum, so each loaded chunk of `b` feeds `R` FMAs.
+    ///
+    /// # Safety
+    /// AVX2/FMA present; `c`, `a` and `b` valid for every element the loops touch (checked by
+    /// [`gemm_acc`]).
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn gemm_block<const R: usize, const C: usize>(
+        c: *mut f32,
+        a: *const f32,
+        ars: usize,
+        ats: usize,
+        b: *const f32,
+        inner: usize,
+        stride: usize,
+    ) {
+        unsafe {
+            let mut acc = [[_mm256_setzero_ps(); C]; R];
+            for (r, row) in acc.iter_mut().enumerate() {
+                for (k, x) in row.iter_mut().enumerate() {
+                    *x = _mm256_loadu_ps(c.add(r * stride + k * 8));
+                }
+            }
+            for t in 0..inner {
+                let bt = b.add(t * stride);
+                let bv: [__m256; C] = std::array::from_fn(|k| _mm256_loadu_ps(bt.add(k * 8)));
+                for (r, row) in acc.iter_mut().enumerate() {
+                    let h = _mm256_broadcast_ss(&*a.add(r * ars + t * ats));
+                    for (x, v) in row.iter_mut().zip(&bv) {
+                        *x = _mm256_fmadd_ps(h, *v, *x);
+                    }
+                }
+            }
+            for (r, row) in acc.iter().enumerate() {
+                for (k, x) in row.iter().enumerate() {
+                    _mm256_storeu_ps(c.add(r * stride + k * 8), *x);
+                }
+            }
+        }
+    }
+
+    /// [`super::gemm_acc`], in register blocks of 4 rows × 2 chunks: per step of the sum 2 loads
+    /// and 4 broadcasts feed 8 FMAs (one row at a time needs a load per FMA). Element by element
+    /// the same fused operations in the same order.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub fn gemm_acc(
+        c: &mut [f32],
+        a: &[f32],
+        ars: usize,
+        ats: usize,
+        b: &[f32],
+        rows: usize,
+        inner: usize,
+        stride: usize,
+    ) {
+        if rows == 0 || inner == 0 {
+            return;
+        }
+        assert!(stride.is_multiple_of(8), "rows of whole 8-lane chunks");
+        assert!(c.len() >= rows * stride && b.len() >= inner * stride);
+        assert!(a.len() > (rows - 1) * ars + (inner - 1) * ats);
+        let chunks = stride / 8;
+        let (cp, ap, bp) = (c.as_mut_ptr(), a.as_ptr(), b.as_ptr());
+        let mut r = 0;
+        while r < rows {
+            let n = (rows - r).min(4);
+            let mut k = 0;
+            while k < chunks {
+                let w = (chunks - k).min(2);
+                // SAFETY: rows r..r+n < rows and chunks k..k+w < chunks, inside the bounds checked
+                // above; AVX2/FMA are enabled on this function.
+                unsafe {
+                    let (c0, a0, b0) = (cp.add(r * stride + k * 8), ap.add(r * ars), bp.add(k * 8));
+                    match (n, w) {
+                        (4, 2) => gemm_block::<4, 2>(c0, a0, ars, ats, b0, inner, stride),
+                        (4, _) => gemm_block::<4, 1>(c0, a0, ars, ats, b0, inner, stride),
+                        (3, 2) => gemm_block::<3, 2>(c0, a0, ars, ats, b0, inner, stride),
+                        (3, _) => gemm_block::<3, 1>(c0, a0, ars, ats, b0, inner, stride),
+                        (2, 2) => gemm_block::<2, 2>(c0, a0, ars, ats, b0, inner, stride),
+                        (2, _) => gemm_block::<2, 1>(c0, a0, ars, ats, b0, inner, stride),
+                        (_, 2) => gemm_block::<1, 2>(c0, a0, ars, ats, b0, inner, stride),
+                        _ => gemm_block::<1, 1>(c0, a0, ars, ats, b0, inner, stride),
+                    }
+                }
+                k += w;
+            }
+            r += n;
+        }
+    }
+
+    /// The fixed-order sums of eight registers' lanes at once (as [`reduce`] each): lanes 0–3
+    /// of the result are `x[0], x[2], x[4], x[6]`, lanes 4–7 `x[1], x[3], x[5], x[7]`. Each is
+    /// `((a0 + a4) + (a1 + a5)) + ((a2 + a6) + (a3 + a7))`: halves added first, then two
+    /// horizontal adds.
+    #[inline(always)]
+    fn reduce8(x: [__m256; 8]) -> __m256 {
+        // SAFETY: register-only AVX operations, on functions compiled with AVX2 enabled.
+        unsafe {
+            let halves = |p: __m256, q: __m256| {
+                _mm256_add_ps(_mm256_permute2f128_ps::<0x20>(p, q), _mm256_permute2f128_ps::<0x31>(p, q))
+            };
+            let (s01, s23, s45, s67) = (halves(x[0], x[1]), halves(x[2], x[3]), halves(x[4], x[5]), halves(x[6], x[7]));
+            _mm256_hadd_ps(_mm256_hadd_ps(s01, s23), _mm256_hadd_ps(s45, s67))
+        }
+    }
+
+    /// [`super::dots`] in blocks of 4 rows × 2 samples (6 loads feed 8 FMAs), the 8 sums reduced
+    /// together by [`reduce8`]; leftovers one dot at a time. Each dot is computed exactly as
+    /// [`dot`].
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub fn dots(out: &mut [f32], os: usize, w: &[f32], n_rows: usize, d: &[f32], batch: usize, stride: usize) {
+        if n_rows == 0 || batch == 0 {
+            return;
+        }
+        assert!(stride.is_multiple_of(8), "rows of whole 8-lane chunks");
+        assert!(w.len() >= n_rows * stride && d.len() >= batch * stride);
+        assert!(os >= n_rows && out.len() >= (batch - 1) * os + n_rows);
+        let chunks = stride / 8;
+        let (wp, dp) = (w.as_ptr(), d.as_ptr());
+        let (rows4, pairs) = (n_rows / 4 * 4, batch / 2 * 2);
+        for b in (0..pairs).step_by(2) {
+            for j in (0..rows4).step_by(4) {
+                let mut acc = [_mm256_setzero_ps(); 8];
+                for c in 0..chunks {
+                    // SAFETY: rows j..j+4 ≤ n_rows, samples b, b+1 < batch, c·8 + 8 ≤ stride.
+                    unsafe {
+                        let d0 = _mm256_loadu_ps(dp.add(b * stride + c * 8));
+                        let d1 = _mm256_loadu_ps(dp.add((b + 1) * stride + c * 8));
+                        for jj in 0..4 {
+                            let wv = _mm256_loadu_ps(wp.add((j + jj) * stride + c * 8));
+                            acc[2 * jj] = _mm256_fmadd_ps(wv, d0, acc[2 * jj]);
+                            acc[2 * jj + 1] = _mm256_fmadd_ps(wv, d1, acc[2 * jj + 1]);
+                        }
+                    }
+                }
+                let mut lanes = [0f32; 8];
+                // SAFETY: `lanes` holds 8 floats.
+                unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), reduce8(acc)) };
+                out[b * os + j..b * os + j + 4].copy_from_slice(&lanes[..4]);
+                out[(b + 1) * os + j..(b + 1) * os + j + 4].copy_from_slice(&lanes[4..]);
+            }
+        }
+        for b in 0..batch {
+            let first = if b < pairs { rows4 } else { 0 };
+            for j in first..n_rows {
+                out[b * os + j] = dot(&w[j * stride..(j + 1) * stride], &d[b * stride..(b + 1) * stride]);
+            }
         }
     }
 
@@ -456,9 +640,36 @@ pub struct BatchBackprop {
     deltas: Vec<f32>,
     /// The deltas of the layer below, the same way.
     below: Vec<f32>,
-    /// The layer's inputs transposed: row `j` holds input `j` of every sample.
-    inputs_t: Vec<f32>,
-    nonzero: Vec<u32>,
+}
+
+/// The activations of a batch of forward passes ([`Mlp::forward_batch`]), kept for
+/// [`Mlp::backward_batch`].
+#[derive(Debug, Clone, Default)]
+pub struct BatchTrace {
+    obs: Vec<usize>,
+    /// `acts[l]`: the outputs of layer `l` (after its activation, except for the last), one row of
+    /// the layer's stride per sample.
+    acts: Vec<Vec<f32>>,
+    n_out: usize,
+    /// The last layer's stride.
+    top: usize,
+}
+
+impl BatchTrace {
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.obs.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.obs.is_empty()
+    }
+
+    /// The network's output for sample `b`.
+    pub fn output(&self, b: usize) -> &[f32] {
+        let top = self.acts.last().map_or(&[][..], Vec::as_slice);
+        &top[b * self.top..b * self.top + self.n_out]
+    }
 }
 
 /// Writes the indices of the non-zero entries of `xs` to `out` without a data-dependent branch
@@ -730,81 +941,132 @@ impl Mlp {
 }
 
 impl Mlp {
-    /// Backward pass for a batch: adds to `grads` the gradients of every sample of `traces`, sample
-    /// `b`'s output gradient being `d_outs[b·n_out..]`. The same sums in the same order as calling
-    /// [`Mlp::backward`] for each sample in turn, so the same bits, but each weight-gradient row
-    /// is summed over the batch in registers and stored once instead of once per sample.
-    pub fn backward_batch<'t, I>(
-        &self,
-        params: &[f32],
-        traces: I,
-        d_outs: &[f32],
-        grads: &mut [f32],
-        scratch: &mut BatchBackprop,
-    ) where
-        I: ExactSizeIterator<Item = &'t Trace> + Clone,
-    {
+    /// Forward passes for a batch of observations, layer by layer, keeping the activations in
+    /// `trace`: each layer is one matrix product over the whole batch, in register blocks, instead
+    /// of one row-vector product per sample. Sample by sample the same bits as [`Mlp::forward`].
+    pub fn forward_batch(&self, params: &[f32], obs: &[usize], trace: &mut BatchTrace) {
         #[cfg(target_arch = "x86_64")]
         if has_avx2() {
             // SAFETY: AVX2 was detected at run time.
-            return unsafe { self.backward_batch_avx2(params, traces, d_outs, grads, scratch) };
+            return unsafe { self.forward_batch_avx2(params, obs, trace) };
         }
-        self.backward_batch_with(params, traces, d_outs, grads, scratch, axpy, accumulate_rows, dot_rows)
+        self.forward_batch_with(params, obs, trace, gemm_acc)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn backward_batch_avx2<'t, I>(
+    unsafe fn forward_batch_avx2(&self, params: &[f32], obs: &[usize], trace: &mut BatchTrace) {
+        self.forward_batch_with(params, obs, trace, |c, a, ars, ats, b, rows, inner, stride| {
+            avx::gemm_acc(c, a, ars, ats, b, rows, inner, stride)
+        })
+    }
+
+    #[inline(always)]
+    fn forward_batch_with(
         &self,
         params: &[f32],
-        traces: I,
+        obs: &[usize],
+        trace: &mut BatchTrace,
+        gemm: impl Fn(&mut [f32], &[f32], usize, usize, &[f32], usize, usize, usize),
+    ) {
+        let batch = obs.len();
+        trace.obs.clear();
+        trace.obs.extend_from_slice(obs);
+        trace.acts.resize_with(self.layers.len(), Vec::new);
+        let last = self.layers.len() - 1;
+        for (l, layer) in self.layers.iter().enumerate() {
+            let (done, rest) = trace.acts.split_at_mut(l);
+            let out = &mut rest[0];
+            let stride = layer.stride;
+            out.clear();
+            for _ in 0..batch {
+                out.extend_from_slice(&params[layer.biases()]);
+            }
+            let weights = &params[layer.weights()];
+            if l == 0 {
+                for (row, &o) in out.chunks_exact_mut(stride).zip(obs) {
+                    for (x, w) in row.iter_mut().zip(&weights[o * stride..(o + 1) * stride]) {
+                        *x += w;
+                    }
+                }
+            } else {
+                gemm(out, &done[l - 1], layer.inputs, 1, weights, batch, layer.inputs, stride);
+            }
+            if l < last {
+                self.activation.apply_all(out);
+            }
+        }
+        trace.n_out = self.n_out();
+        trace.top = self.layers[last].stride;
+    }
+
+    /// Backward pass for the first `d_outs.len() / n_out` samples of `trace`: adds to `grads` the
+    /// gradients of every sample, sample `b`'s output gradient being `d_outs[b·n_out..]`. The same
+    /// sums in the same order as calling [`Mlp::backward`] for each sample in turn, so the same
+    /// bits, but with the batch's deltas and weight gradients as register-blocked matrix products.
+    pub fn backward_batch(
+        &self,
+        params: &[f32],
+        trace: &BatchTrace,
         d_outs: &[f32],
         grads: &mut [f32],
         scratch: &mut BatchBackprop,
-    ) where
-        I: ExactSizeIterator<Item = &'t Trace> + Clone,
-    {
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2() {
+            // SAFETY: AVX2 was detected at run time.
+            return unsafe { self.backward_batch_avx2(params, trace, d_outs, grads, scratch) };
+        }
+        self.backward_batch_with(params, trace, d_outs, grads, scratch, axpy, gemm_acc, dots)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn backward_batch_avx2(
+        &self,
+        params: &[f32],
+        trace: &BatchTrace,
+        d_outs: &[f32],
+        grads: &mut [f32],
+        scratch: &mut BatchBackprop,
+    ) {
         self.backward_batch_with(
             params,
-            traces,
+            trace,
             d_outs,
             grads,
             scratch,
             |y, a, x| avx::axpy(y, a, x),
-            |out, weights, input, rows, stride| avx::accumulate_any(out, weights, input, rows, stride),
-            |out, weights, stride, rows, d| avx::dot_rows(out, weights, stride, rows, d),
+            |c, a, ars, ats, b, rows, inner, stride| avx::gemm_acc(c, a, ars, ats, b, rows, inner, stride),
+            |out, os, w, n_rows, d, batch, stride| avx::dots(out, os, w, n_rows, d, batch, stride),
         )
     }
 
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    fn backward_batch_with<'t, I>(
+    fn backward_batch_with(
         &self,
         params: &[f32],
-        traces: I,
+        trace: &BatchTrace,
         d_outs: &[f32],
         grads: &mut [f32],
         scratch: &mut BatchBackprop,
         axpy: impl Fn(&mut [f32], f32, &[f32]),
-        accumulate: impl Fn(&mut [f32], &[f32], &[f32], &[u32], usize),
-        dots: impl Fn(&mut [f32], &[f32], usize, &[u32], &[f32]),
-    ) where
-        I: ExactSizeIterator<Item = &'t Trace> + Clone,
-    {
-        let batch = traces.len();
+        gemm: impl Fn(&mut [f32], &[f32], usize, usize, &[f32], usize, usize, usize),
+        dots: impl Fn(&mut [f32], usize, &[f32], usize, &[f32], usize, usize),
+    ) {
         let n_out = self.n_out();
+        let batch = d_outs.len() / n_out.max(1);
+        assert!(batch <= trace.len(), "{batch} output gradients for {} forward passes", trace.len());
         let widest = self.layers.iter().map(|l| l.inputs.max(l.stride)).max().unwrap_or(0);
         let s = scratch;
-        for v in [&mut s.deltas, &mut s.below, &mut s.inputs_t] {
+        for v in [&mut s.deltas, &mut s.below] {
             if v.len() < batch * widest {
                 v.resize(batch * widest, 0.0);
             }
         }
-        if s.nonzero.len() < widest.max(batch) {
-            s.nonzero.resize(widest.max(batch), 0);
-        }
         let top = self.layers.last().map_or(0, |l| l.stride);
-        let (mut delta, mut below) = (&mut s.deltas, &mut s.below);
+        let (mut delta, mut below) = (&mut s.deltas[..], &mut s.below[..]);
         for b in 0..batch {
             let row = &mut delta[b * top..(b + 1) * top];
             row.fill(0.0);
@@ -817,32 +1079,38 @@ impl Mlp {
                 axpy(&mut grads[layer.biases()], 1.0, &delta[b * stride..(b + 1) * stride]);
             }
             if l == 0 {
-                for (b, trace) in traces.clone().enumerate() {
-                    let row = layer.offset + trace.obs * stride;
+                for (b, &o) in trace.obs[..batch].iter().enumerate() {
+                    let row = layer.offset + o * stride;
                     axpy(&mut grads[row..row + stride], 1.0, &delta[b * stride..(b + 1) * stride]);
                 }
                 break;
             }
             let weights = &params[layer.weights()];
             let inputs = layer.inputs;
-            for (b, trace) in traces.clone().enumerate() {
-                let input = &trace.acts[l - 1];
-                let d = &delta[b * stride..(b + 1) * stride];
-                let below_b = &mut below[b * inputs..(b + 1) * inputs];
-                below_b.fill(0.0);
-                self.delta_below(layer, weights, input, d, below_b, &mut s.nonzero, &dots);
-                for (j, &x) in input[..inputs].iter().enumerate() {
-                    s.inputs_t[j * batch + b] = x;
+            let input = &trace.acts[l - 1][..batch * inputs];
+            let below_l = &mut below[..batch * inputs];
+            if layer.outputs < 8 {
+                // A narrow layer (the output heads) has zero padding lanes: summing only the real
+                // outputs, in order, beats an 8-lane reduction (as `delta_below`).
+                for b in 0..batch {
+                    let d = &delta[b * stride..(b + 1) * stride];
+                    for j in 0..inputs {
+                        let w = &weights[j * stride..];
+                        below_l[b * inputs + j] = (0..layer.outputs).fold(0.0f32, |acc, k| w[k].mul_add(d[k], acc));
+                    }
+                }
+            } else {
+                dots(below_l, inputs, weights, inputs, delta, batch, stride);
+            }
+            // Only inputs that are not zero pass a delta down (`delta_below` skips the others).
+            for (d, &y) in below_l.iter_mut().zip(input) {
+                if y == 0.0 {
+                    *d = 0.0;
                 }
             }
-            let grads_w = &mut grads[layer.weights()];
-            for j in 0..inputs {
-                let column = &s.inputs_t[j * batch..(j + 1) * batch];
-                let n = nonzero_indices(column, &mut s.nonzero);
-                if n > 0 {
-                    accumulate(&mut grads_w[j * stride..(j + 1) * stride], &delta[..], column, &s.nonzero[..n], stride);
-                }
-            }
+            self.activation.scale_by_derivative(below_l, input);
+            // ∂W[j] += Σ_b input_b[j] · delta_b: rows j of the weights, coefficients down the batch.
+            gemm(&mut grads[layer.weights()], input, 1, inputs, delta, inputs, batch, stride);
             std::mem::swap(&mut delta, &mut below);
         }
     }
@@ -924,12 +1192,14 @@ mod tests {
     }
 
     #[test]
-    fn batched_backward_gives_the_bits_of_sample_by_sample() {
+    fn batched_passes_give_the_bits_of_sample_by_sample() {
+        let bits = |xs: &[f32]| xs.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         for activation in [Activation::Relu, Activation::Tanh] {
             let mut rng = ChaCha8Rng::seed_from_u64(5);
             let net = Mlp::new(11, &[64, 64], 2, activation, 3);
             let mut params = vec![0f32; net.end()];
             net.init(&mut params, Init::PyTorchDefault, &mut rng);
+            // An odd batch, repeated observations: every block shape and leftover of the kernels.
             let obs = [3usize, 7, 3, 0, 10, 7, 7, 1, 5];
             let traces: Vec<Trace> = obs
                 .iter()
@@ -939,6 +1209,12 @@ mod tests {
                     t
                 })
                 .collect();
+            let mut batch = BatchTrace::default();
+            net.forward_batch(&params, &obs, &mut batch);
+            assert_eq!(batch.len(), obs.len());
+            for (b, t) in traces.iter().enumerate() {
+                assert_eq!(bits(batch.output(b)), bits(t.output()), "{activation:?} output {b}");
+            }
             let d_outs: Vec<f32> = (0..obs.len() * 2).map(|i| ((i as f32) * 0.7).sin() * 0.1).collect();
             let mut one_by_one = vec![0f32; net.end()];
             let mut scratch = Backprop::default();
@@ -946,10 +1222,73 @@ mod tests {
                 net.backward(&params, t, &d_outs[b * 2..b * 2 + 2], &mut one_by_one, &mut scratch);
             }
             let mut batched = vec![0f32; net.end()];
-            net.backward_batch(&params, traces.iter(), &d_outs, &mut batched, &mut BatchBackprop::default());
-            let bits = |xs: &[f32]| xs.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            net.backward_batch(&params, &batch, &d_outs, &mut batched, &mut BatchBackprop::default());
             assert_eq!(bits(&batched), bits(&one_by_one), "{activation:?}");
             assert!(batched.iter().filter(|g| **g != 0.0).count() > 1000);
+            // Fewer output gradients than forward passes: the first samples only.
+            let mut first = vec![0f32; net.end()];
+            let mut reference = vec![0f32; net.end()];
+            net.backward_batch(&params, &batch, &d_outs[..8], &mut first, &mut BatchBackprop::default());
+            for (b, t) in traces[..4].iter().enumerate() {
+                net.backward(&params, t, &d_outs[b * 2..b * 2 + 2], &mut reference, &mut scratch);
+            }
+            assert_eq!(bits(&first), bits(&reference), "{activation:?}, 4 of 9");
+        }
+    }
+
+    #[test]
+    fn matrix_kernels_give_the_same_bits_with_and_without_avx2() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut random = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect() };
+        let bits = |xs: &[f32]| xs.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        // Shapes with every leftover: rows and columns not multiples of the register blocks.
+        for (rows, inner, stride) in [(7usize, 13usize, 24usize), (4, 64, 64), (1, 5, 8), (9, 3, 16)] {
+            let (a, b, c0) = (random(rows * inner), random(inner * stride), random(rows * stride));
+            let mut want = c0.clone();
+            for r in 0..rows {
+                for t in 0..inner {
+                    for k in 0..stride {
+                        want[r * stride + k] = a[r * inner + t].mul_add(b[t * stride + k], want[r * stride + k]);
+                    }
+                }
+            }
+            let mut portable = c0.clone();
+            gemm_acc(&mut portable, &a, inner, 1, &b, rows, inner, stride);
+            assert_eq!(bits(&portable), bits(&want), "gemm {rows}×{inner}×{stride}");
+            // The transposed coefficients (the weight-gradient form) give the same.
+            let mut a_t = vec![0f32; rows * inner];
+            for r in 0..rows {
+                for t in 0..inner {
+                    a_t[t * rows + r] = a[r * inner + t];
+                }
+            }
+            let mut transposed = c0.clone();
+            gemm_acc(&mut transposed, &a_t, 1, rows, &b, rows, inner, stride);
+            assert_eq!(bits(&transposed), bits(&want));
+            #[cfg(target_arch = "x86_64")]
+            if has_avx2() {
+                let mut fast = c0.clone();
+                // SAFETY: AVX2 and FMA were detected at run time.
+                unsafe { avx::gemm_acc(&mut fast, &a_t, 1, rows, &b, rows, inner, stride) };
+                assert_eq!(bits(&fast), bits(&want), "AVX2 gemm {rows}×{inner}×{stride}");
+            }
+            // Dots: rows of `b` against rows of `c0`, into rows of `os`.
+            let (n_rows, batch, os) = (inner, rows, inner + 3);
+            let mut portable = vec![0f32; batch * os];
+            dots(&mut portable, os, &b, n_rows, &c0, batch, stride);
+            for bb in 0..batch {
+                for j in 0..n_rows {
+                    let want = dot(&b[j * stride..(j + 1) * stride], &c0[bb * stride..(bb + 1) * stride]);
+                    assert_eq!(portable[bb * os + j].to_bits(), want.to_bits(), "dot {bb},{j}");
+                }
+            }
+            #[cfg(target_arch = "x86_64")]
+            if has_avx2() {
+                let mut fast = vec![0f32; batch * os];
+                // SAFETY: AVX2 and FMA were detected at run time.
+                unsafe { avx::dots(&mut fast, os, &b, n_rows, &c0, batch, stride) };
+                assert_eq!(bits(&fast), bits(&portable), "AVX2 dots {n_rows}×{batch}×{stride}");
+            }
         }
     }
 

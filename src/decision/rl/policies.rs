@@ -6,8 +6,8 @@
 use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::decision::rl::buffers::Rollout;
-use crate::decision::rl::nn::{Activation, BatchBackprop, Init, Mlp, Trace};
+use crate::decision::rl::buffers::{Distinct, Rollout};
+use crate::decision::rl::nn::{Activation, BatchBackprop, BatchTrace, Init, Mlp, Trace};
 use crate::decision::rl::{OutcomeEnv, sample_categorical, softmax};
 
 /// Where the environment stands between rollouts of one `learn` call.
@@ -32,21 +32,33 @@ pub struct ActorCritic {
     pub params: Vec<f32>,
 }
 
-/// One observation's forward pass through both networks.
+/// Forward passes of a batch of observations through both networks.
 #[derive(Debug, Clone, Default)]
-pub struct Evaluation {
-    pub actor: Trace,
-    pub critic: Trace,
+pub struct EvalBatch {
+    pub actor: BatchTrace,
+    pub critic: BatchTrace,
 }
 
-impl Evaluation {
-    pub fn logits(&self) -> &[f32] {
-        self.actor.output()
+impl EvalBatch {
+    /// The action logits of sample `b`.
+    pub fn logits(&self, b: usize) -> &[f32] {
+        self.actor.output(b)
     }
 
-    pub fn value(&self) -> f32 {
-        self.critic.output().first().copied().unwrap_or(0.0)
+    /// The value estimate of sample `b`.
+    pub fn value(&self, b: usize) -> f32 {
+        self.critic.output(b).first().copied().unwrap_or(0.0)
     }
+}
+
+/// A rollout's forward passes: one per distinct observation, and which one each step used.
+#[derive(Debug, Clone, Default)]
+pub struct RolloutPasses {
+    pub distinct: Distinct,
+    pub evals: EvalBatch,
+    /// `slots[i]`: the sample of `evals` for step `i`; `slots[n_steps]` for the observation after
+    /// the rollout (its value bootstraps the returns).
+    pub slots: Vec<usize>,
 }
 
 impl ActorCritic {
@@ -68,65 +80,77 @@ impl ActorCritic {
         self.params.is_empty()
     }
 
-    pub fn evaluate(&self, obs: usize, out: &mut Evaluation) {
-        self.actor.forward(&self.params, obs, &mut out.actor);
-        self.critic.forward(&self.params, obs, &mut out.critic);
+    /// Forward passes of `obs` through both networks.
+    pub fn evaluate_batch(&self, obs: &[usize], out: &mut EvalBatch) {
+        self.actor.forward_batch(&self.params, obs, &mut out.actor);
+        self.critic.forward_batch(&self.params, obs, &mut out.critic);
     }
 
-    /// Adds the gradient of a loss whose gradient for sample `b` is `d_logits[b·n_actions..]` at
-    /// the action logits and `d_values[b]` at the value (the same bits as sample by sample).
+    /// Adds the gradient of a loss whose gradient for sample `b` of `evals` is
+    /// `d_logits[b·n_actions..]` at the action logits and `d_values[b]` at the value, for the first
+    /// `d_values.len()` samples (the same bits as sample by sample).
     pub fn backward_batch(
         &self,
-        evals: &[Evaluation],
+        evals: &EvalBatch,
         d_logits: &[f32],
         d_values: &[f32],
         grads: &mut [f32],
         scratch: &mut BatchBackprop,
     ) {
-        let n = d_values.len();
-        self.actor.backward_batch(&self.params, evals[..n].iter().map(|e| &e.actor), d_logits, grads, scratch);
-        self.critic.backward_batch(&self.params, evals[..n].iter().map(|e| &e.critic), d_values, grads, scratch);
+        self.actor.backward_batch(&self.params, &evals.actor, d_logits, grads, scratch);
+        self.critic.backward_batch(&self.params, &evals.critic, d_values, grads, scratch);
     }
 
-    /// SB3's `collect_rollouts` for A2C and PPO: `evals.len()` steps with actions sampled from the
-    /// policy, each step's forward pass kept in `evals`, then GAE(λ) with the last state's value.
+    /// SB3's `collect_rollouts` for A2C and PPO: `n_steps` steps with actions sampled from the
+    /// policy, then GAE(λ) with the value of the state after the last step.
+    ///
+    /// The walk over the points does not depend on the actions, and the parameters do not change
+    /// during a rollout: the rollout's observations are known in advance, and each distinct one is
+    /// evaluated once, all in one batch (81 forward passes instead of 2 049 for PPO's rollout). The
+    /// passes are left in `passes` for A2C's gradient.
     pub fn collect(
         &self,
         env: &OutcomeEnv,
         cursor: &mut Cursor,
-        evals: &mut [Evaluation],
+        n_steps: usize,
+        passes: &mut RolloutPasses,
         gamma: f32,
         lambda: f32,
         rng: &mut ChaCha8Rng,
     ) -> Rollout {
+        passes.distinct.clear();
+        passes.slots.clear();
+        let mut obs = cursor.obs;
+        for _ in 0..=n_steps {
+            passes.slots.push(passes.distinct.insert(obs).0);
+            obs = env.next(obs);
+        }
+        self.evaluate_batch(&passes.distinct.obs, &mut passes.evals);
         let mut rollout = Rollout::default();
         let mut done = false;
-        for eval in evals.iter_mut() {
-            self.evaluate(cursor.obs, eval);
-            let (probs, log_probs) = softmax(eval.logits());
+        for &slot in &passes.slots[..n_steps] {
+            let (probs, log_probs) = softmax(passes.evals.logits(slot));
             let action = sample_categorical(&probs, rng);
             let (reward, next, d) = env.step(cursor.obs, action);
-            rollout.push(cursor.obs, action, reward, cursor.episode_start, eval.value(), log_probs[action]);
+            rollout.push(cursor.obs, action, reward, cursor.episode_start, passes.evals.value(slot), log_probs[action]);
             (cursor.obs, cursor.episode_start, done) = (next, d, d);
         }
-        let mut last = Evaluation::default();
-        self.evaluate(cursor.obs, &mut last);
-        rollout.compute_returns_and_advantage(last.value(), done, gamma, lambda);
+        rollout.compute_returns_and_advantage(passes.evals.value(passes.slots[n_steps]), done, gamma, lambda);
         rollout
     }
 
     /// The most likely action.
     pub fn greedy(&self, obs: usize) -> usize {
-        let mut eval = Evaluation::default();
-        self.actor.forward(&self.params, obs, &mut eval.actor);
-        argmax(eval.logits())
+        let mut trace = Trace::default();
+        self.actor.forward(&self.params, obs, &mut trace);
+        argmax(trace.output())
     }
 
     /// Action probabilities at `obs`.
     pub fn probabilities(&self, obs: usize) -> Vec<f32> {
-        let mut eval = Evaluation::default();
-        self.actor.forward(&self.params, obs, &mut eval.actor);
-        softmax(eval.logits()).0
+        let mut trace = Trace::default();
+        self.actor.forward(&self.params, obs, &mut trace);
+        softmax(trace.output()).0
     }
 }
 

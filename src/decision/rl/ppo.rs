@@ -10,7 +10,7 @@ use crate::decision::rl::a2c::{LossTerm, actor_critic_gradient, normalize};
 use crate::decision::rl::buffers::Distinct;
 use crate::decision::rl::nn::BatchBackprop;
 use crate::decision::rl::optim::{Adam, clip_grad_norm};
-use crate::decision::rl::policies::{ActorCritic, Cursor, Evaluation};
+use crate::decision::rl::policies::{ActorCritic, Cursor, EvalBatch, RolloutPasses};
 use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, sample_categorical, softmax};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -93,16 +93,17 @@ impl Agent for Ppo {
         use rand::seq::SliceRandom;
         let mut cursor = Cursor::default();
         let mut num_timesteps = 0u64;
-        let mut rollout_evals: Vec<Evaluation> = vec![Evaluation::default(); p.n_steps];
+        let mut passes = RolloutPasses::default();
         let mut grads = vec![0f32; self.policy.len()];
         let mut scratch = BatchBackprop::default();
         let (mut d_logits, mut d_values) = (Vec::new(), Vec::new());
         let mut indices: Vec<usize> = (0..p.n_steps).collect();
-        // One evaluation per distinct observation of a minibatch.
-        let mut batch_evals: Vec<Evaluation> = Vec::new();
+        // One evaluation per distinct observation of a minibatch, all in one batch.
+        let mut evals = EvalBatch::default();
         let mut distinct = Distinct::default();
+        let mut slots: Vec<usize> = Vec::new();
         while num_timesteps < p.timesteps {
-            let rollout = self.policy.collect(env, &mut cursor, &mut rollout_evals, p.gamma, p.gae_lambda, rng);
+            let rollout = self.policy.collect(env, &mut cursor, p.n_steps, &mut passes, p.gamma, p.gae_lambda, rng);
             num_timesteps += p.n_steps as u64;
             for _ in 0..p.n_epochs {
                 indices.shuffle(rng);
@@ -113,42 +114,37 @@ impl Agent for Ppo {
                     }
                     grads.fill(0.0);
                     distinct.clear();
+                    slots.clear();
+                    slots.extend(batch.iter().map(|&i| distinct.insert(rollout.obs[i]).0));
+                    self.policy.evaluate_batch(&distinct.obs, &mut evals);
                     d_logits.clear();
+                    d_logits.resize(distinct.len() * 2, 0.0);
                     d_values.clear();
+                    d_values.resize(distinct.len(), 0.0);
                     let n = batch.len() as f32;
-                    for (k, &i) in batch.iter().enumerate() {
-                        let (slot, new) = distinct.insert(rollout.obs[i]);
-                        if new {
-                            if batch_evals.len() <= slot {
-                                batch_evals.push(Evaluation::default());
-                            }
-                            self.policy.evaluate(rollout.obs[i], &mut batch_evals[slot]);
-                            d_logits.resize((slot + 1) * 2, 0.0);
-                            d_values.push(0.0);
-                        }
-                        let e = &batch_evals[slot];
-                        let (_, log_probs) = softmax(e.logits());
+                    for (k, (&i, &slot)) in batch.iter().zip(&slots).enumerate() {
+                        let logits = evals.logits(slot);
+                        let (_, log_probs) = softmax(logits);
                         let a = rollout.actions[i];
                         let ratio = (log_probs[a] - rollout.log_probs[i]).exp();
                         let weight = surrogate_weight(ratio, adv[k], p.clip_range);
                         let term = LossTerm {
                             action: a,
                             advantage: adv[k],
-                            value: e.value(),
+                            value: evals.value(slot),
                             ret: rollout.returns[i],
                             policy_weight: weight,
                             vf_coef: p.vf_coef,
                             ent_coef: p.ent_coef,
                             n,
                         };
-                        let (d_l, d_v) = actor_critic_gradient(e.logits(), &term);
+                        let (d_l, d_v) = actor_critic_gradient(logits, &term);
                         for (d, g) in d_logits[slot * 2..slot * 2 + 2].iter_mut().zip(&d_l) {
                             *d += g;
                         }
                         d_values[slot] += d_v;
                     }
-                    let evals = &batch_evals[..distinct.len()];
-                    self.policy.backward_batch(evals, &d_logits, &d_values, &mut grads, &mut scratch);
+                    self.policy.backward_batch(&evals, &d_logits, &d_values, &mut grads, &mut scratch);
                     clip_grad_norm(&mut grads, p.max_grad_norm);
                     self.optim.update(&mut self.policy.params, &grads);
                     self.updates += 1;
