@@ -108,6 +108,7 @@ impl ActorCritic {
     /// during a rollout: the rollout's observations are known in advance, and each distinct one is
     /// evaluated once, all in one batch (81 forward passes instead of 2 049 for PPO's rollout). The
     /// passes are left in `passes` for A2C's gradient.
+    #[allow(clippy::too_many_arguments)]
     pub fn collect(
         &self,
         env: &OutcomeEnv,
