@@ -58,6 +58,25 @@ impl Activation {
             }
         }
     }
+
+    /// `delta[j] = f'(x_j) · delta[j]` where `ys[j]` is not zero, 0 where it is: what
+    /// [`Activation::scale_by_derivative`] gives after a backward pass that skipped the zero
+    /// outputs, for deltas computed at every output. With AVX2 an AND with a comparison mask (the
+    /// compiler's own version is a masked store, very slow on AMD's cores).
+    #[inline(always)]
+    fn through_nonzero(self, delta: &mut [f32], ys: &[f32]) {
+        let mut done = 0;
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2() {
+            // SAFETY: AVX2 and FMA were detected at run time.
+            done = unsafe { avx::through_nonzero(self == Activation::Tanh, delta, ys) };
+        }
+        for (d, &y) in delta[done..].iter_mut().zip(&ys[done..]) {
+            let keep = 0u32.wrapping_sub(u32::from(y != 0.0));
+            let scaled = if self == Activation::Tanh { *d * (1.0 - y * y) } else { *d };
+            *d = f32::from_bits(scaled.to_bits() & keep);
+        }
+    }
 }
 
 /// `y += a · x`, eight lanes at a time (vectorises with SSE or AVX alike).
@@ -381,19 +400,25 @@ mod avx {
         }
     }
 
-    /// The fixed-order sums of eight registers' lanes at once (as [`reduce`] each): lanes 0–3
-    /// of the result are `x[0], x[2], x[4], x[6]`, lanes 4–7 `x[1], x[3], x[5], x[7]`. Each is
-    /// `((a0 + a4) + (a1 + a5)) + ((a2 + a6) + (a3 + a7))`: halves added first, then two
-    /// horizontal adds.
+    /// The fixed-order sums of eight registers' lanes at once (as [`reduce`] each): the sums of
+    /// `x[0], x[2], x[4], x[6]`, then of `x[1], x[3], x[5], x[7]`. Each is
+    /// `((a0 + a4) + (a1 + a5)) + ((a2 + a6) + (a3 + a7))`: halves added first, then pairs
+    /// gathered by shuffles and added (Zen's `vperm2f128` and `vhaddps` are slow).
     #[inline(always)]
-    fn reduce8(x: [__m256; 8]) -> __m256 {
+    fn reduce8(x: [__m256; 8]) -> (__m128, __m128) {
         // SAFETY: register-only AVX operations, on functions compiled with AVX2 enabled.
         unsafe {
-            let halves = |p: __m256, q: __m256| {
-                _mm256_add_ps(_mm256_permute2f128_ps::<0x20>(p, q), _mm256_permute2f128_ps::<0x31>(p, q))
+            // [a0 + a4, a1 + a5, a2 + a6, a3 + a7] of each register.
+            let h = x.map(|v| _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v)));
+            // [p, q] of two registers side by side: p = (a0 + a4) + (a1 + a5), q = (a2 + a6) + (a3 + a7).
+            let pq = |u: __m128, v: __m128| {
+                _mm_add_ps(_mm_shuffle_ps::<0b10_00_10_00>(u, v), _mm_shuffle_ps::<0b11_01_11_01>(u, v))
             };
-            let (s01, s23, s45, s67) = (halves(x[0], x[1]), halves(x[2], x[3]), halves(x[4], x[5]), halves(x[6], x[7]));
-            _mm256_hadd_ps(_mm256_hadd_ps(s01, s23), _mm256_hadd_ps(s45, s67))
+            // p + q of four registers.
+            let total = |a: __m128, b: __m128| {
+                _mm_add_ps(_mm_shuffle_ps::<0b10_00_10_00>(a, b), _mm_shuffle_ps::<0b11_01_11_01>(a, b))
+            };
+            (total(pq(h[0], h[2]), pq(h[4], h[6])), total(pq(h[1], h[3]), pq(h[5], h[7])))
         }
     }
 
@@ -428,11 +453,12 @@ mod avx {
                         }
                     }
                 }
-                let mut lanes = [0f32; 8];
-                // SAFETY: `lanes` holds 8 floats.
-                unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), reduce8(acc)) };
-                out[b * os + j..b * os + j + 4].copy_from_slice(&lanes[..4]);
-                out[(b + 1) * os + j..(b + 1) * os + j + 4].copy_from_slice(&lanes[4..]);
+                let (even, odd) = reduce8(acc);
+                // SAFETY: j + 4 ≤ n_rows ≤ os, and b + 1 < batch: inside the bounds checked above.
+                unsafe {
+                    _mm_storeu_ps(out.as_mut_ptr().add(b * os + j), even);
+                    _mm_storeu_ps(out.as_mut_ptr().add((b + 1) * os + j), odd);
+                }
             }
         }
         for b in 0..batch {
@@ -441,6 +467,28 @@ mod avx {
                 out[b * os + j] = dot(&w[j * stride..(j + 1) * stride], &d[b * stride..(b + 1) * stride]);
             }
         }
+    }
+
+    /// [`super::Activation::through_nonzero`] on whole chunks of 8; returns how many leading
+    /// elements it did.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub fn through_nonzero(tanh: bool, delta: &mut [f32], ys: &[f32]) -> usize {
+        let chunks = delta.len().min(ys.len()) / 8;
+        let (zero, one) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0));
+        for c in 0..chunks {
+            // SAFETY: c·8 + 8 ≤ both lengths.
+            unsafe {
+                let y = _mm256_loadu_ps(ys.as_ptr().add(c * 8));
+                let mut d = _mm256_loadu_ps(delta.as_ptr().add(c * 8));
+                if tanh {
+                    d = _mm256_mul_ps(d, _mm256_sub_ps(one, _mm256_mul_ps(y, y)));
+                }
+                let keep = _mm256_cmp_ps::<_CMP_NEQ_UQ>(y, zero);
+                _mm256_storeu_ps(delta.as_mut_ptr().add(c * 8), _mm256_and_ps(d, keep));
+            }
+        }
+        chunks * 8
     }
 
     /// [`super::tanh`] on whole chunks of 8, lane by lane the same operations; returns how many
@@ -640,6 +688,8 @@ pub struct BatchBackprop {
     deltas: Vec<f32>,
     /// The deltas of the layer below, the same way.
     below: Vec<f32>,
+    /// A narrow layer's weights, output-major.
+    transposed: Vec<f32>,
 }
 
 /// The activations of a batch of forward passes ([`Mlp::forward_batch`]), kept for
@@ -1090,25 +1140,27 @@ impl Mlp {
             let input = &trace.acts[l - 1][..batch * inputs];
             let below_l = &mut below[..batch * inputs];
             if layer.outputs < 8 {
-                // A narrow layer (the output heads) has zero padding lanes: summing only the real
-                // outputs, in order, beats an 8-lane reduction (as `delta_below`).
+                // A narrow layer (the output heads): `delta_below` sums only the real outputs, in
+                // order. Here the same sums run down 8 rows at a time, over the weights transposed.
+                s.transposed.clear();
+                s.transposed.resize(layer.outputs * inputs, 0.0);
+                for j in 0..inputs {
+                    for k in 0..layer.outputs {
+                        s.transposed[k * inputs + j] = weights[j * stride + k];
+                    }
+                }
+                below_l.fill(0.0);
                 for b in 0..batch {
-                    let d = &delta[b * stride..(b + 1) * stride];
-                    for j in 0..inputs {
-                        let w = &weights[j * stride..];
-                        below_l[b * inputs + j] = (0..layer.outputs).fold(0.0f32, |acc, k| w[k].mul_add(d[k], acc));
+                    let row = &mut below_l[b * inputs..(b + 1) * inputs];
+                    for k in 0..layer.outputs {
+                        axpy(row, delta[b * stride + k], &s.transposed[k * inputs..(k + 1) * inputs]);
                     }
                 }
             } else {
                 dots(below_l, inputs, weights, inputs, delta, batch, stride);
             }
             // Only inputs that are not zero pass a delta down (`delta_below` skips the others).
-            for (d, &y) in below_l.iter_mut().zip(input) {
-                if y == 0.0 {
-                    *d = 0.0;
-                }
-            }
-            self.activation.scale_by_derivative(below_l, input);
+            self.activation.through_nonzero(below_l, input);
             // ∂W[j] += Σ_b input_b[j] · delta_b: rows j of the weights, coefficients down the batch.
             gemm(&mut grads[layer.weights()], input, 1, inputs, delta, inputs, batch, stride);
             std::mem::swap(&mut delta, &mut below);
