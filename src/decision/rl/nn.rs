@@ -588,11 +588,16 @@ mod avx {
 }
 
 /// Whether this CPU can run the AVX2+FMA builds of the hot loops (same arithmetic, wider registers,
-/// hardware FMA).
+/// hardware FMA). `STAYGO_PORTABLE=1` in the environment forces the portable loops, to check that
+/// both give the same bits (`bench train` prints a digest of the learned state).
 #[cfg(target_arch = "x86_64")]
 pub(crate) fn has_avx2() -> bool {
     static AVX2: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *AVX2.get_or_init(|| std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"))
+    *AVX2.get_or_init(|| {
+        std::env::var_os("STAYGO_PORTABLE").is_none_or(|v| v != "1")
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+    })
 }
 
 /// `Σ x²` for the gradient norm: four 8-lane accumulators over blocks of 32 (one FMA chain would
