@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::decision::rl::nn::BatchBackprop;
 use crate::decision::rl::optim::{RmsProp, clip_grad_norm};
 use crate::decision::rl::policies::{ActorCritic, Cursor, RolloutPasses};
-use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, sample_categorical, softmax};
+use crate::decision::rl::{Agent, Common, Distribution, Mode, N_ACTIONS, OutcomeEnv, sample_categorical, softmax};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -83,16 +83,17 @@ pub struct LossTerm {
     pub n: f32,
 }
 
-/// The gradient of a [`LossTerm`] with respect to the logits and the value.
-pub fn actor_critic_gradient(logits: &[f32], t: &LossTerm) -> (Vec<f32>, f32) {
-    let (probs, log_probs) = softmax(logits);
+/// The gradient of a [`LossTerm`] with respect to the logits and the value, given the policy's
+/// distribution at the sample (the [`softmax`] of its logits).
+pub fn actor_critic_gradient(dist: &Distribution, t: &LossTerm) -> ([f32; N_ACTIONS], f32) {
+    let (probs, log_probs) = dist;
     // d log π(a) / dz = onehot(a) − π; the loss has −w·A·(that) / n.
     let scale = t.policy_weight * t.advantage / t.n;
-    let mut d_logits: Vec<f32> = probs.iter().map(|p| scale * p).collect();
+    let mut d_logits = probs.map(|p| scale * p);
     d_logits[t.action] -= scale;
     if t.ent_coef != 0.0 {
         // H = −Σ π log π; dH/dz_k = −π_k (log π_k + H); the loss has −ent_coef·H / n.
-        let h: f32 = -probs.iter().zip(&log_probs).map(|(p, l)| p * l).sum::<f32>();
+        let h: f32 = -probs.iter().zip(log_probs).map(|(p, l)| p * l).sum::<f32>();
         for (k, d) in d_logits.iter_mut().enumerate() {
             *d += t.ent_coef * probs[k] * (log_probs[k] + h) / t.n;
         }
@@ -142,7 +143,7 @@ impl Agent for A2c {
                     ent_coef: p.ent_coef,
                     n,
                 };
-                let (d_l, d_v) = actor_critic_gradient(passes.evals.logits(slot), &term);
+                let (d_l, d_v) = actor_critic_gradient(&softmax(passes.evals.logits(slot)), &term);
                 for (d, g) in d_logits[slot * 2..slot * 2 + 2].iter_mut().zip(&d_l) {
                     *d += g;
                 }
@@ -188,7 +189,7 @@ mod tests {
         };
         let term =
             LossTerm { action: 1, advantage: adv, value: v, ret, policy_weight: 1.0, vf_coef: 0.5, ent_coef: 0.1, n };
-        let (d, dv) = actor_critic_gradient(&logits, &term);
+        let (d, dv) = actor_critic_gradient(&softmax(&logits), &term);
         let h = 1e-3;
         for k in 0..2 {
             let mut a = logits;

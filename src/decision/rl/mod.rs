@@ -238,13 +238,21 @@ pub fn sample_categorical(probs: &[f32], rng: &mut ChaCha8Rng) -> usize {
     probs.len() - 1
 }
 
-/// Softmax of logits, and the log-probability of each action.
-pub fn softmax(logits: &[f32]) -> (Vec<f32>, Vec<f32>) {
-    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let sum: f32 = logits.iter().map(|z| (z - max).exp()).sum();
+/// Number of actions: stay and go.
+pub const N_ACTIONS: usize = 2;
+
+/// A policy's distribution over the actions: probabilities and their logarithms.
+pub type Distribution = ([f32; N_ACTIONS], [f32; N_ACTIONS]);
+
+/// Softmax of the actions' logits, and the log-probability of each action (arrays, not vectors:
+/// PPO calls it for every sample of every minibatch).
+pub fn softmax(logits: &[f32]) -> Distribution {
+    let z: [f32; N_ACTIONS] = logits.try_into().expect("one logit per action");
+    let max = z.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let sum: f32 = z.iter().map(|z| (z - max).exp()).sum();
     let log_sum = max + sum.ln();
-    let log_probs: Vec<f32> = logits.iter().map(|z| z - log_sum).collect();
-    (log_probs.iter().map(|l| l.exp()).collect(), log_probs)
+    let log_probs = z.map(|z| z - log_sum);
+    (log_probs.map(f32::exp), log_probs)
 }
 
 /// Linear interpolation from `start` to `end` over the first `fraction` of training

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::decision::rl::buffers::{Distinct, Rollout};
 use crate::decision::rl::nn::{Activation, BatchBackprop, BatchTrace, Init, Mlp, Trace};
-use crate::decision::rl::{OutcomeEnv, sample_categorical, softmax};
+use crate::decision::rl::{N_ACTIONS, OutcomeEnv, sample_categorical, softmax};
 
 /// Where the environment stands between rollouts of one `learn` call.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -148,7 +148,7 @@ impl ActorCritic {
     }
 
     /// Action probabilities at `obs`.
-    pub fn probabilities(&self, obs: usize) -> Vec<f32> {
+    pub fn probabilities(&self, obs: usize) -> [f32; N_ACTIONS] {
         let mut trace = Trace::default();
         self.actor.forward(&self.params, obs, &mut trace);
         softmax(trace.output()).0

@@ -123,8 +123,8 @@ impl Agent for Ppo {
                     d_values.resize(distinct.len(), 0.0);
                     let n = batch.len() as f32;
                     for (k, (&i, &slot)) in batch.iter().zip(&slots).enumerate() {
-                        let logits = evals.logits(slot);
-                        let (_, log_probs) = softmax(logits);
+                        let dist = softmax(evals.logits(slot));
+                        let log_probs = dist.1;
                         let a = rollout.actions[i];
                         let ratio = (log_probs[a] - rollout.log_probs[i]).exp();
                         let weight = surrogate_weight(ratio, adv[k], p.clip_range);
@@ -138,7 +138,7 @@ impl Agent for Ppo {
                             ent_coef: p.ent_coef,
                             n,
                         };
-                        let (d_l, d_v) = actor_critic_gradient(logits, &term);
+                        let (d_l, d_v) = actor_critic_gradient(&dist, &term);
                         for (d, g) in d_logits[slot * 2..slot * 2 + 2].iter_mut().zip(&d_l) {
                             *d += g;
                         }
