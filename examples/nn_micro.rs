@@ -1,9 +1,10 @@
 //! Micro-benchmark of the RL network kernels on the study's DQN shape (one-hot 81 → 64 → 64 → 2):
-//! one forward pass, one forward + backward pass, one Adam step.
+//! one forward pass, one forward + backward pass, a DQN minibatch's batched passes (26 distinct
+//! observations), one Adam step.
 //! `cargo run --release --example nn_micro`
 
 use rand::SeedableRng;
-use staygo_agent::decision::rl::nn::{Activation, Backprop, Init, Mlp, Trace};
+use staygo_agent::decision::rl::nn::{Activation, Backprop, BatchBackprop, BatchTrace, Init, Mlp, Trace};
 use staygo_agent::decision::rl::optim::Adam;
 
 fn main() {
@@ -28,6 +29,23 @@ fn main() {
         net.backward(&params, &trace, &[0.1, 0.0], &mut grads, &mut scratch);
     }
     println!("forward + backward: {:.0} ns", start.elapsed().as_nanos() as f64 / n as f64);
+    // A DQN minibatch has ≈ 26 distinct observations of 81.
+    let obs: Vec<usize> = (0..26).map(|i| (i * 7) % 81).collect();
+    let d_outs: Vec<f32> = (0..obs.len() * 2).map(|i| ((i as f32) * 0.7).sin() * 0.01).collect();
+    let (mut batch, mut back) = (BatchTrace::default(), BatchBackprop::default());
+    let reps = 100_000;
+    let start = std::time::Instant::now();
+    for _ in 0..reps {
+        net.forward_batch(&params, &obs, &mut batch);
+        net.backward_batch(&params, &batch, &d_outs, &mut grads, &mut back);
+    }
+    let per = start.elapsed().as_nanos() as f64 / reps as f64;
+    println!(
+        "batched forward + backward of {} samples: {:.1} µs ({:.0} ns per sample)",
+        obs.len(),
+        per / 1000.0,
+        per / obs.len() as f64
+    );
     let mut adam = Adam::new(net.len(), 1e-4, 1e-8);
     let steps = 20_000;
     let start = std::time::Instant::now();
