@@ -50,7 +50,7 @@ fn main() {
     let steps = 20_000;
     let start = std::time::Instant::now();
     for _ in 0..steps {
-        adam.update(&mut params, &grads);
+        adam.update(&mut params, &mut grads.clone(), 1.0);
     }
     let per_step = start.elapsed().as_nanos() as f64 / steps as f64;
     println!("Adam step: {:.1} µs ({:.2} ns per parameter)", per_step / 1000.0, per_step / net.len() as f64);

@@ -7,7 +7,7 @@ use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::decision::rl::nn::BatchBackprop;
-use crate::decision::rl::optim::{RmsProp, clip_grad_norm};
+use crate::decision::rl::optim::{RmsProp, clip_scale};
 use crate::decision::rl::policies::{ActorCritic, Cursor, RolloutPasses};
 use crate::decision::rl::{Agent, Common, Distribution, Mode, N_ACTIONS, OutcomeEnv, sample_categorical, softmax};
 
@@ -123,7 +123,7 @@ impl Agent for A2c {
             if p.normalize_advantage && adv.len() > 1 {
                 normalize(&mut adv);
             }
-            grads.fill(0.0);
+            // `grads` is zero: the optimiser leaves it so.
             // The rollout's own forward passes are the loss's (the parameters have not changed);
             // the gradient goes through the steps' samples, not the bootstrap one after them.
             let used = passes.slots[..rollout.len()].iter().max().map_or(0, |s| s + 1);
@@ -150,8 +150,9 @@ impl Agent for A2c {
                 d_values[slot] += d_v;
             }
             self.policy.backward_batch(&passes.evals, &d_logits, &d_values, &mut grads, &mut scratch);
-            clip_grad_norm(&mut grads, p.max_grad_norm);
-            self.optim.update(&mut self.policy.params, &grads);
+            let scale = clip_scale(&grads, p.max_grad_norm);
+            // Leaves the gradient zero for the next update.
+            self.optim.update(&mut self.policy.params, &mut grads, scale);
             self.updates += 1;
         }
     }

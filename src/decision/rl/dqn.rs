@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::decision::rl::buffers::{Distinct, ReplayBuffer};
 use crate::decision::rl::nn::{Activation, BatchBackprop, BatchTrace, Init, Mlp, Trace};
-use crate::decision::rl::optim::{Adam, clip_grad_norm};
+use crate::decision::rl::optim::{Adam, clip_scale};
 use crate::decision::rl::policies::argmax;
 use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, linear_schedule};
 
@@ -121,7 +121,7 @@ impl Dqn {
 
     /// One gradient step on a minibatch (SB3's `DQN.train` with `gradient_steps = 1`).
     fn train_step(&mut self, p: &DqnParams, rng: &mut ChaCha8Rng, s: &mut Scratch) {
-        s.grads.clear();
+        // Zero: the optimiser leaves it so after every step.
         s.grads.resize(self.params.len(), 0.0);
         let n = self.buffer.len();
         let batch = p.batch_size as f32;
@@ -144,8 +144,9 @@ impl Dqn {
             s.d_out[slot * n_out + action] += x.clamp(-1.0, 1.0) / batch;
         }
         self.q.backward_batch(&self.params, &s.batch, &s.d_out, &mut s.grads, &mut s.back);
-        clip_grad_norm(&mut s.grads, p.max_grad_norm);
-        self.optim.update(&mut self.params, &s.grads);
+        let scale = clip_scale(&s.grads, p.max_grad_norm);
+        // Leaves the gradient zero for the next step.
+        self.optim.update(&mut self.params, &mut s.grads, scale);
         self.updates += 1;
     }
 }

@@ -46,8 +46,11 @@ impl Adam {
         Adam { lr, beta1: 0.9, beta2: 0.999, eps, step: 0, m: vec![0.0; n], v: vec![0.0; n] }
     }
 
-    /// `p -= lr / (1 − β1^t) · m / (√v / √(1 − β2^t) + ε)`.
-    pub fn update(&mut self, params: &mut [f32], grads: &[f32]) {
+    /// `p -= lr / (1 − β1^t) · m / (√v / √(1 − β2^t) + ε)` for the gradient `scale · grads`
+    /// (the clipping coefficient of [`clip_scale`], applied here instead of in a pass of its own).
+    /// Consumes the gradient: `grads` is left zero for the next backward pass, which saves the
+    /// separate pass that would clear it.
+    pub fn update(&mut self, params: &mut [f32], grads: &mut [f32], scale: f32) {
         self.step += 1;
         let t = self.step as i32;
         let k = AdamStep {
@@ -62,10 +65,12 @@ impl Adam {
         #[cfg(target_arch = "x86_64")]
         if crate::decision::rl::nn::has_avx2() {
             // SAFETY: AVX2 and FMA were detected at run time.
-            done = unsafe { avx::adam(&k, &mut params[..n], &grads[..n], &mut self.m[..n], &mut self.v[..n]) };
+            done =
+                unsafe { avx::adam(&k, scale, &mut params[..n], &mut grads[..n], &mut self.m[..n], &mut self.v[..n]) };
         }
         for i in done..n {
-            k.apply(&mut params[i], grads[i], &mut self.m[i], &mut self.v[i]);
+            k.apply(&mut params[i], grads[i] * scale, &mut self.m[i], &mut self.v[i]);
+            grads[i] = 0.0;
         }
     }
 }
@@ -84,20 +89,24 @@ impl RmsProp {
         RmsProp { lr, alpha, eps, square_avg: vec![0.0; n] }
     }
 
-    /// `v = α·v + (1 − α)·g²; p -= lr · g / (√v + ε)`. A zero gradient (the one-hot rows of states
-    /// not in the batch) only decays `v`: `α·v + 0` and `p − 0` are exactly what the full update
-    /// computes, so those elements skip the rest.
-    pub fn update(&mut self, params: &mut [f32], grads: &[f32]) {
+    /// `v = α·v + (1 − α)·g²; p -= lr · g / (√v + ε)` for `g = scale · grads` (as [`Adam::update`],
+    /// which see; `grads` is left zero). A zero gradient (the one-hot rows of states not in the
+    /// batch) only decays `v`: `α·v + 0` and `p − 0` are exactly what the full update computes, so
+    /// those elements skip the rest.
+    pub fn update(&mut self, params: &mut [f32], grads: &mut [f32], scale: f32) {
         let (lr, a, eps) = (self.lr, self.alpha, self.eps);
         let n = params.len().min(grads.len()).min(self.square_avg.len());
         let mut done = 0;
         #[cfg(target_arch = "x86_64")]
         if crate::decision::rl::nn::has_avx2() {
             // SAFETY: AVX2 and FMA were detected at run time.
-            done = unsafe { avx::rmsprop(lr, a, eps, &mut params[..n], &grads[..n], &mut self.square_avg[..n]) };
+            done = unsafe {
+                avx::rmsprop(lr, a, eps, scale, &mut params[..n], &mut grads[..n], &mut self.square_avg[..n])
+            };
         }
         for i in done..n {
-            let (g, v) = (grads[i], &mut self.square_avg[i]);
+            let (g, v) = (grads[i] * scale, &mut self.square_avg[i]);
+            grads[i] = 0.0;
             *v = a.mul_add(*v, (1.0 - a) * g * g);
             if g != 0.0 {
                 params[i] -= (lr * g) / (v.sqrt() + eps);
@@ -116,8 +125,9 @@ mod avx {
     use super::AdamStep;
 
     #[target_feature(enable = "avx2,fma")]
-    pub fn adam(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) -> usize {
+    pub fn adam(k: &AdamStep, scale: f32, p: &mut [f32], g: &mut [f32], m: &mut [f32], v: &mut [f32]) -> usize {
         let chunks = p.len() / 8;
+        let scale = _mm256_set1_ps(scale);
         let (b1, b2) = (_mm256_set1_ps(k.b1), _mm256_set1_ps(k.b2));
         let (c1, c2) = (_mm256_set1_ps(1.0 - k.b1), _mm256_set1_ps(1.0 - k.b2));
         let (eps, step, inv) = (_mm256_set1_ps(k.eps), _mm256_set1_ps(k.step_size), _mm256_set1_ps(k.inv_bc2_sqrt));
@@ -125,7 +135,8 @@ mod avx {
             let i = c * 8;
             // SAFETY: i + 8 ≤ p.len(), and the caller passes slices of equal length.
             unsafe {
-                let gv = _mm256_loadu_ps(g.as_ptr().add(i));
+                let gv = _mm256_mul_ps(_mm256_loadu_ps(g.as_ptr().add(i)), scale);
+                _mm256_storeu_ps(g.as_mut_ptr().add(i), _mm256_setzero_ps());
                 let mv = _mm256_fmadd_ps(b1, _mm256_loadu_ps(m.as_ptr().add(i)), _mm256_mul_ps(c1, gv));
                 let vv =
                     _mm256_fmadd_ps(b2, _mm256_loadu_ps(v.as_ptr().add(i)), _mm256_mul_ps(_mm256_mul_ps(c2, gv), gv));
@@ -141,15 +152,17 @@ mod avx {
     }
 
     #[target_feature(enable = "avx2,fma")]
-    pub fn rmsprop(lr: f32, alpha: f32, eps: f32, p: &mut [f32], g: &[f32], v: &mut [f32]) -> usize {
+    pub fn rmsprop(lr: f32, alpha: f32, eps: f32, scale: f32, p: &mut [f32], g: &mut [f32], v: &mut [f32]) -> usize {
         let chunks = p.len() / 8;
+        let scale = _mm256_set1_ps(scale);
         let (a, c) = (_mm256_set1_ps(alpha), _mm256_set1_ps(1.0 - alpha));
         let (lr, eps) = (_mm256_set1_ps(lr), _mm256_set1_ps(eps));
         for k in 0..chunks {
             let i = k * 8;
             // SAFETY: i + 8 ≤ p.len(), and the caller passes slices of equal length.
             unsafe {
-                let gv = _mm256_loadu_ps(g.as_ptr().add(i));
+                let gv = _mm256_mul_ps(_mm256_loadu_ps(g.as_ptr().add(i)), scale);
+                _mm256_storeu_ps(g.as_mut_ptr().add(i), _mm256_setzero_ps());
                 let vv =
                     _mm256_fmadd_ps(a, _mm256_loadu_ps(v.as_ptr().add(i)), _mm256_mul_ps(_mm256_mul_ps(c, gv), gv));
                 _mm256_storeu_ps(v.as_mut_ptr().add(i), vv);
@@ -166,17 +179,13 @@ mod avx {
     }
 }
 
-/// `torch.nn.utils.clip_grad_norm_` over all gradients at once: scales them by
-/// `max_norm / (‖g‖ + 1e-6)` when that is below 1. Returns the norm before clipping.
-pub fn clip_grad_norm(grads: &mut [f32], max_norm: f32) -> f32 {
+/// `torch.nn.utils.clip_grad_norm_` over all gradients at once: the factor `max_norm / (‖g‖ +
+/// 1e-6)` when that is below 1, else 1. The optimisers' `update` multiplies the gradients by it as
+/// it reads them, which gives the bits of scaling them first.
+pub fn clip_scale(grads: &[f32], max_norm: f32) -> f32 {
     let norm = crate::decision::rl::nn::sum_of_squares(grads).sqrt();
     let coef = max_norm / (norm + 1e-6);
-    if coef < 1.0 {
-        for g in grads.iter_mut() {
-            *g *= coef;
-        }
-    }
-    norm
+    if coef < 1.0 { coef } else { 1.0 }
 }
 
 #[cfg(test)]
@@ -194,8 +203,8 @@ mod tests {
         let (mut m, mut v, mut sq) = (vec![0f32; 37], vec![0f32; 37], vec![0f32; 37]);
         let (mut ea, mut er) = (start.clone(), start);
         for t in 1..=3 {
-            adam.update(&mut pa, &grads);
-            rms.update(&mut pr, &grads);
+            adam.update(&mut pa, &mut grads.clone(), 1.0);
+            rms.update(&mut pr, &mut grads.clone(), 1.0);
             let k = AdamStep {
                 b1: 0.9,
                 b2: 0.999,
@@ -225,12 +234,12 @@ mod tests {
         // Step 1: m = 0.1·g, v = 0.001·g², m̂ = g, v̂ = g² → Δ = lr · g / (|g| + ε) ≈ lr · sign(g).
         let mut opt = Adam::new(2, 0.1, 1e-8);
         let mut p = [1.0f32, -2.0];
-        opt.update(&mut p, &[0.5, -4.0]);
+        opt.update(&mut p, &mut [0.5, -4.0], 1.0);
         assert!((p[0] - 0.9).abs() < 1e-6 && (p[1] + 1.9).abs() < 1e-6, "{p:?}");
         // Step 2 with g = 0.5 again on param 0: m = 0.09·0.5·… by hand:
         // m = 0.9·0.05 + 0.1·0.5 = 0.095; v = 0.999·0.00025 + 0.001·0.25 = 0.00049975
         // m̂ = 0.095 / 0.19 = 0.5; √v̂ = √(0.00049975 / 0.001999) = 0.5 → Δ = 0.1
-        opt.update(&mut p, &[0.5, 0.0]);
+        opt.update(&mut p, &mut [0.5, 0.0], 1.0);
         assert!((p[0] - 0.8).abs() < 1e-5, "{p:?}");
         assert_eq!(opt.step, 2);
     }
@@ -240,17 +249,17 @@ mod tests {
         // v = 0.01·g² = 0.04 for g = 2; Δ = lr · 2 / (0.2 + 1e-5)
         let mut opt = RmsProp::new(1, 7e-4, 0.99, 1e-5);
         let mut p = [0.0f32];
-        opt.update(&mut p, &[2.0]);
+        opt.update(&mut p, &mut [2.0], 1.0);
         let expected = -7e-4 * 2.0 / (0.2 + 1e-5);
         assert!((p[0] - expected).abs() < 1e-8, "{} vs {expected}", p[0]);
         assert!((opt.square_avg[0] - 0.04).abs() < 1e-7);
         // A zero gradient only decays the average.
-        opt.update(&mut p, &[0.0]);
+        opt.update(&mut p, &mut [0.0], 1.0);
         let mut chunked = RmsProp::new(8, 7e-4, 0.99, 1e-5);
         let mut q = [1.0f32; 8];
-        chunked.update(&mut q, &[2.0; 8]);
+        chunked.update(&mut q, &mut [2.0; 8], 1.0);
         let before = q;
-        chunked.update(&mut q, &[0.0; 8]);
+        chunked.update(&mut q, &mut [0.0; 8], 1.0);
         assert_eq!(q, before);
         assert!((chunked.square_avg[0] - 0.0396).abs() < 1e-7);
         assert!((p[0] - expected).abs() < 1e-8);
@@ -259,10 +268,33 @@ mod tests {
 
     #[test]
     fn clipping_scales_the_global_norm() {
-        let mut g = [3.0f32, 4.0];
-        assert_eq!(clip_grad_norm(&mut g, 10.0), 5.0);
-        assert_eq!(g, [3.0, 4.0]);
-        clip_grad_norm(&mut g, 0.5);
-        assert!((g[0] - 0.3).abs() < 1e-6 && (g[1] - 0.4).abs() < 1e-6);
+        assert_eq!(clip_scale(&[3.0, 4.0], 10.0), 1.0);
+        let coef = clip_scale(&[3.0, 4.0], 0.5);
+        assert!((coef - 0.1).abs() < 1e-6, "{coef}");
+    }
+
+    /// The scale applied as the optimisers read the gradient gives the bits of scaling it first,
+    /// and the gradient is left zero, tails included.
+    #[test]
+    fn the_update_scales_and_consumes_the_gradient() {
+        let grads: Vec<f32> = (0..21).map(|i| (i as f32 * 0.53).sin()).collect();
+        let coef = clip_scale(&grads, 0.3);
+        assert!(coef < 1.0);
+        let scaled: Vec<f32> = grads.iter().map(|g| g * coef).collect();
+        let bits = |xs: &[f32]| xs.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let (mut adam_a, mut adam_b) = (Adam::new(21, 1e-3, 1e-8), Adam::new(21, 1e-3, 1e-8));
+        let (mut rms_a, mut rms_b) = (RmsProp::new(21, 7e-4, 0.99, 1e-5), RmsProp::new(21, 7e-4, 0.99, 1e-5));
+        let (mut pa, mut pb, mut ra, mut rb) = (vec![1f32; 21], vec![1f32; 21], vec![1f32; 21], vec![1f32; 21]);
+        let mut g = grads.clone();
+        adam_a.update(&mut pa, &mut g, coef);
+        assert!(g.iter().all(|&x| x.to_bits() == 0), "Adam leaves the gradient zero");
+        adam_b.update(&mut pb, &mut scaled.clone(), 1.0);
+        assert_eq!(bits(&pa), bits(&pb));
+        let mut g = grads.clone();
+        rms_a.update(&mut ra, &mut g, coef);
+        assert!(g.iter().all(|&x| x.to_bits() == 0), "RMSprop leaves the gradient zero");
+        rms_b.update(&mut rb, &mut scaled.clone(), 1.0);
+        assert_eq!(bits(&ra), bits(&rb));
+        assert_ne!(bits(&pa), bits(&[1f32; 21]));
     }
 }

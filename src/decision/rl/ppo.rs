@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::decision::rl::a2c::{LossTerm, actor_critic_gradient, normalize};
 use crate::decision::rl::buffers::Distinct;
 use crate::decision::rl::nn::BatchBackprop;
-use crate::decision::rl::optim::{Adam, clip_grad_norm};
+use crate::decision::rl::optim::{Adam, clip_scale};
 use crate::decision::rl::policies::{ActorCritic, Cursor, EvalBatch, RolloutPasses};
 use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, sample_categorical, softmax};
 
@@ -112,7 +112,7 @@ impl Agent for Ppo {
                     if p.normalize_advantage && adv.len() > 1 {
                         normalize(&mut adv);
                     }
-                    grads.fill(0.0);
+                    // `grads` is zero: the optimiser leaves it so.
                     distinct.clear();
                     slots.clear();
                     slots.extend(batch.iter().map(|&i| distinct.insert(rollout.obs[i]).0));
@@ -145,8 +145,9 @@ impl Agent for Ppo {
                         d_values[slot] += d_v;
                     }
                     self.policy.backward_batch(&evals, &d_logits, &d_values, &mut grads, &mut scratch);
-                    clip_grad_norm(&mut grads, p.max_grad_norm);
-                    self.optim.update(&mut self.policy.params, &grads);
+                    let scale = clip_scale(&grads, p.max_grad_norm);
+                    // Leaves the gradient zero for the next minibatch.
+                    self.optim.update(&mut self.policy.params, &mut grads, scale);
                     self.updates += 1;
                 }
             }
