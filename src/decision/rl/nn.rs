@@ -400,31 +400,60 @@ mod avx {
         }
     }
 
-    /// The fixed-order sums of eight registers' lanes at once (as [`reduce`] each): the sums of
-    /// `x[0], x[2], x[4], x[6]`, then of `x[1], x[3], x[5], x[7]`. Each is
-    /// `((a0 + a4) + (a1 + a5)) + ((a2 + a6) + (a3 + a7))`: halves added first, then pairs
+    /// The fixed-order sums of four registers' lanes at once (as [`reduce`] each), in lanes 0–3.
+    /// Each is `((a0 + a4) + (a1 + a5)) + ((a2 + a6) + (a3 + a7))`: halves added first, then pairs
     /// gathered by shuffles and added (Zen's `vperm2f128` and `vhaddps` are slow).
     #[inline(always)]
-    fn reduce8(x: [__m256; 8]) -> (__m128, __m128) {
+    fn reduce4(x: [__m256; 4]) -> __m128 {
         // SAFETY: register-only AVX operations, on functions compiled with AVX2 enabled.
         unsafe {
             // [a0 + a4, a1 + a5, a2 + a6, a3 + a7] of each register.
             let h = x.map(|v| _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v)));
-            // [p, q] of two registers side by side: p = (a0 + a4) + (a1 + a5), q = (a2 + a6) + (a3 + a7).
-            let pq = |u: __m128, v: __m128| {
+            // Lane pairs side by side, added: [p, q] of two registers, then p + q of four, where
+            // p = (a0 + a4) + (a1 + a5) and q = (a2 + a6) + (a3 + a7).
+            let pairs = |u: __m128, v: __m128| {
                 _mm_add_ps(_mm_shuffle_ps::<0b10_00_10_00>(u, v), _mm_shuffle_ps::<0b11_01_11_01>(u, v))
             };
-            // p + q of four registers.
-            let total = |a: __m128, b: __m128| {
-                _mm_add_ps(_mm_shuffle_ps::<0b10_00_10_00>(a, b), _mm_shuffle_ps::<0b11_01_11_01>(a, b))
-            };
-            (total(pq(h[0], h[2]), pq(h[4], h[6])), total(pq(h[1], h[3]), pq(h[5], h[7])))
+            pairs(pairs(h[0], h[1]), pairs(h[2], h[3]))
         }
     }
 
-    /// [`super::dots`] in blocks of 4 rows × 2 samples (6 loads feed 8 FMAs), the 8 sums reduced
-    /// together by [`reduce8`]; leftovers one dot at a time. Each dot is computed exactly as
-    /// [`dot`].
+    /// One block of [`dots`]: rows `j..j + 4` of `w` against samples `b..b + S` of `d`, 4 + S
+    /// loads feeding 4·S FMAs.
+    ///
+    /// # Safety
+    /// AVX2/FMA present; the rows, samples and outputs inside the bounds [`dots`] checks.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn dots_block<const S: usize>(
+        out: *mut f32,
+        os: usize,
+        w: *const f32,
+        d: *const f32,
+        j: usize,
+        b: usize,
+        stride: usize,
+    ) {
+        unsafe {
+            let mut acc = [[_mm256_setzero_ps(); 4]; S];
+            for c in 0..stride / 8 {
+                let dv: [__m256; S] = std::array::from_fn(|s| _mm256_loadu_ps(d.add((b + s) * stride + c * 8)));
+                for jj in 0..4 {
+                    let wv = _mm256_loadu_ps(w.add((j + jj) * stride + c * 8));
+                    for (a, dv) in acc.iter_mut().zip(&dv) {
+                        a[jj] = _mm256_fmadd_ps(wv, *dv, a[jj]);
+                    }
+                }
+            }
+            for (s, a) in acc.iter().enumerate() {
+                _mm_storeu_ps(out.add((b + s) * os + j), reduce4(*a));
+            }
+        }
+    }
+
+    /// [`super::dots`] in blocks of 4 rows × 3 samples (7 loads feed 12 FMAs, and 12 independent
+    /// chains hide the FMA latency), the sums reduced four at a time by [`reduce4`]; rows left over
+    /// one dot at a time. Each dot is computed exactly as [`dot`].
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
@@ -435,35 +464,26 @@ mod avx {
         assert!(stride.is_multiple_of(8), "rows of whole 8-lane chunks");
         assert!(w.len() >= n_rows * stride && d.len() >= batch * stride);
         assert!(os >= n_rows && out.len() >= (batch - 1) * os + n_rows);
-        let chunks = stride / 8;
-        let (wp, dp) = (w.as_ptr(), d.as_ptr());
-        let (rows4, pairs) = (n_rows / 4 * 4, batch / 2 * 2);
-        for b in (0..pairs).step_by(2) {
+        let (op, wp, dp) = (out.as_mut_ptr(), w.as_ptr(), d.as_ptr());
+        let rows4 = n_rows / 4 * 4;
+        let mut b = 0;
+        while b < batch {
+            let s = (batch - b).min(3);
             for j in (0..rows4).step_by(4) {
-                let mut acc = [_mm256_setzero_ps(); 8];
-                for c in 0..chunks {
-                    // SAFETY: rows j..j+4 ≤ n_rows, samples b, b+1 < batch, c·8 + 8 ≤ stride.
-                    unsafe {
-                        let d0 = _mm256_loadu_ps(dp.add(b * stride + c * 8));
-                        let d1 = _mm256_loadu_ps(dp.add((b + 1) * stride + c * 8));
-                        for jj in 0..4 {
-                            let wv = _mm256_loadu_ps(wp.add((j + jj) * stride + c * 8));
-                            acc[2 * jj] = _mm256_fmadd_ps(wv, d0, acc[2 * jj]);
-                            acc[2 * jj + 1] = _mm256_fmadd_ps(wv, d1, acc[2 * jj + 1]);
-                        }
+                // SAFETY: rows j..j+4 ≤ n_rows, samples b..b+s ≤ batch, outputs inside `out`: the
+                // bounds checked above; AVX2/FMA are enabled on this function.
+                unsafe {
+                    match s {
+                        3 => dots_block::<3>(op, os, wp, dp, j, b, stride),
+                        2 => dots_block::<2>(op, os, wp, dp, j, b, stride),
+                        _ => dots_block::<1>(op, os, wp, dp, j, b, stride),
                     }
                 }
-                let (even, odd) = reduce8(acc);
-                // SAFETY: j + 4 ≤ n_rows ≤ os, and b + 1 < batch: inside the bounds checked above.
-                unsafe {
-                    _mm_storeu_ps(out.as_mut_ptr().add(b * os + j), even);
-                    _mm_storeu_ps(out.as_mut_ptr().add((b + 1) * os + j), odd);
-                }
             }
+            b += s;
         }
         for b in 0..batch {
-            let first = if b < pairs { rows4 } else { 0 };
-            for j in first..n_rows {
+            for j in rows4..n_rows {
                 out[b * os + j] = dot(&w[j * stride..(j + 1) * stride], &d[b * stride..(b + 1) * stride]);
             }
         }
