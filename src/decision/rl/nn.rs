@@ -523,28 +523,40 @@ mod avx {
             // SAFETY: c·8 + 8 ≤ xs.len().
             let x = unsafe { _mm256_loadu_ps(xs.as_ptr().add(c * 8)) };
             let a = _mm256_min_ps(_mm256_andnot_ps(sign, x), _mm256_set1_ps(TANH_CLAMP));
-            let z = _mm256_mul_ps(a, a);
-            let mut p = _mm256_set1_ps(TANH_TAYLOR[6]);
-            for &k in TANH_TAYLOR[..6].iter().rev() {
-                p = _mm256_fmadd_ps(p, z, _mm256_set1_ps(k));
-            }
-            let small = _mm256_fmadd_ps(_mm256_mul_ps(a, z), p, a);
-            // exp(2a)
-            let y = _mm256_mul_ps(_mm256_set1_ps(2.0), a);
-            let round = _mm256_set1_ps(ROUND);
-            let k =
-                _mm256_sub_ps(_mm256_add_ps(_mm256_mul_ps(y, _mm256_set1_ps(std::f32::consts::LOG2_E)), round), round);
-            let nk = _mm256_xor_ps(k, sign);
-            let r = _mm256_fmadd_ps(nk, _mm256_set1_ps(LN2_LO), _mm256_fmadd_ps(nk, _mm256_set1_ps(LN2_HI), y));
-            let mut e = _mm256_set1_ps(EXP_TAYLOR[0]);
-            for &t in &EXP_TAYLOR[1..] {
-                e = _mm256_fmadd_ps(e, r, _mm256_set1_ps(t));
-            }
-            let pow = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(k), _mm256_set1_epi32(127)), 23);
-            e = _mm256_mul_ps(e, _mm256_castsi256_ps(pow));
-            let one = _mm256_set1_ps(1.0);
-            let large = _mm256_sub_ps(one, _mm256_div_ps(_mm256_set1_ps(2.0), _mm256_add_ps(e, one)));
-            let t = _mm256_blendv_ps(large, small, _mm256_cmp_ps::<_CMP_LT_OQ>(a, _mm256_set1_ps(0.5)));
+            let small = || {
+                let z = _mm256_mul_ps(a, a);
+                let mut p = _mm256_set1_ps(TANH_TAYLOR[6]);
+                for &k in TANH_TAYLOR[..6].iter().rev() {
+                    p = _mm256_fmadd_ps(p, z, _mm256_set1_ps(k));
+                }
+                _mm256_fmadd_ps(_mm256_mul_ps(a, z), p, a)
+            };
+            let large = || {
+                // exp(2a)
+                let y = _mm256_mul_ps(_mm256_set1_ps(2.0), a);
+                let round = _mm256_set1_ps(ROUND);
+                let k = _mm256_sub_ps(
+                    _mm256_add_ps(_mm256_mul_ps(y, _mm256_set1_ps(std::f32::consts::LOG2_E)), round),
+                    round,
+                );
+                let nk = _mm256_xor_ps(k, sign);
+                let r = _mm256_fmadd_ps(nk, _mm256_set1_ps(LN2_LO), _mm256_fmadd_ps(nk, _mm256_set1_ps(LN2_HI), y));
+                let mut e = _mm256_set1_ps(EXP_TAYLOR[0]);
+                for &t in &EXP_TAYLOR[1..] {
+                    e = _mm256_fmadd_ps(e, r, _mm256_set1_ps(t));
+                }
+                let pow = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(k), _mm256_set1_epi32(127)), 23);
+                e = _mm256_mul_ps(e, _mm256_castsi256_ps(pow));
+                let one = _mm256_set1_ps(1.0);
+                _mm256_sub_ps(one, _mm256_div_ps(_mm256_set1_ps(2.0), _mm256_add_ps(e, one)))
+            };
+            // Lanes below 0.5 take the polynomial: a chunk all on one side skips the other branch.
+            let below = _mm256_cmp_ps::<_CMP_LT_OQ>(a, _mm256_set1_ps(0.5));
+            let t = match _mm256_movemask_ps(below) {
+                0 => large(),
+                0xff => small(),
+                _ => _mm256_blendv_ps(large(), small(), below),
+            };
             let out = _mm256_or_ps(t, _mm256_and_ps(sign, x));
             // SAFETY: as above.
             unsafe { _mm256_storeu_ps(xs.as_mut_ptr().add(c * 8), out) };
@@ -1319,7 +1331,7 @@ mod tests {
         let mut random = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect() };
         let bits = |xs: &[f32]| xs.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         // Shapes with every leftover: rows and columns not multiples of the register blocks.
-        for (rows, inner, stride) in [(7usize, 13usize, 24usize), (4, 64, 64), (1, 5, 8), (9, 3, 16)] {
+        for (rows, inner, stride) in [(7usize, 13usize, 24usize), (4, 64, 64), (1, 5, 8), (9, 3, 16), (5, 8, 16)] {
             let (a, b, c0) = (random(rows * inner), random(inner * stride), random(rows * stride));
             let mut want = c0.clone();
             for r in 0..rows {
