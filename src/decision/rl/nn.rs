@@ -131,16 +131,31 @@ fn dot_rows(out: &mut [f32], weights: &[f32], stride: usize, rows: &[u32], d: &[
     }
 }
 
-/// `c[r] += Σ_t a(r, t) · b[t]` for the rows `r < rows` of `c` and `t < inner` of `b` (rows of
-/// `stride` floats), with `a(r, t) = a[r·ars + t·ats]`: each element sums its `inner` products in
-/// increasing `t`, one fused multiply-add each, as repeated [`axpy`] would. A product with a zero
-/// coefficient adds ±0, which leaves every sum that starts from +0 or a non-zero value as it is,
-/// so this dense form gives the bits of [`accumulate_rows`] over the non-zero coefficients only.
+/// `c[r] = start[r] + Σ_t a(r, t) · b[t]` for the rows `r < rows` of `c` and `t < inner` of `b`
+/// (rows of `stride` floats), with `a(r, t) = a[r·ars + t·ats]` and `start[r]` the row `bias` if
+/// there is one (the forward pass), else `c[r]` itself (`+=`, the weight gradients): each element
+/// sums its `inner` products in increasing `t`, one fused multiply-add each, as repeated [`axpy`]
+/// would. A product with a zero coefficient adds ±0, which leaves every sum that starts from +0 or
+/// a non-zero value as it is, so this dense form gives the bits of [`accumulate_rows`] over the
+/// non-zero coefficients only.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn gemm_acc(c: &mut [f32], a: &[f32], ars: usize, ats: usize, b: &[f32], rows: usize, inner: usize, stride: usize) {
+fn gemm_acc(
+    c: &mut [f32],
+    bias: Option<&[f32]>,
+    a: &[f32],
+    ars: usize,
+    ats: usize,
+    b: &[f32],
+    rows: usize,
+    inner: usize,
+    stride: usize,
+) {
     for r in 0..rows {
         let cr = &mut c[r * stride..(r + 1) * stride];
+        if let Some(bias) = bias {
+            cr.copy_from_slice(&bias[..stride]);
+        }
         for t in 0..inner {
             axpy(cr, a[r * ars + t * ats], &b[t * stride..(t + 1) * stride]);
         }
@@ -307,8 +322,9 @@ mod avx {
         }
     }
 
-    /// One block of [`gemm_acc`]: `R` rows of `c` × `C` 8-lane chunks from `col`, kept in
-    /// registers over the whole sum, so each loaded chunk of `b` feeds `R` FMAs.
+    /// One block of [`gemm_acc`]: `R` rows of `c` × `C` 8-lane chunks, kept in registers over the
+    /// whole sum, so each loaded chunk of `b` feeds `R` FMAs. The sums start from `init`, rows
+    /// `init_stride` apart (0: the same bias row for all).
     ///
     /// # Safety
     /// AVX2/FMA present; `c`, `a` and `b` valid for every element the loops touch (checked by
@@ -317,6 +333,8 @@ mod avx {
     #[allow(clippy::too_many_arguments)]
     unsafe fn gemm_block<const R: usize, const C: usize>(
         c: *mut f32,
+        init: *const f32,
+        init_stride: usize,
         a: *const f32,
         ars: usize,
         ats: usize,
@@ -328,7 +346,7 @@ mod avx {
             let mut acc = [[_mm256_setzero_ps(); C]; R];
             for (r, row) in acc.iter_mut().enumerate() {
                 for (k, x) in row.iter_mut().enumerate() {
-                    *x = _mm256_loadu_ps(c.add(r * stride + k * 8));
+                    *x = _mm256_loadu_ps(init.add(r * init_stride + k * 8));
                 }
             }
             for t in 0..inner {
@@ -357,6 +375,7 @@ mod avx {
     #[allow(clippy::too_many_arguments)]
     pub fn gemm_acc(
         c: &mut [f32],
+        bias: Option<&[f32]>,
         a: &[f32],
         ars: usize,
         ats: usize,
@@ -365,14 +384,19 @@ mod avx {
         inner: usize,
         stride: usize,
     ) {
-        if rows == 0 || inner == 0 {
+        if rows == 0 {
             return;
         }
         assert!(stride.is_multiple_of(8), "rows of whole 8-lane chunks");
         assert!(c.len() >= rows * stride && b.len() >= inner * stride);
-        assert!(a.len() > (rows - 1) * ars + (inner - 1) * ats);
+        assert!(inner == 0 || a.len() > (rows - 1) * ars + (inner - 1) * ats);
+        assert!(bias.is_none_or(|bias| bias.len() >= stride));
         let chunks = stride / 8;
         let (cp, ap, bp) = (c.as_mut_ptr(), a.as_ptr(), b.as_ptr());
+        let (ip, is) = match bias {
+            Some(bias) => (bias.as_ptr(), 0),
+            None => (cp.cast_const(), stride),
+        };
         let mut r = 0;
         while r < rows {
             let n = (rows - r).min(4);
@@ -383,15 +407,16 @@ mod avx {
                 // above; AVX2/FMA are enabled on this function.
                 unsafe {
                     let (c0, a0, b0) = (cp.add(r * stride + k * 8), ap.add(r * ars), bp.add(k * 8));
+                    let i0 = ip.add(r * is + k * 8);
                     match (n, w) {
-                        (4, 2) => gemm_block::<4, 2>(c0, a0, ars, ats, b0, inner, stride),
-                        (4, _) => gemm_block::<4, 1>(c0, a0, ars, ats, b0, inner, stride),
-                        (3, 2) => gemm_block::<3, 2>(c0, a0, ars, ats, b0, inner, stride),
-                        (3, _) => gemm_block::<3, 1>(c0, a0, ars, ats, b0, inner, stride),
-                        (2, 2) => gemm_block::<2, 2>(c0, a0, ars, ats, b0, inner, stride),
-                        (2, _) => gemm_block::<2, 1>(c0, a0, ars, ats, b0, inner, stride),
-                        (_, 2) => gemm_block::<1, 2>(c0, a0, ars, ats, b0, inner, stride),
-                        _ => gemm_block::<1, 1>(c0, a0, ars, ats, b0, inner, stride),
+                        (4, 2) => gemm_block::<4, 2>(c0, i0, is, a0, ars, ats, b0, inner, stride),
+                        (4, _) => gemm_block::<4, 1>(c0, i0, is, a0, ars, ats, b0, inner, stride),
+                        (3, 2) => gemm_block::<3, 2>(c0, i0, is, a0, ars, ats, b0, inner, stride),
+                        (3, _) => gemm_block::<3, 1>(c0, i0, is, a0, ars, ats, b0, inner, stride),
+                        (2, 2) => gemm_block::<2, 2>(c0, i0, is, a0, ars, ats, b0, inner, stride),
+                        (2, _) => gemm_block::<2, 1>(c0, i0, is, a0, ars, ats, b0, inner, stride),
+                        (_, 2) => gemm_block::<1, 2>(c0, i0, is, a0, ars, ats, b0, inner, stride),
+                        _ => gemm_block::<1, 1>(c0, i0, is, a0, ars, ats, b0, inner, stride),
                     }
                 }
                 k += w;
@@ -1043,8 +1068,8 @@ impl Mlp {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn forward_batch_avx2(&self, params: &[f32], obs: &[usize], trace: &mut BatchTrace) {
-        self.forward_batch_with(params, obs, trace, |c, a, ars, ats, b, rows, inner, stride| {
-            avx::gemm_acc(c, a, ars, ats, b, rows, inner, stride)
+        self.forward_batch_with(params, obs, trace, |c, bias, a, ars, ats, b, rows, inner, stride| {
+            avx::gemm_acc(c, bias, a, ars, ats, b, rows, inner, stride)
         })
     }
 
@@ -1054,7 +1079,7 @@ impl Mlp {
         params: &[f32],
         obs: &[usize],
         trace: &mut BatchTrace,
-        gemm: impl Fn(&mut [f32], &[f32], usize, usize, &[f32], usize, usize, usize),
+        gemm: impl Fn(&mut [f32], Option<&[f32]>, &[f32], usize, usize, &[f32], usize, usize, usize),
     ) {
         let batch = obs.len();
         trace.obs.clear();
@@ -1065,19 +1090,17 @@ impl Mlp {
             let (done, rest) = trace.acts.split_at_mut(l);
             let out = &mut rest[0];
             let stride = layer.stride;
-            out.clear();
-            for _ in 0..batch {
-                out.extend_from_slice(&params[layer.biases()]);
-            }
-            let weights = &params[layer.weights()];
+            // Every element is written below (no clearing pass).
+            out.resize(batch * stride, 0.0);
+            let (weights, bias) = (&params[layer.weights()], &params[layer.biases()]);
             if l == 0 {
                 for (row, &o) in out.chunks_exact_mut(stride).zip(obs) {
-                    for (x, w) in row.iter_mut().zip(&weights[o * stride..(o + 1) * stride]) {
-                        *x += w;
+                    for ((x, b), w) in row.iter_mut().zip(bias).zip(&weights[o * stride..(o + 1) * stride]) {
+                        *x = b + w;
                     }
                 }
             } else {
-                gemm(out, &done[l - 1], layer.inputs, 1, weights, batch, layer.inputs, stride);
+                gemm(out, Some(bias), &done[l - 1], layer.inputs, 1, weights, batch, layer.inputs, stride);
             }
             if l < last {
                 self.activation.apply_all(out);
@@ -1124,7 +1147,7 @@ impl Mlp {
             grads,
             scratch,
             |y, a, x| avx::axpy(y, a, x),
-            |c, a, ars, ats, b, rows, inner, stride| avx::gemm_acc(c, a, ars, ats, b, rows, inner, stride),
+            |c, bias, a, ars, ats, b, rows, inner, stride| avx::gemm_acc(c, bias, a, ars, ats, b, rows, inner, stride),
             |out, os, w, n_rows, d, batch, stride| avx::dots(out, os, w, n_rows, d, batch, stride),
         )
     }
@@ -1139,7 +1162,7 @@ impl Mlp {
         grads: &mut [f32],
         scratch: &mut BatchBackprop,
         axpy: impl Fn(&mut [f32], f32, &[f32]),
-        gemm: impl Fn(&mut [f32], &[f32], usize, usize, &[f32], usize, usize, usize),
+        gemm: impl Fn(&mut [f32], Option<&[f32]>, &[f32], usize, usize, &[f32], usize, usize, usize),
         dots: impl Fn(&mut [f32], usize, &[f32], usize, &[f32], usize, usize),
     ) {
         let n_out = self.n_out();
@@ -1199,7 +1222,7 @@ impl Mlp {
             // Only inputs that are not zero pass a delta down (`delta_below` skips the others).
             self.activation.through_nonzero(below_l, input);
             // ∂W[j] += Σ_b input_b[j] · delta_b: rows j of the weights, coefficients down the batch.
-            gemm(&mut grads[layer.weights()], input, 1, inputs, delta, inputs, batch, stride);
+            gemm(&mut grads[layer.weights()], None, input, 1, inputs, delta, inputs, batch, stride);
             std::mem::swap(&mut delta, &mut below);
         }
     }
@@ -1342,7 +1365,7 @@ mod tests {
                 }
             }
             let mut portable = c0.clone();
-            gemm_acc(&mut portable, &a, inner, 1, &b, rows, inner, stride);
+            gemm_acc(&mut portable, None, &a, inner, 1, &b, rows, inner, stride);
             assert_eq!(bits(&portable), bits(&want), "gemm {rows}×{inner}×{stride}");
             // The transposed coefficients (the weight-gradient form) give the same.
             let mut a_t = vec![0f32; rows * inner];
@@ -1352,13 +1375,27 @@ mod tests {
                 }
             }
             let mut transposed = c0.clone();
-            gemm_acc(&mut transposed, &a_t, 1, rows, &b, rows, inner, stride);
+            gemm_acc(&mut transposed, None, &a_t, 1, rows, &b, rows, inner, stride);
             assert_eq!(bits(&transposed), bits(&want));
+            // Starting every row from one bias row instead of from `c`.
+            let bias = random(stride);
+            let mut from_bias = vec![f32::NAN; rows * stride];
+            gemm_acc(&mut from_bias, Some(&bias), &a, inner, 1, &b, rows, inner, stride);
+            let mut want_bias = bias.repeat(rows);
+            gemm_acc(&mut want_bias, None, &a, inner, 1, &b, rows, inner, stride);
+            assert_eq!(bits(&from_bias), bits(&want_bias), "gemm from a bias row");
+            #[cfg(target_arch = "x86_64")]
+            if has_avx2() {
+                let mut fast = vec![f32::NAN; rows * stride];
+                // SAFETY: AVX2 and FMA were detected at run time.
+                unsafe { avx::gemm_acc(&mut fast, Some(&bias), &a, inner, 1, &b, rows, inner, stride) };
+                assert_eq!(bits(&fast), bits(&want_bias), "AVX2 gemm from a bias row");
+            }
             #[cfg(target_arch = "x86_64")]
             if has_avx2() {
                 let mut fast = c0.clone();
                 // SAFETY: AVX2 and FMA were detected at run time.
-                unsafe { avx::gemm_acc(&mut fast, &a_t, 1, rows, &b, rows, inner, stride) };
+                unsafe { avx::gemm_acc(&mut fast, None, &a_t, 1, rows, &b, rows, inner, stride) };
                 assert_eq!(bits(&fast), bits(&want), "AVX2 gemm {rows}×{inner}×{stride}");
             }
             // Dots: rows of `b` against rows of `c0`, into rows of `os`.
