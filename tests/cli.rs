@@ -286,7 +286,12 @@ fn bench_train_reports_median_and_max_per_mission() {
     let line = String::from_utf8_lossy(&out.stdout).to_string();
     assert!(line.starts_with("2bit: re-training per mission median "), "{line}");
     assert!(line.contains("over 3 missions") && line.contains("(81 points, one core)"), "{line}");
-    let seconds: Vec<f64> = line.split_whitespace().filter_map(|w| w.parse::<f64>().ok()).collect();
+    // The learned state's digest: 16 hex digits, the same on every run of a deterministic method.
+    let (figures, digest) = line.trim_end().split_once("; state digest ").expect("a state digest");
+    assert!(digest.len() == 16 && digest.chars().all(|c| c.is_ascii_hexdigit()), "{line}");
+    let again = agent(&["bench", "train", "--method", "2bit", "--missions", "3"]);
+    assert!(String::from_utf8_lossy(&again.stdout).trim_end().ends_with(digest));
+    let seconds: Vec<f64> = figures.split_whitespace().filter_map(|w| w.parse::<f64>().ok()).collect();
     // median, max (s), missions, decide() median, max (µs)
     assert_eq!(seconds.len(), 5, "{line}");
     assert_eq!(seconds[2], 3.0);
