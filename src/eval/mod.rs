@@ -133,12 +133,8 @@ impl Experiment {
                 }
             }
         }
-        let (flown, reused) =
-            runner::run_all(&self.route, self.flight, &jobs, self.threads, self.resume).map_err(EvalError::Run)?;
-        if self.resume {
-            let dir = saved.map_or_else(String::new, |d| format!(" from {}", d.display()));
-            eprintln!("resuming: {reused} of {} runs reused{dir}, {} flown", jobs.len(), jobs.len() - reused);
-        }
+        let resume = if self.resume { saved } else { None };
+        let flown = runner::run_all(&self.route, self.flight, &jobs, self.threads, resume).map_err(EvalError::Run)?;
         let mut out: Vec<Vec<Vec<Vec<MissionOutcome>>>> =
             inputs.events.iter().map(|runs| methods.iter().map(|_| Vec::with_capacity(runs.len())).collect()).collect();
         for (job, outcome) in jobs.iter().zip(flown) {

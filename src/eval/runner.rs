@@ -7,8 +7,10 @@
 //! flight model, plan, events and probabilities). With `--resume` an experiment that was stopped
 //! reuses the runs whose key matches and flies only the rest.
 
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
@@ -155,25 +157,31 @@ pub fn fly(route: &Route, flight: FlightModel, job: &Job) -> Result<Vec<MissionO
     Ok(outcomes)
 }
 
-/// Runs `jobs` on `threads` threads with a progress bar on a terminal; results in job order. With
-/// `resume`, jobs whose run is saved with a matching key are not flown again; how many is the
-/// second value.
+/// Runs `jobs` on `threads` threads; results in job order. Progress goes to standard error: a bar
+/// on a terminal, otherwise (under `nohup`, a service, CI) a line at most once a minute and at the
+/// end, so a multi-hour run does not stay silent. With `resume` (the folder of the kept runs), jobs
+/// whose run is saved with a matching key are not flown again, and it says how many at the start.
 pub fn run_all(
     route: &Route,
     flight: FlightModel,
     jobs: &[Job],
     threads: usize,
-    resume: bool,
-) -> Result<(Vec<Vec<MissionOutcome>>, usize), String> {
+    resume: Option<&Path>,
+) -> Result<Vec<Vec<MissionOutcome>>, String> {
     let reused: Vec<Option<Vec<MissionOutcome>>> = jobs
         .iter()
         .map(|job| match &job.saved {
-            Some((path, key)) if resume => load_saved(path, key),
+            Some((path, key)) if resume.is_some() => load_saved(path, key),
             _ => None,
         })
         .collect();
     let count = reused.iter().flatten().count();
-    let bar = ProgressBar::new((jobs.len() - count) as u64);
+    let to_fly = jobs.len() - count;
+    if let Some(dir) = resume {
+        eprintln!("resuming: {count} of {} runs reused from {}, {to_fly} to fly", jobs.len(), dir.display());
+    }
+    let bar = ProgressBar::new(to_fly as u64);
+    let lines = Progress::new(to_fly, !std::io::stderr().is_terminal());
     bar.set_style(
         ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} runs, {eta} left")
             .unwrap_or_else(|_| ProgressStyle::default_bar())
@@ -192,17 +200,73 @@ pub fn run_all(
                     save(path, key, &missions)?;
                 }
                 bar.inc(1);
+                lines.one_more();
                 Ok(missions)
             })
             .collect()
     });
     bar.finish_and_clear();
-    Ok((results.into_iter().collect::<Result<_, _>>()?, count))
+    results.into_iter().collect()
+}
+
+/// Progress as plain lines, for a standard error that is not a terminal (where the bar draws
+/// nothing).
+struct Progress {
+    on: bool,
+    total: usize,
+    started: Instant,
+    /// Runs flown, and when the last line was written.
+    state: Mutex<(usize, Instant)>,
+}
+
+impl Progress {
+    /// How often a line is written at most.
+    const EVERY: Duration = Duration::from_secs(60);
+
+    fn new(total: usize, on: bool) -> Progress {
+        let now = Instant::now();
+        Progress { on, total, started: now, state: Mutex::new((0, now)) }
+    }
+
+    fn one_more(&self) {
+        if !self.on {
+            return;
+        }
+        let Ok(mut state) = self.state.lock() else { return };
+        state.0 += 1;
+        let (done, now) = (state.0, Instant::now());
+        if done < self.total && now.duration_since(state.1) < Self::EVERY {
+            return;
+        }
+        state.1 = now;
+        let elapsed = now.duration_since(self.started).as_secs_f64();
+        let left = elapsed / done as f64 * (self.total - done) as f64;
+        eprintln!("{}", progress_line(done, self.total, elapsed, left));
+    }
+}
+
+/// `runs: 12/480 flown (2.5 %), 0:10:03 elapsed, about 6:31:58 left`.
+fn progress_line(done: usize, total: usize, elapsed_s: f64, left_s: f64) -> String {
+    let hms = |s: f64| {
+        let s = s.round() as u64;
+        format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+    };
+    let pct = 100.0 * done as f64 / total.max(1) as f64;
+    format!("runs: {done}/{total} flown ({pct:.1} %), {} elapsed, about {} left", hms(elapsed_s), hms(left_s))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_progress_line_gives_the_count_the_share_and_the_times() {
+        assert_eq!(
+            progress_line(12, 480, 603.0, 23_518.4),
+            "runs: 12/480 flown (2.5 %), 0:10:03 elapsed, about 6:31:58 left"
+        );
+        assert_eq!(progress_line(3, 3, 59.6, 0.0), "runs: 3/3 flown (100.0 %), 0:01:00 elapsed, about 0:00:00 left");
+    }
 
     #[test]
     fn saved_missions_read_back_exactly() {
