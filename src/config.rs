@@ -155,6 +155,15 @@ impl Config {
         if let Err((field, problem)) = self.methods.bayes.validate() {
             return Err((format!("methods.bayes.{field}"), problem));
         }
+        if let Err((field, problem)) = self.methods.dqn.validate() {
+            return Err((format!("methods.dqn.{field}"), problem));
+        }
+        if let Err((field, problem)) = self.methods.a2c.validate() {
+            return Err((format!("methods.a2c.{field}"), problem));
+        }
+        if let Err((field, problem)) = self.methods.ppo.validate() {
+            return Err((format!("methods.ppo.{field}"), problem));
+        }
         // The speeds must fit the cruise speed only for the methods that fly them: lowering the
         // cruise speed must not break a configuration that never goes slowly.
         let slow_method = decision::SLOW_METHODS.contains(&self.agent.method.as_str());
@@ -193,6 +202,19 @@ mod tests {
         assert!(err("[agent]\nmethod = \"magic\"\n").contains("agent.method: unknown method \"magic\""));
         assert!(err("[sim]\nevent_prob = 1.5\n").contains("sim.event_prob: 1.5 is not a probability"));
         assert!(err("[methods.perceptron]\nhistory = 0\n").contains("methods.perceptron.history"));
+        // The RL agents: counts that would divide by zero or never end, rates, layers.
+        assert_eq!(err("[methods.dqn]\ntrain_freq = 0\n"), "staygo.toml: methods.dqn.train_freq: 0 must be at least 1");
+        assert_eq!(err("[methods.a2c]\nn_steps = 0\n"), "staygo.toml: methods.a2c.n_steps: 0 must be at least 1");
+        assert_eq!(err("[methods.ppo]\nbatch_size = 0\n"), "staygo.toml: methods.ppo.batch_size: 0 must be at least 1");
+        assert_eq!(
+            err("[methods.ppo]\nlearning_rate = -0.1\n"),
+            "staygo.toml: methods.ppo.learning_rate: -0.1 must be a positive number"
+        );
+        assert_eq!(err("[methods.dqn]\ngamma = 1.5\n"), "staygo.toml: methods.dqn.gamma: 1.5 must be in [0, 1]");
+        assert_eq!(
+            err("[methods.a2c]\nnet_arch = []\n"),
+            "staygo.toml: methods.a2c.net_arch: [] must be 1 or more hidden layers of 1..=1024 units"
+        );
         assert_eq!(
             err("[methods.bayes]\nglobal_share = 1.0\n"),
             "staygo.toml: methods.bayes.global_share: 1 must be in [0, 1)"

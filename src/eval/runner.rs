@@ -7,7 +7,7 @@
 //! flight model, plan, events and probabilities). With `--resume` an experiment that was stopped
 //! reuses the runs whose key matches and flies only the rest.
 
-use std::io::IsTerminal;
+use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -178,7 +178,8 @@ pub fn run_all(
     let count = reused.iter().flatten().count();
     let to_fly = jobs.len() - count;
     if let Some(dir) = resume {
-        eprintln!("resuming: {count} of {} runs reused from {}, {to_fly} to fly", jobs.len(), dir.display());
+        let line = format!("resuming: {count} of {} runs reused from {}, {to_fly} to fly", jobs.len(), dir.display());
+        let _ = writeln!(std::io::stderr().lock(), "{line}");
     }
     let bar = ProgressBar::new(to_fly as u64);
     let lines = Progress::new(to_fly, !std::io::stderr().is_terminal());
@@ -241,7 +242,8 @@ impl Progress {
         state.1 = now;
         let elapsed = now.duration_since(self.started).as_secs_f64();
         let left = elapsed / done as f64 * (self.total - done) as f64;
-        eprintln!("{}", progress_line(done, self.total, elapsed, left));
+        // A full disk or a closed pipe must not stop the experiment: the line is only news.
+        let _ = writeln!(std::io::stderr().lock(), "{}", progress_line(done, self.total, elapsed, left));
     }
 }
 

@@ -51,6 +51,23 @@ impl Default for A2cParams {
     }
 }
 
+impl A2cParams {
+    /// Checks values serde cannot; `Err` is `(key, problem)`.
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+        use crate::decision::rl::check::*;
+        positive("learning_rate", self.learning_rate)?;
+        at_least_one("n_steps", self.n_steps as u64)?;
+        unit("gamma", f64::from(self.gamma))?;
+        unit("gae_lambda", f64::from(self.gae_lambda))?;
+        non_negative("ent_coef", self.ent_coef)?;
+        non_negative("vf_coef", self.vf_coef)?;
+        positive("max_grad_norm", self.max_grad_norm)?;
+        positive("rms_prop_eps", self.rms_prop_eps)?;
+        unit("alpha", f64::from(self.alpha))?;
+        net_arch(&self.net_arch)
+    }
+}
+
 impl Common for A2cParams {
     fn mode(&self) -> Mode {
         self.mode
@@ -105,7 +122,7 @@ impl Agent for A2c {
     type Params = A2cParams;
 
     fn new(n_obs: usize, p: &A2cParams, rng: &mut ChaCha8Rng) -> A2c {
-        let policy = ActorCritic::new(n_obs, &p.net_arch, 2, rng);
+        let policy = ActorCritic::new(n_obs, &p.net_arch, rng);
         A2c { optim: RmsProp::new(policy.len(), p.learning_rate, p.alpha, p.rms_prop_eps), policy, updates: 0 }
     }
 
@@ -125,10 +142,13 @@ impl Agent for A2c {
             }
             // `grads` is zero: the optimiser leaves it so.
             // The rollout's own forward passes are the loss's (the parameters have not changed);
-            // the gradient goes through the steps' samples, not the bootstrap one after them.
+            // the gradient goes through the steps' samples, not the bootstrap one after them. Steps
+            // at the same point share one sample (their output gradients summed: the same gradient,
+            // rounded differently from one pass per step). That needs a plan of at most `n_steps`
+            // points; the study's 81 never repeat within a rollout.
             let used = passes.slots[..rollout.len()].iter().max().map_or(0, |s| s + 1);
             d_logits.clear();
-            d_logits.resize(used * 2, 0.0);
+            d_logits.resize(used * N_ACTIONS, 0.0);
             d_values.clear();
             d_values.resize(used, 0.0);
             let n = rollout.len() as f32;
@@ -144,7 +164,7 @@ impl Agent for A2c {
                     n,
                 };
                 let (d_l, d_v) = actor_critic_gradient(&softmax(passes.evals.logits(slot)), &term);
-                for (d, g) in d_logits[slot * 2..slot * 2 + 2].iter_mut().zip(&d_l) {
+                for (d, g) in d_logits[slot * N_ACTIONS..(slot + 1) * N_ACTIONS].iter_mut().zip(&d_l) {
                     *d += g;
                 }
                 d_values[slot] += d_v;

@@ -64,6 +64,25 @@ impl Default for DqnParams {
     }
 }
 
+impl DqnParams {
+    /// Checks values serde cannot; `Err` is `(key, problem)`.
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+        use crate::decision::rl::check::*;
+        positive("learning_rate", self.learning_rate)?;
+        unit("gamma", f64::from(self.gamma))?;
+        at_least_one("buffer_size", self.buffer_size as u64)?;
+        at_least_one("batch_size", self.batch_size as u64)?;
+        at_least_one("train_freq", self.train_freq)?;
+        at_least_one("target_update_interval", self.target_update_interval)?;
+        unit("exploration_fraction", self.exploration_fraction)?;
+        unit("exploration_initial_eps", self.exploration_initial_eps)?;
+        unit("exploration_final_eps", self.exploration_final_eps)?;
+        positive("max_grad_norm", self.max_grad_norm)?;
+        positive("adam_eps", self.adam_eps)?;
+        net_arch(&self.net_arch)
+    }
+}
+
 impl Common for DqnParams {
     fn mode(&self) -> Mode {
         self.mode

@@ -255,6 +255,40 @@ pub fn softmax(logits: &[f32]) -> Distribution {
     (log_probs.map(f32::exp), log_probs)
 }
 
+/// The checks of the agents' hyper-parameters that serde cannot make (each agent's `validate`);
+/// `Err` is `(key, problem)`, as the other methods' parameters.
+pub(crate) mod check {
+    type Checked = Result<(), (&'static str, String)>;
+
+    /// A finite number above zero (rates, norms, ε).
+    pub fn positive(key: &'static str, x: f32) -> Checked {
+        if x.is_finite() && x > 0.0 { Ok(()) } else { Err((key, format!("{x} must be a positive number"))) }
+    }
+
+    /// A finite number, zero or more (loss coefficients).
+    pub fn non_negative(key: &'static str, x: f32) -> Checked {
+        if x.is_finite() && x >= 0.0 { Ok(()) } else { Err((key, format!("{x} must be a number, 0 or more"))) }
+    }
+
+    /// A number in [0, 1] (discounts, λ, ε-greedy rates, fractions).
+    pub fn unit(key: &'static str, x: f64) -> Checked {
+        if (0.0..=1.0).contains(&x) { Ok(()) } else { Err((key, format!("{x} must be in [0, 1]"))) }
+    }
+
+    /// A count of at least one (batch sizes, steps, epochs: zero would divide by zero or never end).
+    pub fn at_least_one(key: &'static str, n: u64) -> Checked {
+        if n >= 1 { Ok(()) } else { Err((key, "0 must be at least 1".to_string())) }
+    }
+
+    /// Hidden layers: at least one, each of 1..=1024 units.
+    pub fn net_arch(net: &[usize]) -> Checked {
+        if net.is_empty() || net.iter().any(|&w| !(1..=1024).contains(&w)) {
+            return Err(("net_arch", format!("{net:?} must be 1 or more hidden layers of 1..=1024 units")));
+        }
+        Ok(())
+    }
+}
+
 /// Linear interpolation from `start` to `end` over the first `fraction` of training
 /// (SB3's `get_linear_fn`), as a function of the progress remaining (1 → 0).
 pub fn linear_schedule(start: f64, end: f64, fraction: f64, progress_remaining: f64) -> f64 {

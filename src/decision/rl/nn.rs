@@ -5,8 +5,12 @@
 //! owned by the caller, so one optimiser and one global gradient clip can span several networks
 //! (A2C/PPO's actor and critic). The first layer takes a one-hot observation, so its forward pass is
 //! a row lookup and its gradient touches one row. Weights are stored input-major (row `j` holds the
-//! weights from input `j` to every output), so the forward pass is a sum of AXPYs over the inputs
-//! that are not zero (ReLU makes many zero), and the backward pass a dot product per input.
+//! weights from input `j` to every output). One sample at a time ([`Mlp::forward`], for acting),
+//! the forward pass is a sum of AXPYs over the inputs that are not zero (ReLU makes many zero), and
+//! the backward pass a dot product per input. A minibatch ([`Mlp::forward_batch`],
+//! [`Mlp::backward_batch`]) goes through each layer as register-blocked matrix products over every
+//! input, zeros included, with each sum in the same order: for finite values the same bits as one
+//! sample at a time.
 //!
 //! Arithmetic has a fixed order (8-lane partial sums for dot products) and uses fused multiply-add
 //! everywhere (one rounding, by the hardware where it has FMA, by `libm` otherwise), so results are
@@ -136,8 +140,8 @@ fn dot_rows(out: &mut [f32], weights: &[f32], stride: usize, rows: &[u32], d: &[
 /// there is one (the forward pass), else `c[r]` itself (`+=`, the weight gradients): each element
 /// sums its `inner` products in increasing `t`, one fused multiply-add each, as repeated [`axpy`]
 /// would. A product with a zero coefficient adds ±0, which leaves every sum that starts from +0 or
-/// a non-zero value as it is, so this dense form gives the bits of [`accumulate_rows`] over the
-/// non-zero coefficients only.
+/// a non-zero value as it is, so for finite rows of `b` this dense form gives the bits of
+/// [`accumulate_rows`] over the non-zero coefficients only (0 · ∞ would be NaN here).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn gemm_acc(
@@ -384,13 +388,19 @@ mod avx {
         inner: usize,
         stride: usize,
     ) {
-        if rows == 0 {
-            return;
-        }
         assert!(stride.is_multiple_of(8), "rows of whole 8-lane chunks");
         assert!(c.len() >= rows * stride && b.len() >= inner * stride);
-        assert!(inner == 0 || a.len() > (rows - 1) * ars + (inner - 1) * ats);
         assert!(bias.is_none_or(|bias| bias.len() >= stride));
+        if rows == 0 || inner == 0 {
+            // An empty sum: the bias, or `c` as it is (no pointer into an empty `a` or `b`).
+            if let Some(bias) = bias {
+                for r in 0..rows {
+                    c[r * stride..(r + 1) * stride].copy_from_slice(&bias[..stride]);
+                }
+            }
+            return;
+        }
+        assert!(a.len() > (rows - 1) * ars + (inner - 1) * ats);
         let chunks = stride / 8;
         let (cp, ap, bp) = (c.as_mut_ptr(), a.as_ptr(), b.as_ptr());
         let (ip, is) = match bias {
@@ -1168,6 +1178,9 @@ impl Mlp {
         let n_out = self.n_out();
         let batch = d_outs.len() / n_out.max(1);
         assert!(batch <= trace.len(), "{batch} output gradients for {} forward passes", trace.len());
+        if batch == 0 {
+            return;
+        }
         let widest = self.layers.iter().map(|l| l.inputs.max(l.stride)).max().unwrap_or(0);
         let s = scratch;
         for v in [&mut s.deltas, &mut s.below] {
@@ -1345,6 +1358,10 @@ mod tests {
                 net.backward(&params, t, &d_outs[b * 2..b * 2 + 2], &mut reference, &mut scratch);
             }
             assert_eq!(bits(&first), bits(&reference), "{activation:?}, 4 of 9");
+            // No output gradients: nothing to add.
+            let mut none = vec![0f32; net.end()];
+            net.backward_batch(&params, &batch, &[], &mut none, &mut BatchBackprop::default());
+            assert!(none.iter().all(|g| g.to_bits() == 0));
         }
     }
 
@@ -1397,6 +1414,19 @@ mod tests {
                 // SAFETY: AVX2 and FMA were detected at run time.
                 unsafe { avx::gemm_acc(&mut fast, None, &a_t, 1, rows, &b, rows, inner, stride) };
                 assert_eq!(bits(&fast), bits(&want), "AVX2 gemm {rows}×{inner}×{stride}");
+            }
+            // An empty sum: the bias rows, or `c` untouched, from empty coefficients and rows.
+            let mut empty = c0.clone();
+            gemm_acc(&mut empty, Some(&bias), &[], inner, 1, &[], rows, 0, stride);
+            assert_eq!(bits(&empty), bits(&bias.repeat(rows)));
+            #[cfg(target_arch = "x86_64")]
+            if has_avx2() {
+                let mut fast = c0.clone();
+                // SAFETY: AVX2 and FMA were detected at run time.
+                unsafe { avx::gemm_acc(&mut fast, None, &[], 1, rows, &[], rows, 0, stride) };
+                assert_eq!(bits(&fast), bits(&c0));
+                unsafe { avx::gemm_acc(&mut fast, Some(&bias), &[], 1, rows, &[], rows, 0, stride) };
+                assert_eq!(bits(&fast), bits(&bias.repeat(rows)));
             }
             // Dots: rows of `b` against rows of `c0`, into rows of `os`.
             let (n_rows, batch, os) = (inner, rows, inner + 3);

@@ -62,8 +62,8 @@ pub struct RolloutPasses {
 }
 
 impl ActorCritic {
-    pub fn new(n_obs: usize, hidden: &[usize], n_actions: usize, rng: &mut ChaCha8Rng) -> ActorCritic {
-        let actor = Mlp::new(n_obs, hidden, n_actions, Activation::Tanh, 0);
+    pub fn new(n_obs: usize, hidden: &[usize], rng: &mut ChaCha8Rng) -> ActorCritic {
+        let actor = Mlp::new(n_obs, hidden, N_ACTIONS, Activation::Tanh, 0);
         let critic = Mlp::new(n_obs, hidden, 1, Activation::Tanh, actor.end());
         let mut params = vec![0f32; critic.end()];
         let sqrt2 = 2f64.sqrt();

@@ -11,7 +11,7 @@ use crate::decision::rl::buffers::Distinct;
 use crate::decision::rl::nn::BatchBackprop;
 use crate::decision::rl::optim::{Adam, clip_scale};
 use crate::decision::rl::policies::{ActorCritic, Cursor, EvalBatch, RolloutPasses};
-use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, sample_categorical, softmax};
+use crate::decision::rl::{Agent, Common, Mode, N_ACTIONS, OutcomeEnv, sample_categorical, softmax};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -57,6 +57,25 @@ impl Default for PpoParams {
     }
 }
 
+impl PpoParams {
+    /// Checks values serde cannot; `Err` is `(key, problem)`.
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+        use crate::decision::rl::check::*;
+        positive("learning_rate", self.learning_rate)?;
+        at_least_one("n_steps", self.n_steps as u64)?;
+        at_least_one("batch_size", self.batch_size as u64)?;
+        at_least_one("n_epochs", self.n_epochs as u64)?;
+        unit("gamma", f64::from(self.gamma))?;
+        unit("gae_lambda", f64::from(self.gae_lambda))?;
+        positive("clip_range", self.clip_range)?;
+        non_negative("ent_coef", self.ent_coef)?;
+        non_negative("vf_coef", self.vf_coef)?;
+        positive("max_grad_norm", self.max_grad_norm)?;
+        positive("adam_eps", self.adam_eps)?;
+        net_arch(&self.net_arch)
+    }
+}
+
 impl Common for PpoParams {
     fn mode(&self) -> Mode {
         self.mode
@@ -85,7 +104,7 @@ impl Agent for Ppo {
     type Params = PpoParams;
 
     fn new(n_obs: usize, p: &PpoParams, rng: &mut ChaCha8Rng) -> Ppo {
-        let policy = ActorCritic::new(n_obs, &p.net_arch, 2, rng);
+        let policy = ActorCritic::new(n_obs, &p.net_arch, rng);
         Ppo { optim: Adam::new(policy.len(), p.learning_rate, p.adam_eps), policy, updates: 0 }
     }
 
@@ -118,7 +137,7 @@ impl Agent for Ppo {
                     slots.extend(batch.iter().map(|&i| distinct.insert(rollout.obs[i]).0));
                     self.policy.evaluate_batch(&distinct.obs, &mut evals);
                     d_logits.clear();
-                    d_logits.resize(distinct.len() * 2, 0.0);
+                    d_logits.resize(distinct.len() * N_ACTIONS, 0.0);
                     d_values.clear();
                     d_values.resize(distinct.len(), 0.0);
                     let n = batch.len() as f32;
@@ -139,7 +158,7 @@ impl Agent for Ppo {
                             n,
                         };
                         let (d_l, d_v) = actor_critic_gradient(&dist, &term);
-                        for (d, g) in d_logits[slot * 2..slot * 2 + 2].iter_mut().zip(&d_l) {
+                        for (d, g) in d_logits[slot * N_ACTIONS..(slot + 1) * N_ACTIONS].iter_mut().zip(&d_l) {
                             *d += g;
                         }
                         d_values[slot] += d_v;
