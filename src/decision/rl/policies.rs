@@ -165,3 +165,47 @@ pub fn argmax(xs: &[f32]) -> usize {
     }
     best
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    /// The rollout built from one batched pass per distinct observation is the rollout of one
+    /// forward pass per step, even when the walk wraps and points repeat within it.
+    #[test]
+    fn a_rollout_from_distinct_passes_is_the_step_by_step_rollout() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let policy = ActorCritic::new(3, &[16, 16], &mut rng);
+        let env = OutcomeEnv::new(&[Some(true), Some(false), None], &[10.0; 3], &[13.0; 3]);
+        let (n_steps, gamma, lambda) = (7, 0.99, 0.95);
+        let (mut cursor, mut passes) = (Cursor { obs: 1, episode_start: false }, RolloutPasses::default());
+        let batched =
+            policy.collect(&env, &mut cursor, n_steps, &mut passes, gamma, lambda, &mut ChaCha8Rng::seed_from_u64(9));
+        assert_eq!(passes.distinct.len(), 3, "7 steps over 3 points evaluate each point once");
+        // One forward pass per step, with the same random draws.
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let (mut obs, mut start, mut done) = (1, false, false);
+        let mut by_step = Rollout::default();
+        let (mut actor, mut critic) = (Trace::default(), Trace::default());
+        for _ in 0..n_steps {
+            policy.actor.forward(&policy.params, obs, &mut actor);
+            policy.critic.forward(&policy.params, obs, &mut critic);
+            let (probs, log_probs) = softmax(actor.output());
+            let action = sample_categorical(&probs, &mut rng);
+            let (reward, next, d) = env.step(obs, action);
+            by_step.push(obs, action, reward, start, critic.output()[0], log_probs[action]);
+            (obs, start, done) = (next, d, d);
+        }
+        policy.critic.forward(&policy.params, obs, &mut critic);
+        by_step.compute_returns_and_advantage(critic.output()[0], done, gamma, lambda);
+        assert_eq!(batched.obs, [1, 2, 0, 1, 2, 0, 1]);
+        assert_eq!(batched.obs, by_step.obs);
+        assert_eq!(batched.actions, by_step.actions);
+        let bits = |xs: &[f32]| xs.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&batched.values), bits(&by_step.values));
+        assert_eq!(bits(&batched.log_probs), bits(&by_step.log_probs));
+        assert_eq!(bits(&batched.returns), bits(&by_step.returns));
+        assert_eq!((cursor.obs, cursor.episode_start), (obs, start));
+    }
+}
