@@ -42,23 +42,23 @@ struct Cli {
     /// Drop this fraction of packets, each way.
     #[arg(long)]
     drop: Option<f64>,
-    /// Answer a command with a failure: CMD:RESULT[:COUNT], e.g. MAV_CMD_NAV_TAKEOFF:DENIED.
-    #[arg(long, value_parser = Faults::parse_deny)]
+    /// Answer a command with a failure (COUNT times, default once), e.g. MAV_CMD_NAV_TAKEOFF:DENIED.
+    #[arg(long, value_name = "CMD:RESULT[:COUNT]", value_parser = Faults::parse_deny)]
     deny: Vec<mock::faults::Denial>,
-    /// Go silent: AT:DURATION, simulated seconds after first arming.
-    #[arg(long, value_parser = Faults::parse_heartbeat_stop)]
+    /// Go silent at AT for DURATION, simulated seconds after first arming.
+    #[arg(long, value_name = "AT:DURATION", value_parser = Faults::parse_heartbeat_stop)]
     heartbeat_stop: Vec<mock::faults::HeartbeatStop>,
-    /// Switch mode as a pilot would: AT:MODE, simulated seconds after first arming.
-    #[arg(long, value_parser = Faults::parse_mode_change)]
+    /// Switch to MODE as a pilot would, AT simulated seconds after first arming.
+    #[arg(long, value_name = "AT:MODE", value_parser = Faults::parse_mode_change)]
     mode_change: Vec<mock::faults::ModeChange>,
-    /// Never answer this command: MAV_CMD_…
-    #[arg(long, value_parser = Faults::parse_ignore)]
+    /// Never answer this command.
+    #[arg(long, value_name = "MAV_CMD_…", value_parser = Faults::parse_ignore)]
     ignore: Vec<mock::faults::Ignore>,
     /// Disarm by itself (a motor failure) at AT simulated seconds after first arming.
-    #[arg(long, value_parser = Faults::parse_at)]
+    #[arg(long, value_name = "AT", value_parser = Faults::parse_at)]
     disarm_at: Vec<mock::faults::At>,
     /// Report system status CRITICAL from AT simulated seconds after first arming.
-    #[arg(long, value_parser = Faults::parse_at)]
+    #[arg(long, value_name = "AT", value_parser = Faults::parse_at)]
     critical_at: Vec<mock::faults::At>,
     /// Send hostile traffic with every heartbeat: bad frames and messages from other systems.
     #[arg(long)]
