@@ -146,23 +146,19 @@ impl Config {
         if let Err((field, problem)) = self.payload.validate() {
             return Err((format!("payload.{field}"), problem));
         }
-        if let Err((field, problem)) = self.methods.perceptron.validate() {
-            return Err((format!("methods.perceptron.{field}"), problem));
-        }
-        if let Err((field, problem)) = self.methods.regression.validate() {
-            return Err((format!("methods.regression.{field}"), problem));
-        }
-        if let Err((field, problem)) = self.methods.bayes.validate() {
-            return Err((format!("methods.bayes.{field}"), problem));
-        }
-        if let Err((field, problem)) = self.methods.dqn.validate() {
-            return Err((format!("methods.dqn.{field}"), problem));
-        }
-        if let Err((field, problem)) = self.methods.a2c.validate() {
-            return Err((format!("methods.a2c.{field}"), problem));
-        }
-        if let Err((field, problem)) = self.methods.ppo.validate() {
-            return Err((format!("methods.ppo.{field}"), problem));
+        let m = &self.methods;
+        let methods = [
+            ("perceptron", m.perceptron.validate()),
+            ("regression", m.regression.validate()),
+            ("bayes", m.bayes.validate()),
+            ("dqn", m.dqn.validate()),
+            ("a2c", m.a2c.validate()),
+            ("ppo", m.ppo.validate()),
+        ];
+        for (method, checked) in methods {
+            if let Err((field, problem)) = checked {
+                return Err((format!("methods.{method}.{field}"), problem));
+            }
         }
         // The speeds must fit the cruise speed only for the methods that fly them: lowering the
         // cruise speed must not break a configuration that never goes slowly.
