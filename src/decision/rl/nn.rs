@@ -51,22 +51,10 @@ impl Activation {
         }
     }
 
-    /// `delta[j] *= f'(x_j)` given the outputs `ys`, for a `delta` that is zero wherever `ys` is: for
-    /// ReLU every non-zero output has derivative 1, so there is nothing to do; for tanh a dense,
-    /// vectorised loop (`0 · (1 − 0²)` leaves the zeros as they are).
-    #[inline(always)]
-    fn scale_by_derivative(self, delta: &mut [f32], ys: &[f32]) {
-        if self == Activation::Tanh {
-            for (d, &y) in delta.iter_mut().zip(ys) {
-                *d *= 1.0 - y * y;
-            }
-        }
-    }
-
-    /// `delta[j] = f'(x_j) · delta[j]` where `ys[j]` is not zero, 0 where it is: what
-    /// [`Activation::scale_by_derivative`] gives after a backward pass that skipped the zero
-    /// outputs, for deltas computed at every output. With AVX2 an AND with a comparison mask (the
-    /// compiler's own version is a masked store, very slow on AMD's cores).
+    /// `delta[j] = f'(x_j) · delta[j]` given the outputs `ys`, where `ys[j]` is not zero, and 0
+    /// where it is: a zero output passes no delta down (ReLU's derivative there is 0; for tanh
+    /// only the padding is exactly 0). With AVX2 an AND with a comparison mask (the compiler's
+    /// own version is a masked store, very slow on AMD's cores).
     #[inline(always)]
     fn through_nonzero(self, delta: &mut [f32], ys: &[f32]) {
         let mut done = 0;
@@ -981,7 +969,7 @@ impl Mlp {
         } else {
             dots(below, weights, stride, rows, d);
         }
-        self.activation.scale_by_derivative(below, input);
+        self.activation.through_nonzero(below, input);
         n
     }
 
