@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::decision::rl::nn::BatchBackprop;
 use crate::decision::rl::optim::{RmsProp, clip_scale};
 use crate::decision::rl::policies::{ActorCritic, Cursor, RolloutPasses};
-use crate::decision::rl::{Agent, Common, Distribution, Mode, N_ACTIONS, OutcomeEnv, sample_categorical, softmax};
+use crate::decision::rl::{Agent, Common, Distribution, Mode, N_ACTIONS, OutcomeEnv, sample_categorical};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -101,7 +101,7 @@ pub struct LossTerm {
 }
 
 /// The gradient of a [`LossTerm`] with respect to the logits and the value, given the policy's
-/// distribution at the sample (the [`softmax`] of its logits).
+/// distribution at the sample (the [`softmax`](crate::decision::rl::softmax) of its logits).
 pub fn actor_critic_gradient(dist: &Distribution, t: &LossTerm) -> ([f32; N_ACTIONS], f32) {
     let (probs, log_probs) = dist;
     // d log π(a) / dz = onehot(a) − π; the loss has −w·A·(that) / n.
@@ -163,7 +163,7 @@ impl Agent for A2c {
                     ent_coef: p.ent_coef,
                     n,
                 };
-                let (d_l, d_v) = actor_critic_gradient(&softmax(passes.evals.logits(slot)), &term);
+                let (d_l, d_v) = actor_critic_gradient(&passes.dists[slot], &term);
                 for (d, g) in d_logits[slot * N_ACTIONS..(slot + 1) * N_ACTIONS].iter_mut().zip(&d_l) {
                     *d += g;
                 }
@@ -196,6 +196,7 @@ pub fn normalize(x: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::decision::rl::softmax;
     use crate::decision::rl::{GO, STAY};
     use rand::SeedableRng;
 

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::decision::rl::buffers::{Distinct, Rollout};
 use crate::decision::rl::nn::{Activation, BatchBackprop, BatchTrace, Init, Mlp, Trace};
-use crate::decision::rl::{N_ACTIONS, OutcomeEnv, sample_categorical, softmax};
+use crate::decision::rl::{Distribution, N_ACTIONS, OutcomeEnv, sample_categorical, softmax};
 
 /// Where the environment stands between rollouts of one `learn` call.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -56,6 +56,8 @@ impl EvalBatch {
 pub struct RolloutPasses {
     pub distinct: Distinct,
     pub evals: EvalBatch,
+    /// The policy's distribution at each sample of `evals`.
+    pub dists: Vec<Distribution>,
     /// `slots[i]`: the sample of `evals` for step `i`; `slots[n_steps]` for the observation after
     /// the rollout (its value bootstraps the returns).
     pub slots: Vec<usize>,
@@ -127,10 +129,12 @@ impl ActorCritic {
             obs = env.next(obs);
         }
         self.evaluate_batch(&passes.distinct.obs, &mut passes.evals);
+        passes.dists.clear();
+        passes.dists.extend((0..passes.distinct.len()).map(|s| softmax(passes.evals.logits(s))));
         let mut rollout = Rollout::default();
         let mut done = false;
         for &slot in &passes.slots[..n_steps] {
-            let (probs, log_probs) = softmax(passes.evals.logits(slot));
+            let (probs, log_probs) = passes.dists[slot];
             let action = sample_categorical(&probs, rng);
             let (reward, next, d) = env.step(cursor.obs, action);
             rollout.push(cursor.obs, action, reward, cursor.episode_start, passes.evals.value(slot), log_probs[action]);
