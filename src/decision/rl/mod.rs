@@ -300,6 +300,34 @@ pub fn linear_schedule(start: f64, end: f64, fraction: f64, progress_remaining: 
 mod tests {
     use super::*;
 
+    /// FNV-1a of an agent's whole state after one short `learn` on the study's 81 points, with
+    /// outcomes mixed so every point has a reward.
+    fn trained_digest<A: Agent>(p: A::Params) -> String {
+        let outcomes: Vec<Option<bool>> = (0..81).map(|i| if i % 7 == 3 { None } else { Some(i % 3 == 0) }).collect();
+        let env =
+            OutcomeEnv::new(&outcomes, &[10.0; 81], &(0..81).map(|i| 12.0 + f64::from(i) * 0.05).collect::<Vec<_>>());
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mut agent = A::new(81, &p, &mut rng);
+        agent.learn(&env, &p, &mut rng);
+        let state = serde_json::to_string(&agent).unwrap();
+        format!("{:016x}", crate::plan::fnv1a64(state.as_bytes()))
+    }
+
+    /// The agents' arithmetic is pinned: these digests were taken before the batched kernels and
+    /// have not moved through any speed-up since (README, "Reinforcement-learning agents"). A
+    /// change here changes every RL result and makes the runs kept by `experiment --resume` stale;
+    /// update the digests only for a change meant to alter the numbers. Debug and release builds,
+    /// AVX2 and portable loops give the same.
+    #[test]
+    fn training_gives_the_pinned_bits() {
+        let dqn = dqn::DqnParams { timesteps: 2_000, target_update_interval: 500, ..Default::default() };
+        let a2c = a2c::A2cParams { timesteps: 2_000, ..Default::default() };
+        let ppo = ppo::PpoParams { timesteps: 256, n_steps: 256, ..Default::default() };
+        let digests =
+            [trained_digest::<dqn::Dqn>(dqn), trained_digest::<a2c::A2c>(a2c), trained_digest::<ppo::Ppo>(ppo)];
+        assert_eq!(digests, ["c7429575c986a891", "bb76580bdac20388", "2e5699f9e5c13343"]);
+    }
+
     #[test]
     fn rewards_follow_the_last_outcomes() {
         let env = OutcomeEnv::new(&[Some(false), Some(true), None], &[10.0; 3], &[13.2; 3]);
