@@ -133,6 +133,7 @@ impl Agent for A2c {
         let mut grads = vec![0f32; self.policy.len()];
         let mut scratch = BatchBackprop::default();
         let (mut d_logits, mut d_values) = (Vec::new(), Vec::new());
+        let (mut sorted, mut zero) = (Vec::new(), Vec::new());
         while num_timesteps < p.timesteps {
             let rollout = self.policy.collect(env, &mut cursor, p.n_steps, &mut passes, p.gamma, p.gae_lambda, rng);
             num_timesteps += p.n_steps as u64;
@@ -170,9 +171,11 @@ impl Agent for A2c {
                 d_values[slot] += d_v;
             }
             self.policy.backward_batch(&passes.evals, &d_logits, &d_values, &mut grads, &mut scratch);
-            let scale = clip_scale(&grads, p.max_grad_norm);
+            // Most of the first layers' rows have no gradient: the norm and RMSprop skip them.
+            self.policy.rows_not_in(&passes.distinct.obs[..used], &mut sorted, &mut zero);
+            let scale = clip_scale(&grads, p.max_grad_norm, &zero);
             // Leaves the gradient zero for the next update.
-            self.optim.update(&mut self.policy.params, &mut grads, scale);
+            self.optim.update(&mut self.policy.params, &mut grads, scale, &zero);
             self.updates += 1;
         }
     }

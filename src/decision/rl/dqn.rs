@@ -121,6 +121,9 @@ struct Scratch {
     d_out: Vec<f32>,
     /// `max_a Q_target(s, a)` for every state: the target only changes every 10 000 steps.
     target_max: Vec<f32>,
+    /// The gradient's rows the minibatch does not touch, and scratch for finding them.
+    zero: Vec<std::ops::Range<usize>>,
+    sorted: Vec<usize>,
 }
 
 impl Dqn {
@@ -163,7 +166,10 @@ impl Dqn {
             s.d_out[slot * n_out + action] += x.clamp(-1.0, 1.0) / batch;
         }
         self.q.backward_batch(&self.params, &s.batch, &s.d_out, &mut s.grads, &mut s.back);
-        let scale = clip_scale(&s.grads, p.max_grad_norm);
+        // The norm skips the first layer's rows of the observations not in the minibatch.
+        s.zero.clear();
+        self.q.rows_not_in(&s.distinct.obs, &mut s.sorted, &mut s.zero);
+        let scale = clip_scale(&s.grads, p.max_grad_norm, &s.zero);
         // Leaves the gradient zero for the next step.
         self.optim.update(&mut self.params, &mut s.grads, scale);
         self.updates += 1;

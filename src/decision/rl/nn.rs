@@ -587,22 +587,23 @@ mod avx {
         chunks * 8
     }
 
-    /// [`super::sum_of_squares`], lane by lane the same.
+    /// [`super::sum_of_squares_except`] over the blocks of 32 in `blocks`, lane by lane the same;
+    /// returns the four accumulators' lanes summed pairwise as the portable code does.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    pub fn sum_of_squares(xs: &[f32]) -> f32 {
-        let blocks = xs.len() / 32;
+    pub fn sum_of_squares_blocks(xs: &[f32], blocks: impl Iterator<Item = std::ops::Range<usize>>) -> f32 {
         let mut acc = [_mm256_setzero_ps(); 4];
-        for b in 0..blocks {
-            for (k, a) in acc.iter_mut().enumerate() {
-                // SAFETY: b·32 + k·8 + 8 ≤ blocks·32 ≤ xs.len().
-                let x = unsafe { _mm256_loadu_ps(xs.as_ptr().add(b * 32 + k * 8)) };
-                *a = _mm256_fmadd_ps(x, x, *a);
+        for range in blocks {
+            assert!(range.end * 32 <= xs.len());
+            for b in range {
+                for (k, a) in acc.iter_mut().enumerate() {
+                    // SAFETY: b·32 + k·8 + 8 ≤ range.end·32 ≤ xs.len(), asserted above.
+                    let x = unsafe { _mm256_loadu_ps(xs.as_ptr().add(b * 32 + k * 8)) };
+                    *a = _mm256_fmadd_ps(x, x, *a);
+                }
             }
         }
-        let lanes = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
-        let tail = xs[blocks * 32..].iter().fold(0f32, |t, x| x.mul_add(*x, t));
-        reduce(lanes) + tail
+        reduce(_mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3])))
     }
 
     /// The fixed-order sum of a register's lanes, as the portable `dot` combines its partial sums.
@@ -657,18 +658,36 @@ pub(crate) fn has_avx2() -> bool {
 
 /// `Σ x²` for the gradient norm: four 8-lane accumulators over blocks of 32 (one FMA chain would
 /// wait on its own latency), combined in a fixed order, so the same bits with or without AVX2.
+#[cfg(test)]
 pub(crate) fn sum_of_squares(xs: &[f32]) -> f32 {
+    sum_of_squares_except(xs, &[])
+}
+
+/// [`sum_of_squares`] of `xs` whose elements in the sorted, disjoint ranges `zero` are known to be
+/// zero (the gradient rows a backward pass did not touch). The blocks of 32 that lie wholly inside
+/// them are skipped: each would add `0·0 = +0` to accumulators that start at +0 and only grow, which
+/// changes no bit, so the result is the full sum's.
+pub(crate) fn sum_of_squares_except(xs: &[f32], zero: &[std::ops::Range<usize>]) -> f32 {
+    let n_blocks = xs.len() / 32;
+    let blocks = dense_blocks(n_blocks, zero);
+    let tail = xs[n_blocks * 32..].iter().fold(0f32, |t, x| x.mul_add(*x, t));
     #[cfg(target_arch = "x86_64")]
     if has_avx2() {
         // SAFETY: AVX2 and FMA were detected at run time.
-        return unsafe { avx::sum_of_squares(xs) };
+        return unsafe { avx::sum_of_squares_blocks(xs, blocks) } + tail;
     }
-    let (blocks, rest) = xs.as_chunks::<32>();
+    sum_of_squares_blocks(xs, blocks) + tail
+}
+
+/// The four accumulators of [`sum_of_squares_except`] over the blocks of 32 in `blocks`, combined.
+fn sum_of_squares_blocks(xs: &[f32], blocks: impl Iterator<Item = std::ops::Range<usize>>) -> f32 {
     let mut acc = [[0f32; 8]; 4];
-    for block in blocks {
-        for (a, lanes) in acc.iter_mut().zip(block.as_chunks::<8>().0) {
-            for l in 0..8 {
-                a[l] = lanes[l].mul_add(lanes[l], a[l]);
+    for range in blocks {
+        for block in xs[range.start * 32..range.end * 32].as_chunks::<32>().0 {
+            for (a, lanes) in acc.iter_mut().zip(block.as_chunks::<8>().0) {
+                for l in 0..8 {
+                    a[l] = lanes[l].mul_add(lanes[l], a[l]);
+                }
             }
         }
     }
@@ -676,8 +695,34 @@ pub(crate) fn sum_of_squares(xs: &[f32]) -> f32 {
     for l in 0..8 {
         lanes[l] = (acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l]);
     }
-    let tail = rest.iter().fold(0f32, |t, x| x.mul_add(*x, t));
-    ((lanes[0] + lanes[4]) + (lanes[1] + lanes[5])) + ((lanes[2] + lanes[6]) + (lanes[3] + lanes[7])) + tail
+    ((lanes[0] + lanes[4]) + (lanes[1] + lanes[5])) + ((lanes[2] + lanes[6]) + (lanes[3] + lanes[7]))
+}
+
+/// The ranges of blocks of 32 elements, out of the first `n_blocks`, not wholly inside one of the
+/// sorted, disjoint element ranges `zero`.
+fn dense_blocks(n_blocks: usize, zero: &[std::ops::Range<usize>]) -> impl Iterator<Item = std::ops::Range<usize>> {
+    let mut at = 0;
+    let mut zero = zero.iter();
+    std::iter::from_fn(move || {
+        while at < n_blocks {
+            let Some(z) = zero.next() else {
+                let dense = at..n_blocks;
+                at = n_blocks;
+                return Some(dense);
+            };
+            // The whole blocks inside `z`.
+            let (first, end) = (z.start.div_ceil(32).max(at), (z.end / 32).min(n_blocks));
+            if first >= end {
+                continue;
+            }
+            let dense = at..first;
+            at = end;
+            if !dense.is_empty() {
+                return Some(dense);
+            }
+        }
+        None
+    })
 }
 
 /// Where one layer's weights and biases are in the flat parameter vector. Rows are padded to a
@@ -1051,6 +1096,28 @@ impl Mlp {
 }
 
 impl Mlp {
+    /// Appends to `out`, in increasing order and merged where adjacent, the first layer's weight
+    /// rows of the observations not in `obs`: a backward pass over `obs` leaves their gradient as
+    /// it was (zero, between optimiser steps). `sorted` is scratch.
+    pub fn rows_not_in(&self, obs: &[usize], sorted: &mut Vec<usize>, out: &mut Vec<std::ops::Range<usize>>) {
+        let Some(first) = self.layers.first() else { return };
+        sorted.clear();
+        sorted.extend_from_slice(obs);
+        sorted.sort_unstable();
+        sorted.dedup();
+        let row = |o: usize| first.offset + o * first.stride;
+        let mut at = first.offset;
+        for &o in sorted.iter().filter(|&&o| o < first.inputs) {
+            if row(o) > at {
+                out.push(at..row(o));
+            }
+            at = row(o + 1);
+        }
+        if first.weights().end > at {
+            out.push(at..first.weights().end);
+        }
+    }
+
     /// Forward passes for a batch of observations, layer by layer, keeping the activations in
     /// `trace`: each layer is one matrix product over the whole batch, in register blocks, instead
     /// of one row-vector product per sample. Sample by sample the same bits as [`Mlp::forward`].
@@ -1359,7 +1426,19 @@ mod tests {
         let mut random = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect() };
         let bits = |xs: &[f32]| xs.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         // Shapes with every leftover: rows and columns not multiples of the register blocks.
-        for (rows, inner, stride) in [(7usize, 13usize, 24usize), (4, 64, 64), (1, 5, 8), (9, 3, 16), (5, 8, 16)] {
+        for (rows, inner, stride) in [
+            (7usize, 13usize, 24usize),
+            (4, 64, 64),
+            (1, 5, 8),
+            (9, 3, 16),
+            (5, 8, 16),
+            (6, 9, 64),
+            (5, 9, 64),
+            (1, 7, 72),
+            (3, 6, 56),
+            (7, 10, 8),
+            (13, 5, 8),
+        ] {
             let (a, b, c0) = (random(rows * inner), random(inner * stride), random(rows * stride));
             let mut want = c0.clone();
             for r in 0..rows {
@@ -1494,6 +1573,70 @@ mod tests {
             assert!(g[first.row(obs)].iter().all(|&x| x == 0.0));
         }
         assert!(g[first.row(2)].iter().any(|&x| x != 0.0));
+    }
+
+    /// The rows a batched backward pass leaves alone are exactly those `rows_not_in` names, and the
+    /// gradient norm that skips them has the full sum's bits.
+    #[test]
+    fn untouched_rows_are_the_zero_gradient_and_the_norm_skips_them() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        // Starting at 3, the rows of 8 cross the blocks of 32 at odd places.
+        let net = Mlp::new(30, &[8, 8], 2, Activation::Tanh, 3);
+        let mut params = vec![0f32; net.end()];
+        net.init(&mut params, Init::PyTorchDefault, &mut rng);
+        let obs = [17usize, 4, 5, 17, 29];
+        let mut trace = BatchTrace::default();
+        net.forward_batch(&params, &obs, &mut trace);
+        let d_outs = [0.3, -0.2, 0.1, 0.5, -0.7, 0.2, 0.4, 0.1, 0.9, -0.3];
+        let mut grads = vec![0f32; net.end()];
+        net.backward_batch(&params, &trace, &d_outs, &mut grads, &mut BatchBackprop::default());
+        // An entry already there stays: `rows_not_in` appends.
+        let (mut sorted, mut zero) = (Vec::new(), Vec::new());
+        zero.push(0..1);
+        net.rows_not_in(&obs, &mut sorted, &mut zero);
+        let row = |o| net.layers[0].row(o);
+        assert_eq!(zero, [0..1, row(0).start..row(4).start, row(6).start..row(17).start, row(18).start..row(29).start]);
+        zero.remove(0);
+        for (i, g) in grads.iter().enumerate().skip(3) {
+            if zero.iter().any(|z| z.contains(&i)) {
+                assert_eq!(g.to_bits(), 0, "element {i} is in an untouched row");
+            }
+        }
+        for o in [4, 5, 17, 29] {
+            assert!(grads[row(o)].iter().any(|&g| g != 0.0), "row {o} has a gradient");
+        }
+        assert_eq!(sum_of_squares_except(&grads, &zero).to_bits(), sum_of_squares(&grads).to_bits());
+        // No observation: the whole first layer; every observation: nothing.
+        let mut all = Vec::new();
+        net.rows_not_in(&[], &mut sorted, &mut all);
+        assert_eq!(all, [net.layers[0].weights()]);
+        all.clear();
+        net.rows_not_in(&(0..30).rev().collect::<Vec<_>>(), &mut sorted, &mut all);
+        assert!(all.is_empty());
+    }
+
+    /// Skipping the blocks of 32 wholly inside zero ranges gives the full sum's bits, in both
+    /// kernels, whatever the ranges' alignment.
+    #[test]
+    fn the_sum_of_squares_skips_whole_zero_blocks_only() {
+        let mut xs: Vec<f32> = (0..1003).map(|i| (i as f32 * 0.731).sin()).collect();
+        let zero = [5..70, 100..101, 128..400, 990..1003];
+        for z in &zero {
+            xs[z.clone()].fill(0.0);
+        }
+        let n_blocks = xs.len() / 32;
+        assert_eq!(dense_blocks(n_blocks, &zero).collect::<Vec<_>>(), [0..1, 2..4, 12..31]);
+        assert!(dense_blocks(n_blocks, &[]).eq(std::iter::once(0..31)));
+        assert_eq!(dense_blocks(n_blocks, std::slice::from_ref(&(0..1003))).count(), 0);
+        let skipping = sum_of_squares_blocks(&xs, dense_blocks(n_blocks, &zero));
+        assert_eq!(skipping.to_bits(), sum_of_squares_blocks(&xs, std::iter::once(0..n_blocks)).to_bits());
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2() {
+            // SAFETY: AVX2 and FMA were detected at run time.
+            let fast = unsafe { avx::sum_of_squares_blocks(&xs, dense_blocks(n_blocks, &zero)) };
+            assert_eq!(fast.to_bits(), skipping.to_bits());
+        }
+        assert_eq!(sum_of_squares_except(&xs, &zero).to_bits(), sum_of_squares(&xs).to_bits());
     }
 
     #[test]

@@ -7,6 +7,8 @@
 //! operation order: Adam's `√v / √(1 − β2^t) + ε` is one FMA with the reciprocal of the bias
 //! correction, one division fewer per parameter (the difference is within an ulp).
 
+use std::ops::Range;
+
 use serde::{Deserialize, Serialize};
 
 /// One Adam step's constants, the same for every parameter.
@@ -92,26 +94,52 @@ impl RmsProp {
     /// `v = α·v + (1 − α)·g²; p -= lr · g / (√v + ε)` for `g = scale · grads` (as [`Adam::update`],
     /// which see; `grads` is left zero). A zero gradient (the one-hot rows of states not in the
     /// batch) only decays `v`: `α·v + 0` and `p − 0` are exactly what the full update computes, so
-    /// those elements skip the rest.
-    pub fn update(&mut self, params: &mut [f32], grads: &mut [f32], scale: f32) {
-        let (lr, a, eps) = (self.lr, self.alpha, self.eps);
+    /// those elements skip the rest. `zero` lists ranges (sorted, disjoint) where the caller knows
+    /// the gradient is zero, such as [`Mlp::rows_not_in`](crate::decision::rl::nn::Mlp::rows_not_in):
+    /// there only `v` is read and written.
+    pub fn update(&mut self, params: &mut [f32], grads: &mut [f32], scale: f32, zero: &[Range<usize>]) {
         let n = params.len().min(grads.len()).min(self.square_avg.len());
+        let mut at = 0;
+        for z in zero.iter().chain(std::iter::once(&(n..n))) {
+            let (start, end) = (z.start.clamp(at, n), z.end.clamp(at, n));
+            self.dense(&mut params[at..start], &mut grads[at..start], at, scale);
+            debug_assert!(grads[start..end].iter().all(|g| g.to_bits() == 0), "a gradient in {z:?} is not +0");
+            decay(self.alpha, &mut self.square_avg[start..end]);
+            at = end;
+        }
+    }
+
+    /// The full update of the elements from `offset` on.
+    fn dense(&mut self, params: &mut [f32], grads: &mut [f32], offset: usize, scale: f32) {
+        let (lr, a, eps) = (self.lr, self.alpha, self.eps);
+        let v = &mut self.square_avg[offset..offset + params.len()];
         let mut done = 0;
         #[cfg(target_arch = "x86_64")]
         if crate::decision::rl::nn::has_avx2() {
             // SAFETY: AVX2 and FMA were detected at run time.
-            done = unsafe {
-                avx::rmsprop(lr, a, eps, scale, &mut params[..n], &mut grads[..n], &mut self.square_avg[..n])
-            };
+            done = unsafe { avx::rmsprop(lr, a, eps, scale, params, grads, v) };
         }
-        for i in done..n {
-            let (g, v) = (grads[i] * scale, &mut self.square_avg[i]);
+        for i in done..params.len() {
+            let (g, v) = (grads[i] * scale, &mut v[i]);
             grads[i] = 0.0;
             *v = a.mul_add(*v, (1.0 - a) * g * g);
             if g != 0.0 {
                 params[i] -= (lr * g) / (v.sqrt() + eps);
             }
         }
+    }
+}
+
+/// RMSprop's step for a gradient of +0: `fma(α, v, (1 − α)·0·0) = α·v` exactly, one rounding.
+fn decay(alpha: f32, v: &mut [f32]) {
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if crate::decision::rl::nn::has_avx2() {
+        // SAFETY: AVX2 was detected at run time.
+        done = unsafe { avx::scale(alpha, v) };
+    }
+    for x in &mut v[done..] {
+        *x *= alpha;
     }
 }
 
@@ -166,8 +194,17 @@ mod avx {
                 let vv =
                     _mm256_fmadd_ps(a, _mm256_loadu_ps(v.as_ptr().add(i)), _mm256_mul_ps(_mm256_mul_ps(c, gv), gv));
                 _mm256_storeu_ps(v.as_mut_ptr().add(i), vv);
-                let zero = _mm256_cmp_ps::<_CMP_EQ_OQ>(gv, _mm256_setzero_ps());
-                if _mm256_movemask_ps(zero) == 0xff {
+                let zero = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(gv, _mm256_setzero_ps()));
+                if zero == 0xff {
+                    continue;
+                }
+                if zero & 0xf0 == 0xf0 {
+                    // Only the lower four lanes move (a narrow output layer's padded rows): half
+                    // the square roots and divisions, which the upper lanes would not use.
+                    let (v4, g4) = (_mm256_castps256_ps128(vv), _mm256_castps256_ps128(gv));
+                    let denom = _mm_add_ps(_mm_sqrt_ps(v4), _mm256_castps256_ps128(eps));
+                    let step = _mm_div_ps(_mm_mul_ps(_mm256_castps256_ps128(lr), g4), denom);
+                    _mm_storeu_ps(p.as_mut_ptr().add(i), _mm_sub_ps(_mm_loadu_ps(p.as_ptr().add(i)), step));
                     continue;
                 }
                 let denom = _mm256_add_ps(_mm256_sqrt_ps(vv), eps);
@@ -177,13 +214,29 @@ mod avx {
         }
         chunks * 8
     }
+
+    #[target_feature(enable = "avx2")]
+    pub fn scale(a: f32, v: &mut [f32]) -> usize {
+        let chunks = v.len() / 8;
+        let a = _mm256_set1_ps(a);
+        for k in 0..chunks {
+            // SAFETY: k·8 + 8 ≤ v.len().
+            unsafe {
+                let p = v.as_mut_ptr().add(k * 8);
+                _mm256_storeu_ps(p, _mm256_mul_ps(a, _mm256_loadu_ps(p)));
+            }
+        }
+        chunks * 8
+    }
 }
 
 /// `torch.nn.utils.clip_grad_norm_` over all gradients at once: the factor `max_norm / (‖g‖ +
 /// 1e-6)` when that is below 1, else 1. The optimisers' `update` multiplies the gradients by it as
-/// it reads them, which gives the bits of scaling them first.
-pub fn clip_scale(grads: &[f32], max_norm: f32) -> f32 {
-    let norm = crate::decision::rl::nn::sum_of_squares(grads).sqrt();
+/// it reads them, which gives the bits of scaling them first. `zero`: ranges (sorted, disjoint)
+/// known to hold only zeros, which the sum skips (the same bits; see
+/// [`sum_of_squares_except`](crate::decision::rl::nn::sum_of_squares_except)).
+pub fn clip_scale(grads: &[f32], max_norm: f32, zero: &[Range<usize>]) -> f32 {
+    let norm = crate::decision::rl::nn::sum_of_squares_except(grads, zero).sqrt();
     let coef = max_norm / (norm + 1e-6);
     if coef < 1.0 { coef } else { 1.0 }
 }
@@ -192,10 +245,12 @@ pub fn clip_scale(grads: &[f32], max_norm: f32) -> f32 {
 mod tests {
     use super::*;
 
-    /// The vector loops (37 = 4 chunks + a tail of 5) give the same bits as the scalar formulas.
+    /// The vector loops (37 = 4 chunks + a tail of 5) give the same bits as the scalar formulas,
+    /// with a chunk whose upper half has no gradient (RMSprop's half-width path).
     #[test]
     fn vector_and_scalar_updates_agree_bit_for_bit() {
-        let grads: Vec<f32> = (0..37).map(|i| if i % 3 == 0 { 0.0 } else { (i as f32 * 0.37).sin() }).collect();
+        let zero = |i: usize| i.is_multiple_of(3) || (12..16).contains(&i);
+        let grads: Vec<f32> = (0..37).map(|i| if zero(i) { 0.0 } else { (i as f32 * 0.37).sin() }).collect();
         let start: Vec<f32> = (0..37).map(|i| (i as f32 * 0.11).cos()).collect();
         let mut adam = Adam::new(37, 1e-3, 1e-8);
         let mut rms = RmsProp::new(37, 7e-4, 0.99, 1e-5);
@@ -204,7 +259,7 @@ mod tests {
         let (mut ea, mut er) = (start.clone(), start);
         for t in 1..=3 {
             adam.update(&mut pa, &mut grads.clone(), 1.0);
-            rms.update(&mut pr, &mut grads.clone(), 1.0);
+            rms.update(&mut pr, &mut grads.clone(), 1.0, &[]);
             let k = AdamStep {
                 b1: 0.9,
                 b2: 0.999,
@@ -249,27 +304,55 @@ mod tests {
         // v = 0.01·g² = 0.04 for g = 2; Δ = lr · 2 / (0.2 + 1e-5)
         let mut opt = RmsProp::new(1, 7e-4, 0.99, 1e-5);
         let mut p = [0.0f32];
-        opt.update(&mut p, &mut [2.0], 1.0);
+        opt.update(&mut p, &mut [2.0], 1.0, &[]);
         let expected = -7e-4 * 2.0 / (0.2 + 1e-5);
         assert!((p[0] - expected).abs() < 1e-8, "{} vs {expected}", p[0]);
         assert!((opt.square_avg[0] - 0.04).abs() < 1e-7);
         // A zero gradient only decays the average.
-        opt.update(&mut p, &mut [0.0], 1.0);
+        opt.update(&mut p, &mut [0.0], 1.0, &[]);
         let mut chunked = RmsProp::new(8, 7e-4, 0.99, 1e-5);
         let mut q = [1.0f32; 8];
-        chunked.update(&mut q, &mut [2.0; 8], 1.0);
+        chunked.update(&mut q, &mut [2.0; 8], 1.0, &[]);
         let before = q;
-        chunked.update(&mut q, &mut [0.0; 8], 1.0);
+        chunked.update(&mut q, &mut [0.0; 8], 1.0, &[]);
         assert_eq!(q, before);
         assert!((chunked.square_avg[0] - 0.0396).abs() < 1e-7);
         assert!((p[0] - expected).abs() < 1e-8);
         assert!((opt.square_avg[0] - 0.0396).abs() < 1e-7);
     }
 
+    /// Naming the ranges of zero gradient changes no bit: there the average only decays,
+    /// subnormal averages included.
+    #[test]
+    fn rmsprop_over_known_zeros_gives_the_full_update_bits() {
+        let n = 61;
+        let zero = [3..20, 24..25, 40..61];
+        let mut grads: Vec<f32> = (0..n).map(|i| (i as f32 * 0.41).sin()).collect();
+        for z in &zero {
+            grads[z.clone()].fill(0.0);
+        }
+        let (mut a, mut b) = (RmsProp::new(n, 7e-4, 0.99, 1e-5), RmsProp::new(n, 7e-4, 0.99, 1e-5));
+        a.square_avg = (0..n).map(|i| 1e-38 * (i as f32 + 1.0) * if i % 2 == 0 { 1.0 } else { 1e6 }).collect();
+        b.square_avg = a.square_avg.clone();
+        let start = a.square_avg.clone();
+        let (mut pa, mut pb) = (vec![0.5f32; n], vec![0.5f32; n]);
+        for _ in 0..3 {
+            let (mut ga, mut gb) = (grads.clone(), grads.clone());
+            a.update(&mut pa, &mut ga, 0.7, &zero);
+            b.update(&mut pb, &mut gb, 0.7, &[]);
+            assert!(ga.iter().chain(&gb).all(|g| g.to_bits() == 0), "the gradient is consumed");
+        }
+        let bits = |xs: &[f32]| xs.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&pa), bits(&pb));
+        assert_eq!(bits(&a.square_avg), bits(&b.square_avg));
+        assert!(a.square_avg[10] < start[10] && pa[10] == 0.5, "a zero gradient decays the average only");
+        assert!(pa[21] != 0.5);
+    }
+
     #[test]
     fn clipping_scales_the_global_norm() {
-        assert_eq!(clip_scale(&[3.0, 4.0], 10.0), 1.0);
-        let coef = clip_scale(&[3.0, 4.0], 0.5);
+        assert_eq!(clip_scale(&[3.0, 4.0], 10.0, &[]), 1.0);
+        let coef = clip_scale(&[3.0, 4.0], 0.5, &[]);
         assert!((coef - 0.1).abs() < 1e-6, "{coef}");
     }
 
@@ -278,7 +361,7 @@ mod tests {
     #[test]
     fn the_update_scales_and_consumes_the_gradient() {
         let grads: Vec<f32> = (0..21).map(|i| (i as f32 * 0.53).sin()).collect();
-        let coef = clip_scale(&grads, 0.3);
+        let coef = clip_scale(&grads, 0.3, &[]);
         assert!(coef < 1.0);
         let scaled: Vec<f32> = grads.iter().map(|g| g * coef).collect();
         let bits = |xs: &[f32]| xs.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
@@ -291,9 +374,9 @@ mod tests {
         adam_b.update(&mut pb, &mut scaled.clone(), 1.0);
         assert_eq!(bits(&pa), bits(&pb));
         let mut g = grads.clone();
-        rms_a.update(&mut ra, &mut g, coef);
+        rms_a.update(&mut ra, &mut g, coef, &[]);
         assert!(g.iter().all(|&x| x.to_bits() == 0), "RMSprop leaves the gradient zero");
-        rms_b.update(&mut rb, &mut scaled.clone(), 1.0);
+        rms_b.update(&mut rb, &mut scaled.clone(), 1.0, &[]);
         assert_eq!(bits(&ra), bits(&rb));
         assert_ne!(bits(&pa), bits(&[1f32; 21]));
     }

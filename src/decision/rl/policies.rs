@@ -56,7 +56,7 @@ impl EvalBatch {
 pub struct RolloutPasses {
     pub distinct: Distinct,
     pub evals: EvalBatch,
-    /// The policy's distribution at each sample of `evals`.
+    /// The policy's distribution at each sample of `evals` that a step uses (the actor's passes).
     pub dists: Vec<Distribution>,
     /// `slots[i]`: the sample of `evals` for step `i`; `slots[n_steps]` for the observation after
     /// the rollout (its value bootstraps the returns).
@@ -103,13 +103,22 @@ impl ActorCritic {
         self.critic.backward_batch(&self.params, &evals.critic, d_values, grads, scratch);
     }
 
+    /// Sets `out` to the parameters a backward pass over `obs` leaves untouched: both networks'
+    /// first-layer rows of the other observations ([`Mlp::rows_not_in`]). `sorted` is scratch.
+    pub fn rows_not_in(&self, obs: &[usize], sorted: &mut Vec<usize>, out: &mut Vec<std::ops::Range<usize>>) {
+        out.clear();
+        self.actor.rows_not_in(obs, sorted, out);
+        self.critic.rows_not_in(obs, sorted, out);
+    }
+
     /// SB3's `collect_rollouts` for A2C and PPO: `n_steps` steps with actions sampled from the
     /// policy, then GAE(λ) with the value of the state after the last step.
     ///
     /// The walk over the points does not depend on the actions, and the parameters do not change
     /// during a rollout: the rollout's observations are known in advance, and each distinct one is
-    /// evaluated once, all in one batch (81 forward passes instead of 2 049 for PPO's rollout). The
-    /// passes are left in `passes` for A2C's gradient.
+    /// evaluated once, all in one batch (81 forward passes instead of 2 049 for PPO's rollout); the
+    /// observation after the rollout only through the critic, unless a step shares it. The passes
+    /// are left in `passes` for A2C's gradient.
     #[allow(clippy::too_many_arguments)]
     pub fn collect(
         &self,
@@ -128,9 +137,12 @@ impl ActorCritic {
             passes.slots.push(passes.distinct.insert(obs).0);
             obs = env.next(obs);
         }
-        self.evaluate_batch(&passes.distinct.obs, &mut passes.evals);
+        // The bootstrap observation, when no step shares it, needs only the critic.
+        let acting = passes.slots[..n_steps].iter().max().map_or(0, |s| s + 1);
+        self.actor.forward_batch(&self.params, &passes.distinct.obs[..acting], &mut passes.evals.actor);
+        self.critic.forward_batch(&self.params, &passes.distinct.obs, &mut passes.evals.critic);
         passes.dists.clear();
-        passes.dists.extend((0..passes.distinct.len()).map(|s| softmax(passes.evals.logits(s))));
+        passes.dists.extend((0..acting).map(|s| softmax(passes.evals.logits(s))));
         let mut rollout = Rollout::default();
         let mut done = false;
         for &slot in &passes.slots[..n_steps] {
@@ -211,5 +223,17 @@ mod tests {
         assert_eq!(bits(&batched.log_probs), bits(&by_step.log_probs));
         assert_eq!(bits(&batched.returns), bits(&by_step.returns));
         assert_eq!((cursor.obs, cursor.episode_start), (obs, start));
+    }
+
+    /// A bootstrap observation that no step shares goes through the critic only.
+    #[test]
+    fn the_observation_after_the_rollout_needs_only_the_critic() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let policy = ActorCritic::new(10, &[8, 8], &mut rng);
+        let env = OutcomeEnv::new(&[Some(false); 10], &[10.0; 10], &[13.0; 10]);
+        let (mut cursor, mut passes) = (Cursor::default(), RolloutPasses::default());
+        policy.collect(&env, &mut cursor, 5, &mut passes, 0.99, 1.0, &mut rng);
+        assert_eq!(passes.distinct.obs, [0, 1, 2, 3, 4, 5]);
+        assert_eq!((passes.evals.actor.len(), passes.evals.critic.len(), passes.dists.len()), (5, 6, 5));
     }
 }

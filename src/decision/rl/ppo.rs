@@ -164,7 +164,7 @@ impl Agent for Ppo {
                         d_values[slot] += d_v;
                     }
                     self.policy.backward_batch(&evals, &d_logits, &d_values, &mut grads, &mut scratch);
-                    let scale = clip_scale(&grads, p.max_grad_norm);
+                    let scale = clip_scale(&grads, p.max_grad_norm, &[]);
                     // Leaves the gradient zero for the next minibatch.
                     self.optim.update(&mut self.policy.params, &mut grads, scale);
                     self.updates += 1;
