@@ -7,7 +7,7 @@ use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::decision::rl::nn::BatchBackprop;
-use crate::decision::rl::optim::{RmsProp, clip_scale};
+use crate::decision::rl::optim::{RmsProp, Sparsity, clip_scale};
 use crate::decision::rl::policies::{ActorCritic, Cursor, RolloutPasses};
 use crate::decision::rl::{Agent, Common, Distribution, Mode, N_ACTIONS, OutcomeEnv, sample_categorical};
 
@@ -133,7 +133,7 @@ impl Agent for A2c {
         let mut grads = vec![0f32; self.policy.len()];
         let mut scratch = BatchBackprop::default();
         let (mut d_logits, mut d_values) = (Vec::new(), Vec::new());
-        let (mut sorted, mut zero) = (Vec::new(), Vec::new());
+        let mut sparsity = Sparsity::new(&self.policy.one_hot_rows());
         while num_timesteps < p.timesteps {
             let rollout = self.policy.collect(env, &mut cursor, p.n_steps, &mut passes, p.gamma, p.gae_lambda, rng);
             num_timesteps += p.n_steps as u64;
@@ -172,12 +172,13 @@ impl Agent for A2c {
             }
             self.policy.backward_batch(&passes.evals, &d_logits, &d_values, &mut grads, &mut scratch);
             // Most of the first layers' rows have no gradient: the norm and RMSprop skip them.
-            self.policy.rows_not_in(&passes.distinct.obs[..used], &mut sorted, &mut zero);
-            let scale = clip_scale(&grads, p.max_grad_norm, &zero);
+            sparsity.set_batch(&passes.distinct.obs[..used]);
+            let scale = clip_scale(&grads, p.max_grad_norm, &sparsity.zero);
             // Leaves the gradient zero for the next update.
-            self.optim.update(&mut self.policy.params, &mut grads, scale, &zero);
+            self.optim.update_sparse(&mut self.policy.params, &mut grads, scale, &mut sparsity);
             self.updates += 1;
         }
+        self.optim.settle(&mut sparsity);
     }
 
     fn predict(&self, obs: usize, deterministic: bool, rng: &mut ChaCha8Rng) -> usize {

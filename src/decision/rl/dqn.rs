@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::decision::rl::buffers::{Distinct, ReplayBuffer};
 use crate::decision::rl::nn::{Activation, BatchBackprop, BatchTrace, Init, Mlp, Trace};
-use crate::decision::rl::optim::{Adam, clip_scale};
+use crate::decision::rl::optim::{Adam, Sparsity, clip_scale};
 use crate::decision::rl::policies::argmax;
 use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, linear_schedule};
 
@@ -121,9 +121,8 @@ struct Scratch {
     d_out: Vec<f32>,
     /// `max_a Q_target(s, a)` for every state: the target only changes every 10 000 steps.
     target_max: Vec<f32>,
-    /// The gradient's rows the minibatch does not touch, and scratch for finding them.
-    zero: Vec<std::ops::Range<usize>>,
-    sorted: Vec<usize>,
+    /// The gradient's rows the minibatch does not touch.
+    sparsity: Sparsity,
 }
 
 impl Dqn {
@@ -167,9 +166,8 @@ impl Dqn {
         }
         self.q.backward_batch(&self.params, &s.batch, &s.d_out, &mut s.grads, &mut s.back);
         // The norm skips the first layer's rows of the observations not in the minibatch.
-        s.zero.clear();
-        self.q.rows_not_in(&s.distinct.obs, &mut s.sorted, &mut s.zero);
-        let scale = clip_scale(&s.grads, p.max_grad_norm, &s.zero);
+        s.sparsity.set_batch(&s.distinct.obs);
+        let scale = clip_scale(&s.grads, p.max_grad_norm, &s.sparsity.zero);
         // Leaves the gradient zero for the next step.
         self.optim.update(&mut self.params, &mut s.grads, scale);
         self.updates += 1;
@@ -199,7 +197,7 @@ impl Agent for Dqn {
     }
 
     fn learn(&mut self, env: &OutcomeEnv, p: &DqnParams, rng: &mut ChaCha8Rng) {
-        let mut s = Scratch::default();
+        let mut s = Scratch { sparsity: Sparsity::new(&[self.q.one_hot_rows()]), ..Scratch::default() };
         self.refresh_target_max(env.n(), &mut s);
         self.buffer.begin(env);
         let mut obs = 0;

@@ -769,6 +769,37 @@ pub struct Mlp {
     len: usize,
 }
 
+/// A network's first-layer weights: one row of `stride` floats per observation, from `offset`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct OneHotRows {
+    pub offset: usize,
+    pub stride: usize,
+    pub n_obs: usize,
+}
+
+impl OneHotRows {
+    /// The weights of observation `o`.
+    pub fn row(&self, o: usize) -> std::ops::Range<usize> {
+        let start = self.offset + o * self.stride;
+        start..start + self.stride
+    }
+
+    /// Appends to `out`, in increasing order and merged where adjacent, the rows of the
+    /// observations not in `sorted` (increasing, no repeats).
+    pub fn others(&self, sorted: &[usize], out: &mut Vec<std::ops::Range<usize>>) {
+        let mut at = self.offset;
+        for &o in sorted.iter().filter(|&&o| o < self.n_obs) {
+            if self.row(o).start > at {
+                out.push(at..self.row(o).start);
+            }
+            at = self.row(o).end;
+        }
+        if self.row(self.n_obs).start > at {
+            out.push(at..self.row(self.n_obs).start);
+        }
+    }
+}
+
 /// The activations of one forward pass, kept for the backward pass.
 #[derive(Debug, Clone, Default)]
 pub struct Trace {
@@ -1096,26 +1127,11 @@ impl Mlp {
 }
 
 impl Mlp {
-    /// Appends to `out`, in increasing order and merged where adjacent, the first layer's weight
-    /// rows of the observations not in `obs`: a backward pass over `obs` leaves their gradient as
-    /// it was (zero, between optimiser steps). `sorted` is scratch.
-    pub fn rows_not_in(&self, obs: &[usize], sorted: &mut Vec<usize>, out: &mut Vec<std::ops::Range<usize>>) {
-        let Some(first) = self.layers.first() else { return };
-        sorted.clear();
-        sorted.extend_from_slice(obs);
-        sorted.sort_unstable();
-        sorted.dedup();
-        let row = |o: usize| first.offset + o * first.stride;
-        let mut at = first.offset;
-        for &o in sorted.iter().filter(|&&o| o < first.inputs) {
-            if row(o) > at {
-                out.push(at..row(o));
-            }
-            at = row(o + 1);
-        }
-        if first.weights().end > at {
-            out.push(at..first.weights().end);
-        }
+    /// Where the first layer's rows are: a backward pass gives a gradient only to the rows of the
+    /// observations it goes through.
+    pub fn one_hot_rows(&self) -> OneHotRows {
+        let first = self.layers.first().copied().unwrap_or(Layer { inputs: 0, outputs: 0, stride: 0, offset: 0 });
+        OneHotRows { offset: first.offset, stride: first.stride, n_obs: first.inputs }
     }
 
     /// Forward passes for a batch of observations, layer by layer, keeping the activations in
@@ -1590,11 +1606,13 @@ mod tests {
         let d_outs = [0.3, -0.2, 0.1, 0.5, -0.7, 0.2, 0.4, 0.1, 0.9, -0.3];
         let mut grads = vec![0f32; net.end()];
         net.backward_batch(&params, &trace, &d_outs, &mut grads, &mut BatchBackprop::default());
-        // An entry already there stays: `rows_not_in` appends.
-        let (mut sorted, mut zero) = (Vec::new(), Vec::new());
+        let rows = net.one_hot_rows();
+        assert_eq!((rows.offset, rows.stride, rows.n_obs), (3, 8, 30));
+        // An entry already there stays: `others` appends.
+        let mut zero = Vec::new();
         zero.push(0..1);
-        net.rows_not_in(&obs, &mut sorted, &mut zero);
-        let row = |o| net.layers[0].row(o);
+        rows.others(&[4, 5, 17, 29], &mut zero);
+        let row = |o| rows.row(o);
         assert_eq!(zero, [0..1, row(0).start..row(4).start, row(6).start..row(17).start, row(18).start..row(29).start]);
         zero.remove(0);
         for (i, g) in grads.iter().enumerate().skip(3) {
@@ -1608,10 +1626,10 @@ mod tests {
         assert_eq!(sum_of_squares_except(&grads, &zero).to_bits(), sum_of_squares(&grads).to_bits());
         // No observation: the whole first layer; every observation: nothing.
         let mut all = Vec::new();
-        net.rows_not_in(&[], &mut sorted, &mut all);
+        rows.others(&[], &mut all);
         assert_eq!(all, [net.layers[0].weights()]);
         all.clear();
-        net.rows_not_in(&(0..30).rev().collect::<Vec<_>>(), &mut sorted, &mut all);
+        rows.others(&(0..30).collect::<Vec<_>>(), &mut all);
         assert!(all.is_empty());
     }
 

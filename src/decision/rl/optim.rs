@@ -11,6 +11,8 @@ use std::ops::Range;
 
 use serde::{Deserialize, Serialize};
 
+use crate::decision::rl::nn::OneHotRows;
+
 /// One Adam step's constants, the same for every parameter.
 #[derive(Clone, Copy)]
 struct AdamStep {
@@ -92,20 +94,49 @@ impl RmsProp {
     }
 
     /// `v = α·v + (1 − α)·g²; p -= lr · g / (√v + ε)` for `g = scale · grads` (as [`Adam::update`],
-    /// which see; `grads` is left zero). A zero gradient (the one-hot rows of states not in the
-    /// batch) only decays `v`: `α·v + 0` and `p − 0` are exactly what the full update computes, so
-    /// those elements skip the rest. `zero` lists ranges (sorted, disjoint) where the caller knows
-    /// the gradient is zero, such as [`Mlp::rows_not_in`](crate::decision::rl::nn::Mlp::rows_not_in):
-    /// there only `v` is read and written.
-    pub fn update(&mut self, params: &mut [f32], grads: &mut [f32], scale: f32, zero: &[Range<usize>]) {
+    /// which see; `grads` is left zero). A zero gradient only decays `v`: `α·v + 0` and `p − 0` are
+    /// exactly what the full update computes, so those elements skip the rest.
+    pub fn update(&mut self, params: &mut [f32], grads: &mut [f32], scale: f32) {
         let n = params.len().min(grads.len()).min(self.square_avg.len());
+        self.dense(&mut params[..n], &mut grads[..n], 0, scale);
+    }
+
+    /// [`RmsProp::update`] for a gradient that is +0 in `sparsity.zero` (the one-hot rows of the
+    /// observations not in the batch). There only `v` would change, by `α·v` once per step: each
+    /// row counts the decays it misses instead, and catches up on them (the same multiplications,
+    /// in registers) before its next gradient or at [`RmsProp::settle`]. The same bits as `update`
+    /// once settled, without reading and writing the idle rows every step.
+    pub fn update_sparse(&mut self, params: &mut [f32], grads: &mut [f32], scale: f32, sparsity: &mut Sparsity) {
+        let n = params.len().min(grads.len()).min(self.square_avg.len());
+        let alpha = self.alpha;
+        for (rows, pending) in sparsity.rows.iter().zip(&mut sparsity.pending) {
+            for &o in sparsity.sorted.iter().filter(|&&o| o < rows.n_obs) {
+                decay_times(alpha, &mut self.square_avg[rows.row(o)], std::mem::take(&mut pending[o]));
+            }
+        }
         let mut at = 0;
-        for z in zero.iter().chain(std::iter::once(&(n..n))) {
+        for z in sparsity.zero.iter().chain(std::iter::once(&(n..n))) {
             let (start, end) = (z.start.clamp(at, n), z.end.clamp(at, n));
             self.dense(&mut params[at..start], &mut grads[at..start], at, scale);
             debug_assert!(grads[start..end].iter().all(|g| g.to_bits() == 0), "a gradient in {z:?} is not +0");
-            decay(self.alpha, &mut self.square_avg[start..end]);
             at = end;
+        }
+        for (rows, pending) in sparsity.rows.iter().zip(&mut sparsity.pending) {
+            for k in pending.iter_mut() {
+                *k += 1;
+            }
+            for &o in sparsity.sorted.iter().filter(|&&o| o < rows.n_obs) {
+                pending[o] = 0;
+            }
+        }
+    }
+
+    /// Applies the decays [`RmsProp::update_sparse`] deferred, leaving `v` as `update` would have.
+    pub fn settle(&mut self, sparsity: &mut Sparsity) {
+        for (rows, pending) in sparsity.rows.iter().zip(&mut sparsity.pending) {
+            for (o, k) in pending.iter_mut().enumerate() {
+                decay_times(self.alpha, &mut self.square_avg[rows.row(o)], std::mem::take(k));
+            }
         }
     }
 
@@ -130,16 +161,60 @@ impl RmsProp {
     }
 }
 
-/// RMSprop's step for a gradient of +0: `fma(α, v, (1 − α)·0·0) = α·v` exactly, one rounding.
-fn decay(alpha: f32, v: &mut [f32]) {
+/// `k` of RMSprop's steps for a gradient of +0: `fma(α, v, (1 − α)·0·0) = α·v` exactly, one
+/// rounding each, `k` times over.
+fn decay_times(alpha: f32, v: &mut [f32], k: u32) {
+    if k == 0 {
+        return;
+    }
     let mut done = 0;
     #[cfg(target_arch = "x86_64")]
     if crate::decision::rl::nn::has_avx2() {
         // SAFETY: AVX2 was detected at run time.
-        done = unsafe { avx::scale(alpha, v) };
+        done = unsafe { avx::scale_times(alpha, v, k) };
     }
     for x in &mut v[done..] {
-        *x *= alpha;
+        for _ in 0..k {
+            *x *= alpha;
+        }
+    }
+}
+
+/// Which parts of a gradient a batch leaves zero: the one-hot rows of the observations it does not
+/// contain. The gradient norm skips them ([`clip_scale`] with `zero`) and RMSprop defers their
+/// decay ([`RmsProp::update_sparse`]).
+#[derive(Debug, Clone, Default)]
+pub struct Sparsity {
+    rows: Vec<OneHotRows>,
+    /// The batch's observations, increasing, no repeats.
+    sorted: Vec<usize>,
+    /// The rows of the other observations, increasing, merged where adjacent.
+    pub zero: Vec<Range<usize>>,
+    /// Per network of `rows`, per row: the RMSprop decays it has missed.
+    pending: Vec<Vec<u32>>,
+}
+
+impl Sparsity {
+    /// For networks whose first layers are `rows`, in increasing order of offset.
+    pub fn new(rows: &[OneHotRows]) -> Sparsity {
+        Sparsity {
+            rows: rows.to_vec(),
+            sorted: Vec::new(),
+            zero: Vec::new(),
+            pending: rows.iter().map(|r| vec![0; r.n_obs]).collect(),
+        }
+    }
+
+    /// The next gradient comes from a batch of `obs`.
+    pub fn set_batch(&mut self, obs: &[usize]) {
+        self.sorted.clear();
+        self.sorted.extend_from_slice(obs);
+        self.sorted.sort_unstable();
+        self.sorted.dedup();
+        self.zero.clear();
+        for rows in &self.rows {
+            rows.others(&self.sorted, &mut self.zero);
+        }
     }
 }
 
@@ -215,16 +290,29 @@ mod avx {
         chunks * 8
     }
 
+    /// `v ← a·v`, `k` times over, four chunks at a time in registers (four independent chains of
+    /// multiplications), then chunk by chunk.
     #[target_feature(enable = "avx2")]
-    pub fn scale(a: f32, v: &mut [f32]) -> usize {
+    pub fn scale_times(a: f32, v: &mut [f32], k: u32) -> usize {
         let chunks = v.len() / 8;
         let a = _mm256_set1_ps(a);
-        for k in 0..chunks {
-            // SAFETY: k·8 + 8 ≤ v.len().
+        let vp = v.as_mut_ptr();
+        let mut c = 0;
+        while c < chunks {
+            let w = (chunks - c).min(4);
+            // SAFETY: chunks c..c+w < chunks, so every access is inside `v`.
             unsafe {
-                let p = v.as_mut_ptr().add(k * 8);
-                _mm256_storeu_ps(p, _mm256_mul_ps(a, _mm256_loadu_ps(p)));
+                let mut x: [__m256; 4] = std::array::from_fn(|i| _mm256_loadu_ps(vp.add((c + i.min(w - 1)) * 8)));
+                for _ in 0..k {
+                    for r in &mut x {
+                        *r = _mm256_mul_ps(a, *r);
+                    }
+                }
+                for (i, r) in x.iter().enumerate().take(w) {
+                    _mm256_storeu_ps(vp.add((c + i) * 8), *r);
+                }
             }
+            c += w;
         }
         chunks * 8
     }
@@ -233,7 +321,7 @@ mod avx {
 /// `torch.nn.utils.clip_grad_norm_` over all gradients at once: the factor `max_norm / (‖g‖ +
 /// 1e-6)` when that is below 1, else 1. The optimisers' `update` multiplies the gradients by it as
 /// it reads them, which gives the bits of scaling them first. `zero`: ranges (sorted, disjoint)
-/// known to hold only zeros, which the sum skips (the same bits; see
+/// known to hold only zeros, such as [`Sparsity::zero`], which the sum skips (the same bits; see
 /// [`sum_of_squares_except`](crate::decision::rl::nn::sum_of_squares_except)).
 pub fn clip_scale(grads: &[f32], max_norm: f32, zero: &[Range<usize>]) -> f32 {
     let norm = crate::decision::rl::nn::sum_of_squares_except(grads, zero).sqrt();
@@ -259,7 +347,7 @@ mod tests {
         let (mut ea, mut er) = (start.clone(), start);
         for t in 1..=3 {
             adam.update(&mut pa, &mut grads.clone(), 1.0);
-            rms.update(&mut pr, &mut grads.clone(), 1.0, &[]);
+            rms.update(&mut pr, &mut grads.clone(), 1.0);
             let k = AdamStep {
                 b1: 0.9,
                 b2: 0.999,
@@ -304,49 +392,59 @@ mod tests {
         // v = 0.01·g² = 0.04 for g = 2; Δ = lr · 2 / (0.2 + 1e-5)
         let mut opt = RmsProp::new(1, 7e-4, 0.99, 1e-5);
         let mut p = [0.0f32];
-        opt.update(&mut p, &mut [2.0], 1.0, &[]);
+        opt.update(&mut p, &mut [2.0], 1.0);
         let expected = -7e-4 * 2.0 / (0.2 + 1e-5);
         assert!((p[0] - expected).abs() < 1e-8, "{} vs {expected}", p[0]);
         assert!((opt.square_avg[0] - 0.04).abs() < 1e-7);
         // A zero gradient only decays the average.
-        opt.update(&mut p, &mut [0.0], 1.0, &[]);
+        opt.update(&mut p, &mut [0.0], 1.0);
         let mut chunked = RmsProp::new(8, 7e-4, 0.99, 1e-5);
         let mut q = [1.0f32; 8];
-        chunked.update(&mut q, &mut [2.0; 8], 1.0, &[]);
+        chunked.update(&mut q, &mut [2.0; 8], 1.0);
         let before = q;
-        chunked.update(&mut q, &mut [0.0; 8], 1.0, &[]);
+        chunked.update(&mut q, &mut [0.0; 8], 1.0);
         assert_eq!(q, before);
         assert!((chunked.square_avg[0] - 0.0396).abs() < 1e-7);
         assert!((p[0] - expected).abs() < 1e-8);
         assert!((opt.square_avg[0] - 0.0396).abs() < 1e-7);
     }
 
-    /// Naming the ranges of zero gradient changes no bit: there the average only decays,
-    /// subnormal averages included.
+    /// Deferring the idle rows' decays changes no bit once settled, over steps with different
+    /// batches and averages down to subnormals; the rows' counts start over at each gradient.
     #[test]
-    fn rmsprop_over_known_zeros_gives_the_full_update_bits() {
+    fn rmsprop_with_deferred_decays_gives_the_full_update_bits() {
         let n = 61;
-        let zero = [3..20, 24..25, 40..61];
-        let mut grads: Vec<f32> = (0..n).map(|i| (i as f32 * 0.41).sin()).collect();
-        for z in &zero {
-            grads[z.clone()].fill(0.0);
-        }
+        // Rows of 8 from 3 (obs 0..6 cover 3..51), a tail of other parameters after them.
+        let rows = OneHotRows { offset: 3, stride: 8, n_obs: 6 };
+        let mut sparsity = Sparsity::new(&[rows]);
         let (mut a, mut b) = (RmsProp::new(n, 7e-4, 0.99, 1e-5), RmsProp::new(n, 7e-4, 0.99, 1e-5));
         a.square_avg = (0..n).map(|i| 1e-38 * (i as f32 + 1.0) * if i % 2 == 0 { 1.0 } else { 1e6 }).collect();
         b.square_avg = a.square_avg.clone();
         let start = a.square_avg.clone();
         let (mut pa, mut pb) = (vec![0.5f32; n], vec![0.5f32; n]);
-        for _ in 0..3 {
-            let (mut ga, mut gb) = (grads.clone(), grads.clone());
-            a.update(&mut pa, &mut ga, 0.7, &zero);
-            b.update(&mut pb, &mut gb, 0.7, &[]);
+        for (step, batch) in [vec![2, 3], vec![3], vec![0, 5, 5], vec![1], vec![]].into_iter().enumerate() {
+            let mut grads: Vec<f32> = (0..n).map(|i| ((i + step) as f32 * 0.41).sin()).collect();
+            for o in (0..6).filter(|o| !batch.contains(o)) {
+                grads[rows.row(o)].fill(0.0);
+            }
+            sparsity.set_batch(&batch);
+            assert!(sparsity.zero.iter().all(|z| grads[z.clone()].iter().all(|&g| g == 0.0)));
+            let scale = clip_scale(&grads, 0.5, &sparsity.zero);
+            assert_eq!(scale.to_bits(), clip_scale(&grads, 0.5, &[]).to_bits());
+            let (mut ga, mut gb) = (grads.clone(), grads);
+            a.update_sparse(&mut pa, &mut ga, scale, &mut sparsity);
+            b.update(&mut pb, &mut gb, scale);
             assert!(ga.iter().chain(&gb).all(|g| g.to_bits() == 0), "the gradient is consumed");
         }
+        // Row 4 never had a gradient: five decays wait; row 1 has one left from the last step.
+        assert_eq!(sparsity.pending[0], [2, 1, 4, 3, 5, 2]);
+        assert_eq!(a.square_avg[rows.row(4)], start[rows.row(4)], "deferred");
+        a.settle(&mut sparsity);
+        assert_eq!(sparsity.pending[0], [0; 6]);
         let bits = |xs: &[f32]| xs.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(&pa), bits(&pb));
         assert_eq!(bits(&a.square_avg), bits(&b.square_avg));
-        assert!(a.square_avg[10] < start[10] && pa[10] == 0.5, "a zero gradient decays the average only");
-        assert!(pa[21] != 0.5);
+        assert!(a.square_avg[rows.row(4).start] < start[rows.row(4).start] && pa[rows.row(4)] == [0.5; 8]);
     }
 
     #[test]
@@ -374,9 +472,9 @@ mod tests {
         adam_b.update(&mut pb, &mut scaled.clone(), 1.0);
         assert_eq!(bits(&pa), bits(&pb));
         let mut g = grads.clone();
-        rms_a.update(&mut ra, &mut g, coef, &[]);
+        rms_a.update(&mut ra, &mut g, coef);
         assert!(g.iter().all(|&x| x.to_bits() == 0), "RMSprop leaves the gradient zero");
-        rms_b.update(&mut rb, &mut scaled.clone(), 1.0, &[]);
+        rms_b.update(&mut rb, &mut scaled.clone(), 1.0);
         assert_eq!(bits(&ra), bits(&rb));
         assert_ne!(bits(&pa), bits(&[1f32; 21]));
     }

@@ -7,7 +7,7 @@ use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::decision::rl::buffers::{Distinct, Rollout};
-use crate::decision::rl::nn::{Activation, BatchBackprop, BatchTrace, Init, Mlp, Trace};
+use crate::decision::rl::nn::{Activation, BatchBackprop, BatchTrace, Init, Mlp, OneHotRows, Trace};
 use crate::decision::rl::{Distribution, N_ACTIONS, OutcomeEnv, sample_categorical, softmax};
 
 /// Where the environment stands between rollouts of one `learn` call.
@@ -103,12 +103,9 @@ impl ActorCritic {
         self.critic.backward_batch(&self.params, &evals.critic, d_values, grads, scratch);
     }
 
-    /// Sets `out` to the parameters a backward pass over `obs` leaves untouched: both networks'
-    /// first-layer rows of the other observations ([`Mlp::rows_not_in`]). `sorted` is scratch.
-    pub fn rows_not_in(&self, obs: &[usize], sorted: &mut Vec<usize>, out: &mut Vec<std::ops::Range<usize>>) {
-        out.clear();
-        self.actor.rows_not_in(obs, sorted, out);
-        self.critic.rows_not_in(obs, sorted, out);
+    /// Both networks' first layers, the actor's first.
+    pub fn one_hot_rows(&self) -> [OneHotRows; 2] {
+        [self.actor.one_hot_rows(), self.critic.one_hot_rows()]
     }
 
     /// SB3's `collect_rollouts` for A2C and PPO: `n_steps` steps with actions sampled from the
