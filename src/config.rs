@@ -216,6 +216,10 @@ mod tests {
             "staygo.toml: methods.bayes.global_share: 1 must be in [0, 1)"
         );
         assert_eq!(
+            err("[methods.bayes]\nshift_sd = 0\n"),
+            "staygo.toml: methods.bayes.shift_sd: 0 must be a positive number"
+        );
+        assert_eq!(
             err(
                 "[agent]\nmethod = \"bayes-slow\"\n[flight]\ncruise_speed = 3.0\n[methods.go_slow]\nspeeds = [1.0, 3.0]\n"
             ),

@@ -65,6 +65,11 @@ pub struct BayesParams {
     /// Use the plan-wide estimate everywhere when the neighbourhood estimates of at most this share
     /// of the points decide otherwise (0 turns the plan-wide pool off).
     pub global_share: f64,
+    /// Prior probability that a mission's probabilities all shift together from the estimates
+    /// (tested on the mission's own outcomes as it is flown; 0 turns the test off).
+    pub shift_prior: f64,
+    /// Prior standard deviation of that shift, in log-odds.
+    pub shift_sd: f64,
 }
 
 impl Default for BayesParams {
@@ -81,6 +86,8 @@ impl Default for BayesParams {
             prior: 0.5,
             trend_min_run: 4,
             global_share: 0.1,
+            shift_prior: 1e-4,
+            shift_sd: 2.0,
         }
     }
 }
@@ -113,6 +120,12 @@ impl BayesParams {
         if !(0.0..1.0).contains(&self.global_share) {
             return Err(("global_share", format!("{} must be in [0, 1)", self.global_share)));
         }
+        if !(0.0..1.0).contains(&self.shift_prior) {
+            return Err(("shift_prior", format!("{} must be in [0, 1)", self.shift_prior)));
+        }
+        if !(self.shift_sd.is_finite() && self.shift_sd > 0.0) {
+            return Err(("shift_sd", format!("{} must be a positive number", self.shift_sd)));
+        }
         Ok(())
     }
 }
@@ -143,6 +156,8 @@ pub struct Bayes {
     estimates: Vec<f64>,
     /// Outcomes of the mission being flown, committed at `mission_end`.
     pending: Vec<Option<bool>>,
+    /// The test of a plan-wide shift within the mission being flown.
+    shift: MissionShift,
     /// Slower speeds to choose from (`bayes-slow`); empty for the two-way `bayes`.
     slow_speeds: Vec<SlowSpeed>,
 }
@@ -194,6 +209,7 @@ impl Bayes {
             proc_t: vec![None; n],
             estimates: vec![0.0; n],
             pending: vec![None; n],
+            shift: MissionShift::default(),
             slow_speeds: Vec::new(),
         };
         b.refresh();
@@ -303,12 +319,13 @@ impl DecisionMethod for Bayes {
     fn mission_begin(&mut self, _brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
         self.pending.fill(None);
         self.proc_t.fill(None);
+        self.shift = MissionShift::default();
         Ok(())
     }
 
     fn decide(&mut self, point: usize, proc_t: f64) -> Decision {
         self.proc_t[point] = Some(proc_t);
-        let p = self.estimates[point];
+        let p = self.shift.probability(self.estimates[point]);
         if self.run[point] > 0 && !self.slow_speeds.is_empty() {
             best_of_three(&self.geometry, point, p, proc_t, &self.slow_speeds)
         } else if self.run[point] > 0 && p * self.geometry.ret_t(point, proc_t) < (1.0 - p) * proc_t {
@@ -321,6 +338,9 @@ impl DecisionMethod for Bayes {
 
     fn feedback(&mut self, point: usize, _decision: Decision, event: bool) {
         self.pending[point] = Some(event);
+        if self.run[point] > 0 && self.params.shift_prior > 0.0 {
+            self.shift.observe(self.estimates[point], event, self.params.shift_prior, self.params.shift_sd);
+        }
     }
 
     fn mission_end(&mut self) {
@@ -356,6 +376,7 @@ impl DecisionMethod for Bayes {
         self.plan_run = longest_within(&self.plan_losses[..candidates], margin);
         self.refresh_choosing(true);
         self.proc_t.fill(None);
+        self.shift = MissionShift::default();
     }
 
     fn save(&self) -> serde_json::Value {
@@ -401,6 +422,91 @@ impl DecisionMethod for Bayes {
     }
 }
 
+/// The test, as a mission is flown, of one shift `δ` of every point's log-odds away from the
+/// estimates the mission started with (docs/bayes.md, "Within a mission").
+///
+/// Two hypotheses: no shift (prior `1 − π`), or `logit p_i = logit p̂_i + δ` with `δ ~ N(0, τ²)`
+/// (prior `π`). After each outcome `δ̂` is the posterior mode under the shift (Newton's method on
+/// a concave objective), the Bayes factor of the shift comes from the Laplace approximation, and
+/// the next points are decided with the posterior predictive `(1 − w)·p̂ + w·σ(logit p̂ + δ̂)`,
+/// `w` the posterior probability of the shift. A mission like the ones before keeps `w ≈ π`; a
+/// mission where the outcomes keep surprising in one direction pushes `w` to 1 within a few points.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct MissionShift {
+    /// `(logit p̂, event)` of every outcome so far in the mission.
+    seen: Vec<(f64, bool)>,
+    delta: f64,
+    weight: f64,
+}
+
+/// `ln(1 + eˣ)` without overflow.
+fn softplus(x: f64) -> f64 {
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
+
+fn sigmoid(x: f64) -> f64 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// Log-odds, the probability kept off 0 and 1.
+fn logit(p: f64) -> f64 {
+    let p = p.clamp(1e-6, 1.0 - 1e-6);
+    (p / (1.0 - p)).ln()
+}
+
+impl MissionShift {
+    /// The log-likelihood of the outcomes so far with every log-odds moved by `delta`.
+    fn log_likelihood(&self, delta: f64) -> f64 {
+        self.seen.iter().map(|&(l, y)| if y { -softplus(-(l + delta)) } else { -softplus(l + delta) }).sum()
+    }
+
+    /// Takes the outcome of a point estimated at `p_hat`; `prior` is `π`, `sd` is `τ`.
+    pub fn observe(&mut self, p_hat: f64, event: bool, prior: f64, sd: f64) {
+        self.seen.push((logit(p_hat), event));
+        let precision = 1.0 / (sd * sd);
+        // Newton on f(δ) = ln L(δ) − δ²/2τ², concave: f' = Σ(y − σ) − δ/τ², f'' = −Σσ(1 − σ) − 1/τ².
+        let mut curvature = precision;
+        for _ in 0..50 {
+            let (mut slope, mut c) = (-self.delta * precision, precision);
+            for &(l, y) in &self.seen {
+                let q = sigmoid(l + self.delta);
+                slope += f64::from(u8::from(y)) - q;
+                c += q * (1.0 - q);
+            }
+            curvature = c;
+            let step = slope / c;
+            self.delta += step;
+            if step.abs() < 1e-10 {
+                break;
+            }
+        }
+        // Laplace: ln m₁ = ln L(δ̂) − δ̂²/2τ² − ½ ln(τ²·H), H the curvature at δ̂; m₀ = L(0).
+        let log_bf = self.log_likelihood(self.delta)
+            - self.delta * self.delta * precision / 2.0
+            - 0.5 * (curvature / precision).ln()
+            - self.log_likelihood(0.0);
+        self.weight = sigmoid(logit(prior) + log_bf);
+    }
+
+    /// The posterior predictive probability of a point estimated at `p_hat`.
+    pub fn probability(&self, p_hat: f64) -> f64 {
+        if self.weight == 0.0 {
+            return p_hat;
+        }
+        (1.0 - self.weight) * p_hat + self.weight * sigmoid(logit(p_hat) + self.delta)
+    }
+
+    /// The posterior probability that this mission has shifted.
+    pub fn weight(&self) -> f64 {
+        self.weight
+    }
+
+    /// The shift's posterior mode `δ̂`, in log-odds.
+    pub fn delta(&self) -> f64 {
+        self.delta
+    }
+}
+
 /// The longest run (1-based) whose loss is within `margin` of the best of `losses`.
 fn longest_within(losses: &[f64], margin: f64) -> usize {
     let best = losses.iter().copied().fold(f64::INFINITY, f64::min);
@@ -425,6 +531,8 @@ mod tests {
             prior: 0.5,
             trend_min_run: 0,
             global_share: 0.0,
+            shift_prior: 0.0,
+            shift_sd: 2.0,
         }
     }
 
@@ -474,6 +582,77 @@ mod tests {
         fly(&mut b, 8, &[true; 20]);
         assert!(b.run(0) <= 2, "run {}", b.run(0));
         assert!(b.estimate(0) > 0.9, "{}", b.estimate(0));
+    }
+
+    #[test]
+    fn the_shift_posterior_by_hand() {
+        // One event at p̂ = 1/2 (log-odds 0), τ = 1, π = 0.1. The mode solves δ = 1 − σ(δ).
+        let mut shift = MissionShift::default();
+        shift.observe(0.5, true, 0.1, 1.0);
+        let d = shift.delta();
+        let q = sigmoid(d);
+        assert!((d - (1.0 - q)).abs() < 1e-12, "δ̂ = {d}");
+        assert!((d - 0.401_03).abs() < 1e-4);
+        // ln BF = ln σ(δ̂) − δ̂²/2 − ½ ln(1 + σ(1 − σ)) − ln ½; w = σ(logit π + ln BF).
+        let log_bf = q.ln() - d * d / 2.0 - 0.5 * (1.0 + q * (1.0 - q)).ln() - 0.5f64.ln();
+        let w = 1.0 / (1.0 + (0.9 / 0.1) * (-log_bf).exp());
+        assert!((shift.weight() - w).abs() < 1e-12, "{} vs {w}", shift.weight());
+        // One event is no evidence of a shift: the weight stays near its prior.
+        assert!((w - 0.1).abs() < 0.01);
+        let p = shift.probability(0.3);
+        // σ(logit 0.3 + δ̂) = 1 / (1 + (0.7 / 0.3)·e^−δ̂).
+        let shifted = 1.0 / (1.0 + (0.7 / 0.3) * (-d).exp());
+        assert!((p - ((1.0 - w) * 0.3 + w * shifted)).abs() < 1e-12);
+        // A non-event the other way round gives the mirror image.
+        let mut other = MissionShift::default();
+        other.observe(0.5, false, 0.1, 1.0);
+        assert!((other.delta() + d).abs() < 1e-12 && (other.weight() - w).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_mission_wide_shift_is_detected_within_a_few_points_and_noise_is_not() {
+        // Estimates of 0.2 everywhere. A mission where 4 points in 5 have events: the shift is
+        // more likely than not within 15 points (13), and then moves every estimate above 0.6.
+        let (prior, sd) = (BayesParams::default().shift_prior, BayesParams::default().shift_sd);
+        let mut shifted = MissionShift::default();
+        let mut detected = None;
+        for i in 0..40 {
+            shifted.observe(0.2, i % 5 != 4, prior, sd);
+            if detected.is_none() && shifted.weight() > 0.5 {
+                detected = Some(i + 1);
+            }
+        }
+        assert!(detected.is_some_and(|n| n <= 15), "detected after {detected:?} points");
+        assert!(shifted.weight() > 0.999 && shifted.probability(0.2) > 0.6, "{shifted:?}");
+        // A mission like the estimates (1 in 5): the weight never strays far above its prior and
+        // ends below it, and the estimates stay put.
+        let mut calm = MissionShift::default();
+        for i in 0..80 {
+            calm.observe(0.2, i % 5 == 4, prior, sd);
+            assert!(calm.weight() < 2.0 * prior, "point {i}: {}", calm.weight());
+        }
+        assert!(calm.weight() < prior / 2.0, "{}", calm.weight());
+        assert!((calm.probability(0.2) - 0.2).abs() < 1e-3);
+    }
+
+    #[test]
+    fn bayes_stops_going_when_a_mission_turns_out_unlike_the_estimates() {
+        // 20 pooled points with rare events: bayes goes everywhere. Then every point has an event:
+        // with the shift test it stays from a few points in; without it, it goes on.
+        let pooled = BayesParams { radius_m: 2000.0, sigma_m: 1e6, ..params(0.0, 0.0) };
+        let fly_shift = |p: BayesParams| {
+            let mut b = Bayes::new(line(20, 50.0), p);
+            for m in 1..=6 {
+                let events: Vec<bool> = (0..20).map(|i| (i + m) % 10 == 0).collect();
+                fly(&mut b, m as u64, &events);
+            }
+            fly(&mut b, 7, &[true; 20])
+        };
+        let with = fly_shift(BayesParams { shift_prior: 0.001, ..pooled });
+        let first_stay = with.iter().position(|&d| d == Decision::Stay).expect("stays at some point");
+        assert!(first_stay > 0 && first_stay <= 6, "{with:?}");
+        assert!(with[first_stay..].iter().all(|&d| d == Decision::Stay), "{with:?}");
+        assert_eq!(fly_shift(pooled), [Decision::Go; 20]);
     }
 
     #[test]

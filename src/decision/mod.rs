@@ -171,6 +171,29 @@ pub struct MethodParams {
     pub ppo: rl::ppo::PpoParams,
 }
 
+impl MethodParams {
+    /// The parameters method `name` is built from, as text: what a kept run of it depends on
+    /// besides the plan and the events (`experiment --resume`), so that changing one method's
+    /// parameters does not discard the runs of the others.
+    pub fn of(&self, name: &str) -> String {
+        match name.strip_suffix("-fresh").unwrap_or(name) {
+            "go-slow" | "knowledgeable-slow" => format!("{:?}", self.go_slow),
+            "regression" => format!("{:?}", self.regression),
+            "perceptron" => format!("{:?}", self.perceptron),
+            "bayes" => format!("{:?}", self.bayes),
+            "bayes-slow" => format!("{:?} {:?}", self.bayes, self.go_slow),
+            "dqn" => format!("seed {} {:?}", self.seed, self.dqn),
+            "a2c" => format!("seed {} {:?}", self.seed, self.a2c),
+            "ppo" => format!("seed {} {:?}", self.seed, self.ppo),
+            _ => String::new(),
+        }
+    }
+}
+
+/// The methods built without parameters.
+#[cfg(test)]
+const PARAMETERLESS: &[&str] = &["stay", "go", "2bit", "knowledgeable"];
+
 /// Builds a fresh method by name.
 pub fn by_name(
     name: &str,
@@ -351,6 +374,22 @@ mod tests {
             wrong["version"] = serde_json::json!(999);
             assert!(matches!(b.load(wrong), Err(DecisionError::Incompatible(_))), "{name}");
         }
+    }
+
+    /// Every method with parameters names them for its kept runs' key, and only its own.
+    #[test]
+    fn each_method_keys_its_runs_on_its_own_parameters() {
+        let base = MethodParams::default();
+        for name in METHODS {
+            assert_eq!(base.of(name).is_empty(), PARAMETERLESS.contains(name), "{name}");
+        }
+        let bayes = MethodParams { bayes: bayes::BayesParams { shift_sd: 3.0, ..base.bayes }, ..base.clone() };
+        assert_ne!(bayes.of("bayes"), base.of("bayes"));
+        assert_ne!(bayes.of("bayes-slow"), base.of("bayes-slow"));
+        assert_eq!(bayes.of("dqn"), base.of("dqn"));
+        let seeded = MethodParams { seed: 9, ..base.clone() };
+        assert_ne!(seeded.of("ppo-fresh"), base.of("ppo-fresh"));
+        assert_eq!(seeded.of("perceptron"), base.of("perceptron"));
     }
 
     #[test]

@@ -49,7 +49,8 @@ pub struct Job {
 impl Job {
     /// The key of a saved run: everything the outcomes depend on, the inputs as a digest.
     pub fn key(&self, seed: u64, route: &Route, flight: FlightModel) -> String {
-        let inputs = format!("{:?}|{flight:?}|{route:?}|{:?}|{:?}", self.params, self.events, self.truth);
+        let inputs =
+            format!("{}|{flight:?}|{route:?}|{:?}|{:?}", self.params.of(&self.method), self.events, self.truth);
         format!(
             "staygo-agent {} seed {seed} run {} method {} inputs {:016x}",
             env!("CARGO_PKG_VERSION"),
