@@ -146,6 +146,38 @@ fn a_stopped_experiment_resumes_from_the_runs_it_finished() {
     assert_eq!(row(&again, "2bit"), row(&first, "2bit"));
 }
 
+/// Runs kept before keys covered only the flown method's own parameters are reused and re-keyed,
+/// except `bayes`'s, whose code changed with its new parameters. The old keys were written by the
+/// binary of commit 4848bf0 (`experiment --scenarios stationary-low --methods 2bit,bayes --runs 2`).
+#[test]
+fn runs_kept_under_the_old_keys_are_reused_but_bayes_is_flown_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out").display().to_string();
+    let args = ["experiment", "--scenarios", "stationary-low", "--methods", "2bit,bayes", "--runs", "2", "--jobs", "1"];
+    run(&[&args[..], &["--out", &out]].concat());
+    let runs = Path::new(&out).join("runs/stationary-low");
+    let rekey = |method: &str, key: &str| {
+        let path = runs.join(method).join("run-01.json");
+        let mut saved: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+        let new = saved["key"].as_str().unwrap().to_string();
+        saved["key"] = serde_json::json!(key);
+        std::fs::write(&path, saved.to_string()).unwrap();
+        (path, new)
+    };
+    let old = |method: &str| format!("staygo-agent 0.1.0 seed 1 run 0 method {method} inputs 000977e4e11dd21c");
+    let (two_bit, two_bit_key) = rekey("2bit", &old("2bit"));
+    let (bayes, _) = rekey("bayes", &old("bayes"));
+    let resumed = run(&[&args[..], &["--out", &out, "--resume"]].concat());
+    let note = String::from_utf8_lossy(&resumed.stderr);
+    assert!(note.contains("resuming: 5 of 6 runs reused"), "{note}");
+    let key = |path: &Path| {
+        let saved: serde_json::Value = serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap();
+        saved["key"].as_str().unwrap().to_string()
+    };
+    assert_eq!(key(&two_bit), two_bit_key, "re-keyed");
+    assert_ne!(key(&bayes), old("bayes"), "flown again under the new key");
+}
+
 #[test]
 fn bad_experiment_input_is_one_line() {
     let bad = Command::new(BIN).args(["experiment", "--scenarios", "C-fast"]).output().unwrap();

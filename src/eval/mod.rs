@@ -127,7 +127,8 @@ impl Experiment {
                     };
                     if let Some(dir) = saved {
                         let path = dir.join(&self.scenarios[s].name).join(m).join(format!("run-{:02}.json", r + 1));
-                        job.saved = Some((path, job.key(self.seed, &self.route, self.flight)));
+                        let key = job.key(self.seed, &self.route, self.flight);
+                        job.saved = Some((path, key, job.legacy_key(self.seed, &self.route, self.flight)));
                     }
                     jobs.push(job);
                 }

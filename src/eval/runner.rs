@@ -43,7 +43,7 @@ pub struct Job {
     pub events: Arc<Vec<Vec<bool>>>,
     pub truth: Arc<Vec<Vec<f64>>>,
     /// Where the finished run is kept, and what it must have been flown from to be reused.
-    pub saved: Option<(PathBuf, String)>,
+    pub saved: Option<(PathBuf, String, Option<String>)>,
 }
 
 impl Job {
@@ -58,6 +58,29 @@ impl Job {
             self.method,
             fnv1a64(inputs.as_bytes())
         )
+    }
+
+    /// The key this run was kept under before keys covered only the flown method's parameters
+    /// (version 0.1.0 up to commit 4848bf0): the digest of every method's parameters, as they were
+    /// then (no `bayes.shift_prior` and `shift_sd`). Accepted, and the run re-keyed, for every
+    /// method but `bayes` and `bayes-slow`, whose code changed with those parameters; so the
+    /// many-hour runs of the RL agents are not flown again for a parameter they do not read.
+    pub fn legacy_key(&self, seed: u64, route: &Route, flight: FlightModel) -> Option<String> {
+        if self.method.starts_with("bayes") {
+            return None;
+        }
+        let all = format!("{:?}", self.params);
+        let start = all.find(", shift_prior: ")?;
+        let sd = start + all[start..].find("shift_sd: ")?;
+        let end = sd + all[sd..].find(" }")?;
+        let old = format!("{}{}", &all[..start], &all[end..]);
+        let inputs = format!("{old}|{flight:?}|{route:?}|{:?}|{:?}", self.events, self.truth);
+        Some(format!(
+            "staygo-agent 0.1.0 seed {seed} run {} method {} inputs {:016x}",
+            self.run,
+            self.method,
+            fnv1a64(inputs.as_bytes())
+        ))
     }
 }
 
@@ -111,14 +134,21 @@ impl SavedMission {
     }
 }
 
-/// The run saved at `path` if its key is `key` (anything else, unreadable included, is flown again).
-fn load_saved(path: &Path, key: &str) -> Option<Vec<MissionOutcome>> {
+/// The run saved at `path` if its key is `key`, or `legacy` (then saved again under `key`);
+/// anything else, unreadable included, is flown again.
+fn load_saved(path: &Path, key: &str, legacy: Option<&str>) -> Option<Vec<MissionOutcome>> {
     let text = std::fs::read_to_string(path).ok()?;
     let saved: SavedRun = serde_json::from_str(&text).ok()?;
-    if saved.key != key {
+    let is_legacy = legacy.is_some_and(|l| saved.key == l);
+    if saved.key != key && !is_legacy {
         return None;
     }
-    saved.missions.iter().map(SavedMission::outcome).collect()
+    let missions: Vec<MissionOutcome> = saved.missions.iter().map(SavedMission::outcome).collect::<Option<_>>()?;
+    if is_legacy {
+        // Best effort: if it cannot be re-keyed now, it is still accepted next time.
+        let _ = save(path, key, &missions);
+    }
+    Some(missions)
 }
 
 /// Writes a finished run through a temporary file and a rename, so that a kill never leaves half a
@@ -172,7 +202,7 @@ pub fn run_all(
     let reused: Vec<Option<Vec<MissionOutcome>>> = jobs
         .iter()
         .map(|job| match &job.saved {
-            Some((path, key)) if resume.is_some() => load_saved(path, key),
+            Some((path, key, legacy)) if resume.is_some() => load_saved(path, key, legacy.as_deref()),
             _ => None,
         })
         .collect();
@@ -198,7 +228,7 @@ pub fn run_all(
                     return Ok(missions);
                 }
                 let missions = fly(route, flight, job)?;
-                if let Some((path, key)) = &job.saved {
+                if let Some((path, key, _)) = &job.saved {
                     save(path, key, &missions)?;
                 }
                 bar.inc(1);
