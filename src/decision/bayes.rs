@@ -430,7 +430,7 @@ impl DecisionMethod for Bayes {
 /// a concave objective), the Bayes factor of the shift comes from the Laplace approximation, and
 /// the next points are decided with the posterior predictive `(1 − w)·p̂ + w·σ(logit p̂ + δ̂)`,
 /// `w` the posterior probability of the shift. A mission like the ones before keeps `w ≈ π`; a
-/// mission where the outcomes keep surprising in one direction pushes `w` to 1 within a few points.
+/// mission where the outcomes keep surprising in one direction pushes `w` to 1 within a dozen points.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct MissionShift {
     /// `(logit p̂, event)` of every outcome so far in the mission.
