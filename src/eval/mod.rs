@@ -127,8 +127,8 @@ impl Experiment {
                     };
                     if let Some(dir) = saved {
                         let path = dir.join(&self.scenarios[s].name).join(m).join(format!("run-{:02}.json", r + 1));
-                        let key = job.key(self.seed, &self.route, self.flight);
-                        job.saved = Some((path, key, job.legacy_key(self.seed, &self.route, self.flight)));
+                        let (key, legacy) = job.keys(self.seed, &self.route, self.flight);
+                        job.saved = Some((path, key, legacy));
                     }
                     jobs.push(job);
                 }

@@ -47,40 +47,32 @@ pub struct Job {
 }
 
 impl Job {
-    /// The key of a saved run: everything the outcomes depend on, the inputs as a digest.
-    pub fn key(&self, seed: u64, route: &Route, flight: FlightModel) -> String {
-        let inputs =
-            format!("{}|{flight:?}|{route:?}|{:?}|{:?}", self.params.of(&self.method), self.events, self.truth);
-        format!(
-            "staygo-agent {} seed {seed} run {} method {} inputs {:016x}",
-            env!("CARGO_PKG_VERSION"),
-            self.run,
-            self.method,
-            fnv1a64(inputs.as_bytes())
-        )
-    }
-
-    /// The key this run was kept under before keys covered only the flown method's parameters
-    /// (version 0.1.0 up to commit 4848bf0): the digest of every method's parameters, as they were
-    /// then (no `bayes.shift_prior` and `shift_sd`). Accepted, and the run re-keyed, for every
-    /// method but `bayes` and `bayes-slow`, whose code changed with those parameters; so the
-    /// many-hour runs of the RL agents are not flown again for a parameter they do not read.
-    pub fn legacy_key(&self, seed: u64, route: &Route, flight: FlightModel) -> Option<String> {
-        if self.method.starts_with("bayes") {
-            return None;
-        }
-        let all = format!("{:?}", self.params);
-        let start = all.find(", shift_prior: ")?;
-        let sd = start + all[start..].find("shift_sd: ")?;
-        let end = sd + all[sd..].find(" }")?;
-        let old = format!("{}{}", &all[..start], &all[end..]);
-        let inputs = format!("{old}|{flight:?}|{route:?}|{:?}|{:?}", self.events, self.truth);
-        Some(format!(
-            "staygo-agent 0.1.0 seed {seed} run {} method {} inputs {:016x}",
-            self.run,
-            self.method,
-            fnv1a64(inputs.as_bytes())
-        ))
+    /// The key of a saved run: everything the outcomes depend on, the inputs as a digest; and the
+    /// key the same run was kept under before keys covered only the flown method's parameters
+    /// (version 0.1.0 up to commit 4848bf0: the digest of every method's parameters, as they were
+    /// then, without `bayes.shift_prior` and `shift_sd`). The old key is accepted, and the run
+    /// re-keyed, for every method but `bayes` and `bayes-slow`, whose code changed with those
+    /// parameters; so the many-hour runs of the RL agents are not flown again for a parameter they
+    /// do not read.
+    pub fn keys(&self, seed: u64, route: &Route, flight: FlightModel) -> (String, Option<String>) {
+        let inputs = format!("|{flight:?}|{route:?}|{:?}|{:?}", self.events, self.truth);
+        let key = |version: &str, params: &str| {
+            format!(
+                "staygo-agent {version} seed {seed} run {} method {} inputs {:016x}",
+                self.run,
+                self.method,
+                fnv1a64(format!("{params}{inputs}").as_bytes())
+            )
+        };
+        let legacy = || {
+            let all = format!("{:?}", self.params);
+            let start = all.find(", shift_prior: ")?;
+            let sd = start + all[start..].find("shift_sd: ")?;
+            let end = sd + all[sd..].find(" }")?;
+            Some(key("0.1.0", &format!("{}{}", &all[..start], &all[end..])))
+        };
+        let old = if self.method.starts_with("bayes") { None } else { legacy() };
+        (key(env!("CARGO_PKG_VERSION"), &self.params.of(&self.method)), old)
     }
 }
 

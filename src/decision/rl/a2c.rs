@@ -146,8 +146,9 @@ impl Agent for A2c {
             // the gradient goes through the steps' samples, not the bootstrap one after them. Steps
             // at the same point share one sample (their output gradients summed: the same gradient,
             // rounded differently from one pass per step). That needs a plan of at most `n_steps`
-            // points; the study's 81 never repeat within a rollout.
-            let used = passes.slots[..rollout.len()].iter().max().map_or(0, |s| s + 1);
+            // points; the study's 81 never repeat within a rollout. The steps' samples are the ones
+            // that went through the actor, each with its distribution.
+            let used = passes.dists.len();
             d_logits.clear();
             d_logits.resize(used * N_ACTIONS, 0.0);
             d_values.clear();

@@ -1591,8 +1591,8 @@ mod tests {
         assert!(g[first.row(2)].iter().any(|&x| x != 0.0));
     }
 
-    /// The rows a batched backward pass leaves alone are exactly those `rows_not_in` names, and the
-    /// gradient norm that skips them has the full sum's bits.
+    /// The rows a batched backward pass leaves alone are exactly those `OneHotRows::others` names,
+    /// and the gradient norm that skips them has the full sum's bits.
     #[test]
     fn untouched_rows_are_the_zero_gradient_and_the_norm_skips_them() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
