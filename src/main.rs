@@ -13,7 +13,7 @@ use serde_json::json;
 use staygo_agent::agent::{Agent, AgentError};
 use staygo_agent::clock::VirtualClock;
 use staygo_agent::config::{Config, LogFormat, SimConfig};
-use staygo_agent::decision::Decision;
+use staygo_agent::decision::{self, Decision};
 use staygo_agent::eval::scenarios;
 use staygo_agent::mission::{MissionError, MissionReport};
 use staygo_agent::payload::command::CommandPayload;
@@ -265,10 +265,24 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", one_line(&e));
             ExitCode::FAILURE
         }
     }
+}
+
+/// The error and its causes on one line, each cause once: our errors mostly embed their cause's
+/// message already (`file: cannot read: No such file…`), so a cause whose text is already shown
+/// is not repeated.
+fn one_line(e: &anyhow::Error) -> String {
+    let mut line = e.to_string();
+    for cause in e.chain().skip(1) {
+        let text = cause.to_string();
+        if !line.contains(&text) {
+            line = format!("{line}: {text}");
+        }
+    }
+    line
 }
 
 fn load_config(path: Option<&Path>) -> anyhow::Result<Config> {
@@ -316,11 +330,34 @@ fn configure(args: &RunArgs) -> anyhow::Result<Config> {
     if let Some(f) = args.log_format {
         config.log.format = f;
     }
-    config.validate().map_err(|(field, problem)| anyhow::anyhow!("--{}: {problem}", flag_of(&field)))?;
+    config.validate().map_err(|(field, problem)| match (given_by_flag(args, &field), &args.config) {
+        (true, _) => anyhow::anyhow!("--{}: {problem}", flag_of(&field)),
+        (false, Some(file)) => anyhow::anyhow!("{}: {field}: {problem}", file.display()),
+        (false, None) => anyhow::anyhow!("{field}: {problem} (the default; set it with --config)"),
+    })?;
     Ok(config)
 }
 
-/// The flag that sets a config key, for error messages after flags were applied.
+/// Whether a flag set this config key, for error messages after flags were applied: a bad value
+/// is blamed on the flag if one set it, and on the config file otherwise.
+fn given_by_flag(args: &RunArgs, key: &str) -> bool {
+    match key {
+        "agent.method" => args.method.is_some(),
+        "agent.missions" => args.missions.is_some(),
+        "agent.state_dir" => args.state_dir.is_some(),
+        "sim.seed" => args.seed.is_some(),
+        "sim.event_prob" => args.event_prob.is_some(),
+        "sim.prob_map" => args.prob_map.is_some(),
+        "sim.events" => args.events.is_some(),
+        "mavlink.connect" => args.connect.is_some(),
+        "mavlink.start" => args.start.is_some(),
+        "mavlink.abort_action" => args.abort_action.is_some(),
+        "log.format" => args.log_format.is_some(),
+        _ => false,
+    }
+}
+
+/// The flag that sets a config key.
 fn flag_of(key: &str) -> String {
     key.rsplit('.').next().unwrap_or(key).replace('_', "-")
 }
@@ -383,6 +420,20 @@ fn fly_simulated(config: &Config, route: Route, summary: Summary) -> anyhow::Res
             agent.method().name()
         );
     }
+    if let (EventSource::Trace(trace), Some(path)) = (&source, &config.sim.events) {
+        // Missions count across runs, so a trace that was long enough last time may not be now.
+        let first = agent.next_mission();
+        let last = mission_count(config).map_or(first, |n| first + n - 1);
+        if trace.missions.len() < last as usize {
+            bail!(
+                "{}: events for missions 1 to {}, but this run flies missions {first} to {last} \
+                 (missions are counted across runs, from the state in {})",
+                path.display(),
+                trace.missions.len(),
+                config.agent.state_dir.display()
+            );
+        }
+    }
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().context("cannot start tokio")?;
     let mut stdout = std::io::stdout().lock();
     let mut shutdown = Shutdown::never();
@@ -403,8 +454,13 @@ fn fly_simulated(config: &Config, route: Route, summary: Summary) -> anyhow::Res
 
 /// The daemon: flies missions through a real (or mock) autopilot until done or stopped.
 fn fly_mavlink(config: &Config, plan_path: &Path, plan_file: &PlanFile, summary: Summary) -> anyhow::Result<()> {
+    if decision::SIMULATION_ONLY.contains(&config.agent.method.as_str()) {
+        bail!("--method {}: only the simulator knows the true event probabilities", config.agent.method);
+    }
     if config.payload.process.is_none() {
-        bail!("--config: payload.process: a processing command is required with --autopilot mavlink");
+        bail!(
+            "payload.process: a processing command is required with --autopilot mavlink (set it in the --config file)"
+        );
     }
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -427,9 +483,6 @@ fn fly_mavlink(config: &Config, plan_path: &Path, plan_file: &PlanFile, summary:
             .map_err(|(field, problem)| anyhow::anyhow!("{}: {field}: {problem}", plan_path.display()))?;
         let mut agent =
             Agent::open(route, config.flight, &config.agent.method, &config.methods, &config.agent.state_dir)?;
-        if agent.method().needs_true_probabilities() {
-            bail!("--method {}: only the simulator knows the true event probabilities", agent.method().name());
-        }
         let mut payload = CommandPayload::new(config.payload.clone());
         let mut flown = 0;
         while mission_count(config).is_none_or(|n| flown < n) {

@@ -211,6 +211,42 @@ fn bad_config_and_flags_fail_with_one_line() {
     let out = agent(&["--mission", plan.to_str().unwrap(), "--method", "oracle"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--method: unknown method \"oracle\""));
+
+    // A value the file set is blamed on the file and its key, even when a flag made it matter.
+    std::fs::write(&config, "[flight]\ncruise_speed = 3.0\n").unwrap();
+    let out =
+        agent(&["--mission", plan.to_str().unwrap(), "--config", config.to_str().unwrap(), "--method", "bayes-slow"]);
+    let err = one_line_error(&out);
+    assert!(
+        err.contains("staygo.toml: methods.go_slow.speeds: 3 m/s must be at least 0.01 and below the cruise speed 3"),
+        "{err}"
+    );
+
+    // A missing file: its name and the system's reason, once.
+    let out = agent(&["--mission", dir.path().join("nowhere.json").to_str().unwrap()]);
+    let err = one_line_error(&out);
+    assert!(err.contains("nowhere.json: cannot read: "), "{err}");
+    assert_eq!(err.matches("os error").count(), 1, "{err}");
+}
+
+/// The one line a failed run printed on stderr.
+fn one_line_error(out: &Output) -> String {
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr).trim_end().to_string();
+    assert_eq!(err.lines().count(), 1, "{err}");
+    err
+}
+
+#[test]
+fn the_daemon_refuses_what_it_cannot_fly_before_looking_for_an_autopilot() {
+    let plan = example("demo3x3.json");
+    let plan = plan.to_str().unwrap();
+    let out = agent(&["--mission", plan, "--autopilot", "mavlink", "--method", "knowledgeable"]);
+    let err = one_line_error(&out);
+    assert!(err.contains("--method knowledgeable: only the simulator knows the true event probabilities"), "{err}");
+    let out = agent(&["--mission", plan, "--autopilot", "mavlink", "--method", "2bit"]);
+    let err = one_line_error(&out);
+    assert!(err.contains("payload.process: a processing command is required with --autopilot mavlink"), "{err}");
 }
 
 #[test]
@@ -250,7 +286,9 @@ fn an_event_trace_is_replayed_and_knowledgeable_needs_probabilities() {
     std::fs::write(&trace, format!("{header}1,1,0,0,0,0,0,0,0,0\n")).unwrap();
     let out = agent(&go.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("the event trace has 1 missions; mission 3 has no row"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("events.csv: events for missions 1 to 1, but this run flies missions 3 to 4"), "{err}");
+    assert!(!err.contains("mission starting"), "refused before flying anything: {err}");
 }
 
 #[test]

@@ -153,6 +153,10 @@ pub const METHODS: &[&str] = &[
     "knowledgeable-slow",
 ];
 
+/// The methods that need the true event probabilities
+/// ([`DecisionMethod::needs_true_probabilities`]), so fly only in the simulator.
+pub const SIMULATION_ONLY: &[&str] = &["knowledgeable", "knowledgeable-slow"];
+
 /// The methods that fly the third decision, with `[methods.go_slow]`'s speeds.
 pub const SLOW_METHODS: &[&str] = &["go-slow", "bayes-slow", "knowledgeable-slow"];
 
@@ -356,6 +360,15 @@ mod tests {
         p.ppo.n_steps = 64;
         p.ppo.n_epochs = 2;
         p
+    }
+
+    #[test]
+    fn simulation_only_names_the_methods_that_need_the_true_probabilities() {
+        let g = test_support::line(4, 50.0);
+        for name in METHODS {
+            let m = by_name(name, g.clone(), &quick()).unwrap();
+            assert_eq!(m.needs_true_probabilities(), SIMULATION_ONLY.contains(name), "{name}");
+        }
     }
 
     #[test]
