@@ -96,6 +96,33 @@ pub enum ConfigError {
     Invalid { file: PathBuf, location: String, field: String, problem: String },
 }
 
+/// Where TOML text went wrong: `location` is `"line N: "` (or empty), `field` the key's path
+/// (`"syntax"` when the text is not TOML at all).
+#[derive(Debug)]
+pub struct TomlProblem {
+    pub location: String,
+    pub field: String,
+    pub problem: String,
+}
+
+/// Deserialises TOML text, saying on which line and at which key it went wrong, on one line.
+pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str) -> Result<T, TomlProblem> {
+    let line_of = |span: Option<std::ops::Range<usize>>| {
+        span.map(|s| format!("line {}: ", text[..s.start.min(text.len())].matches('\n').count() + 1))
+            .unwrap_or_default()
+    };
+    let de = toml::Deserializer::parse(text).map_err(|e| TomlProblem {
+        location: line_of(e.span()),
+        field: "syntax".into(),
+        problem: crate::one_line(e.message().trim()),
+    })?;
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let field = crate::one_line(&e.path().to_string());
+        let inner = e.into_inner();
+        TomlProblem { location: line_of(inner.span()), field, problem: crate::one_line(inner.message().trim()) }
+    })
+}
+
 impl Config {
     /// Reads and validates a configuration file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
@@ -111,17 +138,7 @@ impl Config {
             field,
             problem,
         };
-        let line_of = |span: Option<std::ops::Range<usize>>| {
-            span.map(|s| format!("line {}: ", text[..s.start.min(text.len())].matches('\n').count() + 1))
-                .unwrap_or_default()
-        };
-        let de = toml::Deserializer::parse(text)
-            .map_err(|e| invalid(line_of(e.span()), "syntax".into(), crate::one_line(e.message().trim())))?;
-        let config: Config = serde_path_to_error::deserialize(de).map_err(|e| {
-            let field = crate::one_line(&e.path().to_string());
-            let inner = e.into_inner();
-            invalid(line_of(inner.span()), field, crate::one_line(inner.message().trim()))
-        })?;
+        let config: Config = parse_toml(text).map_err(|e| invalid(e.location, e.field, e.problem))?;
         config.validate().map_err(|(field, problem)| invalid(String::new(), field, problem))?;
         Ok(config)
     }

@@ -10,7 +10,7 @@
 //! duration_s = 5.0
 //! [[deny]]                                     # answer a command with a failure
 //! command = "MAV_CMD_NAV_TAKEOFF"
-//! result = "DENIED"                            # DENIED, UNSUPPORTED, FAILED, TEMPORARILY_REJECTED
+//! result = "DENIED"                            # DENIED, UNSUPPORTED, FAILED, TEMPORARILY_REJECTED, IN_PROGRESS
 //! count = 1                                    # how many times (default 1)
 //! [[ignore]]                                   # never answer a command
 //! command = "MAV_CMD_DO_CHANGE_SPEED"
@@ -26,7 +26,7 @@
 
 use std::path::Path;
 
-use mavlink::dialects::ardupilotmega::MavResult;
+use mavlink::dialects::ardupilotmega::{MavCmd, MavResult};
 use serde::{Deserialize, Serialize};
 
 /// The autopilot goes silent for a while.
@@ -43,7 +43,7 @@ pub struct HeartbeatStop {
 pub struct Denial {
     /// The command's MAVLink name, e.g. `MAV_CMD_COMPONENT_ARM_DISARM`.
     pub command: String,
-    /// `DENIED`, `UNSUPPORTED`, `FAILED` or `TEMPORARILY_REJECTED`.
+    /// `DENIED`, `UNSUPPORTED`, `FAILED`, `TEMPORARILY_REJECTED` or `IN_PROGRESS`.
     pub result: String,
     #[serde(default = "one")]
     pub count: u32,
@@ -92,6 +92,28 @@ pub struct Faults {
     pub junk: bool,
 }
 
+/// The commands the mock answers, so the only ones a fault can deny or ignore.
+pub const COMMANDS: &[MavCmd] = &[
+    MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+    MavCmd::MAV_CMD_DO_SET_MODE,
+    MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+    MavCmd::MAV_CMD_NAV_TAKEOFF,
+    MavCmd::MAV_CMD_DO_CHANGE_SPEED,
+    MavCmd::MAV_CMD_NAV_LAND,
+    MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH,
+    MavCmd::MAV_CMD_DO_REPOSITION,
+    MavCmd::MAV_CMD_MISSION_START,
+];
+
+/// A command name a fault may name: one of [`COMMANDS`] (a typo would otherwise never match).
+fn check_command(name: &str) -> Result<(), String> {
+    if COMMANDS.iter().any(|c| format!("{c:?}") == name) {
+        return Ok(());
+    }
+    let names: Vec<String> = COMMANDS.iter().map(|c| format!("{c:?}")).collect();
+    Err(format!("{name:?} is not a command the mock answers ({})", names.join(", ")))
+}
+
 /// Parses a `MAV_RESULT_*` name, with or without its prefix.
 pub fn parse_result(name: &str) -> Option<MavResult> {
     let bare = name.trim().trim_start_matches("MAV_RESULT_").to_ascii_uppercase();
@@ -109,8 +131,8 @@ impl Faults {
     /// Reads a faults file; errors name the file and the key.
     pub fn load(path: &Path) -> Result<Self, String> {
         let text = std::fs::read_to_string(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
-        let faults: Faults = toml::from_str(&text)
-            .map_err(|e| format!("{}: {}", path.display(), crate::one_line(&e.message().trim().replace('\n', " "))))?;
+        let faults: Faults = crate::config::parse_toml(&text)
+            .map_err(|e| format!("{}: {}{}: {}", path.display(), e.location, e.field, e.problem))?;
         faults.validate().map_err(|e| format!("{}: {e}", path.display()))?;
         Ok(faults)
     }
@@ -122,13 +144,14 @@ impl Faults {
         for (i, d) in self.deny.iter().enumerate() {
             if parse_result(&d.result).is_none() {
                 return Err(format!(
-                    "deny[{i}].result: {:?} is not DENIED, UNSUPPORTED, FAILED or TEMPORARILY_REJECTED",
+                    "deny[{i}].result: {:?} is not DENIED, UNSUPPORTED, FAILED, TEMPORARILY_REJECTED or IN_PROGRESS",
                     d.result
                 ));
             }
-            if !d.command.starts_with("MAV_CMD_") {
-                return Err(format!("deny[{i}].command: {:?} is not a MAV_CMD_ name", d.command));
-            }
+            check_command(&d.command).map_err(|e| format!("deny[{i}].command: {e}"))?;
+        }
+        for (i, c) in self.ignore.iter().enumerate() {
+            check_command(&c.command).map_err(|e| format!("ignore[{i}].command: {e}"))?;
         }
         Ok(())
     }
@@ -142,6 +165,10 @@ impl Faults {
             Some(c) => c.parse().map_err(|_| format!("{s:?}: {c:?} is not a count"))?,
             None => 1,
         };
+        check_command(&command).map_err(|e| format!("{s:?}: {e}"))?;
+        if parse_result(&result).is_none() {
+            return Err(format!("{s:?}: {result:?} is not a MAV_RESULT"));
+        }
         Ok(Denial { command, result, count })
     }
 
@@ -166,9 +193,7 @@ impl Faults {
 
     /// `--ignore CMD`.
     pub fn parse_ignore(s: &str) -> Result<Ignore, String> {
-        if !s.starts_with("MAV_CMD_") {
-            return Err(format!("{s:?} is not a MAV_CMD_ name"));
-        }
+        check_command(s)?;
         Ok(Ignore { command: s.to_string() })
     }
 
@@ -218,5 +243,30 @@ mod tests {
             ..Default::default()
         };
         assert!(bad.validate().unwrap_err().starts_with("deny[0].result"));
+        assert!(Faults::parse_deny("MAV_CMD_BOGUS:DENIED").unwrap_err().contains("not a command the mock answers"));
+        assert!(Faults::parse_deny("MAV_CMD_NAV_LAND:MAYBE").unwrap_err().contains("not a MAV_RESULT"));
+        assert!(Faults::parse_ignore("MAV_CMD_NAV_TAKEOF").is_err());
+        assert!(Faults::parse_ignore("MAV_CMD_DO_CHANGE_SPEED").is_ok());
+    }
+
+    fn load_err(text: &str) -> String {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("faults.toml");
+        std::fs::write(&path, text).unwrap();
+        let e = Faults::load(&path).unwrap_err();
+        assert!(e.starts_with(&path.display().to_string()), "{e}");
+        e[path.display().to_string().len()..].to_string()
+    }
+
+    #[test]
+    fn a_bad_faults_file_names_the_line_the_key_and_the_problem() {
+        assert!(load_err("drop = \"x\"\n").starts_with(": line 1: drop: invalid type: string \"x\", expected f64"));
+        assert_eq!(
+            load_err("[[deny]]\ncommand = \"MAV_CMD_BOGUS\"\nresult = \"DENIED\"\n").split(" (").next().unwrap(),
+            ": deny[0].command: \"MAV_CMD_BOGUS\" is not a command the mock answers"
+        );
+        assert!(load_err("[[ignore]]\ncommand = \"NAV_LAND\"\n").starts_with(": ignore[0].command: \"NAV_LAND\""));
+        assert!(load_err("[[deny]]\ncommand = \"MAV_CMD_NAV_LAND\"\nresult = \"NO\"\n").contains("or IN_PROGRESS"));
+        assert!(load_err("[[disarm]]\nat = 3.0\n").starts_with(": line 2: disarm[0].at: unknown field `at`"));
     }
 }
