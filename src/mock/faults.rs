@@ -102,7 +102,6 @@ pub const COMMANDS: &[MavCmd] = &[
     MavCmd::MAV_CMD_NAV_LAND,
     MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH,
     MavCmd::MAV_CMD_DO_REPOSITION,
-    MavCmd::MAV_CMD_MISSION_START,
 ];
 
 /// A command name a fault may name: one of [`COMMANDS`] (a typo would otherwise never match).
