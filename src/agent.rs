@@ -74,10 +74,14 @@ impl Agent {
             Loaded::Fresh => {
                 tracing::info!(state = %store.state_file().display(), "no learned state yet: starting fresh")
             }
-            Loaded::MovedAside { to, reason } => tracing::warn!(
-                state = %store.state_file().display(), moved_to = %to.display(), %reason,
-                "unusable learned state moved aside: starting fresh"
-            ),
+            Loaded::MovedAside { to, reason } => {
+                missions_completed = store.last_logged_mission().unwrap_or(0);
+                tracing::warn!(
+                    state = %store.state_file().display(), moved_to = %to.display(), %reason,
+                    next_mission = missions_completed + 1,
+                    "unusable learned state moved aside: starting fresh (mission numbers go on from the log)"
+                )
+            }
             Loaded::State(stored) => match method.load(stored.learner) {
                 Ok(()) => {
                     missions_completed = stored.missions_completed;
@@ -90,7 +94,11 @@ impl Agent {
                     let Loaded::MovedAside { to, .. } = store.move_aside(&e.to_string())? else {
                         unreachable!("move_aside always reports where it moved the file")
                     };
-                    tracing::warn!(moved_to = %to.display(), reason = %e, "learned state does not fit: starting fresh");
+                    missions_completed = store.last_logged_mission().unwrap_or(stored.missions_completed);
+                    tracing::warn!(
+                        moved_to = %to.display(), reason = %e, next_mission = missions_completed + 1,
+                        "learned state does not fit: starting fresh (mission numbers go on)"
+                    );
                 }
             },
         }

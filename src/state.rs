@@ -209,6 +209,16 @@ impl StateStore {
         Some(note["mission"].as_u64().unwrap_or(0))
     }
 
+    /// The highest mission number in the mission log, if it has any: where numbering goes on when
+    /// the learned state had to be moved aside (a line cut short by a crash is skipped).
+    pub fn last_logged_mission(&self) -> Option<u64> {
+        let text = fs::read_to_string(&self.log_file).ok()?;
+        text.lines()
+            .filter_map(|line| serde_json::from_str::<serde_json::Value>(line).ok())
+            .filter_map(|record| record["mission"].as_u64())
+            .max()
+    }
+
     /// Appends one record as a JSON line to the mission log, and flushes it to disk.
     pub fn append_log<T: Serialize>(&self, record: &T) -> Result<(), StateError> {
         let mut line = serde_json::to_string(record).unwrap_or_default();
@@ -309,5 +319,19 @@ mod tests {
         store.append_log(&serde_json::json!({"mission": 2})).unwrap();
         let text = fs::read_to_string(store.log_file()).unwrap();
         assert_eq!(text, "{\"mission\":1}\n{\"mission\":2}\n");
+    }
+
+    #[test]
+    fn the_last_logged_mission_skips_a_line_cut_short() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = StateStore::open(dir.path(), &route(), "go").unwrap();
+        assert_eq!(store.last_logged_mission(), None, "no log yet");
+        for m in [4, 6, 5] {
+            store.append_log(&serde_json::json!({"mission": m})).unwrap();
+        }
+        let mut text = fs::read_to_string(store.log_file()).unwrap();
+        text.push_str("{\"mission\": 9");
+        fs::write(store.log_file(), text).unwrap();
+        assert_eq!(store.last_logged_mission(), Some(6));
     }
 }

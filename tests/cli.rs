@@ -192,7 +192,10 @@ fn a_truncated_state_file_is_moved_aside_and_the_run_goes_on() {
     let err = String::from_utf8_lossy(&out.stderr).to_string();
     assert!(err.contains("unusable learned state moved aside"), "{err}");
     let m = stdout_json(&out);
-    assert_eq!(m[0]["mission"], 1, "starts fresh");
+    // What was learned is gone, but mission numbers go on from the log, so none repeats (nor do
+    // the simulated events, drawn per mission number).
+    assert_eq!(m[0]["mission"], 3, "numbering goes on");
+    assert_eq!(m[0]["decisions"], "SSSSSSSSS", "a fresh 2bit stays everywhere");
     assert_eq!(std::fs::read_to_string(state_dir.join("2bit.state.json.corrupt-1")).unwrap(), text[..text.len() / 3]);
 }
 
