@@ -64,13 +64,13 @@ enum Command {
 
 #[derive(Debug, clap::Args)]
 struct ExperimentArgs {
-    /// all, study (A-fast,A-slow,B-fast,B-slow), or a comma-separated list of built-in scenarios.
+    /// all, study (A-fast,A-slow,B-fast,B-slow), none (only --scenario-file), or a comma-separated list of built-in scenarios.
     #[arg(long, default_value = "all")]
     scenarios: String,
     /// A scenario from a file (JSON: name, description, missions); may be repeated.
     #[arg(long, value_name = "FILE")]
     scenario_file: Vec<PathBuf>,
-    /// all, or a comma-separated list of methods.
+    /// all (the RL agents too: hours), or a comma-separated list of methods.
     #[arg(long, default_value = "all")]
     methods: String,
     /// Runs per scenario (each with its own events).
@@ -185,7 +185,7 @@ struct RunArgs {
     /// Which vehicle to fly.
     #[arg(long, value_enum, default_value_t = Autopilot::Sim)]
     autopilot: Autopilot,
-    /// MAVLink connection: udpin:HOST:PORT, udpout:HOST:PORT, tcpout:HOST:PORT, serial:DEVICE:BAUD.
+    /// MAVLink connection: udpin:HOST:PORT, udpout:HOST:PORT, tcpout:HOST:PORT, tcpin:HOST:PORT, serial:DEVICE:BAUD.
     #[arg(long, value_name = "URL")]
     connect: Option<String>,
     /// What starts each mission with --autopilot mavlink.
@@ -194,7 +194,7 @@ struct RunArgs {
     /// What the vehicle does when a mission is given up.
     #[arg(long, value_enum)]
     abort_action: Option<AbortAction>,
-    /// Decision method: stay, go, 2bit, regression, perceptron, bayes, dqn, a2c, ppo (and their -fresh forms), knowledgeable (simulator only).
+    /// Decision method: stay, go, 2bit, regression, perceptron, bayes, dqn, a2c, ppo (and their -fresh forms), knowledgeable (simulator only); go slowly too: go-slow, bayes-slow, knowledgeable-slow (simulator only).
     #[arg(long, value_name = "NAME")]
     method: Option<String>,
     /// Missions to fly in this run; 0 = until stopped.

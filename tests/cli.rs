@@ -295,6 +295,33 @@ fn an_event_trace_is_replayed_and_knowledgeable_needs_probabilities() {
 }
 
 #[test]
+fn the_example_probability_map_and_trace_fit_the_demo_plan() {
+    let dir = tempfile::tempdir().unwrap();
+    let plan = example("demo3x3.json");
+    let fly_with = |flag: &str, file: &str, state: &str| {
+        let (plan, file, state) = (plan.to_str().unwrap(), example(file), dir.path().join(state));
+        stdout_json(&agent(&[
+            "--mission",
+            plan,
+            flag,
+            file.to_str().unwrap(),
+            "--missions",
+            "5",
+            "--method",
+            "2bit",
+            "--state-dir",
+            state.to_str().unwrap(),
+            "--summary",
+            "json",
+        ]))
+    };
+    assert_eq!(fly_with("--prob-map", "gradient3x3.json", "p").len(), 5);
+    let events: Vec<u64> =
+        fly_with("--events", "demo3x3-events.csv", "e").iter().map(|m| m["events"].as_u64().unwrap()).collect();
+    assert_eq!(events, [4, 4, 3, 4, 3], "the trace's rows");
+}
+
+#[test]
 fn plan_import_and_validate() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("imported.json");
