@@ -92,7 +92,7 @@ pub enum LogFormat {
 pub enum ConfigError {
     #[error("{file}: cannot read: {source}")]
     Io { file: PathBuf, source: std::io::Error },
-    #[error("{file}: {location}{field}: {problem}")]
+    #[error("{file}: {location}{}{problem}", crate::field_prefix(.field))]
     Invalid { file: PathBuf, location: String, field: String, problem: String },
 }
 
@@ -117,7 +117,7 @@ pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str) -> Result<T, TomlP
         problem: crate::one_line(e.message().trim()),
     })?;
     serde_path_to_error::deserialize(de).map_err(|e| {
-        let field = crate::one_line(&e.path().to_string());
+        let field = crate::field_path(e.path());
         let inner = e.into_inner();
         TomlProblem { location: line_of(inner.span()), field, problem: crate::one_line(inner.message().trim()) }
     })

@@ -32,8 +32,37 @@ pub fn one_line(s: &str) -> String {
     s.chars().map(|c| if c.is_control() { c.escape_default().to_string() } else { c.to_string() }).collect()
 }
 
+/// A deserialiser's path to where a file went wrong, for an error message: `points[0].lat`; empty
+/// at the top level, and without the unknown (`?`) segments of a file cut short.
+pub fn field_path(path: &serde_path_to_error::Path) -> String {
+    let mut shown = one_line(&path.to_string());
+    while let Some(rest) = shown.strip_suffix(".?").or_else(|| shown.strip_suffix('?')) {
+        shown = rest.to_string();
+    }
+    if shown == "." { String::new() } else { shown }
+}
+
+/// `"{field}: "`, or nothing for the top level.
+pub fn field_prefix(field: &str) -> String {
+    if field.is_empty() { String::new() } else { format!("{field}: ") }
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn field_paths_drop_the_top_level_and_unknown_segments() {
+        use std::collections::BTreeMap;
+        let path_of = |json: &str| {
+            let mut de = serde_json::Deserializer::from_str(json);
+            let e = serde_path_to_error::deserialize::<_, BTreeMap<String, BTreeMap<String, Vec<u8>>>>(&mut de)
+                .unwrap_err();
+            (e.path().to_string(), super::field_path(e.path()))
+        };
+        assert_eq!(path_of(r#"{"a": {"b": [1, "x"]}}"#).1, "a.b[1]");
+        assert_eq!(path_of(r#"{"a": {"b": [1], "c"#), ("a.?".to_string(), "a".to_string()));
+        assert_eq!(path_of("[1]"), (".".to_string(), String::new()));
+    }
+
     #[test]
     fn one_line_escapes_control_characters_only() {
         assert_eq!(super::one_line("key \"a\nb\"\t: é"), "key \"a\\nb\"\\t: é");

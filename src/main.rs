@@ -380,6 +380,11 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     let plan_file = plan::load(&plan_path)?;
     match args.autopilot {
         Autopilot::Sim => {
+            for (flag, given) in [("--connect", args.connect.is_some()), ("--start", args.start.is_some())] {
+                if given {
+                    tracing::warn!("{flag} applies to --autopilot mavlink only: ignored in the simulator");
+                }
+            }
             let route = plan_file
                 .route(None)
                 .map_err(|(field, problem)| anyhow::anyhow!("{}: {field}: {problem}", plan_path.display()))?;

@@ -79,15 +79,11 @@ pub enum PlanError {
     #[error("{file}: cannot read: {source}")]
     Io { file: PathBuf, source: std::io::Error },
     /// The JSON does not have the plan's shape; `field` is the path where it went wrong.
-    #[error("{file}: {}{problem}", field_prefix(.field))]
+    #[error("{file}: {}{problem}", crate::field_prefix(.field))]
     Syntax { file: PathBuf, field: String, problem: String },
     /// The JSON has the right shape but a value is wrong.
     #[error("{file}: {field}: {problem}")]
     Invalid { file: PathBuf, field: String, problem: String },
-}
-
-fn field_prefix(field: &str) -> String {
-    if field.is_empty() || field == "." { String::new() } else { format!("{field}: ") }
 }
 
 /// One waypoint of a route, geographic and local.
@@ -150,7 +146,7 @@ pub fn parse(path: &Path, text: &str) -> Result<PlanFile, PlanError> {
     let mut de = serde_json::Deserializer::from_str(text);
     let plan: PlanFile = serde_path_to_error::deserialize(&mut de).map_err(|e| PlanError::Syntax {
         file: path.into(),
-        field: crate::one_line(&e.path().to_string()),
+        field: crate::field_path(e.path()),
         problem: crate::one_line(&e.inner().to_string()),
     })?;
     de.end().map_err(|e| PlanError::Syntax { file: path.into(), field: String::new(), problem: e.to_string() })?;

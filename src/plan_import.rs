@@ -440,9 +440,9 @@ fn parse_qgc_plan(text: &str) -> Result<Mission, Fault> {
         None => return Err(Fault::invalid("fileType", "missing: a QGroundControl plan has \"fileType\": \"Plan\"")),
     }
     let file: QgcFile = serde_path_to_error::deserialize(value).map_err(|e| {
-        let path = crate::one_line(&e.path().to_string());
+        let path = crate::field_path(e.path());
         Fault::invalid(
-            if path == "." { "top level".to_string() } else { path },
+            if path.is_empty() { "top level".to_string() } else { path },
             crate::one_line(&e.inner().to_string()),
         )
     })?;

@@ -322,6 +322,18 @@ fn the_example_probability_map_and_trace_fit_the_demo_plan() {
 }
 
 #[test]
+fn daemon_only_flags_in_the_simulator_are_ignored_with_a_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let plan = example("demo3x3.json");
+    let state = dir.path().to_str().unwrap();
+    let out = agent(&["--mission", plan.to_str().unwrap(), "--start", "mission-start", "--state-dir", state]);
+    assert!(out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--start applies to --autopilot mavlink only: ignored in the simulator"), "{err}");
+    assert!(!err.contains("--connect applies"), "{err}");
+}
+
+#[test]
 fn plan_import_and_validate() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("imported.json");

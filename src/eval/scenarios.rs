@@ -171,8 +171,13 @@ impl Scenario {
         let fail = |problem: String| ScenarioError { file: path.into(), problem };
         let text = std::fs::read_to_string(path).map_err(|e| fail(format!("cannot read: {e}")))?;
         let mut de = serde_json::Deserializer::from_str(&text);
-        let s: Scenario = serde_path_to_error::deserialize(&mut de)
-            .map_err(|e| fail(crate::one_line(&format!("{}: {}", e.path(), e.inner()))))?;
+        let s: Scenario = serde_path_to_error::deserialize(&mut de).map_err(|e| {
+            fail(format!(
+                "{}{}",
+                crate::field_prefix(&crate::field_path(e.path())),
+                crate::one_line(&e.inner().to_string())
+            ))
+        })?;
         s.validate(points).map_err(fail)?;
         Ok(s)
     }
