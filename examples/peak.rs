@@ -9,16 +9,18 @@ use std::time::Instant;
 mod avx {
     use std::arch::x86_64::*;
 
-    /// `n` rounds of 12 independent 8-lane FMA chains (enough to cover the FMA latency).
+    /// One round of 12 independent 8-lane FMA chains (enough to cover the FMA latency).
     #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn fma_chains(n: usize) -> f32 {
-        let mut acc = [_mm256_set1_ps(0.0); 12];
+    fn fma_round(acc: &mut [__m256; 12]) {
         let (a, b) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-6));
-        for _ in 0..n {
-            for x in &mut acc {
-                *x = _mm256_fmadd_ps(*x, a, b);
-            }
+        for x in acc {
+            *x = _mm256_fmadd_ps(*x, a, b);
         }
+    }
+
+    /// The chains' sum, so the work cannot be optimised away.
+    #[target_feature(enable = "avx2,fma")]
+    fn checksum(acc: [__m256; 12]) -> f32 {
         let mut s = _mm256_setzero_ps();
         for x in acc {
             s = _mm256_add_ps(s, x);
@@ -29,30 +31,23 @@ mod avx {
         out.iter().sum()
     }
 
-    /// `p −= lr / (sqrt(v) + eps)` over `p`, `reps` times: the divider-bound core of an exact
-    /// Adam/RMSprop step.
+    /// `n` rounds of the FMA chains.
     #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn sqrt_div(p: &mut [f32], v: &[f32], reps: usize) {
-        let (lr, eps) = (_mm256_set1_ps(1e-4), _mm256_set1_ps(1e-8));
-        for _ in 0..reps {
-            for (pc, vc) in p.chunks_exact_mut(8).zip(v.chunks_exact(8)) {
-                // SAFETY: both chunks hold exactly 8 floats.
-                unsafe {
-                    let d = _mm256_add_ps(_mm256_sqrt_ps(_mm256_loadu_ps(vc.as_ptr())), eps);
-                    let x = _mm256_sub_ps(_mm256_loadu_ps(pc.as_ptr()), _mm256_div_ps(lr, d));
-                    _mm256_storeu_ps(pc.as_mut_ptr(), x);
-                }
-            }
+    pub fn fma_chains(n: usize) -> f32 {
+        let mut acc = [_mm256_setzero_ps(); 12];
+        for _ in 0..n {
+            fma_round(&mut acc);
         }
+        checksum(acc)
     }
 
-    /// `sqrt_div` with `rounds × 12` independent FMAs issued beside each chunk's square root and
-    /// division: whether the FMA pipes keep working while the divider is busy.
+    /// `p −= lr / (sqrt(v) + eps)` over `p`, `reps` times: the divider-bound core of an exact
+    /// Adam/RMSprop step; with `rounds × 12` independent FMAs issued beside each chunk, to see
+    /// whether the FMA pipes keep working while the divider is busy.
     #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn sqrt_div_and_fma(p: &mut [f32], v: &[f32], reps: usize, rounds: usize) -> f32 {
+    pub fn sqrt_div(p: &mut [f32], v: &[f32], reps: usize, rounds: usize) -> f32 {
         let (lr, eps) = (_mm256_set1_ps(1e-4), _mm256_set1_ps(1e-8));
-        let mut acc = [_mm256_set1_ps(0.0); 12];
-        let (a, b) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-6));
+        let mut acc = [_mm256_setzero_ps(); 12];
         for _ in 0..reps {
             for (pc, vc) in p.chunks_exact_mut(8).zip(v.chunks_exact(8)) {
                 // SAFETY: both chunks hold exactly 8 floats.
@@ -62,20 +57,11 @@ mod avx {
                     _mm256_storeu_ps(pc.as_mut_ptr(), x);
                 }
                 for _ in 0..rounds {
-                    for x in &mut acc {
-                        *x = _mm256_fmadd_ps(*x, a, b);
-                    }
+                    fma_round(&mut acc);
                 }
             }
         }
-        let mut s = _mm256_setzero_ps();
-        for x in acc {
-            s = _mm256_add_ps(s, x);
-        }
-        let mut out = [0f32; 8];
-        // SAFETY: `out` holds 8 floats.
-        unsafe { _mm256_storeu_ps(out.as_mut_ptr(), s) };
-        out.iter().sum()
+        checksum(acc)
     }
 }
 
@@ -101,7 +87,7 @@ fn main() {
         let reps = 20_000;
         let start = Instant::now();
         // SAFETY: AVX2 and FMA were detected above.
-        unsafe { avx::sqrt_div(&mut p, &v, reps) };
+        unsafe { avx::sqrt_div(&mut p, &v, reps, 0) };
         let secs = start.elapsed().as_secs_f64();
         println!(
             "sqrt + division: {:.2} ns per parameter ({} parameters × {reps} steps, checksum {:.3})",
@@ -116,7 +102,7 @@ fn main() {
             let fma_alone = chunks * (fma_rounds * 96) as f64 / (rounds * 96) as f64 * secs_fma;
             let start = Instant::now();
             // SAFETY: AVX2 and FMA were detected above.
-            let check = unsafe { avx::sqrt_div_and_fma(&mut p, &v, reps, fma_rounds) };
+            let check = unsafe { avx::sqrt_div(&mut p, &v, reps, fma_rounds) };
             let both = start.elapsed().as_secs_f64();
             println!(
                 "the same with {} FMAs beside each 8 parameters: {both:.3} s \
