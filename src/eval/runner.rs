@@ -47,6 +47,19 @@ pub struct Job {
 }
 
 impl Job {
+    /// A rough cost of flying this run, in seconds of one core of this machine, for the progress
+    /// line's estimate of the time left: the RL agents' re-training dominates everything else by
+    /// orders of magnitude (README, "Reinforcement-learning agents").
+    pub fn expected_cost(&self) -> f64 {
+        let per_mission = match self.method.trim_end_matches("-fresh") {
+            "dqn" => 1.05e-5 * self.params.dqn.timesteps as f64,
+            "a2c" => 0.5e-5 * self.params.a2c.timesteps as f64,
+            "ppo" => 2.0e-5 * self.params.ppo.timesteps as f64,
+            _ => 1e-4,
+        };
+        per_mission * self.events.len() as f64
+    }
+
     /// The key of a saved run: everything the outcomes depend on, the inputs as a digest; and the
     /// key the same run was kept under before keys covered only the flown method's parameters
     /// (version 0.1.0 up to commit 4848bf0: the digest of every method's parameters, as they were
@@ -205,7 +218,8 @@ pub fn run_all(
         let _ = writeln!(std::io::stderr().lock(), "{line}");
     }
     let bar = ProgressBar::new(to_fly as u64);
-    let lines = Progress::new(to_fly, !std::io::stderr().is_terminal());
+    let cost: f64 = jobs.iter().zip(&reused).filter(|(_, r)| r.is_none()).map(|(job, _)| job.expected_cost()).sum();
+    let lines = Progress::new(to_fly, cost, !std::io::stderr().is_terminal());
     bar.set_style(
         ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} runs, {eta} left")
             .unwrap_or_else(|_| ProgressStyle::default_bar())
@@ -224,7 +238,7 @@ pub fn run_all(
                     save(path, key, &missions)?;
                 }
                 bar.inc(1);
-                lines.one_more();
+                lines.one_more(job.expected_cost());
                 Ok(missions)
             })
             .collect()
@@ -238,36 +252,46 @@ pub fn run_all(
 struct Progress {
     on: bool,
     total: usize,
+    /// The runs' summed [`Job::expected_cost`]: the time left is estimated from the share of it
+    /// done, since one DQN run costs as much as thousands of 2bit runs.
+    cost: f64,
     started: Instant,
-    /// Runs flown, and when the last line was written.
-    state: Mutex<(usize, Instant)>,
+    /// Runs flown, their summed cost, and when the last line was written.
+    state: Mutex<(usize, f64, Instant)>,
 }
 
 impl Progress {
     /// How often a line is written at most.
     const EVERY: Duration = Duration::from_secs(60);
 
-    fn new(total: usize, on: bool) -> Progress {
+    fn new(total: usize, cost: f64, on: bool) -> Progress {
         let now = Instant::now();
-        Progress { on, total, started: now, state: Mutex::new((0, now)) }
+        Progress { on, total, cost, started: now, state: Mutex::new((0, 0.0, now)) }
     }
 
-    fn one_more(&self) {
+    /// One more run flown, of `cost`.
+    fn one_more(&self, cost: f64) {
         if !self.on {
             return;
         }
         let Ok(mut state) = self.state.lock() else { return };
         state.0 += 1;
+        state.1 += cost;
         let (done, now) = (state.0, Instant::now());
-        if done < self.total && now.duration_since(state.1) < Self::EVERY {
+        if done < self.total && now.duration_since(state.2) < Self::EVERY {
             return;
         }
-        state.1 = now;
+        state.2 = now;
         let elapsed = now.duration_since(self.started).as_secs_f64();
-        let left = elapsed / done as f64 * (self.total - done) as f64;
+        let left = time_left(elapsed, state.1, self.cost);
         // A full disk or a closed pipe must not stop the experiment: the line is only news.
         let _ = writeln!(std::io::stderr().lock(), "{}", progress_line(done, self.total, elapsed, left));
     }
+}
+
+/// The time left when `done` of `total` expected cost took `elapsed_s`.
+fn time_left(elapsed_s: f64, done: f64, total: f64) -> f64 {
+    if done > 0.0 { elapsed_s / done * (total - done).max(0.0) } else { 0.0 }
 }
 
 /// `runs: 12/480 flown (2.5 %), 0:10:03 elapsed, about 6:31:58 left`.
@@ -283,6 +307,28 @@ fn progress_line(done: usize, total: usize, elapsed_s: f64, left_s: f64) -> Stri
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_time_left_follows_the_expected_cost_not_the_run_count() {
+        let job = |method: &str, missions: usize| Job {
+            scenario: 0,
+            run: 0,
+            method: method.into(),
+            params: MethodParams::default(),
+            events: Arc::new(vec![vec![false]; missions]),
+            truth: Arc::new(vec![vec![0.5]; missions]),
+            saved: None,
+        };
+        let (dqn, fresh, ppo, two_bit) = (job("dqn", 40), job("dqn-fresh", 40), job("ppo", 40), job("2bit", 40));
+        assert_eq!(dqn.expected_cost(), fresh.expected_cost());
+        assert!((dqn.expected_cost() - 42.0).abs() < 1e-9, "1.05 s per mission");
+        assert!((ppo.expected_cost() - 8.0).abs() < 1e-9, "0.2 s per mission");
+        assert!(two_bit.expected_cost() * 1000.0 < ppo.expected_cost());
+        // A DQN run took 40 s and a PPO run is left: about 8 s, not another 40.
+        let total = dqn.expected_cost() + ppo.expected_cost();
+        assert!((time_left(40.0, dqn.expected_cost(), total) - 40.0 * 8.0 / 42.0).abs() < 1e-9);
+        assert_eq!(time_left(0.0, 0.0, total), 0.0);
+    }
 
     #[test]
     fn a_progress_line_gives_the_count_the_share_and_the_times() {
