@@ -46,6 +46,12 @@ struct LogRecord<'a> {
     aborted: Option<String>,
 }
 
+/// Where mission numbers go on when the learned state is set aside: after the highest mission
+/// the log or the state knew, so no number repeats.
+fn numbering_goes_on(store: &StateStore, known: u64) -> u64 {
+    store.last_logged_mission().unwrap_or(0).max(known)
+}
+
 /// A decision method bound to its state directory.
 pub struct Agent {
     route: Route,
@@ -75,7 +81,7 @@ impl Agent {
                 tracing::info!(state = %store.state_file().display(), "no learned state yet: starting fresh")
             }
             Loaded::MovedAside { to, reason } => {
-                missions_completed = store.last_logged_mission().unwrap_or(0);
+                missions_completed = numbering_goes_on(&store, 0);
                 tracing::warn!(
                     state = %store.state_file().display(), moved_to = %to.display(), %reason,
                     next_mission = missions_completed + 1,
@@ -94,7 +100,7 @@ impl Agent {
                     let Loaded::MovedAside { to, .. } = store.move_aside(&e.to_string())? else {
                         unreachable!("move_aside always reports where it moved the file")
                     };
-                    missions_completed = store.last_logged_mission().unwrap_or(stored.missions_completed);
+                    missions_completed = numbering_goes_on(&store, stored.missions_completed);
                     tracing::warn!(
                         moved_to = %to.display(), reason = %e, next_mission = missions_completed + 1,
                         "learned state does not fit: starting fresh (mission numbers go on)"

@@ -265,7 +265,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {}", one_line(&e));
+            eprintln!("error: {}", error_line(&e));
             ExitCode::FAILURE
         }
     }
@@ -274,7 +274,7 @@ fn main() -> ExitCode {
 /// The error and its causes on one line, each cause once: our errors mostly embed their cause's
 /// message already (`file: cannot read: No such file…`), so a cause whose text is already shown
 /// is not repeated.
-fn one_line(e: &anyhow::Error) -> String {
+fn error_line(e: &anyhow::Error) -> String {
     let mut line = e.to_string();
     for cause in e.chain().skip(1) {
         let text = cause.to_string();
@@ -295,66 +295,60 @@ fn load_config(path: Option<&Path>) -> anyhow::Result<Config> {
 /// The configuration file with the flags applied.
 fn configure(args: &RunArgs) -> anyhow::Result<Config> {
     let mut config = load_config(args.config.as_deref())?;
+    // The keys a flag set: a bad value is blamed on the flag if one set it, on the file otherwise.
+    let mut by_flag: Vec<&str> = Vec::new();
     if let Some(m) = &args.method {
         config.agent.method = m.clone();
+        by_flag.push("agent.method");
     }
     if let Some(n) = args.missions {
         config.agent.missions = n;
+        by_flag.push("agent.missions");
     }
     if let Some(d) = &args.state_dir {
         config.agent.state_dir = d.clone();
+        by_flag.push("agent.state_dir");
     }
     if let Some(s) = args.seed {
         config.sim.seed = s;
+        by_flag.push("sim.seed");
     }
     if let Some(p) = args.event_prob {
         config.sim = SimConfig { event_prob: p, prob_map: None, events: None, ..config.sim };
+        by_flag.push("sim.event_prob");
     }
     if let Some(f) = &args.prob_map {
         config.sim.prob_map = Some(f.clone());
         config.sim.events = None;
+        by_flag.push("sim.prob_map");
     }
     if let Some(f) = &args.events {
         config.sim.events = Some(f.clone());
         config.sim.prob_map = None;
+        by_flag.push("sim.events");
     }
     if let Some(c) = &args.connect {
         config.mavlink.connect = c.clone();
+        by_flag.push("mavlink.connect");
     }
     if let Some(s) = args.start {
         config.mavlink.start = s;
+        by_flag.push("mavlink.start");
     }
     if let Some(a) = args.abort_action {
         config.mavlink.abort_action = a;
+        by_flag.push("mavlink.abort_action");
     }
     if let Some(f) = args.log_format {
         config.log.format = f;
+        by_flag.push("log.format");
     }
-    config.validate().map_err(|(field, problem)| match (given_by_flag(args, &field), &args.config) {
+    config.validate().map_err(|(field, problem)| match (by_flag.contains(&field.as_str()), &args.config) {
         (true, _) => anyhow::anyhow!("--{}: {problem}", flag_of(&field)),
         (false, Some(file)) => anyhow::anyhow!("{}: {field}: {problem}", file.display()),
         (false, None) => anyhow::anyhow!("{field}: {problem} (the default; set it with --config)"),
     })?;
     Ok(config)
-}
-
-/// Whether a flag set this config key, for error messages after flags were applied: a bad value
-/// is blamed on the flag if one set it, and on the config file otherwise.
-fn given_by_flag(args: &RunArgs, key: &str) -> bool {
-    match key {
-        "agent.method" => args.method.is_some(),
-        "agent.missions" => args.missions.is_some(),
-        "agent.state_dir" => args.state_dir.is_some(),
-        "sim.seed" => args.seed.is_some(),
-        "sim.event_prob" => args.event_prob.is_some(),
-        "sim.prob_map" => args.prob_map.is_some(),
-        "sim.events" => args.events.is_some(),
-        "mavlink.connect" => args.connect.is_some(),
-        "mavlink.start" => args.start.is_some(),
-        "mavlink.abort_action" => args.abort_action.is_some(),
-        "log.format" => args.log_format.is_some(),
-        _ => false,
-    }
 }
 
 /// The flag that sets a config key.

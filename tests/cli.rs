@@ -40,8 +40,13 @@ fn stdout_json(out: &Output) -> Vec<serde_json::Value> {
 }
 
 fn fly(plan: &Path, state: &Path, method: &str, missions: u32) -> Vec<serde_json::Value> {
+    fly_with(plan, state, method, missions, &[])
+}
+
+/// [`fly`] with more flags.
+fn fly_with(plan: &Path, state: &Path, method: &str, missions: u32, more: &[&str]) -> Vec<serde_json::Value> {
     let (plan, state, missions) = (plan.to_str().unwrap(), state.to_str().unwrap(), missions.to_string());
-    stdout_json(&agent(&[
+    let mut args = vec![
         "--mission",
         plan,
         "--autopilot",
@@ -54,7 +59,9 @@ fn fly(plan: &Path, state: &Path, method: &str, missions: u32) -> Vec<serde_json
         state,
         "--summary",
         "json",
-    ]))
+    ];
+    args.extend_from_slice(more);
+    stdout_json(&agent(&args))
 }
 
 #[test]
@@ -298,26 +305,13 @@ fn an_event_trace_is_replayed_and_knowledgeable_needs_probabilities() {
 fn the_example_probability_map_and_trace_fit_the_demo_plan() {
     let dir = tempfile::tempdir().unwrap();
     let plan = example("demo3x3.json");
-    let fly_with = |flag: &str, file: &str, state: &str| {
-        let (plan, file, state) = (plan.to_str().unwrap(), example(file), dir.path().join(state));
-        stdout_json(&agent(&[
-            "--mission",
-            plan,
-            flag,
-            file.to_str().unwrap(),
-            "--missions",
-            "5",
-            "--method",
-            "2bit",
-            "--state-dir",
-            state.to_str().unwrap(),
-            "--summary",
-            "json",
-        ]))
+    let fly_demo = |flag: &str, file: &str, state: &str| {
+        let file = example(file);
+        fly_with(&plan, &dir.path().join(state), "2bit", 5, &[flag, file.to_str().unwrap()])
     };
-    assert_eq!(fly_with("--prob-map", "gradient3x3.json", "p").len(), 5);
+    assert_eq!(fly_demo("--prob-map", "gradient3x3.json", "p").len(), 5);
     let events: Vec<u64> =
-        fly_with("--events", "demo3x3-events.csv", "e").iter().map(|m| m["events"].as_u64().unwrap()).collect();
+        fly_demo("--events", "demo3x3-events.csv", "e").iter().map(|m| m["events"].as_u64().unwrap()).collect();
     assert_eq!(events, [4, 4, 3, 4, 3], "the trace's rows");
 }
 
