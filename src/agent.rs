@@ -1,23 +1,24 @@
 //! The agent: one decision method, its persisted state and its mission log, flying missions one
 //! after another through the mission executor.
 //!
-//! It owns what must survive a restart. The state file always holds the method as it was after the
-//! last completed mission; a mission that fails half-way is logged with its reason and the method is
-//! rolled back to that file (or to a fresh method if there is none yet), so only missions flown to
-//! the end are ever learned from or persisted. Rolling back from the file rather than from a copy
-//! kept in memory spares the daemon a second copy of a large learner (a DQN replay buffer).
+//! It owns what must survive a restart, and keeps the learned state and the mission log in step
+//! as a database keeps a table and its write-ahead log ([`crate::state`]): a mission learned from
+//! is recorded in the log first, then saved in the state; at start the two are reconciled, with
+//! the mission number as the key. A mission that fails half-way is logged with its reason and the
+//! method is rolled back to the state file (or to a fresh method if there is none yet), so only
+//! missions flown to the end are ever learned from. Rolling back from the file rather than from a
+//! copy kept in memory spares the daemon a second copy of a large learner (a DQN replay buffer).
+//! Mission numbers strictly increase: an aborted or interrupted mission keeps its number.
 
 use std::path::Path;
 
-use serde::Serialize;
-
-use crate::decision::{self, DecisionError, DecisionMethod, Geometry, MethodParams};
+use crate::decision::{self, DecisionError, DecisionMethod, Geometry, MethodParams, MissionBrief};
 use crate::flight::FlightModel;
 use crate::mission::{self, MissionError, MissionReport};
 use crate::payload::Payload;
 use crate::plan::Route;
 use crate::shutdown::Shutdown;
-use crate::state::{Loaded, StateError, StateStore};
+use crate::state::{DirLock, Loaded, MissionRecord, Outcome, StateError, StateStore, StoredState, unix_now};
 use crate::vehicle::{AbortAction, Vehicle, VehicleError};
 
 /// Why the agent could not start or go on.
@@ -29,27 +30,39 @@ pub enum AgentError {
     Method(#[from] DecisionError),
     #[error("mission {mission} aborted: {source}")]
     Aborted { mission: u64, source: MissionError },
+    /// The mission was flown, but its record could not be written (a full disk, say): nothing was
+    /// learned from it, and the next start logs it.
+    #[error("mission {mission} was flown but could not be recorded: {source}; nothing was learned from it")]
+    Unrecorded { mission: u64, source: StateError },
+    /// The mission was learned from and logged, but the state could not be saved: the next start
+    /// learns it again from the log.
+    #[error(
+        "mission {mission} was learned from and logged, but the learned state could not be saved: {source}; the next start learns it again from the mission log"
+    )]
+    Unsaved { mission: u64, source: StateError },
 }
 
-/// One line of the mission log.
-#[derive(Debug, Serialize)]
-struct LogRecord<'a> {
-    #[serde(flatten)]
-    report: Option<&'a MissionReport>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    mission: Option<u64>,
-    plan: &'a str,
-    plan_fingerprint: String,
-    /// Wall-clock end of the mission, seconds since the Unix epoch.
-    finished_unix_s: u64,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    aborted: Option<String>,
-}
-
-/// Where mission numbers go on when the learned state is set aside: after the highest mission
-/// the log or the state knew, so no number repeats.
-fn numbering_goes_on(store: &StateStore, known: u64) -> u64 {
-    store.last_logged_mission().unwrap_or(0).max(known)
+/// Feeds a mission's recorded outcomes through `method` as the mission loop did when it was flown:
+/// the same calls in the same order, with the decisions and events of the record. The methods are
+/// deterministic given their state and these calls, so this gives the state the mission left.
+fn relearn(method: &mut dyn DecisionMethod, record: &MissionRecord, proc_t: f64) -> Result<(), DecisionError> {
+    if method.needs_true_probabilities() {
+        // The reference learns nothing; it is told the truth at each mission's start.
+        return Ok(());
+    }
+    method.mission_begin(&MissionBrief { mission: record.mission, true_probabilities: None })?;
+    for (i, point) in record.points.iter().enumerate() {
+        let Some(decided) = point.decision else { continue };
+        let again = method.decide(i, proc_t);
+        if again != decided {
+            tracing::debug!(mission = record.mission, point = %point.id, ?decided, ?again, "relearning: decision differs");
+        }
+        if let Some(event) = point.event {
+            method.feedback(i, decided, event);
+        }
+    }
+    method.mission_end();
+    Ok(())
 }
 
 /// A decision method bound to its state directory.
@@ -57,14 +70,22 @@ pub struct Agent {
     route: Route,
     store: StateStore,
     method: Box<dyn DecisionMethod>,
+    /// Missions learned from.
     missions_completed: u64,
+    /// The number of the last mission learned from (0: none).
+    last_learned: u64,
+    /// The number the next mission gets.
+    next_mission: u64,
     /// How to build the method afresh: its name, geometry and parameters.
     fresh: (String, Geometry, MethodParams),
+    /// Held while the agent lives: one agent per state directory.
+    _lock: DirLock,
 }
 
 impl Agent {
-    /// Builds `method_name` for `route` and restores what it learned before from `state_dir`. An
-    /// unusable state file is moved aside (with a warning) and the method starts fresh.
+    /// Builds `method_name` for `route`, locks `state_dir`, restores what the method learned before,
+    /// and reconciles the state with the mission log (see [`crate::state`]). An unusable state file
+    /// is moved aside (with a warning) and the method starts fresh.
     pub fn open(
         route: Route,
         flight: FlightModel,
@@ -72,66 +93,131 @@ impl Agent {
         params: &MethodParams,
         state_dir: &Path,
     ) -> Result<Self, AgentError> {
+        let lock = DirLock::acquire(state_dir)?;
         let geometry = Geometry::from_route(&route, flight);
-        let mut method = decision::by_name(method_name, geometry.clone(), params)?;
+        let method = decision::by_name(method_name, geometry.clone(), params)?;
         let store = StateStore::open(state_dir, &route, method_name)?;
-        let mut missions_completed = 0;
+        let fresh = (method_name.to_string(), geometry, params.clone());
+        let mut agent =
+            Agent { route, store, method, missions_completed: 0, last_learned: 0, next_mission: 1, fresh, _lock: lock };
+        let trusted = agent.restore()?;
+        agent.reconcile(trusted)?;
+        Ok(agent)
+    }
+
+    /// Loads the state file into the method; says whether the state is one the log's records may
+    /// be learned into (restored, or none yet), rather than one set aside.
+    fn restore(&mut self) -> Result<bool, AgentError> {
+        let store = &self.store;
         match store.load()? {
             Loaded::Fresh => {
-                tracing::info!(state = %store.state_file().display(), "no learned state yet: starting fresh")
+                tracing::info!(state = %store.state_file().display(), "no learned state yet: starting fresh");
+                Ok(true)
             }
             Loaded::MovedAside { to, reason } => {
-                missions_completed = numbering_goes_on(&store, 0);
                 tracing::warn!(
                     state = %store.state_file().display(), moved_to = %to.display(), %reason,
-                    next_mission = missions_completed + 1,
                     "unusable learned state moved aside: starting fresh (mission numbers go on from the log)"
-                )
+                );
+                Ok(false)
             }
-            Loaded::State(stored) => match method.load(stored.learner) {
+            Loaded::State(stored) => match self.method.load(stored.learner) {
                 Ok(()) => {
-                    missions_completed = stored.missions_completed;
+                    self.missions_completed = stored.missions_completed;
+                    self.last_learned = stored.last_mission;
                     tracing::info!(
-                        state = %store.state_file().display(), missions_completed,
-                        "restored learned state"
+                        state = %store.state_file().display(), missions_completed = stored.missions_completed,
+                        last_mission = stored.last_mission, "restored learned state"
                     );
+                    Ok(true)
                 }
                 Err(e) => {
                     let Loaded::MovedAside { to, .. } = store.move_aside(&e.to_string())? else {
                         unreachable!("move_aside always reports where it moved the file")
                     };
-                    missions_completed = numbering_goes_on(&store, stored.missions_completed);
+                    self.roll_back()?;
+                    self.last_learned = stored.last_mission;
                     tracing::warn!(
-                        moved_to = %to.display(), reason = %e, next_mission = missions_completed + 1,
+                        moved_to = %to.display(), reason = %e,
                         "learned state does not fit: starting fresh (mission numbers go on)"
                     );
+                    Ok(false)
                 }
             },
         }
-        let fresh = (method_name.to_string(), geometry, params.clone());
-        let mut agent = Agent { route, store, method, missions_completed, fresh };
-        agent.report_interrupted()?;
-        Ok(agent)
     }
 
-    /// A previous run that was killed mid-mission left its in-flight note: say so, and log that
-    /// mission as interrupted. Its learned state is untouched by construction (it is only written
-    /// after a mission completes).
-    fn report_interrupted(&mut self) -> Result<(), AgentError> {
-        let Some(mission) = self.store.interrupted() else { return Ok(()) };
-        if mission > self.missions_completed {
+    /// Repairs what a crash left between the log and the state, and says what it found: a record
+    /// cut short, a mission logged but not saved, a mission in flight never recorded.
+    fn reconcile(&mut self, trusted: bool) -> Result<(), AgentError> {
+        let tail = self.store.reconcile_log()?;
+        if tail.removed_bytes > 0 {
             tracing::warn!(
-                mission,
-                missions_completed = self.missions_completed,
-                "the last run stopped during mission {mission} without finishing it (killed or crashed): \
-                 nothing was learned from it; the learned state is as after mission {}",
-                self.missions_completed
+                log = %self.store.log_file().display(), bytes = tail.removed_bytes,
+                "the mission log ended in a record cut short (the agent stopped while writing it): removed"
             );
-            let reason = "interrupted: the agent stopped without finishing this mission (found at the next start)";
-            self.store.append_log(&self.log_record(None, mission, Some(reason.to_string())))?;
         }
-        self.store.landed()?;
+        let mut logged = tail.last_mission.unwrap_or(0);
+        if let Some(record) = tail.last_learned.filter(|r| r.mission > self.last_learned) {
+            if trusted && record.state_before == self.last_learned {
+                self.learn_again(&record)?;
+            } else {
+                tracing::warn!(
+                    mission = record.mission,
+                    state_has = self.last_learned,
+                    "the mission log says mission {} was learned from, but the learned state, set aside or from \
+                     another run, does not hold it: what it learned is lost",
+                    record.mission
+                );
+            }
+        }
+        if let Some(note) = self.store.interrupted() {
+            let after = logged.max(self.last_learned);
+            if note == 0 || note > after {
+                let mission = if note == 0 { after + 1 } else { note };
+                let reason = self.store.unrecorded_reason().unwrap_or_else(|| {
+                    "interrupted: the agent stopped during this mission (killed, crashed or lost power) and never \
+                     recorded it; found at the next start"
+                        .to_string()
+                });
+                tracing::warn!(
+                    mission,
+                    last_learned = self.last_learned,
+                    "the last run stopped during mission {mission} without recording it: nothing was learned from it; \
+                     logged as interrupted ({reason})"
+                );
+                let outcome = Outcome::Interrupted;
+                self.store.append_log(&self.record(mission, outcome, None, Some(reason)))?;
+                logged = mission;
+            } else {
+                tracing::info!(mission = note, "the last run stopped after recording mission {note}: nothing was lost");
+            }
+            self.store.landed()?;
+        }
+        self.next_mission = logged.max(self.last_learned) + 1;
         Ok(())
+    }
+
+    /// Learns the mission `record` logged, which the state does not hold yet (the agent stopped
+    /// between recording it and saving the state), and saves the state.
+    fn learn_again(&mut self, record: &MissionRecord) -> Result<(), AgentError> {
+        relearn(self.method.as_mut(), record, self.route.timing.proc_t)?;
+        let state = self.envelope(self.missions_completed + 1, record.mission)?;
+        self.store.save(&state)?;
+        self.missions_completed += 1;
+        self.last_learned = record.mission;
+        tracing::warn!(
+            mission = record.mission,
+            "mission {} was learned from and logged, but the agent stopped before saving the learned state: \
+             learned it again from its record in the mission log",
+            record.mission
+        );
+        Ok(())
+    }
+
+    /// The state file's contents for the method as it is now.
+    fn envelope(&self, missions_completed: u64, last_mission: u64) -> Result<StoredState, DecisionError> {
+        Ok(self.store.envelope(missions_completed, last_mission, self.method.save()?))
     }
 
     pub fn route(&self) -> &Route {
@@ -148,10 +234,16 @@ impl Agent {
 
     /// The number the next mission will have (missions are counted from 1 across runs).
     pub fn next_mission(&self) -> u64 {
-        self.missions_completed + 1
+        self.next_mission
     }
 
-    /// Flies the next mission, then persists the learned state and logs the mission.
+    /// Missions learned from, across runs.
+    pub fn missions_completed(&self) -> u64 {
+        self.missions_completed
+    }
+
+    /// Flies the next mission, then records it in the log and, if it was learned from, saves the
+    /// learned state.
     ///
     /// A mission that fails, or that `shutdown` interrupts, is logged with its reason and leaves the
     /// learned state as it was; the vehicle is then told `abort` (hold, RTL or land) — unless the
@@ -164,8 +256,10 @@ impl Agent {
         abort: AbortAction,
         shutdown: &mut Shutdown,
     ) -> Result<MissionReport, AgentError> {
-        let mission = self.next_mission();
+        let mission = self.next_mission;
         self.store.taking_off(mission)?;
+        // The number is used from now on, whatever becomes of the mission.
+        self.next_mission = mission + 1;
         tracing::info!(mission, method = self.method.name(), "mission starting");
         let flown = tokio::select! {
             result = mission::fly_mission(&self.route, vehicle, payload, self.method.as_mut(), mission) => result,
@@ -173,11 +267,7 @@ impl Agent {
         };
         match flown {
             Ok(report) => {
-                self.missions_completed = mission;
-                let state = self.store.envelope(self.missions_completed, self.method.save());
-                self.store.save(&state)?;
-                self.store.append_log(&self.log_record(Some(&report), mission, None))?;
-                self.store.landed()?;
+                self.learn_from(&report)?;
                 crate::resources::release_free_memory();
                 let usage = crate::resources::usage().map(|u| u.reported());
                 tracing::info!(
@@ -209,14 +299,48 @@ impl Agent {
                     tracing::error!(%action, error = %e, "abort action failed");
                 }
                 let reason = format!("{source}{}", action.map(|a| format!(" (abort action: {a})")).unwrap_or_default());
-                self.store.append_log(&self.log_record(None, mission, Some(reason)))?;
+                let record = self.record(mission, Outcome::Aborted, None, Some(reason));
+                self.record_or_note(record).map_err(|source| AgentError::Unrecorded { mission, source })?;
                 self.store.landed()?;
                 Err(AgentError::Aborted { mission, source })
             }
         }
     }
 
-    /// Puts the method back as it was after the last completed mission: as saved, or fresh if
+    /// A mission flown to the end: record it in the log (the write-ahead record), then save the
+    /// state; or, if the learner diverged, keep the last good state and record why.
+    fn learn_from(&mut self, report: &MissionReport) -> Result<(), AgentError> {
+        let mission = report.mission;
+        match self.envelope(self.missions_completed + 1, mission) {
+            Ok(state) => {
+                let record = self.record(mission, Outcome::Learned, Some(report), None);
+                if let Err(source) = self.record_or_note(record) {
+                    self.roll_back()?;
+                    return Err(AgentError::Unrecorded { mission, source });
+                }
+                self.store.save(&state).map_err(|source| AgentError::Unsaved { mission, source })?;
+                self.missions_completed += 1;
+                self.last_learned = mission;
+            }
+            Err(e) => {
+                self.roll_back()?;
+                let reason = format!("{e}: not saved; the learned state of mission {} is kept", self.last_learned);
+                tracing::error!(mission, %reason, "the learner diverged: nothing learned from this mission");
+                let record = self.record(mission, Outcome::NotLearned, Some(report), Some(reason));
+                self.record_or_note(record).map_err(|source| AgentError::Unrecorded { mission, source })?;
+            }
+        }
+        self.store.landed()?;
+        Ok(())
+    }
+
+    /// Appends `record` to the log; if it cannot be (a full disk), notes why in the in-flight note,
+    /// so that the next start can say so when it logs the mission.
+    fn record_or_note(&self, record: MissionRecord) -> Result<(), StateError> {
+        self.store.append_log(&record).inspect_err(|e| self.store.note_unrecorded(&e.to_string()))
+    }
+
+    /// Puts the method back as it was after the last mission learned from: as saved, or fresh if
     /// nothing was saved yet.
     fn roll_back(&mut self) -> Result<(), AgentError> {
         let (name, geometry, params) = &self.fresh;
@@ -227,21 +351,39 @@ impl Agent {
         Ok(())
     }
 
-    fn log_record<'a>(
-        &'a self,
-        report: Option<&'a MissionReport>,
+    fn record(
+        &self,
         mission: u64,
-        aborted: Option<String>,
-    ) -> LogRecord<'a> {
-        LogRecord {
-            mission: report.is_none().then_some(mission),
-            report,
-            plan: &self.route.name,
+        outcome: Outcome,
+        report: Option<&MissionReport>,
+        reason: Option<String>,
+    ) -> MissionRecord {
+        MissionRecord {
+            mission,
+            method: self.method.name().to_string(),
+            outcome,
+            learned: outcome == Outcome::Learned,
+            state_before: self.last_learned,
+            mission_time_s: report.map(|r| r.mission_time_s),
+            points: report.map(|r| r.points.clone()).unwrap_or_default(),
+            reason,
+            plan: self.route.name.clone(),
             plan_fingerprint: self.route.fingerprint_hex(),
-            finished_unix_s: std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map_or(0, |d| d.as_secs()),
-            aborted,
+            finished_unix_s: unix_now(),
         }
     }
+}
+
+/// Replays the learned missions of a mission log into a fresh `method`, in order: what the state
+/// must then hold (tests check state ≡ log with it).
+pub fn replay_log(method: &mut dyn DecisionMethod, log: &str, proc_t: f64) -> Result<u64, DecisionError> {
+    let mut learned = 0;
+    for line in log.lines() {
+        let Ok(record) = serde_json::from_str::<MissionRecord>(line) else { continue };
+        if record.outcome == Outcome::Learned {
+            relearn(method, &record, proc_t)?;
+            learned += 1;
+        }
+    }
+    Ok(learned)
 }

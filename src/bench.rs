@@ -43,7 +43,7 @@ impl DecisionMethod for Timed {
         self.inner.mission_end();
         self.train_s.push(t.elapsed().as_secs_f64());
     }
-    fn save(&self) -> serde_json::Value {
+    fn save(&self) -> Result<serde_json::Value, DecisionError> {
         self.inner.save()
     }
     fn load(&mut self, state: serde_json::Value) -> Result<(), DecisionError> {
@@ -82,7 +82,7 @@ pub fn run(
             .block_on(mission::fly_mission(route, &mut vehicle, &mut payload, &mut timed, k))
             .map_err(|e| e.to_string())?;
     }
-    let state = serde_json::to_string(&timed.save()).map_err(|e| e.to_string())?;
+    let state = serde_json::to_string(&timed.save().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
     Ok(Timings {
         train_s: timed.train_s,
         decide_s: timed.decide_s,

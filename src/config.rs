@@ -126,7 +126,8 @@ pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str) -> Result<T, TomlP
 impl Config {
     /// Reads and validates a configuration file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { file: path.into(), source })?;
+        let text = crate::files::read_text(path, crate::files::limit::CONFIG)
+            .map_err(|source| ConfigError::Io { file: path.into(), source })?;
         Self::parse(path, &text)
     }
 
@@ -145,14 +146,16 @@ impl Config {
 
     /// Checks values serde cannot; `Err` is `(key, problem)`.
     pub fn validate(&self) -> Result<(), (String, String)> {
+        crate::check::whole("missions", self.agent.missions, 0, 1_000_000, "")
+            .map_err(|(key, problem)| (format!("agent.{key}"), problem))?;
         if !decision::METHODS.contains(&self.agent.method.as_str()) {
             return Err((
                 "agent.method".into(),
                 format!("unknown method {:?}; choose one of {}", self.agent.method, decision::METHODS.join(", ")),
             ));
         }
-        if let Err((field, value)) = self.flight.validate() {
-            return Err((format!("flight.{field}"), format!("{value} must be a positive number")));
+        if let Err((field, problem)) = self.flight.validate() {
+            return Err((format!("flight.{field}"), problem));
         }
         if !(0.0..=1.0).contains(&self.sim.event_prob) {
             return Err(("sim.event_prob".into(), format!("{} is not a probability (0..=1)", self.sim.event_prob)));
@@ -210,31 +213,34 @@ mod tests {
         assert!(wrong_type.starts_with("staygo.toml: line 2: flight.cruise_speed: invalid type"), "{wrong_type}");
         assert_eq!(
             err("[flight]\nacceleration = -1.0\n"),
-            "staygo.toml: flight.acceleration: -1 must be a positive number"
+            "staygo.toml: flight.acceleration: -1 m/s² is out of range 0.1..=20 m/s²"
         );
         assert!(err("[agent]\nmethod = \"magic\"\n").contains("agent.method: unknown method \"magic\""));
         assert!(err("[sim]\nevent_prob = 1.5\n").contains("sim.event_prob: 1.5 is not a probability"));
         assert!(err("[methods.perceptron]\nhistory = 0\n").contains("methods.perceptron.history"));
-        // The RL agents: counts that would divide by zero or never end, rates, layers.
-        assert_eq!(err("[methods.dqn]\ntrain_freq = 0\n"), "staygo.toml: methods.dqn.train_freq: 0 must be at least 1");
-        assert_eq!(err("[methods.a2c]\nn_steps = 0\n"), "staygo.toml: methods.a2c.n_steps: 0 must be at least 1");
-        assert_eq!(err("[methods.ppo]\nbatch_size = 0\n"), "staygo.toml: methods.ppo.batch_size: 0 must be at least 1");
+        assert_eq!(
+            err("[methods.dqn]\ntrain_freq = 0\n"),
+            "staygo.toml: methods.dqn.train_freq: 0 is out of range 1..=1000000"
+        );
         assert_eq!(
             err("[methods.ppo]\nlearning_rate = -0.1\n"),
-            "staygo.toml: methods.ppo.learning_rate: -0.1 must be a positive number"
+            "staygo.toml: methods.ppo.learning_rate: -0.1 is out of range 1e-9..=1"
         );
-        assert_eq!(err("[methods.dqn]\ngamma = 1.5\n"), "staygo.toml: methods.dqn.gamma: 1.5 must be in [0, 1]");
         assert_eq!(
             err("[methods.a2c]\nnet_arch = []\n"),
-            "staygo.toml: methods.a2c.net_arch: [] must be 1 or more hidden layers of 1..=1024 units"
+            "staygo.toml: methods.a2c.net_arch: [] must be 1 to 8 hidden layers of 1..=1024 units"
         );
+        // The values of the issue: a duration that would panic, a mission of 1e152 s, training of
+        // days, a counter that wraps.
         assert_eq!(
-            err("[methods.bayes]\nglobal_share = 1.0\n"),
-            "staygo.toml: methods.bayes.global_share: 1 must be in [0, 1)"
+            err("[mavlink]\nconnect_timeout_s = 1e308\n"),
+            "staygo.toml: mavlink.connect_timeout_s: 1e308 s is out of range 1..=86400 s"
         );
-        assert_eq!(
-            err("[methods.bayes]\nshift_sd = 0\n"),
-            "staygo.toml: methods.bayes.shift_sd: 0 must be a positive number"
+        assert!(err("[flight]\nacceleration = 1e-300\n").contains("flight.acceleration: 1e-300 m/s² is out of range"));
+        assert!(err("[methods.dqn]\nbuffer_size = 100000000000\n").contains("methods.dqn.buffer_size: 100000000000"));
+        assert!(err("[methods.ppo]\ntimesteps = 1000000000000\n").contains("methods.ppo.timesteps: 1000000000000"));
+        assert!(
+            err("[methods.a2c]\nlearning_rate = 1e30\n").contains("methods.a2c.learning_rate: 1e30 is out of range")
         );
         assert_eq!(
             err(
@@ -248,6 +254,60 @@ mod tests {
         for e in [unknown, wrong_type, err("[agent\n")] {
             assert!(!e.contains('\n'), "{e}");
         }
+    }
+
+    /// The ranges `config/staygo.toml` documents ("Range A..=B" above a key) are the ranges the
+    /// code checks: both ends are accepted, just outside either end is refused, naming the key.
+    #[test]
+    fn every_numeric_key_has_its_documented_range() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/staygo.toml");
+        let text = std::fs::read_to_string(path).unwrap();
+        let (mut section, mut range, mut checked) = (String::new(), None::<String>, 0);
+        for line in text.lines() {
+            if let Some(s) = line.strip_prefix('[').and_then(|l| l.strip_suffix(']')) {
+                section = s.to_string();
+            } else if let Some(r) = line.strip_prefix("# Range ") {
+                range = Some(r.trim_end_matches('.').to_string());
+            } else if let Some((key, value)) = line.split_once(" = ") {
+                let numeric = value.parse::<f64>().is_ok();
+                let documented = range.take();
+                if !numeric {
+                    continue;
+                }
+                let range = documented.unwrap_or_else(|| panic!("{section}.{key} = {value}: no documented range"));
+                if range.starts_with("any whole number") {
+                    continue;
+                }
+                let bounds = range.split_whitespace().next().unwrap();
+                let (lo, hi) = bounds.split_once("..=").unwrap_or_else(|| panic!("{section}.{key}: {range}"));
+                let integer = !value.contains(['.', 'e']);
+                let (outside_lo, outside_hi) = if integer {
+                    let (lo, hi): (i128, i128) = (lo.parse().unwrap(), hi.parse().unwrap());
+                    ((lo - 1).to_string(), (hi + 1).to_string())
+                } else {
+                    let (lo, hi): (f64, f64) = (lo.parse().unwrap(), hi.parse().unwrap());
+                    (format!("{:e}", lo - lo.abs() * 1e-3 - 1e-15), format!("{:e}", hi + hi.abs() * 1e-3 + 1e-15))
+                };
+                let with = |v: &str| {
+                    let v = if integer || v.contains(['.', 'e']) { v.to_string() } else { format!("{v}.0") };
+                    Config::parse(Path::new("staygo.toml"), &format!("[{section}]\n{key} = {v}\n"))
+                };
+                for inside in [lo, hi] {
+                    assert!(
+                        with(inside).is_ok(),
+                        "{section}.{key} = {inside}: {:?}",
+                        with(inside).err().map(|e| e.to_string())
+                    );
+                }
+                for outside in [outside_lo, outside_hi] {
+                    let e = with(&outside).map(|_| ()).unwrap_err().to_string();
+                    assert!(e.contains(&format!("{section}.{key}")), "{section}.{key} = {outside}: {e}");
+                    assert!(!e.contains('\n'), "{e}");
+                }
+                checked += 1;
+            }
+        }
+        assert!(checked >= 78, "only {checked} ranges checked");
     }
 
     #[test]

@@ -58,19 +58,14 @@ pub struct SlowLeg {
 }
 
 impl FlightModel {
-    /// Checks every constant is a positive, finite number; `Err` names the field.
-    pub fn validate(&self) -> Result<(), (&'static str, f64)> {
-        let fields = [
-            ("cruise_speed", self.cruise_speed),
-            ("acceleration", self.acceleration),
-            ("climb_rate", self.climb_rate),
-            ("descent_rate", self.descent_rate),
-            ("arrival_tolerance", self.arrival_tolerance),
-        ];
-        match fields.into_iter().find(|(_, x)| !(x.is_finite() && *x > 0.0)) {
-            Some(bad) => Err(bad),
-            None => Ok(()),
-        }
+    /// Checks every constant is in its range (`config/staygo.toml`); `Err` is `(key, problem)`.
+    pub fn validate(&self) -> crate::check::Checked {
+        use crate::check::float;
+        float("cruise_speed", self.cruise_speed, 0.1, 30.0, " m/s")?;
+        float("acceleration", self.acceleration, 0.1, 20.0, " m/s²")?;
+        float("climb_rate", self.climb_rate, 0.1, 20.0, " m/s")?;
+        float("descent_rate", self.descent_rate, 0.1, 20.0, " m/s")?;
+        float("arrival_tolerance", self.arrival_tolerance, 0.05, 50.0, " m")
     }
 
     /// The same vehicle flying at cruise speed `speed` (`None`: unchanged).
@@ -334,7 +329,9 @@ mod tests {
     #[test]
     fn validate_names_the_bad_field() {
         let m = FlightModel { acceleration: 0.0, ..FlightModel::default() };
-        assert_eq!(m.validate(), Err(("acceleration", 0.0)));
+        assert_eq!(m.validate(), Err(("acceleration", "0 m/s² is out of range 0.1..=20 m/s²".to_string())));
+        let m = FlightModel { acceleration: 1e-300, ..FlightModel::default() };
+        assert_eq!(m.validate().unwrap_err().0, "acceleration");
         assert!(FlightModel::default().validate().is_ok());
     }
 }

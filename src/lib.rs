@@ -7,10 +7,12 @@
 
 pub mod agent;
 pub mod bench;
+pub mod check;
 pub mod clock;
 pub mod config;
 pub mod decision;
 pub mod eval;
+pub mod files;
 pub mod flight;
 pub mod geo;
 pub mod mission;

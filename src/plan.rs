@@ -137,7 +137,8 @@ impl Route {
 
 /// Reads, parses and validates a plan file.
 pub fn load(path: &Path) -> Result<PlanFile, PlanError> {
-    let text = std::fs::read_to_string(path).map_err(|source| PlanError::Io { file: path.into(), source })?;
+    let text = crate::files::read_text(path, crate::files::limit::PLAN)
+        .map_err(|source| PlanError::Io { file: path.into(), source })?;
     parse(path, &text)
 }
 
@@ -183,11 +184,31 @@ fn check_altitude(field: &str, alt: f64) -> Result<(), FieldProblem> {
     }
 }
 
+/// What a point id may be, as error messages and the README say it.
+pub const ID_RULE: &str = "1 to 64 of A-Z a-z 0-9 _ - ., starting with a letter, a digit or _";
+
+/// Whether `id` may name a point of interest: 1 to 64 ASCII letters, digits, `_`, `-` and `.`,
+/// starting with a letter, a digit or `_`. An id names the payload's output folder, goes into
+/// command lines and environment variables, and heads a trace's column, so it can hold no path
+/// separator, no `..`, no leading `-` (an option to the command it is passed to), no quote, space,
+/// comma or control character.
+pub fn is_safe_id(id: &str) -> bool {
+    let allowed = |c: char| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.');
+    let first_ok = id.chars().next().is_some_and(|c| c.is_ascii_alphanumeric() || c == '_');
+    first_ok && id.len() <= 64 && id.chars().all(allowed)
+}
+
+/// The most points of interest a plan may have.
+pub const MAX_POINTS: usize = 100_000;
+
 impl PlanFile {
     /// Checks every value; `Err` is `(field path, problem)`.
     pub fn validate(&self) -> Result<(), FieldProblem> {
         if self.name.trim().is_empty() {
             return Err(("name".into(), "must not be empty".into()));
+        }
+        if self.name.chars().count() > 200 || self.name.contains(char::is_control) {
+            return Err(("name".into(), "must be 1 to 200 characters, none of them control characters".into()));
         }
         check_altitude("altitude", self.altitude)?;
         if let Some(home) = &self.home {
@@ -208,6 +229,12 @@ impl PlanFile {
         if self.points.is_empty() {
             return Err(("points".into(), "a plan needs at least one point of interest".into()));
         }
+        if self.points.len() > MAX_POINTS {
+            return Err((
+                "points".into(),
+                format!("{} points of interest; a plan may have at most {MAX_POINTS}", self.points.len()),
+            ));
+        }
         let mut seen: HashMap<String, usize> = HashMap::new();
         for (i, p) in self.points.iter().enumerate() {
             check_lat(&format!("points[{i}].lat"), p.lat)?;
@@ -216,11 +243,8 @@ impl PlanFile {
                 check_altitude(&format!("points[{i}].alt"), alt)?;
             }
             let id = self.point_id(i);
-            if id.trim().is_empty() || id.len() > 64 || id.contains(|c: char| c.is_control() || c == ',') {
-                return Err((
-                    format!("points[{i}].id"),
-                    format!("{id:?} is not an id (1..=64 characters, no commas or control characters)"),
-                ));
+            if !is_safe_id(&id) {
+                return Err((format!("points[{i}].id"), format!("{id:?} is not an id ({ID_RULE})")));
             }
             if let Some(first) = seen.insert(id.clone(), i) {
                 return Err((
@@ -349,6 +373,38 @@ mod tests {
         for e in [err(&bad_lat), err(missing), err(&wrong_type), err("{")] {
             assert!(!e.contains('\n'), "{e}");
         }
+    }
+
+    #[test]
+    fn point_ids_are_a_safe_character_set() {
+        for good in ["r1c1", "wp12", "_a", "9.b-c_d", &"x".repeat(64)] {
+            assert!(is_safe_id(good), "{good}");
+        }
+        for bad in [
+            "",
+            ".",
+            "..",
+            "../../tmp/x",
+            "/tmp/x",
+            "a/b",
+            "-rf",
+            ".hidden",
+            "a b",
+            "it's",
+            "a,b",
+            "{out}",
+            "é",
+            "a\nb",
+        ] {
+            assert!(!is_safe_id(bad), "{bad}");
+        }
+        assert!(!is_safe_id(&"x".repeat(65)));
+        let traversal = demo().replace(r#""id": "a""#, r#""id": "../../../../tmp/x""#);
+        assert_eq!(err(&traversal), format!("plan.json: points[0].id: \"../../../../tmp/x\" is not an id ({ID_RULE})"));
+        let absolute = demo().replace(r#""id": "a""#, r#""id": "/tmp/x""#);
+        assert!(err(&absolute).starts_with("plan.json: points[0].id: \"/tmp/x\" is not an id"));
+        let injection = demo().replace(r#""id": "a""#, r#""id": "{out};touch /tmp/x;""#);
+        assert!(err(&injection).contains("is not an id"));
     }
 
     #[test]

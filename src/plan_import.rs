@@ -40,7 +40,8 @@ pub enum ImportError {
 
 /// Reads `path`, detects its format and imports it; see [`import_text`].
 pub fn import(path: &Path, name: Option<&str>) -> Result<PlanFile, ImportError> {
-    let text = std::fs::read_to_string(path).map_err(|source| ImportError::Io { file: path.into(), source })?;
+    let text = crate::files::read_text(path, crate::files::limit::IMPORT)
+        .map_err(|source| ImportError::Io { file: path.into(), source })?;
     import_text(path, &text, name)
 }
 

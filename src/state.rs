@@ -1,22 +1,39 @@
-//! Persistent learned state and the mission log (SPEC §7), per (plan fingerprint, method).
+//! Persistent learned state and the mission log (SPEC §7), per (plan fingerprint, method), kept so
+//! that the two can never disagree, whatever instant the process dies at.
 //!
-//! Layout under the state directory: `<plan name>-<fingerprint>/<method>.state.json` holds the
-//! method's whole state and the number of missions completed; `<method>.missions.jsonl` gets one
-//! JSON line per mission. The state file is replaced atomically (temp file, fsync, rename, fsync of
-//! the directory), so a crash leaves either the old or the new state, never half of one. A state
-//! file that cannot be read, or was written by an incompatible version, is renamed aside with a
-//! warning and never overwritten.
+//! Layout under the state directory: `staygo.lock` (held by the agent for its whole life) and, per
+//! plan, `<plan name>-<fingerprint>/` with, per method:
+//! - `<method>.missions.jsonl`: one JSON line per mission, numbers strictly increasing. It is the
+//!   write-ahead log: a mission learned from is appended (and fsynced) *before* the state.
+//! - `<method>.state.json`: the method's whole state, the number of missions learned from and the
+//!   number of the last one; replaced atomically (temp file, fsync, rename, fsync of the folder).
+//! - `<method>.in-flight.json`: present while a mission is flown.
+//!
+//! At start, [`StateStore::reconcile_log`] repairs what a crash can leave: a record cut short is
+//! removed; a mission logged as learned but missing from the state is learned again from its
+//! record (the methods are deterministic given their state and the outcomes); a mission in flight
+//! that never reached the log is logged as interrupted. So every mission learned from is in the log
+//! exactly once, and the state is the log's learned missions folded into the method.
+//!
+//! A state file that cannot be read, or was written by an incompatible version, is renamed aside
+//! with a warning and never overwritten.
 
 use std::fs::{self, File, OpenOptions};
-use std::io::Write as _;
+use std::io::{Read as _, Seek as _, SeekFrom, Write as _};
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::files;
+use crate::mission::PointRecord;
 use crate::plan::Route;
 
 /// Version of the state file's envelope (the method's own state carries its own version).
-pub const SCHEMA: u32 = 1;
+/// Version 1 had no `last_mission`: mission numbers were then the count of missions learned.
+pub const SCHEMA: u32 = 2;
+
+/// The highest mission number a state or a log may hold: a mission a minute for 1 900 years.
+pub const MAX_MISSION: u64 = 1_000_000_000;
 
 /// The state file's contents.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -25,8 +42,12 @@ pub struct StoredState {
     pub method: String,
     pub plan_name: String,
     pub plan_fingerprint: String,
-    /// Missions flown to the end with this state; the next mission is number `missions_completed + 1`.
+    /// Missions learned from with this state.
     pub missions_completed: u64,
+    /// The number of the last mission learned from (0: none): the key that ties the state to its
+    /// record in the mission log.
+    #[serde(default)]
+    pub last_mission: u64,
     /// The method's own state ([`crate::decision::DecisionMethod::save`]).
     pub learner: serde_json::Value,
 }
@@ -49,10 +70,133 @@ pub enum Loaded {
 pub enum StateError {
     #[error("{path}: {action}: {source}")]
     Io { path: PathBuf, action: &'static str, source: std::io::Error },
+    /// Another agent holds the state directory.
+    #[error(
+        "{dir}: in use by another staygo-agent{}: one agent per state directory (stop it, or give this one another --state-dir)",
+        .pid.map(|p| format!(" (PID {p})")).unwrap_or_default()
+    )]
+    Locked { dir: PathBuf, pid: Option<u32> },
 }
 
 fn io_err<'a>(path: &'a Path, action: &'static str) -> impl FnOnce(std::io::Error) -> StateError + 'a {
     move |source| StateError::Io { path: path.to_path_buf(), action, source }
+}
+
+/// What became of a mission, as its log record says.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Outcome {
+    /// Flown to the end and learned from: the state holds it.
+    Learned,
+    /// Flown to the end, not learned from (the learner diverged): the state is the one before.
+    NotLearned,
+    /// Given up (a failure, a takeover, a stop request): nothing learned.
+    Aborted,
+    /// The agent stopped during the mission (killed, crashed, power lost); found at the next start.
+    Interrupted,
+}
+
+/// One line of the mission log.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MissionRecord {
+    pub mission: u64,
+    pub method: String,
+    pub outcome: Outcome,
+    /// Whether the state holds this mission: `outcome == learned`, for readers of the log.
+    pub learned: bool,
+    /// The number of the last mission the state had learned from when this one started: a learned
+    /// record can be learned again only into that state.
+    pub state_before: u64,
+    /// From arming to disarmed on the ground, seconds, for a mission flown to the end.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mission_time_s: Option<f64>,
+    /// What happened at each point, for a mission flown to the end.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub points: Vec<PointRecord>,
+    /// Why the mission was not learned from.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    pub plan: String,
+    pub plan_fingerprint: String,
+    /// Wall-clock end of the mission, seconds since the Unix epoch.
+    pub finished_unix_s: u64,
+}
+
+/// Seconds since the Unix epoch, now.
+pub fn unix_now() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs())
+}
+
+/// The end of the mission log, as far as reconciliation needs it.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LogTail {
+    /// The highest mission number in the log's last readable record.
+    pub last_mission: Option<u64>,
+    /// That record, when it is a learned one this build can read.
+    pub last_learned: Option<MissionRecord>,
+    /// Bytes of a last record cut short (a crash while appending), removed from the file.
+    pub removed_bytes: u64,
+}
+
+/// The step of a save at which a test asks the process to die (see [`crash_point`]).
+///
+/// `STAYGO_CRASH_AT=<step>[#<n>]` kills the agent with SIGKILL right after the `n`-th time (the
+/// first by default) it passes `<step>`, the way `kill -9` or a power cut would at that instant.
+/// It is how `tests/crash.rs` proves that no instant loses a mission; nothing else sets it.
+pub fn crash_point(step: &str) {
+    use std::sync::OnceLock;
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static AT: OnceLock<Option<(String, u32)>> = OnceLock::new();
+    static HITS: AtomicU32 = AtomicU32::new(0);
+    let at = AT.get_or_init(|| {
+        let v = std::env::var("STAYGO_CRASH_AT").ok()?;
+        let (name, n) = v.split_once('#').map_or((v.as_str(), 1), |(s, n)| (s, n.parse().unwrap_or(1)));
+        Some((name.to_string(), n))
+    });
+    if let Some((name, n)) = at
+        && name == step
+        && HITS.fetch_add(1, Ordering::SeqCst) + 1 == *n
+    {
+        // SAFETY: kill only sends a signal, to this very process.
+        unsafe {
+            libc::kill(libc::getpid(), libc::SIGKILL);
+        }
+    }
+}
+
+/// The advisory lock on a state directory, held for the agent's whole life and released by the
+/// kernel however the process ends (`kill -9` included).
+#[derive(Debug)]
+pub struct DirLock {
+    _file: File,
+}
+
+impl DirLock {
+    /// Locks `state_dir` (creating it), or says which process holds it.
+    pub fn acquire(state_dir: &Path) -> Result<DirLock, StateError> {
+        fs::create_dir_all(state_dir).map_err(io_err(state_dir, "cannot create the state directory"))?;
+        let path = state_dir.join("staygo.lock");
+        let mut file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(io_err(&path, "cannot open the lock file"))?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(fs::TryLockError::WouldBlock) => {
+                let mut text = String::new();
+                let _ = (&file).take(64).read_to_string(&mut text);
+                return Err(StateError::Locked { dir: state_dir.to_path_buf(), pid: text.trim().parse().ok() });
+            }
+            Err(fs::TryLockError::Error(e)) => return Err(io_err(&path, "cannot lock")(e)),
+        }
+        // Ours now: say who holds it, for the next one to report.
+        file.set_len(0).map_err(io_err(&path, "cannot write"))?;
+        writeln!(file, "{}", std::process::id()).map_err(io_err(&path, "cannot write"))?;
+        Ok(DirLock { _file: file })
+    }
 }
 
 /// The learned state and mission log of one method flying one plan.
@@ -61,7 +205,7 @@ pub struct StateStore {
     dir: PathBuf,
     state_file: PathBuf,
     log_file: PathBuf,
-    /// Present while a mission is being flown: found at start, it means the last run was killed.
+    /// Present while a mission is being flown: found at start, it means the last run stopped.
     in_flight_file: PathBuf,
     method: String,
     plan_name: String,
@@ -73,6 +217,40 @@ fn file_name_part(s: &str) -> String {
     let cleaned: String =
         s.chars().take(48).map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
     if cleaned.is_empty() { "plan".into() } else { cleaned }
+}
+
+/// The in-flight note: which mission, since when, by which process.
+#[derive(Debug, Serialize, Deserialize)]
+struct InFlight {
+    mission: u64,
+    #[serde(default)]
+    started_unix_s: u64,
+    #[serde(default)]
+    pid: u32,
+    /// Why the mission's record could not be written, when that is how it ended.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    unrecorded: Option<String>,
+}
+
+/// The in-flight note's size on disk: padded with spaces, so that it can later be overwritten in
+/// place — on a full disk, where writing a new file is what fails.
+const NOTE_BYTES: usize = 1024;
+
+/// `note` as JSON, padded to [`NOTE_BYTES`] (a reason that would not fit is cut).
+fn padded(note: &InFlight) -> Vec<u8> {
+    let mut text = serde_json::to_string(note).unwrap_or_default();
+    if text.len() >= NOTE_BYTES {
+        let mut shorter = InFlight { unrecorded: None, ..*note };
+        if let Some(reason) = &note.unrecorded {
+            let room = NOTE_BYTES.saturating_sub(200);
+            shorter.unrecorded = Some(reason.chars().take(room / 4).collect());
+        }
+        text = serde_json::to_string(&shorter).unwrap_or_default();
+    }
+    let mut bytes = text.into_bytes();
+    bytes.resize(NOTE_BYTES - 1, b' ');
+    bytes.push(b'\n');
+    bytes
 }
 
 impl StateStore {
@@ -101,38 +279,64 @@ impl StateStore {
         &self.log_file
     }
 
+    pub fn in_flight_file(&self) -> &Path {
+        &self.in_flight_file
+    }
+
+    pub fn method(&self) -> &str {
+        &self.method
+    }
+
+    pub fn plan_name(&self) -> &str {
+        &self.plan_name
+    }
+
+    pub fn fingerprint(&self) -> &str {
+        &self.fingerprint
+    }
+
     /// A state envelope for this store around a method's state.
-    pub fn envelope(&self, missions_completed: u64, learner: serde_json::Value) -> StoredState {
+    pub fn envelope(&self, missions_completed: u64, last_mission: u64, learner: serde_json::Value) -> StoredState {
         StoredState {
             schema: SCHEMA,
             method: self.method.clone(),
             plan_name: self.plan_name.clone(),
             plan_fingerprint: self.fingerprint.clone(),
             missions_completed,
+            last_mission,
             learner,
         }
     }
 
     /// Reads the state file; an unusable one is moved aside and reported in the result.
     pub fn load(&self) -> Result<Loaded, StateError> {
-        let text = match fs::read_to_string(&self.state_file) {
+        let text = match files::read_text(&self.state_file, files::limit::STATE) {
             Ok(text) => text,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Loaded::Fresh),
-            Err(e) if e.kind() == std::io::ErrorKind::InvalidData => {
-                return self.move_aside(&format!("not UTF-8 text: {e}"));
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::InvalidData | std::io::ErrorKind::FileTooLarge) => {
+                return self.move_aside(&e.to_string());
             }
             Err(e) => return Err(io_err(&self.state_file, "cannot read")(e)),
         };
-        let state: StoredState = match serde_json::from_str(&text) {
+        let mut state: StoredState = match serde_json::from_str(&text) {
             Ok(s) => s,
             Err(e) => return self.move_aside(&format!("unreadable: {e}")),
         };
-        let problem = if state.schema != SCHEMA {
-            Some(format!("schema {} (this build reads {SCHEMA})", state.schema))
+        if state.schema == 1 {
+            // Before mission numbers went on past aborted missions, they counted learned ones.
+            state.last_mission = state.missions_completed;
+        }
+        let problem = if !matches!(state.schema, 1 | SCHEMA) {
+            Some(format!("schema {} (this build reads 1 and {SCHEMA})", state.schema))
         } else if state.method != self.method {
             Some(format!("written by method {:?}", state.method))
         } else if state.plan_fingerprint != self.fingerprint {
             Some(format!("written for plan fingerprint {}", state.plan_fingerprint))
+        } else if state.last_mission > MAX_MISSION || state.missions_completed > state.last_mission {
+            Some(format!(
+                "missions_completed {} and last_mission {}: at most {MAX_MISSION}, and no more missions learned than flown",
+                state.missions_completed, state.last_mission
+            ))
         } else {
             None
         };
@@ -156,80 +360,222 @@ impl StateStore {
     pub fn save(&self, state: &StoredState) -> Result<(), StateError> {
         // Streamed to the file: a DQN state with a full replay buffer is megabytes, and the daemon
         // should not hold a second copy of it as text (SPEC §10: 20 MB resident).
-        self.write_atomically_with(&self.state_file, |w| {
+        self.write_atomically_with("state", &self.state_file, |w| {
             serde_json::to_writer_pretty(&mut *w, state).map_err(std::io::Error::other)?;
             w.write_all(b"\n")
         })
     }
 
-    /// Writes `text` to `path` through a temporary file, fsync and rename (and fsync of the
-    /// folder): after a crash the file is either the old one or the new one, never half of each.
-    fn write_atomically(&self, path: &Path, text: &str) -> Result<(), StateError> {
-        self.write_atomically_with(path, |w| w.write_all(text.as_bytes()))
-    }
-
-    /// [`StateStore::write_atomically`] for content written by `write`.
+    /// Writes a file through a temporary file, fsync and rename (and fsync of the folder): after a
+    /// crash the file is either the old one or the new one, never half of each. `what` names the
+    /// crash points of the steps.
     fn write_atomically_with(
         &self,
+        what: &str,
         path: &Path,
         write: impl FnOnce(&mut std::io::BufWriter<File>) -> std::io::Result<()>,
     ) -> Result<(), StateError> {
         let tmp = path.with_extension("json.tmp");
         let f = File::create(&tmp).map_err(io_err(&tmp, "cannot create"))?;
+        crash_point(&format!("{what}.tmp-create"));
         let mut w = std::io::BufWriter::new(f);
         write(&mut w).map_err(io_err(&tmp, "cannot write"))?;
         let f = w.into_inner().map_err(|e| io_err(&tmp, "cannot write")(e.into_error()))?;
+        crash_point(&format!("{what}.tmp-write"));
         f.sync_all().map_err(io_err(&tmp, "cannot fsync"))?;
+        crash_point(&format!("{what}.tmp-fsync"));
         drop(f);
         fs::rename(&tmp, path).map_err(io_err(path, "cannot replace"))?;
-        sync_dir(&self.dir)
+        crash_point(&format!("{what}.rename"));
+        sync_dir(&self.dir)?;
+        crash_point(&format!("{what}.dir-fsync"));
+        Ok(())
     }
 
     /// Notes that `mission` is being flown, until [`StateStore::landed`].
     pub fn taking_off(&self, mission: u64) -> Result<(), StateError> {
-        let started = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
-        let note = serde_json::json!({"mission": mission, "started_unix_s": started, "pid": std::process::id()});
-        self.write_atomically(&self.in_flight_file, &format!("{note}\n"))
+        let note = InFlight { mission, started_unix_s: unix_now(), pid: std::process::id(), unrecorded: None };
+        self.write_atomically_with("note", &self.in_flight_file, |w| w.write_all(&padded(&note)))
     }
 
-    /// The mission is over (learned from or logged as aborted).
+    /// Adds to the in-flight note why the mission could not be recorded, overwriting the note in
+    /// place (no new file, no new block: this works on a full disk). Best effort: if even that
+    /// fails, the next start still finds the note and logs the mission as interrupted.
+    pub fn note_unrecorded(&self, reason: &str) {
+        let Ok(text) = files::read_text(&self.in_flight_file, files::limit::NOTE) else { return };
+        let Ok(mut note) = serde_json::from_str::<InFlight>(&text) else { return };
+        note.unrecorded =
+            Some(format!("flown, but its record could not be written ({reason}); nothing was learned from it"));
+        let written = OpenOptions::new().write(true).open(&self.in_flight_file).and_then(|mut f| {
+            f.write_all(&padded(&note))?;
+            f.sync_data()
+        });
+        if let Err(e) = written {
+            tracing::warn!(note = %self.in_flight_file.display(), error = %e, "cannot note why the mission is unrecorded");
+        }
+    }
+
+    /// What [`StateStore::note_unrecorded`] noted, if anything.
+    pub fn unrecorded_reason(&self) -> Option<String> {
+        let text = files::read_text(&self.in_flight_file, files::limit::NOTE).ok()?;
+        serde_json::from_str::<InFlight>(&text).ok()?.unrecorded
+    }
+
+    /// The mission is over and recorded in the log: the in-flight note goes.
     pub fn landed(&self) -> Result<(), StateError> {
         match fs::remove_file(&self.in_flight_file) {
-            Ok(()) => sync_dir(&self.dir),
+            Ok(()) => {
+                crash_point("note.remove");
+                sync_dir(&self.dir)?;
+                crash_point("note.remove-dir-fsync");
+                Ok(())
+            }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
             Err(e) => Err(io_err(&self.in_flight_file, "cannot remove")(e)),
         }
     }
 
-    /// The mission a previous run was flying when it stopped without finishing it (killed, power
+    /// The mission a previous run was flying when it stopped before recording it (killed, power
     /// lost): `Some(0)` if the note is unreadable. The note is left for [`StateStore::landed`].
     pub fn interrupted(&self) -> Option<u64> {
-        let text = fs::read_to_string(&self.in_flight_file).ok()?;
-        let note: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
-        Some(note["mission"].as_u64().unwrap_or(0))
+        let text = match files::read_text(&self.in_flight_file, files::limit::NOTE) {
+            Ok(text) => text,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return None,
+            Err(_) => return Some(0),
+        };
+        Some(serde_json::from_str::<InFlight>(&text).map_or(0, |n| n.mission.min(MAX_MISSION)))
     }
 
-    /// The highest mission number in the mission log, if it has any: where numbering goes on when
-    /// the learned state had to be moved aside (a line cut short by a crash is skipped).
-    pub fn last_logged_mission(&self) -> Option<u64> {
-        let text = fs::read_to_string(&self.log_file).ok()?;
-        text.lines()
-            .filter_map(|line| serde_json::from_str::<serde_json::Value>(line).ok())
-            .filter_map(|record| record["mission"].as_u64())
-            .max()
+    /// Reads the end of the mission log, removing a last record cut short by a crash (which can
+    /// only be the mission being recorded when the agent died). Only the tail is read: a log of a
+    /// year of missions is tens of megabytes.
+    pub fn reconcile_log(&self) -> Result<LogTail, StateError> {
+        let mut file = match OpenOptions::new().read(true).write(true).open(&self.log_file) {
+            Ok(f) => f,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(LogTail::default()),
+            Err(e) => return Err(io_err(&self.log_file, "cannot open")(e)),
+        };
+        let meta = file.metadata().map_err(io_err(&self.log_file, "cannot read"))?;
+        if !meta.is_file() {
+            return Err(StateError::Io {
+                path: self.log_file.clone(),
+                action: "cannot read",
+                source: std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a regular file"),
+            });
+        }
+        let mut lines = ReverseLines::new(&mut file, meta.len()).map_err(io_err(&self.log_file, "cannot read"))?;
+        let mut tail = LogTail::default();
+        if lines.partial > 0 {
+            tail.removed_bytes = lines.partial;
+            let keep = meta.len() - lines.partial;
+            drop(lines);
+            file.set_len(keep).map_err(io_err(&self.log_file, "cannot truncate"))?;
+            file.sync_all().map_err(io_err(&self.log_file, "cannot fsync"))?;
+            lines = ReverseLines::new(&mut file, keep).map_err(io_err(&self.log_file, "cannot read"))?;
+        }
+        // The last record that reads as one; a few garbled lines (a disk fault) are looked past.
+        for _ in 0..64 {
+            let Some(line) = lines.next_line().map_err(io_err(&self.log_file, "cannot read"))? else { break };
+            let Ok(value) = serde_json::from_slice::<serde_json::Value>(&line) else { continue };
+            let Some(mission) = value.get("mission").and_then(serde_json::Value::as_u64) else { continue };
+            tail.last_mission = Some(mission.min(MAX_MISSION));
+            tail.last_learned =
+                serde_json::from_value::<MissionRecord>(value).ok().filter(|r| r.outcome == Outcome::Learned);
+            break;
+        }
+        Ok(tail)
     }
 
-    /// Appends one record as a JSON line to the mission log, and flushes it to disk.
-    pub fn append_log<T: Serialize>(&self, record: &T) -> Result<(), StateError> {
-        let mut line = serde_json::to_string(record).unwrap_or_default();
-        line.push('\n');
+    /// Appends one record as a JSON line to the mission log and fsyncs it: the write-ahead record
+    /// of a mission learned from, or the record of one that was not. A failed append is undone
+    /// (the file cut back), so a full disk leaves no record cut short behind.
+    pub fn append_log(&self, record: &MissionRecord) -> Result<(), StateError> {
+        let mut line = serde_json::to_vec(record).map_err(|e| io_err(&self.log_file, "cannot encode")(e.into()))?;
+        line.push(b'\n');
         let mut f = OpenOptions::new()
             .create(true)
             .append(true)
             .open(&self.log_file)
             .map_err(io_err(&self.log_file, "cannot open"))?;
-        f.write_all(line.as_bytes()).map_err(io_err(&self.log_file, "cannot append"))?;
-        f.sync_data().map_err(io_err(&self.log_file, "cannot fsync"))
+        crash_point("log.open");
+        let before = f.metadata().map_err(io_err(&self.log_file, "cannot read"))?.len();
+        let (first, second) = line.split_at(line.len() / 2);
+        let written = f.write_all(first).and_then(|()| {
+            crash_point("log.write-half");
+            f.write_all(second)
+        });
+        if let Err(e) = written {
+            let _ = f.set_len(before);
+            return Err(io_err(&self.log_file, "cannot append")(e));
+        }
+        crash_point("log.write");
+        f.sync_data().map_err(io_err(&self.log_file, "cannot fsync"))?;
+        crash_point("log.fsync");
+        Ok(())
+    }
+}
+
+/// Reads a file's lines backwards from `end`, in chunks: the last lines of a long file without
+/// reading the rest. `partial` is the length of a last line without its newline.
+struct ReverseLines<'a> {
+    file: &'a mut File,
+    /// Bytes before `buf` not read yet.
+    pos: u64,
+    /// Read, not yet returned, the start of the file side first.
+    buf: Vec<u8>,
+    partial: u64,
+}
+
+impl<'a> ReverseLines<'a> {
+    const CHUNK: u64 = 64 * 1024;
+
+    fn new(file: &'a mut File, end: u64) -> std::io::Result<Self> {
+        let mut lines = ReverseLines { file, pos: end, buf: Vec::new(), partial: 0 };
+        // Up to the last newline: what follows it was never finished.
+        loop {
+            if let Some(nl) = lines.buf.iter().rposition(|&b| b == b'\n') {
+                lines.partial = (lines.buf.len() - nl - 1) as u64;
+                lines.buf.truncate(nl);
+                return Ok(lines);
+            }
+            if !lines.read_more()? {
+                lines.partial = lines.buf.len() as u64;
+                lines.buf.clear();
+                return Ok(lines);
+            }
+        }
+    }
+
+    /// Reads the chunk before `buf`; false at the start of the file.
+    fn read_more(&mut self) -> std::io::Result<bool> {
+        if self.pos == 0 {
+            return Ok(false);
+        }
+        let n = Self::CHUNK.min(self.pos);
+        self.pos -= n;
+        let mut chunk = vec![0u8; n as usize];
+        self.file.seek(SeekFrom::Start(self.pos))?;
+        self.file.read_exact(&mut chunk)?;
+        chunk.extend_from_slice(&self.buf);
+        self.buf = chunk;
+        Ok(true)
+    }
+
+    /// The line before the ones returned so far, without its newline; `None` at the start.
+    fn next_line(&mut self) -> std::io::Result<Option<Vec<u8>>> {
+        loop {
+            if let Some(nl) = self.buf.iter().rposition(|&b| b == b'\n') {
+                let line = self.buf.split_off(nl + 1);
+                self.buf.truncate(nl);
+                return Ok(Some(line));
+            }
+            if !self.read_more()? {
+                if self.buf.is_empty() {
+                    return Ok(None);
+                }
+                return Ok(Some(std::mem::take(&mut self.buf)));
+            }
+        }
     }
 }
 
@@ -253,6 +599,22 @@ mod tests {
         plan::parse(Path::new("p"), text).unwrap().route(None).unwrap()
     }
 
+    fn record(store: &StateStore, mission: u64, outcome: Outcome) -> MissionRecord {
+        MissionRecord {
+            mission,
+            method: store.method.clone(),
+            outcome,
+            learned: outcome == Outcome::Learned,
+            state_before: mission - 1,
+            mission_time_s: Some(100.0),
+            points: Vec::new(),
+            reason: None,
+            plan: store.plan_name.clone(),
+            plan_fingerprint: store.fingerprint.clone(),
+            finished_unix_s: 0,
+        }
+    }
+
     #[test]
     fn the_in_flight_note_tells_an_interrupted_mission() {
         let dir = tempfile::tempdir().unwrap();
@@ -272,7 +634,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let store = StateStore::open(dir.path(), &route(), "2bit").unwrap();
         assert_eq!(store.load().unwrap(), Loaded::Fresh);
-        let state = store.envelope(3, serde_json::json!({"version": 1}));
+        let state = store.envelope(3, 5, serde_json::json!({"version": 1}));
         store.save(&state).unwrap();
         assert_eq!(store.load().unwrap(), Loaded::State(state));
         assert!(!store.state_file().with_extension("json.tmp").exists());
@@ -280,10 +642,37 @@ mod tests {
     }
 
     #[test]
+    fn a_schema_1_state_numbered_its_missions_by_the_count_learned() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = StateStore::open(dir.path(), &route(), "2bit").unwrap();
+        let mut state = store.envelope(4, 0, serde_json::json!({"version": 1}));
+        state.schema = 1;
+        let mut text = serde_json::to_value(&state).unwrap();
+        text.as_object_mut().unwrap().remove("last_mission");
+        std::fs::write(store.state_file(), text.to_string()).unwrap();
+        let Loaded::State(loaded) = store.load().unwrap() else { panic!("not loaded") };
+        assert_eq!((loaded.missions_completed, loaded.last_mission), (4, 4));
+    }
+
+    #[test]
+    fn out_of_range_mission_counts_are_moved_aside() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = StateStore::open(dir.path(), &route(), "2bit").unwrap();
+        for (completed, last) in [(u64::MAX, u64::MAX), (0, MAX_MISSION + 1), (5, 4)] {
+            store.save(&store.envelope(completed, last, serde_json::json!({"version": 1}))).unwrap();
+            let loaded = store.load().unwrap();
+            assert!(
+                matches!(&loaded, Loaded::MovedAside { reason, .. } if reason.contains("at most 1000000000")),
+                "{completed} {last}: {loaded:?}"
+            );
+        }
+    }
+
+    #[test]
     fn a_truncated_file_is_moved_aside_never_overwritten() {
         let dir = tempfile::tempdir().unwrap();
         let store = StateStore::open(dir.path(), &route(), "2bit").unwrap();
-        store.save(&store.envelope(3, serde_json::json!({"version": 1}))).unwrap();
+        store.save(&store.envelope(3, 3, serde_json::json!({"version": 1}))).unwrap();
         let text = fs::read_to_string(store.state_file()).unwrap();
         fs::write(store.state_file(), &text[..text.len() / 2]).unwrap();
         let Loaded::MovedAside { to, reason } = store.load().unwrap() else { panic!("not moved aside") };
@@ -301,7 +690,7 @@ mod tests {
     fn another_methods_or_schemas_state_is_incompatible() {
         let dir = tempfile::tempdir().unwrap();
         let store = StateStore::open(dir.path(), &route(), "2bit").unwrap();
-        let mut state = store.envelope(1, serde_json::json!({}));
+        let mut state = store.envelope(1, 1, serde_json::json!({}));
         state.method = "perceptron".into();
         store.save(&state).unwrap();
         assert!(matches!(store.load().unwrap(), Loaded::MovedAside { reason, .. } if reason.contains("perceptron")));
@@ -312,26 +701,72 @@ mod tests {
     }
 
     #[test]
-    fn the_log_gets_one_line_per_record() {
+    fn the_log_gets_one_line_per_record_and_its_tail_is_the_last() {
         let dir = tempfile::tempdir().unwrap();
         let store = StateStore::open(dir.path(), &route(), "go").unwrap();
-        store.append_log(&serde_json::json!({"mission": 1})).unwrap();
-        store.append_log(&serde_json::json!({"mission": 2})).unwrap();
+        assert_eq!(store.reconcile_log().unwrap(), LogTail::default(), "no log yet");
+        store.append_log(&record(&store, 1, Outcome::Learned)).unwrap();
+        store.append_log(&record(&store, 2, Outcome::Aborted)).unwrap();
         let text = fs::read_to_string(store.log_file()).unwrap();
-        assert_eq!(text, "{\"mission\":1}\n{\"mission\":2}\n");
+        assert_eq!(text.lines().count(), 2);
+        let back: MissionRecord = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+        assert_eq!(back, record(&store, 1, Outcome::Learned));
+        let tail = store.reconcile_log().unwrap();
+        assert_eq!((tail.last_mission, tail.last_learned, tail.removed_bytes), (Some(2), None, 0));
+        store.append_log(&record(&store, 3, Outcome::Learned)).unwrap();
+        assert_eq!(store.reconcile_log().unwrap().last_learned, Some(record(&store, 3, Outcome::Learned)));
     }
 
     #[test]
-    fn the_last_logged_mission_skips_a_line_cut_short() {
+    fn a_record_cut_short_is_removed_and_the_one_before_is_the_tail() {
         let dir = tempfile::tempdir().unwrap();
         let store = StateStore::open(dir.path(), &route(), "go").unwrap();
-        assert_eq!(store.last_logged_mission(), None, "no log yet");
-        for m in [4, 6, 5] {
-            store.append_log(&serde_json::json!({"mission": m})).unwrap();
+        for m in [4, 6] {
+            store.append_log(&record(&store, m, Outcome::Learned)).unwrap();
         }
-        let mut text = fs::read_to_string(store.log_file()).unwrap();
-        text.push_str("{\"mission\": 9");
-        fs::write(store.log_file(), text).unwrap();
-        assert_eq!(store.last_logged_mission(), Some(6));
+        let whole = fs::read_to_string(store.log_file()).unwrap();
+        fs::write(store.log_file(), format!("{whole}{{\"mission\": 9, \"meth")).unwrap();
+        let tail = store.reconcile_log().unwrap();
+        assert_eq!((tail.last_mission, tail.removed_bytes), (Some(6), 20));
+        assert_eq!(fs::read_to_string(store.log_file()).unwrap(), whole, "cut back to the last whole record");
+        // A log whose only record was cut short.
+        fs::write(store.log_file(), "{\"missi").unwrap();
+        let tail = store.reconcile_log().unwrap();
+        assert_eq!((tail.last_mission, tail.removed_bytes), (None, 7));
+        assert_eq!(fs::read(store.log_file()).unwrap(), b"");
+    }
+
+    #[test]
+    fn the_tail_of_a_long_log_is_found_across_chunks_and_past_garbled_lines() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = StateStore::open(dir.path(), &route(), "go").unwrap();
+        let mut text = String::new();
+        for m in 1..=3000 {
+            text.push_str(&serde_json::to_string(&record(&store, m, Outcome::Learned)).unwrap());
+            text.push('\n');
+        }
+        text.push_str("not json\n{\"no mission\": 1}\n");
+        fs::write(store.log_file(), &text).unwrap();
+        assert!(text.len() as u64 > 4 * ReverseLines::CHUNK);
+        let tail = store.reconcile_log().unwrap();
+        assert_eq!(tail.last_mission, Some(3000));
+        assert_eq!(tail.last_learned.map(|r| r.mission), Some(3000));
+    }
+
+    #[test]
+    fn one_agent_per_state_directory() {
+        let dir = tempfile::tempdir().unwrap();
+        let first = DirLock::acquire(dir.path()).unwrap();
+        let second = DirLock::acquire(dir.path()).unwrap_err();
+        assert_eq!(
+            second.to_string(),
+            format!(
+                "{}: in use by another staygo-agent (PID {}): one agent per state directory (stop it, or give this one another --state-dir)",
+                dir.path().display(),
+                std::process::id()
+            )
+        );
+        drop(first);
+        assert!(DirLock::acquire(dir.path()).is_ok(), "released with its holder");
     }
 }

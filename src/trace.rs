@@ -29,7 +29,8 @@ pub enum TraceError {
 impl EventTrace {
     /// Reads a trace file.
     pub fn load(path: &Path) -> Result<Self, TraceError> {
-        let text = std::fs::read_to_string(path).map_err(|source| TraceError::Io { file: path.into(), source })?;
+        let text = crate::files::read_text(path, crate::files::limit::TRACE)
+            .map_err(|source| TraceError::Io { file: path.into(), source })?;
         Self::parse(&text).map_err(|(line, problem)| TraceError::Invalid { file: path.into(), line, problem })
     }
 

@@ -1,6 +1,8 @@
 //! The `staygo-agent` binary end to end in the simulator: summaries on stdout, learning kept
 //! across runs, one-line errors for bad input, a corrupt state file moved aside.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
@@ -97,7 +99,7 @@ fn perceptron_keeps_learning_across_runs() {
     assert_eq!(learned(&second[0]), learned(&straight[3]));
     assert_ne!(second[0]["decisions"], first[0]["decisions"]);
 
-    let log_dir = std::fs::read_dir(dir.path()).unwrap().next().unwrap().unwrap().path();
+    let log_dir = common::plan_folder(dir.path()).unwrap();
     let log = std::fs::read_to_string(log_dir.join("perceptron.missions.jsonl")).unwrap();
     let missions: Vec<u64> = log
         .lines()
@@ -127,7 +129,7 @@ fn two_bit_learns_to_go_and_the_log_has_decisions_events_and_timings() {
     let m = stdout_json(&out);
     let decisions: Vec<&str> = m.iter().map(|m| m["decisions"].as_str().unwrap()).collect();
     assert_eq!(decisions, ["SSSSSSSSS", "GGGGGGGGG", "GGGGGGGGG", "GGGGGGGGG"]);
-    let log_dir = std::fs::read_dir(dir.path()).unwrap().next().unwrap().unwrap().path();
+    let log_dir = common::plan_folder(dir.path()).unwrap();
     let log = std::fs::read_to_string(log_dir.join("2bit.missions.jsonl")).unwrap();
     let first: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
     assert_eq!(first["points"].as_array().unwrap().len(), 9);
@@ -181,7 +183,7 @@ fn a_truncated_state_file_is_moved_aside_and_the_run_goes_on() {
     let dir = tempfile::tempdir().unwrap();
     let plan = example("demo3x3.json");
     fly(&plan, dir.path(), "2bit", 2);
-    let state_dir = std::fs::read_dir(dir.path()).unwrap().next().unwrap().unwrap().path();
+    let state_dir = common::plan_folder(dir.path()).unwrap();
     let state_file = state_dir.join("2bit.state.json");
     let text = std::fs::read_to_string(&state_file).unwrap();
     std::fs::write(&state_file, &text[..text.len() / 3]).unwrap();

@@ -4,6 +4,8 @@
 //!
 //! Every wait here is bounded: processes are killed after a deadline.
 
+mod common;
+
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -296,7 +298,7 @@ fn stays_then_learns_to_go_across_runs(flavour: &str, mission_start: bool) {
     assert_eq!(second[0]["mission"], 2);
     assert_eq!(second[0]["decisions"], "GGGGSGGGG");
     assert_eq!(second[0]["returns"], 0);
-    let log = std::fs::read_dir(&state).unwrap().next().unwrap().unwrap().path().join("2bit.missions.jsonl");
+    let log = common::plan_folder(&state).unwrap().join("2bit.missions.jsonl");
     assert_eq!(std::fs::read_to_string(log).unwrap().lines().count(), 2);
 }
 
@@ -353,9 +355,9 @@ fn sigterm_mid_flight_commands_the_abort_action(flavour: &str, action: &str, mod
     assert!(status.success(), "clean exit after SIGTERM");
     let flown = track(&mock);
     assert!(flown.iter().any(|e| e["mode"] == mode), "{mode} commanded: {flown:?}");
-    let log = std::fs::read_dir(&state).unwrap().next().unwrap().unwrap().path().join("stay.missions.jsonl");
+    let log = common::plan_folder(&state).unwrap().join("stay.missions.jsonl");
     let line: Value = serde_json::from_str(std::fs::read_to_string(log).unwrap().lines().next().unwrap()).unwrap();
-    assert!(line["aborted"].as_str().unwrap().starts_with("stopped by SIGTERM"), "{line}");
+    assert!(line["reason"].as_str().unwrap().starts_with("stopped by SIGTERM"), "{line}");
 }
 
 #[test]
@@ -381,8 +383,8 @@ fn fly_with_faults(flavour: &str, faults: &[&str], config: &str) -> (Output, Vec
 
 fn mission_log(dir: &Path) -> Vec<Value> {
     let state = dir.join("state");
-    let Some(Ok(folder)) = std::fs::read_dir(&state).ok().and_then(|mut d| d.next()) else { return Vec::new() };
-    let text = std::fs::read_to_string(folder.path().join("go.missions.jsonl")).unwrap_or_default();
+    let Some(folder) = common::plan_folder(&state) else { return Vec::new() };
+    let text = std::fs::read_to_string(folder.join("go.missions.jsonl")).unwrap_or_default();
     text.lines().map(|l| serde_json::from_str(l).unwrap()).collect()
 }
 
@@ -399,8 +401,8 @@ fn a_pilot_mode_change_aborts_and_the_agent_sends_no_further_target() {
     );
     let log = mission_log(dir.path());
     assert_eq!(log.len(), 1);
-    assert!(log[0]["aborted"].as_str().unwrap().starts_with("control taken away"), "{}", log[0]);
-    let state_files = std::fs::read_dir(dir.path().join("state")).unwrap().next().unwrap().unwrap().path();
+    assert!(log[0]["reason"].as_str().unwrap().starts_with("control taken away"), "{}", log[0]);
+    let state_files = common::plan_folder(&dir.path().join("state")).unwrap();
     assert!(!state_files.join("go.state.json").exists(), "an aborted mission is not learned from");
 }
 
@@ -421,7 +423,7 @@ fn link_loss_stops_commanding_and_a_returning_link_does_not_resume_the_mission()
         .filter(|e| e["t"].as_f64().unwrap() > deadline)
         .collect();
     assert!(late.is_empty(), "commands after the link was lost, or after it came back: {late:?}");
-    let aborted = mission_log(dir.path())[0]["aborted"].as_str().unwrap().to_string();
+    let aborted = mission_log(dir.path())[0]["reason"].as_str().unwrap().to_string();
     assert!(aborted.contains("link lost") && !aborted.contains("abort action"), "{aborted}");
 }
 
@@ -480,8 +482,8 @@ fn an_unexpected_disarm_aborts_and_the_agent_takes_no_control_back() {
     let disarmed = flown.iter().find(|e| e["event"] == "disarm").expect("disarmed")["t"].as_f64().unwrap();
     assert!(movement_after(&flown, disarmed).is_empty(), "commanded after the disarm");
     let log = mission_log(dir.path());
-    assert!(log[0]["aborted"].as_str().unwrap().contains("the vehicle disarmed"), "{}", log[0]);
-    assert!(!log[0]["aborted"].as_str().unwrap().contains("abort action"), "no abort action when hands off");
+    assert!(log[0]["reason"].as_str().unwrap().contains("the vehicle disarmed"), "{}", log[0]);
+    assert!(!log[0]["reason"].as_str().unwrap().contains("abort action"), "no abort action when hands off");
 }
 
 #[test]
@@ -493,7 +495,7 @@ fn a_critical_system_status_aborts_the_mission() {
     // The next heartbeat says so (1 simulated second) and the agent polls at telemetry rate.
     let noticed = armed_at(&flown) + 40.0 + 1.0 + 1.0 * SPEEDUP;
     assert!(movement_after(&flown, noticed).is_empty(), "commanded after the critical status");
-    assert!(mission_log(dir.path())[0]["aborted"].as_str().unwrap().contains("MAV_STATE_CRITICAL"));
+    assert!(mission_log(dir.path())[0]["reason"].as_str().unwrap().contains("MAV_STATE_CRITICAL"));
 }
 
 #[test]
@@ -511,7 +513,7 @@ fn unsupported_and_failed_commands_abort_the_step_with_the_autopilots_answer() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("MAV_CMD_DO_CHANGE_SPEED: MAV_RESULT_FAILED"), "{err}");
     assert!(flown.iter().any(|e| e["event"] == "mode" && e["mode"] == "RTL"), "abort action flown");
-    assert!(mission_log(dir.path())[0]["aborted"].as_str().unwrap().contains("(abort action: rtl)"));
+    assert!(mission_log(dir.path())[0]["reason"].as_str().unwrap().contains("(abort action: rtl)"));
 }
 
 #[test]
@@ -596,7 +598,7 @@ fn a_hanging_crashing_or_babbling_processing_command_is_not_learned_from() {
     let out = agent(&agent_args(&mock, &config, &state, "2bit"), Duration::from_secs(120));
     let m = summaries(&out);
     assert_eq!(m.len(), 1, "the mission went on to the end");
-    let folder = std::fs::read_dir(&state).unwrap().next().unwrap().unwrap().path();
+    let folder = common::plan_folder(&state).unwrap();
     let log: Value = serde_json::from_str(
         std::fs::read_to_string(folder.join("2bit.missions.jsonl")).unwrap().lines().next().unwrap(),
     )
@@ -629,7 +631,7 @@ fn kill_9_mid_mission_leaves_the_state_of_the_last_completed_mission_and_the_nex
     let first = start_mock(&first_dir, "ardupilot", &[]);
     let m = summaries(&agent(&agent_args(&first, &config, &state, "2bit"), Duration::from_secs(60)));
     assert_eq!(m.len(), 1);
-    let folder = std::fs::read_dir(&state).unwrap().next().unwrap().unwrap().path();
+    let folder = common::plan_folder(&state).unwrap();
     let learned = std::fs::read(folder.join("2bit.state.json")).unwrap();
     drop(first);
 
@@ -660,17 +662,21 @@ fn kill_9_mid_mission_leaves_the_state_of_the_last_completed_mission_and_the_nex
     let third = start_mock(&third_dir, "ardupilot", &[]);
     let out = agent(&agent_args(&third, &config, &state, "2bit"), Duration::from_secs(60));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("the last run stopped during mission 2 without finishing it"), "{err}");
+    assert!(err.contains("the last run stopped during mission 2 without recording it"), "{err}");
     let m = summaries(&out);
-    assert_eq!(m[0]["mission"], 2);
+    assert_eq!(m[0]["mission"], 3, "mission numbers go on past the interrupted one");
     let log: Vec<Value> = std::fs::read_to_string(folder.join("2bit.missions.jsonl"))
         .unwrap()
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
     assert_eq!(log.len(), 3);
-    assert_eq!(log[1]["mission"], 2);
-    assert!(log[1]["aborted"].as_str().unwrap().starts_with("interrupted"), "{}", log[1]);
+    assert_eq!(
+        (&log[1]["mission"], &log[1]["outcome"], &log[1]["learned"]),
+        (&2.into(), &"interrupted".into(), &false.into())
+    );
+    assert!(log[1]["reason"].as_str().unwrap().starts_with("interrupted"), "{}", log[1]);
+    assert_eq!((&log[2]["mission"], &log[2]["outcome"]), (&3.into(), &"learned".into()));
     assert!(!folder.join("2bit.in-flight.json").exists());
 }
 

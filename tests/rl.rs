@@ -54,13 +54,13 @@ fn a_restart_between_missions_continues_exactly() {
 
         let mut first = decision::by_name(name, geometry.clone(), &p).unwrap();
         let mut split = fly(&route, first.as_mut(), 1, 1, 0.3);
-        let saved = serde_json::to_string(&first.save()).unwrap();
+        let saved = serde_json::to_string(&first.save().unwrap()).unwrap();
         drop(first);
         let mut restarted = decision::by_name(name, geometry.clone(), &p).unwrap();
         restarted.load(serde_json::from_str(&saved).unwrap()).unwrap();
         split.extend(fly(&route, restarted.as_mut(), 2, 3, 0.3));
         assert_eq!(all, split, "{name}: decisions differ after a save/load");
-        assert_eq!(straight.save(), restarted.save(), "{name}: states differ");
+        assert_eq!(straight.save().unwrap(), restarted.save().unwrap(), "{name}: states differ");
         assert!(all[0].iter().all(|&d| d == Decision::Stay), "{name}: untrained agents stay");
     }
 }
@@ -74,7 +74,7 @@ fn training_is_deterministic_for_a_seed_and_differs_between_seeds() {
             let p = MethodParams { seed, ..params(1) };
             let mut m = decision::by_name(name, geometry.clone(), &p).unwrap();
             fly(&route, m.as_mut(), 1, 2, 0.5);
-            m.save()
+            m.save().unwrap()
         };
         assert_eq!(run(1), run(1), "{name}");
         assert_ne!(run(1), run(2), "{name}");

@@ -94,39 +94,21 @@ impl Default for BayesParams {
 
 impl BayesParams {
     /// `Err` is `(field, problem)`.
-    pub fn validate(&self) -> Result<(), (&'static str, String)> {
-        let positive = [("radius_m", self.radius_m), ("sigma_m", self.sigma_m), ("prior", self.prior)];
-        if let Some((key, v)) = positive.into_iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
-            return Err((key, format!("{v} must be a positive number")));
-        }
-        if !(1..=64).contains(&self.memory) {
-            return Err(("memory", format!("{} must be 1..=64 missions", self.memory)));
-        }
-        if !(self.forgetting > 0.0 && self.forgetting <= 1.0) {
-            return Err(("forgetting", format!("{} must be in (0, 1]", self.forgetting)));
-        }
-        if !(self.selection_margin.is_finite() && self.selection_margin >= 0.0) {
-            return Err(("selection_margin", format!("{} must be 0 or more nats", self.selection_margin)));
-        }
-        if !(0.0..1.0).contains(&self.selection_decay) {
-            return Err(("selection_decay", format!("{} must be in [0, 1)", self.selection_decay)));
-        }
-        if !(self.trend_z.is_finite() && self.trend_z >= 0.0) {
-            return Err(("trend_z", format!("{} must be 0 (always) or a positive number", self.trend_z)));
-        }
-        if !(0.0..=1.0).contains(&self.trend) {
-            return Err(("trend", format!("{} must be in 0..=1", self.trend)));
-        }
-        if !(0.0..1.0).contains(&self.global_share) {
-            return Err(("global_share", format!("{} must be in [0, 1)", self.global_share)));
-        }
-        if !(0.0..1.0).contains(&self.shift_prior) {
-            return Err(("shift_prior", format!("{} must be in [0, 1)", self.shift_prior)));
-        }
-        if !(self.shift_sd.is_finite() && self.shift_sd > 0.0) {
-            return Err(("shift_sd", format!("{} must be a positive number", self.shift_sd)));
-        }
-        Ok(())
+    pub fn validate(&self) -> crate::check::Checked {
+        use crate::check::{count, float};
+        float("radius_m", self.radius_m, 0.01, 100_000.0, " m")?;
+        float("sigma_m", self.sigma_m, 0.01, 100_000.0, " m")?;
+        count("memory", self.memory, 1, 64, " missions")?;
+        float("forgetting", self.forgetting, 0.001, 1.0, "")?;
+        float("selection_decay", self.selection_decay, 0.0, 0.999, "")?;
+        float("selection_margin", self.selection_margin, 0.0, 1000.0, " nats")?;
+        float("trend", self.trend, 0.0, 1.0, "")?;
+        float("trend_z", self.trend_z, 0.0, 100.0, "")?;
+        count("trend_min_run", self.trend_min_run, 0, 64, " missions")?;
+        float("prior", self.prior, 0.001, 1000.0, "")?;
+        float("global_share", self.global_share, 0.0, 0.999, "")?;
+        float("shift_prior", self.shift_prior, 0.0, 0.999, "")?;
+        float("shift_sd", self.shift_sd, 0.001, 100.0, "")
     }
 }
 
@@ -379,7 +361,7 @@ impl DecisionMethod for Bayes {
         self.shift = MissionShift::default();
     }
 
-    fn save(&self) -> serde_json::Value {
+    fn save(&self) -> Result<serde_json::Value, DecisionError> {
         save_versioned(
             VERSION,
             &State {
@@ -738,7 +720,7 @@ mod tests {
         let mut b = pooled_line(0.1);
         let events: Vec<bool> = (0..40).map(|i| i % 20 == 0).collect();
         fly(&mut b, 1, &events);
-        let mut old = b.save();
+        let mut old = b.save().unwrap();
         let state = old.as_object_mut().unwrap();
         for key in ["plan_run", "plan_losses", "plan_wide"] {
             assert!(state.remove(key).is_some(), "{key}");
@@ -763,9 +745,9 @@ mod tests {
         }
         assert_eq!(fly(&mut b, 6, &[false, false, false]), [Decision::Go; 3]);
         let mut copy = Bayes::new(line(3, 50.0), BayesParams::default());
-        copy.load(b.save()).unwrap();
+        copy.load(b.save().unwrap()).unwrap();
         assert_eq!(copy, b);
-        assert!(copy.load(Bayes::new(line(4, 50.0), BayesParams::default()).save()).is_err());
+        assert!(copy.load(Bayes::new(line(4, 50.0), BayesParams::default()).save().unwrap()).is_err());
         assert!(BayesParams { trend: 2.0, ..BayesParams::default() }.validate().is_err());
     }
 }

@@ -44,7 +44,7 @@ impl DecisionMethod for Fixed {
 
     fn mission_end(&mut self) {}
 
-    fn save(&self) -> serde_json::Value {
+    fn save(&self) -> Result<serde_json::Value, DecisionError> {
         save_versioned(VERSION, &State { decision: self.decision })
     }
 
@@ -70,6 +70,6 @@ mod tests {
             assert_eq!(fly(&mut stay, m, &[true, false]), [Decision::Stay; 2]);
             assert_eq!(fly(&mut go, m, &[true, true]), [Decision::Go; 2]);
         }
-        assert!(go.load(stay.save()).is_err());
+        assert!(go.load(stay.save().unwrap()).is_err());
     }
 }

@@ -73,7 +73,7 @@ impl DecisionMethod for Knowledgeable {
 
     fn mission_end(&mut self) {}
 
-    fn save(&self) -> serde_json::Value {
+    fn save(&self) -> Result<serde_json::Value, DecisionError> {
         save_versioned(VERSION, &State { p: self.p.clone() })
     }
 

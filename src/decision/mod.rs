@@ -101,6 +101,9 @@ pub enum DecisionError {
     /// The method's parameters do not allow it (the key and the problem).
     #[error("{0}")]
     Params(String),
+    /// The learner holds a number that is not finite (it diverged): its state cannot be saved.
+    #[error("the learner diverged: {0} is not a finite number")]
+    NotFinite(String),
 }
 
 /// A way of choosing stay or go (SPEC §5).
@@ -126,8 +129,9 @@ pub trait DecisionMethod: Send {
     /// Called after landing; learning that needs the whole mission happens here.
     fn mission_end(&mut self);
 
-    /// The whole learned state, with its own schema version.
-    fn save(&self) -> serde_json::Value;
+    /// The whole learned state, with its own schema version; refused if a number in it is not
+    /// finite (a learner that diverged), since the file could not be read back.
+    fn save(&self) -> Result<serde_json::Value, DecisionError>;
 
     /// Restores a state written by [`DecisionMethod::save`].
     fn load(&mut self, state: serde_json::Value) -> Result<(), DecisionError>;
@@ -275,9 +279,12 @@ struct Versioned<T> {
     state: T,
 }
 
-/// Serialises `state` with its schema `version`.
-pub(crate) fn save_versioned<T: Serialize>(version: u32, state: &T) -> serde_json::Value {
-    serde_json::to_value(Versioned { version, state }).unwrap_or(serde_json::Value::Null)
+/// Serialises `state` with its schema `version`, refusing a state with a number that is not finite.
+pub(crate) fn save_versioned<T: Serialize>(version: u32, state: &T) -> Result<serde_json::Value, DecisionError> {
+    if let Some(at) = crate::check::first_non_finite(state) {
+        return Err(DecisionError::NotFinite(at));
+    }
+    serde_json::to_value(Versioned { version, state }).map_err(|e| DecisionError::NotFinite(e.to_string()))
 }
 
 /// Reads a state written by [`save_versioned`], refusing any other version.
@@ -379,10 +386,10 @@ mod tests {
             if !a.needs_true_probabilities() {
                 test_support::fly(a.as_mut(), 1, &[true, false, true, false]);
             }
-            let saved = a.save();
+            let saved = a.save().unwrap();
             let mut b = by_name(name, g.clone(), &quick()).unwrap();
             b.load(saved.clone()).unwrap();
-            assert_eq!(b.save(), saved, "{name}");
+            assert_eq!(b.save().unwrap(), saved, "{name}");
             let mut wrong = saved.clone();
             wrong["version"] = serde_json::json!(999);
             assert!(matches!(b.load(wrong), Err(DecisionError::Incompatible(_))), "{name}");

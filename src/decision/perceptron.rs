@@ -49,19 +49,11 @@ impl Default for PerceptronParams {
 impl PerceptronParams {
     /// `Err` is `(field, problem)`.
     pub fn validate(&self) -> Result<(), (&'static str, String)> {
-        if !self.bias.is_finite() {
-            return Err(("bias", format!("{} is not a number", self.bias)));
-        }
-        if !(self.radius_m.is_finite() && self.radius_m > 0.0) {
-            return Err(("radius_m", format!("{} must be a positive distance in metres", self.radius_m)));
-        }
-        if !(1..=64).contains(&self.history) {
-            return Err(("history", format!("{} must be 1..=64 missions", self.history)));
-        }
-        if !(self.learning_rate.is_finite() && (0.0..1.0).contains(&self.learning_rate)) {
-            return Err(("learning_rate", format!("{} must be in 0..1", self.learning_rate)));
-        }
-        Ok(())
+        use crate::check::{count, float};
+        float("bias", self.bias, -1e6, 1e6, "")?;
+        float("radius_m", self.radius_m, 0.01, 100_000.0, " m")?;
+        count("history", self.history, 1, 64, " missions")?;
+        float("learning_rate", self.learning_rate, 0.0, 0.999, "")
     }
 }
 
@@ -173,7 +165,7 @@ impl DecisionMethod for Perceptron {
         }
     }
 
-    fn save(&self) -> serde_json::Value {
+    fn save(&self) -> Result<serde_json::Value, DecisionError> {
         save_versioned(VERSION, &State { history: self.history.clone() })
     }
 

@@ -44,16 +44,10 @@ impl Default for RegressionParams {
 
 impl RegressionParams {
     pub fn validate(&self) -> Result<(), (&'static str, String)> {
-        if !(1..=1000).contains(&self.window) {
-            return Err(("window", format!("{} must be 1..=1000 missions", self.window)));
-        }
-        if !(1..=32).contains(&self.max_depth) {
-            return Err(("max_depth", format!("{} must be 1..=32", self.max_depth)));
-        }
-        if !(self.anomaly_threshold.is_finite() && self.anomaly_threshold >= 0.0) {
-            return Err(("anomaly_threshold", format!("{} must be 0 or more", self.anomaly_threshold)));
-        }
-        Ok(())
+        use crate::check::{count, float};
+        count("window", self.window, 1, 1000, " missions")?;
+        count("max_depth", self.max_depth, 1, 32, "")?;
+        float("anomaly_threshold", self.anomaly_threshold, 0.0, 1000.0, "")
     }
 }
 
@@ -189,7 +183,7 @@ impl DecisionMethod for Regression {
         }
     }
 
-    fn save(&self) -> serde_json::Value {
+    fn save(&self) -> Result<serde_json::Value, DecisionError> {
         save_versioned(VERSION, &self.state)
     }
 

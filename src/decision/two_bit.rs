@@ -50,7 +50,7 @@ impl DecisionMethod for TwoBit {
 
     fn mission_end(&mut self) {}
 
-    fn save(&self) -> serde_json::Value {
+    fn save(&self) -> Result<serde_json::Value, DecisionError> {
         save_versioned(VERSION, self)
     }
 
@@ -98,7 +98,7 @@ mod tests {
     #[test]
     fn refuses_a_state_for_another_plan_or_out_of_range() {
         let mut m = TwoBit::new(2);
-        assert!(m.load(TwoBit::new(3).save()).is_err());
+        assert!(m.load(TwoBit::new(3).save().unwrap()).is_err());
         let bad = serde_json::json!({"version": 1, "counters": [0, 7]});
         assert!(m.load(bad).is_err());
         assert_eq!(m, TwoBit::new(2));

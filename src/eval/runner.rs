@@ -142,7 +142,7 @@ impl SavedMission {
 /// The run saved at `path` if its key is `key`, or `legacy` (then saved again under `key`);
 /// anything else, unreadable included, is flown again.
 fn load_saved(path: &Path, key: &str, legacy: Option<&str>) -> Option<Vec<MissionOutcome>> {
-    let text = std::fs::read_to_string(path).ok()?;
+    let text = crate::files::read_text(path, crate::files::limit::STATE).ok()?;
     let saved: SavedRun = serde_json::from_str(&text).ok()?;
     let is_legacy = legacy.is_some_and(|l| saved.key == l);
     if saved.key != key && !is_legacy {

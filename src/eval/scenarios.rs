@@ -169,7 +169,8 @@ impl Scenario {
     /// Reads a scenario file (JSON, the shape [`Scenario::to_json`] writes) for `points` points.
     pub fn load(path: &Path, points: usize) -> Result<Scenario, ScenarioError> {
         let fail = |problem: String| ScenarioError { file: path.into(), problem };
-        let text = std::fs::read_to_string(path).map_err(|e| fail(format!("cannot read: {e}")))?;
+        let text =
+            crate::files::read_text(path, crate::files::limit::TRACE).map_err(|e| fail(format!("cannot read: {e}")))?;
         let mut de = serde_json::Deserializer::from_str(&text);
         let s: Scenario = serde_path_to_error::deserialize(&mut de).map_err(|e| {
             fail(format!(

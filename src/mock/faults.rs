@@ -129,7 +129,8 @@ pub fn parse_result(name: &str) -> Option<MavResult> {
 impl Faults {
     /// Reads a faults file; errors name the file and the key.
     pub fn load(path: &Path) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+        let text = crate::files::read_text(path, crate::files::limit::CONFIG)
+            .map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
         let faults: Faults = crate::config::parse_toml(&text)
             .map_err(|e| format!("{}: {}{}: {}", path.display(), e.location, e.field, e.problem))?;
         faults.validate().map_err(|e| format!("{}: {e}", path.display()))?;

@@ -17,7 +17,7 @@ use std::process::Stdio;
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
-use tokio::io::AsyncReadExt;
+use tokio::io::AsyncReadExt as _;
 
 use crate::payload::{Capture, Payload, PayloadError};
 use crate::plan::Waypoint;
@@ -74,15 +74,10 @@ impl Default for PayloadConfig {
 impl PayloadConfig {
     /// `Err` is `(key, problem)`.
     pub fn validate(&self) -> Result<(), (&'static str, String)> {
-        for (key, t) in [
-            ("sense_timeout_s", self.sense_timeout_s),
-            ("process_timeout_s", self.process_timeout_s),
-            ("act_timeout_s", self.act_timeout_s),
-        ] {
-            if !(t.is_finite() && t > 0.0) {
-                return Err((key, format!("{t} must be a positive number of seconds")));
-            }
-        }
+        use crate::check::float;
+        float("sense_timeout_s", self.sense_timeout_s, 0.1, 86400.0, " s")?;
+        float("process_timeout_s", self.process_timeout_s, 0.1, 86400.0, " s")?;
+        float("act_timeout_s", self.act_timeout_s, 0.1, 86400.0, " s")?;
         for (key, cmd) in [("sense", &self.sense), ("process", &self.process), ("act", &self.act)] {
             match cmd {
                 Some(CommandLine::Shell(s)) if s.trim().is_empty() => return Err((key, "empty command".into())),
@@ -103,12 +98,31 @@ struct Context {
 }
 
 impl Context {
+    /// Replaces every `{name}` of a known placeholder in one pass over `template`: a value is never
+    /// looked at again, so a value holding `{out}` (a point id, say) stays that text and cannot
+    /// smuggle a second expansion — or, unquoted by it, a shell command — into the line.
     fn expand(&self, template: &str, quote: bool) -> String {
-        let mut out = template.to_string();
-        for (name, value) in &self.pairs {
-            let v = if quote { shell_quote(value) } else { value.clone() };
-            out = out.replace(&format!("{{{name}}}"), &v);
+        let mut out = String::with_capacity(template.len());
+        let mut rest = template;
+        while let Some(open) = rest.find('{') {
+            out.push_str(&rest[..open]);
+            let after = &rest[open + 1..];
+            let value = after.find('}').and_then(|close| {
+                let name = &after[..close];
+                self.pairs.iter().find(|(n, _)| *n == name).map(|(_, v)| (close, v))
+            });
+            match value {
+                Some((close, v)) => {
+                    out.push_str(&if quote { shell_quote(v) } else { v.clone() });
+                    rest = &after[close + 1..];
+                }
+                None => {
+                    out.push('{');
+                    rest = after;
+                }
+            }
         }
+        out.push_str(rest);
         out
     }
 
@@ -123,6 +137,9 @@ impl Context {
 fn shell_quote(s: &str) -> String {
     format!("'{}'", s.replace('\'', r"'\''"))
 }
+
+/// The most a command may print on stdout, bytes: processing's answer is one short line.
+const MAX_OUTPUT: usize = 1 << 20;
 
 /// Runs `cmd` with `ctx`, killing it after `timeout`; returns its stdout.
 async fn run(step: &'static str, cmd: &CommandLine, ctx: &Context, timeout: Duration) -> Result<String, String> {
@@ -148,17 +165,31 @@ async fn run(step: &'static str, cmd: &CommandLine, ctx: &Context, timeout: Dura
     let mut stdout = child.stdout.take();
     let finished = tokio::time::timeout(timeout, async {
         let mut out = Vec::new();
+        let mut total = 0usize;
         if let Some(s) = stdout.as_mut() {
-            // Bounded: a runaway command cannot fill memory.
-            s.take(1 << 20).read_to_end(&mut out).await.map_err(|e| e.to_string())?;
+            // Kept up to the cap, so a runaway command cannot fill memory; read to the end past it
+            // (and dropped), so the command never blocks on a full pipe.
+            let mut chunk = [0u8; 8192];
+            loop {
+                let n = s.read(&mut chunk).await.map_err(|e| e.to_string())?;
+                if n == 0 {
+                    break;
+                }
+                total += n;
+                let room = MAX_OUTPUT.saturating_sub(out.len()).min(n);
+                out.extend_from_slice(&chunk[..room]);
+            }
         }
         let status = child.wait().await.map_err(|e| e.to_string())?;
-        Ok::<_, String>((status, out))
+        Ok::<_, String>((status, out, total))
     })
     .await;
     match finished {
-        Ok(Ok((status, out))) if status.success() => Ok(String::from_utf8_lossy(&out).into_owned()),
-        Ok(Ok((status, _))) => Err(format!("exited with {status}")),
+        Ok(Ok((status, _, total))) if status.success() && total > MAX_OUTPUT => {
+            Err(format!("output too long: {total} bytes on stdout, at most {MAX_OUTPUT}"))
+        }
+        Ok(Ok((status, out, _))) if status.success() => Ok(String::from_utf8_lossy(&out).into_owned()),
+        Ok(Ok((status, _, _))) => Err(format!("exited with {status}")),
         Ok(Err(e)) => Err(e),
         Err(_) => {
             if let Some(pgid) = group {
@@ -204,6 +235,14 @@ impl CommandPayload {
     }
 
     fn context(&self, point: usize, at: &Waypoint) -> Result<Context, PayloadError> {
+        // Plans are validated, but this is where an id becomes a path: never outside output_dir.
+        if !crate::plan::is_safe_id(&at.id) {
+            return Err(PayloadError::Command {
+                step: "sense",
+                why: format!("point id {:?} cannot name a folder ({})", at.id, crate::plan::ID_RULE),
+                assume_event: false,
+            });
+        }
         let out = self.config.output_dir.join(format!("mission-{:06}", self.mission)).join(&at.id);
         std::fs::create_dir_all(&out).map_err(|e| PayloadError::Command {
             step: "sense",
@@ -300,7 +339,7 @@ mod tests {
     use crate::geo::Enu;
 
     fn wp() -> Waypoint {
-        Waypoint { id: "it's r1c1".into(), lat: 39.5, lon: 22.9, alt: 20.0, enu: Enu::default() }
+        Waypoint { id: "r1c1".into(), lat: 39.5, lon: 22.9, alt: 20.0, enu: Enu::default() }
     }
 
     fn payload(dir: &Path, process: &str) -> CommandPayload {
@@ -340,7 +379,49 @@ mod tests {
         let mut p =
             payload(dir.path(), "test {point} = \"$STAYGO_POINT\" && test {mission} = 3 && echo '{\"event\": true}'");
         assert_eq!(block_on(process(&mut p)), Ok(true));
-        assert!(dir.path().join("mission-000003").join("it's r1c1").is_dir());
+        assert!(dir.path().join("mission-000003").join("r1c1").is_dir());
+    }
+
+    fn context(pairs: &[(&'static str, &str)]) -> Context {
+        Context { pairs: pairs.iter().map(|&(n, v)| (n, v.to_string())).collect() }
+    }
+
+    #[test]
+    fn placeholders_expand_in_one_pass_and_values_are_never_expanded_again() {
+        let ctx = context(&[("point", "{out};touch /tmp/x;"), ("out", "/data/m1/p1")]);
+        assert_eq!(
+            ctx.expand("echo sensed {point} > {out}/image.txt", true),
+            "echo sensed '{out};touch /tmp/x;' > '/data/m1/p1'/image.txt"
+        );
+        assert_eq!(ctx.expand("{point}", false), "{out};touch /tmp/x;");
+        // Unknown names, lone and unbalanced braces stay as written.
+        assert_eq!(ctx.expand("{x} {} { {out", false), "{x} {} { {out");
+        assert_eq!(ctx.expand("{{out}}", false), "{/data/m1/p1}");
+        assert_eq!(context(&[("capture", "it's")]).expand("cat {capture}", true), r"cat 'it'\''s'");
+    }
+
+    #[test]
+    fn a_value_holding_a_placeholder_runs_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let marker = dir.path().join("injected");
+        // Sensing names a capture path that holds another placeholder and a command.
+        let capture = format!("{{out}}';touch {};'", marker.display());
+        let mut p = payload(dir.path(), "echo {capture} > /dev/null; echo '{\"event\": false}'");
+        p.config.sense = Some(CommandLine::Argv(vec!["echo".into(), format!("{{\"capture\": \"{capture}\"}}")]));
+        assert_eq!(block_on(process(&mut p)), Ok(false));
+        assert!(!marker.exists(), "the capture's text ran as a command");
+    }
+
+    #[test]
+    fn over_long_output_is_reported_as_such_not_as_a_hang() {
+        let dir = tempfile::tempdir().unwrap();
+        // 2 MB, then a valid result: the command must not block on a full pipe.
+        let mut p = payload(dir.path(), "head -c 2000000 /dev/zero | tr '\\0' x; echo; echo '{\"event\": true}'");
+        p.config.process_timeout_s = 20.0;
+        let started = std::time::Instant::now();
+        let e = block_on(process(&mut p)).unwrap_err();
+        assert!(e.to_string().contains("output too long: 2000017 bytes"), "{e}");
+        assert!(started.elapsed() < Duration::from_secs(15), "took the whole time-out: {:?}", started.elapsed());
     }
 
     #[test]

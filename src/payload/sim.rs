@@ -53,7 +53,8 @@ pub struct SimInputError {
 /// Reads a probability map: a JSON array with one probability per point of interest, in route order.
 pub fn load_prob_map(path: &std::path::Path, points: usize) -> Result<Vec<f64>, SimInputError> {
     let fail = |problem: String| SimInputError { file: path.into(), problem };
-    let text = std::fs::read_to_string(path).map_err(|e| fail(format!("cannot read: {e}")))?;
+    let text =
+        crate::files::read_text(path, crate::files::limit::PROB_MAP).map_err(|e| fail(format!("cannot read: {e}")))?;
     let p: Vec<f64> = serde_json::from_str(&text).map_err(|e| fail(format!("not a JSON array of numbers: {e}")))?;
     if p.len() != points {
         return Err(fail(format!("{} probabilities for {points} points of interest", p.len())));

@@ -55,16 +55,17 @@ impl A2cParams {
     /// Checks values serde cannot; `Err` is `(key, problem)`.
     pub fn validate(&self) -> Result<(), (&'static str, String)> {
         use crate::decision::rl::check::*;
-        positive("learning_rate", self.learning_rate)?;
-        at_least_one("n_steps", self.n_steps as u64)?;
+        rate("learning_rate", self.learning_rate)?;
+        count("n_steps", self.n_steps, 1, 1_000_000, "")?;
         unit("gamma", f64::from(self.gamma))?;
         unit("gae_lambda", f64::from(self.gae_lambda))?;
-        non_negative("ent_coef", self.ent_coef)?;
-        non_negative("vf_coef", self.vf_coef)?;
-        positive("max_grad_norm", self.max_grad_norm)?;
-        positive("rms_prop_eps", self.rms_prop_eps)?;
+        coefficient("ent_coef", self.ent_coef)?;
+        coefficient("vf_coef", self.vf_coef)?;
+        max_grad_norm(self.max_grad_norm)?;
+        eps("rms_prop_eps", self.rms_prop_eps)?;
         unit("alpha", f64::from(self.alpha))?;
-        net_arch(&self.net_arch)
+        net_arch(&self.net_arch)?;
+        timesteps(self.timesteps)
     }
 }
 

@@ -68,18 +68,21 @@ impl DqnParams {
     /// Checks values serde cannot; `Err` is `(key, problem)`.
     pub fn validate(&self) -> Result<(), (&'static str, String)> {
         use crate::decision::rl::check::*;
-        positive("learning_rate", self.learning_rate)?;
+        rate("learning_rate", self.learning_rate)?;
         unit("gamma", f64::from(self.gamma))?;
-        at_least_one("buffer_size", self.buffer_size as u64)?;
-        at_least_one("batch_size", self.batch_size as u64)?;
-        at_least_one("train_freq", self.train_freq)?;
-        at_least_one("target_update_interval", self.target_update_interval)?;
+        count("buffer_size", self.buffer_size, 1, 10_000_000, "")?;
+        whole("learning_starts", self.learning_starts, 0, 10_000_000, "")?;
+        count("batch_size", self.batch_size, 1, 65_536, "")?;
+        whole("train_freq", self.train_freq, 1, 1_000_000, "")?;
+        whole("gradient_steps", self.gradient_steps, 1, 1000, "")?;
+        whole("target_update_interval", self.target_update_interval, 1, 1_000_000_000, "")?;
         unit("exploration_fraction", self.exploration_fraction)?;
         unit("exploration_initial_eps", self.exploration_initial_eps)?;
         unit("exploration_final_eps", self.exploration_final_eps)?;
-        positive("max_grad_norm", self.max_grad_norm)?;
-        positive("adam_eps", self.adam_eps)?;
-        net_arch(&self.net_arch)
+        max_grad_norm(self.max_grad_norm)?;
+        eps("adam_eps", self.adam_eps)?;
+        net_arch(&self.net_arch)?;
+        timesteps(self.timesteps)
     }
 }
 

@@ -210,7 +210,7 @@ where
         self.state.agent = Some(agent);
     }
 
-    fn save(&self) -> serde_json::Value {
+    fn save(&self) -> Result<serde_json::Value, DecisionError> {
         save_versioned(A::STATE_VERSION, &self.state)
     }
 
@@ -258,32 +258,42 @@ pub fn softmax(logits: &[f32]) -> Distribution {
 /// The checks of the agents' hyper-parameters that serde cannot make (each agent's `validate`);
 /// `Err` is `(key, problem)`, as the other methods' parameters.
 pub(crate) mod check {
-    type Checked = Result<(), (&'static str, String)>;
+    pub use crate::check::{Checked, count, float, float32, whole};
 
-    /// A finite number above zero (rates, norms, ε).
-    pub fn positive(key: &'static str, x: f32) -> Checked {
-        if x.is_finite() && x > 0.0 { Ok(()) } else { Err((key, format!("{x} must be a positive number"))) }
-    }
-
-    /// A finite number, zero or more (loss coefficients).
-    pub fn non_negative(key: &'static str, x: f32) -> Checked {
-        if x.is_finite() && x >= 0.0 { Ok(()) } else { Err((key, format!("{x} must be a number, 0 or more"))) }
+    /// A learning rate.
+    pub fn rate(key: &'static str, x: f32) -> Checked {
+        float32(key, x, 1e-9, 1.0, "")
     }
 
     /// A number in [0, 1] (discounts, λ, ε-greedy rates, fractions).
     pub fn unit(key: &'static str, x: f64) -> Checked {
-        if (0.0..=1.0).contains(&x) { Ok(()) } else { Err((key, format!("{x} must be in [0, 1]"))) }
+        float(key, x, 0.0, 1.0, "")
     }
 
-    /// A count of at least one (batch sizes, steps, epochs: zero would divide by zero or never end).
-    pub fn at_least_one(key: &'static str, n: u64) -> Checked {
-        if n >= 1 { Ok(()) } else { Err((key, "0 must be at least 1".to_string())) }
+    /// Timesteps of re-training per mission.
+    pub fn timesteps(n: u64) -> Checked {
+        whole("timesteps", n, 1, 10_000_000, "")
+    }
+
+    /// A global gradient-norm clip.
+    pub fn max_grad_norm(x: f32) -> Checked {
+        float32("max_grad_norm", x, 1e-6, 1e6, "")
+    }
+
+    /// An optimiser's ε.
+    pub fn eps(key: &'static str, x: f32) -> Checked {
+        float32(key, x, 1e-12, 1.0, "")
+    }
+
+    /// A loss coefficient.
+    pub fn coefficient(key: &'static str, x: f32) -> Checked {
+        float32(key, x, 0.0, 1000.0, "")
     }
 
     /// Hidden layers: at least one, each of 1..=1024 units.
     pub fn net_arch(net: &[usize]) -> Checked {
-        if net.is_empty() || net.iter().any(|&w| !(1..=1024).contains(&w)) {
-            return Err(("net_arch", format!("{net:?} must be 1 or more hidden layers of 1..=1024 units")));
+        if net.is_empty() || net.len() > 8 || net.iter().any(|&w| !(1..=1024).contains(&w)) {
+            return Err(("net_arch", format!("{net:?} must be 1 to 8 hidden layers of 1..=1024 units")));
         }
         Ok(())
     }

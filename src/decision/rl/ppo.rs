@@ -61,18 +61,19 @@ impl PpoParams {
     /// Checks values serde cannot; `Err` is `(key, problem)`.
     pub fn validate(&self) -> Result<(), (&'static str, String)> {
         use crate::decision::rl::check::*;
-        positive("learning_rate", self.learning_rate)?;
-        at_least_one("n_steps", self.n_steps as u64)?;
-        at_least_one("batch_size", self.batch_size as u64)?;
-        at_least_one("n_epochs", self.n_epochs as u64)?;
+        rate("learning_rate", self.learning_rate)?;
+        count("n_steps", self.n_steps, 1, 1_000_000, "")?;
+        count("batch_size", self.batch_size, 1, 65_536, "")?;
+        count("n_epochs", self.n_epochs, 1, 1000, "")?;
         unit("gamma", f64::from(self.gamma))?;
         unit("gae_lambda", f64::from(self.gae_lambda))?;
-        positive("clip_range", self.clip_range)?;
-        non_negative("ent_coef", self.ent_coef)?;
-        non_negative("vf_coef", self.vf_coef)?;
-        positive("max_grad_norm", self.max_grad_norm)?;
-        positive("adam_eps", self.adam_eps)?;
-        net_arch(&self.net_arch)
+        float32("clip_range", self.clip_range, 1e-6, 10.0, "")?;
+        coefficient("ent_coef", self.ent_coef)?;
+        coefficient("vf_coef", self.vf_coef)?;
+        max_grad_norm(self.max_grad_norm)?;
+        eps("adam_eps", self.adam_eps)?;
+        net_arch(&self.net_arch)?;
+        timesteps(self.timesteps)
     }
 }
 

@@ -118,24 +118,19 @@ impl Default for MavlinkConfig {
 impl MavlinkConfig {
     /// `Err` is `(key, problem)`.
     pub fn validate(&self) -> Result<(), (&'static str, String)> {
+        use crate::check::{float, whole};
         Endpoint::parse(&self.connect).map_err(|e| ("connect", e))?;
-        let positive = [
-            ("heartbeat_timeout_s", self.heartbeat_timeout_s),
-            ("link_wait_s", self.link_wait_s),
-            ("connect_timeout_s", self.connect_timeout_s),
-            ("ready_timeout_s", self.ready_timeout_s),
-            ("arm_timeout_s", self.arm_timeout_s),
-            ("command_timeout_s", self.command_timeout_s),
-            ("arrival_speed", self.arrival_speed),
-            ("telemetry_hz", self.telemetry_hz),
-        ];
-        if let Some((key, v)) = positive.into_iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
-            return Err((key, format!("{v} must be a positive number")));
-        }
-        if !(self.arrival_hold_s.is_finite() && self.arrival_hold_s >= 0.0) {
-            return Err(("arrival_hold_s", format!("{} must be 0 or more", self.arrival_hold_s)));
-        }
-        Ok(())
+        whole("gcs_system_id", u64::from(self.gcs_system_id), 1, 255, "")?;
+        float("heartbeat_timeout_s", self.heartbeat_timeout_s, 0.5, 60.0, " s")?;
+        float("link_wait_s", self.link_wait_s, 1.0, 3600.0, " s")?;
+        float("connect_timeout_s", self.connect_timeout_s, 1.0, 86400.0, " s")?;
+        float("ready_timeout_s", self.ready_timeout_s, 1.0, 86400.0, " s")?;
+        float("arm_timeout_s", self.arm_timeout_s, 1.0, 3600.0, " s")?;
+        float("command_timeout_s", self.command_timeout_s, 0.05, 60.0, " s")?;
+        whole("command_retries", u64::from(self.command_retries), 0, 20, "")?;
+        float("arrival_hold_s", self.arrival_hold_s, 0.0, 60.0, " s")?;
+        float("arrival_speed", self.arrival_speed, 0.01, 10.0, " m/s")?;
+        float("telemetry_hz", self.telemetry_hz, 0.5, 100.0, " Hz")
     }
 }
 

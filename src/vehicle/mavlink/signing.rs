@@ -23,7 +23,7 @@ pub fn load_key(path: &Path) -> Result<[u8; 32], String> {
             ));
         }
     }
-    let bytes = std::fs::read(path).map_err(|e| format!("{shown}: cannot read: {e}"))?;
+    let bytes = crate::files::read(path, crate::files::limit::KEY).map_err(|e| format!("{shown}: cannot read: {e}"))?;
     if let Ok(key) = <[u8; 32]>::try_from(bytes.as_slice()) {
         return Ok(key);
     }
