@@ -65,6 +65,9 @@ fn relearn(method: &mut dyn DecisionMethod, record: &MissionRecord, proc_t: f64)
     Ok(())
 }
 
+/// Builds a fresh decision method.
+pub type MethodFactory = Box<dyn Fn() -> Result<Box<dyn DecisionMethod>, DecisionError> + Send>;
+
 /// A decision method bound to its state directory.
 pub struct Agent {
     route: Route,
@@ -76,8 +79,8 @@ pub struct Agent {
     last_learned: u64,
     /// The number the next mission gets.
     next_mission: u64,
-    /// How to build the method afresh: its name, geometry and parameters.
-    fresh: (String, Geometry, MethodParams),
+    /// Builds the method afresh (for a fresh start and for rolling back).
+    fresh: MethodFactory,
     /// Held while the agent lives: one agent per state directory.
     _lock: DirLock,
 }
@@ -93,11 +96,17 @@ impl Agent {
         params: &MethodParams,
         state_dir: &Path,
     ) -> Result<Self, AgentError> {
-        let lock = DirLock::acquire(state_dir)?;
         let geometry = Geometry::from_route(&route, flight);
-        let method = decision::by_name(method_name, geometry.clone(), params)?;
-        let store = StateStore::open(state_dir, &route, method_name)?;
-        let fresh = (method_name.to_string(), geometry, params.clone());
+        let (name, params) = (method_name.to_string(), params.clone());
+        let fresh = move || decision::by_name(&name, geometry.clone(), &params);
+        Self::open_with(route, Box::new(fresh), state_dir)
+    }
+
+    /// [`Agent::open`] with any method: `fresh` builds it.
+    pub fn open_with(route: Route, fresh: MethodFactory, state_dir: &Path) -> Result<Self, AgentError> {
+        let lock = DirLock::acquire(state_dir)?;
+        let method = fresh()?;
+        let store = StateStore::open(state_dir, &route, method.name())?;
         let mut agent =
             Agent { route, store, method, missions_completed: 0, last_learned: 0, next_mission: 1, fresh, _lock: lock };
         let trusted = agent.restore()?;
@@ -343,8 +352,7 @@ impl Agent {
     /// Puts the method back as it was after the last mission learned from: as saved, or fresh if
     /// nothing was saved yet.
     fn roll_back(&mut self) -> Result<(), AgentError> {
-        let (name, geometry, params) = &self.fresh;
-        self.method = decision::by_name(name, geometry.clone(), params)?;
+        self.method = (self.fresh)()?;
         if let Loaded::State(stored) = self.store.load()? {
             self.method.load(stored.learner)?;
         }
@@ -386,4 +394,87 @@ pub fn replay_log(method: &mut dyn DecisionMethod, log: &str, proc_t: f64) -> Re
         }
     }
     Ok(learned)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::clock::VirtualClock;
+    use crate::decision::{Decision, save_versioned};
+    use crate::payload::sim::{EventSource, SimPayload};
+    use crate::vehicle::sim::SimVehicle;
+
+    /// A learner whose estimate blows up to NaN in mission 2 (a DQN with a huge rate).
+    #[derive(serde::Serialize, serde::Deserialize)]
+    struct Diverging {
+        estimate: f64,
+        missions: u64,
+    }
+
+    impl DecisionMethod for Diverging {
+        fn name(&self) -> &'static str {
+            "diverging"
+        }
+        fn mission_begin(&mut self, brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
+            self.missions = brief.mission;
+            Ok(())
+        }
+        fn decide(&mut self, _: usize, _: f64) -> Decision {
+            Decision::Stay
+        }
+        fn feedback(&mut self, _: usize, _: Decision, _: bool) {}
+        fn mission_end(&mut self) {
+            self.estimate = if self.missions == 2 { f64::NAN } else { self.estimate + 1.0 };
+        }
+        fn save(&self) -> Result<serde_json::Value, DecisionError> {
+            save_versioned(1, self)
+        }
+        fn load(&mut self, state: serde_json::Value) -> Result<(), DecisionError> {
+            *self = crate::decision::load_versioned(1, state)?;
+            Ok(())
+        }
+    }
+
+    fn route() -> Route {
+        let text = r#"{"name": "t", "home": {"lat": 52.0, "lon": 5.0}, "altitude": 20,
+            "points": [{"lat": 52.0005, "lon": 5.0}, {"lat": 52.001, "lon": 5.0}]}"#;
+        crate::plan::parse(Path::new("p"), text).unwrap().route(None).unwrap()
+    }
+
+    fn diverging() -> MethodFactory {
+        Box::new(|| Ok(Box::new(Diverging { estimate: 0.0, missions: 0 })))
+    }
+
+    fn fly_one(agent: &mut Agent) -> MissionReport {
+        let clock = VirtualClock::new();
+        let mut vehicle = SimVehicle::new(FlightModel::default(), clock.clone());
+        let source = EventSource::Probabilities { p: vec![0.5; 2], seed: 1 };
+        let mut payload = SimPayload::new(clock, agent.route().timing, source);
+        let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        runtime.block_on(agent.fly(&mut vehicle, &mut payload, AbortAction::Rtl, &mut Shutdown::never())).unwrap()
+    }
+
+    #[test]
+    fn a_diverged_learner_is_never_saved_and_the_last_good_state_is_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut agent = Agent::open_with(route(), diverging(), dir.path()).unwrap();
+        fly_one(&mut agent);
+        let good = std::fs::read_to_string(agent.store().state_file()).unwrap();
+        fly_one(&mut agent);
+        assert_eq!(std::fs::read_to_string(agent.store().state_file()).unwrap(), good, "the NaN state was saved");
+        assert_eq!(agent.missions_completed(), 1);
+        let log = std::fs::read_to_string(agent.store().log_file()).unwrap();
+        let second: MissionRecord = serde_json::from_str(log.lines().nth(1).unwrap()).unwrap();
+        assert_eq!((second.mission, second.outcome, second.learned), (2, Outcome::NotLearned, false));
+        let reason = second.reason.unwrap();
+        assert!(reason.contains("the learner diverged: estimate is not a finite number"), "{reason}");
+        assert!(reason.contains("the learned state of mission 1 is kept"), "{reason}");
+        // The method was rolled back: the next mission learns from the good state, and the state
+        // reads back at the next start.
+        fly_one(&mut agent);
+        assert_eq!(agent.missions_completed(), 2);
+        drop(agent);
+        let reopened = Agent::open_with(route(), diverging(), dir.path()).unwrap();
+        assert_eq!((reopened.missions_completed(), reopened.next_mission()), (2, 4));
+    }
 }

@@ -360,7 +360,9 @@ fn init_logs(config: &Config) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .or_else(|_| tracing_subscriber::EnvFilter::try_new(&config.log.level))
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    // Colours only for a person at a terminal: not in files, pipes or journald.
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
     match config.log.format {
         LogFormat::Text => builder.init(),
         LogFormat::Json => builder.json().init(),
@@ -487,7 +489,7 @@ fn fly_mavlink(config: &Config, plan_path: &Path, plan_file: &PlanFile, summary:
         while mission_count(config).is_none_or(|n| flown < n) {
             if mavlink.start == StartTrigger::MissionStart {
                 tokio::select! {
-                    started = vehicle.wait_mission_start(mavlink.gcs_system_id) => started?,
+                    started = vehicle.wait_mission_start() => started?,
                     signal = shutdown.wait() => {
                         tracing::info!(signal, "stopping between missions");
                         return Ok(());
@@ -578,6 +580,7 @@ fn init_plain_logs() {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
 }
 

@@ -661,8 +661,19 @@ impl Sources {
 /// altitude wins if there is one, since that is where the vehicle flies to and from home.
 fn plan_altitude(waypoints: &[Wp], takeoff: Option<Alt>) -> Option<Alt> {
     let near = |a: f64, b: f64| (a - b).abs() <= ALT_TOLERANCE_M;
-    let counts: Vec<usize> =
-        waypoints.iter().map(|w| waypoints.iter().filter(|o| near(o.alt, w.alt)).count()).collect();
+    // How many waypoints lie within the tolerance of each one's altitude: two binary searches in
+    // the sorted altitudes, so a survey of 100 000 waypoints takes n·log n, not n².
+    let mut sorted: Vec<f64> = waypoints.iter().map(|w| w.alt).collect();
+    sorted.sort_by(f64::total_cmp);
+    let counts: Vec<usize> = waypoints
+        .iter()
+        .map(|w| {
+            // `a - w.alt` only grows with `a`, so those within the tolerance are one run of them.
+            let below = sorted.partition_point(|&a| a - w.alt < -ALT_TOLERANCE_M);
+            let up_to = sorted.partition_point(|&a| a - w.alt <= ALT_TOLERANCE_M);
+            up_to - below
+        })
+        .collect();
     let best = counts.iter().copied().max()?;
     let mut leaders = waypoints.iter().zip(&counts).filter(|&(_, &c)| c == best).map(|(w, _)| w);
     let first = leaders.next()?;
@@ -1039,6 +1050,57 @@ mod tests {
                 check_no_panic(file, garbage);
             }
         }
+    }
+
+    /// The plan altitude from sorted counts is the one the plain count over every pair gives.
+    #[test]
+    fn the_plan_altitude_counts_as_every_pair_would() {
+        use rand::{RngExt, SeedableRng};
+        let brute = |wps: &[Wp], takeoff: Option<Alt>| {
+            let near = |a: f64, b: f64| (a - b).abs() <= ALT_TOLERANCE_M;
+            let counts: Vec<usize> = wps.iter().map(|w| wps.iter().filter(|o| near(o.alt, w.alt)).count()).collect();
+            let best = counts.iter().copied().max()?;
+            let mut leaders = wps.iter().zip(&counts).filter(|&(_, &c)| c == best).map(|(w, _)| w);
+            let first = leaders.next()?;
+            let tie = leaders.any(|w| !near(w.alt, first.alt));
+            match takeoff {
+                Some(t) if tie => Some(t.alt),
+                _ => Some(first.alt),
+            }
+        };
+        let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(3);
+        for case in 0..300 {
+            let n = rng.random_range(1..40);
+            // Altitudes on a centimetre grid and off it, so that many sit at the tolerance's edge.
+            let wps: Vec<Wp> = (0..n)
+                .map(|i| {
+                    let base = f64::from(rng.random_range(0..6u8)) * 0.01 + 20.0;
+                    let alt = if rng.random::<bool>() { base } else { base + rng.random_range(-0.004..0.004) };
+                    Wp { lat: 0.0, lon: 0.0, alt, loc: Loc::Item(i) }
+                })
+                .collect();
+            let takeoff = Some(Alt { alt: 30.0, loc: Loc::Item(0) });
+            assert_eq!(plan_altitude(&wps, takeoff).map(|a| a.alt), brute(&wps, takeoff), "case {case}");
+        }
+    }
+
+    /// A survey of 100 000 waypoints imports (and this takes a second: the altitude count was once
+    /// quadratic, 16 s for 80 000 items; `docs/` has the measurements).
+    #[test]
+    fn a_survey_of_a_hundred_thousand_waypoints_imports() {
+        let mut text = String::from("QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t52.0\t5.0\t10.0\t1\n");
+        for i in 1..=100_000u32 {
+            let (row, col) = (i / 300, i % 300);
+            let alt = if i % 10 == 0 { 25.0 } else { 20.0 };
+            text.push_str(&format!(
+                "{i}\t0\t3\t16\t0\t0\t0\t0\t{:.7}\t{:.7}\t{alt}\t1\n",
+                52.0 + f64::from(row) * 1e-4,
+                5.0 + f64::from(col) * 1e-4
+            ));
+        }
+        let plan = import_text(Path::new("big.waypoints"), &text, None).unwrap();
+        assert_eq!((plan.points.len(), plan.altitude), (100_000, 20.0));
+        assert_eq!(plan.points.iter().filter(|p| p.alt == Some(25.0)).count(), 10_000);
     }
 
     #[test]

@@ -30,7 +30,11 @@ fn agent(args: &[&str]) -> Output {
         }
         std::thread::sleep(Duration::from_millis(10));
     }
-    child.wait_with_output().expect("output")
+    let out = child.wait_with_output().expect("output");
+    if args.windows(2).any(|w| w == ["--log-format", "json"]) {
+        common::json_log_lines(&String::from_utf8_lossy(&out.stderr));
+    }
+    out
 }
 
 fn stdout_json(out: &Output) -> Vec<serde_json::Value> {
@@ -60,6 +64,8 @@ fn fly_with(plan: &Path, state: &Path, method: &str, missions: u32, more: &[&str
         "--state-dir",
         state,
         "--summary",
+        "json",
+        "--log-format",
         "json",
     ];
     args.extend_from_slice(more);
@@ -434,4 +440,113 @@ fn the_summary_reports_the_process_memory_and_cpu() {
             assert!(peak > 1.0 && peak < 20.0 && now > 0.0 && now <= peak + 0.5 && cpu >= 0.0, "{s}");
         }
     }
+}
+
+/// What is not a regular file is refused at once with one line, not read until memory runs out
+/// (`/dev/zero`) or waited on forever (a FIFO nobody writes).
+#[test]
+fn devices_and_fifos_are_refused_as_input_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let fifo = dir.path().join("plan.fifo");
+    assert!(Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    let plan = example("demo3x3.json");
+    let cases: [(Vec<&str>, &str); 5] = [
+        (vec!["--mission", "/dev/zero"], "error: /dev/zero: cannot read: a character device, not a regular file"),
+        (vec!["--mission", fifo.to_str().unwrap()], "a named pipe (FIFO), not a regular file"),
+        (
+            vec!["--mission", plan.to_str().unwrap(), "--config", "/dev/zero"],
+            "/dev/zero: cannot read: a character device",
+        ),
+        (vec!["--mission", plan.to_str().unwrap(), "--prob-map", fifo.to_str().unwrap()], "a named pipe (FIFO)"),
+        (
+            vec!["--mission", plan.to_str().unwrap(), "--events", dir.path().to_str().unwrap()],
+            "a directory, not a regular file",
+        ),
+    ];
+    for (args, expected) in cases {
+        let mut args = args;
+        let state = dir.path().join("state");
+        args.extend(["--state-dir", state.to_str().unwrap()]);
+        let err = one_line_error(&agent(&args));
+        assert!(err.contains(expected), "{args:?}: {err}");
+    }
+    let out = agent(&["plan", "import", "/dev/zero"]);
+    assert!(one_line_error(&out).contains("a character device, not a regular file"));
+}
+
+/// A second agent on a state directory in use exits at once with one line naming the directory
+/// and the holder's PID; the first goes on undisturbed.
+#[test]
+fn one_agent_per_state_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let state = dir.path().join("state");
+    let plan = example("grid9x9.json");
+    let args = [
+        "--mission",
+        plan.to_str().unwrap(),
+        "--method",
+        "perceptron",
+        "--missions",
+        "0",
+        "--state-dir",
+        state.to_str().unwrap(),
+    ];
+    let mut first = Command::new(BIN).args(args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while common::plan_folder(&state).is_none_or(|f| !f.join("perceptron.missions.jsonl").exists()) {
+        assert!(Instant::now() < deadline, "the first agent never flew");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let second = agent(&args);
+    let err = one_line_error(&second);
+    assert_eq!(
+        err,
+        format!(
+            "error: {}: in use by another staygo-agent (PID {}): one agent per state directory (stop it, or give this one another --state-dir)",
+            state.display(),
+            first.id()
+        )
+    );
+    assert!(first.try_wait().unwrap().is_none(), "the first agent was disturbed");
+    first.kill().unwrap();
+    first.wait().unwrap();
+    // Killed with SIGKILL, it holds nothing: the kernel released the lock.
+    let third = agent(&[&args[..5], &["1"], &args[6..]].concat());
+    assert!(third.status.success(), "{}", String::from_utf8_lossy(&third.stderr));
+}
+
+/// Text logs carry no colour codes when stderr is a file or a pipe (journald, `2> log`).
+#[test]
+fn text_logs_have_no_colour_codes_off_a_terminal() {
+    let dir = tempfile::tempdir().unwrap();
+    let plan = example("demo3x3.json");
+    let out = agent(&["--mission", plan.to_str().unwrap(), "--state-dir", dir.path().to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("mission complete"), "{err}");
+    assert!(!err.contains('\u{1b}'), "colour codes in a piped log: {err:?}");
+}
+
+/// No log event names a field `message`: it would collide with the event's own message in JSON.
+#[test]
+fn no_log_event_has_a_field_named_message() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut files = vec![src];
+    let mut offenders = Vec::new();
+    while let Some(path) = files.pop() {
+        if path.is_dir() {
+            files.extend(std::fs::read_dir(&path).unwrap().map(|e| e.unwrap().path()));
+            continue;
+        }
+        let text = std::fs::read_to_string(&path).unwrap();
+        for (at, _) in text.match_indices("tracing::") {
+            let call = &text[at..];
+            let end = call.find(");").unwrap_or(call.len());
+            let call = &call[..end];
+            let fields = call.split(['(', ',']).map(str::trim);
+            if fields.clone().any(|f| f.starts_with("message =") || f.starts_with("message=")) {
+                offenders.push(format!("{}: {}", path.display(), call.lines().next().unwrap_or("")));
+            }
+        }
+    }
+    assert!(offenders.is_empty(), "{offenders:#?}");
 }

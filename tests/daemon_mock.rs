@@ -33,6 +33,13 @@ struct Mock {
     track: PathBuf,
 }
 
+impl Mock {
+    /// No mock at all: for a test of what the agent does with nobody to talk to.
+    fn none() -> Mock {
+        Mock { child: Command::new("true").spawn().expect("true runs"), port: 9, track: PathBuf::new() }
+    }
+}
+
 impl Drop for Mock {
     fn drop(&mut self) {
         let _ = self.child.kill();
@@ -85,6 +92,8 @@ fn write_config(dir: &Path, extra: &str) -> PathBuf {
 arrival_hold_s = 0.05
 telemetry_hz = 20
 {extra}
+[log]
+format = "json"
 [payload]
 sense = "echo sensed > {{out}}/image.txt"
 process = ["{process}", "{{capture}}"]
@@ -111,7 +120,9 @@ fn agent(args: &[String], limit: Duration) -> Output {
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    child.wait_with_output().unwrap()
+    let out = child.wait_with_output().unwrap();
+    common::json_log_lines(&String::from_utf8_lossy(&out.stderr));
+    out
 }
 
 fn agent_args(mock: &Mock, config: &Path, state: &Path, method: &str) -> Vec<String> {
@@ -394,11 +405,11 @@ fn a_pilot_mode_change_aborts_and_the_agent_sends_no_further_target() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("flight mode changed to LOITER by someone else"), "{err}");
-    let changed = flown.iter().position(|e| e["event"] == "mode" && e["mode"] == "LOITER").expect("mode changed");
-    assert!(
-        !flown[changed..].iter().any(|e| e["event"] == "goto" || e["event"] == "rtl"),
-        "commanded after the pilot took over"
-    );
+    let changed = flown.iter().find(|e| e["event"] == "mode" && e["mode"] == "LOITER").expect("mode changed");
+    // The agent hears of the change with the next heartbeat (1 simulated second): from then on,
+    // nothing, not even a target the autopilot ignores outside GUIDED.
+    let after = movement_after(&flown, changed["t"].as_f64().unwrap() + HEARD_WITHIN_S);
+    assert!(after.is_empty(), "commanded after the pilot took over: {after:?}");
     let log = mission_log(dir.path());
     assert_eq!(log.len(), 1);
     assert!(log[0]["reason"].as_str().unwrap().starts_with("control taken away"), "{}", log[0]);
@@ -464,12 +475,22 @@ fn armed_at(flown: &[Value]) -> f64 {
     flown.iter().find(|e| e["event"] == "arm").expect("armed")["t"].as_f64().unwrap()
 }
 
-/// Movement commands (targets, repositions, RTL) after simulated time `t`.
+/// How long after a change on the vehicle the agent can know of it, simulated seconds: a
+/// heartbeat period and the link's latency.
+const HEARD_WITHIN_S: f64 = 1.5;
+
+/// Movement commands after simulated time `t`: targets flown to, and those the autopilot ignored
+/// (ArduPilot outside GUIDED), repositions, RTL.
 fn movement_after(flown: &[Value], t: f64) -> Vec<&Value> {
     flown
         .iter()
         .filter(|e| e["t"].as_f64().unwrap_or(0.0) > t)
-        .filter(|e| e["event"] == "goto" || e["event"] == "rtl" || e["command"] == "MAV_CMD_DO_REPOSITION")
+        .filter(|e| {
+            e["event"] == "goto"
+                || e["event"] == "target_ignored"
+                || e["event"] == "rtl"
+                || e["command"] == "MAV_CMD_DO_REPOSITION"
+        })
         .collect()
 }
 
@@ -480,7 +501,8 @@ fn an_unexpected_disarm_aborts_and_the_agent_takes_no_control_back() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("control taken away: the vehicle disarmed"), "{err}");
     let disarmed = flown.iter().find(|e| e["event"] == "disarm").expect("disarmed")["t"].as_f64().unwrap();
-    assert!(movement_after(&flown, disarmed).is_empty(), "commanded after the disarm");
+    let after = movement_after(&flown, disarmed + HEARD_WITHIN_S);
+    assert!(after.is_empty(), "commanded after the disarm: {after:?}");
     let log = mission_log(dir.path());
     assert!(log[0]["reason"].as_str().unwrap().contains("the vehicle disarmed"), "{}", log[0]);
     assert!(!log[0]["reason"].as_str().unwrap().contains("abort action"), "no abort action when hands off");
@@ -537,6 +559,53 @@ fn hostile_traffic_on_the_link_changes_nothing() {
     assert_broke_off_flew_back_acted_and_went_on(&flown);
 }
 
+/// The same with `system_id = 0`, the default: no heartbeat that is not a multicopter's autopilot
+/// (a ground station, a fixed wing, a camera, another component of the vehicle) is adopted.
+#[test]
+fn hostile_traffic_with_the_default_system_id_changes_nothing() {
+    let (out, flown, _dir) = fly_with_faults("px4", &["--junk"], "");
+    let m = summaries(&out);
+    assert_eq!((m[0]["goes"].as_u64(), m[0]["returns"].as_u64()), (Some(9), Some(1)));
+    assert_broke_off_flew_back_acted_and_went_on(&flown);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("\"system\":1,"), "the vehicle, system 1, was adopted: {err}");
+}
+
+/// Another vehicle's autopilot heard first: with no system pinned the agent does not guess; with
+/// the vehicle's pinned it flies, and says the other one is ignored.
+#[test]
+fn a_second_autopilot_on_the_link_is_never_adopted_by_guess() {
+    let (out, flown, _dir) = fly_with_faults("ardupilot", &["--second-autopilot"], "");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("more than one autopilot on udpout:127.0.0.1:"), "{err}");
+    assert!(err.contains("system 42 (ArduPilot), system 1 (ArduPilot); set mavlink.system_id"), "{err}");
+    assert!(!flown.iter().any(|e| e["event"] == "arm"), "armed with a guessed vehicle");
+    let (out, flown, _dir) = fly_with_faults("ardupilot", &["--second-autopilot"], "system_id = 1");
+    let m = summaries(&out);
+    assert_eq!(m[0]["returns"].as_u64(), Some(1));
+    assert_broke_off_flew_back_acted_and_went_on(&flown);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("another autopilot on the link: ignored"));
+}
+
+/// A `tcpin` link waits for the autopilot to connect, says so, and gives up on time.
+#[test]
+fn tcpin_gives_up_after_the_connect_timeout() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let config = write_config(dir.path(), "connect_timeout_s = 1");
+    let mut args = agent_args(&Mock::none(), &config, &dir.path().join("state"), "go");
+    let at = args.iter().position(|a| a == "--connect").unwrap() + 1;
+    args[at] = format!("tcpin:127.0.0.1:{port}");
+    let started = Instant::now();
+    let out = agent(&args, Duration::from_secs(30));
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("waiting for the autopilot to connect"), "{err}");
+    assert!(err.contains(&format!("tcpin:127.0.0.1:{port}: no autopilot connected within 1 s")), "{err}");
+    assert!(started.elapsed() < Duration::from_secs(20));
+}
+
 #[test]
 fn mission_start_from_another_system_is_refused() {
     let dir = tempfile::tempdir().unwrap();
@@ -565,7 +634,7 @@ fn mission_start_from_another_system_is_refused() {
     let _ = child.wait();
     assert!(!track(&mock).iter().any(|e| e["event"] == "arm"), "armed on a refused start");
     let err = std::fs::read_to_string(&log).unwrap();
-    assert!(err.contains("mission start from an unknown system ignored"), "{err}");
+    assert!(err.contains("mission start from an unknown system refused"), "{err}");
 }
 
 /// The first array under `key` anywhere in `v`.
@@ -701,8 +770,27 @@ fn mavlink_signing_flies_with_the_shared_key_and_hears_nothing_without_it() {
     let (out, flown, _d) = fly_with_faults("px4", &[], &key_line);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("no autopilot heartbeat"), "{err}");
+    assert!(err.contains("no multicopter autopilot heartbeat"), "{err}");
+    assert!(err.contains("unsigned frames arrived and were dropped: the autopilot does not sign"), "{err}");
     assert!(!flown.iter().any(|e| e["event"] == "command"), "the autopilot obeyed an unsigned peer");
+    // The autopilot signs and the agent does not: said at once, not a silent wait.
+    let (out, flown, _d) =
+        fly_with_faults("px4", &["--signing-key", &key.display().to_string()], "connect_timeout_s = 5");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("the autopilot signs its messages (MAVLink 2 signing) and mavlink.signing_key is not set"),
+        "{err}"
+    );
+    assert!(!flown.iter().any(|e| e["event"] == "arm"));
+    // Both sign, with different keys: the agent hears frames it cannot trust, and says why.
+    let other = dir.path().join("other.key");
+    std::fs::write(&other, "b2".repeat(32)).unwrap();
+    std::fs::set_permissions(&other, std::os::unix::fs::PermissionsExt::from_mode(0o600)).unwrap();
+    let other_line = format!("signing_key = \"{}\"\nconnect_timeout_s = 2", other.display());
+    let (out, _, _d) = fly_with_faults("px4", &["--signing-key", &key.display().to_string()], &other_line);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("frames arrived signed with another key: check that mavlink.signing_key"), "{err}");
     // A key others can read is refused before anything is sent.
     let open = key_file(dir.path(), "open.key", 0o644);
     let line = format!("signing_key = \"{}\"", open.display());
@@ -727,21 +815,21 @@ fn after_a_takeover_a_new_mission_start_is_refused_while_the_vehicle_is_armed() 
         .spawn()
         .unwrap();
     let deadline = Instant::now() + Duration::from_secs(60);
-    let refused = loop {
-        let flown = track(&mock);
-        let refused =
-            flown.iter().any(|e| e["event"] == "mission_start_ack" && e["result"] == "MAV_RESULT_TEMPORARILY_REJECTED");
-        if refused || Instant::now() > deadline {
-            break refused;
-        }
+    // The starts pressed while the vehicle is still armed after the takeover are refused.
+    let refused_armed =
+        || std::fs::read_to_string(&log).unwrap().contains("mission start refused: the vehicle is armed");
+    while !refused_armed() && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(50));
-    };
+    }
     let _ = child.kill();
     let _ = child.wait();
     let err = std::fs::read_to_string(&log).unwrap();
-    assert!(refused, "no refused mission start: {err}");
-    assert!(err.contains("mission start refused: the vehicle is armed"), "{err}");
+    assert!(refused_armed(), "no mission start refused while armed: {err}");
     let flown = track(&mock);
+    assert!(
+        flown.iter().any(|e| e["event"] == "mission_start_ack" && e["result"] == "MAV_RESULT_TEMPORARILY_REJECTED"),
+        "the ground station heard no TEMPORARILY_REJECTED"
+    );
     let arms = flown.iter().filter(|e| e["event"] == "arm").count();
     assert_eq!(arms, 1, "armed again after the takeover");
 }

@@ -63,6 +63,9 @@ struct Cli {
     /// Send hostile traffic with every heartbeat: bad frames and messages from other systems.
     #[arg(long)]
     junk: bool,
+    /// Another multicopter's autopilot (system 42) on the link, heard just before the vehicle.
+    #[arg(long)]
+    second_autopilot: bool,
     /// The system id the mock's ground station sends MAV_CMD_MISSION_START from.
     #[arg(long, default_value_t = mock::GCS_SYSTEM)]
     gcs_system_id: u8,
@@ -100,6 +103,7 @@ fn main() -> ExitCode {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
@@ -125,6 +129,7 @@ fn run(cli: Cli) -> Result<(), String> {
     faults.disarm.extend(cli.disarm_at);
     faults.critical.extend(cli.critical_at);
     faults.junk |= cli.junk;
+    faults.second_autopilot |= cli.second_autopilot;
     faults.validate().map_err(|e| format!("faults: {e}"))?;
     if !(cli.speedup.is_finite() && cli.speedup > 0.0) {
         return Err(format!("--speedup: {} must be a positive number", cli.speedup));

@@ -80,6 +80,9 @@ impl DecisionMethod for Knowledgeable {
     fn load(&mut self, state: serde_json::Value) -> Result<(), DecisionError> {
         let s: State = load_versioned(VERSION, state)?;
         check_points("knowledgeable state", s.p.len(), self.geometry.len())?;
+        if s.p.iter().any(|p| !(0.0..=1.0).contains(p)) {
+            return Err(DecisionError::Incompatible("knowledgeable state: p must be probabilities".into()));
+        }
         self.p = s.p;
         Ok(())
     }

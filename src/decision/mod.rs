@@ -104,6 +104,9 @@ pub enum DecisionError {
     /// The learner holds a number that is not finite (it diverged): its state cannot be saved.
     #[error("the learner diverged: {0} is not a finite number")]
     NotFinite(String),
+    /// The state could not be written as JSON (a bug, not bad input).
+    #[error("the learned state cannot be written: {0}")]
+    Unwritable(String),
 }
 
 /// A way of choosing stay or go (SPEC §5).
@@ -284,7 +287,7 @@ pub(crate) fn save_versioned<T: Serialize>(version: u32, state: &T) -> Result<se
     if let Some(at) = crate::check::first_non_finite(state) {
         return Err(DecisionError::NotFinite(at));
     }
-    serde_json::to_value(Versioned { version, state }).map_err(|e| DecisionError::NotFinite(e.to_string()))
+    serde_json::to_value(Versioned { version, state }).map_err(|e| DecisionError::Unwritable(e.to_string()))
 }
 
 /// Reads a state written by [`save_versioned`], refusing any other version.

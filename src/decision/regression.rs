@@ -188,9 +188,18 @@ impl DecisionMethod for Regression {
     }
 
     fn load(&mut self, state: serde_json::Value) -> Result<(), DecisionError> {
-        let s: State = load_versioned(VERSION, state)?;
+        let mut s: State = load_versioned(VERSION, state)?;
         check_points("regression memory", s.memory.len(), self.geometry.len())?;
         check_points("regression predictions", s.predicted.len(), self.geometry.len())?;
+        if s.predicted.iter().flatten().any(|p| !(0.0..=1.0).contains(p)) {
+            return Err(DecisionError::Incompatible("regression predictions must be probabilities".into()));
+        }
+        for m in &mut s.memory {
+            // The window may have shrunk since: keep the newest missions.
+            while m.len() > self.params.window {
+                m.pop_front();
+            }
+        }
         self.state = s;
         Ok(())
     }

@@ -22,6 +22,7 @@
 //! [[critical]]                                 # system status CRITICAL from then on
 //! at_s = 60.0
 //! junk = true                                  # hostile traffic: bad frames, other systems
+//! second_autopilot = true                      # another vehicle's autopilot, heard first
 //! ```
 
 use std::path::Path;
@@ -87,9 +88,14 @@ pub struct Faults {
     pub disarm: Vec<At>,
     pub critical: Vec<At>,
     /// Every heartbeat also sends hostile traffic: frames with a bad checksum, an unknown message
-    /// id, and plausible messages (heartbeats, acknowledgements, positions) from another system and
-    /// from another component of the vehicle.
+    /// id, heartbeats that are no multicopter's autopilot (a ground station and a fixed-wing
+    /// autopilot of another system, an autopilot-looking heartbeat from another component of the
+    /// vehicle, a camera), and plausible messages (acknowledgements, positions, an emergency) from
+    /// another system and from another component of the vehicle.
     pub junk: bool,
+    /// Another multicopter's autopilot on the link (system 42), its heartbeat sent just before
+    /// each of the vehicle's: what a second vehicle, or a spoofer, on a shared radio looks like.
+    pub second_autopilot: bool,
 }
 
 /// The commands the mock answers, so the only ones a fault can deny or ignore.

@@ -19,8 +19,9 @@ use std::time::{Duration, Instant};
 
 use mavlink::dialects::ardupilotmega::{
     COMMAND_ACK_DATA, COMMAND_LONG_DATA, EXTENDED_SYS_STATE_DATA, GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA,
-    HOME_POSITION_DATA, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag, MavResult, MavSeverity, MavState,
-    MavType, MavVtolState, POSITION_TARGET_GLOBAL_INT_DATA, PositionTargetTypemask, STATUSTEXT_DATA,
+    HOME_POSITION_DATA, MavAutopilot, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag, MavResult,
+    MavSeverity, MavState, MavType, MavVtolState, POSITION_TARGET_GLOBAL_INT_DATA, PositionTargetTypemask,
+    STATUSTEXT_DATA,
 };
 use rand::rngs::ChaCha8Rng;
 use rand::{RngExt, SeedableRng};
@@ -67,6 +68,11 @@ pub struct MockConfig {
 
 /// The ground station the mock plays when it sends a mission start.
 pub const GCS_SYSTEM: u8 = 255;
+/// How long the mock's ground station waits for its mission start to be accepted before sending
+/// it again, real time.
+const START_RETRY: Duration = Duration::from_secs(1);
+/// The other system of the hostile-traffic faults.
+const OTHER_SYSTEM: u8 = 42;
 const GCS_COMPONENT: u8 = 190;
 
 /// ArduCopter's disarm delay after arming without a take-off, simulated seconds.
@@ -97,6 +103,8 @@ struct Mock {
     companion_seen: Option<Instant>,
     mission_start_sent: bool,
     next_mission_start: Option<Instant>,
+    /// When the last mission start was sent, until one is accepted.
+    start_unaccepted: Option<Instant>,
     deny_left: Vec<u32>,
     mode_changes_done: Vec<bool>,
     disarms_done: Vec<bool>,
@@ -147,6 +155,7 @@ pub async fn run(
         companion_seen: None,
         mission_start_sent: false,
         next_mission_start: None,
+        start_unaccepted: None,
         deny_left: cfg.faults.deny.iter().map(|d| d.count).collect(),
         mode_changes_done: vec![false; cfg.faults.mode_change.len()],
         disarms_done: vec![false; cfg.faults.disarm.len()],
@@ -239,6 +248,9 @@ impl Mock {
                 self.companion_seen.get_or_insert_with(Instant::now);
             }
             MavMessage::COMMAND_ACK(a) if a.command == MavCmd::MAV_CMD_MISSION_START => {
+                if a.result == MavResult::MAV_RESULT_ACCEPTED {
+                    self.start_unaccepted = None;
+                }
                 self.record("mission_start_ack", json!({"result": format!("{:?}", a.result)}));
             }
             MavMessage::COMMAND_LONG(c) if ours(c.target_system) && c.command != MavCmd::MAV_CMD_MISSION_START => {
@@ -557,6 +569,9 @@ impl Mock {
             // disarm) run faster, and the agent must still see each state change in time.
             self.next_heartbeat = real + Duration::from_secs_f64(1.0 / self.cfg.speedup.max(1.0));
             if !self.cfg.faults.silent_at(self.since_armed()) {
+                if self.cfg.faults.second_autopilot {
+                    self.send_second_autopilot().await;
+                }
                 let hb = self.heartbeat();
                 self.send(hb).await;
                 if self.cfg.faults.junk {
@@ -582,8 +597,11 @@ impl Mock {
             (Some(after), Some(seen), false) if seen.elapsed().as_secs_f64() >= after
         );
         let again = self.next_mission_start.is_some_and(|t| real >= t);
-        if first || again {
+        // An operator presses "start" again when the last press was not accepted.
+        let retry = self.start_unaccepted.is_some_and(|t| real >= t + START_RETRY);
+        if first || again || retry {
             self.mission_start_sent = true;
+            self.start_unaccepted = Some(real);
             self.next_mission_start = self.cfg.mission_start_every_s.map(|s| real + Duration::from_secs_f64(s));
             let start = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
                 command: MavCmd::MAV_CMD_MISSION_START,
@@ -598,19 +616,31 @@ impl Mock {
         }
     }
 
+    /// The `second_autopilot` fault: a heartbeat like the vehicle's, from another system.
+    async fn send_second_autopilot(&mut self) {
+        let mut other = self.heartbeat();
+        if let MavMessage::HEARTBEAT(hb) = &mut other {
+            hb.base_mode.remove(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+            hb.system_status = MavState::MAV_STATE_STANDBY;
+        }
+        let _ = self.link.send_as(OTHER_SYSTEM, 1, &other).await;
+    }
+
     /// Hostile traffic (the `junk` fault): what a shared radio link can carry besides our vehicle.
     async fn send_junk(&mut self) {
         use mavlink::{MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavHeader};
-        const OTHER_SYSTEM: u8 = 42;
         let us = self.cfg.system_id;
-        let impostor = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-            custom_mode: 0,
-            mavtype: MavType::MAV_TYPE_QUADROTOR,
-            autopilot: self.cfg.flavour.autopilot(),
-            base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-            system_status: MavState::MAV_STATE_CRITICAL,
-            mavlink_version: 3,
-        });
+        let heartbeat = |mavtype, autopilot| {
+            MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                custom_mode: 0,
+                mavtype,
+                autopilot,
+                base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                system_status: MavState::MAV_STATE_CRITICAL,
+                mavlink_version: 3,
+            })
+        };
+        let ours = self.cfg.flavour.autopilot();
         let far = MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
             lat: 100_000_000,
             lon: 100_000_000,
@@ -618,9 +648,12 @@ impl Mock {
             ..Default::default()
         });
         let mut plausible = vec![
-            (OTHER_SYSTEM, 1, impostor.clone()),
-            // Another component of our own vehicle: not the autopilot.
-            (us, 2, impostor),
+            // A ground station, a fixed-wing autopilot of another system, a camera of ours.
+            (OTHER_SYSTEM, 1, heartbeat(MavType::MAV_TYPE_GCS, MavAutopilot::MAV_AUTOPILOT_INVALID)),
+            (OTHER_SYSTEM + 1, 1, heartbeat(MavType::MAV_TYPE_FIXED_WING, ours)),
+            (us, 100, heartbeat(MavType::MAV_TYPE_CAMERA, ours)),
+            // Another component of our own vehicle, looking like its autopilot.
+            (us, 2, heartbeat(MavType::MAV_TYPE_QUADROTOR, ours)),
             (OTHER_SYSTEM, 1, far.clone()),
             (us, 2, far),
             (

@@ -7,8 +7,13 @@
 //! `STAYGO_POINT`, `STAYGO_INDEX`, `STAYGO_LAT`, `STAYGO_LON`, `STAYGO_ALT`, `STAYGO_MISSION`,
 //! `STAYGO_OUT`, `STAYGO_CAPTURE`.
 //!
+//! Placeholders are expanded in one pass, so no value is ever expanded again, and point ids are of
+//! a safe character set ([`crate::plan::is_safe_id`]), so `{out}` is always inside `output_dir`.
+//!
 //! Sensing may print `{"capture": "PATH"}`; otherwise the capture is `{out}`. Processing must print
-//! `{"event": true|false}` as its last line. A command that fails, hangs past its time-out (it is
+//! `{"event": true|false}` as its last line (at most 1 MiB on stdout: past that it is read and
+//! dropped, and reported as too long). The last lines a command writes on stderr go into the
+//! agent's log, with the step and the point. A command that fails, hangs past its time-out (it is
 //! killed) or prints anything else is a [`PayloadError`]: the mission goes on as configured and
 //! nothing is learned from it.
 
@@ -140,6 +145,8 @@ fn shell_quote(s: &str) -> String {
 
 /// The most a command may print on stdout, bytes: processing's answer is one short line.
 const MAX_OUTPUT: usize = 1 << 20;
+/// How much of a command's stderr goes into the agent's log: its last lines.
+const STDERR_TAIL: usize = 4096;
 
 /// Runs `cmd` with `ctx`, killing it after `timeout`; returns its stdout.
 async fn run(step: &'static str, cmd: &CommandLine, ctx: &Context, timeout: Duration) -> Result<String, String> {
@@ -159,10 +166,11 @@ async fn run(step: &'static str, cmd: &CommandLine, ctx: &Context, timeout: Dura
         command.env(format!("STAYGO_{}", name.to_ascii_uppercase()), value);
     }
     // Its own process group, so that a time-out kills what a shell started too, not just the shell.
-    command.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::inherit()).kill_on_drop(true).process_group(0);
+    command.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).kill_on_drop(true).process_group(0);
     let mut child = command.spawn().map_err(|e| format!("cannot start: {e}"))?;
     let group = child.id().and_then(|id| i32::try_from(id).ok());
     let mut stdout = child.stdout.take();
+    let stderr = child.stderr.take().map(|e| tokio::spawn(stderr_tail(e)));
     let finished = tokio::time::timeout(timeout, async {
         let mut out = Vec::new();
         let mut total = 0usize;
@@ -184,6 +192,19 @@ async fn run(step: &'static str, cmd: &CommandLine, ctx: &Context, timeout: Dura
         Ok::<_, String>((status, out, total))
     })
     .await;
+    if finished.is_err() {
+        kill_group(group, &mut child);
+    }
+    if let Some(task) = stderr {
+        // The pipe closes when the command (and its group) is gone; a grandchild that escaped the
+        // group could hold it open, so the wait is bounded.
+        if let Ok(Ok(tail)) = tokio::time::timeout(Duration::from_secs(1), task).await {
+            let point = ctx.pairs.iter().find(|(n, _)| *n == "point").map_or("", |(_, v)| v.as_str());
+            for line in tail.lines().filter(|l| !l.trim().is_empty()) {
+                tracing::info!(step, point, line = %crate::one_line(line), "payload command's stderr");
+            }
+        }
+    }
     match finished {
         Ok(Ok((status, _, total))) if status.success() && total > MAX_OUTPUT => {
             Err(format!("output too long: {total} bytes on stdout, at most {MAX_OUTPUT}"))
@@ -192,17 +213,44 @@ async fn run(step: &'static str, cmd: &CommandLine, ctx: &Context, timeout: Dura
         Ok(Ok((status, _, _))) => Err(format!("exited with {status}")),
         Ok(Err(e)) => Err(e),
         Err(_) => {
-            if let Some(pgid) = group {
-                // SAFETY: killpg only sends a signal; the group is the child's own, made above.
-                unsafe {
-                    libc::killpg(pgid, libc::SIGKILL);
-                }
-            }
-            let _ = child.start_kill();
             tracing::warn!(step, secs = timeout.as_secs_f64(), "command timed out and was killed");
             Err(format!("no result within {:.0} s (killed)", timeout.as_secs_f64()))
         }
     }
+}
+
+/// Kills a command and everything it started in its process group.
+fn kill_group(group: Option<i32>, child: &mut tokio::process::Child) {
+    if let Some(pgid) = group {
+        // SAFETY: killpg only sends a signal; the group is the child's own, made at spawn.
+        unsafe {
+            libc::killpg(pgid, libc::SIGKILL);
+        }
+    }
+    let _ = child.start_kill();
+}
+
+/// The last lines a command wrote on stderr (at most [`STDERR_TAIL`] bytes, read to the end so
+/// it never blocks on a full pipe), for the agent's own log: the payload's messages land in the
+/// agent's structured log instead of between its JSON lines.
+async fn stderr_tail(mut stderr: tokio::process::ChildStderr) -> String {
+    let mut kept: Vec<u8> = Vec::new();
+    let mut chunk = [0u8; 4096];
+    while let Ok(n) = stderr.read(&mut chunk).await {
+        if n == 0 {
+            break;
+        }
+        kept.extend_from_slice(&chunk[..n]);
+        if kept.len() > 2 * STDERR_TAIL {
+            kept.drain(..kept.len() - STDERR_TAIL);
+        }
+    }
+    if kept.len() > STDERR_TAIL {
+        kept.drain(..kept.len() - STDERR_TAIL);
+    }
+    let text = String::from_utf8_lossy(&kept).into_owned();
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(20)..].join("\n")
 }
 
 /// The last non-empty line of a command's output, parsed as JSON.

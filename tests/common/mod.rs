@@ -46,3 +46,73 @@ impl DecisionMethod for Scripted {
 pub fn plan_folder(state: &std::path::Path) -> Option<std::path::PathBuf> {
     std::fs::read_dir(state).ok()?.filter_map(Result::ok).map(|e| e.path()).find(|p| p.is_dir())
 }
+
+/// A JSON value read strictly: an object that names a key twice is an error (serde_json's own
+/// `Value` keeps the last silently, which is how a log line's `message` was once lost).
+#[allow(dead_code)]
+pub struct StrictJson(pub serde_json::Value);
+
+impl<'de> serde::Deserialize<'de> for StrictJson {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Visitor;
+        impl<'de> serde::de::Visitor<'de> for Visitor {
+            type Value = StrictJson;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("JSON")
+            }
+            fn visit_bool<E>(self, v: bool) -> Result<StrictJson, E> {
+                Ok(StrictJson(v.into()))
+            }
+            fn visit_i64<E>(self, v: i64) -> Result<StrictJson, E> {
+                Ok(StrictJson(v.into()))
+            }
+            fn visit_u64<E>(self, v: u64) -> Result<StrictJson, E> {
+                Ok(StrictJson(v.into()))
+            }
+            fn visit_f64<E>(self, v: f64) -> Result<StrictJson, E> {
+                Ok(StrictJson(v.into()))
+            }
+            fn visit_str<E>(self, v: &str) -> Result<StrictJson, E> {
+                Ok(StrictJson(v.into()))
+            }
+            fn visit_unit<E>(self) -> Result<StrictJson, E> {
+                Ok(StrictJson(serde_json::Value::Null))
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<StrictJson, A::Error> {
+                let mut items = Vec::new();
+                while let Some(StrictJson(v)) = seq.next_element()? {
+                    items.push(v);
+                }
+                Ok(StrictJson(items.into()))
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> Result<StrictJson, A::Error> {
+                let mut object = serde_json::Map::new();
+                while let Some((key, StrictJson(value))) = map.next_entry::<String, StrictJson>()? {
+                    if object.insert(key.clone(), value).is_some() {
+                        return Err(serde::de::Error::custom(format!("the key {key:?} appears twice")));
+                    }
+                }
+                Ok(StrictJson(object.into()))
+            }
+        }
+        d.deserialize_any(Visitor)
+    }
+}
+
+/// Checks every line a process wrote to stderr with `--log-format json`: each is one JSON object
+/// with no key twice and a message, except the final `error: …` line of a failed run. Returns the
+/// objects.
+#[allow(dead_code)]
+pub fn json_log_lines(stderr: &str) -> Vec<serde_json::Value> {
+    let mut lines = Vec::new();
+    for line in stderr.lines().filter(|l| !l.is_empty()) {
+        if line.starts_with("error: ") {
+            continue;
+        }
+        let StrictJson(v) = serde_json::from_str(line).unwrap_or_else(|e| panic!("not a JSON log line ({e}): {line}"));
+        assert!(v["fields"]["message"].is_string(), "a log line without its message: {line}");
+        assert!(!line.contains('\u{1b}'), "a colour code in a JSON log line: {line}");
+        lines.push(v);
+    }
+    lines
+}

@@ -122,6 +122,14 @@ pub fn actor_critic_gradient(dist: &Distribution, t: &LossTerm) -> ([f32; N_ACTI
 impl Agent for A2c {
     type Params = A2cParams;
 
+    fn conforms(&self, fresh: &A2c) -> Result<(), String> {
+        use crate::decision::rl::same;
+        same("actor network", &self.policy.actor, &fresh.policy.actor)?;
+        same("critic network", &self.policy.critic, &fresh.policy.critic)?;
+        same("params", self.policy.params.len(), fresh.policy.params.len())?;
+        same("RMSprop averages", self.optim.square_avg.len(), fresh.policy.len())
+    }
+
     fn new(n_obs: usize, p: &A2cParams, rng: &mut ChaCha8Rng) -> A2c {
         let policy = ActorCritic::new(n_obs, &p.net_arch, rng);
         A2c { optim: RmsProp::new(policy.len(), p.learning_rate, p.alpha, p.rms_prop_eps), policy, updates: 0 }

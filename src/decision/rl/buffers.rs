@@ -126,6 +126,15 @@ impl ReplayBuffer {
     }
 
     /// The reward table of the transition in slot `i`: slots fill in order, then wrap at `pos`.
+    /// Whether every mission the buffer holds has `n_obs` points: a buffer from another plan would
+    /// index past the networks' inputs.
+    pub fn fits(&self, n_obs: usize) -> Result<(), String> {
+        match self.tables.iter().find(|t| t.rewards.len() != n_obs) {
+            Some(t) => Err(format!("replay buffer: a mission of {} points, the plan has {n_obs}", t.rewards.len())),
+            None => Ok(()),
+        }
+    }
+
     fn table_of(&self, i: usize) -> Option<&RewardTable> {
         let (len, cap) = (self.steps.len() as u64, self.capacity as u64);
         let number =

@@ -183,6 +183,17 @@ impl Agent for Dqn {
     /// 2: the compact replay buffer (steps and reward tables instead of full transitions).
     const STATE_VERSION: u32 = 2;
 
+    fn conforms(&self, fresh: &Dqn) -> Result<(), String> {
+        use crate::decision::rl::same;
+        same("q network", &self.q, &fresh.q)?;
+        same("params", self.params.len(), fresh.params.len())?;
+        same("target", self.target.len(), fresh.target.len())?;
+        same("Adam m", self.optim.m.len(), fresh.params.len())?;
+        same("Adam v", self.optim.v.len(), fresh.params.len())?;
+        same("replay buffer capacity", self.buffer.capacity, fresh.buffer.capacity)?;
+        self.buffer.fits(self.q.inputs())
+    }
+
     fn new(n_obs: usize, p: &DqnParams, rng: &mut ChaCha8Rng) -> Dqn {
         let q = Mlp::new(n_obs, &p.net_arch, 2, Activation::Relu, 0);
         let mut params = vec![0f32; q.len()];

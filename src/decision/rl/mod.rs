@@ -111,6 +111,16 @@ pub trait Agent: Sized + Clone + Serialize + DeserializeOwned + Send {
 
     /// The greedy action (`deterministic`), or one drawn as SB3's `predict(deterministic=False)`.
     fn predict(&self, obs: usize, deterministic: bool, rng: &mut ChaCha8Rng) -> usize;
+
+    /// Whether a stored agent has the shape of `fresh`, one built for the same plan and
+    /// parameters: the same networks, parameter and optimiser vectors of the same lengths. A state
+    /// file's numbers are not trusted to index anything until this holds.
+    fn conforms(&self, fresh: &Self) -> Result<(), String>;
+}
+
+/// `Err` naming `what` unless `a == b`.
+pub(crate) fn same<T: PartialEq + std::fmt::Debug>(what: &str, a: T, b: T) -> Result<(), String> {
+    if a == b { Ok(()) } else { Err(format!("{what}: {a:?}, expected {b:?} for this plan and these parameters")) }
 }
 
 /// The parts of every agent's configuration the method wrapper needs.
@@ -218,6 +228,16 @@ where
         let s: RlState<A> = load_versioned(A::STATE_VERSION, state)?;
         check_points(self.name, s.outcomes.len(), self.geometry.len())?;
         check_points(self.name, s.proc_t.len(), self.geometry.len())?;
+        if let Some(at) = s.proc_t.iter().position(|t| !(t.is_finite() && (0.0..=3600.0).contains(t))) {
+            return Err(DecisionError::Incompatible(format!("proc_t[{at}]: {} is not a duration", s.proc_t[at])));
+        }
+        if let Some(agent) = &s.agent {
+            let fresh = A::new(self.geometry.len(), &self.params, &mut self.rng(0));
+            agent.conforms(&fresh).map_err(DecisionError::Incompatible)?;
+            if let Some(at) = crate::check::first_non_finite(agent) {
+                return Err(DecisionError::Incompatible(format!("{at} is not a finite number")));
+            }
+        }
         self.state = s;
         Ok(())
     }

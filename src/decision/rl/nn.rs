@@ -921,6 +921,11 @@ impl Mlp {
         self.len == 0
     }
 
+    /// Number of inputs (observations, one-hot).
+    pub fn inputs(&self) -> usize {
+        self.layers.first().map_or(0, |l| l.inputs)
+    }
+
     /// Where the network's parameters end in the flat vector.
     pub fn end(&self) -> usize {
         self.start + self.len

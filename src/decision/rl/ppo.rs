@@ -104,6 +104,15 @@ fn surrogate_weight(ratio: f32, advantage: f32, clip: f32) -> f32 {
 impl Agent for Ppo {
     type Params = PpoParams;
 
+    fn conforms(&self, fresh: &Ppo) -> Result<(), String> {
+        use crate::decision::rl::same;
+        same("actor network", &self.policy.actor, &fresh.policy.actor)?;
+        same("critic network", &self.policy.critic, &fresh.policy.critic)?;
+        same("params", self.policy.params.len(), fresh.policy.params.len())?;
+        same("Adam m", self.optim.m.len(), fresh.policy.len())?;
+        same("Adam v", self.optim.v.len(), fresh.policy.len())
+    }
+
     fn new(n_obs: usize, p: &PpoParams, rng: &mut ChaCha8Rng) -> Ppo {
         let policy = ActorCritic::new(n_obs, &p.net_arch, rng);
         Ppo { optim: Adam::new(policy.len(), p.learning_rate, p.adam_eps), policy, updates: 0 }

@@ -7,7 +7,7 @@
 //! mock autopilot alike.
 
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
 use std::sync::{Arc, RwLock};
 use std::time::Duration;
 
@@ -88,6 +88,47 @@ async fn open(endpoint: &Endpoint) -> std::io::Result<(Connection, Option<Socket
     Ok((conn, None))
 }
 
+/// What the reader saw of signing, so that a mismatch can be named instead of looking like
+/// silence: frames the key rejected, and signed frames heard without a key.
+#[derive(Debug, Default)]
+pub struct SigningStats {
+    /// Frames accepted and fanned out.
+    pub accepted: AtomicU64,
+    /// With a key: MAVLink 2 frames signed with another key (or replayed).
+    pub bad_signature: AtomicU64,
+    /// With a key: unsigned frames (MAVLink 1 or unsigned 2), dropped.
+    pub unsigned: AtomicU64,
+    /// Without a key: frames that were signed (the peer signs, and will ignore our unsigned ones).
+    pub signed_without_key: AtomicU64,
+}
+
+impl SigningStats {
+    /// Why nothing may be understood on this link, if signing is the likely cause.
+    pub fn hint(&self, keyed: bool) -> Option<String> {
+        let (bad, unsigned, signed) = (
+            self.bad_signature.load(Ordering::Relaxed),
+            self.unsigned.load(Ordering::Relaxed),
+            self.signed_without_key.load(Ordering::Relaxed),
+        );
+        if keyed && bad > 0 {
+            Some(format!(
+                "{bad} frames arrived signed with another key: check that mavlink.signing_key holds the autopilot's secret"
+            ))
+        } else if keyed && unsigned > 0 && self.accepted.load(Ordering::Relaxed) == 0 {
+            Some(format!(
+                "{unsigned} unsigned frames arrived and were dropped: the autopilot does not sign; give it the key, or unset mavlink.signing_key"
+            ))
+        } else if !keyed && signed > 0 {
+            Some(
+                "the autopilot signs its messages (MAVLink 2 signing) and mavlink.signing_key is not set: it ignores unsigned commands"
+                    .to_string(),
+            )
+        } else {
+            None
+        }
+    }
+}
+
 /// An open MAVLink link.
 pub struct Link {
     connection: Arc<RwLock<Arc<Connection>>>,
@@ -95,6 +136,9 @@ pub struct Link {
     system_id: Arc<AtomicU8>,
     component_id: u8,
     local_addr: Option<SocketAddr>,
+    /// Signs what is sent and checks what arrives, when keyed.
+    signing: Option<Arc<mavlink::SigningData>>,
+    stats: Arc<SigningStats>,
     reader: JoinHandle<()>,
 }
 
@@ -108,18 +152,38 @@ impl Link {
         signing_key: Option<[u8; 32]>,
     ) -> std::io::Result<Link> {
         let (mut conn, local_addr) = open(endpoint).await?;
-        configure(&mut conn, signing_key);
+        configure(&mut conn);
         let connection = Arc::new(RwLock::new(Arc::new(conn)));
         let (fan_out, _) = broadcast::channel(FAN_OUT_CAPACITY);
-        let reader = tokio::spawn(read_loop(endpoint.clone(), connection.clone(), fan_out.clone(), signing_key));
+        let signing = signing_key.map(|key| Arc::new(mavlink::SigningData::from_config(super::signing::config(key))));
+        let stats = Arc::new(SigningStats::default());
+        let reader = tokio::spawn(read_loop(
+            endpoint.clone(),
+            connection.clone(),
+            fan_out.clone(),
+            signing.clone(),
+            stats.clone(),
+        ));
         Ok(Link {
             connection,
             fan_out,
             system_id: Arc::new(AtomicU8::new(system_id)),
             component_id,
             local_addr,
+            signing,
+            stats,
             reader,
         })
+    }
+
+    /// What the reader saw of signing.
+    pub fn signing_stats(&self) -> &SigningStats {
+        &self.stats
+    }
+
+    /// Whether this link signs (and checks signatures).
+    pub fn keyed(&self) -> bool {
+        self.signing.is_some()
     }
 
     /// The bound local address of a `udpin` link.
@@ -142,7 +206,15 @@ impl Link {
     pub async fn send_as(&self, system_id: u8, component_id: u8, msg: &MavMessage) -> Result<(), String> {
         let header = MavHeader { system_id: u32::from(system_id), component_id, sequence: 0 };
         let conn = self.connection.read().map(|c| c.clone()).map_err(|_| "link lock poisoned".to_string())?;
-        conn.send(&header, msg).await.map(|_| ()).map_err(|e| e.to_string())
+        match &self.signing {
+            Some(signing) => {
+                let mut frame = mavlink::MAVLinkV2MessageRaw::new();
+                frame.serialize_message_for_signing(header, msg);
+                signing.sign_message(&mut frame);
+                conn.send_raw(&mavlink::MAVLinkMessageRaw::V2(frame)).await.map(|_| ()).map_err(|e| e.to_string())
+            }
+            None => conn.send(&header, msg).await.map(|_| ()).map_err(|e| e.to_string()),
+        }
     }
 
     /// Sends a frame as it is (the mock's hostile traffic).
@@ -167,11 +239,50 @@ impl Drop for Link {
     }
 }
 
-/// MAVLink 2 out, either version in (unless signing, which needs version 2), signing if keyed.
-fn configure(conn: &mut Connection, signing_key: Option<[u8; 32]>) {
+/// MAVLink 2 out, either version in. Signing is the link's own work ([`Link::send_as`] and
+/// [`accept`]), so that a frame signed with another key can be counted, not silently dropped.
+fn configure(conn: &mut Connection) {
     conn.set_protocol_version(mavlink::MavlinkVersion::V2);
-    conn.set_allow_recv_any_version(signing_key.is_none());
-    conn.setup_signing(signing_key.map(super::signing::config));
+    conn.set_allow_recv_any_version(true);
+    conn.setup_signing(None);
+}
+
+/// Checks a frame against the link's signing (counting what it refuses) and decodes it.
+fn accept(
+    raw: &mavlink::MAVLinkMessageRaw,
+    signing: Option<&mavlink::SigningData>,
+    stats: &SigningStats,
+) -> Option<(MavHeader, MavMessage)> {
+    use mavlink::MAVLinkMessageRaw::{V1, V2};
+    let signed = matches!(raw, V2(f) if f.incompatibility_flags() & mavlink::consts::v2::IFLAG_SIGNED != 0);
+    match (signing, raw) {
+        (Some(_), V1(_)) => {
+            stats.unsigned.fetch_add(1, Ordering::Relaxed);
+            return None;
+        }
+        (Some(_), V2(_)) if !signed => {
+            stats.unsigned.fetch_add(1, Ordering::Relaxed);
+            return None;
+        }
+        (Some(data), V2(frame)) if !data.verify_signature(frame) => {
+            stats.bad_signature.fetch_add(1, Ordering::Relaxed);
+            return None;
+        }
+        (None, _) if signed => {
+            stats.signed_without_key.fetch_add(1, Ordering::Relaxed);
+        }
+        _ => {}
+    }
+    let message = match <MavMessage as mavlink::Message>::parse(raw.version(), raw.message_id(), raw.payload()) {
+        Ok(m) => m,
+        Err(e) => {
+            tracing::debug!(error = %e, "malformed MAVLink frame ignored");
+            return None;
+        }
+    };
+    stats.accepted.fetch_add(1, Ordering::Relaxed);
+    let header = MavHeader { system_id: raw.system_id(), component_id: raw.component_id(), sequence: raw.sequence() };
+    Some((header, message))
 }
 
 /// Reads forever, fanning messages out; rebuilds a TCP client link after EOF or an I/O error.
@@ -179,16 +290,19 @@ async fn read_loop(
     endpoint: Endpoint,
     connection: Arc<RwLock<Arc<Connection>>>,
     fan_out: broadcast::Sender<(MavHeader, MavMessage)>,
-    signing_key: Option<[u8; 32]>,
+    signing: Option<Arc<mavlink::SigningData>>,
+    stats: Arc<SigningStats>,
 ) {
     let mut backoff = Duration::from_millis(200);
     loop {
         let Ok(conn) = connection.read().map(|c| c.clone()) else { return };
-        match conn.recv().await {
-            Ok(message) => {
+        match conn.recv_raw().await {
+            Ok(raw) => {
                 backoff = Duration::from_millis(200);
-                // No listener is not an error: nobody is waiting for anything right now.
-                let _ = fan_out.send(message);
+                if let Some(message) = accept(&raw, signing.as_deref(), &stats) {
+                    // No listener is not an error: nobody is waiting for anything right now.
+                    let _ = fan_out.send(message);
+                }
             }
             Err(mavlink::error::MessageReadError::Parse(e)) => {
                 tracing::debug!(error = %e, "malformed MAVLink frame ignored")
@@ -200,7 +314,7 @@ async fn read_loop(
                     backoff = (backoff * 2).min(Duration::from_secs(5));
                     match open(&endpoint).await {
                         Ok((mut new, _)) => {
-                            configure(&mut new, signing_key);
+                            configure(&mut new);
                             if let Ok(mut slot) = connection.write() {
                                 *slot = Arc::new(new);
                             }

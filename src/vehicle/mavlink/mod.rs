@@ -11,6 +11,7 @@ pub mod link;
 pub mod signing;
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::ardupilotmega::{
@@ -147,10 +148,49 @@ pub struct Fix {
     pub ground_speed: f64,
 }
 
+/// An autopilot heard on the link: its system, component and family.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Autopilot {
+    pub system: u8,
+    pub component: u8,
+    pub flavour: Flavour,
+}
+
+/// MAV_COMP_ID_AUTOPILOT1: the component an autopilot speaks as.
+const AUTOPILOT_COMPONENT: u8 = 1;
+
+/// Whether a heartbeat is that of a multicopter's autopilot, the only vehicle the agent flies:
+/// from an autopilot component, of a PX4 or ArduPilot autopilot, of a rotorcraft type. A ground
+/// station, a companion, a camera or gimbal, or another kind of vehicle is not adopted.
+fn multicopter_autopilot(hb: &HEARTBEAT_DATA, component: u8) -> Option<Flavour> {
+    use MavType::*;
+    let rotorcraft = matches!(
+        hb.mavtype,
+        MAV_TYPE_QUADROTOR
+            | MAV_TYPE_COAXIAL
+            | MAV_TYPE_HELICOPTER
+            | MAV_TYPE_HEXAROTOR
+            | MAV_TYPE_OCTOROTOR
+            | MAV_TYPE_TRICOPTER
+            | MAV_TYPE_DODECAROTOR
+            | MAV_TYPE_DECAROTOR
+            | MAV_TYPE_GENERIC_MULTIROTOR
+    );
+    if component == AUTOPILOT_COMPONENT && rotorcraft { Flavour::from_autopilot(hb.autopilot) } else { None }
+}
+
 /// The latest of everything the autopilot said, kept by the telemetry task.
 #[derive(Debug, Clone, Default)]
 pub struct Telemetry {
-    pub autopilot: Option<(u8, u8, Flavour)>,
+    /// The autopilot adopted by [`MavlinkVehicle::connect`]: only its messages are trusted.
+    pub autopilot: Option<Autopilot>,
+    /// Every multicopter autopilot heard on the link, in order.
+    pub autopilots: Vec<Autopilot>,
+    /// Heartbeats heard that are no multicopter's autopilot, `(system, component, type)`, for the
+    /// error when none is found.
+    pub not_autopilots: Vec<(u8, u8, MavType)>,
+    /// The last heartbeat of each autopilot in `autopilots`, so the one adopted starts from it.
+    last_of_each: Vec<(Autopilot, Instant, HEARTBEAT_DATA)>,
     pub last_heartbeat: Option<Instant>,
     pub armed: bool,
     pub custom_mode: u32,
@@ -164,32 +204,73 @@ pub struct Telemetry {
     pub target_echo: Option<(Instant, f64, f64)>,
 }
 
+impl Telemetry {
+    /// What a heartbeat of the adopted autopilot says.
+    fn heartbeat(&mut self, hb: &HEARTBEAT_DATA, at: Instant) {
+        self.last_heartbeat = Some(at);
+        self.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+        self.custom_mode = hb.custom_mode;
+        self.system_status = Some(hb.system_status);
+    }
+
+    /// Trusts `autopilot` from now on, starting from its last heartbeat.
+    fn adopt(&mut self, autopilot: Autopilot) {
+        self.autopilot = Some(autopilot);
+        if let Some((_, at, hb)) = self.last_of_each.iter().find(|(a, _, _)| *a == autopilot).cloned() {
+            self.heartbeat(&hb, at);
+        }
+    }
+}
+
 /// The vehicle side of the MAVLink vehicle: which messages to trust and what they mean.
 fn track_telemetry(tel: &mut Telemetry, header: &mavlink::MavHeader, msg: &MavMessage, pinned_system: u8) {
     let from_sys = u8::try_from(header.system_id).unwrap_or(0);
     if let MavMessage::HEARTBEAT(hb) = msg {
-        let is_autopilot = hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID && hb.mavtype != MavType::MAV_TYPE_GCS;
-        if tel.autopilot.is_none()
-            && is_autopilot
-            && (pinned_system == 0 || pinned_system == from_sys)
-            && let Some(flavour) = Flavour::from_autopilot(hb.autopilot)
-        {
-            tel.autopilot = Some((from_sys, header.component_id, flavour));
+        let comp = header.component_id;
+        match multicopter_autopilot(hb, comp) {
+            Some(flavour) => {
+                let heard = Autopilot { system: from_sys, component: comp, flavour };
+                tel.last_of_each.retain(|(a, _, _)| *a != heard);
+                tel.last_of_each.push((heard, Instant::now(), hb.clone()));
+                if !tel.autopilots.contains(&heard) && tel.autopilots.len() < 16 {
+                    tel.autopilots.push(heard);
+                    if let Some(ours) = tel.autopilot.filter(|ours| *ours != heard) {
+                        if pinned_system == 0 {
+                            tracing::warn!(
+                                system = from_sys,
+                                component = comp,
+                                ?flavour,
+                                ours = ours.system,
+                                "another autopilot on the link: ignored; only system {} is flown (pin mavlink.system_id)",
+                                ours.system
+                            );
+                        } else {
+                            tracing::info!(
+                                system = from_sys,
+                                ours = ours.system,
+                                "another autopilot on the link: ignored (mavlink.system_id = {pinned_system})"
+                            );
+                        }
+                    }
+                }
+            }
+            None if hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID
+                && !tel.not_autopilots.iter().any(|&(s, c, _)| s == from_sys && c == comp)
+                && tel.not_autopilots.len() < 16 =>
+            {
+                tel.not_autopilots.push((from_sys, comp, hb.mavtype));
+            }
+            None => {}
         }
     }
-    let Some((sys, comp, _)) = tel.autopilot else { return };
+    let Some(Autopilot { system: sys, component: comp, .. }) = tel.autopilot else { return };
     // Only the autopilot itself: other systems on the link, and other components of the vehicle
     // (a camera, a gimbal, a second GPS), may send the same messages with other meanings.
     if from_sys != sys || header.component_id != comp {
         return;
     }
     match msg {
-        MavMessage::HEARTBEAT(hb) => {
-            tel.last_heartbeat = Some(Instant::now());
-            tel.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
-            tel.custom_mode = hb.custom_mode;
-            tel.system_status = Some(hb.system_status);
-        }
+        MavMessage::HEARTBEAT(hb) => tel.heartbeat(hb, Instant::now()),
         MavMessage::GLOBAL_POSITION_INT(p) => {
             tel.fix = (p.lat != 0 || p.lon != 0).then(|| Fix {
                 lat: f64::from(p.lat) * 1e-7,
@@ -226,6 +307,71 @@ fn track_telemetry(tel: &mut Telemetry, header: &mavlink::MavHeader, msg: &MavMe
     }
 }
 
+/// Mission starts from the ground station, answered at any time so the ground station always
+/// hears back: accepted only while the agent waits for one.
+struct StartGate {
+    waiting: AtomicBool,
+    accepted_tx: tokio::sync::mpsc::Sender<()>,
+    accepted: tokio::sync::Mutex<tokio::sync::mpsc::Receiver<()>>,
+}
+
+/// Marks the agent as waiting for a start while it lives.
+struct StartGuard<'a>(&'a StartGate);
+
+impl<'a> StartGuard<'a> {
+    fn open(gate: &'a StartGate) -> Self {
+        gate.waiting.store(true, Ordering::SeqCst);
+        StartGuard(gate)
+    }
+}
+
+impl Drop for StartGuard<'_> {
+    fn drop(&mut self) {
+        self.0.waiting.store(false, Ordering::SeqCst);
+    }
+}
+
+/// Answers every `MAV_CMD_MISSION_START` addressed to the companion: DENIED from anyone but
+/// `gcs`, TEMPORARILY_REJECTED while the vehicle is armed (after a link loss or a takeover it is
+/// the pilot's) or while the agent is busy (connecting, flying), ACCEPTED while it waits.
+async fn answer_mission_starts(link: Arc<Link>, telemetry: watch::Receiver<Telemetry>, gate: Arc<StartGate>, gcs: u8) {
+    let mut messages = link.subscribe();
+    loop {
+        let (header, msg) = match messages.recv().await {
+            Ok(m) => m,
+            Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+            Err(tokio::sync::broadcast::error::RecvError::Closed) => return,
+        };
+        let MavMessage::COMMAND_LONG(cmd) = msg else { continue };
+        let us = link.system_id();
+        let for_us = (cmd.target_system == us || cmd.target_system == 0)
+            && (cmd.target_component == COMPANION_COMPONENT || cmd.target_component == 0);
+        if cmd.command != MavCmd::MAV_CMD_MISSION_START || !for_us {
+            continue;
+        }
+        let from_gcs = header.system_id == u32::from(gcs);
+        let armed = telemetry.borrow().armed;
+        let result = if !from_gcs {
+            tracing::warn!(from = header.system_id, gcs, "mission start from an unknown system refused");
+            MavResult::MAV_RESULT_DENIED
+        } else if armed {
+            tracing::warn!("mission start refused: the vehicle is armed; land and disarm first");
+            MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+        } else if gate.waiting.swap(false, Ordering::SeqCst) {
+            tracing::info!(gcs, "mission start received");
+            let _ = gate.accepted_tx.try_send(());
+            MavResult::MAV_RESULT_ACCEPTED
+        } else {
+            tracing::info!("mission start refused: not ready for one (connecting, or a mission is being flown)");
+            MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+        };
+        let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: cmd.command, result });
+        if let Err(e) = link.send(&ack).await {
+            tracing::warn!(error = %e, "mission start not acknowledged");
+        }
+    }
+}
+
 /// Metres between a fix and a waypoint, horizontally and vertically.
 fn offset(fix: &Fix, wp: &Waypoint) -> (f64, f64) {
     let frame = LocalFrame::new(wp.lat, wp.lon);
@@ -243,6 +389,9 @@ struct Target {
 pub struct MavlinkVehicle {
     link: Arc<Link>,
     telemetry: watch::Receiver<Telemetry>,
+    /// The telemetry task's sender, shared so that [`MavlinkVehicle::connect`] can set the adopted
+    /// autopilot.
+    telemetry_tx: Arc<watch::Sender<Telemetry>>,
     tasks: Vec<JoinHandle<()>>,
     config: MavlinkConfig,
     flight: FlightModel,
@@ -257,6 +406,7 @@ pub struct MavlinkVehicle {
     expected_modes: Vec<u32>,
     /// Whether the agent has the vehicle armed and is commanding it.
     in_control: bool,
+    starts: Arc<StartGate>,
 }
 
 impl Drop for MavlinkVehicle {
@@ -289,12 +439,27 @@ impl MavlinkVehicle {
             }
             None => None,
         };
-        let link = Arc::new(
-            Link::open(&endpoint, initial_system, COMPANION_COMPONENT, key)
-                .await
-                .map_err(|e| VehicleError::Link(format!("{}: {e}", config.connect)))?,
-        );
+        // One deadline for the whole search: a tcpin link first waits for the autopilot to
+        // connect, and must give up on time as every other wait does.
+        let wait_s = config.connect_timeout_s;
+        let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(wait_s);
+        if matches!(endpoint, Endpoint::TcpIn(_)) {
+            tracing::info!(connect = %config.connect, wait_s, "waiting for the autopilot to connect");
+        }
+        let opened = tokio::time::timeout_at(deadline, Link::open(&endpoint, initial_system, COMPANION_COMPONENT, key));
+        let link = match opened.await {
+            Ok(Ok(link)) => Arc::new(link),
+            Ok(Err(e)) => return Err(VehicleError::Link(format!("{}: {e}", config.connect))),
+            Err(_) => {
+                return Err(VehicleError::Link(format!(
+                    "{}: no autopilot connected within {wait_s:.0} s (mavlink.connect_timeout_s)",
+                    config.connect
+                )));
+            }
+        };
         let (tx, rx) = watch::channel(Telemetry::default());
+        let tx = Arc::new(tx);
+        let telemetry_tx = tx.clone();
         let mut tasks = Vec::new();
         let mut messages = link.subscribe();
         let pinned = config.system_id;
@@ -309,6 +474,13 @@ impl MavlinkVehicle {
                 }
             }
         }));
+        let (accepted_tx, accepted) = tokio::sync::mpsc::channel(1);
+        let starts = Arc::new(StartGate {
+            waiting: AtomicBool::new(false),
+            accepted_tx,
+            accepted: tokio::sync::Mutex::new(accepted),
+        });
+        tasks.push(tokio::spawn(answer_mission_starts(link.clone(), rx.clone(), starts.clone(), config.gcs_system_id)));
         let hb_link = link.clone();
         tasks.push(tokio::spawn(async move {
             let mut tick = tokio::time::interval(Duration::from_secs(1));
@@ -322,6 +494,7 @@ impl MavlinkVehicle {
         let mut vehicle = MavlinkVehicle {
             link,
             telemetry: rx,
+            telemetry_tx,
             tasks,
             flight,
             speed: None,
@@ -332,19 +505,11 @@ impl MavlinkVehicle {
             target: None,
             expected_modes: Vec::new(),
             in_control: false,
+            starts,
             config,
         };
-        let wait = Duration::from_secs_f64(vehicle.config.connect_timeout_s);
-        let found = match tokio::time::timeout(wait, vehicle.telemetry.wait_for(|t| t.last_heartbeat.is_some())).await {
-            Ok(Ok(t)) => t.autopilot,
-            _ => None,
-        };
-        let Some((sys, comp, flavour)) = found else {
-            return Err(VehicleError::Link(format!(
-                "no autopilot heartbeat on {} within {:.0} s",
-                vehicle.config.connect, vehicle.config.connect_timeout_s
-            )));
-        };
+        let Autopilot { system: sys, component: comp, flavour } = vehicle.find_autopilot(deadline).await?;
+        vehicle.telemetry_tx.send_modify(|t| t.adopt(Autopilot { system: sys, component: comp, flavour }));
         vehicle.link.set_system_id(sys);
         vehicle.flavour = flavour;
         vehicle.autopilot = (sys, comp);
@@ -368,7 +533,11 @@ impl MavlinkVehicle {
                 )
                 .await
             {
-                tracing::warn!(message = id, error = %e, "telemetry rate not set");
+                // Unanswered because of signing: nothing else will be answered either.
+                if let Some(hint) = vehicle.signing_hint() {
+                    return Err(VehicleError::Link(format!("the autopilot does not answer: {hint}")));
+                }
+                tracing::warn!(message_id = id, error = %e, "telemetry rate not set");
             }
         }
         Ok(vehicle)
@@ -378,53 +547,92 @@ impl MavlinkVehicle {
         self.flavour
     }
 
+    /// How long, after the first autopilot heartbeat, the link is listened to for a second
+    /// autopilot before one is adopted with `system_id = 0`: more than a heartbeat period.
+    const SECOND_AUTOPILOT_WAIT: Duration = Duration::from_millis(1500);
+
+    /// Waits for the heartbeat of a multicopter's autopilot (of the pinned system, if one is),
+    /// until `deadline`. With no system pinned, refuses to guess between two autopilots.
+    async fn find_autopilot(&mut self, deadline: tokio::time::Instant) -> Result<Autopilot, VehicleError> {
+        let wait_s = self.config.connect_timeout_s;
+        let pinned = self.config.system_id;
+        let wanted = move |a: &Autopilot| pinned == 0 || a.system == pinned;
+        let first = tokio::time::timeout_at(deadline, self.telemetry.wait_for(|t| t.autopilots.iter().any(wanted)));
+        let first = first.await.ok().and_then(|r| r.ok().and_then(|t| t.autopilots.iter().copied().find(wanted)));
+        let Some(first) = first else {
+            let mut why = format!("no multicopter autopilot heartbeat on {} within {wait_s:.0} s", self.config.connect);
+            let heard: Vec<String> = self
+                .telemetry
+                .borrow()
+                .not_autopilots
+                .iter()
+                .map(|(sys, comp, t)| format!("system {sys} component {comp} ({t:?})"))
+                .collect();
+            if !heard.is_empty() {
+                why.push_str(&format!(
+                    "; heard only heartbeats that are no multicopter's autopilot: {}",
+                    heard.join(", ")
+                ));
+            }
+            let others: Vec<String> =
+                self.telemetry.borrow().autopilots.iter().map(|a| format!("system {}", a.system)).collect();
+            if !others.is_empty() {
+                why.push_str(&format!(" (mavlink.system_id is {pinned}; heard autopilots of {})", others.join(", ")));
+            }
+            if let Some(hint) = self.signing_hint() {
+                why.push_str(&format!("; {hint}"));
+            }
+            return Err(VehicleError::Link(why));
+        };
+        if self.config.system_id == 0 {
+            let settle = (tokio::time::Instant::now() + Self::SECOND_AUTOPILOT_WAIT).min(deadline);
+            let _ = tokio::time::timeout_at(settle, self.telemetry.wait_for(|t| t.autopilots.len() > 1)).await;
+            let heard = self.telemetry.borrow().autopilots.clone();
+            let systems: Vec<u8> = heard.iter().map(|a| a.system).collect();
+            if systems.iter().any(|&s| s != first.system) {
+                let list: Vec<String> =
+                    heard.iter().map(|a| format!("system {} ({:?})", a.system, a.flavour)).collect();
+                return Err(VehicleError::Link(format!(
+                    "more than one autopilot on {}: {}; set mavlink.system_id to the vehicle's (the agent does not guess)",
+                    self.config.connect,
+                    list.join(", ")
+                )));
+            }
+        }
+        for other in self.telemetry.borrow().autopilots.iter().filter(|a| a.system != first.system) {
+            tracing::info!(
+                system = other.system,
+                ours = first.system,
+                "another autopilot on the link: ignored (mavlink.system_id = {pinned})"
+            );
+        }
+        if let Some(hint) = self.signing_hint() {
+            tracing::warn!("{hint}");
+        }
+        Ok(first)
+    }
+
+    /// Why commands or telemetry may be going unanswered, if MAVLink signing is the likely cause.
+    fn signing_hint(&self) -> Option<String> {
+        self.link.signing_stats().hint(self.link.keyed())
+    }
+
     /// The vehicle's home, once it reported one.
     pub fn home(&self) -> Option<GeoPoint> {
         self.home.or(self.telemetry.borrow().home)
     }
 
-    /// Waits until the ground station `gcs` sends `MAV_CMD_MISSION_START` to the companion, and
-    /// acknowledges it. Others' start commands are denied.
-    pub async fn wait_mission_start(&self, gcs: u8) -> Result<(), VehicleError> {
-        let mut messages = self.link.subscribe();
-        let us = self.link.system_id();
-        tracing::info!(gcs, "waiting for MAV_CMD_MISSION_START from the ground station");
-        loop {
-            let (header, msg) = match messages.recv().await {
-                Ok(m) => m,
-                Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
-                Err(tokio::sync::broadcast::error::RecvError::Closed) => {
-                    return Err(VehicleError::Link("link closed".into()));
-                }
-            };
-            let MavMessage::COMMAND_LONG(cmd) = msg else { continue };
-            let for_us = (cmd.target_system == us || cmd.target_system == 0)
-                && (cmd.target_component == COMPANION_COMPONENT || cmd.target_component == 0);
-            if cmd.command != MavCmd::MAV_CMD_MISSION_START || !for_us {
-                continue;
-            }
-            let from_gcs = header.system_id == u32::from(gcs);
-            // A vehicle still armed (after a link loss or a pilot takeover) is the pilot's.
-            let armed = self.telemetry.borrow().armed;
-            let accepted = from_gcs && !armed;
-            let result = match (from_gcs, armed) {
-                (true, false) => MavResult::MAV_RESULT_ACCEPTED,
-                (true, true) => MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
-                (false, _) => MavResult::MAV_RESULT_DENIED,
-            };
-            let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: cmd.command, result });
-            if let Err(e) = self.link.send(&ack).await {
-                tracing::warn!(error = %e, "mission start not acknowledged");
-            }
-            if accepted {
-                tracing::info!(gcs, "mission start received");
-                return Ok(());
-            }
-            if from_gcs {
-                tracing::warn!("mission start refused: the vehicle is armed; land and disarm first");
-            } else {
-                tracing::warn!(from = header.system_id, gcs, "mission start from an unknown system ignored");
-            }
+    /// Waits until the ground station sends `MAV_CMD_MISSION_START` to the companion and the
+    /// start is accepted (see [`answer_mission_starts`]).
+    pub async fn wait_mission_start(&self) -> Result<(), VehicleError> {
+        let mut starts = self.starts.accepted.lock().await;
+        // A start accepted while nobody waited any more (a stop came first) is stale.
+        while starts.try_recv().is_ok() {}
+        tracing::info!(gcs = self.config.gcs_system_id, "waiting for MAV_CMD_MISSION_START from the ground station");
+        let _waiting = StartGuard::open(&self.starts);
+        match starts.recv().await {
+            Some(()) => Ok(()),
+            None => Err(VehicleError::Link("link closed".into())),
         }
     }
 
@@ -543,9 +751,10 @@ impl MavlinkVehicle {
                         continue 'send;
                     }
                     Err(_) => {
+                        let hint = self.signing_hint().map(|h| format!(" ({h})")).unwrap_or_default();
                         return Err(VehicleError::Refused {
                             step,
-                            why: format!("no COMMAND_ACK for {command:?} after {sends} tries"),
+                            why: format!("no COMMAND_ACK for {command:?} after {sends} tries{hint}"),
                         });
                     }
                 };
