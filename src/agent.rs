@@ -81,6 +81,8 @@ pub struct Agent {
     next_mission: u64,
     /// Builds the method afresh (for a fresh start and for rolling back).
     fresh: MethodFactory,
+    /// The mission the last run was flying when it stopped (its in-flight note, found at start).
+    interrupted: Option<u64>,
     /// Held while the agent lives: one agent per state directory.
     _lock: DirLock,
 }
@@ -107,8 +109,17 @@ impl Agent {
         let lock = DirLock::acquire(state_dir)?;
         let method = fresh()?;
         let store = StateStore::open(state_dir, &route, method.name())?;
-        let mut agent =
-            Agent { route, store, method, missions_completed: 0, last_learned: 0, next_mission: 1, fresh, _lock: lock };
+        let mut agent = Agent {
+            route,
+            store,
+            method,
+            missions_completed: 0,
+            last_learned: 0,
+            next_mission: 1,
+            fresh,
+            interrupted: None,
+            _lock: lock,
+        };
         let trusted = agent.restore()?;
         agent.reconcile(trusted)?;
         Ok(agent)
@@ -181,6 +192,7 @@ impl Agent {
             }
         }
         if let Some(note) = self.store.interrupted() {
+            self.interrupted = Some(note);
             let after = logged.max(self.last_learned);
             if note == 0 || note > after {
                 let mission = if note == 0 { after + 1 } else { note };
@@ -246,6 +258,12 @@ impl Agent {
         self.next_mission
     }
 
+    /// The mission the last run was flying when it stopped without finishing it (killed, crashed,
+    /// power lost), if it did: its vehicle may still be in the air.
+    pub fn interrupted(&self) -> Option<u64> {
+        self.interrupted
+    }
+
     /// Missions learned from, across runs.
     pub fn missions_completed(&self) -> u64 {
         self.missions_completed
@@ -307,6 +325,7 @@ impl Agent {
                 {
                     tracing::error!(%action, error = %e, "abort action failed");
                 }
+                vehicle.report(&format!("staygo: mission {mission} aborted: {source}")).await;
                 let reason = format!("{source}{}", action.map(|a| format!(" (abort action: {a})")).unwrap_or_default());
                 let record = self.record(mission, Outcome::Aborted, None, Some(reason));
                 self.record_or_note(record).map_err(|source| AgentError::Unrecorded { mission, source })?;

@@ -484,9 +484,31 @@ fn fly_mavlink(config: &Config, plan_path: &Path, plan_file: &PlanFile, summary:
             .map_err(|(field, problem)| anyhow::anyhow!("{}: {field}: {problem}", plan_path.display()))?;
         let mut agent =
             Agent::open(route, config.flight, &config.agent.method, &config.methods, &config.agent.state_dir)?;
+        if let Some(mission) = agent.interrupted() {
+            // The last run stopped mid-mission: its vehicle may still be in the air, with nobody
+            // flying it.
+            let recovered = tokio::select! {
+                r = vehicle.recover_abandoned(mavlink.abort_action) => r?,
+                signal = shutdown.wait() => bail!("stopped by {signal} while recovering the vehicle of mission {mission}"),
+            };
+            if let Some(what) = recovered {
+                tracing::warn!(mission, "{what}");
+                if mavlink.start == StartTrigger::Now {
+                    bail!(
+                        "the last run stopped during mission {mission} and {what}; not starting a new mission by itself \
+                         (start again once the vehicle is checked, or use --start mission-start)"
+                    );
+                }
+            }
+        }
         let mut payload = CommandPayload::new(config.payload.clone());
         let mut flown = 0;
         while mission_count(config).is_none_or(|n| flown < n) {
+            if mavlink.start == StartTrigger::Now
+                && let Some(why) = vehicle.not_ready()
+            {
+                bail!("not starting mission {}: {why}", agent.next_mission());
+            }
             if mavlink.start == StartTrigger::MissionStart {
                 tokio::select! {
                     started = vehicle.wait_mission_start() => started?,

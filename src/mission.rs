@@ -3,6 +3,8 @@
 //! It is generic over the three seams — [`Vehicle`], [`Payload`] and [`DecisionMethod`] — and knows
 //! nothing of MAVLink, files or learning. It reads like the pseudo-code it implements.
 
+use std::future::Future;
+
 use serde::{Deserialize, Serialize};
 
 use crate::decision::{Decision, DecisionError, DecisionMethod, MissionBrief};
@@ -34,7 +36,7 @@ pub struct MissionReport {
     /// Mission number, counted from 1 across runs.
     pub mission: u64,
     pub method: String,
-    /// From the arming command to disarmed on the ground, seconds.
+    /// From arming to disarmed on the ground, seconds of the vehicle's clock.
     pub mission_time_s: f64,
     pub points: Vec<PointRecord>,
 }
@@ -85,6 +87,26 @@ pub enum MissionError {
     Stopped(&'static str),
 }
 
+/// Runs payload work `work` while watching the vehicle: if the agent loses control meanwhile, the
+/// work is dropped at once (which kills its commands) and the mission fails with the reason.
+/// Control is looked at first, so work never starts once control is lost.
+async fn watched<V: Vehicle, T>(vehicle: &V, work: impl Future<Output = T>) -> Result<T, MissionError> {
+    tokio::select! {
+        biased;
+        lost = vehicle.control_lost() => Err(MissionError::Vehicle(lost)),
+        done = work => Ok(done),
+    }
+}
+
+/// How a decision is shown to the ground station.
+fn decision_word(d: Decision) -> &'static str {
+    match d {
+        Decision::Stay => "STAY",
+        Decision::Go => "GO",
+        Decision::GoSlow(_) => "GO slowly",
+    }
+}
+
 /// Flies mission number `mission` over `route` (SPEC §4).
 pub async fn fly_mission<V, P, M>(
     route: &Route,
@@ -103,8 +125,8 @@ where
     method.mission_begin(&MissionBrief { mission, true_probabilities: truth.as_deref() })?;
     let proc_t = route.timing.proc_t;
 
-    let start = vehicle.now();
-    vehicle.arm_and_takeoff(route.altitude).await?;
+    vehicle.report(&format!("staygo: mission {mission} start ({})", method.name())).await;
+    let start = vehicle.arm_and_takeoff(route.altitude).await?;
     vehicle.goto(&route.points[0]).await?;
     let mut points = Vec::with_capacity(route.points.len());
     for (i, wp) in route.points.iter().enumerate() {
@@ -119,7 +141,7 @@ where
             arrived_s: vehicle.now() - start,
             left_s: 0.0,
         };
-        let capture = match payload.sense(i, wp).await {
+        let capture = match watched(vehicle, payload.sense(i, wp)).await? {
             Ok(capture) => capture,
             Err(e) => {
                 tracing::warn!(point = %wp.id, error = %e, "sensing failed; flying on");
@@ -133,6 +155,8 @@ where
         let processing = payload.start_processing(i, capture);
         let d = method.decide(i, proc_t);
         record.decision = Some(d);
+        let estimate = method.estimate(i).map(|p| format!(" p={p:.2}")).unwrap_or_default();
+        vehicle.report(&format!("staygo: {} {}{estimate}", wp.id, decision_word(d))).await;
         if let Decision::GoSlow(speed) = d {
             vehicle.set_speed(Some(speed.m_s())).await?;
         }
@@ -140,7 +164,7 @@ where
             record.left_s = vehicle.now() - start;
             vehicle.goto(next).await?;
         }
-        let event = match processing.await {
+        let event = match watched(vehicle, processing).await? {
             Ok(e) => {
                 method.feedback(i, d, e);
                 record.event = Some(e);
@@ -159,10 +183,11 @@ where
         if event {
             if d.leaves() {
                 record.returned = true;
+                vehicle.report(&format!("staygo: {} event: flying back", wp.id)).await;
                 vehicle.goto(wp).await?;
                 vehicle.wait_arrival().await?;
             }
-            if let Err(e) = payload.act(i, wp).await {
+            if let Err(e) = watched(vehicle, payload.act(i, wp)).await? {
                 tracing::warn!(point = %wp.id, error = %e, "action failed; flying on");
                 record.payload_error = Some(format!("act: {e}"));
             }
@@ -174,8 +199,17 @@ where
         points.push(record);
     }
     vehicle.wait_arrival().await?;
-    vehicle.land_and_disarm().await?;
-    let mission_time_s = vehicle.now() - start;
+    let end = vehicle.land_and_disarm().await?;
+    let mission_time_s = end - start;
     method.mission_end();
-    Ok(MissionReport { mission, method: method.name().to_string(), mission_time_s, points })
+    let report = MissionReport { mission, method: method.name().to_string(), mission_time_s, points };
+    vehicle
+        .report(&format!(
+            "staygo: mission {mission} done {mission_time_s:.0} s, {} stays {} goes {} returns",
+            report.stays(),
+            report.goes() + report.slow_goes(),
+            report.returns()
+        ))
+        .await;
+    Ok(report)
 }

@@ -393,9 +393,14 @@ fn fly_with_faults(flavour: &str, faults: &[&str], config: &str) -> (Output, Vec
 }
 
 fn mission_log(dir: &Path) -> Vec<Value> {
+    mission_log_of(dir, "go")
+}
+
+/// The mission log of `method` under `dir/state`.
+fn mission_log_of(dir: &Path, method: &str) -> Vec<Value> {
     let state = dir.join("state");
     let Some(folder) = common::plan_folder(&state) else { return Vec::new() };
-    let text = std::fs::read_to_string(folder.join("go.missions.jsonl")).unwrap_or_default();
+    let text = std::fs::read_to_string(folder.join(format!("{method}.missions.jsonl"))).unwrap_or_default();
     text.lines().map(|l| serde_json::from_str(l).unwrap()).collect()
 }
 
@@ -832,4 +837,246 @@ fn after_a_takeover_a_new_mission_start_is_refused_while_the_vehicle_is_armed() 
     );
     let arms = flown.iter().filter(|e| e["event"] == "arm").count();
     assert_eq!(arms, 1, "armed again after the takeover");
+}
+
+/// Starts the agent in the background, its log in a file (a pipe nobody reads would fill up).
+fn spawn_agent(args: &[String], log: &Path) -> Child {
+    Command::new(AGENT).args(args).stdout(Stdio::null()).stderr(std::fs::File::create(log).unwrap()).spawn().unwrap()
+}
+
+/// Waits (bounded) until the mock's track has an entry `until` says is there; returns the track.
+fn wait_track(mock: &Mock, limit: Duration, what: &str, until: impl Fn(&[Value]) -> bool) -> Vec<Value> {
+    let deadline = Instant::now() + limit;
+    loop {
+        let flown = track(mock);
+        if until(&flown) {
+            return flown;
+        }
+        assert!(Instant::now() < deadline, "{what}: not seen within {limit:?}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// After `kill -9` mid-leg the vehicle hovers with nobody flying it. The next start sees the
+/// interrupted mission, finds the vehicle armed in the agent's own mode, commands the abort action
+/// (RTL), waits for it to land and disarm, and does not start a new mission by itself.
+fn a_restart_after_a_kill_mid_flight_brings_the_abandoned_vehicle_home(flavour: &str, mode: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let mock = start_mock(dir.path(), flavour, &[]);
+    let config = write_config(dir.path(), "");
+    let state = dir.path().join("state");
+    let mut first = spawn_agent(&agent_args(&mock, &config, &state, "go"), &dir.path().join("first.log"));
+    wait_track(&mock, Duration::from_secs(60), "a leg flown", |t| {
+        t.iter().filter(|e| e["event"] == "goto").count() >= 3
+    });
+    first.kill().unwrap();
+    first.wait().unwrap();
+    let killed_at = track(&mock).last().unwrap()["t"].as_f64().unwrap();
+    let out = agent(&agent_args(&mock, &config, &state, "go"), Duration::from_secs(120));
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(&format!("left the vehicle armed in {mode}")), "{err}");
+    assert!(err.contains("abandoned; commanding rtl"), "{err}");
+    assert!(err.contains("not starting a new mission by itself"), "{err}");
+    let flown = track(&mock);
+    let after: Vec<&Value> = flown.iter().filter(|e| e["t"].as_f64().unwrap() > killed_at).collect();
+    assert!(after.iter().any(|e| e["event"] == "rtl"), "no RTL: {after:?}");
+    assert!(after.iter().any(|e| e["event"] == "disarm"), "never disarmed");
+    assert!(!after.iter().any(|e| e["event"] == "takeoff" || e["event"] == "arm"), "a new mission was started");
+    let log = mission_log(dir.path());
+    assert_eq!(log[0]["outcome"], "interrupted", "{log:?}");
+}
+
+#[test]
+fn ardupilot_restart_after_a_kill_mid_flight_brings_the_vehicle_home() {
+    a_restart_after_a_kill_mid_flight_brings_the_abandoned_vehicle_home("ardupilot", "GUIDED");
+}
+
+#[test]
+fn px4_restart_after_a_kill_mid_flight_brings_the_vehicle_home() {
+    a_restart_after_a_kill_mid_flight_brings_the_abandoned_vehicle_home("px4", "AUTO.LOITER");
+}
+
+/// A vehicle armed in a mode the agent did not set (a pilot's, after a takeover) is not taken:
+/// the agent says why and flies nothing.
+#[test]
+fn a_vehicle_that_is_still_armed_is_never_taken_for_a_mission() {
+    let dir = tempfile::tempdir().unwrap();
+    let mock = start_mock(dir.path(), "px4", &["--mode-change", "40:POSCTL"]);
+    let config = write_config(dir.path(), "");
+    let state = dir.path().join("state");
+    let first = agent(&agent_args(&mock, &config, &state, "go"), Duration::from_secs(60));
+    assert!(String::from_utf8_lossy(&first.stderr).contains("flight mode changed to POSCTL"));
+    let taken_over_at = track(&mock).last().unwrap()["t"].as_f64().unwrap();
+    let out = agent(&agent_args(&mock, &config, &state, "go"), Duration::from_secs(60));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("not starting mission 2: the vehicle is armed in POSCTL"), "{err}");
+    let flown = track(&mock);
+    assert!(
+        !flown
+            .iter()
+            .any(|e| e["t"].as_f64().unwrap() > taken_over_at && (e["event"] == "takeoff" || e["event"] == "goto")),
+        "the pilot's vehicle was taken"
+    );
+}
+
+/// A pilot who takes over while the agent waits for processing (a stay): the agent notices at
+/// once, kills processing, never runs the action, and sends nothing more.
+fn a_takeover_during_a_stay_cancels_the_payload(flavour: &str, mode: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    // r1c1 is reached about 22 simulated seconds after arming; processing there takes 50.
+    let mock = start_mock(dir.path(), flavour, &["--mode-change", &format!("30:{mode}")]);
+    let config = write_config(dir.path(), "");
+    let process = dir.path().join("slow.sh");
+    let finished = dir.path().join("finished");
+    let acted = dir.path().join("acted");
+    std::fs::write(&process, format!("#!/bin/sh\nsleep 2\ntouch {}\necho '{{\"event\": true}}'\n", finished.display()))
+        .unwrap();
+    std::fs::set_permissions(&process, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    let text = std::fs::read_to_string(&config).unwrap();
+    let text = text.replace(
+        &text[text.find("process = ").unwrap()..].lines().next().unwrap().to_string(),
+        &format!("process = \"{}\"", process.display()),
+    );
+    let text = text.replace("act = \"sleep 0.25; touch {out}/acted\"", &format!("act = \"touch {}\"", acted.display()));
+    std::fs::write(&config, text).unwrap();
+    let started = Instant::now();
+    let out = agent(&agent_args(&mock, &config, &dir.path().join("state"), "stay"), Duration::from_secs(60));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("control taken away"), "{err}");
+    std::thread::sleep(Duration::from_millis(2500));
+    assert!(!finished.exists(), "processing ran on after the takeover");
+    assert!(!acted.exists(), "the action ran after the takeover");
+    let flown = track(&mock);
+    let changed =
+        flown.iter().find(|e| e["event"] == "mode" && e["mode"] == mode).expect("mode changed")["t"].as_f64().unwrap();
+    // Noticed within a heartbeat, not when processing would have ended (50 s later).
+    let log = mission_log_of(dir.path(), "stay");
+    assert!(log[0]["reason"].as_str().unwrap().contains("control taken away"), "{}", log[0]);
+    let after = movement_after(&flown, changed + HEARD_WITHIN_S);
+    assert!(after.is_empty(), "commanded after the takeover: {after:?}");
+    assert!(started.elapsed() < Duration::from_secs(20));
+}
+
+#[test]
+fn ardupilot_takeover_during_a_stay_cancels_the_payload() {
+    a_takeover_during_a_stay_cancels_the_payload("ardupilot", "LOITER");
+}
+
+#[test]
+fn px4_takeover_during_a_stay_cancels_the_payload() {
+    a_takeover_during_a_stay_cancels_the_payload("px4", "POSCTL");
+}
+
+/// ArduCopter's GUIDED resets the speed to WPNAV_SPEED (10 m/s) when its first position target
+/// arrives: the agent sets the cruise speed again then, and every leg flies at 4 m/s.
+#[test]
+fn ardupilot_flies_the_cruise_speed_not_wpnav_speed() {
+    let (out, flown, _dir) = fly_with_faults("ardupilot", &[], "");
+    summaries(&out);
+    let fastest = flown.iter().filter_map(|e| e["speed"].as_f64()).fold(0.0, f64::max);
+    assert!(fastest <= 4.05, "flew at {fastest} m/s, not the cruise speed 4");
+    let resets = flown.iter().filter(|e| e["why"] == "guided waypoint sub-mode").count();
+    assert_eq!(resets, 1, "the mock models ArduCopter's reset");
+}
+
+/// The take-off's ACK lost: the resend is answered FAILED (ArduCopter: already flying) or not at
+/// all (PX4). The vehicle is climbing, so the first one was obeyed and the mission goes on.
+fn a_lost_takeoff_ack_is_not_fatal(flavour: &str) {
+    let (out, flown, _dir) = fly_with_faults(flavour, &["--lose-ack", "MAV_CMD_NAV_TAKEOFF"], "");
+    let m = summaries(&out);
+    assert_eq!(m[0]["returns"], 1);
+    assert!(flown.iter().any(|e| e["event"] == "ack_lost"));
+    let takeoffs =
+        flown.iter().filter(|e| e["command"] == "MAV_CMD_NAV_TAKEOFF" || e["event"] == "command_unanswered").count();
+    assert!(takeoffs >= 2, "the take-off was not resent");
+    if flavour == "ardupilot" {
+        // PX4 answers a take-off once hovering: only ArduCopter's FAILED needs explaining.
+        assert!(String::from_utf8_lossy(&out.stderr).contains("it was obeyed"));
+    }
+}
+
+#[test]
+fn ardupilot_lost_takeoff_ack_is_not_fatal() {
+    a_lost_takeoff_ack_is_not_fatal("ardupilot");
+}
+
+#[test]
+fn px4_lost_takeoff_ack_is_not_fatal() {
+    a_lost_takeoff_ack_is_not_fatal("px4");
+}
+
+/// PX4's Hold from a ground station is a reposition to where the vehicle is, in the AUTO.LOITER
+/// the agent's own repositions use: only the autopilot's target shows it. The agent notices.
+#[test]
+fn px4_a_ground_station_hold_mid_leg_is_a_takeover() {
+    let (out, flown, dir) = fly_with_faults("px4", &["--gcs-hold-at", "30"], "");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("the vehicle was sent elsewhere by someone else"), "{err}");
+    let held = flown.iter().find(|e| e["event"] == "gcs_hold").expect("held")["t"].as_f64().unwrap();
+    let after = movement_after(&flown, held + HEARD_WITHIN_S);
+    assert!(after.is_empty(), "commanded after the hold: {after:?}");
+    assert!(mission_log(dir.path())[0]["reason"].as_str().unwrap().contains("sent elsewhere"));
+}
+
+/// A Hold pressed during PX4's take-off switches it to AUTO.LOITER below the altitude.
+#[test]
+fn px4_a_hold_during_the_take_off_is_a_takeover() {
+    let (out, flown, _dir) = fly_with_faults("px4", &["--mode-change", "3:AUTO.LOITER"], "");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("the take-off was put on hold by someone else"), "{err}");
+    assert!(!flown.iter().any(|e| e["event"] == "goto" || e["event"] == "rtl"), "flew on after the hold");
+}
+
+/// A refusal is explained only by a message that belongs to it: not by ArduCopter's INFO
+/// "Arming motors" that came just before.
+#[test]
+fn a_refusal_is_explained_only_by_its_own_message() {
+    let (out, _, _dir) = fly_with_faults("ardupilot", &["--deny", "MAV_CMD_NAV_TAKEOFF:FAILED"], "");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("take off: MAV_CMD_NAV_TAKEOFF: MAV_RESULT_FAILED"), "{err}");
+    assert!(!err.contains("(Arming motors)"), "{err}");
+}
+
+/// The mission time is the vehicle's own, from arming to disarm: not the wait for a fix, and not
+/// the wall clock of a simulator run faster than real time.
+#[test]
+fn the_mission_time_is_the_vehicles_own_from_arming_to_disarm() {
+    let (out, flown, _dir) = fly_with_faults("ardupilot", &["--ready-after", "60"], "");
+    let m = summaries(&out);
+    let armed = flown.iter().find(|e| e["event"] == "arm").unwrap()["t"].as_f64().unwrap();
+    let disarmed = flown.iter().find(|e| e["event"] == "disarm").unwrap()["t"].as_f64().unwrap();
+    let time = m[0]["mission_time_s"].as_f64().unwrap();
+    // Telemetry at 20 Hz of simulated time, a heartbeat period for the disarm.
+    assert!((time - (disarmed - armed)).abs() < 1.5, "mission time {time} s, the vehicle flew {} s", disarmed - armed);
+    assert!(time > 100.0, "{time} s: wall time at the speed-up, or the wait for a fix");
+}
+
+/// The ground station sees the agent: mission start, each decision, each fly-back, the summary.
+#[test]
+fn the_ground_station_is_told_what_the_agent_does() {
+    let (out, flown, _dir) = fly_with_faults("px4", &[], "");
+    summaries(&out);
+    let texts: Vec<&str> =
+        flown.iter().filter(|e| e["event"] == "companion_text").map(|e| e["text"].as_str().unwrap()).collect();
+    assert!(texts.contains(&"staygo: mission 1 start (go)"), "{texts:?}");
+    assert!(texts.contains(&"staygo: r1c1 GO"), "{texts:?}");
+    assert!(texts.contains(&"staygo: r2c2 event: flying back"), "{texts:?}");
+    assert!(texts.iter().any(|t| t.starts_with("staygo: mission 1 done")), "{texts:?}");
+    assert!(texts.iter().all(|t| t.len() <= 50));
+}
+
+/// Arming retried while pre-arm checks settle is said once, not three times a second.
+#[test]
+fn arming_retries_are_not_a_flood_of_log_lines() {
+    // Refused for about 8 s, as ArduCopter refuses until its EKF uses GPS.
+    let (out, _, _dir) = fly_with_faults("ardupilot", &["--deny", "MAV_CMD_COMPONENT_ARM_DISARM:FAILED:8"], "");
+    summaries(&out);
+    let err = String::from_utf8_lossy(&out.stderr);
+    let said = err.lines().filter(|l| l.contains("arming refused")).count();
+    assert!(said <= 2, "{said} lines: {err}");
 }

@@ -66,6 +66,12 @@ struct Cli {
     /// Another multicopter's autopilot (system 42) on the link, heard just before the vehicle.
     #[arg(long)]
     second_autopilot: bool,
+    /// Obey this command but lose its acknowledgement (COUNT times, default once).
+    #[arg(long, value_name = "CMD[:COUNT]", value_parser = Faults::parse_lose_ack)]
+    lose_ack: Vec<mock::faults::LostAck>,
+    /// A ground station presses Hold at AT simulated seconds after first arming.
+    #[arg(long, value_name = "AT", value_parser = Faults::parse_at)]
+    gcs_hold_at: Vec<mock::faults::At>,
     /// The system id the mock's ground station sends MAV_CMD_MISSION_START from.
     #[arg(long, default_value_t = mock::GCS_SYSTEM)]
     gcs_system_id: u8,
@@ -130,6 +136,8 @@ fn run(cli: Cli) -> Result<(), String> {
     faults.critical.extend(cli.critical_at);
     faults.junk |= cli.junk;
     faults.second_autopilot |= cli.second_autopilot;
+    faults.lose_ack.extend(cli.lose_ack);
+    faults.gcs_hold.extend(cli.gcs_hold_at);
     faults.validate().map_err(|e| format!("faults: {e}"))?;
     if !(cli.speedup.is_finite() && cli.speedup > 0.0) {
         return Err(format!("--speedup: {} must be a positive number", cli.speedup));

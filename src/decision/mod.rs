@@ -132,6 +132,12 @@ pub trait DecisionMethod: Send {
     /// Called after landing; learning that needs the whole mission happens here.
     fn mission_end(&mut self);
 
+    /// The event probability the method estimates at `point` this mission, if it has one (shown
+    /// to the ground station beside the decision).
+    fn estimate(&self, _point: usize) -> Option<f64> {
+        None
+    }
+
     /// The whole learned state, with its own schema version; refused if a number in it is not
     /// finite (a learner that diverged), since the file could not be read back.
     fn save(&self) -> Result<serde_json::Value, DecisionError>;

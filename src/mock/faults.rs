@@ -23,6 +23,11 @@
 //! at_s = 60.0
 //! junk = true                                  # hostile traffic: bad frames, other systems
 //! second_autopilot = true                      # another vehicle's autopilot, heard first
+//! [[lose_ack]]                                 # obey a command, but its ACK is lost
+//! command = "MAV_CMD_NAV_TAKEOFF"
+//! count = 1
+//! [[gcs_hold]]                                 # a ground station presses Hold (pause)
+//! at_s = 30.0
 //! ```
 
 use std::path::Path;
@@ -52,6 +57,15 @@ pub struct Denial {
 
 fn one() -> u32 {
     1
+}
+
+/// A command obeyed whose acknowledgement is lost on the way (the agent resends it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LostAck {
+    pub command: String,
+    #[serde(default = "one")]
+    pub count: u32,
 }
 
 /// A command never answered.
@@ -87,6 +101,10 @@ pub struct Faults {
     pub mode_change: Vec<ModeChange>,
     pub disarm: Vec<At>,
     pub critical: Vec<At>,
+    pub lose_ack: Vec<LostAck>,
+    /// A ground station's Hold: PX4 holds where it is (a reposition, no mode change), ArduPilot
+    /// switches to BRAKE.
+    pub gcs_hold: Vec<At>,
     /// Every heartbeat also sends hostile traffic: frames with a bad checksum, an unknown message
     /// id, heartbeats that are no multicopter's autopilot (a ground station and a fixed-wing
     /// autopilot of another system, an autopilot-looking heartbeat from another component of the
@@ -159,6 +177,9 @@ impl Faults {
         for (i, c) in self.ignore.iter().enumerate() {
             check_command(&c.command).map_err(|e| format!("ignore[{i}].command: {e}"))?;
         }
+        for (i, c) in self.lose_ack.iter().enumerate() {
+            check_command(&c.command).map_err(|e| format!("lose_ack[{i}].command: {e}"))?;
+        }
         Ok(())
     }
 
@@ -195,6 +216,14 @@ impl Faults {
     /// `--disarm-at AT` / `--critical-at AT`.
     pub fn parse_at(s: &str) -> Result<At, String> {
         s.parse().map(|at_s| At { at_s }).map_err(|_| format!("{s:?} is not a number of seconds"))
+    }
+
+    /// `--lose-ack CMD[:COUNT]`.
+    pub fn parse_lose_ack(s: &str) -> Result<LostAck, String> {
+        let (command, count) = s.split_once(':').map_or((s, "1"), |(c, n)| (c, n));
+        let count = count.parse().map_err(|_| format!("{s:?}: {count:?} is not a count"))?;
+        check_command(command).map_err(|e| format!("{s:?}: {e}"))?;
+        Ok(LostAck { command: command.to_string(), count })
     }
 
     /// `--ignore CMD`.

@@ -66,6 +66,18 @@ pub struct MockConfig {
     pub signing_key: Option<PathBuf>,
 }
 
+impl MockConfig {
+    /// The horizontal speed the autopilot flies at unless told otherwise: ArduCopter's
+    /// WPNAV_SPEED default (10 m/s), PX4's MPC_XY_CRUISE default (5 m/s). Not the agent's 4 m/s, so
+    /// that a speed the agent failed to set shows.
+    pub fn default_speed(&self) -> f64 {
+        match self.flavour {
+            Flavour::ArduPilot => 10.0,
+            Flavour::Px4 => 5.0,
+        }
+    }
+}
+
 /// The ground station the mock plays when it sends a mission start.
 pub const GCS_SYSTEM: u8 = 255;
 /// How long the mock's ground station waits for its mission start to be accepted before sending
@@ -106,6 +118,10 @@ struct Mock {
     /// When the last mission start was sent, until one is accepted.
     start_unaccepted: Option<Instant>,
     deny_left: Vec<u32>,
+    lose_left: Vec<u32>,
+    gcs_holds_done: Vec<bool>,
+    /// ArduCopter's GUIDED is in its waypoint sub-mode (a position target came since take-off).
+    guided_wp: bool,
     mode_changes_done: Vec<bool>,
     disarms_done: Vec<bool>,
     rng: ChaCha8Rng,
@@ -137,7 +153,7 @@ pub async fn run(
         frame: LocalFrame::new(cfg.home.lat, cfg.home.lon),
         home_amsl: cfg.home.alt.unwrap_or(0.0),
         started: now,
-        flight: cfg.flight,
+        flight: FlightModel { cruise_speed: cfg.default_speed(), ..cfg.flight },
         motion: Motion::Grounded { at: Enu::default() },
         armed: false,
         armed_at: None,
@@ -157,6 +173,9 @@ pub async fn run(
         next_mission_start: None,
         start_unaccepted: None,
         deny_left: cfg.faults.deny.iter().map(|d| d.count).collect(),
+        lose_left: cfg.faults.lose_ack.iter().map(|d| d.count).collect(),
+        gcs_holds_done: vec![false; cfg.faults.gcs_hold.len()],
+        guided_wp: false,
         mode_changes_done: vec![false; cfg.faults.mode_change.len()],
         disarms_done: vec![false; cfg.faults.disarm.len()],
         rng: ChaCha8Rng::seed_from_u64(cfg.seed),
@@ -247,6 +266,11 @@ impl Mock {
             MavMessage::HEARTBEAT(_) if from_comp == COMPANION_COMPONENT => {
                 self.companion_seen.get_or_insert_with(Instant::now);
             }
+            MavMessage::STATUSTEXT(t) if from_comp == COMPANION_COMPONENT => {
+                // What a ground station would show in its message list.
+                let text = t.text.to_str().unwrap_or("").trim_end_matches('\0').to_string();
+                self.record("companion_text", json!({"text": text, "severity": format!("{:?}", t.severity)}));
+            }
             MavMessage::COMMAND_ACK(a) if a.command == MavCmd::MAV_CMD_MISSION_START => {
                 if a.result == MavResult::MAV_RESULT_ACCEPTED {
                     self.start_unaccepted = None;
@@ -302,8 +326,35 @@ impl Mock {
             self.record("target_ignored", json!({"target": {"lat": lat, "lon": lon}}));
             return;
         }
+        if !self.guided_wp {
+            // ArduCopter leaves the take-off sub-mode for the waypoint one, whose controller starts
+            // again from WPNAV_SPEED: a DO_CHANGE_SPEED sent before the first target is lost.
+            self.guided_wp = true;
+            self.flight.cruise_speed = self.cfg.default_speed();
+            self.record("speed", json!({"cruise_speed": self.flight.cruise_speed, "why": "guided waypoint sub-mode"}));
+        }
         let rel = self.relative(alt, frame);
         self.fly_to(lat, lon, rel);
+    }
+
+    /// A ground station's Hold (QGroundControl's pause): PX4 is sent to hold where it is — a
+    /// reposition in the AUTO.LOITER it is already in, so only its position target shows it;
+    /// ArduCopter is switched to BRAKE.
+    fn gcs_hold(&mut self) {
+        match self.cfg.flavour {
+            Flavour::Px4 => {
+                self.hold();
+                let now = self.now();
+                let stop = self.motion.ends_at().map_or(self.motion.state_at(now).0, |end| self.motion.state_at(end).0);
+                let (lat, lon) = self.frame.to_lat_lon(stop);
+                self.target = Some((lat, lon, stop.up));
+                self.record("gcs_hold", json!({"target": {"lat": lat, "lon": lon}}));
+            }
+            Flavour::ArduPilot => {
+                self.enter_mode(copter::BRAKE);
+                self.record("gcs_hold", json!({}));
+            }
+        }
     }
 
     fn start_landing(&mut self) {
@@ -337,6 +388,10 @@ impl Mock {
 
     /// Enters a flight mode, with what the mode does.
     fn enter_mode(&mut self, mode: u32) {
+        if self.cfg.flavour == Flavour::Px4 && mode == self.mode {
+            // PX4 ignores a switch to the mode it is in: a Hold in AUTO.LOITER changes nothing.
+            return;
+        }
         self.mode = mode;
         let flying = self.flying();
         match (self.cfg.flavour, mode) {
@@ -354,6 +409,12 @@ impl Mock {
             self.record("command_ignored", json!({"command": name}));
             return;
         }
+        let climbing = matches!(self.motion, Motion::Vertical { to_up, .. } if to_up > 0.0);
+        if self.cfg.flavour == Flavour::Px4 && command == MavCmd::MAV_CMD_NAV_TAKEOFF && self.took_off && climbing {
+            // PX4 does not answer a take-off sent again during the climb (seen on SITL).
+            self.record("command_unanswered", json!({"command": name}));
+            return;
+        }
         let denied = self.cfg.faults.deny.iter().position(|d| d.command == name).filter(|&i| self.deny_left[i] > 0);
         let result = match denied {
             Some(i) => {
@@ -363,6 +424,12 @@ impl Mock {
             None => self.execute(command, p, int).await,
         };
         self.record("command", json!({"command": name, "result": format!("{result:?}")}));
+        let lost = self.cfg.faults.lose_ack.iter().position(|l| l.command == name).filter(|&i| self.lose_left[i] > 0);
+        if let Some(i) = lost {
+            self.lose_left[i] -= 1;
+            self.record("ack_lost", json!({"command": name}));
+            return;
+        }
         self.send(MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command, result })).await;
     }
 
@@ -410,6 +477,10 @@ impl Mock {
                     return MAV_RESULT_FAILED;
                 }
                 let now = self.now();
+                if flavour == Flavour::ArduPilot {
+                    // ArduCopter announces it, at INFO: it explains no refusal that follows.
+                    self.status_text(MavSeverity::MAV_SEVERITY_INFO, "Arming motors").await;
+                }
                 self.armed = true;
                 self.armed_at = Some(now);
                 self.first_armed_at.get_or_insert(now);
@@ -426,9 +497,11 @@ impl Mock {
                 MAV_RESULT_ACCEPTED
             }
             MavCmd::MAV_CMD_NAV_TAKEOFF => {
-                // A resent take-off (its ACK was lost) while already climbing is no error.
+                // A take-off once off the ground: ArduCopter refuses it ("already flying"), PX4
+                // accepts it once hovering (a resent one during the climb it does not answer:
+                // see `command`).
                 if self.armed && self.took_off && self.landed_at.is_none() {
-                    return MAV_RESULT_ACCEPTED;
+                    return if flavour == Flavour::Px4 { MAV_RESULT_ACCEPTED } else { MAV_RESULT_FAILED };
                 }
                 if !self.armed || !self.motion.is_grounded() {
                     return MAV_RESULT_FAILED;
@@ -449,6 +522,8 @@ impl Mock {
                 let now = self.now();
                 self.motion = self.motion.vertical_to(now, alt, self.flight.climb_rate);
                 self.took_off = true;
+                // ArduCopter's GUIDED starts in its take-off sub-mode.
+                self.guided_wp = false;
                 self.record("takeoff", json!({"target_alt": alt}));
                 MAV_RESULT_ACCEPTED
             }
@@ -552,6 +627,14 @@ impl Mock {
                         Some(mode) => self.enter_mode(mode),
                         None => tracing::warn!(mode = %change.mode, "unknown mode in the fault script"),
                     }
+                }
+            }
+        }
+        if let Some(since) = self.since_armed() {
+            for i in 0..self.cfg.faults.gcs_hold.len() {
+                if !self.gcs_holds_done[i] && since >= self.cfg.faults.gcs_hold[i].at_s {
+                    self.gcs_holds_done[i] = true;
+                    self.gcs_hold();
                 }
             }
         }
@@ -714,7 +797,8 @@ impl Mock {
 
     fn stream_message(&self, id: u32) -> Option<MavMessage> {
         let now = self.now();
-        let boot_ms = (self.started.elapsed().as_millis() % u128::from(u32::MAX)) as u32;
+        // The autopilot's clock: simulated time, as SITL's at a speed-up.
+        let boot_ms = ((now * 1000.0) as u64 % u64::from(u32::MAX)) as u32;
         let (pos, vel) = self.motion.state_at(now);
         let (lat, lon) = self.frame.to_lat_lon(pos);
         let deg7 = |d: f64| (d * 1e7).round() as i32;
@@ -751,7 +835,7 @@ impl Mock {
                     _ => MavLandedState::MAV_LANDED_STATE_IN_AIR,
                 },
             }),
-            87 if self.cfg.flavour == Flavour::ArduPilot => {
+            87 => {
                 let (lat, lon, alt) = self.target?;
                 MavMessage::POSITION_TARGET_GLOBAL_INT(POSITION_TARGET_GLOBAL_INT_DATA {
                     time_boot_ms: boot_ms,

@@ -169,6 +169,9 @@ async fn run(step: &'static str, cmd: &CommandLine, ctx: &Context, timeout: Dura
     command.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).kill_on_drop(true).process_group(0);
     let mut child = command.spawn().map_err(|e| format!("cannot start: {e}"))?;
     let group = child.id().and_then(|id| i32::try_from(id).ok());
+    // If this future is dropped (the agent lost control of the vehicle mid-wait), the command
+    // and everything it started go with it.
+    let mut cancel = GroupKiller(group);
     let mut stdout = child.stdout.take();
     let stderr = child.stderr.take().map(|e| tokio::spawn(stderr_tail(e)));
     let finished = tokio::time::timeout(timeout, async {
@@ -195,6 +198,7 @@ async fn run(step: &'static str, cmd: &CommandLine, ctx: &Context, timeout: Dura
     if finished.is_err() {
         kill_group(group, &mut child);
     }
+    cancel.0 = None;
     if let Some(task) = stderr {
         // The pipe closes when the command (and its group) is gone; a grandchild that escaped the
         // group could hold it open, so the wait is bounded.
@@ -216,6 +220,30 @@ async fn run(step: &'static str, cmd: &CommandLine, ctx: &Context, timeout: Dura
             tracing::warn!(step, secs = timeout.as_secs_f64(), "command timed out and was killed");
             Err(format!("no result within {:.0} s (killed)", timeout.as_secs_f64()))
         }
+    }
+}
+
+/// Kills a command's process group when dropped, unless disarmed (`.0 = None`) once it is over.
+struct GroupKiller(Option<i32>);
+
+impl Drop for GroupKiller {
+    fn drop(&mut self) {
+        if let Some(pgid) = self.0 {
+            // SAFETY: killpg only sends a signal; the group is the command's own.
+            unsafe {
+                libc::killpg(pgid, libc::SIGKILL);
+            }
+            tracing::info!(pgid, "payload command cancelled and killed");
+        }
+    }
+}
+
+/// A spawned task aborted when its handle is dropped: processing is cancelled with the mission.
+struct AbortOnDrop<T>(tokio::task::JoinHandle<T>);
+
+impl<T> Drop for AbortOnDrop<T> {
+    fn drop(&mut self) {
+        self.0.abort();
     }
 }
 
@@ -358,12 +386,13 @@ impl Payload for CommandPayload {
         }
         .with_capture(&capture_path);
         // Spawned, so that it runs while the vehicle flies whether or not anyone polls it yet.
-        let task = tokio::spawn(async move {
+        let task = AbortOnDrop(tokio::spawn(async move {
             let out = run("process", &cmd, &ctx, timeout).await.map_err(fail)?;
             parse_process_output(&out).map_err(fail)
-        });
+        }));
         Box::pin(async move {
-            task.await.unwrap_or_else(|e| {
+            let mut task = task;
+            (&mut task.0).await.unwrap_or_else(|e| {
                 Err(PayloadError::Command { step: "process", why: format!("task failed: {e}"), assume_event })
             })
         })
@@ -470,6 +499,34 @@ mod tests {
         let e = block_on(process(&mut p)).unwrap_err();
         assert!(e.to_string().contains("output too long: 2000017 bytes"), "{e}");
         assert!(started.elapsed() < Duration::from_secs(15), "took the whole time-out: {:?}", started.elapsed());
+    }
+
+    /// Processing dropped mid-way (the vehicle was taken over) kills the command and what it
+    /// started, at once.
+    #[test]
+    fn dropped_processing_kills_its_whole_process_group() {
+        let dir = tempfile::tempdir().unwrap();
+        let pid_file = dir.path().join("pid");
+        let script = format!("sleep 60 & echo $$ > {}; wait", pid_file.display());
+        let mut p = payload(dir.path(), &script);
+        p.config.process_timeout_s = 120.0;
+        block_on(async {
+            let capture = p.sense(0, &wp()).await.unwrap();
+            let processing = p.start_processing(0, capture);
+            let deadline = std::time::Instant::now() + Duration::from_secs(10);
+            while std::fs::read_to_string(&pid_file).map_or(true, |s| !s.ends_with('\n')) {
+                assert!(std::time::Instant::now() < deadline, "processing never started");
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+            drop(processing);
+            let group: i32 = std::fs::read_to_string(&pid_file).unwrap().trim().parse().unwrap();
+            let deadline = std::time::Instant::now() + Duration::from_secs(10);
+            // SAFETY: signal 0 only asks whether the group still exists.
+            while unsafe { libc::killpg(group, 0) } == 0 {
+                assert!(std::time::Instant::now() < deadline, "the command's group outlived the mission");
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+        });
     }
 
     #[test]

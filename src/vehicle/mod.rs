@@ -68,11 +68,14 @@ pub(crate) fn check_speed(speed: Option<f64>) -> Result<(), VehicleError> {
 
 /// A drone the mission executor can fly.
 pub trait Vehicle: Send {
-    /// Seconds on the mission clock: virtual in the simulator, monotonic wall time on a real vehicle.
+    /// Seconds on the vehicle's clock: virtual in the simulator, the autopilot's own time since boot
+    /// on a real vehicle (so that a simulator run faster than real time measures its own time).
     fn now(&self) -> f64;
 
-    /// Arms and climbs to `altitude` metres above home; returns once there.
-    fn arm_and_takeoff(&mut self, altitude: f64) -> impl Future<Output = Result<(), VehicleError>> + Send;
+    /// Checks the vehicle is disarmed on the ground, arms it and climbs to `altitude` metres above
+    /// home; returns once there, with [`Vehicle::now`] at the moment it armed. A vehicle already
+    /// armed or in the air is refused: it is not the agent's to take.
+    fn arm_and_takeoff(&mut self, altitude: f64) -> impl Future<Output = Result<f64, VehicleError>> + Send;
 
     /// Starts flying to `target`, replacing any target being flown to; returns at once.
     fn goto(&mut self, target: &Waypoint) -> impl Future<Output = Result<(), VehicleError>> + Send;
@@ -85,9 +88,20 @@ pub trait Vehicle: Send {
     /// Returns once the vehicle has arrived at the last target given to [`Vehicle::goto`].
     fn wait_arrival(&mut self) -> impl Future<Output = Result<(), VehicleError>> + Send;
 
-    /// Lands where it is and disarms; returns once disarmed on the ground.
-    fn land_and_disarm(&mut self) -> impl Future<Output = Result<(), VehicleError>> + Send;
+    /// Lands where it is and disarms; returns once disarmed on the ground, with [`Vehicle::now`] at
+    /// the moment it disarmed.
+    fn land_and_disarm(&mut self) -> impl Future<Output = Result<f64, VehicleError>> + Send;
 
     /// Gives up the mission: commands `action` if the agent still has control, and stops commanding.
     fn abort(&mut self, action: AbortAction) -> impl Future<Output = Result<(), VehicleError>> + Send;
+
+    /// Resolves as soon as the agent must stop commanding — somebody else took control, the
+    /// vehicle disarmed, the link is lost, a critical status — with the reason; pending while all
+    /// is well. The mission loop watches it through every wait that is not the vehicle's own
+    /// (sensing, processing, the action), so that payload work is cancelled at once.
+    fn control_lost(&self) -> impl Future<Output = VehicleError> + Send;
+
+    /// Tells whoever watches the vehicle (the ground station) what the agent is doing, in a line of
+    /// at most a few dozen characters. Best effort: nothing waits for it.
+    fn report(&mut self, text: &str) -> impl Future<Output = ()> + Send;
 }

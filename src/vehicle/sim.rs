@@ -74,16 +74,17 @@ impl Vehicle for SimVehicle {
         self.clock.now()
     }
 
-    async fn arm_and_takeoff(&mut self, altitude: f64) -> Result<(), VehicleError> {
+    async fn arm_and_takeoff(&mut self, altitude: f64) -> Result<f64, VehicleError> {
         if !self.motion.is_grounded() {
             return Err(VehicleError::InvalidState { step: "take off", why: "already flying".into() });
         }
+        let armed = self.clock.now();
         self.target = "takeoff".into();
         self.record("takeoff");
         self.motion = self.motion.vertical_to(self.clock.now(), altitude, self.flight.climb_rate);
         self.finish_manoeuvre();
         self.record("airborne");
-        Ok(())
+        Ok(armed)
     }
 
     async fn goto(&mut self, target: &Waypoint) -> Result<(), VehicleError> {
@@ -112,7 +113,7 @@ impl Vehicle for SimVehicle {
         Ok(())
     }
 
-    async fn land_and_disarm(&mut self) -> Result<(), VehicleError> {
+    async fn land_and_disarm(&mut self) -> Result<f64, VehicleError> {
         self.wait_arrival().await?;
         if self.motion.is_grounded() {
             return Err(VehicleError::InvalidState { step: "land", why: "not flying".into() });
@@ -121,7 +122,7 @@ impl Vehicle for SimVehicle {
         self.motion = self.motion.vertical_to(self.clock.now(), 0.0, self.flight.descent_rate);
         self.finish_manoeuvre();
         self.record("landed");
-        Ok(())
+        Ok(self.clock.now())
     }
 
     async fn abort(&mut self, action: AbortAction) -> Result<(), VehicleError> {
@@ -129,6 +130,13 @@ impl Vehicle for SimVehicle {
         self.record("abort");
         Ok(())
     }
+
+    /// Nobody else flies the simulated vehicle.
+    async fn control_lost(&self) -> VehicleError {
+        std::future::pending().await
+    }
+
+    async fn report(&mut self, _text: &str) {}
 }
 
 #[cfg(test)]

@@ -16,7 +16,8 @@ use std::time::{Duration, Instant};
 
 use mavlink::dialects::ardupilotmega::{
     COMMAND_ACK_DATA, COMMAND_INT_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavFrame, MavMessage,
-    MavModeFlag, MavResult, MavState, MavType, PositionTargetTypemask, SET_POSITION_TARGET_GLOBAL_INT_DATA,
+    MavModeFlag, MavResult, MavSeverity, MavState, MavType, PositionTargetTypemask,
+    SET_POSITION_TARGET_GLOBAL_INT_DATA, STATUSTEXT_DATA,
 };
 use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
@@ -199,10 +200,24 @@ pub struct Telemetry {
     pub fix: Option<Fix>,
     pub home: Option<GeoPoint>,
     pub on_ground: Option<bool>,
-    pub status_text: Option<(Instant, String)>,
-    /// The last POSITION_TARGET_GLOBAL_INT (ArduPilot's echo of a position target).
+    /// The autopilot's last STATUSTEXTs, oldest first: when, how severe, what.
+    pub status_texts: std::collections::VecDeque<(Instant, MavSeverity, String)>,
+    /// The last POSITION_TARGET_GLOBAL_INT: the position the autopilot is flying to (ArduPilot's
+    /// echo of a GUIDED target, PX4's current setpoint).
     pub target_echo: Option<(Instant, f64, f64)>,
+    /// The autopilot's own clock, seconds since boot, from its last timestamped position.
+    pub boot_s: Option<f64>,
 }
+
+/// After a new target, how long echoes of the old one may still arrive (real time).
+const ECHO_GRACE: Duration = Duration::from_secs(1);
+/// How far from the agent's target the autopilot's own target must be to count as sent elsewhere.
+const ELSEWHERE_M: f64 = 5.0;
+/// How far below the take-off altitude a PX4 switch to LOITER counts as a Hold, m.
+const TAKEOFF_HOLD_MARGIN_M: f64 = 3.0;
+
+/// How many STATUSTEXTs are kept to explain a refusal.
+const STATUS_TEXTS_KEPT: usize = 16;
 
 impl Telemetry {
     /// What a heartbeat of the adopted autopilot says.
@@ -272,6 +287,7 @@ fn track_telemetry(tel: &mut Telemetry, header: &mavlink::MavHeader, msg: &MavMe
     match msg {
         MavMessage::HEARTBEAT(hb) => tel.heartbeat(hb, Instant::now()),
         MavMessage::GLOBAL_POSITION_INT(p) => {
+            tel.boot_s = Some(f64::from(p.time_boot_ms) / 1000.0);
             tel.fix = (p.lat != 0 || p.lon != 0).then(|| Fix {
                 lat: f64::from(p.lat) * 1e-7,
                 lon: f64::from(p.lon) * 1e-7,
@@ -296,9 +312,12 @@ fn track_telemetry(tel: &mut Telemetry, header: &mavlink::MavHeader, msg: &MavMe
             };
         }
         MavMessage::STATUSTEXT(t) => {
-            let text = t.text.to_str().unwrap_or("").trim_end_matches('\0').to_string();
+            let text = crate::one_line(t.text.to_str().unwrap_or("").trim_end_matches('\0'));
             tracing::info!(severity = ?t.severity, "autopilot: {text}");
-            tel.status_text = Some((Instant::now(), text));
+            if tel.status_texts.len() == STATUS_TEXTS_KEPT {
+                tel.status_texts.pop_front();
+            }
+            tel.status_texts.push_back((Instant::now(), t.severity, text));
         }
         MavMessage::POSITION_TARGET_GLOBAL_INT(p) => {
             tel.target_echo = Some((Instant::now(), f64::from(p.lat_int) * 1e-7, f64::from(p.lon_int) * 1e-7));
@@ -378,11 +397,14 @@ fn offset(fix: &Fix, wp: &Waypoint) -> (f64, f64) {
     (frame.to_enu(fix.lat, fix.lon, 0.0).norm(), (fix.rel_alt - wp.alt).abs())
 }
 
-/// The target being flown to, and when arriving there is overdue.
+/// The target being flown to (or, once there, held), when it was set, and when arriving there is
+/// overdue.
 #[derive(Debug, Clone)]
 struct Target {
     waypoint: Waypoint,
+    set_at: Instant,
     deadline: Instant,
+    arrived: bool,
 }
 
 /// A PX4 or ArduPilot multicopter over MAVLink.
@@ -407,6 +429,14 @@ pub struct MavlinkVehicle {
     /// Whether the agent has the vehicle armed and is commanding it.
     in_control: bool,
     starts: Arc<StartGate>,
+    /// The take-off altitude while climbing to it.
+    climbing_to: Option<f64>,
+    /// Whether PX4 has entered AUTO.TAKEOFF for this climb.
+    takeoff_seen: AtomicBool,
+    /// Send the cruise speed again once the first target is confirmed (ArduCopter).
+    speed_after_first_target: bool,
+    /// The ground station's share of STATUSTEXTs.
+    reports: RateLimit,
 }
 
 impl Drop for MavlinkVehicle {
@@ -506,6 +536,10 @@ impl MavlinkVehicle {
             expected_modes: Vec::new(),
             in_control: false,
             starts,
+            climbing_to: None,
+            takeoff_seen: AtomicBool::new(false),
+            speed_after_first_target: false,
+            reports: RateLimit::new(5.0, 2.0),
             config,
         };
         let Autopilot { system: sys, component: comp, flavour } = vehicle.find_autopilot(deadline).await?;
@@ -515,14 +549,14 @@ impl MavlinkVehicle {
         vehicle.autopilot = (sys, comp);
         tracing::info!(system = sys, component = comp, ?flavour, "autopilot found");
         let interval_us = 1e6 / vehicle.config.telemetry_hz;
-        let mut streams = vec![
+        // The target echo: ArduPilot's confirmation of a GUIDED target, and on both autopilots
+        // the sign that somebody else sent the vehicle elsewhere.
+        let streams = [
             (MSG_GLOBAL_POSITION_INT, interval_us),
             (MSG_EXTENDED_SYS_STATE, 2.0 * interval_us),
             (MSG_HOME_POSITION, 1e6),
+            (MSG_POSITION_TARGET_GLOBAL_INT, 2.0 * interval_us),
         ];
-        if flavour == Flavour::ArduPilot {
-            streams.push((MSG_POSITION_TARGET_GLOBAL_INT, 2.0 * interval_us));
-        }
         for (id, us) in streams {
             let u = vehicle.flavour.unused();
             if let Err(e) = vehicle
@@ -688,8 +722,50 @@ impl MavlinkVehicle {
             if matches!(t.system_status, Some(MavState::MAV_STATE_CRITICAL | MavState::MAV_STATE_EMERGENCY)) {
                 return Err(VehicleError::Overridden(format!("system status {:?}", t.system_status)));
             }
+            if let Some(why) = self.hold_in_takeoff(&t).or_else(|| self.sent_elsewhere(&t)) {
+                return Err(VehicleError::Overridden(why));
+            }
         }
         Ok(())
+    }
+
+    /// PX4 leaves AUTO.TAKEOFF for AUTO.LOITER by itself only at the take-off altitude: in LOITER
+    /// well below it during the climb, somebody pressed Hold.
+    fn hold_in_takeoff(&self, t: &Telemetry) -> Option<String> {
+        let climb = self.climbing_to?;
+        if t.custom_mode == px4::TAKEOFF {
+            self.takeoff_seen.store(true, Ordering::Relaxed);
+        }
+        if !self.takeoff_seen.load(Ordering::Relaxed) {
+            // Not climbing yet: PX4 is still in the mode it was armed in.
+            return None;
+        }
+        let below = t.fix.is_some_and(|f| f.rel_alt < climb - TAKEOFF_HOLD_MARGIN_M);
+        (self.flavour == Flavour::Px4 && t.custom_mode == px4::LOITER && below).then(|| {
+            format!(
+                "the take-off was put on hold by someone else ({} at {:.1} m)",
+                self.flavour.mode_name(t.custom_mode),
+                t.fix.map_or(0.0, |f| f.rel_alt)
+            )
+        })
+    }
+
+    /// The autopilot flies somewhere else than the agent's last target: somebody sent it there (a
+    /// ground station's Hold on PX4 is a reposition to where the vehicle is, in the very mode the
+    /// agent's own repositions use).
+    fn sent_elsewhere(&self, t: &Telemetry) -> Option<String> {
+        let target = self.target.as_ref()?;
+        let (at, lat, lon) = t.target_echo?;
+        if at < target.set_at + ECHO_GRACE {
+            return None;
+        }
+        let off = LocalFrame::new(target.waypoint.lat, target.waypoint.lon).to_enu(lat, lon, 0.0).norm();
+        (off > ELSEWHERE_M.max(3.0 * self.flight.arrival_tolerance)).then(|| {
+            format!(
+                "the vehicle was sent elsewhere by someone else: it flies to {lat:.7}, {lon:.7}, {off:.0} m from the agent's target {}",
+                target.waypoint.id
+            )
+        })
     }
 
     /// Waits until `done` holds, checking the link and control on the way.
@@ -713,10 +789,16 @@ impl MavlinkVehicle {
         }
     }
 
-    /// The last STATUSTEXT, if recent: the autopilot's own explanation of a refusal.
-    fn recent_status_text(&self) -> Option<String> {
+    /// The autopilot's explanation of a refusal: the last STATUSTEXT since `since` that is a
+    /// warning or worse. An INFO line ("Arming motors") announces what happens, it explains nothing.
+    fn refusal_reason(&self, since: Instant) -> Option<String> {
         let t = self.telemetry.borrow();
-        t.status_text.as_ref().filter(|(at, _)| at.elapsed() < Duration::from_secs(3)).map(|(_, s)| s.clone())
+        t.status_texts
+            .iter()
+            .rev()
+            .take_while(|(at, _, _)| *at >= since)
+            .find(|(_, severity, _)| *severity as u8 <= MavSeverity::MAV_SEVERITY_WARNING as u8)
+            .map(|(_, _, text)| text.clone())
     }
 
     /// Sends a command and waits for its COMMAND_ACK (SPEC §8): resend with `confirmation`
@@ -728,6 +810,27 @@ impl MavlinkVehicle {
         command: MavCmd,
         make: impl Fn(u8) -> MavMessage,
     ) -> Result<(), VehicleError> {
+        self.command_unless(step, command, make, |_| false).await
+    }
+
+    /// [`MavlinkVehicle::command`], for a command whose effect `done` can see: a resend refused,
+    /// or unanswered, while `done` holds means the first send was obeyed and its ACK was lost
+    /// (ArduCopter answers a resent take-off FAILED once it is climbing; PX4 does not answer it).
+    async fn command_unless(
+        &mut self,
+        step: &'static str,
+        command: MavCmd,
+        make: impl Fn(u8) -> MavMessage,
+        done: impl Fn(&Telemetry) -> bool,
+    ) -> Result<(), VehicleError> {
+        let first_sent = Instant::now();
+        let obeyed = |v: &Self, sends: u32| {
+            let yes = sends > 1 && done(&v.telemetry.borrow());
+            if yes {
+                tracing::info!(step, ?command, "no ACK for the first send, but the vehicle is doing it: it was obeyed");
+            }
+            yes
+        };
         let mut acks = self.link.subscribe();
         let ack_wait = Duration::from_secs_f64(self.config.command_timeout_s);
         let retries = self.config.command_retries;
@@ -751,6 +854,9 @@ impl MavlinkVehicle {
                         continue 'send;
                     }
                     Err(_) => {
+                        if obeyed(self, sends) {
+                            return Ok(());
+                        }
                         let hint = self.signing_hint().map(|h| format!(" ({h})")).unwrap_or_default();
                         return Err(VehicleError::Refused {
                             step,
@@ -773,8 +879,15 @@ impl MavlinkVehicle {
                         sends = 0;
                         continue 'send;
                     }
+                    _ if obeyed(self, sends) => return Ok(()),
                     result => {
-                        let reason = self.recent_status_text().map(|s| format!(" ({s})")).unwrap_or_default();
+                        let reason = match self.refusal_reason(first_sent) {
+                            Some(text) => format!(" ({text})"),
+                            None if self.flavour == Flavour::Px4 => {
+                                " (PX4 gives its reasons as events: see the ground station)".to_string()
+                            }
+                            None => String::new(),
+                        };
                         return Err(VehicleError::Refused { step, why: format!("{command:?}: {result:?}{reason}") });
                     }
                 }
@@ -837,13 +950,24 @@ impl MavlinkVehicle {
     }
 
     async fn arm(&mut self) -> Result<(), VehicleError> {
-        let deadline = Instant::now() + Duration::from_secs_f64(self.config.arm_timeout_s);
+        let started = Instant::now();
+        let deadline = started + Duration::from_secs_f64(self.config.arm_timeout_s);
         let u = self.flavour.unused();
+        // Pre-arm checks take a while to settle (ArduCopter: until its EKF uses GPS, about 40 s of
+        // its clock): say each new reason once, then again only every ARM_LOG_EVERY.
+        let mut said: Option<(String, Instant)> = None;
         loop {
             match self.command_long("arm", MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [1.0, 0.0, u, u, u, u, u]).await {
                 Ok(()) => break,
                 Err(VehicleError::Refused { why, .. }) if Instant::now() < deadline => {
-                    tracing::info!(reason = %why, "arming refused; retrying while pre-arm checks settle");
+                    let repeat = said.as_ref().is_some_and(|(w, at)| *w == why && at.elapsed() < ARM_LOG_EVERY);
+                    if !repeat {
+                        tracing::info!(
+                            reason = %why, waited_s = started.elapsed().as_secs(),
+                            "arming refused; retrying while pre-arm checks settle"
+                        );
+                        said = Some((why, Instant::now()));
+                    }
                     tokio::time::sleep(Duration::from_secs(1)).await;
                 }
                 Err(VehicleError::Refused { why, .. }) => {
@@ -857,19 +981,111 @@ impl MavlinkVehicle {
         }
         self.wait_until("arm", Duration::from_secs(5), |t| t.armed).await
     }
-}
 
-impl Vehicle for MavlinkVehicle {
-    fn now(&self) -> f64 {
-        self.started.elapsed().as_secs_f64()
+    /// What the vehicle is doing, in words: "disarmed in STABILIZE, on the ground".
+    pub fn state_words(&self) -> String {
+        let t = self.telemetry.borrow();
+        let state = if t.armed { "armed" } else { "disarmed" };
+        let height = match (t.on_ground, &t.fix) {
+            (Some(true), _) => "on the ground".to_string(),
+            (_, Some(fix)) => format!("{:.1} m above home", fix.rel_alt),
+            _ => "at an unknown height".to_string(),
+        };
+        format!("{state} in {}, {height}", self.flavour.mode_name(t.custom_mode))
     }
 
-    async fn arm_and_takeoff(&mut self, altitude: f64) -> Result<(), VehicleError> {
+    /// Why the vehicle cannot be taken for a mission, if it cannot: it is armed or in the air (a
+    /// pilot's, a landing in progress, or a mission of an earlier run).
+    pub fn not_ready(&self) -> Option<String> {
+        let t = self.telemetry.borrow();
+        let airborne = t.on_ground == Some(false) || t.fix.is_some_and(|f| f.rel_alt > AIRBORNE_M);
+        (t.armed || airborne).then(|| {
+            drop(t);
+            format!(
+                "the vehicle is {}: the agent starts only from a vehicle disarmed on the ground",
+                self.state_words()
+            )
+        })
+    }
+
+    /// The modes the agent leaves the vehicle in while it flies a mission: a vehicle armed in one of
+    /// them, found at start after the agent stopped mid-mission, is its own, abandoned.
+    fn own_flight_mode(&self, custom: u32) -> bool {
+        match self.flavour {
+            Flavour::ArduPilot => custom == copter::GUIDED,
+            Flavour::Px4 => custom == px4::LOITER || custom == px4::TAKEOFF,
+        }
+    }
+
+    /// After a restart that found the agent had stopped mid-mission: if the vehicle is still armed
+    /// in the agent's own flight mode, nobody flies it — command `action` (RTL by default) instead
+    /// of leaving it to hover until its battery fails, and wait for it to be disarmed on the
+    /// ground. A vehicle in another mode is a pilot's, and is left alone. Returns what was done.
+    pub async fn recover_abandoned(&mut self, action: AbortAction) -> Result<Option<String>, VehicleError> {
+        let wait = Duration::from_secs_f64(self.config.ready_timeout_s);
+        let _ = self.wait_until("hear the vehicle", wait, |t| t.fix.is_some()).await;
+        let (armed, mode) = {
+            let t = self.telemetry.borrow();
+            (t.armed, t.custom_mode)
+        };
+        if !armed {
+            return Ok(None);
+        }
+        let state = self.state_words();
+        if !self.own_flight_mode(mode) {
+            tracing::warn!(
+                state = %state,
+                "the last run stopped mid-mission and the vehicle is {state}: a mode the agent did not leave it in, so somebody else flies it; not touched"
+            );
+            return Ok(Some(format!("the vehicle was {state}: left to whoever flies it")));
+        }
+        tracing::warn!(
+            %action, state = %state,
+            "the last run stopped mid-mission and left the vehicle {state}: abandoned; commanding {action}"
+        );
+        self.report(&format!("staygo: abandoned mission: {action}")).await;
+        self.in_control = true;
+        self.expected_modes = vec![mode];
+        self.abort(action).await?;
+        if action == AbortAction::Hold {
+            return Ok(Some(format!("the vehicle was {state}: commanded to hold")));
+        }
+        let altitude = self.telemetry.borrow().fix.map_or(0.0, |f| f.rel_alt);
+        let home = self.home().map(|h| (h.lat, h.lon));
+        let distance = match (self.telemetry.borrow().fix, home) {
+            (Some(f), Some((lat, lon))) => LocalFrame::new(lat, lon).to_enu(f.lat, f.lon, 0.0).norm(),
+            _ => 0.0,
+        };
+        let back = self.flight.rest_to_rest_t(distance) + self.flight.land_t(altitude);
+        self.wait_until("land the abandoned vehicle", Self::allowance(back), |t| !t.armed).await?;
+        Ok(Some(format!("the vehicle was {state}: brought down with {action}, now disarmed")))
+    }
+}
+
+/// Between two log lines saying arming is still refused for the same reason.
+const ARM_LOG_EVERY: Duration = Duration::from_secs(10);
+/// Above home by more than this, a vehicle is in the air whatever its landed state says, m.
+const AIRBORNE_M: f64 = 2.0;
+/// The longest STATUSTEXT: MAVLink's 50 characters.
+const STATUSTEXT_LEN: usize = 50;
+
+impl Vehicle for MavlinkVehicle {
+    /// The autopilot's clock (its last timestamped position): at a simulator's speed-up it runs
+    /// faster than the wall clock, and its mission times are its own.
+    fn now(&self) -> f64 {
+        self.telemetry.borrow().boot_s.unwrap_or_else(|| self.started.elapsed().as_secs_f64())
+    }
+
+    async fn arm_and_takeoff(&mut self, altitude: f64) -> Result<f64, VehicleError> {
         self.in_control = false;
+        self.target = None;
         let ready = Duration::from_secs_f64(self.config.ready_timeout_s);
         tracing::info!("waiting for a position fix and a home position");
         self.wait_until("wait for position fix and home", ready, |t| t.fix.is_some() && t.home.is_some()).await?;
         self.home = self.telemetry.borrow().home;
+        if let Some(why) = self.not_ready() {
+            return Err(VehicleError::InvalidState { step: "start the mission", why });
+        }
         let u = self.flavour.unused();
         match self.flavour {
             Flavour::ArduPilot => {
@@ -883,29 +1099,69 @@ impl Vehicle for MavlinkVehicle {
             }
         }
         self.arm().await?;
+        let armed_at = self.now();
         // ArduCopter disarms ~10 s after arming without a take-off: send it right away.
         self.in_control = true;
         let takeoff_alt = match self.flavour {
             Flavour::ArduPilot => altitude,
             Flavour::Px4 => self.home_amsl() + altitude,
         };
-        self.command_long("take off", MavCmd::MAV_CMD_NAV_TAKEOFF, [u, u, u, u, u, u, takeoff_alt as f32]).await?;
+        let climbing =
+            |t: &Telemetry| t.armed && (t.on_ground == Some(false) || t.fix.is_some_and(|f| f.rel_alt > 0.5));
+        let takeoff = MavCmd::MAV_CMD_NAV_TAKEOFF;
+        self.climbing_to = Some(altitude);
+        self.takeoff_seen.store(false, Ordering::Relaxed);
+        let (sys, comp) = self.autopilot;
+        let sent = self
+            .command_unless(
+                "take off",
+                takeoff,
+                |confirmation| {
+                    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+                        param1: u,
+                        param2: u,
+                        param3: u,
+                        param4: u,
+                        param5: u,
+                        param6: u,
+                        param7: takeoff_alt as f32,
+                        command: takeoff,
+                        target_system: sys,
+                        target_component: comp,
+                        confirmation,
+                    })
+                },
+                climbing,
+            )
+            .await;
         let climb = Self::allowance(self.flight.takeoff_t(altitude));
         let reached = altitude - self.flight.arrival_tolerance.max(0.05 * altitude);
-        self.wait_until("take off", climb, |t| t.fix.is_some_and(|f| f.rel_alt >= reached)).await?;
+        let climbed = match sent {
+            Ok(()) => self.wait_until("take off", climb, |t| t.fix.is_some_and(|f| f.rel_alt >= reached)).await,
+            Err(e) => Err(e),
+        };
+        self.climbing_to = None;
+        climbed?;
         if self.flavour == Flavour::Px4 {
             // PX4 stays in AUTO.TAKEOFF until the climb has fully settled, then holds in AUTO.LOITER.
             self.expected_modes = vec![px4::TAKEOFF, px4::LOITER];
         }
         // A new mission starts at the configured speed, whatever an aborted one left set.
         self.speed = None;
-        self.send_cruise_speed("set cruise speed").await
+        self.send_cruise_speed("set cruise speed").await?;
+        // ArduCopter's first position target leaves the take-off sub-mode of GUIDED for the
+        // waypoint one, which starts again from WPNAV_SPEED: the speed is set again then.
+        self.speed_after_first_target = self.flavour == Flavour::ArduPilot;
+        Ok(armed_at)
     }
 
     async fn goto(&mut self, target: &Waypoint) -> Result<(), VehicleError> {
         self.check()?;
         let (sys, comp) = self.autopilot;
         let (lat, lon) = ((target.lat * 1e7).round() as i32, (target.lon * 1e7).round() as i32);
+        let set_at = Instant::now();
+        // Until the new target is taken, neither it nor the old one tells an override.
+        self.target = None;
         match self.flavour {
             Flavour::ArduPilot => {
                 // No ACK for a position target: confirm it by ArduPilot's echo, resending if lost.
@@ -945,6 +1201,9 @@ impl Vehicle for MavlinkVehicle {
                         why: "position target not echoed: is the vehicle in GUIDED?".into(),
                     });
                 }
+                if std::mem::take(&mut self.speed_after_first_target) {
+                    self.send_cruise_speed("set cruise speed").await?;
+                }
             }
             Flavour::Px4 => {
                 let z = (self.home_amsl() + target.alt) as f32;
@@ -973,7 +1232,7 @@ impl Vehicle for MavlinkVehicle {
         let distance = self.telemetry.borrow().fix.map_or(0.0, |f| offset(&f, target).0);
         let deadline =
             Instant::now() + Self::allowance(self.flight.with_cruise_speed(self.speed).rest_to_rest_t(distance));
-        self.target = Some(Target { waypoint: target.clone(), deadline });
+        self.target = Some(Target { waypoint: target.clone(), set_at, deadline, arrived: false });
         Ok(())
     }
 
@@ -985,16 +1244,17 @@ impl Vehicle for MavlinkVehicle {
     }
 
     async fn wait_arrival(&mut self) -> Result<(), VehicleError> {
-        let Some(target) = self.target.clone() else { return Ok(()) };
+        let Some(target) = self.target.clone().filter(|t| !t.arrived) else { return Ok(()) };
         let tolerance = self.flight.arrival_tolerance;
         let slow = self.config.arrival_speed;
         let hold = Duration::from_secs_f64(self.config.arrival_hold_s);
         let mut since: Option<Instant> = None;
         let timeout = target.deadline.saturating_duration_since(Instant::now());
+        let waypoint = target.waypoint.clone();
         let mut within = move |t: &Telemetry| {
             let ok = t
                 .fix
-                .map(|f| (offset(&f, &target.waypoint), f.ground_speed))
+                .map(|f| (offset(&f, &waypoint), f.ground_speed))
                 .is_some_and(|((h, v), speed)| h <= tolerance && v <= tolerance.max(1.0) && speed <= slow);
             match (ok, since) {
                 (false, _) => {
@@ -1009,12 +1269,16 @@ impl Vehicle for MavlinkVehicle {
             }
         };
         self.wait_until("wait for arrival", timeout, &mut within).await?;
-        self.target = None;
+        // Held there from now on: the target stays, for [`MavlinkVehicle::sent_elsewhere`].
+        if let Some(t) = &mut self.target {
+            t.arrived = true;
+        }
         Ok(())
     }
 
-    async fn land_and_disarm(&mut self) -> Result<(), VehicleError> {
+    async fn land_and_disarm(&mut self) -> Result<f64, VehicleError> {
         let u = self.flavour.unused();
+        self.target = None;
         match self.flavour {
             Flavour::ArduPilot => self.set_mode("set LAND", copter::LAND).await?,
             Flavour::Px4 => {
@@ -1025,12 +1289,14 @@ impl Vehicle for MavlinkVehicle {
         let altitude = self.telemetry.borrow().fix.map_or(0.0, |f| f.rel_alt);
         // Both autopilots disarm by themselves once landed; disarming is checked, not commanded.
         self.in_control = false;
-        self.wait_until("land and disarm", Self::allowance(self.flight.land_t(altitude)), |t| !t.armed).await
+        self.wait_until("land and disarm", Self::allowance(self.flight.land_t(altitude)), |t| !t.armed).await?;
+        Ok(self.now())
     }
 
     async fn abort(&mut self, action: AbortAction) -> Result<(), VehicleError> {
         let was_in_control = std::mem::replace(&mut self.in_control, false);
         self.target = None;
+        self.climbing_to = None;
         let (armed, link_ok) = {
             let t = self.telemetry.borrow();
             let silent = t.last_heartbeat.map_or(f64::INFINITY, |h| h.elapsed().as_secs_f64());
@@ -1052,6 +1318,65 @@ impl Vehicle for MavlinkVehicle {
             (Flavour::Px4, AbortAction::Land) => {
                 self.command_long("land", MavCmd::MAV_CMD_NAV_LAND, [u, u, u, u, u, u, u]).await
             }
+        }
+    }
+
+    async fn control_lost(&self) -> VehicleError {
+        let mut news = self.telemetry.clone();
+        loop {
+            if let Err(e) = self.check() {
+                return e;
+            }
+            // Wake on news, or after a while anyway so that silence is noticed.
+            let _ = tokio::time::timeout(Duration::from_millis(100), news.changed()).await;
+        }
+    }
+
+    /// STATUSTEXT from the companion, severity INFO, for the ground station's message list:
+    /// rate-limited (a burst of a few, then about two a second), cut to MAVLink's 50 characters.
+    async fn report(&mut self, text: &str) {
+        if !self.reports.take() {
+            tracing::debug!(text, "ground station report dropped (rate limit)");
+            return;
+        }
+        let mut line: String = text.chars().take(STATUSTEXT_LEN).collect();
+        while line.len() > STATUSTEXT_LEN {
+            line.pop();
+        }
+        let msg = MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+            severity: MavSeverity::MAV_SEVERITY_INFO,
+            text: line.as_str().into(),
+        });
+        if let Err(e) = self.link.send(&msg).await {
+            tracing::debug!(error = %e, "ground station report not sent");
+        }
+    }
+}
+
+/// A token bucket: a burst of `capacity`, then `per_s` a second.
+#[derive(Debug)]
+struct RateLimit {
+    tokens: f64,
+    capacity: f64,
+    per_s: f64,
+    last: Instant,
+}
+
+impl RateLimit {
+    fn new(capacity: f64, per_s: f64) -> Self {
+        RateLimit { tokens: capacity, capacity, per_s, last: Instant::now() }
+    }
+
+    /// Takes a token, if there is one.
+    fn take(&mut self) -> bool {
+        let now = Instant::now();
+        self.tokens = (self.tokens + now.duration_since(self.last).as_secs_f64() * self.per_s).min(self.capacity);
+        self.last = now;
+        if self.tokens >= 1.0 {
+            self.tokens -= 1.0;
+            true
+        } else {
+            false
         }
     }
 }
