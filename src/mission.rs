@@ -205,7 +205,7 @@ where
     let report = MissionReport { mission, method: method.name().to_string(), mission_time_s, points };
     vehicle
         .report(&format!(
-            "staygo: mission {mission} done {mission_time_s:.0} s, {} stays {} goes {} returns",
+            "staygo: mission {mission} done: {mission_time_s:.0} s, S{} G{}, {} back",
             report.stays(),
             report.goes() + report.slow_goes(),
             report.returns()

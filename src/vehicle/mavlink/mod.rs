@@ -1247,25 +1247,29 @@ impl Vehicle for MavlinkVehicle {
         let Some(target) = self.target.clone().filter(|t| !t.arrived) else { return Ok(()) };
         let tolerance = self.flight.arrival_tolerance;
         let slow = self.config.arrival_speed;
-        let hold = Duration::from_secs_f64(self.config.arrival_hold_s);
-        let mut since: Option<Instant> = None;
+        // Held for `arrival_hold_s` of the vehicle's own clock: a simulator run faster than real
+        // time holds as long as a real vehicle would.
+        let hold = self.config.arrival_hold_s;
+        let mut since: Option<f64> = None;
         let timeout = target.deadline.saturating_duration_since(Instant::now());
         let waypoint = target.waypoint.clone();
+        let started = Instant::now();
         let mut within = move |t: &Telemetry| {
             let ok = t
                 .fix
                 .map(|f| (offset(&f, &waypoint), f.ground_speed))
                 .is_some_and(|((h, v), speed)| h <= tolerance && v <= tolerance.max(1.0) && speed <= slow);
+            let now = t.boot_s.unwrap_or_else(|| started.elapsed().as_secs_f64());
             match (ok, since) {
                 (false, _) => {
                     since = None;
                     false
                 }
                 (true, None) => {
-                    since = Some(Instant::now());
-                    hold.is_zero()
+                    since = Some(now);
+                    hold == 0.0
                 }
-                (true, Some(s)) => s.elapsed() >= hold,
+                (true, Some(s)) => now - s >= hold,
             }
         };
         self.wait_until("wait for arrival", timeout, &mut within).await?;

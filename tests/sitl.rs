@@ -1,0 +1,804 @@
+//! The daemon against real autopilots: ArduCopter SITL and PX4 SITL with the SIH quadrotor. These
+//! run only when environment variables point at an installed SITL, and are skipped with one line
+//! otherwise (see `sitl/README.md`):
+//!
+//! - `STAYGO_SITL_ARDUPILOT`: the `arducopter` binary (`…/build/sitl/bin/arducopter`); its default
+//!   parameters are taken from `…/Tools/autotest/default_params/copter.parm` of the same checkout,
+//!   or from `STAYGO_SITL_ARDUPILOT_DEFAULTS`.
+//! - `STAYGO_SITL_PX4`: PX4's build directory (`…/build/px4_sitl_default`, with `bin/px4`, `etc/`).
+//! - `STAYGO_SITL_SPEEDUP`: simulated seconds per real second (default 5).
+//!
+//! One simulator runs at a time (they need the machine's cores). Each test starts its own, at the
+//! demo plan's home, in a fresh directory, and kills it at the end. What the vehicle did is read
+//! from a ground-station link of the test's own (the `staygo_agent` MAVLink link, system 255),
+//! and the mission-start test uses a ground station written with pymavlink (`sitl/gcs.py`), in a
+//! venv the test makes under `target/`.
+
+use std::io::{BufRead, BufReader};
+use std::net::UdpSocket;
+use std::os::unix::process::CommandExt as _;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use mavlink::dialects::ardupilotmega::{
+    COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavState, MavType,
+};
+use serde_json::Value;
+
+use staygo_agent::vehicle::mavlink::link::{Endpoint, Link};
+
+mod common;
+
+const AGENT: &str = env!("CARGO_BIN_EXE_staygo-agent");
+/// The demo plan's home, where every simulator is started.
+const HOME: (f64, f64, f64) = (39.366, 22.928, 85.0);
+/// Real seconds processing takes in the scripts below.
+const PROCESS_S: f64 = 1.0;
+/// Real seconds the action takes.
+const ACT_S: f64 = 0.5;
+
+/// One simulator at a time.
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn repo(path: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
+}
+
+fn speedup() -> f64 {
+    std::env::var("STAYGO_SITL_SPEEDUP").ok().and_then(|s| s.parse().ok()).unwrap_or(5.0)
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Flavour {
+    ArduPilot,
+    Px4,
+}
+
+/// Where an installed SITL is, or `None` (and the one line saying the test is skipped).
+fn installed(flavour: Flavour, test: &str) -> Option<PathBuf> {
+    let var = match flavour {
+        Flavour::ArduPilot => "STAYGO_SITL_ARDUPILOT",
+        Flavour::Px4 => "STAYGO_SITL_PX4",
+    };
+    match std::env::var_os(var).map(PathBuf::from) {
+        Some(path) if path.exists() => Some(path),
+        _ => {
+            println!("skipped {test}: set {var} to an installed SITL (sitl/README.md)");
+            None
+        }
+    }
+}
+
+/// A free UDP port on 127.0.0.1.
+fn free_port() -> u16 {
+    UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// A running simulator, stopped (its whole process group) when dropped.
+struct Sitl {
+    child: Child,
+    _dir: tempfile::TempDir,
+    /// Where the autopilot sends the companion's link (UDP).
+    agent_port: u16,
+    /// How a ground station reaches it.
+    gcs: String,
+}
+
+impl Sitl {
+    /// The simulator's last lines of output, for a failure's message.
+    fn tail(&self) -> String {
+        let text = std::fs::read_to_string(self._dir.path().join("sitl.log")).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        format!("\n--- simulator, last lines ---\n{}", lines[lines.len().saturating_sub(30)..].join("\n"))
+    }
+}
+
+impl Drop for Sitl {
+    fn drop(&mut self) {
+        let group = self.child.id() as i32;
+        // SAFETY: signals to the simulator's own process group, made at spawn.
+        unsafe {
+            libc::killpg(group, libc::SIGTERM);
+        }
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while self.child.try_wait().ok().flatten().is_none() && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        unsafe {
+            libc::killpg(group, libc::SIGKILL);
+        }
+        let _ = self.child.wait();
+    }
+}
+
+/// Starts the simulator at the demo's home; the companion link goes to UDP `agent_port`.
+fn start_sitl(flavour: Flavour, path: &Path, agent_port: u16) -> Sitl {
+    let dir = tempfile::tempdir().unwrap();
+    let s = speedup();
+    let log = std::fs::File::create(dir.path().join("sitl.log")).unwrap();
+    let (mut cmd, gcs) = match flavour {
+        Flavour::ArduPilot => {
+            let defaults = std::env::var_os("STAYGO_SITL_ARDUPILOT_DEFAULTS").map(PathBuf::from).unwrap_or_else(|| {
+                path.ancestors().nth(4).unwrap_or(path).join("Tools/autotest/default_params/copter.parm")
+            });
+            let gcs_port = free_port();
+            let mut cmd = Command::new(path);
+            cmd.args(["--model", "quad", "--speedup", &s.to_string(), "-I", "0", "--sysid", "1"])
+                .arg("--home")
+                .arg(format!("{},{},{},0", HOME.0, HOME.1, HOME.2))
+                .arg("--defaults")
+                .arg(&defaults)
+                .args(["--serial0", "tcp:0"])
+                .arg("--serial1")
+                .arg(format!("udpclient:127.0.0.1:{agent_port}"))
+                .arg("--serial2")
+                .arg(format!("udpclient:127.0.0.1:{gcs_port}"));
+            (cmd, format!("udpin:127.0.0.1:{gcs_port}"))
+        }
+        Flavour::Px4 => {
+            let mut cmd = Command::new(path.join("bin/px4"));
+            cmd.args(["-d", "-i", "0", "-w"])
+                .arg(dir.path())
+                .arg(path.join("etc"))
+                .env("PX4_SYS_AUTOSTART", "10040")
+                .env("PX4_SIMULATOR", "sihsim")
+                .env("PX4_SIM_MODEL", "sihsim_quadx")
+                .env("PX4_SIM_SPEED_FACTOR", s.to_string())
+                .env("PX4_HOME_LAT", HOME.0.to_string())
+                .env("PX4_HOME_LON", HOME.1.to_string())
+                .env("PX4_HOME_ALT", HOME.2.to_string())
+                .env("PX4_PARAM_SDLOG_MODE", "-1");
+            assert_eq!(agent_port, 14540, "PX4 instance 0 sends its onboard link to 14540");
+            (cmd, "udpout:127.0.0.1:18570".to_string())
+        }
+    };
+    cmd.current_dir(dir.path()).stdin(Stdio::null()).stdout(log.try_clone().unwrap()).stderr(log).process_group(0);
+    let child = cmd.spawn().unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    Sitl { child, _dir: dir, agent_port, gcs }
+}
+
+/// What the test's own ground-station link saw of the vehicle.
+#[derive(Debug, Clone, Copy, Default)]
+struct Sample {
+    /// Vehicle time, s.
+    t: f64,
+    ground_speed: f64,
+    rel_alt: f64,
+    armed: bool,
+}
+
+/// A ground-station link of the test's: sends a GCS heartbeat, records the vehicle's positions
+/// and state, and can send commands as the operator would.
+struct Gcs {
+    runtime: tokio::runtime::Runtime,
+    link: Arc<Link>,
+    samples: Arc<Mutex<Vec<Sample>>>,
+    stop: Arc<AtomicBool>,
+}
+
+impl Gcs {
+    fn open(sitl: &Sitl) -> Gcs {
+        let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+        let endpoint = Endpoint::parse(&sitl.gcs).unwrap();
+        let link = Arc::new(runtime.block_on(Link::open(&endpoint, 255, 190, None)).unwrap());
+        let samples = Arc::new(Mutex::new(Vec::new()));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (l, s, st) = (link.clone(), samples.clone(), stop.clone());
+        runtime.spawn(async move {
+            let mut messages = l.subscribe();
+            let (mut armed, mut last) = (false, Instant::now() - Duration::from_secs(5));
+            while !st.load(Ordering::Relaxed) {
+                if last.elapsed() > Duration::from_secs(1) {
+                    last = Instant::now();
+                    let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                        custom_mode: 0,
+                        mavtype: MavType::MAV_TYPE_GCS,
+                        autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+                        base_mode: MavModeFlag::empty(),
+                        system_status: MavState::MAV_STATE_ACTIVE,
+                        mavlink_version: 3,
+                    });
+                    let _ = l.send(&hb).await;
+                    // ArduPilot streams to a link only what it is asked for.
+                    let interval = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+                        command: MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+                        param1: 33.0,
+                        param2: 100_000.0,
+                        target_system: 1,
+                        target_component: 1,
+                        ..Default::default()
+                    });
+                    let _ = l.send(&interval).await;
+                }
+                let Ok(Ok((header, msg))) = tokio::time::timeout(Duration::from_millis(200), messages.recv()).await
+                else {
+                    continue;
+                };
+                if header.system_id != 1 || header.component_id != 1 {
+                    continue;
+                }
+                match msg {
+                    MavMessage::HEARTBEAT(hb) => {
+                        armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+                    }
+                    MavMessage::GLOBAL_POSITION_INT(p) if p.lat != 0 => s.lock().unwrap().push(Sample {
+                        t: f64::from(p.time_boot_ms) / 1000.0,
+                        ground_speed: f64::from(p.vx).hypot(f64::from(p.vy)) / 100.0,
+                        rel_alt: f64::from(p.relative_alt) / 1000.0,
+                        armed,
+                    }),
+                    _ => {}
+                }
+            }
+        });
+        Gcs { runtime, link, samples, stop }
+    }
+
+    fn samples(&self) -> Vec<Sample> {
+        self.samples.lock().unwrap().clone()
+    }
+
+    fn last(&self) -> Sample {
+        self.samples().last().copied().unwrap_or_default()
+    }
+
+    /// Waits (bounded) until `until` holds for the last sample.
+    fn wait_for(&self, limit: Duration, what: &str, until: impl Fn(&Sample) -> bool) {
+        let deadline = Instant::now() + limit;
+        while !until(&self.last()) {
+            assert!(Instant::now() < deadline, "{what}: not within {limit:?} (last: {:?})", self.last());
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    /// Sends a command to the autopilot as the ground station's operator would.
+    fn command(&self, command: MavCmd, p: [f32; 7]) {
+        let msg = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            command,
+            param1: p[0],
+            param2: p[1],
+            param3: p[2],
+            param4: p[3],
+            param5: p[4],
+            param6: p[5],
+            param7: p[6],
+            target_system: 1,
+            target_component: 1,
+            confirmation: 0,
+        });
+        let link = self.link.clone();
+        self.runtime.block_on(async move {
+            for _ in 0..3 {
+                let _ = link.send(&msg).await;
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        });
+    }
+}
+
+impl Drop for Gcs {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
+}
+
+/// A test's files: the payload scripts, the config, the plan, the state directory.
+struct Setup {
+    dir: tempfile::TempDir,
+    config: PathBuf,
+    plan: PathBuf,
+}
+
+impl Setup {
+    /// `process` runs for PROCESS_S real seconds (touching `started` first and `finished` last)
+    /// and reports an event at r2c2 only; the action touches `acted`. The plan's timing says the
+    /// same in the vehicle's time, so the flight model predicts the mission.
+    fn new(connect: &str, extra: &str) -> Setup {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let process = d.join("process.sh");
+        std::fs::write(
+            &process,
+            format!(
+                "#!/bin/sh\ntouch {started}/started-$STAYGO_POINT\nsleep {PROCESS_S}\ntouch {started}/finished-$STAYGO_POINT\n\
+                 if [ \"$STAYGO_POINT\" = r2c2 ]; then echo '{{\"event\": true}}'; else echo '{{\"event\": false}}'; fi\n",
+                started = d.display()
+            ),
+        )
+        .unwrap();
+        std::fs::set_permissions(&process, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+        let config = d.join("staygo.toml");
+        std::fs::write(
+            &config,
+            format!(
+                "[mavlink]\nconnect = \"{connect}\"\ncommand_timeout_s = 1.0\n{extra}\n[log]\nformat = \"json\"\n\
+                 [payload]\nprocess = \"{}\"\nact = \"sleep {ACT_S}; touch {}/acted-$STAYGO_POINT\"\noutput_dir = \"{}\"\n",
+                process.display(),
+                d.display(),
+                d.join("data").display()
+            ),
+        )
+        .unwrap();
+        let mut plan: Value =
+            serde_json::from_str(&std::fs::read_to_string(repo("examples/demo3x3.json")).unwrap()).unwrap();
+        let s = speedup();
+        plan["timing"] = serde_json::json!({"senseT": 0.0, "procT": PROCESS_S * s, "actT": ACT_S * s});
+        let plan_path = d.join("plan.json");
+        std::fs::write(&plan_path, plan.to_string()).unwrap();
+        Setup { dir, config, plan: plan_path }
+    }
+
+    fn args(&self, method: &str, missions: u32, more: &[&str]) -> Vec<String> {
+        let mut args: Vec<String> = [
+            "--mission",
+            self.plan.to_str().unwrap(),
+            "--autopilot",
+            "mavlink",
+            "--config",
+            self.config.to_str().unwrap(),
+            "--state-dir",
+            self.dir.path().join("state").to_str().unwrap(),
+            "--method",
+            method,
+            "--missions",
+            &missions.to_string(),
+            "--summary",
+            "json",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        args.extend(more.iter().map(|s| s.to_string()));
+        args
+    }
+
+    fn file(&self, name: &str) -> PathBuf {
+        self.dir.path().join(name)
+    }
+
+    fn mission_log(&self, method: &str) -> Vec<Value> {
+        let folder = common::plan_folder(&self.dir.path().join("state")).unwrap();
+        let text = std::fs::read_to_string(folder.join(format!("{method}.missions.jsonl"))).unwrap_or_default();
+        text.lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+    }
+}
+
+/// Runs the agent to the end (killed after `limit`), its stderr to a file.
+fn run_agent(args: &[String], log: &Path, limit: Duration) -> Output {
+    let mut child = spawn_agent(args, log);
+    let deadline = Instant::now() + limit;
+    while child.try_wait().unwrap().is_none() {
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("agent did not finish within {limit:?}: {}", std::fs::read_to_string(log).unwrap_or_default());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let out = child.wait_with_output().unwrap();
+    common::json_log_lines(&std::fs::read_to_string(log).unwrap());
+    out
+}
+
+fn spawn_agent(args: &[String], log: &Path) -> Child {
+    Command::new(AGENT).args(args).stdout(Stdio::piped()).stderr(std::fs::File::create(log).unwrap()).spawn().unwrap()
+}
+
+fn summaries(out: &Output, log: &Path) -> Vec<Value> {
+    assert!(out.status.success(), "agent failed: {}", std::fs::read_to_string(log).unwrap_or_default());
+    String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+}
+
+fn agent_connect(sitl: &Sitl) -> String {
+    format!("udpin:127.0.0.1:{}", sitl.agent_port)
+}
+
+fn agent_port(flavour: Flavour) -> u16 {
+    match flavour {
+        Flavour::ArduPilot => free_port(),
+        Flavour::Px4 => 14540,
+    }
+}
+
+/// The flight model's prediction of a mission flown with `decisions` and `events`, at the plan's
+/// timing and the speed the vehicle flew.
+fn predicted_time(plan: &Path, cruise: f64, m: &Value) -> f64 {
+    use staygo_agent::decision::Decision;
+    let route = staygo_agent::plan::load(plan).unwrap().route(None).unwrap();
+    let flight = staygo_agent::flight::FlightModel { cruise_speed: cruise, ..Default::default() };
+    let decisions: Vec<Decision> = m["decisions"]
+        .as_str()
+        .unwrap()
+        .chars()
+        .map(|c| if c == 'S' { Decision::Stay } else { Decision::Go })
+        .collect();
+    // The scripts report one event, at r2c2 (the fifth point).
+    let events: Vec<bool> = (0..decisions.len()).map(|i| i == 4).collect();
+    staygo_agent::time_model::mission_time(&route, &flight, &decisions, &events)
+}
+
+/// Two missions of the demo plan, learning between them; the speed flown is the cruise speed.
+fn two_missions_at_the_cruise_speed(flavour: Flavour, test: &str) {
+    let Some(path) = installed(flavour, test) else { return };
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let sitl = start_sitl(flavour, &path, agent_port(flavour));
+    let gcs = Gcs::open(&sitl);
+    let setup = Setup::new(&agent_connect(&sitl), "");
+    let log = setup.file("agent.log");
+    let out = run_agent(&setup.args("2bit", 2, &[]), &log, Duration::from_secs(600));
+    let m = summaries(&out, &log);
+    assert_eq!(m.len(), 2);
+    assert_eq!(m[0]["decisions"], "SSSSSSSSS");
+    assert_eq!(m[1]["decisions"], "GGGGSGGGG", "learned between the missions");
+    let flying: Vec<Sample> = gcs.samples().into_iter().filter(|s| s.armed && s.rel_alt > 15.0).collect();
+    let fastest = flying.iter().map(|s| s.ground_speed).fold(0.0, f64::max);
+    println!("{test}: fastest ground speed flown {fastest:.2} m/s (cruise_speed 4)");
+    assert!((3.6..=4.6).contains(&fastest), "flew at {fastest:.2} m/s, not the cruise speed 4");
+    for mission in &m {
+        let measured = mission["mission_time_s"].as_f64().unwrap();
+        let model = predicted_time(&setup.plan, 4.0, mission);
+        println!(
+            "{test}: mission {} ({}) measured {measured:.1} s of vehicle time, flight model {model:.1} s at 4 m/s: {:+.0} %",
+            mission["mission"],
+            mission["decisions"],
+            100.0 * (measured / model - 1.0)
+        );
+        assert!(measured > 0.8 * model && measured < 2.5 * model, "{measured} s against {model} s");
+    }
+}
+
+#[test]
+fn ardupilot_two_missions_at_the_cruise_speed() {
+    two_missions_at_the_cruise_speed(Flavour::ArduPilot, "ardupilot_two_missions_at_the_cruise_speed");
+}
+
+#[test]
+fn px4_two_missions_at_the_cruise_speed() {
+    two_missions_at_the_cruise_speed(Flavour::Px4, "px4_two_missions_at_the_cruise_speed");
+}
+
+/// The pilot takes over while the agent waits for processing (a stay): the agent notices within a
+/// second or two, kills processing, never runs the action, sends nothing more.
+fn pilot_takeover_during_a_stay(flavour: Flavour, test: &str) {
+    let Some(path) = installed(flavour, test) else { return };
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let sitl = start_sitl(flavour, &path, agent_port(flavour));
+    let gcs = Gcs::open(&sitl);
+    // Processing long enough to be interrupted.
+    let setup = Setup::new(&agent_connect(&sitl), "");
+    let script =
+        std::fs::read_to_string(setup.file("process.sh")).unwrap().replace(&format!("sleep {PROCESS_S}"), "sleep 6");
+    std::fs::write(setup.file("process.sh"), script).unwrap();
+    let log = setup.file("agent.log");
+    let mut agent = spawn_agent(&setup.args("stay", 1, &[]), &log);
+    let started = setup.file("started-r1c2");
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !started.exists() {
+        assert!(
+            Instant::now() < deadline,
+            "never stayed at r1c2: {}",
+            std::fs::read_to_string(&log).unwrap_or_default()
+        );
+        assert!(
+            agent.try_wait().unwrap().is_none(),
+            "{}{}",
+            std::fs::read_to_string(&log).unwrap_or_default(),
+            sitl.tail()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let (name, mode) = match flavour {
+        // The pilot switches to LOITER (ArduCopter mode 5) and lands from there.
+        Flavour::ArduPilot => ("LOITER", [1.0, 5.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+        // PX4: AUTO.LAND (main 4, sub 6).
+        Flavour::Px4 => ("AUTO.LAND", [1.0, 4.0, 6.0, 0.0, 0.0, 0.0, 0.0]),
+    };
+    let took_over = Instant::now();
+    gcs.command(MavCmd::MAV_CMD_DO_SET_MODE, mode);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while agent.try_wait().unwrap().is_none() {
+        assert!(Instant::now() < deadline, "the agent went on after the takeover");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let noticed = took_over.elapsed();
+    let err = std::fs::read_to_string(&log).unwrap();
+    common::json_log_lines(&err);
+    println!("{test}: takeover to {name} during a stay noticed after {:.2} s (real)", noticed.as_secs_f64());
+    assert!(err.contains("control taken away"), "{err}");
+    assert!(noticed < Duration::from_secs(3), "noticed after {noticed:?}");
+    std::thread::sleep(Duration::from_secs(7));
+    assert!(!setup.file("finished-r1c2").exists(), "processing ran on after the takeover");
+    assert!(!setup.file("acted-r1c2").exists(), "the action ran after the takeover");
+    let log = setup.mission_log("stay");
+    assert!(log[0]["reason"].as_str().unwrap().contains("control taken away"), "{}", log[0]);
+    if flavour == Flavour::ArduPilot {
+        // The pilot lands it: still theirs, the agent does not interfere.
+        gcs.command(MavCmd::MAV_CMD_DO_SET_MODE, [1.0, 9.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    }
+    gcs.wait_for(Duration::from_secs(120), "landed and disarmed", |s| !s.armed);
+}
+
+#[test]
+fn ardupilot_pilot_takeover_during_a_stay() {
+    pilot_takeover_during_a_stay(Flavour::ArduPilot, "ardupilot_pilot_takeover_during_a_stay");
+}
+
+#[test]
+fn px4_pilot_takeover_during_a_stay() {
+    pilot_takeover_during_a_stay(Flavour::Px4, "px4_pilot_takeover_during_a_stay");
+}
+
+/// Waits until the agent has flown on from its second point (a leg is under way).
+fn wait_mid_leg(setup: &Setup, agent: &mut Child, log: &Path) {
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !setup.file("started-r1c2").exists() {
+        assert!(Instant::now() < deadline, "never reached r1c2");
+        assert!(agent.try_wait().unwrap().is_none(), "{}", std::fs::read_to_string(log).unwrap_or_default());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // The go at r1c2 leaves at once: half a second later it is mid-leg.
+    std::thread::sleep(Duration::from_millis(500));
+}
+
+/// SIGTERM mid-leg: the agent commands RTL, logs the abort and exits 0; the vehicle comes home,
+/// lands and disarms.
+fn sigterm_mid_leg_returns_to_launch(flavour: Flavour, test: &str) {
+    let Some(path) = installed(flavour, test) else { return };
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let sitl = start_sitl(flavour, &path, agent_port(flavour));
+    let gcs = Gcs::open(&sitl);
+    let setup = Setup::new(&agent_connect(&sitl), "");
+    let log = setup.file("agent.log");
+    let mut agent = spawn_agent(&setup.args("go", 1, &[]), &log);
+    wait_mid_leg(&setup, &mut agent, &log);
+    assert!(gcs.last().ground_speed > 1.0, "not mid-leg: {:?}", gcs.last());
+    // SAFETY: a signal to our own child.
+    unsafe {
+        libc::kill(agent.id() as i32, libc::SIGTERM);
+    }
+    let status = agent.wait().unwrap();
+    let err = std::fs::read_to_string(&log).unwrap();
+    assert!(status.success(), "{err}");
+    assert!(err.contains("abort: commanding the vehicle"), "{err}");
+    assert_eq!(setup.mission_log("go")[0]["outcome"], "aborted");
+    let t0 = gcs.last().t;
+    gcs.wait_for(Duration::from_secs(180), "home, landed and disarmed", |s| !s.armed);
+    println!("{test}: RTL from mid-leg to disarmed on the ground in {:.0} s of vehicle time", gcs.last().t - t0);
+    assert!(gcs.last().rel_alt < 1.0);
+}
+
+#[test]
+fn ardupilot_sigterm_mid_leg_returns_to_launch() {
+    sigterm_mid_leg_returns_to_launch(Flavour::ArduPilot, "ardupilot_sigterm_mid_leg_returns_to_launch");
+}
+
+#[test]
+fn px4_sigterm_mid_leg_returns_to_launch() {
+    sigterm_mid_leg_returns_to_launch(Flavour::Px4, "px4_sigterm_mid_leg_returns_to_launch");
+}
+
+/// `kill -9` mid-leg leaves the vehicle hovering with nobody flying it; the restarted agent finds
+/// the interrupted mission, brings the vehicle home and does not fly again by itself.
+fn kill_9_mid_leg_then_restart(flavour: Flavour, test: &str) {
+    let Some(path) = installed(flavour, test) else { return };
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let sitl = start_sitl(flavour, &path, agent_port(flavour));
+    let gcs = Gcs::open(&sitl);
+    let setup = Setup::new(&agent_connect(&sitl), "");
+    let log = setup.file("agent.log");
+    let mut agent = spawn_agent(&setup.args("go", 1, &[]), &log);
+    wait_mid_leg(&setup, &mut agent, &log);
+    agent.kill().unwrap();
+    agent.wait().unwrap();
+    std::thread::sleep(Duration::from_secs(2));
+    assert!(gcs.last().armed && gcs.last().rel_alt > 10.0, "not left in the air: {:?}", gcs.last());
+    let restart_log = setup.file("restart.log");
+    let out = run_agent(&setup.args("go", 1, &[]), &restart_log, Duration::from_secs(300));
+    let err = std::fs::read_to_string(&restart_log).unwrap();
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("abandoned; commanding rtl"), "{err}");
+    assert!(err.contains("not starting a new mission by itself"), "{err}");
+    assert!(!gcs.last().armed, "still armed after the restart: {:?}", gcs.last());
+    assert_eq!(setup.mission_log("go")[0]["outcome"], "interrupted");
+    println!("{test}: restart found the abandoned vehicle, brought it home with RTL, disarmed");
+}
+
+#[test]
+fn ardupilot_kill_9_mid_leg_then_restart() {
+    kill_9_mid_leg_then_restart(Flavour::ArduPilot, "ardupilot_kill_9_mid_leg_then_restart");
+}
+
+#[test]
+fn px4_kill_9_mid_leg_then_restart() {
+    kill_9_mid_leg_then_restart(Flavour::Px4, "px4_kill_9_mid_leg_then_restart");
+}
+
+/// The venv with pymavlink from PyPI, made once under `target/`.
+fn pymavlink_python() -> PathBuf {
+    let venv = repo("target/sitl-venv");
+    let python = venv.join("bin/python");
+    if !python.exists() {
+        let made = Command::new("python3").args(["-m", "venv"]).arg(&venv).status().unwrap();
+        assert!(made.success(), "python3 -m venv failed");
+        let pip = Command::new(venv.join("bin/pip")).args(["install", "--quiet", "pymavlink"]).status().unwrap();
+        assert!(pip.success(), "pip install pymavlink failed");
+    }
+    python
+}
+
+/// A real ground station (pymavlink, not our MAVLink code) presses start; the agent flies and the
+/// ground station sees its STATUSTEXTs. On ArduPilot every link is signed: the ground station gives
+/// the autopilot the key, and the agent and the ground station sign with it.
+fn ground_station_starts_the_mission(flavour: Flavour, test: &str) {
+    let Some(path) = installed(flavour, test) else { return };
+    let python = pymavlink_python();
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let sitl = start_sitl(flavour, &path, agent_port(flavour));
+    let signed = flavour == Flavour::ArduPilot;
+    let key_hex = "5a".repeat(32);
+    let setup = Setup::new(&agent_connect(&sitl), "start = \"mission-start\"");
+    let mut gcs_args = vec!["--connect".to_string(), sitl.gcs.clone(), "--timeout".into(), "400".into()];
+    if signed {
+        let key = setup.file("mavlink.key");
+        std::fs::write(&key, &key_hex).unwrap();
+        std::fs::set_permissions(&key, std::os::unix::fs::PermissionsExt::from_mode(0o600)).unwrap();
+        let text = std::fs::read_to_string(&setup.config).unwrap();
+        let text = text.replace("[mavlink]\n", &format!("[mavlink]\nsigning_key = \"{}\"\n", key.display()));
+        std::fs::write(&setup.config, text).unwrap();
+        gcs_args.extend(["--key".to_string(), key_hex.clone(), "--setup-signing".to_string()]);
+    }
+    let mut gcs = Command::new(&python)
+        .arg(repo("sitl/gcs.py"))
+        .args(&gcs_args)
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(setup.file("gcs.err")).unwrap())
+        .spawn()
+        .unwrap();
+    let stdout = gcs.stdout.take().unwrap();
+    let lines = Arc::new(Mutex::new(Vec::<Value>::new()));
+    let sink = lines.clone();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if let Ok(v) = serde_json::from_str(&line) {
+                sink.lock().unwrap().push(v);
+            }
+        }
+    });
+    if signed {
+        // The autopilot has the key before the agent connects: from then on, only signed traffic.
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while !lines.lock().unwrap().iter().any(|l| l["event"] == "signing") {
+            assert!(Instant::now() < deadline, "the ground station never set up signing");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+    let log = setup.file("agent.log");
+    let out = run_agent(&setup.args("go", 1, &[]), &log, Duration::from_secs(400));
+    let m = summaries(&out, &log);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while gcs.try_wait().unwrap().is_none() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = gcs.kill();
+    let seen = lines.lock().unwrap().clone();
+    let texts: Vec<&str> = seen.iter().filter(|l| l["event"] == "text").filter_map(|l| l["text"].as_str()).collect();
+    println!("{test}: the ground station saw {texts:?}");
+    assert_eq!(m[0]["returns"], 1);
+    assert!(
+        seen.iter().any(|l| l["event"] == "mission start ack" && l["result"] == 0 && l["component"] == 191),
+        "the agent did not accept the start: {seen:?}"
+    );
+    assert!(texts.contains(&"staygo: mission 1 start (go)"), "{texts:?}");
+    assert!(texts.contains(&"staygo: r1c1 GO"), "{texts:?}");
+    assert!(texts.contains(&"staygo: r2c2 event: flying back"), "{texts:?}");
+    assert!(texts.iter().any(|t| t.starts_with("staygo: mission 1 done")), "{texts:?}");
+}
+
+#[test]
+fn ardupilot_ground_station_starts_the_mission_signed() {
+    ground_station_starts_the_mission(Flavour::ArduPilot, "ardupilot_ground_station_starts_the_mission_signed");
+}
+
+#[test]
+fn px4_ground_station_starts_the_mission() {
+    ground_station_starts_the_mission(Flavour::Px4, "px4_ground_station_starts_the_mission");
+}
+
+/// A loopback proxy that drops a fraction of the datagrams each way, between an autopilot that
+/// sends to `listen` and an agent listening on `agent`.
+struct LossyProxy {
+    stop: Arc<AtomicBool>,
+    threads: Vec<std::thread::JoinHandle<(u64, u64)>>,
+}
+
+impl LossyProxy {
+    fn start(listen: u16, agent: u16, loss: f64) -> LossyProxy {
+        use rand::{RngExt, SeedableRng};
+        let vehicle_side = UdpSocket::bind(("127.0.0.1", listen)).unwrap();
+        let agent_side = UdpSocket::bind("127.0.0.1:0").unwrap();
+        for s in [&vehicle_side, &agent_side] {
+            s.set_read_timeout(Some(Duration::from_millis(100))).unwrap();
+        }
+        let vehicle_addr: Arc<Mutex<Option<std::net::SocketAddr>>> = Arc::new(Mutex::new(None));
+        let stop = Arc::new(AtomicBool::new(false));
+        let mut threads = Vec::new();
+        for direction in 0..2 {
+            let (from, to) = if direction == 0 {
+                (vehicle_side.try_clone().unwrap(), agent_side.try_clone().unwrap())
+            } else {
+                (agent_side.try_clone().unwrap(), vehicle_side.try_clone().unwrap())
+            };
+            let (vehicle_addr, stop) = (vehicle_addr.clone(), stop.clone());
+            threads.push(std::thread::spawn(move || {
+                let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(20 + direction);
+                let (mut passed, mut dropped) = (0u64, 0u64);
+                let mut buf = [0u8; 2048];
+                while !stop.load(Ordering::Relaxed) {
+                    let Ok((n, src)) = from.recv_from(&mut buf) else { continue };
+                    if direction == 0 {
+                        *vehicle_addr.lock().unwrap() = Some(src);
+                    }
+                    if rng.random::<f64>() < loss {
+                        dropped += 1;
+                        continue;
+                    }
+                    passed += 1;
+                    let dest = if direction == 0 {
+                        Some(std::net::SocketAddr::from(([127, 0, 0, 1], agent)))
+                    } else {
+                        *vehicle_addr.lock().unwrap()
+                    };
+                    if let Some(dest) = dest {
+                        let _ = to.send_to(&buf[..n], dest);
+                    }
+                }
+                (passed, dropped)
+            }));
+        }
+        LossyProxy { stop, threads }
+    }
+
+    /// Stops it; the datagrams passed and dropped, each way.
+    fn stop(self) -> Vec<(u64, u64)> {
+        self.stop.store(true, Ordering::Relaxed);
+        self.threads.into_iter().map(|t| t.join().unwrap()).collect()
+    }
+}
+
+/// 20 % of the datagrams lost each way: resends carry the mission through (a lost take-off ACK
+/// included, whose resend ArduCopter answers FAILED).
+fn lossy_link_still_flies(flavour: Flavour, test: &str) {
+    let Some(path) = installed(flavour, test) else { return };
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let listen = agent_port(flavour);
+    let agent = free_port();
+    let proxy = LossyProxy::start(listen, agent, 0.2);
+    let sitl = start_sitl(flavour, &path, listen);
+    let setup = Setup::new(&format!("udpin:127.0.0.1:{agent}"), "command_retries = 10\nheartbeat_timeout_s = 5");
+    let log = setup.file("agent.log");
+    let out = run_agent(&setup.args("go", 1, &[]), &log, Duration::from_secs(600));
+    let m = summaries(&out, &log);
+    drop(sitl);
+    let counts = proxy.stop();
+    println!(
+        "{test}: mission flown through 20 % loss: {} s; datagrams (passed, dropped) each way: {counts:?}",
+        m[0]["mission_time_s"]
+    );
+    assert_eq!(m[0]["returns"], 1);
+    for (passed, dropped) in counts {
+        let loss = dropped as f64 / (passed + dropped) as f64;
+        assert!((0.15..0.25).contains(&loss), "the proxy dropped {loss:.2}");
+    }
+}
+
+#[test]
+fn ardupilot_lossy_link_still_flies() {
+    lossy_link_still_flies(Flavour::ArduPilot, "ardupilot_lossy_link_still_flies");
+}
+
+#[test]
+fn px4_lossy_link_still_flies() {
+    lossy_link_still_flies(Flavour::Px4, "px4_lossy_link_still_flies");
+}
