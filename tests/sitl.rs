@@ -24,7 +24,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::ardupilotmega::{
-    COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavState, MavType,
+    COMMAND_INT_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavFrame, MavMessage, MavModeFlag,
+    MavState, MavType,
 };
 use serde_json::Value;
 
@@ -254,6 +255,33 @@ impl Gcs {
         }
     }
 
+    /// [`Gcs::command`] as COMMAND_INT with no position (x, y, z unset), as QGroundControl sends
+    /// a reposition.
+    fn command_int(&self, command: MavCmd, p: [f32; 4]) {
+        let msg = MavMessage::COMMAND_INT(COMMAND_INT_DATA {
+            command,
+            param1: p[0],
+            param2: p[1],
+            param3: p[2],
+            param4: p[3],
+            x: i32::MAX,
+            y: i32::MAX,
+            z: f32::NAN,
+            frame: MavFrame::MAV_FRAME_GLOBAL,
+            target_system: 1,
+            target_component: 1,
+            current: 0,
+            autocontinue: 0,
+        });
+        let link = self.link.clone();
+        self.runtime.block_on(async move {
+            for _ in 0..3 {
+                let _ = link.send(&msg).await;
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        });
+    }
+
     /// Sends a command to the autopilot as the ground station's operator would.
     fn command(&self, command: MavCmd, p: [f32; 7]) {
         let msg = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
@@ -428,10 +456,21 @@ fn two_missions_at_the_cruise_speed(flavour: Flavour, test: &str) {
     let setup = Setup::new(&agent_connect(&sitl), "");
     let log = setup.file("agent.log");
     let out = run_agent(&setup.args("2bit", 2, &[]), &log, Duration::from_secs(600));
+    assert!(out.status.success(), "agent failed: {}{}", std::fs::read_to_string(&log).unwrap_or_default(), sitl.tail());
     let m = summaries(&out, &log);
     assert_eq!(m.len(), 2);
     assert_eq!(m[0]["decisions"], "SSSSSSSSS");
     assert_eq!(m[1]["decisions"], "GGGGSGGGG", "learned between the missions");
+    let err = std::fs::read_to_string(&log).unwrap();
+    for refusal in err.lines().filter(|l| l.contains("arming refused")) {
+        let line: Value = serde_json::from_str(refusal).unwrap();
+        let reason = line["fields"]["reason"].as_str().unwrap_or("");
+        println!("{test}: arming refused: {reason}");
+        assert!(!reason.contains("Arming motors"), "an INFO text given as the reason: {reason}");
+        if flavour == Flavour::ArduPilot {
+            assert!(reason.contains("(Arm: ") || reason.contains("(PreArm: "), "ArduCopter's own reason: {reason}");
+        }
+    }
     let flying: Vec<Sample> = gcs.samples().into_iter().filter(|s| s.armed && s.rel_alt > 15.0).collect();
     let fastest = flying.iter().map(|s| s.ground_speed).fold(0.0, f64::max);
     println!("{test}: fastest ground speed flown {fastest:.2} m/s (cruise_speed 4)");
@@ -615,6 +654,41 @@ fn px4_kill_9_mid_leg_then_restart() {
     kill_9_mid_leg_then_restart(Flavour::Px4, "px4_kill_9_mid_leg_then_restart");
 }
 
+/// QGroundControl's Hold (pause) on PX4 is a reposition to where the vehicle is, sent from the
+/// ground station, in the AUTO.LOITER the agent's own repositions use: the agent notices it by the
+/// autopilot's target and stops commanding.
+#[test]
+fn px4_a_ground_station_hold_mid_leg_is_noticed() {
+    let test = "px4_a_ground_station_hold_mid_leg_is_noticed";
+    let Some(path) = installed(Flavour::Px4, test) else { return };
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let sitl = start_sitl(Flavour::Px4, &path, agent_port(Flavour::Px4));
+    let gcs = Gcs::open(&sitl);
+    let setup = Setup::new(&agent_connect(&sitl), "");
+    let log = setup.file("agent.log");
+    let mut agent = spawn_agent(&setup.args("go", 1, &[]), &log);
+    wait_mid_leg(&setup, &mut agent, &log);
+    let held = Instant::now();
+    // MAV_CMD_DO_REPOSITION: default speed, change mode, lat/lon/alt NaN: hold where you are.
+    let nan = f32::NAN;
+    gcs.command_int(MavCmd::MAV_CMD_DO_REPOSITION, [-1.0, 1.0, 0.0, nan]);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while agent.try_wait().unwrap().is_none() {
+        assert!(Instant::now() < deadline, "the agent flew on after the Hold{}", sitl.tail());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let noticed = held.elapsed();
+    let err = std::fs::read_to_string(&log).unwrap();
+    println!("{test}: Hold noticed after {:.2} s (real)", noticed.as_secs_f64());
+    assert!(err.contains("the vehicle was sent elsewhere by someone else"), "{err}");
+    assert!(noticed < Duration::from_secs(5));
+    // Held where it was, not flown on by the agent.
+    std::thread::sleep(Duration::from_secs(2));
+    assert!(gcs.last().ground_speed < 1.0, "still flying: {:?}", gcs.last());
+    gcs.command(MavCmd::MAV_CMD_NAV_LAND, [nan; 7]);
+    gcs.wait_for(Duration::from_secs(120), "landed and disarmed", |s| !s.armed);
+}
+
 /// The venv with pymavlink from PyPI, made once under `target/`.
 fn pymavlink_python() -> PathBuf {
     let venv = repo("target/sitl-venv");
@@ -735,10 +809,18 @@ impl LossyProxy {
                 let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(20 + direction);
                 let (mut passed, mut dropped) = (0u64, 0u64);
                 let mut buf = [0u8; 2048];
+                let mut takeoff_ack_dropped = false;
                 while !stop.load(Ordering::Relaxed) {
                     let Ok((n, src)) = from.recv_from(&mut buf) else { continue };
                     if direction == 0 {
                         *vehicle_addr.lock().unwrap() = Some(src);
+                        // The first take-off ACK is always lost: its resend is what ArduCopter
+                        // answers FAILED once climbing.
+                        if !takeoff_ack_dropped && is_takeoff_ack(&buf[..n]) {
+                            takeoff_ack_dropped = true;
+                            dropped += 1;
+                            continue;
+                        }
                     }
                     if rng.random::<f64>() < loss {
                         dropped += 1;
@@ -767,6 +849,16 @@ impl LossyProxy {
     }
 }
 
+/// Whether a datagram is a MAVLink 2 COMMAND_ACK (id 77) of MAV_CMD_NAV_TAKEOFF (22).
+fn is_takeoff_ack(datagram: &[u8]) -> bool {
+    // STX, len, incompat, compat, seq, sysid, compid, msgid (3 bytes), then the payload, whose
+    // first two bytes are the command.
+    datagram.len() >= 12
+        && datagram[0] == 0xFD
+        && datagram[7..10] == [77, 0, 0]
+        && u16::from_le_bytes([datagram[10], datagram[11]]) == 22
+}
+
 /// 20 % of the datagrams lost each way: resends carry the mission through (a lost take-off ACK
 /// included, whose resend ArduCopter answers FAILED).
 fn lossy_link_still_flies(flavour: Flavour, test: &str) {
@@ -787,6 +879,13 @@ fn lossy_link_still_flies(flavour: Flavour, test: &str) {
         m[0]["mission_time_s"]
     );
     assert_eq!(m[0]["returns"], 1);
+    let err = std::fs::read_to_string(&log).unwrap();
+    let resent = err.contains("it was obeyed");
+    let what = if resent { "was refused or unanswered while climbing: taken as obeyed" } else { "was accepted" };
+    println!("{test}: the first take-off ACK was dropped; the resend {what}");
+    if flavour == Flavour::ArduPilot {
+        assert!(resent, "ArduCopter answers a resent take-off FAILED: {err}");
+    }
     for (passed, dropped) in counts {
         let loss = dropped as f64 / (passed + dropped) as f64;
         assert!((0.15..0.25).contains(&loss), "the proxy dropped {loss:.2}");

@@ -1272,7 +1272,24 @@ impl Vehicle for MavlinkVehicle {
                 (true, Some(s)) => now - s >= hold,
             }
         };
-        self.wait_until("wait for arrival", timeout, &mut within).await?;
+        if let Err(e) = self.wait_until("wait for arrival", timeout, &mut within).await {
+            return Err(match e {
+                VehicleError::Timeout { secs, .. } => {
+                    let t = self.telemetry.borrow();
+                    let (off, speed) =
+                        t.fix.map_or((f64::NAN, f64::NAN), |f| (offset(&f, &target.waypoint).0, f.ground_speed));
+                    VehicleError::Refused {
+                        step: "wait for arrival",
+                        why: format!(
+                            "not at {} after {secs:.0} s: {off:.1} m away at {speed:.1} m/s, in {}",
+                            target.waypoint.id,
+                            self.flavour.mode_name(t.custom_mode)
+                        ),
+                    }
+                }
+                other => other,
+            });
+        }
         // Held there from now on: the target stays, for [`MavlinkVehicle::sent_elsewhere`].
         if let Some(t) = &mut self.target {
             t.arrived = true;
