@@ -12,7 +12,7 @@
 
 use std::path::Path;
 
-use crate::decision::{self, DecisionError, DecisionMethod, Geometry, MethodParams, MissionBrief};
+use crate::decision::{DecisionError, DecisionMethod, Geometry, Method, MethodParams, MissionBrief, Truth};
 use crate::flight::FlightModel;
 use crate::mission::{self, MissionError, MissionReport};
 use crate::payload::Payload;
@@ -46,11 +46,7 @@ pub enum AgentError {
 /// the same calls in the same order, with the decisions and events of the record. The methods are
 /// deterministic given their state and these calls, so this gives the state the mission left.
 fn relearn(method: &mut dyn DecisionMethod, record: &MissionRecord, proc_t: f64) -> Result<(), DecisionError> {
-    if method.needs_true_probabilities() {
-        // The reference learns nothing; it is told the truth at each mission's start.
-        return Ok(());
-    }
-    method.mission_begin(&MissionBrief { mission: record.mission, true_probabilities: None })?;
+    method.mission_begin(&MissionBrief { mission: record.mission })?;
     for (i, point) in record.points.iter().enumerate() {
         let Some(decided) = point.decision else { continue };
         let again = method.decide(i, proc_t);
@@ -88,19 +84,24 @@ pub struct Agent {
 }
 
 impl Agent {
-    /// Builds `method_name` for `route`, locks `state_dir`, restores what the method learned before,
+    /// Builds `method` for `route` (the reference, `knowledgeable`, needs the simulation's
+    /// `truth`), locks `state_dir`, restores what the method learned before,
     /// and reconciles the state with the mission log (see [`crate::state`]). An unusable state file
     /// is moved aside (with a warning) and the method starts fresh.
     pub fn open(
         route: Route,
         flight: FlightModel,
-        method_name: &str,
+        method: Method,
         params: &MethodParams,
+        truth: Option<Truth>,
         state_dir: &Path,
     ) -> Result<Self, AgentError> {
         let geometry = Geometry::from_route(&route, flight);
-        let (name, params) = (method_name.to_string(), params.clone());
-        let fresh = move || decision::by_name(&name, geometry.clone(), &params);
+        let params = params.clone();
+        let fresh = move || match &truth {
+            Some(truth) => method.build_with_truth(geometry.clone(), &params, truth.clone()),
+            None => method.build(geometry.clone(), &params),
+        };
         Self::open_with(route, Box::new(fresh), state_dir)
     }
 
@@ -434,7 +435,7 @@ mod tests {
         fn name(&self) -> &'static str {
             "diverging"
         }
-        fn mission_begin(&mut self, brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
+        fn mission_begin(&mut self, brief: &MissionBrief) -> Result<(), DecisionError> {
             self.missions = brief.mission;
             Ok(())
         }

@@ -5,7 +5,7 @@
 use std::time::Instant;
 
 use crate::clock::VirtualClock;
-use crate::decision::{self, Decision, DecisionError, DecisionMethod, Geometry, MethodParams, MissionBrief};
+use crate::decision::{Method, Decision, DecisionError, DecisionMethod, Geometry, MethodParams, MissionBrief};
 use crate::flight::FlightModel;
 use crate::mission;
 use crate::payload::sim::{EventSource, SimPayload};
@@ -23,10 +23,7 @@ impl DecisionMethod for Timed {
     fn name(&self) -> &'static str {
         self.inner.name()
     }
-    fn needs_true_probabilities(&self) -> bool {
-        self.inner.needs_true_probabilities()
-    }
-    fn mission_begin(&mut self, brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
+    fn mission_begin(&mut self, brief: &MissionBrief) -> Result<(), DecisionError> {
         self.inner.mission_begin(brief)
     }
     fn decide(&mut self, point: usize, proc_t: f64) -> Decision {
@@ -65,15 +62,20 @@ pub struct Timings {
 pub fn run(
     route: &Route,
     flight: FlightModel,
-    method: &str,
+    method: Method,
     params: &MethodParams,
     missions: u64,
     p: f64,
 ) -> Result<Timings, String> {
-    let inner = decision::by_name(method, Geometry::from_route(route, flight), params).map_err(|e| e.to_string())?;
+    let source = EventSource::Probabilities { p: vec![p; route.points.len()], seed: 1 };
+    let geometry = Geometry::from_route(route, flight);
+    let inner = match source.truth() {
+        Some(truth) => method.build_with_truth(geometry, params, truth),
+        None => method.build(geometry, params),
+    }
+    .map_err(|e| e.to_string())?;
     let mut timed = Timed { inner, train_s: Vec::new(), decide_s: Vec::new() };
     let runtime = tokio::runtime::Builder::new_current_thread().build().map_err(|e| e.to_string())?;
-    let source = EventSource::Probabilities { p: vec![p; route.points.len()], seed: 1 };
     for k in 1..=missions {
         let clock = VirtualClock::new();
         let mut vehicle = SimVehicle::new(flight, clock.clone());

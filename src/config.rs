@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::decision::{self, MethodParams};
+use crate::decision::{Method, MethodParams};
 use crate::flight::FlightModel;
 use crate::payload::command::PayloadConfig;
 use crate::vehicle::mavlink::MavlinkConfig;
@@ -31,7 +31,7 @@ pub struct Config {
 #[serde(deny_unknown_fields, default)]
 pub struct AgentConfig {
     /// Decision method (SPEC §5).
-    pub method: String,
+    pub method: Method,
     /// Missions to fly in one run; 0 = until stopped.
     pub missions: u64,
     /// Where learned state and mission logs live.
@@ -40,7 +40,7 @@ pub struct AgentConfig {
 
 impl Default for AgentConfig {
     fn default() -> Self {
-        AgentConfig { method: "perceptron".into(), missions: 1, state_dir: PathBuf::from("staygo-state") }
+        AgentConfig { method: Method::Perceptron, missions: 1, state_dir: PathBuf::from("staygo-state") }
     }
 }
 
@@ -148,12 +148,6 @@ impl Config {
     pub fn validate(&self) -> Result<(), (String, String)> {
         crate::check::whole("missions", self.agent.missions, 0, 1_000_000, "")
             .map_err(|(key, problem)| (format!("agent.{key}"), problem))?;
-        if !decision::METHODS.contains(&self.agent.method.as_str()) {
-            return Err((
-                "agent.method".into(),
-                format!("unknown method {:?}; choose one of {}", self.agent.method, decision::METHODS.join(", ")),
-            ));
-        }
         if let Err((field, problem)) = self.flight.validate() {
             return Err((format!("flight.{field}"), problem));
         }
@@ -182,8 +176,7 @@ impl Config {
         }
         // The speeds must fit the cruise speed only for the methods that fly them: lowering the
         // cruise speed must not break a configuration that never goes slowly.
-        let slow_method = decision::SLOW_METHODS.contains(&self.agent.method.as_str());
-        if slow_method && let Err((field, problem)) = self.methods.go_slow.validate(self.flight.cruise_speed) {
+        if self.agent.method.goes_slowly() && let Err((field, problem)) = self.methods.go_slow.validate(self.flight.cruise_speed) {
             return Err((format!("methods.go_slow.{field}"), problem));
         }
         Ok(())

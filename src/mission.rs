@@ -121,8 +121,7 @@ where
     M: DecisionMethod + ?Sized,
 {
     payload.begin_mission(mission)?;
-    let truth = payload.true_probabilities();
-    method.mission_begin(&MissionBrief { mission, true_probabilities: truth.as_deref() })?;
+    method.mission_begin(&MissionBrief { mission })?;
     let proc_t = route.timing.proc_t;
 
     vehicle.report(&format!("staygo: mission {mission} start ({})", method.name())).await;

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 use staygo_agent::config::Config;
-use staygo_agent::decision::{self, Geometry};
+use staygo_agent::decision::{Geometry, Method};
 use staygo_agent::plan;
 
 mod common;
@@ -96,7 +96,8 @@ fn assert_state_is_the_log(state: &Path, method: &str, config: &Path, context: &
     let plan = plan::load(&repo("examples/demo3x3.json")).unwrap();
     let route = plan.route(None).unwrap();
     let cfg = Config::load(config).unwrap();
-    let mut replayed = decision::by_name(method, Geometry::from_route(&route, cfg.flight), &cfg.methods).unwrap();
+    let method: Method = method.parse().unwrap();
+    let mut replayed = method.build(Geometry::from_route(&route, cfg.flight), &cfg.methods).unwrap();
     let n = staygo_agent::agent::replay_log(replayed.as_mut(), &log, route.timing.proc_t).unwrap();
     assert_eq!(n as usize, learned.len());
 

@@ -63,9 +63,6 @@ impl Payload for FailingAt {
     fn begin_mission(&mut self, mission: u64) -> Result<(), PayloadError> {
         self.inner.begin_mission(mission)
     }
-    fn true_probabilities(&self) -> Option<Vec<f64>> {
-        None
-    }
     async fn sense(&mut self, point: usize, at: &Waypoint) -> Result<Capture, PayloadError> {
         self.inner.sense(point, at).await
     }

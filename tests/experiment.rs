@@ -5,8 +5,10 @@ use std::path::Path;
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use staygo_agent::decision::{Geometry, MethodParams};
-use staygo_agent::eval::{Experiment, REFERENCE, metrics, scenarios};
+use staygo_agent::decision::{Geometry, Method, MethodParams};
+use staygo_agent::eval::{Experiment, metrics, scenarios};
+
+const REFERENCE: &str = "knowledgeable";
 use staygo_agent::flight::FlightModel;
 use staygo_agent::plan;
 
@@ -22,7 +24,7 @@ fn study(methods: &[&str], scenario: &str, runs: usize) -> Experiment {
         route,
         flight,
         params: MethodParams::default(),
-        methods: methods.iter().map(|s| s.to_string()).collect(),
+        methods: methods.iter().map(|s| s.parse::<Method>().unwrap()).collect(),
         runs,
         seed: 1,
         threads: 2,
@@ -33,7 +35,7 @@ fn study(methods: &[&str], scenario: &str, runs: usize) -> Experiment {
 
 fn figures(exp: &Experiment, method: &str) -> metrics::Figures {
     let inputs = exp.inputs(None).unwrap();
-    let names = [method.to_string(), REFERENCE.to_string()];
+    let names = [method.parse::<Method>().unwrap(), Method::REFERENCE];
     let flown = exp.fly(&inputs, &names, &exp.params, None).unwrap();
     let runs: Vec<&[_]> = flown[0][0].iter().map(Vec::as_slice).collect();
     let refr: Vec<&[_]> = flown[0][1].iter().map(Vec::as_slice).collect();
@@ -146,36 +148,32 @@ fn a_stopped_experiment_resumes_from_the_runs_it_finished() {
     assert_eq!(row(&again, "2bit"), row(&first, "2bit"));
 }
 
-/// Runs kept before keys covered only the flown method's own parameters are reused and re-keyed,
-/// except `bayes`'s, whose code changed with its new parameters. The old keys were written by the
-/// binary of commit 4848bf0 (`experiment --scenarios stationary-low --methods 2bit,bayes --runs 2`).
+/// A kept run's key is data: every part of it must match for the run to be reused. A key of the
+/// old format (a string: a digest of `Debug` output) is not trusted; that run is flown again.
 #[test]
-fn runs_kept_under_the_old_keys_are_reused_but_bayes_is_flown_again() {
+fn a_kept_run_is_reused_only_under_its_whole_key() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out").display().to_string();
     let args = ["experiment", "--scenarios", "stationary-low", "--methods", "2bit,bayes", "--runs", "2", "--jobs", "1"];
     run(&[&args[..], &["--out", &out]].concat());
     let runs = Path::new(&out).join("runs/stationary-low");
-    let rekey = |method: &str, key: &str| {
+    let edit = |method: &str, change: &dyn Fn(&mut serde_json::Value)| {
         let path = runs.join(method).join("run-01.json");
         let mut saved: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
-        let new = saved["key"].as_str().unwrap().to_string();
-        saved["key"] = serde_json::json!(key);
+        change(&mut saved["key"]);
         std::fs::write(&path, saved.to_string()).unwrap();
-        (path, new)
     };
-    let old = |method: &str| format!("staygo-agent 0.1.0 seed 1 run 0 method {method} inputs 000977e4e11dd21c");
-    let (two_bit, two_bit_key) = rekey("2bit", &old("2bit"));
-    let (bayes, _) = rekey("bayes", &old("bayes"));
+    let key: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(runs.join("bayes/run-01.json")).unwrap()).unwrap();
+    let key = &key["key"];
+    assert_eq!(key["method"], "bayes");
+    assert_eq!(key["parameters"]["shift_sd"], 2.0, "the method's own parameters, as data");
+    assert_eq!(key["events_sha256"].as_str().unwrap().len(), 64);
+    edit("2bit", &|k| *k = serde_json::json!("staygo-agent 0.1.0 seed 1 run 0 method 2bit inputs 000977e4e11dd21c"));
+    edit("bayes", &|k| k["parameters"]["shift_sd"] = serde_json::json!(3.0));
     let resumed = run(&[&args[..], &["--out", &out, "--resume"]].concat());
     let note = String::from_utf8_lossy(&resumed.stderr);
-    assert!(note.contains("resuming: 5 of 6 runs reused"), "{note}");
-    let key = |path: &Path| {
-        let saved: serde_json::Value = serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap();
-        saved["key"].as_str().unwrap().to_string()
-    };
-    assert_eq!(key(&two_bit), two_bit_key, "re-keyed");
-    assert_ne!(key(&bayes), old("bayes"), "flown again under the new key");
+    assert!(note.contains("resuming: 4 of 6 runs reused"), "{note}");
 }
 
 #[test]

@@ -12,7 +12,7 @@ use proptest::prelude::*;
 use staygo_agent::agent::Agent;
 use staygo_agent::clock::VirtualClock;
 use staygo_agent::config::Config;
-use staygo_agent::decision::MethodParams;
+use staygo_agent::decision::{Method, MethodParams};
 use staygo_agent::eval::scenarios::Scenario;
 use staygo_agent::flight::FlightModel;
 use staygo_agent::mock::Faults;
@@ -103,7 +103,8 @@ fn open_and_fly(method: &str, bytes: &[u8]) -> Result<(), TestCaseError> {
     let store = staygo_agent::state::StateStore::open(dir.path(), &route, method).unwrap();
     std::fs::write(store.state_file(), bytes).unwrap();
     let params = corpus_params();
-    let opened = Agent::open(route.clone(), FlightModel::default(), method, &params, dir.path());
+    let method: Method = method.parse().unwrap();
+    let opened = Agent::open(route.clone(), FlightModel::default(), method, &params, None, dir.path());
     let mut agent = match opened {
         Ok(agent) => agent,
         Err(e) => return Err(TestCaseError::fail(format!("a damaged state stopped the agent: {e}"))),
@@ -121,12 +122,7 @@ fn open_and_fly(method: &str, bytes: &[u8]) -> Result<(), TestCaseError> {
     prop_assert!(report.points.iter().all(|p| p.decision.is_some()));
     prop_assert_eq!(agent.missions_completed(), before + 1);
     let saved = agent.method().save().unwrap();
-    let mut again = staygo_agent::decision::by_name(
-        method,
-        staygo_agent::decision::Geometry::from_route(&route, FlightModel::default()),
-        &params,
-    )
-    .unwrap();
+    let mut again = method.build(staygo_agent::decision::Geometry::from_route(&route, FlightModel::default()), &params).unwrap();
     again.load(saved.clone()).unwrap();
     prop_assert_eq!(again.save().unwrap(), saved);
     Ok(())
@@ -263,7 +259,8 @@ fn the_corpus_is_valid() {
         let dir = tempfile::tempdir().unwrap();
         let store = staygo_agent::state::StateStore::open(dir.path(), &demo_route(), method).unwrap();
         std::fs::copy(repo(&format!("tests/corpus/{method}.state.json")), store.state_file()).unwrap();
-        let agent = Agent::open(demo_route(), FlightModel::default(), method, &corpus_params(), dir.path()).unwrap();
+        let m: Method = method.parse().unwrap();
+        let agent = Agent::open(demo_route(), FlightModel::default(), m, &corpus_params(), None, dir.path()).unwrap();
         assert_eq!(agent.next_mission(), 3, "{method}: restored, not moved aside");
         assert!(!agent.store().state_file().with_extension("json.corrupt-1").exists(), "{method}");
     }
@@ -281,7 +278,8 @@ fn an_rl_state_of_another_shape_or_with_nan_is_moved_aside() {
         let dir = tempfile::tempdir().unwrap();
         let store = staygo_agent::state::StateStore::open(dir.path(), &demo_route(), "dqn").unwrap();
         std::fs::write(store.state_file(), state.to_string()).unwrap();
-        let agent = Agent::open(demo_route(), FlightModel::default(), "dqn", &corpus_params(), dir.path()).unwrap();
+        let agent =
+            Agent::open(demo_route(), FlightModel::default(), Method::Dqn, &corpus_params(), None, dir.path()).unwrap();
         assert!(store.state_file().with_extension("json.corrupt-1").exists(), "{what}: not moved aside");
         assert_eq!(agent.missions_completed(), 0, "{what}");
     }

@@ -49,14 +49,14 @@ fn a_restart_between_missions_continues_exactly() {
     let geometry = Geometry::from_route(&route, FlightModel::default());
     for name in ["dqn", "a2c", "ppo", "dqn-fresh", "a2c-fresh", "ppo-fresh"] {
         let p = params(1);
-        let mut straight = decision::by_name(name, geometry.clone(), &p).unwrap();
+        let mut straight = decision::Method::build(name.parse().unwrap(), geometry.clone(), &p).unwrap();
         let all = fly(&route, straight.as_mut(), 1, 3, 0.3);
 
-        let mut first = decision::by_name(name, geometry.clone(), &p).unwrap();
+        let mut first = decision::Method::build(name.parse().unwrap(), geometry.clone(), &p).unwrap();
         let mut split = fly(&route, first.as_mut(), 1, 1, 0.3);
         let saved = serde_json::to_string(&first.save().unwrap()).unwrap();
         drop(first);
-        let mut restarted = decision::by_name(name, geometry.clone(), &p).unwrap();
+        let mut restarted = decision::Method::build(name.parse().unwrap(), geometry.clone(), &p).unwrap();
         restarted.load(serde_json::from_str(&saved).unwrap()).unwrap();
         split.extend(fly(&route, restarted.as_mut(), 2, 3, 0.3));
         assert_eq!(all, split, "{name}: decisions differ after a save/load");
@@ -72,7 +72,7 @@ fn training_is_deterministic_for_a_seed_and_differs_between_seeds() {
     for name in ["dqn", "a2c", "ppo"] {
         let run = |seed: u64| {
             let p = MethodParams { seed, ..params(1) };
-            let mut m = decision::by_name(name, geometry.clone(), &p).unwrap();
+            let mut m = decision::Method::build(name.parse().unwrap(), geometry.clone(), &p).unwrap();
             fly(&route, m.as_mut(), 1, 2, 0.5);
             m.save().unwrap()
         };
@@ -87,7 +87,7 @@ fn the_agents_learn_to_go_when_events_are_rare_and_to_stay_when_frequent() {
     let geometry = Geometry::from_route(&route, FlightModel::default());
     for name in ["dqn", "a2c", "ppo"] {
         for (p_event, expected) in [(0.2, Decision::Go), (0.8, Decision::Stay)] {
-            let mut m = decision::by_name(name, geometry.clone(), &params(10)).unwrap();
+            let mut m = decision::Method::build(name.parse().unwrap(), geometry.clone(), &params(10)).unwrap();
             let decisions = fly(&route, m.as_mut(), 1, 4, p_event);
             let last = decisions.last().unwrap();
             let agree = last.iter().filter(|&&d| d == expected).count();

@@ -298,7 +298,7 @@ impl DecisionMethod for Bayes {
         if self.slow_speeds.is_empty() { "bayes" } else { "bayes-slow" }
     }
 
-    fn mission_begin(&mut self, _brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
+    fn mission_begin(&mut self, _brief: &MissionBrief) -> Result<(), DecisionError> {
         self.pending.fill(None);
         self.proc_t.fill(None);
         self.shift = MissionShift::default();

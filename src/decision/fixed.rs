@@ -32,7 +32,7 @@ impl DecisionMethod for Fixed {
         }
     }
 
-    fn mission_begin(&mut self, _brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
+    fn mission_begin(&mut self, _brief: &MissionBrief) -> Result<(), DecisionError> {
         Ok(())
     }
 

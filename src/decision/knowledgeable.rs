@@ -7,18 +7,22 @@ use serde::{Deserialize, Serialize};
 
 use crate::decision::go_slow::{SlowSpeed, best_of_three};
 use crate::decision::{
-    Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, check_points, load_versioned, save_versioned,
+    Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, Truth, check_points, load_versioned,
+    save_versioned,
 };
 
 const VERSION: u32 = 1;
 
 /// Decides from the true probabilities of the current mission.
-#[derive(Debug, Clone, PartialEq)]
 pub struct Knowledgeable {
     geometry: Geometry,
+    /// This mission's probabilities, from `truth` at its start.
     p: Vec<f64>,
     /// Slower speeds to choose from (`knowledgeable-slow`); empty for the two-way reference.
     slow_speeds: Vec<SlowSpeed>,
+    /// The simulation's truth, handed over by whoever built the reference (the simulator, the
+    /// evaluation): the seams a real drone flies through know nothing of it.
+    truth: Truth,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -32,9 +36,9 @@ pub fn decide_with(p: f64, proc_t: f64, ret_t: f64) -> Decision {
 }
 
 impl Knowledgeable {
-    pub fn new(geometry: Geometry) -> Self {
+    pub fn new(geometry: Geometry, truth: Truth) -> Self {
         let p = vec![1.0; geometry.len()];
-        Knowledgeable { geometry, p, slow_speeds: Vec::new() }
+        Knowledgeable { geometry, p, slow_speeds: Vec::new(), truth }
     }
 
     /// The three-way `knowledgeable-slow`: the cheapest of stay, go and a slow go at one of `speeds`
@@ -50,14 +54,10 @@ impl DecisionMethod for Knowledgeable {
         if self.slow_speeds.is_empty() { "knowledgeable" } else { "knowledgeable-slow" }
     }
 
-    fn needs_true_probabilities(&self) -> bool {
-        true
-    }
-
-    fn mission_begin(&mut self, brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
-        let p = brief.true_probabilities.ok_or(DecisionError::NeedsTruth(self.name()))?;
+    fn mission_begin(&mut self, brief: &MissionBrief) -> Result<(), DecisionError> {
+        let p = (self.truth)(brief.mission).ok_or(DecisionError::NeedsTruth(self.name()))?;
         check_points("the probability map", p.len(), self.geometry.len())?;
-        self.p = p.to_vec();
+        self.p = p;
         Ok(())
     }
 
@@ -106,13 +106,15 @@ mod tests {
 
     #[test]
     fn uses_this_missions_probabilities() {
-        let mut m = Knowledgeable::new(line(2, 50.0));
-        let p = [0.2, 0.8];
-        m.mission_begin(&MissionBrief { mission: 1, true_probabilities: Some(&p) }).unwrap();
+        let truth: Truth = std::sync::Arc::new(|k| match k {
+            1 => Some(vec![0.2, 0.8]),
+            2 => Some(vec![0.1]),
+            _ => None,
+        });
+        let mut m = Knowledgeable::new(line(2, 50.0), truth);
+        m.mission_begin(&MissionBrief { mission: 1 }).unwrap();
         assert_eq!([m.decide(0, 10.0), m.decide(1, 10.0)], [Decision::Go, Decision::Stay]);
-        let none = MissionBrief { mission: 2, true_probabilities: None };
-        assert_eq!(m.mission_begin(&none), Err(DecisionError::NeedsTruth("knowledgeable")));
-        let short = MissionBrief { mission: 2, true_probabilities: Some(&[0.1]) };
-        assert!(m.mission_begin(&short).is_err());
+        assert!(m.mission_begin(&MissionBrief { mission: 2 }).is_err(), "a map of the wrong size");
+        assert_eq!(m.mission_begin(&MissionBrief { mission: 3 }), Err(DecisionError::NeedsTruth("knowledgeable")));
     }
 }

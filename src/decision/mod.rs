@@ -9,6 +9,7 @@ pub mod bayes;
 pub mod fixed;
 pub mod go_slow;
 pub mod knowledgeable;
+pub mod method;
 pub mod perceptron;
 pub mod regression;
 pub mod rl;
@@ -21,6 +22,7 @@ use crate::flight::FlightModel;
 use crate::geo::Enu;
 use crate::plan::Route;
 
+pub use method::{Method, Truth};
 pub use perceptron::PerceptronParams;
 pub use regression::RegressionParams;
 
@@ -82,17 +84,15 @@ impl Geometry {
 
 /// The start of a mission, as a method sees it.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct MissionBrief<'a> {
+pub struct MissionBrief {
     /// Mission number, counted from 1 across runs.
     pub mission: u64,
-    /// The true event probability of each point, in simulation only (for `knowledgeable`).
-    pub true_probabilities: Option<&'a [f64]>,
 }
 
 /// Why a method cannot start, or cannot take a stored state.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DecisionError {
-    #[error("unknown method {0:?}; choose one of {list}", list = METHODS.join(", "))]
+    #[error("unknown method {0:?}; choose one of {list}", list = Method::names())]
     UnknownMethod(String),
     #[error("method {0} needs the true event probabilities, which only the simulator has (use --event-prob)")]
     NeedsTruth(&'static str),
@@ -114,13 +114,8 @@ pub trait DecisionMethod: Send {
     /// The method's name, as on the command line.
     fn name(&self) -> &'static str;
 
-    /// Whether it needs [`MissionBrief::true_probabilities`].
-    fn needs_true_probabilities(&self) -> bool {
-        false
-    }
-
     /// Called before take-off.
-    fn mission_begin(&mut self, brief: &MissionBrief<'_>) -> Result<(), DecisionError>;
+    fn mission_begin(&mut self, brief: &MissionBrief) -> Result<(), DecisionError>;
 
     /// Decides at point of interest `point`, processing being expected to take `proc_t` seconds.
     fn decide(&mut self, point: usize, proc_t: f64) -> Decision;
@@ -146,33 +141,6 @@ pub trait DecisionMethod: Send {
     fn load(&mut self, state: serde_json::Value) -> Result<(), DecisionError>;
 }
 
-/// Every method name [`by_name`] knows.
-pub const METHODS: &[&str] = &[
-    "stay",
-    "go",
-    "go-slow",
-    "2bit",
-    "regression",
-    "perceptron",
-    "bayes",
-    "bayes-slow",
-    "dqn",
-    "a2c",
-    "ppo",
-    "dqn-fresh",
-    "a2c-fresh",
-    "ppo-fresh",
-    "knowledgeable",
-    "knowledgeable-slow",
-];
-
-/// The methods that need the true event probabilities
-/// ([`DecisionMethod::needs_true_probabilities`]), so fly only in the simulator.
-pub const SIMULATION_ONLY: &[&str] = &["knowledgeable", "knowledgeable-slow"];
-
-/// The methods that fly the third decision, with `[methods.go_slow]`'s speeds.
-pub const SLOW_METHODS: &[&str] = &["go-slow", "bayes-slow", "knowledgeable-slow"];
-
 /// Tunable parameters of the methods that have them (config `[methods.*]`).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -186,98 +154,6 @@ pub struct MethodParams {
     pub dqn: rl::dqn::DqnParams,
     pub a2c: rl::a2c::A2cParams,
     pub ppo: rl::ppo::PpoParams,
-}
-
-impl MethodParams {
-    /// The parameters method `name` is built from, as text: what a kept run of it depends on
-    /// besides the plan and the events (`experiment --resume`), so that changing one method's
-    /// parameters does not discard the runs of the others.
-    pub fn of(&self, name: &str) -> String {
-        match name.strip_suffix("-fresh").unwrap_or(name) {
-            "go-slow" | "knowledgeable-slow" => format!("{:?}", self.go_slow),
-            "regression" => format!("{:?}", self.regression),
-            "perceptron" => format!("{:?}", self.perceptron),
-            "bayes" => format!("{:?}", self.bayes),
-            "bayes-slow" => format!("{:?} {:?}", self.bayes, self.go_slow),
-            "dqn" => format!("seed {} {:?}", self.seed, self.dqn),
-            "a2c" => format!("seed {} {:?}", self.seed, self.a2c),
-            "ppo" => format!("seed {} {:?}", self.seed, self.ppo),
-            _ => String::new(),
-        }
-    }
-}
-
-/// The methods built without parameters.
-#[cfg(test)]
-const PARAMETERLESS: &[&str] = &["stay", "go", "2bit", "knowledgeable"];
-
-/// Builds a fresh method by name.
-pub fn by_name(
-    name: &str,
-    geometry: Geometry,
-    params: &MethodParams,
-) -> Result<Box<dyn DecisionMethod>, DecisionError> {
-    Ok(match name {
-        "stay" => Box::new(fixed::Fixed::new(Decision::Stay)),
-        "go" => Box::new(fixed::Fixed::new(Decision::Go)),
-        "go-slow" => {
-            let slowest = slow_speeds(&geometry, params)?.last().copied();
-            Box::new(fixed::Fixed::new(slowest.map_or(Decision::Go, Decision::GoSlow)))
-        }
-        "2bit" => Box::new(two_bit::TwoBit::new(geometry.len())),
-        "regression" => Box::new(regression::Regression::new(geometry, params.regression)),
-        "perceptron" => Box::new(perceptron::Perceptron::new(geometry, params.perceptron)),
-        "bayes" => Box::new(bayes::Bayes::new(geometry, params.bayes)),
-        "bayes-slow" => {
-            let speeds = slow_speeds(&geometry, params)?;
-            Box::new(bayes::Bayes::new(geometry, params.bayes).with_slow_speeds(speeds))
-        }
-        "knowledgeable" => Box::new(knowledgeable::Knowledgeable::new(geometry)),
-        "knowledgeable-slow" => {
-            let speeds = slow_speeds(&geometry, params)?;
-            Box::new(knowledgeable::Knowledgeable::new(geometry).with_slow_speeds(speeds))
-        }
-        "dqn" => rl_method::<rl::dqn::Dqn>("dqn", geometry, params.dqn.clone(), params.dqn.mode, params.seed),
-        "a2c" => rl_method::<rl::a2c::A2c>("a2c", geometry, params.a2c.clone(), params.a2c.mode, params.seed),
-        "ppo" => rl_method::<rl::ppo::Ppo>("ppo", geometry, params.ppo.clone(), params.ppo.mode, params.seed),
-        "dqn-fresh" => {
-            rl_method::<rl::dqn::Dqn>("dqn-fresh", geometry, params.dqn.clone(), rl::Mode::Fresh, params.seed)
-        }
-        "a2c-fresh" => {
-            rl_method::<rl::a2c::A2c>("a2c-fresh", geometry, params.a2c.clone(), rl::Mode::Fresh, params.seed)
-        }
-        "ppo-fresh" => {
-            rl_method::<rl::ppo::Ppo>("ppo-fresh", geometry, params.ppo.clone(), rl::Mode::Fresh, params.seed)
-        }
-        other => return Err(DecisionError::UnknownMethod(other.to_string())),
-    })
-}
-
-/// The configured slow speeds below the flight model's cruise speed; refuses a method that would have
-/// none.
-fn slow_speeds(geometry: &Geometry, params: &MethodParams) -> Result<Vec<go_slow::SlowSpeed>, DecisionError> {
-    let cruise = geometry.flight.cruise_speed;
-    let speeds = params.go_slow.slow_speeds(cruise);
-    if speeds.is_empty() {
-        return Err(DecisionError::Params(format!(
-            "methods.go_slow.speeds: none of {:?} m/s is below the cruise speed {cruise} m/s",
-            params.go_slow.speeds
-        )));
-    }
-    Ok(speeds)
-}
-
-fn rl_method<A: rl::Agent + 'static>(
-    name: &'static str,
-    geometry: Geometry,
-    params: A::Params,
-    mode: rl::Mode,
-    seed: u64,
-) -> Box<dyn DecisionMethod>
-where
-    A::Params: rl::Common + 'static,
-{
-    Box::new(rl::RlMethod::<A>::new(name, geometry, params, mode, seed))
 }
 
 /// A method's state on disk: `{"version": N, …its fields…}`.
@@ -334,7 +210,7 @@ pub(crate) mod test_support {
 
     /// Flies one mission of outcomes through `method` and returns its decisions.
     pub fn fly(method: &mut dyn DecisionMethod, mission: u64, events: &[bool]) -> Vec<Decision> {
-        method.mission_begin(&MissionBrief { mission, true_probabilities: None }).unwrap();
+        method.mission_begin(&MissionBrief { mission }).unwrap();
         let decisions = events
             .iter()
             .enumerate()
@@ -353,20 +229,6 @@ pub(crate) mod test_support {
 mod tests {
     use super::*;
 
-    #[test]
-    fn every_listed_name_builds_and_unknown_names_are_refused() {
-        let g = test_support::line(3, 50.0);
-        for name in METHODS {
-            let m = by_name(name, g.clone(), &MethodParams::default()).unwrap();
-            assert_eq!(&m.name(), name);
-        }
-        let err = by_name("oracle", g, &MethodParams::default()).err().unwrap();
-        assert_eq!(
-            err.to_string(),
-            "unknown method \"oracle\"; choose one of stay, go, go-slow, 2bit, regression, perceptron, bayes, bayes-slow, dqn, a2c, ppo, dqn-fresh, a2c-fresh, ppo-fresh, knowledgeable, knowledgeable-slow"
-        );
-    }
-
     /// Parameters that keep the RL agents' training short.
     pub(crate) fn quick() -> MethodParams {
         let mut p = MethodParams::default();
@@ -379,61 +241,35 @@ mod tests {
     }
 
     #[test]
-    fn simulation_only_names_the_methods_that_need_the_true_probabilities() {
-        let g = test_support::line(4, 50.0);
-        for name in METHODS {
-            let m = by_name(name, g.clone(), &quick()).unwrap();
-            assert_eq!(m.needs_true_probabilities(), SIMULATION_ONLY.contains(name), "{name}");
-        }
-    }
-
-    #[test]
     fn every_method_restores_its_own_state_and_refuses_another_version() {
         let g = test_support::line(4, 50.0);
-        for name in METHODS {
-            let mut a = by_name(name, g.clone(), &quick()).unwrap();
-            if !a.needs_true_probabilities() {
-                test_support::fly(a.as_mut(), 1, &[true, false, true, false]);
-            }
+        let truth: Truth = std::sync::Arc::new(|_| Some(vec![0.3, 0.6, 0.3, 0.6]));
+        for m in Method::ALL {
+            let mut a = m.build_with_truth(g.clone(), &quick(), truth.clone()).unwrap();
+            test_support::fly(a.as_mut(), 1, &[true, false, true, false]);
             let saved = a.save().unwrap();
-            let mut b = by_name(name, g.clone(), &quick()).unwrap();
+            let mut b = m.build_with_truth(g.clone(), &quick(), truth.clone()).unwrap();
             b.load(saved.clone()).unwrap();
-            assert_eq!(b.save().unwrap(), saved, "{name}");
+            assert_eq!(b.save().unwrap(), saved, "{m}");
             let mut wrong = saved.clone();
             wrong["version"] = serde_json::json!(999);
-            assert!(matches!(b.load(wrong), Err(DecisionError::Incompatible(_))), "{name}");
+            assert!(matches!(b.load(wrong), Err(DecisionError::Incompatible(_))), "{m}");
         }
-    }
-
-    /// Every method with parameters names them for its kept runs' key, and only its own.
-    #[test]
-    fn each_method_keys_its_runs_on_its_own_parameters() {
-        let base = MethodParams::default();
-        for name in METHODS {
-            assert_eq!(base.of(name).is_empty(), PARAMETERLESS.contains(name), "{name}");
-        }
-        let bayes = MethodParams { bayes: bayes::BayesParams { shift_sd: 3.0, ..base.bayes }, ..base.clone() };
-        assert_ne!(bayes.of("bayes"), base.of("bayes"));
-        assert_ne!(bayes.of("bayes-slow"), base.of("bayes-slow"));
-        assert_eq!(bayes.of("dqn"), base.of("dqn"));
-        let seeded = MethodParams { seed: 9, ..base.clone() };
-        assert_ne!(seeded.of("ppo-fresh"), base.of("ppo-fresh"));
-        assert_eq!(seeded.of("perceptron"), base.of("perceptron"));
     }
 
     #[test]
     fn the_slow_methods_need_a_speed_below_the_cruise_speed() {
         let mut g = test_support::line(3, 50.0);
         g.flight.cruise_speed = 0.9;
-        for name in SLOW_METHODS {
-            let err = by_name(name, g.clone(), &MethodParams::default()).err().unwrap();
+        for m in [Method::GoSlow, Method::BayesSlow] {
+            let err = m.build(g.clone(), &MethodParams::default()).err().unwrap();
             assert_eq!(
                 err.to_string(),
                 "methods.go_slow.speeds: none of [1.0, 1.5, 2.0, 2.5, 3.0, 3.5] m/s is below the cruise speed 0.9 m/s"
             );
         }
         g.flight.cruise_speed = 2.2;
-        let mut m = by_name("go-slow", g, &MethodParams::default()).unwrap();
+        let mut m = Method::GoSlow.build(g, &MethodParams::default()).unwrap();
         assert_eq!(
             test_support::fly(m.as_mut(), 1, &[false]),
             [Decision::GoSlow(go_slow::SlowSpeed::from_m_s(1.0).unwrap())]

@@ -137,7 +137,7 @@ impl DecisionMethod for Regression {
         "regression"
     }
 
-    fn mission_begin(&mut self, _brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
+    fn mission_begin(&mut self, _brief: &MissionBrief) -> Result<(), DecisionError> {
         self.pending.fill(None);
         let depth = self.params.max_depth;
         for (p, mem) in self.state.predicted.iter_mut().zip(self.state.memory.iter_mut()) {

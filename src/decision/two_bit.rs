@@ -35,7 +35,7 @@ impl DecisionMethod for TwoBit {
         "2bit"
     }
 
-    fn mission_begin(&mut self, _brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
+    fn mission_begin(&mut self, _brief: &MissionBrief) -> Result<(), DecisionError> {
         Ok(())
     }
 

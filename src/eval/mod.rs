@@ -11,20 +11,19 @@ pub mod plots;
 pub mod report;
 pub mod runner;
 pub mod scenarios;
+pub mod sweep;
 pub mod traces;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use crate::decision::MethodParams;
+use crate::decision::{Method, MethodParams};
 use crate::flight::FlightModel;
 use crate::plan::Route;
 use report::{ScenarioResult, Summary};
 use runner::{Job, MissionOutcome};
 use scenarios::Scenario;
 
-/// The reference every method is measured against.
-pub const REFERENCE: &str = "knowledgeable";
 
 /// What to evaluate.
 #[derive(Debug, Clone)]
@@ -33,7 +32,7 @@ pub struct Experiment {
     pub flight: FlightModel,
     pub params: MethodParams,
     pub scenarios: Vec<Scenario>,
-    pub methods: Vec<String>,
+    pub methods: Vec<Method>,
     pub runs: usize,
     pub seed: u64,
     pub threads: usize,
@@ -41,6 +40,66 @@ pub struct Experiment {
     pub traces: Option<PathBuf>,
     /// Reuse the runs an earlier, stopped invocation finished under the same output folder.
     pub resume: bool,
+}
+
+/// The study's plan (`examples/grid9x9.json`), built in so the evaluation runs from any folder.
+const STUDY_PLAN: &str = include_str!("../../examples/grid9x9.json");
+
+/// The study's plan, placed around its home.
+pub fn study_route() -> Route {
+    // Checked by the tests: the built-in plan is valid and has its home.
+    let plan = crate::plan::parse(Path::new("examples/grid9x9.json"), STUDY_PLAN).expect("the study's plan is valid");
+    plan.route(None).expect("the study's plan has a home")
+}
+
+/// The plan an experiment flies: the study's, or the one in `path`.
+pub fn experiment_route(path: Option<&Path>) -> Result<Route, EvalError> {
+    let Some(path) = path else { return Ok(study_route()) };
+    let plan = crate::plan::load(path).map_err(|e| EvalError::Input(e.to_string()))?;
+    plan.route(None).map_err(|(field, problem)| EvalError::Input(format!("{}: {field}: {problem}", path.display())))
+}
+
+/// The scenarios `spec` names — `all`, `study` (the four of the study), `none` (only files), or a
+/// comma-separated list of built-in ones — then those of `files`, for `route`'s points.
+pub fn select_scenarios(spec: &str, files: &[PathBuf], route: &Route, flight: FlightModel, seed: u64) -> Result<Vec<Scenario>, EvalError> {
+    let rings = scenarios::rings(&crate::decision::Geometry::from_route(route, flight).positions);
+    let all: Vec<&str> = scenarios::STUDY.iter().chain(scenarios::EXTRA).copied().collect();
+    let names: Vec<&str> = match spec {
+        "all" => all.clone(),
+        "study" => scenarios::STUDY.to_vec(),
+        "none" => Vec::new(),
+        list => list.split(',').map(str::trim).filter(|s| !s.is_empty()).collect(),
+    };
+    let mut chosen = Vec::new();
+    for name in names {
+        let s = scenarios::builtin(name, &rings, seed).ok_or_else(|| {
+            EvalError::Input(format!("--scenarios: unknown scenario {name:?}; choose from {}", all.join(", ")))
+        })?;
+        chosen.push(s);
+    }
+    for file in files {
+        chosen.push(Scenario::load(file, route.points.len()).map_err(|e| EvalError::Input(e.to_string()))?);
+    }
+    if chosen.is_empty() {
+        return Err(EvalError::Input("--scenarios: nothing to evaluate".into()));
+    }
+    Ok(chosen)
+}
+
+/// The methods `spec` names: `all`, or a comma-separated list.
+pub fn select_methods(spec: &str) -> Result<Vec<Method>, EvalError> {
+    if spec == "all" {
+        return Ok(Method::ALL.to_vec());
+    }
+    spec.split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|name| {
+            name.parse::<Method>().map_err(|_| {
+                EvalError::Input(format!("--methods: unknown method {name:?}; choose from {}", Method::names()))
+            })
+        })
+        .collect()
 }
 
 /// Why the evaluation could not finish.
@@ -105,7 +164,7 @@ impl Experiment {
     pub fn fly(
         &self,
         inputs: &Inputs,
-        methods: &[String],
+        methods: &[Method],
         params: &MethodParams,
         saved: Option<&Path>,
     ) -> Result<Vec<Vec<Vec<Vec<MissionOutcome>>>>, EvalError> {
@@ -119,16 +178,16 @@ impl Experiment {
                     let mut job = Job {
                         scenario: s,
                         run: r,
-                        method: m.clone(),
+                        method: *m,
                         params,
                         events: events.clone(),
                         truth: inputs.truth[s].clone(),
                         saved: None,
                     };
                     if let Some(dir) = saved {
-                        let path = dir.join(&self.scenarios[s].name).join(m).join(format!("run-{:02}.json", r + 1));
-                        let (key, legacy) = job.keys(self.seed, &self.route, self.flight);
-                        job.saved = Some((path, key, legacy));
+                        let path =
+                            dir.join(&self.scenarios[s].name).join(m.name()).join(format!("run-{:02}.json", r + 1));
+                        job.saved = Some((path, job.key(self.seed, &self.route, self.flight)));
                     }
                     jobs.push(job);
                 }
@@ -149,11 +208,11 @@ impl Experiment {
     pub fn run(&self, out: &Path) -> Result<Summary, EvalError> {
         let inputs = self.inputs(Some(out))?;
         let mut methods = self.methods.clone();
-        if !methods.iter().any(|m| m == REFERENCE) {
-            methods.push(REFERENCE.to_string());
+        if !methods.contains(&Method::REFERENCE) {
+            methods.push(Method::REFERENCE);
         }
         let flown = self.fly(&inputs, &methods, &self.params, Some(&out.join("runs")))?;
-        let k = methods.iter().position(|m| m == REFERENCE).unwrap_or(0);
+        let k = methods.iter().position(|m| *m == Method::REFERENCE).unwrap_or(0);
         let mut results = Vec::new();
         for (s, scenario) in self.scenarios.iter().enumerate() {
             let reference: Vec<&[MissionOutcome]> = flown[s][k].iter().map(Vec::as_slice).collect();
@@ -163,7 +222,7 @@ impl Experiment {
                 .map(|name| {
                     let m = methods.iter().position(|x| x == name).unwrap_or(0);
                     let runs: Vec<&[MissionOutcome]> = flown[s][m].iter().map(Vec::as_slice).collect();
-                    metrics::series(name, &runs, &reference)
+                    metrics::series(name.name(), &runs, &reference)
                 })
                 .collect();
             let figures = series.iter().map(|x| (x.method.clone(), metrics::figures(x))).collect();
@@ -175,7 +234,8 @@ impl Experiment {
                 figures,
             });
         }
-        let summary = report::summary(self.seed, self.runs, &self.route.name, &self.methods, &results);
+        let names: Vec<String> = self.methods.iter().map(|m| m.name().to_string()).collect();
+        let summary = report::summary(self.seed, self.runs, &self.route.name, &names, &results);
         for r in &results {
             write(&out.join(format!("{}.csv", r.scenario)), &report::csv(r))?;
             let png = out.join("plots").join(format!("{}.png", r.scenario));

@@ -18,11 +18,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::clock::VirtualClock;
 use crate::decision::go_slow::SlowSpeed;
-use crate::decision::{self, Decision, Geometry, MethodParams};
+use crate::decision::{Decision, Geometry, Method, MethodParams};
 use crate::flight::FlightModel;
 use crate::mission;
 use crate::payload::sim::{EventSource, SimPayload};
-use crate::plan::{Route, fnv1a64};
+use crate::plan::Route;
 use crate::vehicle::sim::SimVehicle;
 
 /// One mission as the evaluation sees it.
@@ -38,61 +38,76 @@ pub struct MissionOutcome {
 pub struct Job {
     pub scenario: usize,
     pub run: usize,
-    pub method: String,
+    pub method: Method,
     pub params: MethodParams,
     pub events: Arc<Vec<Vec<bool>>>,
     pub truth: Arc<Vec<Vec<f64>>>,
     /// Where the finished run is kept, and what it must have been flown from to be reused.
-    pub saved: Option<(PathBuf, String, Option<String>)>,
+    pub saved: Option<(PathBuf, RunKey)>,
+}
+
+/// Everything a kept run's outcomes depend on, as data: a run is reused only if its file holds
+/// exactly this key. The inputs too large to keep (the events, the probabilities) are in it as the
+/// SHA-256 of their canonical JSON. The key does not cover the code: after changing a method,
+/// delete its kept runs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunKey {
+    /// The key's own format, raised when its fields change.
+    pub format: u32,
+    pub version: String,
+    pub seed: u64,
+    pub run: usize,
+    pub method: Method,
+    /// The flown method's own parameters ([`Method::parameters`]).
+    pub parameters: serde_json::Value,
+    pub flight: FlightModel,
+    /// The plan: its points' fingerprint, home, altitude and timing.
+    pub plan: serde_json::Value,
+    pub events_sha256: String,
+    pub truth_sha256: String,
+}
+
+/// The SHA-256 of a value's canonical JSON (serde_json writes struct fields in order and map
+/// keys sorted), in hex.
+pub fn sha256_of<T: Serialize + ?Sized>(value: &T) -> String {
+    use sha2::Digest as _;
+    let bytes = serde_json::to_vec(value).unwrap_or_default();
+    sha2::Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
 
 impl Job {
     /// A rough cost of flying this run, in seconds of one core of this machine, for the progress
-    /// line's estimate of the time left: the RL agents' re-training dominates everything else by
-    /// orders of magnitude (README, "Reinforcement-learning agents").
+    /// line's estimate of the time left.
     pub fn expected_cost(&self) -> f64 {
-        let per_mission = match self.method.trim_end_matches("-fresh") {
-            "dqn" => 1.05e-5 * self.params.dqn.timesteps as f64,
-            "a2c" => 0.5e-5 * self.params.a2c.timesteps as f64,
-            "ppo" => 2.0e-5 * self.params.ppo.timesteps as f64,
-            _ => 1e-4,
-        };
-        per_mission * self.events.len() as f64
+        self.method.cost_per_mission(&self.params) * self.events.len() as f64
     }
 
-    /// The key of a saved run: everything the outcomes depend on, the inputs as a digest; and the
-    /// key the same run was kept under before keys covered only the flown method's parameters
-    /// (version 0.1.0 up to commit 4848bf0: the digest of every method's parameters, as they were
-    /// then, without `bayes.shift_prior` and `shift_sd`). The old key is accepted, and the run
-    /// re-keyed, for every method but `bayes` and `bayes-slow`, whose code changed with those
-    /// parameters; so the many-hour runs of the RL agents are not flown again for a parameter they
-    /// do not read.
-    pub fn keys(&self, seed: u64, route: &Route, flight: FlightModel) -> (String, Option<String>) {
-        let inputs = format!("|{flight:?}|{route:?}|{:?}|{:?}", self.events, self.truth);
-        let key = |version: &str, params: &str| {
-            format!(
-                "staygo-agent {version} seed {seed} run {} method {} inputs {:016x}",
-                self.run,
-                self.method,
-                fnv1a64(format!("{params}{inputs}").as_bytes())
-            )
-        };
-        let legacy = || {
-            let all = format!("{:?}", self.params);
-            let start = all.find(", shift_prior: ")?;
-            let sd = start + all[start..].find("shift_sd: ")?;
-            let end = sd + all[sd..].find(" }")?;
-            Some(key("0.1.0", &format!("{}{}", &all[..start], &all[end..])))
-        };
-        let old = if self.method.starts_with("bayes") { None } else { legacy() };
-        (key(env!("CARGO_PKG_VERSION"), &self.params.of(&self.method)), old)
+    /// The key of this run's kept file.
+    pub fn key(&self, seed: u64, route: &Route, flight: FlightModel) -> RunKey {
+        RunKey {
+            format: 2,
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            seed,
+            run: self.run,
+            method: self.method,
+            parameters: self.method.parameters(&self.params),
+            flight,
+            plan: serde_json::json!({
+                "fingerprint": route.fingerprint_hex(),
+                "home": [route.home.lat, route.home.lon],
+                "altitude": route.altitude,
+                "timing": route.timing,
+            }),
+            events_sha256: sha256_of(&*self.events),
+            truth_sha256: sha256_of(&*self.truth),
+        }
     }
 }
 
 /// A finished run on disk.
 #[derive(Serialize, Deserialize)]
 struct SavedRun {
-    key: String,
+    key: RunKey,
     missions: Vec<SavedMission>,
 }
 
@@ -139,32 +154,26 @@ impl SavedMission {
     }
 }
 
-/// The run saved at `path` if its key is `key`, or `legacy` (then saved again under `key`);
-/// anything else, unreadable included, is flown again.
-fn load_saved(path: &Path, key: &str, legacy: Option<&str>) -> Option<Vec<MissionOutcome>> {
+/// The run saved at `path` if its key is `key`; anything else (another key, a key of an older
+/// format, an unreadable file) is flown again.
+fn load_saved(path: &Path, key: &RunKey) -> Option<Vec<MissionOutcome>> {
     let text = crate::files::read_text(path, crate::files::limit::STATE).ok()?;
     let saved: SavedRun = serde_json::from_str(&text).ok()?;
-    let is_legacy = legacy.is_some_and(|l| saved.key == l);
-    if saved.key != key && !is_legacy {
+    if saved.key != *key {
         return None;
     }
-    let missions: Vec<MissionOutcome> = saved.missions.iter().map(SavedMission::outcome).collect::<Option<_>>()?;
-    if is_legacy {
-        // Best effort: if it cannot be re-keyed now, it is still accepted next time.
-        let _ = save(path, key, &missions);
-    }
-    Some(missions)
+    saved.missions.iter().map(SavedMission::outcome).collect()
 }
 
 /// Writes a finished run through a temporary file and a rename, so that a kill never leaves half a
 /// run that looks whole.
-fn save(path: &Path, key: &str, missions: &[MissionOutcome]) -> Result<(), String> {
+fn save(path: &Path, key: &RunKey, missions: &[MissionOutcome]) -> Result<(), String> {
     let fail = |e: std::io::Error| format!("{}: {e}", path.display());
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(fail)?;
     }
     let json = serde_json::to_string(&SavedRun {
-        key: key.to_string(),
+        key: key.clone(),
         missions: missions.iter().map(SavedMission::new).collect(),
     })
     .map_err(|e| format!("{}: {e}", path.display()))?;
@@ -175,8 +184,13 @@ fn save(path: &Path, key: &str, missions: &[MissionOutcome]) -> Result<(), Strin
 
 /// Flies every mission of `job` with a fresh method, learning from mission to mission.
 pub fn fly(route: &Route, flight: FlightModel, job: &Job) -> Result<Vec<MissionOutcome>, String> {
-    let mut method =
-        decision::by_name(&job.method, Geometry::from_route(route, flight), &job.params).map_err(|e| e.to_string())?;
+    let truth = EventSource::Replay { events: job.events.clone(), truth: job.truth.clone() }.truth();
+    let geometry = Geometry::from_route(route, flight);
+    let mut method = match truth {
+        Some(truth) => job.method.build_with_truth(geometry, &job.params, truth),
+        None => job.method.build(geometry, &job.params),
+    }
+    .map_err(|e| e.to_string())?;
     let runtime = tokio::runtime::Builder::new_current_thread().build().map_err(|e| e.to_string())?;
     let missions = job.events.len();
     let mut outcomes = Vec::with_capacity(missions);
@@ -207,7 +221,7 @@ pub fn run_all(
     let reused: Vec<Option<Vec<MissionOutcome>>> = jobs
         .iter()
         .map(|job| match &job.saved {
-            Some((path, key, legacy)) if resume.is_some() => load_saved(path, key, legacy.as_deref()),
+            Some((path, key)) if resume.is_some() => load_saved(path, key),
             _ => None,
         })
         .collect();
@@ -234,7 +248,7 @@ pub fn run_all(
                     return Ok(missions);
                 }
                 let missions = fly(route, flight, job)?;
-                if let Some((path, key, _)) = &job.saved {
+                if let Some((path, key)) = &job.saved {
                     save(path, key, &missions)?;
                 }
                 bar.inc(1);
@@ -313,7 +327,7 @@ mod tests {
         let job = |method: &str, missions: usize| Job {
             scenario: 0,
             run: 0,
-            method: method.into(),
+            method: method.parse().unwrap(),
             params: MethodParams::default(),
             events: Arc::new(vec![vec![false]; missions]),
             truth: Arc::new(vec![vec![0.5]; missions]),

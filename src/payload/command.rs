@@ -351,10 +351,6 @@ impl Payload for CommandPayload {
         Ok(())
     }
 
-    fn true_probabilities(&self) -> Option<Vec<f64>> {
-        None
-    }
-
     async fn sense(&mut self, point: usize, at: &Waypoint) -> Result<Capture, PayloadError> {
         let ctx = self.context(point, at)?;
         let default = Self::out_dir(&ctx);

@@ -51,10 +51,6 @@ pub trait Payload: Send {
     /// Prepares for mission number `mission` (counted from 1 across runs).
     fn begin_mission(&mut self, mission: u64) -> Result<(), PayloadError>;
 
-    /// The true event probability of each point this mission, when the payload is simulated from
-    /// them; used only by the knowledgeable reference.
-    fn true_probabilities(&self) -> Option<Vec<f64>>;
-
     /// Senses at point of interest `point` (index into the route's points), while hovering there.
     fn sense(&mut self, point: usize, at: &Waypoint) -> impl Future<Output = Result<Capture, PayloadError>> + Send;
 

@@ -27,6 +27,24 @@ pub enum EventSource {
     Replay { events: Arc<Vec<Vec<bool>>>, truth: Arc<Vec<Vec<f64>>> },
 }
 
+impl EventSource {
+    /// The true probabilities behind the events, per mission, for the knowledgeable reference: a
+    /// replayed trace has none.
+    pub fn truth(&self) -> Option<crate::decision::Truth> {
+        match self {
+            EventSource::Probabilities { p, .. } => {
+                let p = p.clone();
+                Some(Arc::new(move |_| Some(p.clone())))
+            }
+            EventSource::Trace(_) => None,
+            EventSource::Replay { truth, .. } => {
+                let truth = truth.clone();
+                Some(Arc::new(move |mission| row(&truth, mission).ok().cloned()))
+            }
+        }
+    }
+}
+
 /// Mixes a seed and a mission index into an RNG seed (SplitMix64's finaliser), so neighbouring
 /// missions get unrelated streams.
 pub fn mission_seed(seed: u64, mission: u64) -> u64 {
@@ -118,14 +136,6 @@ impl Payload for SimPayload {
         Ok(())
     }
 
-    fn true_probabilities(&self) -> Option<Vec<f64>> {
-        match &self.source {
-            EventSource::Probabilities { p, .. } => Some(p.clone()),
-            EventSource::Trace(_) => None,
-            EventSource::Replay { truth, .. } => row(truth, self.mission).ok().cloned(),
-        }
-    }
-
     async fn sense(&mut self, _point: usize, _at: &Waypoint) -> Result<Capture, PayloadError> {
         self.clock.advance_by(self.timing.sense_t);
         Ok(Capture::default())
@@ -173,6 +183,6 @@ mod tests {
         assert_eq!(payload.events(), [true]);
         assert!(payload.begin_mission(2).unwrap_err().to_string().contains("has 1 missions"));
         assert!(payload.begin_mission(0).is_err());
-        assert!(payload.true_probabilities().is_none());
+        assert!(EventSource::Trace(EventTrace { points: vec![], missions: vec![] }).truth().is_none());
     }
 }

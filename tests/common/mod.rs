@@ -21,7 +21,7 @@ impl DecisionMethod for Scripted {
     fn name(&self) -> &'static str {
         "scripted"
     }
-    fn mission_begin(&mut self, _: &MissionBrief<'_>) -> Result<(), DecisionError> {
+    fn mission_begin(&mut self, _: &MissionBrief) -> Result<(), DecisionError> {
         Ok(())
     }
     fn decide(&mut self, point: usize, _: f64) -> Decision {

@@ -187,7 +187,7 @@ where
         self.name
     }
 
-    fn mission_begin(&mut self, brief: &MissionBrief<'_>) -> Result<(), DecisionError> {
+    fn mission_begin(&mut self, brief: &MissionBrief) -> Result<(), DecisionError> {
         self.state.mission = brief.mission;
         Ok(())
     }

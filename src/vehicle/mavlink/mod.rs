@@ -656,6 +656,18 @@ impl MavlinkVehicle {
         self.home.or(self.telemetry.borrow().home)
     }
 
+    /// Waits (up to `mavlink.ready_timeout_s`) for the vehicle to report its home: a plan without
+    /// `home` takes the vehicle's.
+    pub async fn wait_home(&self) -> Result<GeoPoint, VehicleError> {
+        let wait_s = self.config.ready_timeout_s;
+        let mut news = self.telemetry.clone();
+        match tokio::time::timeout(Duration::from_secs_f64(wait_s), news.wait_for(|t| t.home.is_some())).await {
+            Ok(Ok(t)) => t.home.ok_or_else(|| VehicleError::Link("no home".into())),
+            Ok(Err(_)) => Err(VehicleError::Link("link closed".into())),
+            Err(_) => Err(VehicleError::Timeout { step: "wait for the vehicle's home (the plan has none)", secs: wait_s }),
+        }
+    }
+
     /// Waits until the ground station sends `MAV_CMD_MISSION_START` to the companion and the
     /// start is accepted (see [`answer_mission_starts`]).
     pub async fn wait_mission_start(&self) -> Result<(), VehicleError> {

@@ -1,0 +1,235 @@
+//! The command line's grammar: every subcommand and flag, with its help. The modules beside it
+//! carry the commands out: [`run`] flies missions (the simulator or the daemon), [`plan`] checks and
+//! imports plans, [`research`] runs the evaluation, the benchmarks and the sweeps.
+
+pub mod plan;
+pub mod research;
+pub mod run;
+
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand, ValueEnum};
+
+use staygo_agent::config::LogFormat;
+use staygo_agent::vehicle::AbortAction;
+use staygo_agent::vehicle::mavlink::StartTrigger;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "staygo-agent",
+    version,
+    about = "Learns, mission after mission, whether a drone should stay or go",
+    args_conflicts_with_subcommands = true,
+    subcommand_negates_reqs = true
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Option<Command>,
+    #[command(flatten)]
+    pub run: RunArgs,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Check or convert mission plans.
+    Plan {
+        #[command(subcommand)]
+        action: PlanCommand,
+    },
+    /// Reproduce the study's evaluation: scenarios × runs × methods, table and plots.
+    Experiment(ExperimentArgs),
+    /// Benchmarks: per-mission re-training time and decide() latency, one core.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
+    /// Parameter sweeps behind documented defaults.
+    Sweep {
+        #[command(subcommand)]
+        what: SweepCommand,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ExperimentArgs {
+    /// all, study (A-fast,A-slow,B-fast,B-slow), none (only --scenario-file), or a comma-separated list of built-in scenarios.
+    #[arg(long, default_value = "all")]
+    pub scenarios: String,
+    /// A scenario from a file (JSON: name, description, missions); may be repeated.
+    #[arg(long, value_name = "FILE")]
+    pub scenario_file: Vec<PathBuf>,
+    /// all (the RL agents too: hours), or a comma-separated list of methods.
+    #[arg(long, default_value = "all")]
+    pub methods: String,
+    /// Runs per scenario (each with its own events).
+    #[arg(long, default_value_t = 20)]
+    pub runs: usize,
+    /// Seed of the event draws.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Where the outputs go.
+    #[arg(long, default_value = "results")]
+    pub out: PathBuf,
+    /// Threads (default: every core).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Replay the traces stored under this folder (an earlier run's <out>/traces).
+    #[arg(long, value_name = "DIR")]
+    pub traces: Option<PathBuf>,
+    /// The plan (default: the study's 9×9 grid, examples/grid9x9.json).
+    #[arg(long, value_name = "PLAN")]
+    pub mission: Option<PathBuf>,
+    /// Configuration: flight model and method parameters.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Continue a stopped experiment: reuse the runs it finished under <out>/runs (only those
+    /// flown with the same version, seed, parameters, plan and events), fly the rest.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Re-training time per mission (median and max) on the study's 81-point plan.
+    Train {
+        #[arg(long)]
+        method: String,
+        #[arg(long, default_value_t = 10)]
+        missions: u64,
+        /// Event probability at every point.
+        #[arg(long, default_value_t = 0.3)]
+        event_prob: f64,
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum SweepCommand {
+    /// The regression baseline's window, tree depth and anomaly threshold over the study's scenarios.
+    Regression {
+        #[arg(long, default_value_t = 20)]
+        runs: usize,
+        /// Seed of the sweep's events: not the evaluation's default (1), so the defaults are not
+        /// tuned on the very events they are then judged on.
+        #[arg(long, default_value_t = 2)]
+        seed: u64,
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Where the sweep's table goes (also printed).
+        #[arg(long, default_value = "sweep-regression.md")]
+        out: PathBuf,
+    },
+    /// What the third decision, go slowly, saves over the better of stay and go, by event
+    /// probability, under the configured flight model.
+    GoSlow {
+        /// Length of the leg after the point, m (the study's grid: 50).
+        #[arg(long, default_value_t = 50.0)]
+        leg: f64,
+        /// Processing time, s (the study: 10).
+        #[arg(long, default_value_t = 10.0)]
+        proc_t: f64,
+        /// Try every multiple of this speed (m/s) below the cruise speed, instead of
+        /// `methods.go_slow.speeds`.
+        #[arg(long, value_name = "M_S")]
+        speed_step: Option<f64>,
+        /// Step of the event probability in the table.
+        #[arg(long, default_value_t = 0.01)]
+        p_step: f64,
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum PlanCommand {
+    /// Check a plan file; prints a one-line summary, or the first error.
+    Validate {
+        file: PathBuf,
+        /// Configuration whose flight model estimates the mission time.
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+    },
+    /// Convert a QGroundControl .plan or Mission Planner .waypoints file into a plan.
+    Import {
+        file: PathBuf,
+        /// The plan's name (default: the file's stem).
+        #[arg(long)]
+        name: Option<String>,
+        /// Write the plan here instead of stdout.
+        #[arg(long, value_name = "FILE")]
+        out: Option<PathBuf>,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+pub struct RunArgs {
+    /// The mission plan (JSON).
+    #[arg(long, value_name = "PLAN", required = true)]
+    pub mission: Option<PathBuf>,
+    /// Configuration file (TOML); defaults are those of config/staygo.toml.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Which vehicle to fly.
+    #[arg(long, value_enum, default_value_t = Autopilot::Sim)]
+    pub autopilot: Autopilot,
+    /// MAVLink connection: udpin:HOST:PORT, udpout:HOST:PORT, tcpout:HOST:PORT, tcpin:HOST:PORT, serial:DEVICE:BAUD.
+    #[arg(long, value_name = "URL")]
+    pub connect: Option<String>,
+    /// What starts each mission with --autopilot mavlink.
+    #[arg(long, value_enum)]
+    pub start: Option<StartTrigger>,
+    /// What the vehicle does when a mission is given up.
+    #[arg(long, value_enum)]
+    pub abort_action: Option<AbortAction>,
+    /// Decision method: stay, go, 2bit, regression, perceptron, bayes, dqn, a2c, ppo (and their -fresh forms), knowledgeable (simulator only); go slowly too: go-slow, bayes-slow, knowledgeable-slow (simulator only).
+    #[arg(long, value_name = "NAME")]
+    pub method: Option<String>,
+    /// Missions to fly in this run; 0 = until stopped.
+    #[arg(long, value_name = "N")]
+    pub missions: Option<u64>,
+    /// Where learned state and mission logs are kept.
+    #[arg(long, value_name = "DIR")]
+    pub state_dir: Option<PathBuf>,
+    /// Seed of the simulated event draws.
+    #[arg(long, value_name = "S")]
+    pub seed: Option<u64>,
+    /// Simulated event probability at every point (0..=1).
+    #[arg(long, value_name = "P", value_parser = parse_probability, conflicts_with_all = ["prob_map", "events"])]
+    pub event_prob: Option<f64>,
+    /// Simulated event probabilities per point: a JSON array in route order.
+    #[arg(long, value_name = "FILE", conflicts_with = "events")]
+    pub prob_map: Option<PathBuf>,
+    /// Replay an event trace (CSV, one row per mission) instead of drawing events.
+    #[arg(long, value_name = "TRACE")]
+    pub events: Option<PathBuf>,
+    /// Per-mission summary on stdout.
+    #[arg(long, value_enum, default_value_t = Summary::Text)]
+    pub summary: Summary,
+    /// Log format on stderr (overrides [log] format).
+    #[arg(long, value_enum)]
+    pub log_format: Option<LogFormat>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Autopilot {
+    /// The built-in simulated vehicle and payload, in virtual time.
+    Sim,
+    /// A PX4 or ArduPilot autopilot over MAVLink, with the configured payload commands.
+    Mavlink,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Summary {
+    /// One human-readable line per mission.
+    Text,
+    /// One JSON object per mission.
+    Json,
+}
+
+pub fn parse_probability(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(p) if (0.0..=1.0).contains(&p) => Ok(p),
+        _ => Err(format!("{s:?} is not a probability (0..=1)")),
+    }
+}

@@ -1,0 +1,206 @@
+//! Flying missions from the command line: the configuration file with the flags applied (a bad
+//! value blamed on the flag or on the file, whichever set it), the logs, and one summary line per
+//! mission on stdout, around [`staygo_agent::simulator::run`] and [`staygo_agent::daemon::run`].
+
+use std::io::Write as _;
+use std::path::Path;
+
+use anyhow::Context as _;
+use serde_json::json;
+
+use staygo_agent::config::{Config, LogFormat, SimConfig};
+use staygo_agent::decision::{Decision, Method};
+use staygo_agent::mission::MissionReport;
+use staygo_agent::payload::command::CommandPayload;
+use staygo_agent::plan;
+use staygo_agent::shutdown::Shutdown;
+
+use super::{Autopilot, RunArgs, Summary};
+
+/// The configuration file, or the defaults.
+pub fn load_config(path: Option<&Path>) -> anyhow::Result<Config> {
+    Ok(match path {
+        Some(path) => Config::load(path)?,
+        None => Config::default(),
+    })
+}
+
+/// The configuration file with the flags applied.
+fn configure(args: &RunArgs) -> anyhow::Result<Config> {
+    let mut config = load_config(args.config.as_deref())?;
+    // The keys a flag set: a bad value is blamed on the flag if one set it, on the file otherwise.
+    let mut by_flag: Vec<&str> = Vec::new();
+    if let Some(m) = &args.method {
+        config.agent.method = m.parse::<Method>().map_err(|e| anyhow::anyhow!("--method: {e}"))?;
+        by_flag.push("agent.method");
+    }
+    if let Some(n) = args.missions {
+        config.agent.missions = n;
+        by_flag.push("agent.missions");
+    }
+    if let Some(d) = &args.state_dir {
+        config.agent.state_dir = d.clone();
+        by_flag.push("agent.state_dir");
+    }
+    if let Some(s) = args.seed {
+        config.sim.seed = s;
+        by_flag.push("sim.seed");
+    }
+    if let Some(p) = args.event_prob {
+        config.sim = SimConfig { event_prob: p, prob_map: None, events: None, ..config.sim };
+        by_flag.push("sim.event_prob");
+    }
+    if let Some(f) = &args.prob_map {
+        config.sim.prob_map = Some(f.clone());
+        config.sim.events = None;
+        by_flag.push("sim.prob_map");
+    }
+    if let Some(f) = &args.events {
+        config.sim.events = Some(f.clone());
+        config.sim.prob_map = None;
+        by_flag.push("sim.events");
+    }
+    if let Some(c) = &args.connect {
+        config.mavlink.connect = c.clone();
+        by_flag.push("mavlink.connect");
+    }
+    if let Some(s) = args.start {
+        config.mavlink.start = s;
+        by_flag.push("mavlink.start");
+    }
+    if let Some(a) = args.abort_action {
+        config.mavlink.abort_action = a;
+        by_flag.push("mavlink.abort_action");
+    }
+    if let Some(f) = args.log_format {
+        config.log.format = f;
+        by_flag.push("log.format");
+    }
+    config.validate().map_err(|(field, problem)| match (by_flag.contains(&field.as_str()), &args.config) {
+        (true, _) => anyhow::anyhow!("--{}: {problem}", flag_of(&field)),
+        (false, Some(file)) => anyhow::anyhow!("{}: {field}: {problem}", file.display()),
+        (false, None) => anyhow::anyhow!("{field}: {problem} (the default; set it with --config)"),
+    })?;
+    Ok(config)
+}
+
+/// The flag that sets a config key.
+fn flag_of(key: &str) -> String {
+    key.rsplit('.').next().unwrap_or(key).replace('_', "-")
+}
+
+/// Logs on stderr as the configuration says: text (colours only on a terminal) or JSON.
+fn init_logs(config: &Config) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .or_else(|_| tracing_subscriber::EnvFilter::try_new(&config.log.level))
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    // Colours only for a person at a terminal: not in files, pipes or journald.
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
+    match config.log.format {
+        LogFormat::Text => builder.init(),
+        LogFormat::Json => builder.json().init(),
+    }
+}
+
+/// `staygo-agent --mission PLAN …`: flies the missions and prints a summary of each.
+pub fn run(args: RunArgs) -> anyhow::Result<()> {
+    let config = configure(&args)?;
+    init_logs(&config);
+    let plan_path = args.mission.clone().context("--mission PLAN is required")?;
+    let plan_file = plan::load(&plan_path)?;
+    let summary = args.summary;
+    let print = move |report: &MissionReport| {
+        let mut stdout = std::io::stdout().lock();
+        // A closed stdout must not stop a mission: the line is only news.
+        let _ = writeln!(stdout, "{}", summary_line(report, summary)).and_then(|()| stdout.flush());
+    };
+    match args.autopilot {
+        Autopilot::Sim => {
+            for (flag, given) in [("--connect", args.connect.is_some()), ("--start", args.start.is_some())] {
+                if given {
+                    tracing::warn!("{flag} applies to --autopilot mavlink only: ignored in the simulator");
+                }
+            }
+            let route = plan_file
+                .route(None)
+                .map_err(|(field, problem)| anyhow::anyhow!("{}: {field}: {problem}", plan_path.display()))?;
+            let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+            runtime.block_on(async {
+                let mut shutdown = Shutdown::on_signals();
+                staygo_agent::simulator::run(&config, route, &mut shutdown, print).await
+            })?;
+        }
+        Autopilot::Mavlink => {
+            // What cannot fly is refused before an autopilot is looked for.
+            let method = config.agent.method;
+            if method.needs_truth() {
+                return Err(staygo_agent::daemon::DaemonError::SimulationOnly(method.name()).into());
+            }
+            if config.payload.process.is_none() {
+                anyhow::bail!(
+                    "payload.process: a processing command is required with --autopilot mavlink (set it in the --config file)"
+                );
+            }
+            let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+            runtime.block_on(async {
+                let mut shutdown = Shutdown::on_signals();
+                let payload = CommandPayload::new(config.payload.clone());
+                staygo_agent::daemon::run(&config, &plan_path, &plan_file, payload, &mut shutdown, print).await
+            })?;
+        }
+    }
+    Ok(())
+}
+
+/// `S`/`G`/`g` (stay, go, go slowly) per point (`-` where no decision was taken), in route order.
+fn decision_string(report: &MissionReport) -> String {
+    report
+        .decisions()
+        .into_iter()
+        .map(|d| match d {
+            Some(Decision::Stay) => 'S',
+            Some(Decision::Go) => 'G',
+            Some(Decision::GoSlow(_)) => 'g',
+            None => '-',
+        })
+        .collect()
+}
+
+/// The summary of a mission, as a line of text or one JSON object.
+fn summary_line(report: &MissionReport, summary: Summary) -> String {
+    let usage = staygo_agent::resources::usage().map(|u| u.reported());
+    match summary {
+        Summary::Json => json!({
+            "mission": report.mission,
+            "method": report.method,
+            "mission_time_s": report.mission_time_s,
+            "stays": report.stays(),
+            "goes": report.goes(),
+            "slow_goes": report.slow_goes(),
+            "events": report.events(),
+            "returns": report.returns(),
+            "decisions": decision_string(report),
+            // Of the whole process so far (SPEC §10: under 20 MB resident while flying).
+            "peak_rss_mb": usage.map(|u| u.0),
+            "rss_mb": usage.and_then(|u| u.1),
+            "cpu_s": usage.map(|u| u.2),
+        })
+        .to_string(),
+        Summary::Text => format!(
+            "mission {} ({}): {:.1} s, {} stays, {} goes{}, {} events, {} returns  {}",
+            report.mission,
+            report.method,
+            report.mission_time_s,
+            report.stays(),
+            report.goes(),
+            match report.slow_goes() {
+                0 => String::new(),
+                n => format!(" ({n} more slowly)"),
+            },
+            report.events(),
+            report.returns(),
+            decision_string(report)
+        ),
+    }
+}

@@ -1,0 +1,141 @@
+//! The daemon (SPEC §7, §9): missions flown through a real (or mock) autopilot, one after another,
+//! with the between-missions safety policy — a vehicle left in the air by a run that stopped
+//! mid-mission is brought down, a mission never starts from a vehicle that is armed or flying,
+//! a mission given up after a link loss is never resumed, and with `--start mission-start` every
+//! mission waits for the ground station's start. `staygo-agent --autopilot mavlink` is this
+//! function with the configuration, the command payload and a printer for the summaries.
+
+use std::path::Path;
+
+use crate::agent::{Agent, AgentError};
+use crate::config::Config;
+use crate::mission::{MissionError, MissionReport};
+use crate::payload::Payload;
+use crate::plan::{PlanError, PlanFile};
+use crate::shutdown::Shutdown;
+use crate::simulator::mission_count;
+use crate::vehicle::mavlink::{MavlinkVehicle, StartTrigger};
+use crate::vehicle::VehicleError;
+
+/// Why the daemon stopped short of the missions it was asked to fly.
+#[derive(Debug, thiserror::Error)]
+pub enum DaemonError {
+    #[error("--method {0}: only the simulator knows the true event probabilities")]
+    SimulationOnly(&'static str),
+    #[error(transparent)]
+    Vehicle(#[from] VehicleError),
+    #[error(transparent)]
+    Plan(#[from] PlanError),
+    #[error(transparent)]
+    Agent(#[from] AgentError),
+    #[error("stopped by {signal} {when}")]
+    Stopped { signal: &'static str, when: String },
+    /// The last run stopped mid-mission; its vehicle was dealt with; no new mission by itself.
+    #[error(
+        "the last run stopped during mission {mission} and {what}; not starting a new mission by itself (start again once the vehicle is checked, or use --start mission-start)"
+    )]
+    Recovered { mission: u64, what: String },
+    #[error("not starting mission {mission}: {why}")]
+    NotReady { mission: u64, why: String },
+    /// A mission was given up and there is nobody to say "go" again.
+    #[error("mission {mission} aborted: {reason}")]
+    Aborted { mission: u64, reason: String },
+}
+
+/// Flies `config.agent.missions` missions (0: until stopped) of the plan in `plan_path` through
+/// the autopilot `config.mavlink` names, with `payload`, calling `on_mission` with each mission's
+/// report. Returns normally when the missions are flown or `shutdown` is requested.
+pub async fn run<P: Payload>(
+    config: &Config,
+    plan_path: &Path,
+    plan: &PlanFile,
+    mut payload: P,
+    shutdown: &mut Shutdown,
+    mut on_mission: impl FnMut(&MissionReport),
+) -> Result<(), DaemonError> {
+    let method = config.agent.method;
+    if method.needs_truth() {
+        return Err(DaemonError::SimulationOnly(method.name()));
+    }
+    let mavlink = config.mavlink.clone();
+    let stopped = |signal, when: &str| DaemonError::Stopped { signal, when: when.to_string() };
+    let mut vehicle = tokio::select! {
+        v = MavlinkVehicle::connect(mavlink.clone(), config.flight) => v?,
+        signal = shutdown.wait() => return Err(stopped(signal, "before the autopilot was found")),
+    };
+    let home = match plan.home {
+        Some(_) => None,
+        None => Some(tokio::select! {
+            home = vehicle.wait_home() => home?,
+            signal = shutdown.wait() => return Err(stopped(signal, "while waiting for the vehicle's home")),
+        }),
+    };
+    let route = plan.route(home).map_err(|(field, problem)| PlanError::Invalid {
+        file: plan_path.to_path_buf(),
+        field,
+        problem,
+    })?;
+    let mut agent = Agent::open(route, config.flight, method, &config.methods, None, &config.agent.state_dir)?;
+    if let Some(mission) = agent.interrupted() {
+        // The last run stopped mid-mission: its vehicle may still be in the air, with nobody
+        // flying it.
+        let recovered = tokio::select! {
+            r = vehicle.recover_abandoned(mavlink.abort_action) => r?,
+            signal = shutdown.wait() => return Err(stopped(signal, &format!("while recovering the vehicle of mission {mission}"))),
+        };
+        if let Some(what) = recovered {
+            tracing::warn!(mission, "{what}");
+            if mavlink.start == StartTrigger::Now {
+                return Err(DaemonError::Recovered { mission, what });
+            }
+        }
+    }
+    let mut flown = 0;
+    while mission_count(config).is_none_or(|n| flown < n) {
+        if mavlink.start == StartTrigger::Now
+            && let Some(why) = vehicle.not_ready()
+        {
+            return Err(DaemonError::NotReady { mission: agent.next_mission(), why });
+        }
+        if mavlink.start == StartTrigger::MissionStart {
+            tokio::select! {
+                started = vehicle.wait_mission_start() => started?,
+                signal = shutdown.wait() => {
+                    tracing::info!(signal, "stopping between missions");
+                    return Ok(());
+                }
+            }
+        }
+        match agent.fly(&mut vehicle, &mut payload, mavlink.abort_action, shutdown).await {
+            Ok(report) => on_mission(&report),
+            Err(AgentError::Aborted { mission, source }) => {
+                if let Some(signal) = shutdown.requested() {
+                    tracing::info!(mission, signal, "mission given up on request; exiting");
+                    return Ok(());
+                }
+                let mut reason = source.to_string();
+                if matches!(source, MissionError::Vehicle(VehicleError::LinkLost { .. })) {
+                    let back = tokio::select! {
+                        back = vehicle.wait_link_back() => back,
+                        signal = shutdown.wait() => {
+                            let when = format!("while waiting for the link after mission {mission} aborted: {reason}");
+                            return Err(stopped(signal, &when));
+                        }
+                    };
+                    let news = back.unwrap_or_else(|| format!("the link is still down after {:.0} s", mavlink.link_wait_s));
+                    tracing::warn!(mission, "{news}; the mission is not resumed");
+                    reason = format!("{reason}; {news}; not resumed");
+                }
+                // Never resume blindly: without a ground station to say "go", stop here.
+                let last = mission_count(config).is_some_and(|n| flown + 1 >= n);
+                if mavlink.start == StartTrigger::Now || last {
+                    return Err(DaemonError::Aborted { mission, reason });
+                }
+                tracing::warn!(mission, %reason, "waiting for the next mission start");
+            }
+            Err(e) => return Err(e.into()),
+        }
+        flown += 1;
+    }
+    Ok(())
+}

@@ -1,0 +1,312 @@
+//! The registry of decision methods: one enum, with each method's name (as the command line, the
+//! config and the evaluation spell it), its properties, its parameters and its constructor. Adding
+//! a method touches this file and the method's own module, nothing else.
+
+use std::fmt;
+use std::str::FromStr;
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use crate::decision::{
+    Decision, DecisionError, DecisionMethod, Geometry, MethodParams, bayes, fixed, go_slow, knowledgeable, perceptron,
+    regression, rl, two_bit,
+};
+
+/// The true event probability of every point for mission `k` (counted from 1), which only a
+/// simulation knows: what the knowledgeable reference is built with.
+pub type Truth = Arc<dyn Fn(u64) -> Option<Vec<f64>> + Send + Sync>;
+
+/// Every decision method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub enum Method {
+    Stay,
+    Go,
+    GoSlow,
+    TwoBit,
+    Regression,
+    Perceptron,
+    Bayes,
+    BayesSlow,
+    Dqn,
+    A2c,
+    Ppo,
+    DqnFresh,
+    A2cFresh,
+    PpoFresh,
+    Knowledgeable,
+    KnowledgeableSlow,
+}
+
+/// The reinforcement-learning algorithms.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RlKind {
+    Dqn,
+    A2c,
+    Ppo,
+}
+
+impl Method {
+    /// Every method, in the order tables list them.
+    pub const ALL: [Method; 16] = [
+        Method::Stay,
+        Method::Go,
+        Method::GoSlow,
+        Method::TwoBit,
+        Method::Regression,
+        Method::Perceptron,
+        Method::Bayes,
+        Method::BayesSlow,
+        Method::Dqn,
+        Method::A2c,
+        Method::Ppo,
+        Method::DqnFresh,
+        Method::A2cFresh,
+        Method::PpoFresh,
+        Method::Knowledgeable,
+        Method::KnowledgeableSlow,
+    ];
+
+    /// The method every other is measured against in the evaluation.
+    pub const REFERENCE: Method = Method::Knowledgeable;
+
+    /// The name users give it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Stay => "stay",
+            Method::Go => "go",
+            Method::GoSlow => "go-slow",
+            Method::TwoBit => "2bit",
+            Method::Regression => "regression",
+            Method::Perceptron => "perceptron",
+            Method::Bayes => "bayes",
+            Method::BayesSlow => "bayes-slow",
+            Method::Dqn => "dqn",
+            Method::A2c => "a2c",
+            Method::Ppo => "ppo",
+            Method::DqnFresh => "dqn-fresh",
+            Method::A2cFresh => "a2c-fresh",
+            Method::PpoFresh => "ppo-fresh",
+            Method::Knowledgeable => "knowledgeable",
+            Method::KnowledgeableSlow => "knowledgeable-slow",
+        }
+    }
+
+    /// Every name, comma-separated, for error messages and help.
+    pub fn names() -> String {
+        Method::ALL.map(Method::name).join(", ")
+    }
+
+    /// Whether it must be told the true event probabilities: then it flies only in simulation.
+    pub fn needs_truth(self) -> bool {
+        matches!(self, Method::Knowledgeable | Method::KnowledgeableSlow)
+    }
+
+    /// Whether it flies the third decision, a slower go, at `[methods.go_slow]`'s speeds.
+    pub fn goes_slowly(self) -> bool {
+        matches!(self, Method::GoSlow | Method::BayesSlow | Method::KnowledgeableSlow)
+    }
+
+    /// The RL algorithm behind it and how it is re-trained, for the RL agents.
+    pub fn rl(self) -> Option<(RlKind, Option<rl::Mode>)> {
+        match self {
+            Method::Dqn => Some((RlKind::Dqn, None)),
+            Method::A2c => Some((RlKind::A2c, None)),
+            Method::Ppo => Some((RlKind::Ppo, None)),
+            Method::DqnFresh => Some((RlKind::Dqn, Some(rl::Mode::Fresh))),
+            Method::A2cFresh => Some((RlKind::A2c, Some(rl::Mode::Fresh))),
+            Method::PpoFresh => Some((RlKind::Ppo, Some(rl::Mode::Fresh))),
+            _ => None,
+        }
+    }
+
+    /// The parameters it is built from, as data: what a kept run of it depends on besides the
+    /// plan and the events (`experiment --resume`), so that changing one method's parameters does
+    /// not discard the runs of the others. `null` for the methods without parameters.
+    pub fn parameters(self, p: &MethodParams) -> serde_json::Value {
+        fn value<T: Serialize>(v: &T) -> serde_json::Value {
+            serde_json::to_value(v).unwrap_or(serde_json::Value::Null)
+        }
+        match self {
+            Method::Stay | Method::Go | Method::TwoBit | Method::Knowledgeable => serde_json::Value::Null,
+            Method::GoSlow | Method::KnowledgeableSlow => value(&p.go_slow),
+            Method::Regression => value(&p.regression),
+            Method::Perceptron => value(&p.perceptron),
+            Method::Bayes => value(&p.bayes),
+            Method::BayesSlow => serde_json::json!({"bayes": value(&p.bayes), "go_slow": value(&p.go_slow)}),
+            Method::Dqn | Method::DqnFresh => serde_json::json!({"seed": p.seed, "dqn": value(&p.dqn)}),
+            Method::A2c | Method::A2cFresh => serde_json::json!({"seed": p.seed, "a2c": value(&p.a2c)}),
+            Method::Ppo | Method::PpoFresh => serde_json::json!({"seed": p.seed, "ppo": value(&p.ppo)}),
+        }
+    }
+
+    /// A rough cost of one mission of it, in seconds of one core of this machine: the RL agents'
+    /// re-training dominates everything else by orders of magnitude (docs/rl-kernels.md).
+    pub fn cost_per_mission(self, p: &MethodParams) -> f64 {
+        match self.rl() {
+            Some((RlKind::Dqn, _)) => 1.05e-5 * p.dqn.timesteps as f64,
+            Some((RlKind::A2c, _)) => 0.5e-5 * p.a2c.timesteps as f64,
+            Some((RlKind::Ppo, _)) => 2.0e-5 * p.ppo.timesteps as f64,
+            None => 1e-4,
+        }
+    }
+
+    /// Builds it, fresh. The methods that need the truth are refused: see [`Method::build_with_truth`].
+    pub fn build(self, geometry: Geometry, params: &MethodParams) -> Result<Box<dyn DecisionMethod>, DecisionError> {
+        self.construct(geometry, params, None)
+    }
+
+    /// Builds it, fresh, telling the reference the truth (ignored by every other method).
+    pub fn build_with_truth(
+        self,
+        geometry: Geometry,
+        params: &MethodParams,
+        truth: Truth,
+    ) -> Result<Box<dyn DecisionMethod>, DecisionError> {
+        self.construct(geometry, params, Some(truth))
+    }
+
+    fn construct(
+        self,
+        geometry: Geometry,
+        params: &MethodParams,
+        truth: Option<Truth>,
+    ) -> Result<Box<dyn DecisionMethod>, DecisionError> {
+        let truth = || truth.clone().ok_or(DecisionError::NeedsTruth(self.name()));
+        Ok(match self {
+            Method::Stay => Box::new(fixed::Fixed::new(Decision::Stay)),
+            Method::Go => Box::new(fixed::Fixed::new(Decision::Go)),
+            Method::GoSlow => {
+                let slowest = slow_speeds(&geometry, params)?.last().copied();
+                Box::new(fixed::Fixed::new(slowest.map_or(Decision::Go, Decision::GoSlow)))
+            }
+            Method::TwoBit => Box::new(two_bit::TwoBit::new(geometry.len())),
+            Method::Regression => Box::new(regression::Regression::new(geometry, params.regression)),
+            Method::Perceptron => Box::new(perceptron::Perceptron::new(geometry, params.perceptron)),
+            Method::Bayes => Box::new(bayes::Bayes::new(geometry, params.bayes)),
+            Method::BayesSlow => {
+                let speeds = slow_speeds(&geometry, params)?;
+                Box::new(bayes::Bayes::new(geometry, params.bayes).with_slow_speeds(speeds))
+            }
+            Method::Knowledgeable => Box::new(knowledgeable::Knowledgeable::new(geometry, truth()?)),
+            Method::KnowledgeableSlow => {
+                let speeds = slow_speeds(&geometry, params)?;
+                Box::new(knowledgeable::Knowledgeable::new(geometry, truth()?).with_slow_speeds(speeds))
+            }
+            Method::Dqn | Method::DqnFresh => {
+                let mode = self.rl().and_then(|(_, m)| m).unwrap_or(params.dqn.mode);
+                Box::new(rl::RlMethod::<rl::dqn::Dqn>::new(self.name(), geometry, params.dqn.clone(), mode, params.seed))
+            }
+            Method::A2c | Method::A2cFresh => {
+                let mode = self.rl().and_then(|(_, m)| m).unwrap_or(params.a2c.mode);
+                Box::new(rl::RlMethod::<rl::a2c::A2c>::new(self.name(), geometry, params.a2c.clone(), mode, params.seed))
+            }
+            Method::Ppo | Method::PpoFresh => {
+                let mode = self.rl().and_then(|(_, m)| m).unwrap_or(params.ppo.mode);
+                Box::new(rl::RlMethod::<rl::ppo::Ppo>::new(self.name(), geometry, params.ppo.clone(), mode, params.seed))
+            }
+        })
+    }
+}
+
+/// The configured slow speeds below the flight model's cruise speed; refuses a method that would
+/// have none.
+fn slow_speeds(geometry: &Geometry, params: &MethodParams) -> Result<Vec<go_slow::SlowSpeed>, DecisionError> {
+    let cruise = geometry.flight.cruise_speed;
+    let speeds = params.go_slow.slow_speeds(cruise);
+    if speeds.is_empty() {
+        return Err(DecisionError::Params(format!(
+            "methods.go_slow.speeds: none of {:?} m/s is below the cruise speed {cruise} m/s",
+            params.go_slow.speeds
+        )));
+    }
+    Ok(speeds)
+}
+
+impl fmt::Display for Method {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Method {
+    type Err = DecisionError;
+
+    fn from_str(s: &str) -> Result<Method, DecisionError> {
+        Method::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| DecisionError::UnknownMethod(s.to_string()))
+    }
+}
+
+impl TryFrom<String> for Method {
+    type Error = DecisionError;
+
+    fn try_from(s: String) -> Result<Method, DecisionError> {
+        s.parse()
+    }
+}
+
+impl From<Method> for String {
+    fn from(m: Method) -> String {
+        m.name().to_string()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::decision::test_support::line;
+
+    #[test]
+    fn names_round_trip_through_text_and_serde() {
+        for m in Method::ALL {
+            assert_eq!(m.name().parse::<Method>().unwrap(), m);
+            let json = serde_json::to_string(&m).unwrap();
+            assert_eq!(json, format!("\"{}\"", m.name()));
+            assert_eq!(serde_json::from_str::<Method>(&json).unwrap(), m);
+        }
+        assert_eq!(
+            "oracle".parse::<Method>().unwrap_err().to_string(),
+            format!("unknown method \"oracle\"; choose one of {}", Method::names())
+        );
+        assert!(serde_json::from_str::<Method>("\"oracle\"").unwrap_err().to_string().contains("unknown method"));
+    }
+
+    #[test]
+    fn every_method_builds_with_its_name_and_only_the_reference_needs_the_truth() {
+        let g = line(3, 50.0);
+        let truth: Truth = Arc::new(|_| Some(vec![0.5; 3]));
+        for m in Method::ALL {
+            let built = m.build_with_truth(g.clone(), &MethodParams::default(), truth.clone()).unwrap();
+            assert_eq!(built.name(), m.name());
+            assert_eq!(m.build(g.clone(), &MethodParams::default()).is_err(), m.needs_truth(), "{m}");
+        }
+    }
+
+    #[test]
+    fn each_method_keys_its_runs_on_its_own_parameters() {
+        let base = MethodParams::default();
+        for m in Method::ALL {
+            let parameterless = matches!(m, Method::Stay | Method::Go | Method::TwoBit | Method::Knowledgeable);
+            assert_eq!(m.parameters(&base).is_null(), parameterless, "{m}");
+        }
+        let bayes = MethodParams { bayes: bayes::BayesParams { shift_sd: 3.0, ..base.bayes }, ..base.clone() };
+        assert_ne!(Method::Bayes.parameters(&bayes), Method::Bayes.parameters(&base));
+        assert_ne!(Method::BayesSlow.parameters(&bayes), Method::BayesSlow.parameters(&base));
+        assert_eq!(Method::Dqn.parameters(&bayes), Method::Dqn.parameters(&base));
+        let seeded = MethodParams { seed: 9, ..base.clone() };
+        assert_ne!(Method::PpoFresh.parameters(&seeded), Method::PpoFresh.parameters(&base));
+        assert_eq!(Method::Perceptron.parameters(&seeded), Method::Perceptron.parameters(&base));
+    }
+
+    #[test]
+    fn the_slow_methods_are_those_that_need_a_speed_below_the_cruise_speed() {
+        let mut g = line(3, 50.0);
+        g.flight.cruise_speed = 0.9;
+        let truth: Truth = Arc::new(|_| Some(vec![0.5; 3]));
+        for m in Method::ALL {
+            let built = m.build_with_truth(g.clone(), &MethodParams::default(), truth.clone());
+            assert_eq!(built.is_err(), m.goes_slowly(), "{m}");
+        }
+    }
+}
