@@ -5,7 +5,7 @@
 use std::time::Instant;
 
 use crate::clock::VirtualClock;
-use crate::decision::{Method, Decision, DecisionError, DecisionMethod, Geometry, MethodParams, MissionBrief};
+use crate::decision::{Decision, DecisionError, DecisionMethod, Geometry, Method, MethodParams, MissionBrief};
 use crate::flight::FlightModel;
 use crate::mission;
 use crate::payload::sim::{EventSource, SimPayload};

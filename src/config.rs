@@ -176,7 +176,9 @@ impl Config {
         }
         // The speeds must fit the cruise speed only for the methods that fly them: lowering the
         // cruise speed must not break a configuration that never goes slowly.
-        if self.agent.method.goes_slowly() && let Err((field, problem)) = self.methods.go_slow.validate(self.flight.cruise_speed) {
+        if self.agent.method.goes_slowly()
+            && let Err((field, problem)) = self.methods.go_slow.validate(self.flight.cruise_speed)
+        {
             return Err((format!("methods.go_slow.{field}"), problem));
         }
         Ok(())

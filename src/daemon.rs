@@ -14,8 +14,8 @@ use crate::payload::Payload;
 use crate::plan::{PlanError, PlanFile};
 use crate::shutdown::Shutdown;
 use crate::simulator::mission_count;
-use crate::vehicle::mavlink::{MavlinkVehicle, StartTrigger};
 use crate::vehicle::VehicleError;
+use crate::vehicle::mavlink::{MavlinkVehicle, StartTrigger};
 
 /// Why the daemon stopped short of the missions it was asked to fly.
 #[derive(Debug, thiserror::Error)]
@@ -122,7 +122,8 @@ pub async fn run<P: Payload>(
                             return Err(stopped(signal, &when));
                         }
                     };
-                    let news = back.unwrap_or_else(|| format!("the link is still down after {:.0} s", mavlink.link_wait_s));
+                    let news =
+                        back.unwrap_or_else(|| format!("the link is still down after {:.0} s", mavlink.link_wait_s));
                     tracing::warn!(mission, "{news}; the mission is not resumed");
                     reason = format!("{reason}; {news}; not resumed");
                 }

@@ -91,8 +91,7 @@ pub async fn run(
         let mut vehicle = SimVehicle::new(config.flight, clock.clone());
         let mut payload = SimPayload::new(clock, timing, source.clone());
         // A simulated mission takes microseconds: a stop is honoured between missions.
-        let report =
-            agent.fly(&mut vehicle, &mut payload, config.mavlink.abort_action, &mut Shutdown::never()).await?;
+        let report = agent.fly(&mut vehicle, &mut payload, config.mavlink.abort_action, &mut Shutdown::never()).await?;
         on_mission(&report);
         flown += 1;
     }

@@ -122,7 +122,8 @@ fn open_and_fly(method: &str, bytes: &[u8]) -> Result<(), TestCaseError> {
     prop_assert!(report.points.iter().all(|p| p.decision.is_some()));
     prop_assert_eq!(agent.missions_completed(), before + 1);
     let saved = agent.method().save().unwrap();
-    let mut again = method.build(staygo_agent::decision::Geometry::from_route(&route, FlightModel::default()), &params).unwrap();
+    let mut again =
+        method.build(staygo_agent::decision::Geometry::from_route(&route, FlightModel::default()), &params).unwrap();
     again.load(saved.clone()).unwrap();
     prop_assert_eq!(again.save().unwrap(), saved);
     Ok(())

@@ -196,15 +196,33 @@ impl Method {
             }
             Method::Dqn | Method::DqnFresh => {
                 let mode = self.rl().and_then(|(_, m)| m).unwrap_or(params.dqn.mode);
-                Box::new(rl::RlMethod::<rl::dqn::Dqn>::new(self.name(), geometry, params.dqn.clone(), mode, params.seed))
+                Box::new(rl::RlMethod::<rl::dqn::Dqn>::new(
+                    self.name(),
+                    geometry,
+                    params.dqn.clone(),
+                    mode,
+                    params.seed,
+                ))
             }
             Method::A2c | Method::A2cFresh => {
                 let mode = self.rl().and_then(|(_, m)| m).unwrap_or(params.a2c.mode);
-                Box::new(rl::RlMethod::<rl::a2c::A2c>::new(self.name(), geometry, params.a2c.clone(), mode, params.seed))
+                Box::new(rl::RlMethod::<rl::a2c::A2c>::new(
+                    self.name(),
+                    geometry,
+                    params.a2c.clone(),
+                    mode,
+                    params.seed,
+                ))
             }
             Method::Ppo | Method::PpoFresh => {
                 let mode = self.rl().and_then(|(_, m)| m).unwrap_or(params.ppo.mode);
-                Box::new(rl::RlMethod::<rl::ppo::Ppo>::new(self.name(), geometry, params.ppo.clone(), mode, params.seed))
+                Box::new(rl::RlMethod::<rl::ppo::Ppo>::new(
+                    self.name(),
+                    geometry,
+                    params.ppo.clone(),
+                    mode,
+                    params.seed,
+                ))
             }
         })
     }

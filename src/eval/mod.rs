@@ -24,7 +24,6 @@ use report::{ScenarioResult, Summary};
 use runner::{Job, MissionOutcome};
 use scenarios::Scenario;
 
-
 /// What to evaluate.
 #[derive(Debug, Clone)]
 pub struct Experiment {
@@ -61,7 +60,13 @@ pub fn experiment_route(path: Option<&Path>) -> Result<Route, EvalError> {
 
 /// The scenarios `spec` names — `all`, `study` (the four of the study), `none` (only files), or a
 /// comma-separated list of built-in ones — then those of `files`, for `route`'s points.
-pub fn select_scenarios(spec: &str, files: &[PathBuf], route: &Route, flight: FlightModel, seed: u64) -> Result<Vec<Scenario>, EvalError> {
+pub fn select_scenarios(
+    spec: &str,
+    files: &[PathBuf],
+    route: &Route,
+    flight: FlightModel,
+    seed: u64,
+) -> Result<Vec<Scenario>, EvalError> {
     let rings = scenarios::rings(&crate::decision::Geometry::from_route(route, flight).positions);
     let all: Vec<&str> = scenarios::STUDY.iter().chain(scenarios::EXTRA).copied().collect();
     let names: Vec<&str> = match spec {

@@ -15,7 +15,9 @@ use std::fs::File;
 use std::io::{BufWriter, Write as _};
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Duration;
+
+use tokio::time::Instant;
 
 use mavlink::dialects::ardupilotmega::{
     COMMAND_ACK_DATA, COMMAND_LONG_DATA, EXTENDED_SYS_STATE_DATA, GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA,
@@ -136,12 +138,12 @@ pub async fn run(
     on_listening: impl FnOnce(Option<SocketAddr>),
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<(), String> {
-    let endpoint = Endpoint::parse(&cfg.listen)?;
+    let endpoint = Endpoint::parse(&cfg.listen).map_err(|e| e.to_string())?;
     let key = match &cfg.signing_key {
         Some(path) => Some(crate::vehicle::mavlink::signing::load_key(path)?),
         None => None,
     };
-    let link = Link::open(&endpoint, cfg.system_id, 1, key).await.map_err(|e| format!("{}: {e}", cfg.listen))?;
+    let link = Link::open(&endpoint, cfg.system_id, 1, key).await.map_err(|e| e.to_string())?;
     // The track exists (empty) before anyone is told where to connect.
     let track = match &cfg.track {
         Some(path) => Some(BufWriter::new(File::create(path).map_err(|e| format!("{}: {e}", path.display()))?)),

@@ -3,23 +3,43 @@
 //!
 //! Connection strings are those MAVProxy and QGroundControl users know: `udpin:HOST:PORT` (listen;
 //! cannot send until the peer has sent), `udpout:HOST:PORT`, `tcpout:HOST:PORT`, `tcpin:HOST:PORT`
-//! and `serial:DEVICE:BAUD`. A TCP link is rebuilt after EOF. Used by the agent's vehicle and by the
+//! and `serial:DEVICE:BAUD`; `memory:NAME` is the in-process transport of the tests
+//! ([`super::memory`]). A TCP link is rebuilt after EOF. Used by the agent's vehicle and by the
 //! mock autopilot alike.
 
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
-use std::sync::{Arc, RwLock};
+use std::sync::{Arc, PoisonError, RwLock};
 use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::MavMessage;
-use mavlink::{AsyncConnectable, AsyncMavConnection, MavHeader};
+use mavlink::{AsyncConnectable, AsyncMavConnection, MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavHeader};
 use tokio::sync::broadcast;
 use tokio::task::JoinHandle;
+
+use super::memory;
 
 type Connection = mavlink::AsyncConnection<MavMessage>;
 
 /// How many incoming messages a slow listener may fall behind before it misses some.
 const FAN_OUT_CAPACITY: usize = 4096;
+
+const USAGE: &str =
+    "expected udpin:HOST:PORT, udpout:HOST:PORT, tcpout:HOST:PORT, tcpin:HOST:PORT, serial:DEVICE:BAUD or memory:NAME";
+
+/// What can go wrong with a link.
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    /// A connection string that is none of the known forms.
+    #[error("{input:?}: {problem}")]
+    Address { input: String, problem: String },
+    /// The transport could not be opened (bind, connect, open the serial device).
+    #[error("{endpoint}: {source}")]
+    Open { endpoint: String, source: std::io::Error },
+    /// A message could not be written.
+    #[error("send: {0}")]
+    Send(#[from] mavlink::error::MessageWriteError),
+}
 
 /// A parsed connection string.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -28,21 +48,46 @@ pub enum Endpoint {
     UdpOut(String),
     TcpOut(String),
     TcpIn(String),
-    Serial { device: String, baud: u32 },
+    Serial {
+        device: String,
+        baud: u32,
+    },
+    /// In-process, by name (tests).
+    Memory(String),
+}
+
+impl std::fmt::Display for Endpoint {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Endpoint::UdpIn(a) => write!(f, "udpin:{a}"),
+            Endpoint::UdpOut(a) => write!(f, "udpout:{a}"),
+            Endpoint::TcpOut(a) => write!(f, "tcpout:{a}"),
+            Endpoint::TcpIn(a) => write!(f, "tcpin:{a}"),
+            Endpoint::Serial { device, baud } => write!(f, "serial:{device}:{baud}"),
+            Endpoint::Memory(name) => write!(f, "memory:{name}"),
+        }
+    }
+}
+
+impl std::str::FromStr for Endpoint {
+    type Err = LinkError;
+
+    fn from_str(s: &str) -> Result<Self, LinkError> {
+        Endpoint::parse(s)
+    }
 }
 
 impl Endpoint {
-    /// Parses `udpin:`, `udpout:`, `tcpout:`, `tcpin:` and `serial:` strings.
-    pub fn parse(s: &str) -> Result<Self, String> {
-        let usage =
-            "expected udpin:HOST:PORT, udpout:HOST:PORT, tcpout:HOST:PORT, tcpin:HOST:PORT or serial:DEVICE:BAUD";
-        let (scheme, rest) = s.split_once(':').ok_or_else(|| format!("{s:?}: {usage}"))?;
-        let host_port = |rest: &str| -> Result<String, String> {
-            let (host, port) = rest.rsplit_once(':').ok_or_else(|| format!("{s:?}: missing :PORT"))?;
+    /// Parses `udpin:`, `udpout:`, `tcpout:`, `tcpin:`, `serial:` and `memory:` strings.
+    pub fn parse(s: &str) -> Result<Self, LinkError> {
+        let bad = |problem: String| LinkError::Address { input: s.to_string(), problem };
+        let (scheme, rest) = s.split_once(':').ok_or_else(|| bad(USAGE.to_string()))?;
+        let host_port = |rest: &str| -> Result<String, LinkError> {
+            let (host, port) = rest.rsplit_once(':').ok_or_else(|| bad("missing :PORT".into()))?;
             if host.is_empty() {
-                return Err(format!("{s:?}: missing HOST"));
+                return Err(bad("missing HOST".into()));
             }
-            port.parse::<u16>().map_err(|_| format!("{s:?}: {port:?} is not a port"))?;
+            port.parse::<u16>().map_err(|_| bad(format!("{port:?} is not a port")))?;
             Ok(rest.to_string())
         };
         match scheme {
@@ -51,43 +96,47 @@ impl Endpoint {
             "tcpout" | "tcp" => Ok(Endpoint::TcpOut(host_port(rest)?)),
             "tcpin" => Ok(Endpoint::TcpIn(host_port(rest)?)),
             "serial" => {
-                let (device, baud) = rest.rsplit_once(':').ok_or_else(|| format!("{s:?}: missing :BAUD"))?;
-                let baud = baud.parse().map_err(|_| format!("{s:?}: {baud:?} is not a baud rate"))?;
+                let (device, baud) = rest.rsplit_once(':').ok_or_else(|| bad("missing :BAUD".into()))?;
+                let baud = baud.parse().map_err(|_| bad(format!("{baud:?} is not a baud rate")))?;
                 Ok(Endpoint::Serial { device: device.to_string(), baud })
             }
-            _ => Err(format!("{s:?}: unknown scheme {scheme:?}; {usage}")),
+            "memory" if !rest.is_empty() => Ok(Endpoint::Memory(rest.to_string())),
+            "memory" => Err(bad("missing NAME".into())),
+            _ => Err(bad(format!("unknown scheme {scheme:?}; {USAGE}"))),
         }
     }
 
     fn reconnects(&self) -> bool {
         matches!(self, Endpoint::TcpOut(_))
     }
-
-    fn mavlink_address(&self) -> String {
-        match self {
-            Endpoint::UdpIn(a) => format!("udpin:{a}"),
-            Endpoint::UdpOut(a) => format!("udpout:{a}"),
-            Endpoint::TcpOut(a) => format!("tcpout:{a}"),
-            Endpoint::TcpIn(a) => format!("tcpin:{a}"),
-            Endpoint::Serial { device, baud } => format!("serial:{device}:{baud}"),
-        }
-    }
 }
 
-/// Opens the transport. For `udpin` the socket is bound here, so port 0 picks a free port and
-/// [`Link::local_addr`] tells which.
-async fn open(endpoint: &Endpoint) -> std::io::Result<(Connection, Option<SocketAddr>)> {
-    if let Endpoint::UdpIn(addr) = endpoint {
-        let socket = std::net::UdpSocket::bind(addr)?;
-        let local = socket.local_addr()?;
-        let config = mavlink::UdpConfig::from_socket(socket, mavlink::UdpMode::Udpin)?;
-        return Ok((config.connect_async::<MavMessage>().await?, Some(local)));
-    }
-    let address = endpoint.mavlink_address();
-    let conn = mavlink::ConnectionAddress::parse_address(&address)?.connect_async::<MavMessage>().await?;
+/// Opens a network or serial transport, with the mavlink crate's own configurations. For `udpin`
+/// the socket is bound here, so port 0 picks a free port and [`Link::local_addr`] tells which.
+async fn connect(endpoint: &Endpoint) -> std::io::Result<(Connection, Option<SocketAddr>)> {
+    let conn = match endpoint {
+        Endpoint::UdpIn(addr) => {
+            let socket = std::net::UdpSocket::bind(addr)?;
+            let local = socket.local_addr()?;
+            let config = mavlink::UdpConfig::from_socket(socket, mavlink::UdpMode::Udpin)?;
+            return Ok((config.connect_async::<MavMessage>().await?, Some(local)));
+        }
+        Endpoint::UdpOut(addr) => {
+            mavlink::UdpConfig::new(addr.clone(), mavlink::UdpMode::Udpout).connect_async::<MavMessage>().await?
+        }
+        Endpoint::TcpOut(addr) => {
+            mavlink::TcpConfig::new(addr.clone(), mavlink::TcpMode::TcpOut).connect_async::<MavMessage>().await?
+        }
+        Endpoint::TcpIn(addr) => {
+            mavlink::TcpConfig::new(addr.clone(), mavlink::TcpMode::TcpIn).connect_async::<MavMessage>().await?
+        }
+        Endpoint::Serial { device, baud } => {
+            mavlink::SerialConfig::new(device.clone(), *baud).connect_async::<MavMessage>().await?
+        }
+        Endpoint::Memory(_) => unreachable!("memory links are opened by Link::open"),
+    };
     Ok((conn, None))
 }
-
 /// What the reader saw of signing, so that a mismatch can be named instead of looking like
 /// silence: frames the key rejected, and signed frames heard without a key.
 #[derive(Debug, Default)]
@@ -129,12 +178,27 @@ impl SigningStats {
     }
 }
 
+/// Where frames go out.
+enum Transport {
+    /// A network or serial connection; a TCP client's is replaced when rebuilt.
+    Net(Arc<RwLock<Arc<Connection>>>),
+    Memory(memory::Sender),
+}
+
+/// Where frames come in from: what the reader task owns.
+enum Source {
+    Net { endpoint: Endpoint, connection: Arc<RwLock<Arc<Connection>>> },
+    Memory(memory::Side),
+}
+
 /// An open MAVLink link.
 pub struct Link {
-    connection: Arc<RwLock<Arc<Connection>>>,
+    transport: Transport,
     fan_out: broadcast::Sender<(MavHeader, MavMessage)>,
-    system_id: Arc<AtomicU8>,
+    system_id: AtomicU8,
     component_id: u8,
+    /// The sequence number of the frames this link builds itself (signed ones, memory ones).
+    sequence: AtomicU8,
     local_addr: Option<SocketAddr>,
     /// Signs what is sent and checks what arrives, when keyed.
     signing: Option<Arc<mavlink::SigningData>>,
@@ -150,25 +214,32 @@ impl Link {
         system_id: u8,
         component_id: u8,
         signing_key: Option<[u8; 32]>,
-    ) -> std::io::Result<Link> {
-        let (mut conn, local_addr) = open(endpoint).await?;
-        configure(&mut conn);
-        let connection = Arc::new(RwLock::new(Arc::new(conn)));
+    ) -> Result<Link, LinkError> {
+        let (transport, source, local_addr) = match endpoint {
+            Endpoint::Memory(name) => {
+                let side = memory::open(name);
+                (Transport::Memory(side.sender()), Source::Memory(side), None)
+            }
+            _ => {
+                let (mut conn, local_addr) = connect(endpoint)
+                    .await
+                    .map_err(|source| LinkError::Open { endpoint: endpoint.to_string(), source })?;
+                configure(&mut conn);
+                let connection = Arc::new(RwLock::new(Arc::new(conn)));
+                let source = Source::Net { endpoint: endpoint.clone(), connection: connection.clone() };
+                (Transport::Net(connection), source, local_addr)
+            }
+        };
         let (fan_out, _) = broadcast::channel(FAN_OUT_CAPACITY);
         let signing = signing_key.map(|key| Arc::new(mavlink::SigningData::from_config(super::signing::config(key))));
         let stats = Arc::new(SigningStats::default());
-        let reader = tokio::spawn(read_loop(
-            endpoint.clone(),
-            connection.clone(),
-            fan_out.clone(),
-            signing.clone(),
-            stats.clone(),
-        ));
+        let reader = tokio::spawn(read_loop(source, fan_out.clone(), signing.clone(), stats.clone()));
         Ok(Link {
-            connection,
+            transport,
             fan_out,
-            system_id: Arc::new(AtomicU8::new(system_id)),
+            system_id: AtomicU8::new(system_id),
             component_id,
+            sequence: AtomicU8::new(0),
             local_addr,
             signing,
             stats,
@@ -198,29 +269,46 @@ impl Link {
 
     /// Sends as this link's system and component. A `udpin` link that has not heard from its peer
     /// yet drops the message (there is nobody to send to).
-    pub async fn send(&self, msg: &MavMessage) -> Result<(), String> {
+    pub async fn send(&self, msg: &MavMessage) -> Result<(), LinkError> {
         self.send_as(self.system_id.load(Ordering::Relaxed), self.component_id, msg).await
     }
 
     /// Sends as another system and component (the mock autopilot playing a ground station).
-    pub async fn send_as(&self, system_id: u8, component_id: u8, msg: &MavMessage) -> Result<(), String> {
-        let header = MavHeader { system_id: u32::from(system_id), component_id, sequence: 0 };
-        let conn = self.connection.read().map(|c| c.clone()).map_err(|_| "link lock poisoned".to_string())?;
+    pub async fn send_as(&self, system_id: u8, component_id: u8, msg: &MavMessage) -> Result<(), LinkError> {
+        let sequence = self.sequence.fetch_add(1, Ordering::Relaxed);
+        let header = MavHeader { system_id: u32::from(system_id), component_id, sequence };
+        if let (Transport::Net(connection), None) = (&self.transport, &self.signing) {
+            // The connection numbers its frames itself.
+            let conn = connection.read().unwrap_or_else(PoisonError::into_inner).clone();
+            return conn.send(&header, msg).await.map(|_| ()).map_err(LinkError::from);
+        }
+        let mut frame = MAVLinkV2MessageRaw::new();
         match &self.signing {
             Some(signing) => {
-                let mut frame = mavlink::MAVLinkV2MessageRaw::new();
                 frame.serialize_message_for_signing(header, msg);
                 signing.sign_message(&mut frame);
-                conn.send_raw(&mavlink::MAVLinkMessageRaw::V2(frame)).await.map(|_| ()).map_err(|e| e.to_string())
             }
-            None => conn.send(&header, msg).await.map(|_| ()).map_err(|e| e.to_string()),
+            None => frame.serialize_message(header, msg),
         }
+        self.send_raw(&MAVLinkMessageRaw::V2(frame)).await
     }
 
     /// Sends a frame as it is (the mock's hostile traffic).
-    pub async fn send_raw(&self, raw: &mavlink::MAVLinkMessageRaw) -> Result<(), String> {
-        let conn = self.connection.read().map(|c| c.clone()).map_err(|_| "link lock poisoned".to_string())?;
-        conn.send_raw(raw).await.map(|_| ()).map_err(|e| e.to_string())
+    pub async fn send_raw(&self, raw: &MAVLinkMessageRaw) -> Result<(), LinkError> {
+        match &self.transport {
+            Transport::Net(connection) => {
+                let conn = connection.read().unwrap_or_else(PoisonError::into_inner).clone();
+                conn.send_raw(raw).await.map(|_| ()).map_err(LinkError::from)
+            }
+            Transport::Memory(tx) => {
+                let bytes = match raw {
+                    MAVLinkMessageRaw::V1(frame) => frame.raw_bytes(),
+                    MAVLinkMessageRaw::V2(frame) => frame.raw_bytes(),
+                };
+                tx.send(bytes.to_vec());
+                Ok(())
+            }
+        }
     }
 
     /// Our system id (the vehicle's, once known).
@@ -249,7 +337,7 @@ fn configure(conn: &mut Connection) {
 
 /// Checks a frame against the link's signing (counting what it refuses) and decodes it.
 fn accept(
-    raw: &mavlink::MAVLinkMessageRaw,
+    raw: &MAVLinkMessageRaw,
     signing: Option<&mavlink::SigningData>,
     stats: &SigningStats,
 ) -> Option<(MavHeader, MavMessage)> {
@@ -285,40 +373,56 @@ fn accept(
     Some((header, message))
 }
 
-/// Reads forever, fanning messages out; rebuilds a TCP client link after EOF or an I/O error.
+/// Reads until the link is dropped, fanning messages out.
 async fn read_loop(
-    endpoint: Endpoint,
-    connection: Arc<RwLock<Arc<Connection>>>,
+    source: Source,
     fan_out: broadcast::Sender<(MavHeader, MavMessage)>,
     signing: Option<Arc<mavlink::SigningData>>,
     stats: Arc<SigningStats>,
 ) {
+    let deliver = |raw: &MAVLinkMessageRaw| {
+        if let Some(message) = accept(raw, signing.as_deref(), &stats) {
+            // No listener is not an error: nobody is waiting for anything right now.
+            let _ = fan_out.send(message);
+        }
+    };
+    match source {
+        Source::Memory(mut side) => {
+            while let Some(bytes) = side.recv().await {
+                // One frame per delivery; a frame with a broken checksum reads as nothing.
+                match mavlink::MavlinkReader::new(&bytes[..]).read_any_raw_message::<MavMessage>() {
+                    Ok(raw) => deliver(&raw),
+                    Err(e) => tracing::debug!(error = %e, "malformed MAVLink frame ignored"),
+                }
+            }
+        }
+        Source::Net { endpoint, connection } => read_net(endpoint, connection, deliver).await,
+    }
+}
+
+/// Reads a network or serial link forever; rebuilds a TCP client link after EOF or an I/O error.
+async fn read_net(endpoint: Endpoint, connection: Arc<RwLock<Arc<Connection>>>, deliver: impl Fn(&MAVLinkMessageRaw)) {
     let mut backoff = Duration::from_millis(200);
     loop {
-        let Ok(conn) = connection.read().map(|c| c.clone()) else { return };
+        let conn = connection.read().unwrap_or_else(PoisonError::into_inner).clone();
         match conn.recv_raw().await {
             Ok(raw) => {
                 backoff = Duration::from_millis(200);
-                if let Some(message) = accept(&raw, signing.as_deref(), &stats) {
-                    // No listener is not an error: nobody is waiting for anything right now.
-                    let _ = fan_out.send(message);
-                }
+                deliver(&raw);
             }
             Err(mavlink::error::MessageReadError::Parse(e)) => {
                 tracing::debug!(error = %e, "malformed MAVLink frame ignored")
             }
             Err(e) if endpoint.reconnects() => {
-                tracing::warn!(error = %e, endpoint = ?endpoint, "link broken; reconnecting");
+                tracing::warn!(error = %e, %endpoint, "link broken; reconnecting");
                 loop {
                     tokio::time::sleep(backoff).await;
                     backoff = (backoff * 2).min(Duration::from_secs(5));
-                    match open(&endpoint).await {
+                    match connect(&endpoint).await {
                         Ok((mut new, _)) => {
                             configure(&mut new);
-                            if let Ok(mut slot) = connection.write() {
-                                *slot = Arc::new(new);
-                            }
-                            tracing::info!(endpoint = ?endpoint, "link rebuilt");
+                            *connection.write().unwrap_or_else(PoisonError::into_inner) = Arc::new(new);
+                            tracing::info!(%endpoint, "link rebuilt");
                             break;
                         }
                         Err(e) => tracing::debug!(error = %e, "reconnect failed"),
@@ -336,19 +440,88 @@ async fn read_loop(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use mavlink::dialects::ardupilotmega::{HEARTBEAT_DATA, STATUSTEXT_DATA};
+
+    fn problem(s: &str) -> String {
+        match Endpoint::parse(s) {
+            Err(LinkError::Address { problem, .. }) => problem,
+            other => panic!("{s}: {other:?}"),
+        }
+    }
 
     #[test]
     fn connection_strings_as_mavproxy_users_know_them() {
-        assert_eq!(Endpoint::parse("udpin:0.0.0.0:14540"), Ok(Endpoint::UdpIn("0.0.0.0:14540".into())));
-        assert_eq!(Endpoint::parse("udpout:127.0.0.1:14550"), Ok(Endpoint::UdpOut("127.0.0.1:14550".into())));
-        assert_eq!(Endpoint::parse("tcpout:127.0.0.1:5760"), Ok(Endpoint::TcpOut("127.0.0.1:5760".into())));
-        assert_eq!(
-            Endpoint::parse("serial:/dev/ttyAMA0:921600"),
-            Ok(Endpoint::Serial { device: "/dev/ttyAMA0".into(), baud: 921_600 })
-        );
-        assert!(Endpoint::parse("udpin:0.0.0.0").unwrap_err().contains("missing :PORT"));
-        assert!(Endpoint::parse("udpin:0.0.0.0:x").unwrap_err().contains("is not a port"));
-        assert!(Endpoint::parse("http://x").unwrap_err().contains("unknown scheme"));
-        assert!(Endpoint::parse("serial:/dev/ttyS0:fast").unwrap_err().contains("is not a baud rate"));
+        let ok = |s: &str| Endpoint::parse(s).unwrap();
+        assert_eq!(ok("udpin:0.0.0.0:14540"), Endpoint::UdpIn("0.0.0.0:14540".into()));
+        assert_eq!(ok("udpout:127.0.0.1:14550"), Endpoint::UdpOut("127.0.0.1:14550".into()));
+        assert_eq!(ok("tcpout:127.0.0.1:5760"), Endpoint::TcpOut("127.0.0.1:5760".into()));
+        assert_eq!(ok("serial:/dev/ttyAMA0:921600"), Endpoint::Serial { device: "/dev/ttyAMA0".into(), baud: 921_600 });
+        assert_eq!(ok("memory:test"), Endpoint::Memory("test".into()));
+        for s in ["udpin:0.0.0.0:14540", "tcpin:127.0.0.1:5760", "serial:/dev/ttyS0:57600", "memory:x"] {
+            assert_eq!(ok(s).to_string(), s, "printed as parsed");
+        }
+        assert_eq!(problem("udpin:0.0.0.0"), "missing :PORT");
+        assert!(problem("udpin:0.0.0.0:x").contains("is not a port"));
+        assert!(problem("http://x").contains("unknown scheme"));
+        assert!(problem("serial:/dev/ttyS0:fast").contains("is not a baud rate"));
+        assert_eq!(problem("memory:"), "missing NAME");
+        assert_eq!(Endpoint::parse("udpin:0.0.0.0").unwrap_err().to_string(), "\"udpin:0.0.0.0\": missing :PORT");
+    }
+
+    fn heartbeat() -> MavMessage {
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA::default())
+    }
+
+    async fn next(rx: &mut broadcast::Receiver<(MavHeader, MavMessage)>) -> (MavHeader, MavMessage) {
+        tokio::time::timeout(Duration::from_secs(5), rx.recv()).await.expect("a message within 5 s").unwrap()
+    }
+
+    #[tokio::test]
+    async fn a_memory_link_carries_real_frames_both_ways_with_their_senders() {
+        let autopilot = Link::open(&Endpoint::Memory("link-test".into()), 1, 1, None).await.unwrap();
+        let companion = Link::open(&Endpoint::Memory("link-test".into()), 1, 191, None).await.unwrap();
+        let (mut at_autopilot, mut at_companion) = (autopilot.subscribe(), companion.subscribe());
+        companion.send(&heartbeat()).await.unwrap();
+        let (header, msg) = next(&mut at_autopilot).await;
+        assert_eq!((header.system_id, header.component_id), (1, 191));
+        assert!(matches!(msg, MavMessage::HEARTBEAT(_)));
+        let text = MavMessage::STATUSTEXT(STATUSTEXT_DATA { text: "hello".into(), ..Default::default() });
+        autopilot.send_as(255, 190, &text).await.unwrap();
+        let (header, msg) = next(&mut at_companion).await;
+        assert_eq!((header.system_id, header.component_id), (255, 190));
+        assert!(matches!(msg, MavMessage::STATUSTEXT(t) if t.text.to_str().unwrap().starts_with("hello")));
+        // A broken checksum is dropped, as on a socket.
+        let mut broken = MAVLinkV2MessageRaw::new();
+        broken.serialize_message(MavHeader::default(), &heartbeat());
+        let len = broken.raw_bytes().len();
+        broken.as_mut_slice()[len - 1] ^= 0x5a;
+        autopilot.send_raw(&MAVLinkMessageRaw::V2(broken)).await.unwrap();
+        autopilot.send(&heartbeat()).await.unwrap();
+        let (header, _) = next(&mut at_companion).await;
+        assert_eq!(header.component_id, 1, "the broken frame was dropped, the good one came");
+    }
+
+    #[tokio::test]
+    async fn a_keyed_memory_link_accepts_only_frames_signed_with_its_key() {
+        let key = [7u8; 32];
+        let autopilot = Link::open(&Endpoint::Memory("link-signed".into()), 1, 1, Some(key)).await.unwrap();
+        let good = Link::open(&Endpoint::Memory("link-signed".into()), 1, 191, Some(key)).await.unwrap();
+        let mut heard = autopilot.subscribe();
+        good.send(&heartbeat()).await.unwrap();
+        assert_eq!(next(&mut heard).await.0.component_id, 191);
+        drop(good);
+        let stranger = Link::open(&Endpoint::Memory("link-signed".into()), 1, 191, Some([8u8; 32])).await.unwrap();
+        let unsigned = Link::open(&Endpoint::Memory("link-signed".into()), 1, 191, None).await.unwrap();
+        stranger.send(&heartbeat()).await.unwrap();
+        unsigned.send(&heartbeat()).await.unwrap();
+        let counted = async {
+            while autopilot.signing_stats().unsigned.load(Ordering::Relaxed) == 0 {
+                tokio::task::yield_now().await;
+            }
+        };
+        tokio::time::timeout(Duration::from_secs(5), counted).await.expect("both frames read");
+        assert_eq!(autopilot.signing_stats().bad_signature.load(Ordering::Relaxed), 1);
+        assert!(heard.try_recv().is_err(), "neither was accepted");
+        assert!(autopilot.signing_stats().hint(true).unwrap().contains("another key"));
     }
 }

@@ -8,11 +8,14 @@
 
 pub mod flavour;
 pub mod link;
+mod memory;
 pub mod signing;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
+
+use tokio::time::Instant;
 
 use mavlink::dialects::ardupilotmega::{
     COMMAND_ACK_DATA, COMMAND_INT_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavFrame, MavMessage,
@@ -121,7 +124,7 @@ impl MavlinkConfig {
     /// `Err` is `(key, problem)`.
     pub fn validate(&self) -> Result<(), (&'static str, String)> {
         use crate::check::{float, whole};
-        Endpoint::parse(&self.connect).map_err(|e| ("connect", e))?;
+        Endpoint::parse(&self.connect).map_err(|e| ("connect", e.to_string()))?;
         whole("gcs_system_id", u64::from(self.gcs_system_id), 1, 255, "")?;
         float("heartbeat_timeout_s", self.heartbeat_timeout_s, 0.5, 60.0, " s")?;
         float("link_wait_s", self.link_wait_s, 1.0, 3600.0, " s")?;
@@ -461,7 +464,7 @@ fn heartbeat() -> MavMessage {
 impl MavlinkVehicle {
     /// Opens the link, sends the companion heartbeat, and waits for an autopilot.
     pub async fn connect(config: MavlinkConfig, flight: FlightModel) -> Result<Self, VehicleError> {
-        let endpoint = Endpoint::parse(&config.connect).map_err(VehicleError::Link)?;
+        let endpoint = Endpoint::parse(&config.connect).map_err(|e| VehicleError::Link(e.to_string()))?;
         let initial_system = if config.system_id == 0 { 1 } else { config.system_id };
         let key = match &config.signing_key {
             Some(path) => {
@@ -664,7 +667,9 @@ impl MavlinkVehicle {
         match tokio::time::timeout(Duration::from_secs_f64(wait_s), news.wait_for(|t| t.home.is_some())).await {
             Ok(Ok(t)) => t.home.ok_or_else(|| VehicleError::Link("no home".into())),
             Ok(Err(_)) => Err(VehicleError::Link("link closed".into())),
-            Err(_) => Err(VehicleError::Timeout { step: "wait for the vehicle's home (the plan has none)", secs: wait_s }),
+            Err(_) => {
+                Err(VehicleError::Timeout { step: "wait for the vehicle's home (the plan has none)", secs: wait_s })
+            }
         }
     }
 
