@@ -15,9 +15,9 @@ use serde_json::Value;
 use staygo_agent::config::Config;
 use staygo_agent::decision::Method;
 use staygo_agent::mission::MissionReport;
-use staygo_agent::mock::{self, Faults, MockConfig};
+use staygo_agent::mock::{self, MockConfig, Track, TrackBuffer};
 use staygo_agent::payload::{Capture, Payload, PayloadError};
-use staygo_agent::plan::{GeoPoint, PlanFile, Waypoint};
+use staygo_agent::plan::{PlanFile, Waypoint};
 use staygo_agent::shutdown::Shutdown;
 use staygo_agent::vehicle::mavlink::Flavour;
 
@@ -64,31 +64,16 @@ impl Payload for TestPayload {
     }
 }
 
-fn mock_config(name: &str, flavour: Flavour, track: PathBuf) -> MockConfig {
-    MockConfig {
-        flavour,
-        listen: format!("memory:{name}"),
-        speedup: 1.0,
-        home: GeoPoint { lat: 39.366, lon: 22.928, alt: Some(85.0) },
-        system_id: 1,
-        flight: Default::default(),
-        ready_after_s: 2.0,
-        track: Some(track),
-        faults: Faults::default(),
-        seed: 1,
-        mission_start_after_s: None,
-        mission_start_every_s: None,
-        gcs_system_id: mock::GCS_SYSTEM,
-        signing_key: None,
-    }
+fn mock_config(name: &str, flavour: Flavour, track: &TrackBuffer) -> MockConfig {
+    MockConfig { track: Track::Memory(track.clone()), ..MockConfig::new(flavour, &format!("memory:{name}")) }
 }
 
 #[tokio::test(start_paused = true)]
 async fn a_go_mission_in_process() {
     let dir = tempfile::tempdir().unwrap();
-    let track = dir.path().join("track.jsonl");
+    let track = TrackBuffer::default();
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let mock = tokio::spawn(mock::run(mock_config("go", Flavour::ArduPilot, track.clone()), |_| {}, async {
+    let mock = tokio::spawn(mock::run(mock_config("go", Flavour::ArduPilot, &track), |_| {}, async {
         let _ = stop_rx.await;
     }));
     tokio::task::yield_now().await;
@@ -113,6 +98,6 @@ async fn a_go_mission_in_process() {
     let _ = stop_tx.send(());
     mock.await.unwrap().unwrap();
     assert_eq!(reports.len(), 1);
-    let text = std::fs::read_to_string(&track).unwrap();
-    let _: Vec<Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let flown: Vec<Value> = track.lines();
+    assert!(flown.iter().any(|e| e["event"] == "disarm"));
 }

@@ -150,7 +150,7 @@ fn run(cli: Cli) -> Result<(), String> {
         system_id: cli.system_id,
         flight: FlightModel::default(),
         ready_after_s: cli.ready_after,
-        track: cli.track,
+        track: cli.track.map(mock::Track::File).unwrap_or_default(),
         faults,
         seed: cli.seed,
         mission_start_after_s: cli.send_mission_start,
@@ -180,5 +180,6 @@ fn run(cli: Cli) -> Result<(), String> {
             shutdown,
         )
         .await
+        .map_err(|e| e.to_string())
     })
 }

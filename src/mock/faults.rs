@@ -32,7 +32,9 @@
 
 use std::path::Path;
 
-use mavlink::dialects::ardupilotmega::{MavCmd, MavResult};
+use mavlink::dialects::ardupilotmega::MavResult;
+use rand::rngs::ChaCha8Rng;
+use rand::{RngExt, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 /// The autopilot goes silent for a while.
@@ -116,24 +118,12 @@ pub struct Faults {
     pub second_autopilot: bool,
 }
 
-/// The commands the mock answers, so the only ones a fault can deny or ignore.
-pub const COMMANDS: &[MavCmd] = &[
-    MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
-    MavCmd::MAV_CMD_DO_SET_MODE,
-    MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-    MavCmd::MAV_CMD_NAV_TAKEOFF,
-    MavCmd::MAV_CMD_DO_CHANGE_SPEED,
-    MavCmd::MAV_CMD_NAV_LAND,
-    MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH,
-    MavCmd::MAV_CMD_DO_REPOSITION,
-];
-
-/// A command name a fault may name: one of [`COMMANDS`] (a typo would otherwise never match).
+/// A command name a fault may name: one the mock answers (a typo would otherwise never match).
 fn check_command(name: &str) -> Result<(), String> {
-    if COMMANDS.iter().any(|c| format!("{c:?}") == name) {
+    if super::airframe::commands().any(|c| format!("{c:?}") == name) {
         return Ok(());
     }
-    let names: Vec<String> = COMMANDS.iter().map(|c| format!("{c:?}")).collect();
+    let names: Vec<String> = super::airframe::commands().map(|c| format!("{c:?}")).collect();
     Err(format!("{name:?} is not a command the mock answers ({})", names.join(", ")))
 }
 
@@ -243,6 +233,114 @@ impl Faults {
     }
 }
 
+/// What a command meets on its way into the vehicle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Verdict {
+    /// Never answered (`ignore`).
+    Ignore,
+    /// Answered with this failure, and not executed (`deny`).
+    Deny(MavResult),
+    /// Executed by the vehicle.
+    Execute,
+}
+
+/// A scripted happening that is due.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Scripted {
+    /// The pilot switches to the mode named.
+    ModeChange(String),
+    /// A ground station presses Hold.
+    GcsHold,
+    /// The vehicle disarms by itself.
+    Disarm,
+}
+
+/// Plays a [`Faults`] script: counts what a fault may do only so many times, fires timed faults
+/// once, and draws the packet losses from a seeded generator.
+#[derive(Debug)]
+pub struct FaultPlayer {
+    faults: Faults,
+    deny_left: Vec<u32>,
+    lose_left: Vec<u32>,
+    mode_changes_done: Vec<bool>,
+    gcs_holds_done: Vec<bool>,
+    disarms_done: Vec<bool>,
+    rng: ChaCha8Rng,
+}
+
+impl FaultPlayer {
+    pub fn new(faults: Faults, seed: u64) -> Self {
+        FaultPlayer {
+            deny_left: faults.deny.iter().map(|d| d.count).collect(),
+            lose_left: faults.lose_ack.iter().map(|d| d.count).collect(),
+            mode_changes_done: vec![false; faults.mode_change.len()],
+            gcs_holds_done: vec![false; faults.gcs_hold.len()],
+            disarms_done: vec![false; faults.disarm.len()],
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            faults,
+        }
+    }
+
+    pub fn faults(&self) -> &Faults {
+        &self.faults
+    }
+
+    /// Whether the next packet, either way, is lost.
+    pub fn drops(&mut self) -> bool {
+        self.faults.drop > 0.0 && self.rng.random::<f64>() < self.faults.drop
+    }
+
+    /// What happens to the command named `name` (`MAV_CMD_…`).
+    pub fn command(&mut self, name: &str) -> Verdict {
+        if self.faults.ignore.iter().any(|i| i.command == name) {
+            return Verdict::Ignore;
+        }
+        let denied = self.faults.deny.iter().position(|d| d.command == name).filter(|&i| self.deny_left[i] > 0);
+        match denied {
+            Some(i) => {
+                self.deny_left[i] -= 1;
+                Verdict::Deny(parse_result(&self.faults.deny[i].result).unwrap_or(MavResult::MAV_RESULT_DENIED))
+            }
+            None => Verdict::Execute,
+        }
+    }
+
+    /// Whether the acknowledgement of the command named `name` is lost.
+    pub fn ack_lost(&mut self, name: &str) -> bool {
+        let lost = self.faults.lose_ack.iter().position(|l| l.command == name).filter(|&i| self.lose_left[i] > 0);
+        if let Some(i) = lost {
+            self.lose_left[i] -= 1;
+        }
+        lost.is_some()
+    }
+
+    /// The timed faults due `since_armed` seconds after the first arming, each once, in script
+    /// order: mode changes, then holds, then disarms.
+    pub fn due(&mut self, since_armed: Option<f64>) -> Vec<Scripted> {
+        let Some(since) = since_armed else { return Vec::new() };
+        let mut due = Vec::new();
+        for (change, done) in self.faults.mode_change.iter().zip(&mut self.mode_changes_done) {
+            if !*done && since >= change.at_s {
+                *done = true;
+                due.push(Scripted::ModeChange(change.mode.clone()));
+            }
+        }
+        for (hold, done) in self.faults.gcs_hold.iter().zip(&mut self.gcs_holds_done) {
+            if !*done && since >= hold.at_s {
+                *done = true;
+                due.push(Scripted::GcsHold);
+            }
+        }
+        for (disarm, done) in self.faults.disarm.iter().zip(&mut self.disarms_done) {
+            if !*done && since >= disarm.at_s {
+                *done = true;
+                due.push(Scripted::Disarm);
+            }
+        }
+        due
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -303,5 +401,47 @@ mod tests {
         assert!(load_err("[[ignore]]\ncommand = \"NAV_LAND\"\n").starts_with(": ignore[0].command: \"NAV_LAND\""));
         assert!(load_err("[[deny]]\ncommand = \"MAV_CMD_NAV_LAND\"\nresult = \"NO\"\n").contains("or IN_PROGRESS"));
         assert!(load_err("[[disarm]]\nat = 3.0\n").starts_with(": line 2: disarm[0].at: unknown field `at`"));
+    }
+
+    #[test]
+    fn the_player_denies_and_loses_only_as_often_as_scripted_and_fires_timed_faults_once() {
+        let faults = Faults {
+            deny: vec![Denial { command: "MAV_CMD_NAV_TAKEOFF".into(), result: "FAILED".into(), count: 2 }],
+            ignore: vec![Ignore { command: "MAV_CMD_NAV_LAND".into() }],
+            lose_ack: vec![LostAck { command: "MAV_CMD_DO_SET_MODE".into(), count: 1 }],
+            mode_change: vec![ModeChange { at_s: 5.0, mode: "LOITER".into() }],
+            gcs_hold: vec![At { at_s: 7.0 }],
+            disarm: vec![At { at_s: 5.0 }],
+            ..Default::default()
+        };
+        let mut player = FaultPlayer::new(faults, 1);
+        let takeoff = "MAV_CMD_NAV_TAKEOFF";
+        assert_eq!(player.command(takeoff), Verdict::Deny(MavResult::MAV_RESULT_FAILED));
+        assert_eq!(player.command(takeoff), Verdict::Deny(MavResult::MAV_RESULT_FAILED));
+        assert_eq!(player.command(takeoff), Verdict::Execute, "denied twice, then obeyed");
+        assert_eq!(player.command("MAV_CMD_NAV_LAND"), Verdict::Ignore);
+        assert_eq!(player.command("MAV_CMD_NAV_LAND"), Verdict::Ignore, "ignored for good");
+        assert!(player.ack_lost("MAV_CMD_DO_SET_MODE"));
+        assert!(!player.ack_lost("MAV_CMD_DO_SET_MODE"));
+        assert!(!player.ack_lost(takeoff));
+        assert!(player.due(None).is_empty(), "nothing before the first arming");
+        assert!(player.due(Some(4.9)).is_empty());
+        assert_eq!(player.due(Some(6.0)), vec![Scripted::ModeChange("LOITER".into()), Scripted::Disarm]);
+        assert_eq!(player.due(Some(8.0)), vec![Scripted::GcsHold]);
+        assert!(player.due(Some(100.0)).is_empty(), "each once");
+    }
+
+    #[test]
+    fn packet_losses_are_seeded_and_near_the_fraction_asked() {
+        let lossy = Faults { drop: 0.2, ..Default::default() };
+        let draws = |seed| {
+            let mut p = FaultPlayer::new(lossy.clone(), seed);
+            (0..10_000).map(|_| p.drops()).collect::<Vec<bool>>()
+        };
+        assert_eq!(draws(3), draws(3));
+        let lost = draws(3).iter().filter(|&&d| d).count();
+        assert!((1800..2200).contains(&lost), "{lost} of 10000");
+        let mut clean = FaultPlayer::new(Faults::default(), 3);
+        assert!((0..1000).all(|_| !clean.drops()));
     }
 }

@@ -7,23 +7,31 @@
 //! Give the autopilot the same secret (ArduPilot: `SETUP_SIGNING`, e.g. from MAVProxy's `signing
 //! key`; PX4: `MAV_x_SIGN` and the key in `/mavlink/mavlink-signing-key.bin`).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+/// A key file that cannot be used.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{}: {problem}", path.display())]
+pub struct KeyError {
+    pub path: PathBuf,
+    pub problem: String,
+}
 
 /// Reads a signing key, refusing a file that the group or others can read or write.
-pub fn load_key(path: &Path) -> Result<[u8; 32], String> {
-    let shown = path.display();
-    let meta = std::fs::metadata(path).map_err(|e| format!("{shown}: cannot read: {e}"))?;
+pub fn load_key(path: &Path) -> Result<[u8; 32], KeyError> {
+    let fail = |problem: String| KeyError { path: path.to_path_buf(), problem };
+    let meta = std::fs::metadata(path).map_err(|e| fail(format!("cannot read: {e}")))?;
     #[cfg(unix)]
     {
         use std::os::unix::fs::PermissionsExt;
         let mode = meta.permissions().mode() & 0o777;
         if mode & 0o077 != 0 {
-            return Err(format!(
-                "{shown}: the key is accessible to group or others (mode {mode:04o}); run chmod 600 on it"
-            ));
+            return Err(fail(format!(
+                "the key is accessible to group or others (mode {mode:04o}); run chmod 600 on it"
+            )));
         }
     }
-    let bytes = crate::files::read(path, crate::files::limit::KEY).map_err(|e| format!("{shown}: cannot read: {e}"))?;
+    let bytes = crate::files::read(path, crate::files::limit::KEY).map_err(|e| fail(format!("cannot read: {e}")))?;
     if let Ok(key) = <[u8; 32]>::try_from(bytes.as_slice()) {
         return Ok(key);
     }
@@ -35,7 +43,7 @@ pub fn load_key(path: &Path) -> Result<[u8; 32], String> {
         .collect();
     match digits.map(<[u8; 32]>::try_from) {
         Some(Ok(key)) if hex.len() == 64 => Ok(key),
-        _ => Err(format!("{shown}: expected 32 raw bytes or 64 hexadecimal digits, found {} bytes", bytes.len())),
+        _ => Err(fail(format!("expected 32 raw bytes or 64 hexadecimal digits, found {} bytes", bytes.len()))),
     }
 }
 
@@ -63,14 +71,17 @@ mod tests {
         assert_eq!(load_key(&write(dir.path(), "raw", &raw, 0o600)).unwrap().to_vec(), raw);
         let hex: String = raw.iter().map(|b| format!("{b:02x}")).collect::<String>() + "\n";
         assert_eq!(load_key(&write(dir.path(), "hex", hex.as_bytes(), 0o400)).unwrap().to_vec(), raw);
-        let open = load_key(&write(dir.path(), "open", hex.as_bytes(), 0o644)).unwrap_err();
+        let open = load_key(&write(dir.path(), "open", hex.as_bytes(), 0o644)).unwrap_err().to_string();
         assert!(open.contains("mode 0644") && open.contains("chmod 600"), "{open}");
-        let group = load_key(&write(dir.path(), "group", &raw, 0o640)).unwrap_err();
+        let group = load_key(&write(dir.path(), "group", &raw, 0o640)).unwrap_err().to_string();
         assert!(group.contains("group or others"), "{group}");
-        let short = load_key(&write(dir.path(), "short", b"abcd\n", 0o600)).unwrap_err();
+        let short = load_key(&write(dir.path(), "short", b"abcd\n", 0o600)).unwrap_err().to_string();
         assert!(short.contains("expected 32 raw bytes or 64 hexadecimal digits"), "{short}");
-        let not_hex = load_key(&write(dir.path(), "nothex", "zz".repeat(32).as_bytes(), 0o600)).unwrap_err();
+        let not_hex =
+            load_key(&write(dir.path(), "nothex", "zz".repeat(32).as_bytes(), 0o600)).unwrap_err().to_string();
         assert!(not_hex.contains("64 hexadecimal digits"), "{not_hex}");
-        assert!(load_key(&dir.path().join("missing")).unwrap_err().contains("cannot read"));
+        let missing = load_key(&dir.path().join("missing")).unwrap_err();
+        assert_eq!(missing.path, dir.path().join("missing"));
+        assert!(missing.problem.starts_with("cannot read"), "{missing}");
     }
 }
