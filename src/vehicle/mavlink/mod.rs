@@ -10,6 +10,7 @@ pub mod flavour;
 pub mod link;
 mod memory;
 pub mod signing;
+mod telemetry;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -33,6 +34,8 @@ use crate::vehicle::{AbortAction, Vehicle, VehicleError, check_speed};
 pub use flavour::Flavour;
 use flavour::{copter, px4};
 use link::{Endpoint, Link};
+use telemetry::track_telemetry;
+pub use telemetry::{Autopilot, Fix, Telemetry};
 
 /// MAV_COMP_ID_ONBOARD_COMPUTER: the companion's component id.
 pub const COMPANION_COMPONENT: u8 = 191;
@@ -139,195 +142,12 @@ impl MavlinkConfig {
     }
 }
 
-/// A global position as the autopilot reports it.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Fix {
-    pub lat: f64,
-    pub lon: f64,
-    /// Metres AMSL.
-    pub alt_amsl: f64,
-    /// Metres above home.
-    pub rel_alt: f64,
-    /// Ground speed, m/s.
-    pub ground_speed: f64,
-}
-
-/// An autopilot heard on the link: its system, component and family.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Autopilot {
-    pub system: u8,
-    pub component: u8,
-    pub flavour: Flavour,
-}
-
-/// MAV_COMP_ID_AUTOPILOT1: the component an autopilot speaks as.
-const AUTOPILOT_COMPONENT: u8 = 1;
-
-/// Whether a heartbeat is that of a multicopter's autopilot, the only vehicle the agent flies:
-/// from an autopilot component, of a PX4 or ArduPilot autopilot, of a rotorcraft type. A ground
-/// station, a companion, a camera or gimbal, or another kind of vehicle is not adopted.
-fn multicopter_autopilot(hb: &HEARTBEAT_DATA, component: u8) -> Option<Flavour> {
-    use MavType::*;
-    let rotorcraft = matches!(
-        hb.mavtype,
-        MAV_TYPE_QUADROTOR
-            | MAV_TYPE_COAXIAL
-            | MAV_TYPE_HELICOPTER
-            | MAV_TYPE_HEXAROTOR
-            | MAV_TYPE_OCTOROTOR
-            | MAV_TYPE_TRICOPTER
-            | MAV_TYPE_DODECAROTOR
-            | MAV_TYPE_DECAROTOR
-            | MAV_TYPE_GENERIC_MULTIROTOR
-    );
-    if component == AUTOPILOT_COMPONENT && rotorcraft { Flavour::from_autopilot(hb.autopilot) } else { None }
-}
-
-/// The latest of everything the autopilot said, kept by the telemetry task.
-#[derive(Debug, Clone, Default)]
-pub struct Telemetry {
-    /// The autopilot adopted by [`MavlinkVehicle::connect`]: only its messages are trusted.
-    pub autopilot: Option<Autopilot>,
-    /// Every multicopter autopilot heard on the link, in order.
-    pub autopilots: Vec<Autopilot>,
-    /// Heartbeats heard that are no multicopter's autopilot, `(system, component, type)`, for the
-    /// error when none is found.
-    pub not_autopilots: Vec<(u8, u8, MavType)>,
-    /// The last heartbeat of each autopilot in `autopilots`, so the one adopted starts from it.
-    last_of_each: Vec<(Autopilot, Instant, HEARTBEAT_DATA)>,
-    pub last_heartbeat: Option<Instant>,
-    pub armed: bool,
-    pub custom_mode: u32,
-    pub system_status: Option<MavState>,
-    /// `None` until the estimator has a fix (GLOBAL_POSITION_INT is all zeros before).
-    pub fix: Option<Fix>,
-    pub home: Option<GeoPoint>,
-    pub on_ground: Option<bool>,
-    /// The autopilot's last STATUSTEXTs, oldest first: when, how severe, what.
-    pub status_texts: std::collections::VecDeque<(Instant, MavSeverity, String)>,
-    /// The last POSITION_TARGET_GLOBAL_INT: the position the autopilot is flying to (ArduPilot's
-    /// echo of a GUIDED target, PX4's current setpoint).
-    pub target_echo: Option<(Instant, f64, f64)>,
-    /// The autopilot's own clock, seconds since boot, from its last timestamped position.
-    pub boot_s: Option<f64>,
-}
-
 /// After a new target, how long echoes of the old one may still arrive (real time).
 const ECHO_GRACE: Duration = Duration::from_secs(1);
 /// How far from the agent's target the autopilot's own target must be to count as sent elsewhere.
 const ELSEWHERE_M: f64 = 5.0;
 /// How far below the take-off altitude a PX4 switch to LOITER counts as a Hold, m.
 const TAKEOFF_HOLD_MARGIN_M: f64 = 3.0;
-
-/// How many STATUSTEXTs are kept to explain a refusal.
-const STATUS_TEXTS_KEPT: usize = 16;
-
-impl Telemetry {
-    /// What a heartbeat of the adopted autopilot says.
-    fn heartbeat(&mut self, hb: &HEARTBEAT_DATA, at: Instant) {
-        self.last_heartbeat = Some(at);
-        self.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
-        self.custom_mode = hb.custom_mode;
-        self.system_status = Some(hb.system_status);
-    }
-
-    /// Trusts `autopilot` from now on, starting from its last heartbeat.
-    fn adopt(&mut self, autopilot: Autopilot) {
-        self.autopilot = Some(autopilot);
-        if let Some((_, at, hb)) = self.last_of_each.iter().find(|(a, _, _)| *a == autopilot).cloned() {
-            self.heartbeat(&hb, at);
-        }
-    }
-}
-
-/// The vehicle side of the MAVLink vehicle: which messages to trust and what they mean.
-fn track_telemetry(tel: &mut Telemetry, header: &mavlink::MavHeader, msg: &MavMessage, pinned_system: u8) {
-    let from_sys = u8::try_from(header.system_id).unwrap_or(0);
-    if let MavMessage::HEARTBEAT(hb) = msg {
-        let comp = header.component_id;
-        match multicopter_autopilot(hb, comp) {
-            Some(flavour) => {
-                let heard = Autopilot { system: from_sys, component: comp, flavour };
-                tel.last_of_each.retain(|(a, _, _)| *a != heard);
-                tel.last_of_each.push((heard, Instant::now(), hb.clone()));
-                if !tel.autopilots.contains(&heard) && tel.autopilots.len() < 16 {
-                    tel.autopilots.push(heard);
-                    if let Some(ours) = tel.autopilot.filter(|ours| *ours != heard) {
-                        if pinned_system == 0 {
-                            tracing::warn!(
-                                system = from_sys,
-                                component = comp,
-                                ?flavour,
-                                ours = ours.system,
-                                "another autopilot on the link: ignored; only system {} is flown (pin mavlink.system_id)",
-                                ours.system
-                            );
-                        } else {
-                            tracing::info!(
-                                system = from_sys,
-                                ours = ours.system,
-                                "another autopilot on the link: ignored (mavlink.system_id = {pinned_system})"
-                            );
-                        }
-                    }
-                }
-            }
-            None if hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID
-                && !tel.not_autopilots.iter().any(|&(s, c, _)| s == from_sys && c == comp)
-                && tel.not_autopilots.len() < 16 =>
-            {
-                tel.not_autopilots.push((from_sys, comp, hb.mavtype));
-            }
-            None => {}
-        }
-    }
-    let Some(Autopilot { system: sys, component: comp, .. }) = tel.autopilot else { return };
-    // Only the autopilot itself: other systems on the link, and other components of the vehicle
-    // (a camera, a gimbal, a second GPS), may send the same messages with other meanings.
-    if from_sys != sys || header.component_id != comp {
-        return;
-    }
-    match msg {
-        MavMessage::HEARTBEAT(hb) => tel.heartbeat(hb, Instant::now()),
-        MavMessage::GLOBAL_POSITION_INT(p) => {
-            tel.boot_s = Some(f64::from(p.time_boot_ms) / 1000.0);
-            tel.fix = (p.lat != 0 || p.lon != 0).then(|| Fix {
-                lat: f64::from(p.lat) * 1e-7,
-                lon: f64::from(p.lon) * 1e-7,
-                alt_amsl: f64::from(p.alt) * 1e-3,
-                rel_alt: f64::from(p.relative_alt) * 1e-3,
-                ground_speed: f64::from(p.vx).hypot(f64::from(p.vy)) * 0.01,
-            });
-        }
-        MavMessage::HOME_POSITION(h) if h.latitude != 0 || h.longitude != 0 => {
-            tel.home = Some(GeoPoint {
-                lat: f64::from(h.latitude) * 1e-7,
-                lon: f64::from(h.longitude) * 1e-7,
-                alt: Some(f64::from(h.altitude) * 1e-3),
-            });
-        }
-        MavMessage::EXTENDED_SYS_STATE(s) => {
-            use mavlink::dialects::ardupilotmega::MavLandedState::*;
-            tel.on_ground = match s.landed_state {
-                MAV_LANDED_STATE_ON_GROUND => Some(true),
-                MAV_LANDED_STATE_UNDEFINED => None,
-                _ => Some(false),
-            };
-        }
-        MavMessage::STATUSTEXT(t) => {
-            let text = crate::one_line(t.text.to_str().unwrap_or("").trim_end_matches('\0'));
-            tracing::info!(severity = ?t.severity, "autopilot: {text}");
-            if tel.status_texts.len() == STATUS_TEXTS_KEPT {
-                tel.status_texts.pop_front();
-            }
-            tel.status_texts.push_back((Instant::now(), t.severity, text));
-        }
-        MavMessage::POSITION_TARGET_GLOBAL_INT(p) => {
-            tel.target_echo = Some((Instant::now(), f64::from(p.lat_int) * 1e-7, f64::from(p.lon_int) * 1e-7));
-        }
-        _ => {}
-    }
-}
 
 /// Mission starts from the ground station, answered at any time so the ground station always
 /// hears back: accepted only while the agent waits for one.
@@ -697,26 +517,20 @@ impl MavlinkVehicle {
         let lost = Instant::now();
         let deadline = lost + Duration::from_secs_f64(self.config.link_wait_s);
         tracing::warn!(wait_s = self.config.link_wait_s, "link lost: commanding nothing, waiting for the link");
-        while Instant::now() < deadline {
-            {
-                let t = self.telemetry.borrow();
-                if t.last_heartbeat.is_some_and(|h| h > lost) {
-                    let state = if t.armed { "armed" } else { "disarmed" };
-                    let height = match (t.on_ground, &t.fix) {
-                        (Some(true), _) => "on the ground".to_string(),
-                        (_, Some(fix)) => format!("{:.0} m above home", fix.rel_alt),
-                        _ => "at an unknown height".to_string(),
-                    };
-                    let mode = self.flavour.mode_name(t.custom_mode);
-                    return Some(format!(
-                        "link back after {:.1} s: the vehicle is {state} in {mode}, {height}",
-                        lost.elapsed().as_secs_f64()
-                    ));
-                }
-            }
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
-        None
+        let mut news = self.telemetry.clone();
+        let back = news.wait_for(|t| t.last_heartbeat.is_some_and(|h| h > lost));
+        let Ok(Ok(t)) = tokio::time::timeout_at(deadline, back).await else { return None };
+        let state = if t.armed { "armed" } else { "disarmed" };
+        let height = match (t.on_ground, &t.fix) {
+            (Some(true), _) => "on the ground".to_string(),
+            (_, Some(fix)) => format!("{:.0} m above home", fix.rel_alt),
+            _ => "at an unknown height".to_string(),
+        };
+        let mode = self.flavour.mode_name(t.custom_mode);
+        Some(format!(
+            "link back after {:.1} s: the vehicle is {state} in {mode}, {height}",
+            lost.elapsed().as_secs_f64()
+        ))
     }
 
     /// Fails if the link is lost or someone else took control (SPEC §9).
@@ -757,7 +571,8 @@ impl MavlinkVehicle {
             // Not climbing yet: PX4 is still in the mode it was armed in.
             return None;
         }
-        let below = t.fix.is_some_and(|f| f.rel_alt < climb - TAKEOFF_HOLD_MARGIN_M);
+        // Only a position heard in LOITER: on a lossy link the last one may be from lower in the climb.
+        let below = t.fix_in_this_mode().is_some_and(|f| f.rel_alt < climb - TAKEOFF_HOLD_MARGIN_M);
         (self.flavour == Flavour::Px4 && t.custom_mode == px4::LOITER && below).then(|| {
             format!(
                 "the take-off was put on hold by someone else ({} at {:.1} m)",
