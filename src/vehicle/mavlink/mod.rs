@@ -19,9 +19,8 @@ use std::time::Duration;
 use tokio::time::Instant;
 
 use mavlink::dialects::ardupilotmega::{
-    COMMAND_ACK_DATA, COMMAND_INT_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavFrame, MavMessage,
-    MavModeFlag, MavResult, MavSeverity, MavState, MavType, PositionTargetTypemask,
-    SET_POSITION_TARGET_GLOBAL_INT_DATA, STATUSTEXT_DATA,
+    COMMAND_ACK_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavResult,
+    MavSeverity, MavState, MavType, SET_POSITION_TARGET_GLOBAL_INT_DATA, STATUSTEXT_DATA,
 };
 use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
@@ -32,7 +31,7 @@ use crate::geo::LocalFrame;
 use crate::plan::{GeoPoint, Waypoint};
 use crate::vehicle::{AbortAction, Vehicle, VehicleError, check_speed};
 pub use flavour::Flavour;
-use flavour::{copter, px4};
+use flavour::{Goto, GotoTarget, Order};
 use link::{Endpoint, Link};
 use telemetry::track_telemetry;
 pub use telemetry::{Autopilot, Fix, Telemetry};
@@ -45,9 +44,6 @@ const MSG_GLOBAL_POSITION_INT: f32 = 33.0;
 const MSG_POSITION_TARGET_GLOBAL_INT: f32 = 87.0;
 const MSG_HOME_POSITION: f32 = 242.0;
 const MSG_EXTENDED_SYS_STATE: f32 = 245.0;
-
-/// `SET_POSITION_TARGET_GLOBAL_INT` type mask: position only (ignore velocity, acceleration, yaw).
-const POSITION_ONLY: u16 = 0x0DF8;
 
 /// What starts a mission.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -560,20 +556,23 @@ impl MavlinkVehicle {
         Ok(())
     }
 
-    /// PX4 leaves AUTO.TAKEOFF for AUTO.LOITER by itself only at the take-off altitude: in LOITER
-    /// well below it during the climb, somebody pressed Hold.
+    /// PX4 leaves AUTO.TAKEOFF for AUTO.LOITER by itself only at the take-off altitude (its
+    /// [`Steps::takeoff_modes`](flavour::Steps::takeoff_modes)): in LOITER well below it during
+    /// the climb, somebody pressed Hold.
     fn hold_in_takeoff(&self, t: &Telemetry) -> Option<String> {
         let climb = self.climbing_to?;
-        if t.custom_mode == px4::TAKEOFF {
+        let (climbing, holding) = self.flavour.steps().takeoff_modes()?;
+        if t.custom_mode == climbing {
             self.takeoff_seen.store(true, Ordering::Relaxed);
         }
         if !self.takeoff_seen.load(Ordering::Relaxed) {
-            // Not climbing yet: PX4 is still in the mode it was armed in.
+            // Not climbing yet: still in the mode it was armed in.
             return None;
         }
-        // Only a position heard in LOITER: on a lossy link the last one may be from lower in the climb.
+        // Only a position heard in the new mode: on a lossy link the last one may be from lower
+        // in the climb.
         let below = t.fix_in_this_mode().is_some_and(|f| f.rel_alt < climb - TAKEOFF_HOLD_MARGIN_M);
-        (self.flavour == Flavour::Px4 && t.custom_mode == px4::LOITER && below).then(|| {
+        (t.custom_mode == holding && below).then(|| {
             format!(
                 "the take-off was put on hold by someone else ({} at {:.1} m)",
                 self.flavour.mode_name(t.custom_mode),
@@ -715,10 +714,9 @@ impl MavlinkVehicle {
                     result => {
                         let reason = match self.refusal_reason(first_sent) {
                             Some(text) => format!(" ({text})"),
-                            None if self.flavour == Flavour::Px4 => {
-                                " (PX4 gives its reasons as events: see the ground station)".to_string()
+                            None => {
+                                self.flavour.steps().silent_refusal().map(|s| format!(" ({s})")).unwrap_or_default()
                             }
-                            None => String::new(),
                         };
                         return Err(VehicleError::Refused { step, why: format!("{command:?}: {result:?}{reason}") });
                     }
@@ -756,19 +754,55 @@ impl MavlinkVehicle {
     }
 
     async fn set_mode(&mut self, step: &'static str, custom: u32) -> Result<(), VehicleError> {
-        let u = self.flavour.unused();
-        let base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits() as f32;
-        let params = match self.flavour {
-            Flavour::ArduPilot => [base, custom as f32, 0.0, 0.0, 0.0, 0.0, 0.0],
-            Flavour::Px4 => {
-                let (main, sub) = px4::split(custom);
-                [base, main as f32, sub as f32, u, u, u, u]
-            }
-        };
+        self.expect_mode(custom);
+        let params = self.flavour.steps().set_mode_params(custom);
+        self.command_long(step, MavCmd::MAV_CMD_DO_SET_MODE, params).await
+    }
+
+    /// From now on `custom` is no takeover.
+    fn expect_mode(&mut self, custom: u32) {
         if !self.expected_modes.contains(&custom) {
             self.expected_modes.push(custom);
         }
-        self.command_long(step, MavCmd::MAV_CMD_DO_SET_MODE, params).await
+    }
+
+    /// Carries out one of the flavour's orders.
+    async fn obey(&mut self, order: Order) -> Result<(), VehicleError> {
+        match order {
+            Order::SetMode { step, mode } => self.set_mode(step, mode).await,
+            Order::Command { step, command, params, enters } => {
+                if let Some(mode) = enters {
+                    self.expect_mode(mode);
+                }
+                self.command_long(step, command, params).await
+            }
+        }
+    }
+
+    /// Sends a position target, which has no ACK, until the autopilot echoes it back (resending
+    /// up to `command_retries` times if it is lost).
+    async fn send_until_echoed(
+        &mut self,
+        target: &Waypoint,
+        position_target: SET_POSITION_TARGET_GLOBAL_INT_DATA,
+    ) -> Result<(), VehicleError> {
+        let msg = MavMessage::SET_POSITION_TARGET_GLOBAL_INT(position_target);
+        for _ in 0..=self.config.command_retries {
+            let sent = Instant::now();
+            self.link.send(&msg).await.map_err(|e| VehicleError::Link(format!("goto: {e}")))?;
+            let wait = Duration::from_secs_f64(self.config.command_timeout_s);
+            let echoed = |t: &Telemetry| {
+                t.target_echo.is_some_and(|(at, la, lo)| {
+                    at > sent && (la - target.lat).abs() < 2e-7 && (lo - target.lon).abs() < 2e-7
+                })
+            };
+            match self.wait_until("goto", wait, echoed).await {
+                Ok(()) => return Ok(()),
+                Err(VehicleError::Timeout { .. }) => continue,
+                Err(e) => return Err(e),
+            }
+        }
+        Err(VehicleError::Refused { step: "goto", why: "position target not echoed: is the vehicle in GUIDED?".into() })
     }
 
     /// Home AMSL: PX4 takes AMSL altitudes.
@@ -843,10 +877,7 @@ impl MavlinkVehicle {
     /// The modes the agent leaves the vehicle in while it flies a mission: a vehicle armed in one of
     /// them, found at start after the agent stopped mid-mission, is its own, abandoned.
     fn own_flight_mode(&self, custom: u32) -> bool {
-        match self.flavour {
-            Flavour::ArduPilot => custom == copter::GUIDED,
-            Flavour::Px4 => custom == px4::LOITER || custom == px4::TAKEOFF,
-        }
+        self.flavour.steps().own_flight_mode(custom)
     }
 
     /// After a restart that found the agent had stopped mid-mission: if the vehicle is still armed
@@ -919,25 +950,18 @@ impl Vehicle for MavlinkVehicle {
             return Err(VehicleError::InvalidState { step: "start the mission", why });
         }
         let u = self.flavour.unused();
-        match self.flavour {
-            Flavour::ArduPilot => {
-                self.expected_modes = vec![copter::GUIDED];
-                self.set_mode("set GUIDED", copter::GUIDED).await?;
-                self.wait_until("enter GUIDED", Duration::from_secs(5), |t| t.custom_mode == copter::GUIDED).await?;
-            }
-            Flavour::Px4 => {
-                let current = self.telemetry.borrow().custom_mode;
-                self.expected_modes = vec![current, px4::TAKEOFF, px4::LOITER];
-            }
+        let steps = self.flavour.steps();
+        let before = steps.before_arming(self.telemetry.borrow().custom_mode);
+        self.expected_modes = before.expected;
+        if let Some(mode) = before.enter {
+            self.set_mode("set GUIDED", mode).await?;
+            self.wait_until("enter GUIDED", Duration::from_secs(5), |t| t.custom_mode == mode).await?;
         }
         self.arm().await?;
         let armed_at = self.now();
         // ArduCopter disarms ~10 s after arming without a take-off: send it right away.
         self.in_control = true;
-        let takeoff_alt = match self.flavour {
-            Flavour::ArduPilot => altitude,
-            Flavour::Px4 => self.home_amsl() + altitude,
-        };
+        let takeoff_alt = steps.takeoff_altitude(self.home_amsl(), altitude);
         let climbing =
             |t: &Telemetry| t.armed && (t.on_ground == Some(false) || t.fix.is_some_and(|f| f.rel_alt > 0.5));
         let takeoff = MavCmd::MAV_CMD_NAV_TAKEOFF;
@@ -956,7 +980,7 @@ impl Vehicle for MavlinkVehicle {
                         param4: u,
                         param5: u,
                         param6: u,
-                        param7: takeoff_alt as f32,
+                        param7: takeoff_alt,
                         command: takeoff,
                         target_system: sys,
                         target_component: comp,
@@ -974,91 +998,32 @@ impl Vehicle for MavlinkVehicle {
         };
         self.climbing_to = None;
         climbed?;
-        if self.flavour == Flavour::Px4 {
-            // PX4 stays in AUTO.TAKEOFF until the climb has fully settled, then holds in AUTO.LOITER.
-            self.expected_modes = vec![px4::TAKEOFF, px4::LOITER];
+        if let Some(modes) = steps.after_climb() {
+            self.expected_modes = modes;
         }
         // A new mission starts at the configured speed, whatever an aborted one left set.
         self.speed = None;
         self.send_cruise_speed("set cruise speed").await?;
-        // ArduCopter's first position target leaves the take-off sub-mode of GUIDED for the
-        // waypoint one, which starts again from WPNAV_SPEED: the speed is set again then.
-        self.speed_after_first_target = self.flavour == Flavour::ArduPilot;
+        self.speed_after_first_target = steps.speed_again_after_first_target();
         Ok(armed_at)
     }
 
     async fn goto(&mut self, target: &Waypoint) -> Result<(), VehicleError> {
         self.check()?;
-        let (sys, comp) = self.autopilot;
-        let (lat, lon) = ((target.lat * 1e7).round() as i32, (target.lon * 1e7).round() as i32);
         let set_at = Instant::now();
         // Until the new target is taken, neither it nor the old one tells an override.
         self.target = None;
-        match self.flavour {
-            Flavour::ArduPilot => {
-                // No ACK for a position target: confirm it by ArduPilot's echo, resending if lost.
-                let msg = MavMessage::SET_POSITION_TARGET_GLOBAL_INT(SET_POSITION_TARGET_GLOBAL_INT_DATA {
-                    time_boot_ms: 0,
-                    lat_int: lat,
-                    lon_int: lon,
-                    alt: target.alt as f32,
-                    type_mask: PositionTargetTypemask::from_bits_truncate(POSITION_ONLY),
-                    target_system: sys,
-                    target_component: comp,
-                    coordinate_frame: MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                    ..Default::default()
-                });
-                let mut confirmed = false;
-                for _ in 0..=self.config.command_retries {
-                    let sent = Instant::now();
-                    self.link.send(&msg).await.map_err(|e| VehicleError::Link(format!("goto: {e}")))?;
-                    let wait = Duration::from_secs_f64(self.config.command_timeout_s);
-                    let echoed = |t: &Telemetry| {
-                        t.target_echo.is_some_and(|(at, la, lo)| {
-                            at > sent && (la - target.lat).abs() < 2e-7 && (lo - target.lon).abs() < 2e-7
-                        })
-                    };
-                    match self.wait_until("goto", wait, echoed).await {
-                        Ok(()) => {
-                            confirmed = true;
-                            break;
-                        }
-                        Err(VehicleError::Timeout { .. }) => continue,
-                        Err(e) => return Err(e),
-                    }
-                }
-                if !confirmed {
-                    return Err(VehicleError::Refused {
-                        step: "goto",
-                        why: "position target not echoed: is the vehicle in GUIDED?".into(),
-                    });
-                }
+        let speed = self.flight.with_cruise_speed(self.speed).cruise_speed;
+        let to = GotoTarget { waypoint: target, home_amsl: self.home_amsl(), speed, autopilot: self.autopilot };
+        match self.flavour.steps().goto(to) {
+            Goto::Echoed(position_target) => {
+                self.send_until_echoed(target, position_target).await?;
                 if std::mem::take(&mut self.speed_after_first_target) {
                     self.send_cruise_speed("set cruise speed").await?;
                 }
             }
-            Flavour::Px4 => {
-                let z = (self.home_amsl() + target.alt) as f32;
-                let speed = self.flight.with_cruise_speed(self.speed).cruise_speed as f32;
-                self.command("goto", MavCmd::MAV_CMD_DO_REPOSITION, |_| {
-                    MavMessage::COMMAND_INT(COMMAND_INT_DATA {
-                        param1: speed,
-                        // MAV_DO_REPOSITION_FLAGS_CHANGE_MODE: switch to hold-at-position if needed.
-                        param2: 1.0,
-                        param3: f32::NAN,
-                        param4: f32::NAN,
-                        x: lat,
-                        y: lon,
-                        z,
-                        command: MavCmd::MAV_CMD_DO_REPOSITION,
-                        target_system: sys,
-                        target_component: comp,
-                        frame: MavFrame::MAV_FRAME_GLOBAL,
-                        current: 0,
-                        autocontinue: 0,
-                    })
-                })
-                .await?;
+            Goto::Acked(command) => {
+                self.command("goto", command.command, |_| MavMessage::COMMAND_INT(command.clone())).await?;
             }
         }
         let distance = self.telemetry.borrow().fix.map_or(0.0, |f| offset(&f, target).0);
@@ -1130,15 +1095,8 @@ impl Vehicle for MavlinkVehicle {
     }
 
     async fn land_and_disarm(&mut self) -> Result<f64, VehicleError> {
-        let u = self.flavour.unused();
         self.target = None;
-        match self.flavour {
-            Flavour::ArduPilot => self.set_mode("set LAND", copter::LAND).await?,
-            Flavour::Px4 => {
-                self.expected_modes.push(px4::LAND);
-                self.command_long("land", MavCmd::MAV_CMD_NAV_LAND, [u, u, u, u, u, u, u]).await?;
-            }
-        }
+        self.obey(self.flavour.steps().land()).await?;
         let altitude = self.telemetry.borrow().fix.map_or(0.0, |f| f.rel_alt);
         // Both autopilots disarm by themselves once landed; disarming is checked, not commanded.
         self.in_control = false;
@@ -1160,18 +1118,7 @@ impl Vehicle for MavlinkVehicle {
             return Ok(());
         }
         tracing::warn!(%action, "abort: commanding the vehicle");
-        let u = self.flavour.unused();
-        match (self.flavour, action) {
-            (f, AbortAction::Hold) => self.set_mode("hold", f.hold_mode()).await,
-            (Flavour::ArduPilot, AbortAction::Rtl) => self.set_mode("return to launch", copter::RTL).await,
-            (Flavour::ArduPilot, AbortAction::Land) => self.set_mode("land", copter::LAND).await,
-            (Flavour::Px4, AbortAction::Rtl) => {
-                self.command_long("return to launch", MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH, [u; 7]).await
-            }
-            (Flavour::Px4, AbortAction::Land) => {
-                self.command_long("land", MavCmd::MAV_CMD_NAV_LAND, [u, u, u, u, u, u, u]).await
-            }
-        }
+        self.obey(self.flavour.steps().abort(action)).await
     }
 
     async fn control_lost(&self) -> VehicleError {

@@ -1,0 +1,134 @@
+//! PX4: armed in the mode it stands in, AUTO.TAKEOFF to AUTO.LOITER by itself, repositions by
+//! `MAV_CMD_DO_REPOSITION`, AMSL altitudes, commands for landing and returning.
+
+use mavlink::dialects::ardupilotmega::{COMMAND_INT_DATA, MavCmd, MavFrame, MavModeFlag};
+
+use super::{BeforeArming, Goto, GotoTarget, Order, Steps};
+use crate::vehicle::AbortAction;
+
+pub const MAIN_POSCTL: u32 = 3;
+pub const MAIN_AUTO: u32 = 4;
+pub const SUB_TAKEOFF: u32 = 2;
+pub const SUB_LOITER: u32 = 3;
+pub const SUB_MISSION: u32 = 4;
+pub const SUB_RTL: u32 = 5;
+pub const SUB_LAND: u32 = 6;
+
+/// PX4's custom mode: main mode in bits 16–23, sub-mode in bits 24–31.
+pub const fn mode(main: u32, sub: u32) -> u32 {
+    (main << 16) | (sub << 24)
+}
+
+pub const POSCTL: u32 = mode(MAIN_POSCTL, 0);
+pub const TAKEOFF: u32 = mode(MAIN_AUTO, SUB_TAKEOFF);
+pub const LOITER: u32 = mode(MAIN_AUTO, SUB_LOITER);
+pub const MISSION: u32 = mode(MAIN_AUTO, SUB_MISSION);
+pub const RTL: u32 = mode(MAIN_AUTO, SUB_RTL);
+pub const LAND: u32 = mode(MAIN_AUTO, SUB_LAND);
+
+/// Main and sub-mode of a custom mode.
+pub const fn split(custom: u32) -> (u32, u32) {
+    ((custom >> 16) & 0xff, (custom >> 24) & 0xff)
+}
+
+/// PX4's steps.
+pub struct Px4;
+
+/// "Use the current value".
+const UNUSED: f32 = f32::NAN;
+
+impl Steps for Px4 {
+    fn unused(&self) -> f32 {
+        UNUSED
+    }
+
+    fn modes(&self) -> &'static [(u32, &'static str)] {
+        &[
+            (POSCTL, "POSCTL"),
+            (TAKEOFF, "AUTO.TAKEOFF"),
+            (LOITER, "AUTO.LOITER"),
+            (MISSION, "AUTO.MISSION"),
+            (RTL, "AUTO.RTL"),
+            (LAND, "AUTO.LAND"),
+        ]
+    }
+
+    fn unknown_mode_name(&self, custom: u32) -> String {
+        let (main, sub) = split(custom);
+        format!("mode {main}.{sub}")
+    }
+
+    fn set_mode_params(&self, custom: u32) -> [f32; 7] {
+        let base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits() as f32;
+        let (main, sub) = split(custom);
+        [base, main as f32, sub as f32, UNUSED, UNUSED, UNUSED, UNUSED]
+    }
+
+    /// No mode switch: PX4 arms in the mode it stands in and takes off from there.
+    fn before_arming(&self, current: u32) -> BeforeArming {
+        BeforeArming { enter: None, expected: vec![current, TAKEOFF, LOITER] }
+    }
+
+    /// AMSL: PX4's take-off altitude is absolute.
+    fn takeoff_altitude(&self, home_amsl: f64, altitude: f64) -> f32 {
+        (home_amsl + altitude) as f32
+    }
+
+    /// PX4 stays in AUTO.TAKEOFF until the climb has fully settled, then holds in AUTO.LOITER.
+    fn after_climb(&self) -> Option<Vec<u32>> {
+        Some(vec![TAKEOFF, LOITER])
+    }
+
+    fn speed_again_after_first_target(&self) -> bool {
+        false
+    }
+
+    fn takeoff_modes(&self) -> Option<(u32, u32)> {
+        Some((TAKEOFF, LOITER))
+    }
+
+    fn goto(&self, to: GotoTarget<'_>) -> Goto {
+        let wp = to.waypoint;
+        Goto::Acked(COMMAND_INT_DATA {
+            param1: to.speed as f32,
+            // MAV_DO_REPOSITION_FLAGS_CHANGE_MODE: switch to hold-at-position if needed.
+            param2: 1.0,
+            param3: UNUSED,
+            param4: UNUSED,
+            x: (wp.lat * 1e7).round() as i32,
+            y: (wp.lon * 1e7).round() as i32,
+            z: (to.home_amsl + wp.alt) as f32,
+            command: MavCmd::MAV_CMD_DO_REPOSITION,
+            target_system: to.autopilot.0,
+            target_component: to.autopilot.1,
+            frame: MavFrame::MAV_FRAME_GLOBAL,
+            current: 0,
+            autocontinue: 0,
+        })
+    }
+
+    fn land(&self) -> Order {
+        Order::Command { step: "land", command: MavCmd::MAV_CMD_NAV_LAND, params: [UNUSED; 7], enters: Some(LAND) }
+    }
+
+    fn abort(&self, action: AbortAction) -> Order {
+        let command = |step, command| Order::Command { step, command, params: [UNUSED; 7], enters: None };
+        match action {
+            AbortAction::Hold => Order::SetMode { step: "hold", mode: LOITER },
+            AbortAction::Rtl => command("return to launch", MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH),
+            AbortAction::Land => command("land", MavCmd::MAV_CMD_NAV_LAND),
+        }
+    }
+
+    fn hold_mode(&self) -> u32 {
+        LOITER
+    }
+
+    fn own_flight_mode(&self, custom: u32) -> bool {
+        custom == LOITER || custom == TAKEOFF
+    }
+
+    fn silent_refusal(&self) -> Option<&'static str> {
+        Some("PX4 gives its reasons as events: see the ground station")
+    }
+}
