@@ -34,6 +34,14 @@ impl Shutdown {
         Shutdown { rx, _never: Some(Arc::new(tx)) }
     }
 
+    /// A stop the program requests itself (a test, an application embedding the daemon), through
+    /// the [`Trigger`].
+    pub fn manual() -> (Shutdown, Trigger) {
+        let (tx, rx) = watch::channel(None);
+        let tx = Arc::new(tx);
+        (Shutdown { rx, _never: Some(tx.clone()) }, Trigger(tx))
+    }
+
     /// The signal, if one arrived.
     pub fn requested(&self) -> Option<&'static str> {
         *self.rx.borrow()
@@ -49,5 +57,42 @@ impl Shutdown {
                 std::future::pending::<()>().await;
             }
         }
+    }
+}
+
+/// Requests the stop of a [`Shutdown::manual`].
+#[derive(Debug, Clone)]
+pub struct Trigger(Arc<watch::Sender<Option<&'static str>>>);
+
+impl Trigger {
+    /// Stops as the signal `name` would (`"SIGTERM"`: what is said and logged names it).
+    pub fn request(&self, name: &'static str) {
+        let _ = self.0.send(Some(name));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test(start_paused = true)]
+    async fn a_manual_stop_is_seen_by_every_clone_and_only_once_requested() {
+        let (mut shutdown, trigger) = Shutdown::manual();
+        let mut other = shutdown.clone();
+        let waited = tokio::time::timeout(std::time::Duration::from_secs(60), shutdown.wait()).await;
+        assert!(waited.is_err(), "no stop before the request");
+        assert_eq!(shutdown.requested(), None);
+        drop(trigger.clone());
+        trigger.request("SIGTERM");
+        assert_eq!(shutdown.wait().await, "SIGTERM");
+        assert_eq!(other.wait().await, "SIGTERM");
+        assert_eq!(other.requested(), Some("SIGTERM"));
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn never_stays_pending_without_a_sender_of_its_own() {
+        let mut shutdown = Shutdown::never();
+        let waited = tokio::time::timeout(std::time::Duration::from_secs(3600), shutdown.wait()).await;
+        assert!(waited.is_err());
     }
 }

@@ -9,16 +9,18 @@ mod common;
 use std::future::Future;
 use std::path::{Path, PathBuf};
 use std::pin::Pin;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use serde_json::Value;
 use staygo_agent::config::Config;
 use staygo_agent::decision::Method;
 use staygo_agent::mission::MissionReport;
-use staygo_agent::mock::{self, MockConfig, Track, TrackBuffer};
+use staygo_agent::mock::{self, Faults, MockConfig, Track, TrackBuffer};
 use staygo_agent::payload::{Capture, Payload, PayloadError};
 use staygo_agent::plan::{PlanFile, Waypoint};
-use staygo_agent::shutdown::Shutdown;
+use staygo_agent::shutdown::{Shutdown, Trigger};
 use staygo_agent::vehicle::mavlink::Flavour;
 
 /// Simulated seconds processing takes: well inside a 14 s leg.
@@ -34,10 +36,15 @@ fn demo_plan() -> PlanFile {
     staygo_agent::plan::load(&demo_plan_path()).unwrap()
 }
 
-/// Processing finds an event at the points named, after [`PROCESS_S`].
+/// Processing finds an event at the points named, after `process_s`; what finished is recorded.
 struct TestPayload {
     events: Vec<usize>,
+    process_s: f64,
+    done: Done,
 }
+
+/// What the payload finished: `processed N`, `acted N` for route index N.
+type Done = Arc<Mutex<Vec<String>>>;
 
 impl Payload for TestPayload {
     type Processing = Pin<Box<dyn Future<Output = Result<bool, PayloadError>> + Send>>;
@@ -52,52 +59,800 @@ impl Payload for TestPayload {
 
     fn start_processing(&mut self, point: usize, _: Capture) -> Self::Processing {
         let event = self.events.contains(&point);
+        let (wait, done) = (Duration::from_secs_f64(self.process_s), self.done.clone());
         Box::pin(async move {
-            tokio::time::sleep(Duration::from_secs_f64(PROCESS_S)).await;
+            tokio::time::sleep(wait).await;
+            done.lock().unwrap().push(format!("processed {point}"));
             Ok(event)
         })
     }
 
-    async fn act(&mut self, _: usize, _: &Waypoint) -> Result<(), PayloadError> {
+    async fn act(&mut self, point: usize, _: &Waypoint) -> Result<(), PayloadError> {
         tokio::time::sleep(Duration::from_secs_f64(ACT_S)).await;
+        self.done.lock().unwrap().push(format!("acted {point}"));
         Ok(())
     }
 }
 
-fn mock_config(name: &str, flavour: Flavour, track: &TrackBuffer) -> MockConfig {
-    MockConfig { track: Track::Memory(track.clone()), ..MockConfig::new(flavour, &format!("memory:{name}")) }
+/// A flight to make: the vehicle, its faults, the agent's configuration.
+struct Flight {
+    flavour: Flavour,
+    faults: Faults,
+    /// Changes to the mock (a ground station, a signing key, …).
+    mock: Box<dyn FnOnce(&mut MockConfig)>,
+    config: Config,
+    /// Route indices where processing finds an event.
+    events: Vec<usize>,
+    /// Seconds processing takes.
+    process_s: f64,
+    stop: Stop,
+}
+
+impl Flight {
+    /// `go` everywhere on the demo plan, an event at r2c2 (route index 4), no faults, the agent's
+    /// defaults with `mavlink` (TOML lines of the `[mavlink]` section) on top.
+    fn new(flavour: Flavour, mavlink: &str) -> Flight {
+        Flight::with_config(flavour, &format!("[mavlink]\n{mavlink}\n"))
+    }
+
+    /// [`Flight::new`] with a whole configuration file's text.
+    fn with_config(flavour: Flavour, toml: &str) -> Flight {
+        let mut config: Config =
+            staygo_agent::config::parse_toml(toml).unwrap_or_else(|e| panic!("test config: {e:?}"));
+        config.agent.method = Method::Go;
+        Flight {
+            flavour,
+            faults: Faults::default(),
+            mock: Box::new(|_| {}),
+            config,
+            events: vec![4],
+            process_s: PROCESS_S,
+            stop: Stop::Never,
+        }
+    }
+
+    fn method(mut self, method: Method) -> Flight {
+        self.config.agent.method = method;
+        self
+    }
+
+    fn faults(mut self, faults: impl FnOnce(&mut Faults)) -> Flight {
+        faults(&mut self.faults);
+        self
+    }
+
+    fn mock(mut self, change: impl FnOnce(&mut MockConfig) + 'static) -> Flight {
+        self.mock = Box::new(change);
+        self
+    }
+
+    fn processing_takes(mut self, seconds: f64) -> Flight {
+        self.process_s = seconds;
+        self
+    }
+
+    /// Stopped as by SIGTERM once the track holds a line `seen` says yes to.
+    fn stop_when(mut self, seen: impl Fn(&Value) -> bool + Send + Sync + 'static) -> Flight {
+        self.stop = Stop::When(Arc::new(seen));
+        self
+    }
+
+    /// Stopped as by SIGTERM after `seconds` of the run.
+    fn stop_after(mut self, seconds: f64) -> Flight {
+        self.stop = Stop::After(Duration::from_secs_f64(seconds));
+        self
+    }
+
+    /// Flies it `runs` times in turn with the state in `state`, against one mock, the mock and the
+    /// agent on this test's runtime; what each run gave (the track so far with each).
+    async fn fly_runs(self, state: &Path, runs: usize) -> Vec<Flown> {
+        static FLIGHTS: AtomicUsize = AtomicUsize::new(0);
+        let name = format!("memory:flight-{}", FLIGHTS.fetch_add(1, Ordering::Relaxed));
+        let logs = Logs::default();
+        let subscriber = tracing_subscriber::fmt().json().with_env_filter("info").with_writer(logs.clone()).finish();
+        let _logging = tracing::subscriber::set_default(subscriber);
+        let track = TrackBuffer::default();
+        let mut mock = MockConfig {
+            track: Track::Memory(track.clone()),
+            faults: self.faults,
+            ..MockConfig::new(self.flavour, &name)
+        };
+        (self.mock)(&mut mock);
+        let (stop_mock, mock_stopped) = tokio::sync::oneshot::channel::<()>();
+        let mock = tokio::spawn(mock::run(mock, |_| {}, async {
+            let _ = mock_stopped.await;
+        }));
+        // The listener first: the memory transport's convention.
+        tokio::task::yield_now().await;
+        let mut config = self.config;
+        config.mavlink.connect = name;
+        config.agent.state_dir = state.to_path_buf();
+        let (plan_path, plan) = (demo_plan_path(), demo_plan());
+        let mut flown = Vec::new();
+        for _ in 0..runs {
+            let (mut shutdown, trigger) = Shutdown::manual();
+            let watcher = match &self.stop {
+                Stop::Never => None,
+                Stop::When(seen) => Some(tokio::spawn(stop_on(track.clone(), seen.clone(), trigger))),
+                Stop::After(wait) => Some(tokio::spawn(stop_after(*wait, trigger))),
+            };
+            let done = Done::default();
+            let payload = TestPayload { events: self.events.clone(), process_s: self.process_s, done: done.clone() };
+            let mut reports: Vec<MissionReport> = Vec::new();
+            let on_mission = |r: &MissionReport| reports.push(r.clone());
+            let run = staygo_agent::daemon::run(&config, &plan_path, &plan, payload, &mut shutdown, on_mission);
+            // Bounded: a day of virtual time.
+            let result = match tokio::time::timeout(Duration::from_secs(86_400), run).await {
+                Ok(result) => result.map_err(|e| e.to_string()),
+                Err(_) => Err("still flying after a virtual day".to_string()),
+            };
+            if let Some(w) = watcher {
+                w.abort();
+            }
+            // What the agent sent last (its summary to the ground station) reaches the mock.
+            tokio::time::sleep(Duration::from_secs(1)).await;
+            let done = done.lock().unwrap().clone();
+            flown.push(Flown { result, reports, track: track.lines(), logs: logs.text(), done });
+            logs.clear();
+        }
+        let _ = stop_mock.send(());
+        mock.await.expect("the mock task").expect("the mock ran");
+        flown
+    }
+
+    /// Flies it once with a state directory of its own.
+    async fn fly(self) -> (Flown, tempfile::TempDir) {
+        let dir = tempfile::tempdir().unwrap();
+        let flown = self.fly_runs(&dir.path().join("state"), 1).await.pop().unwrap();
+        (flown, dir)
+    }
+}
+
+/// When a flight is stopped as by SIGTERM.
+enum Stop {
+    Never,
+    /// Once the track holds a line this says yes to.
+    When(Arc<dyn Fn(&Value) -> bool + Send + Sync>),
+    /// After this much (virtual) time.
+    After(Duration),
+}
+
+/// Requests the stop once the track holds a line `seen` says yes to.
+async fn stop_on(track: TrackBuffer, seen: Arc<dyn Fn(&Value) -> bool + Send + Sync>, trigger: Trigger) {
+    loop {
+        if track.lines().iter().any(|l| seen(l)) {
+            trigger.request("SIGTERM");
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+async fn stop_after(wait: Duration, trigger: Trigger) {
+    tokio::time::sleep(wait).await;
+    trigger.request("SIGTERM");
+}
+
+/// What a flight gave: the daemon's result, the mission reports, the mock's track, the log.
+struct Flown {
+    result: Result<(), String>,
+    reports: Vec<MissionReport>,
+    track: Vec<Value>,
+    logs: String,
+    /// What the payload finished.
+    done: Vec<String>,
+}
+
+impl Flown {
+    /// The reports of a flight that must have succeeded.
+    fn ok(&self) -> &[MissionReport] {
+        assert!(self.result.is_ok(), "the daemon failed: {:?}\n{}", self.result, self.logs);
+        &self.reports
+    }
+
+    /// The error of a flight that must have failed.
+    fn err(&self) -> &str {
+        match &self.result {
+            Err(e) => e,
+            Ok(()) => panic!("the daemon succeeded: {}", self.logs),
+        }
+    }
+
+    /// The error and the log, as the binary's stderr would show them.
+    fn said(&self) -> String {
+        format!("{}\nerror: {}", self.logs, self.result.as_ref().err().map_or("", String::as_str))
+    }
+}
+
+/// A log sink for one test.
+#[derive(Clone, Default)]
+struct Logs(Arc<Mutex<Vec<u8>>>);
+
+impl Logs {
+    fn text(&self) -> String {
+        String::from_utf8_lossy(&self.0.lock().unwrap()).into_owned()
+    }
+
+    fn clear(&self) {
+        self.0.lock().unwrap().clear();
+    }
+}
+
+impl std::io::Write for Logs {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(buf);
+        Ok(buf.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for Logs {
+    type Writer = Logs;
+
+    fn make_writer(&'a self) -> Logs {
+        self.clone()
+    }
+}
+
+/// `S`/`G`/`g` per point, as the summary line prints them.
+fn decisions(report: &MissionReport) -> String {
+    use staygo_agent::decision::Decision;
+    report
+        .decisions()
+        .into_iter()
+        .map(|d| match d {
+            Some(Decision::Stay) => 'S',
+            Some(Decision::Go) => 'G',
+            Some(Decision::GoSlow(_)) => 'g',
+            None => '-',
+        })
+        .collect()
+}
+
+/// The mission log of `method` under `state`.
+fn mission_log(state: &Path, method: &str) -> Vec<Value> {
+    let Some(folder) = common::plan_folder(state) else { return Vec::new() };
+    let text = std::fs::read_to_string(folder.join(format!("{method}.missions.jsonl"))).unwrap_or_default();
+    text.lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+}
+
+/// Metres between two lat/lon pairs (small distances).
+fn metres(a: (f64, f64), b: (f64, f64)) -> f64 {
+    let dn = (a.0 - b.0).to_radians() * 6_371_000.0;
+    let de = (a.1 - b.1).to_radians() * 6_371_000.0 * a.0.to_radians().cos();
+    dn.hypot(de)
+}
+
+fn at(v: &Value) -> (f64, f64) {
+    (v["lat"].as_f64().unwrap(), v["lon"].as_f64().unwrap())
+}
+
+fn target(v: &Value) -> Option<(f64, f64)> {
+    Some((v["target"]["lat"].as_f64()?, v["target"]["lon"].as_f64()?))
+}
+
+fn point(id: &str) -> (f64, f64) {
+    let p = demo_plan().points.into_iter().find(|p| p.id.as_deref() == Some(id)).unwrap();
+    (p.lat, p.lon)
+}
+
+/// Whether track entry `e` sends the vehicle to `p`.
+fn is_goto_to(e: &Value, p: (f64, f64)) -> bool {
+    e["event"] == "goto" && target(e).is_some_and(|t| metres(t, p) < 0.5)
+}
+
+/// The go-then-event sequence at r2c2: left for r2c1, broke off mid-leg, flew back, acted, went on.
+fn assert_broke_off_flew_back_acted_and_went_on(track: &[Value]) {
+    let (r2c2, r2c1) = (point("r2c2"), point("r2c1"));
+    let leave = track.iter().position(|e| is_goto_to(e, r2c1)).expect("went on towards r2c1");
+    let back = leave + track[leave..].iter().position(|e| is_goto_to(e, r2c2)).expect("was sent back to r2c2");
+    let e = &track[back];
+    assert!(e["speed"].as_f64().unwrap() > 0.5, "broke off while flying: {e}");
+    let from_r2c2 = metres(at(e), r2c2);
+    assert!(from_r2c2 > 2.0 && from_r2c2 < 48.0, "broke off mid-leg, {from_r2c2:.1} m out: {e}");
+    let arrived = back + track[back..].iter().position(|e| e["event"] == "arrive").expect("arrived back");
+    assert!(metres(at(&track[arrived]), r2c2) < 1.0, "arrived back at r2c2: {}", track[arrived]);
+    let again = arrived + track[arrived..].iter().position(|e| is_goto_to(e, r2c1)).expect("went on again");
+    let hovered = track[again]["t"].as_f64().unwrap() - track[arrived]["t"].as_f64().unwrap();
+    assert!(hovered >= ACT_S, "hovered {hovered:.1} s at r2c2 while acting");
+    let reached = again + track[again..].iter().position(|e| e["event"] == "arrive").expect("reached r2c1");
+    assert!(metres(at(&track[reached]), r2c1) < 1.0);
+}
+
+/// Simulated time of the first arming in a track.
+fn armed_at(flown: &[Value]) -> f64 {
+    flown.iter().find(|e| e["event"] == "arm").expect("armed")["t"].as_f64().unwrap()
+}
+
+/// How long after a change on the vehicle the agent can know of it, seconds: a heartbeat period
+/// and a little.
+const HEARD_WITHIN_S: f64 = 1.5;
+
+/// Movement commands after simulated time `t`: targets flown to, and those the autopilot ignored
+/// (ArduPilot outside GUIDED), repositions, RTL.
+fn movement_after(flown: &[Value], t: f64) -> Vec<&Value> {
+    flown
+        .iter()
+        .filter(|e| e["t"].as_f64().unwrap_or(0.0) > t)
+        .filter(|e| {
+            e["event"] == "goto"
+                || e["event"] == "target_ignored"
+                || e["event"] == "rtl"
+                || e["command"] == "MAV_CMD_DO_REPOSITION"
+        })
+        .collect()
 }
 
 #[tokio::test(start_paused = true)]
-async fn a_go_mission_in_process() {
+async fn go_with_an_event_breaks_off_and_returns() {
+    for flavour in [Flavour::ArduPilot, Flavour::Px4] {
+        let (flown, _dir) = Flight::new(flavour, "").fly().await;
+        let m = flown.ok();
+        assert_eq!(m.len(), 1);
+        assert_eq!((m[0].goes(), m[0].events(), m[0].returns()), (9, 1, 1), "{flavour:?}");
+        assert_broke_off_flew_back_acted_and_went_on(&flown.track);
+        let events: Vec<&str> = flown.track.iter().filter_map(|e| e["event"].as_str()).collect();
+        for step in ["arm", "takeoff", "land", "landed", "disarm"] {
+            assert!(events.contains(&step), "{flavour:?}: no {step} in the track");
+        }
+        let arrivals: Vec<&Value> = flown.track.iter().filter(|e| e["event"] == "arrive").collect();
+        assert!(arrivals.len() >= 11, "every point, the return and home: {}", arrivals.len());
+        assert!(arrivals.iter().all(|e| (e["alt"].as_f64().unwrap() - 20.0).abs() < 0.5), "at mission altitude");
+        let acted: Vec<&String> = flown.done.iter().filter(|d| d.starts_with("acted")).collect();
+        assert_eq!(acted, ["acted 4"], "the action ran at r2c2 and nowhere else");
+        assert_eq!(flown.done.iter().filter(|d| d.starts_with("processed")).count(), 9);
+    }
+}
+
+/// `go-slow` at 2 m/s: every leg starts at 2 m/s and speeds up to 4 once processing is done; at
+/// r2c2 (an event) it breaks off nearer than a 4 m/s go would be.
+#[tokio::test(start_paused = true)]
+async fn a_slow_go_changes_speed_mid_leg() {
+    for flavour in [Flavour::ArduPilot, Flavour::Px4] {
+        let flight = Flight::with_config(flavour, "[methods.go_slow]\nspeeds = [2.0]\n").method(Method::GoSlow);
+        let (flown, _dir) = flight.fly().await;
+        let m = flown.ok();
+        assert_eq!((m[0].slow_goes(), m[0].returns()), (9, 1), "{flavour:?}");
+        assert_eq!(decisions(&m[0]), "ggggggggg");
+        let track = &flown.track;
+        assert_broke_off_flew_back_acted_and_went_on(track);
+        let changes: Vec<(usize, f64)> = track
+            .iter()
+            .enumerate()
+            .filter(|(_, e)| e["event"] == "speed")
+            .map(|(k, e)| (k, e["cruise_speed"].as_f64().unwrap()))
+            .collect();
+        let slow: Vec<usize> = changes.iter().filter(|c| c.1 == 2.0).map(|c| c.0).collect();
+        assert_eq!(slow.len(), 9, "a slow-down at every point: {changes:?}");
+        for &k in &slow {
+            // Slowed down at the point, then sped up again mid-leg, before arriving anywhere.
+            let next = track[k + 1..].iter().position(|e| e["event"] == "speed" || e["event"] == "arrive").unwrap();
+            let e = &track[k + 1 + next];
+            assert_eq!((e["event"].as_str(), e["cruise_speed"].as_f64()), (Some("speed"), Some(4.0)), "{e}");
+            let moving = e["speed"].as_f64().unwrap();
+            assert!(moving > 1.0 && moving < 2.1, "sped up from about 2 m/s mid-leg: {e}");
+        }
+        let r2c2 = point("r2c2");
+        let back = track
+            .iter()
+            .position(|e| is_goto_to(e, r2c2) && e["speed"].as_f64().unwrap() > 0.5)
+            .expect("sent back to r2c2");
+        // Out at 2 m/s for the processing time dt (about 5 s): 0.8 s to reach 2 m/s, then 2 m/s;
+        // a 4 m/s go would be 1.6 s accelerating, then 4 m/s, much further out.
+        let left = track[..back].iter().rposition(|e| is_goto_to(e, point("r2c1"))).expect("left r2c2 for r2c1");
+        let dt = track[back]["t"].as_f64().unwrap() - track[left]["t"].as_f64().unwrap();
+        assert!(dt > 1.6, "processing took {dt:.1} s");
+        let (at_2, at_4) = (0.8 + 2.0 * (dt - 0.8), 3.2 + 4.0 * (dt - 1.6));
+        let out_m = metres(at(&track[back]), r2c2);
+        assert!((out_m - at_2).abs() < 1.0, "broke off {out_m:.1} m out after {dt:.1} s, expected {at_2:.1}");
+        assert!(at_4 > out_m + 2.5, "nearer than a 4 m/s go ({at_4:.1} m)");
+    }
+}
+
+/// Two daemon runs on one state: the 2-bit predictor stays everywhere, then goes where nothing was
+/// found. With `start = "mission-start"` nothing is armed before the ground station says start.
+async fn stays_then_learns_to_go_across_runs(flavour: Flavour, mission_start: bool) {
     let dir = tempfile::tempdir().unwrap();
-    let track = TrackBuffer::default();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let mock = tokio::spawn(mock::run(mock_config("go", Flavour::ArduPilot, &track), |_| {}, async {
-        let _ = stop_rx.await;
-    }));
-    tokio::task::yield_now().await;
-    let mut config = Config::default();
-    config.mavlink.connect = "memory:go".into();
-    config.agent.method = Method::Go;
-    config.agent.state_dir = dir.path().join("state");
-    let mut reports: Vec<MissionReport> = Vec::new();
-    let started = std::time::Instant::now();
-    let virt = tokio::time::Instant::now();
-    staygo_agent::daemon::run(
-        &config,
-        &demo_plan_path(),
-        &demo_plan(),
-        TestPayload { events: vec![4] },
-        &mut Shutdown::never(),
-        |r| reports.push(r.clone()),
-    )
-    .await
-    .unwrap();
-    eprintln!("real {:?}, virtual {:?}", started.elapsed(), virt.elapsed());
-    let _ = stop_tx.send(());
-    mock.await.unwrap().unwrap();
-    assert_eq!(reports.len(), 1);
-    let flown: Vec<Value> = track.lines();
-    assert!(flown.iter().any(|e| e["event"] == "disarm"));
+    let state = dir.path().join("state");
+    let mut flight =
+        Flight::new(flavour, if mission_start { "start = \"mission-start\"" } else { "" }).method(Method::TwoBit);
+    if mission_start {
+        // Pressed again every 5 s: the second run waits for a start of its own.
+        flight = flight.mock(|m| {
+            m.mission_start_after_s = Some(0.5);
+            m.mission_start_every_s = Some(5.0);
+        });
+    }
+    let runs = flight.fly_runs(&state, 2).await;
+    let (first, second) = (&runs[0], &runs[1]);
+    // Staying everywhere: every goto after the first (sent as the climb finishes) leaves a point at
+    // rest, and nothing flies back.
+    let gotos: Vec<&Value> = first.track.iter().filter(|e| e["event"] == "goto").collect();
+    assert!(gotos.len() >= 10, "{}", gotos.len());
+    assert!(gotos[1..].iter().all(|e| e["speed"].as_f64().unwrap() < 0.1), "a goto while moving: {gotos:?}");
+    if mission_start {
+        let sent = first.track.iter().position(|e| e["event"] == "mission_start_sent").expect("start sent");
+        let armed = first.track.iter().position(|e| e["event"] == "arm").expect("armed");
+        assert!(sent < armed, "armed only after the ground station said start");
+    }
+    let m1 = first.ok();
+    assert_eq!((m1[0].mission, decisions(&m1[0]).as_str()), (1, "SSSSSSSSS"));
+    let m2 = second.ok();
+    assert_eq!((m2[0].mission, decisions(&m2[0]).as_str(), m2[0].returns()), (2, "GGGGSGGGG", 0));
+    assert_eq!(mission_log(&state, "2bit").len(), 2);
+}
+
+#[tokio::test(start_paused = true)]
+async fn ardupilot_stays_then_learns_to_go_across_runs() {
+    stays_then_learns_to_go_across_runs(Flavour::ArduPilot, false).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn px4_waits_for_mission_start_and_learns_across_runs() {
+    stays_then_learns_to_go_across_runs(Flavour::Px4, true).await;
+}
+
+/// A stop request mid-flight commands `action`, which shows in the mock's track as `mode`, and
+/// the daemon returns cleanly.
+#[tokio::test(start_paused = true)]
+async fn a_stop_mid_flight_commands_the_abort_action() {
+    for (flavour, action, mode) in [
+        (Flavour::ArduPilot, "rtl", "RTL"),
+        (Flavour::Px4, "land", "AUTO.LAND"),
+        (Flavour::ArduPilot, "hold", "LOITER"),
+    ] {
+        let flight = Flight::new(flavour, &format!("abort_action = \"{action}\"")).method(Method::Stay);
+        let (flown, dir) = flight.stop_when(|e| e["event"] == "arrive").fly().await;
+        assert!(flown.result.is_ok(), "clean return after the stop: {:?}", flown.result);
+        assert!(flown.track.iter().any(|e| e["mode"] == mode), "{mode} commanded: {:?}", flown.track);
+        let log = mission_log(&dir.path().join("state"), "stay");
+        assert!(log[0]["reason"].as_str().unwrap().starts_with("stopped by SIGTERM"), "{}", log[0]);
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_pilot_mode_change_aborts_and_the_agent_sends_no_further_target() {
+    let flight = Flight::new(Flavour::ArduPilot, "")
+        .faults(|f| f.mode_change.push(Faults::parse_mode_change("40:LOITER").unwrap()));
+    let (flown, dir) = flight.fly().await;
+    assert!(flown.err().contains("flight mode changed to LOITER by someone else"), "{}", flown.said());
+    let changed = flown.track.iter().find(|e| e["event"] == "mode" && e["mode"] == "LOITER").expect("mode changed");
+    // The agent hears of the change with the next heartbeat: from then on, nothing, not even a
+    // target the autopilot ignores outside GUIDED.
+    let after = movement_after(&flown.track, changed["t"].as_f64().unwrap() + HEARD_WITHIN_S);
+    assert!(after.is_empty(), "commanded after the pilot took over: {after:?}");
+    let state = dir.path().join("state");
+    let log = mission_log(&state, "go");
+    assert_eq!(log.len(), 1);
+    assert!(log[0]["reason"].as_str().unwrap().starts_with("control taken away"), "{}", log[0]);
+    let state_files = common::plan_folder(&state).unwrap();
+    assert!(!state_files.join("go.state.json").exists(), "an aborted mission is not learned from");
+}
+
+#[tokio::test(start_paused = true)]
+async fn link_loss_stops_commanding_and_a_returning_link_does_not_resume_the_mission() {
+    // Silent from 40 s after arming for 10 s: the agent gives up after 3 s, then hears the vehicle
+    // again within its 20 s wait and only reports what it is doing.
+    let flight = Flight::new(Flavour::Px4, "link_wait_s = 20")
+        .faults(|f| f.heartbeat_stop.push(Faults::parse_heartbeat_stop("40:10").unwrap()));
+    let (flown, dir) = flight.fly().await;
+    let said = flown.said();
+    assert!(flown.err().contains("link lost"), "{said}");
+    assert!(said.contains("link back after"), "{said}");
+    assert!(said.contains("the vehicle is armed in"), "{said}");
+    let deadline = armed_at(&flown.track) + 40.0 + 3.0 + 1.5;
+    let late: Vec<&Value> = flown
+        .track
+        .iter()
+        .filter(|e| e["event"] == "command" || e["event"] == "goto")
+        .filter(|e| e["t"].as_f64().unwrap() > deadline)
+        .collect();
+    assert!(late.is_empty(), "commands after the link was lost, or after it came back: {late:?}");
+    let aborted = mission_log(&dir.path().join("state"), "go")[0]["reason"].as_str().unwrap().to_string();
+    assert!(aborted.contains("link lost") && !aborted.contains("abort action"), "{aborted}");
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_link_that_stays_down_is_reported_after_the_wait() {
+    let flight = Flight::new(Flavour::ArduPilot, "link_wait_s = 1")
+        .faults(|f| f.heartbeat_stop.push(Faults::parse_heartbeat_stop("40:100000").unwrap()));
+    let (flown, _dir) = flight.fly().await;
+    assert!(flown.err().contains("the link is still down after 1 s; not resumed"), "{}", flown.said());
+}
+
+fn deny(what: &str) -> impl FnOnce(&mut Faults) {
+    let denial = Faults::parse_deny(what).unwrap();
+    move |f: &mut Faults| f.deny.push(denial)
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_denied_command_aborts_with_the_autopilots_answer() {
+    let (flown, _dir) = Flight::new(Flavour::ArduPilot, "").faults(deny("MAV_CMD_NAV_TAKEOFF:DENIED")).fly().await;
+    assert!(flown.err().contains("take off: MAV_CMD_NAV_TAKEOFF: MAV_RESULT_DENIED"), "{}", flown.said());
+}
+
+#[tokio::test(start_paused = true)]
+async fn temporary_rejections_and_a_lossy_link_still_complete_the_mission() {
+    for flavour in [Flavour::Px4, Flavour::ArduPilot] {
+        // Each try survives both ways with p = 0.64: allow ten resends (the default is 3). The
+        // heartbeats are lost too: ten seconds of them before the link counts as lost.
+        let flight = Flight::new(flavour, "command_timeout_s = 0.2\ncommand_retries = 10\nheartbeat_timeout_s = 10")
+            .faults(deny("MAV_CMD_NAV_TAKEOFF:TEMPORARILY_REJECTED:2"))
+            .faults(|f| f.drop = 0.2);
+        let (flown, _dir) = flight.fly().await;
+        let m = flown.ok();
+        assert_eq!((m[0].goes(), m[0].returns()), (9, 1), "{flavour:?}");
+        let rejected = flown
+            .track
+            .iter()
+            .filter(|e| e["command"] == "MAV_CMD_NAV_TAKEOFF" && e["result"] == "MAV_RESULT_TEMPORARILY_REJECTED")
+            .count();
+        assert_eq!(rejected, 2);
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn an_unexpected_disarm_aborts_and_the_agent_takes_no_control_back() {
+    let flight = Flight::new(Flavour::ArduPilot, "").faults(|f| f.disarm.push(Faults::parse_at("40").unwrap()));
+    let (flown, dir) = flight.fly().await;
+    assert!(flown.err().contains("control taken away: the vehicle disarmed"), "{}", flown.said());
+    let disarmed = flown.track.iter().find(|e| e["event"] == "disarm").expect("disarmed")["t"].as_f64().unwrap();
+    let after = movement_after(&flown.track, disarmed + HEARD_WITHIN_S);
+    assert!(after.is_empty(), "commanded after the disarm: {after:?}");
+    let log = mission_log(&dir.path().join("state"), "go");
+    assert!(log[0]["reason"].as_str().unwrap().contains("the vehicle disarmed"), "{}", log[0]);
+    assert!(!log[0]["reason"].as_str().unwrap().contains("abort action"), "no abort action when hands off");
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_critical_system_status_aborts_the_mission() {
+    let flight = Flight::new(Flavour::Px4, "").faults(|f| f.critical.push(Faults::parse_at("40").unwrap()));
+    let (flown, dir) = flight.fly().await;
+    assert!(flown.err().contains("control taken away: system status Some(MAV_STATE_CRITICAL)"), "{}", flown.said());
+    // The next heartbeat says so (1 s).
+    let noticed = armed_at(&flown.track) + 40.0 + HEARD_WITHIN_S;
+    assert!(movement_after(&flown.track, noticed).is_empty(), "commanded after the critical status");
+    let log = mission_log(&dir.path().join("state"), "go");
+    assert!(log[0]["reason"].as_str().unwrap().contains("MAV_STATE_CRITICAL"));
+}
+
+#[tokio::test(start_paused = true)]
+async fn unsupported_and_failed_commands_abort_the_step_with_the_autopilots_answer() {
+    // Before take-off: the mission never leaves the ground.
+    let (flown, _dir) = Flight::new(Flavour::Px4, "").faults(deny("MAV_CMD_NAV_TAKEOFF:UNSUPPORTED")).fly().await;
+    assert!(flown.err().contains("take off: MAV_CMD_NAV_TAKEOFF: MAV_RESULT_UNSUPPORTED"), "{}", flown.said());
+    let tries = flown.track.iter().filter(|e| e["command"] == "MAV_CMD_NAV_TAKEOFF").count();
+    assert_eq!(tries, 1, "a final answer is not retried");
+    // In the air: the step fails, the mission is given up and the abort action (RTL) flies home.
+    let (flown, dir) = Flight::new(Flavour::ArduPilot, "").faults(deny("MAV_CMD_DO_CHANGE_SPEED:FAILED")).fly().await;
+    assert!(flown.err().contains("MAV_CMD_DO_CHANGE_SPEED: MAV_RESULT_FAILED"), "{}", flown.said());
+    assert!(flown.track.iter().any(|e| e["event"] == "mode" && e["mode"] == "RTL"), "abort action flown");
+    let log = mission_log(&dir.path().join("state"), "go");
+    assert!(log[0]["reason"].as_str().unwrap().contains("(abort action: rtl)"));
+}
+
+#[tokio::test(start_paused = true)]
+async fn an_unanswered_command_is_resent_a_bounded_number_of_times() {
+    let flight = Flight::new(Flavour::Px4, "command_timeout_s = 0.2\ncommand_retries = 3")
+        .faults(|f| f.ignore.push(Faults::parse_ignore("MAV_CMD_NAV_TAKEOFF").unwrap()));
+    let (flown, _dir) = flight.fly().await;
+    assert!(flown.err().contains("no COMMAND_ACK for MAV_CMD_NAV_TAKEOFF after 4 tries"), "{}", flown.said());
+    let ignored = flown.track.iter().filter(|e| e["event"] == "command_ignored").count();
+    assert_eq!(ignored, 4, "one send and three resends");
+}
+
+/// Another vehicle's autopilot heard first: with no system pinned the agent does not guess; with
+/// the vehicle's pinned it flies, and says the other one is ignored.
+#[tokio::test(start_paused = true)]
+async fn a_second_autopilot_on_the_link_is_never_adopted_by_guess() {
+    let (flown, _dir) = Flight::new(Flavour::ArduPilot, "").faults(|f| f.second_autopilot = true).fly().await;
+    let err = flown.err();
+    assert!(err.contains("more than one autopilot on memory:flight-"), "{err}");
+    assert!(err.contains("system 42 (ArduPilot), system 1 (ArduPilot); set mavlink.system_id"), "{err}");
+    assert!(!flown.track.iter().any(|e| e["event"] == "arm"), "armed with a guessed vehicle");
+    let (flown, _dir) =
+        Flight::new(Flavour::ArduPilot, "system_id = 1").faults(|f| f.second_autopilot = true).fly().await;
+    assert_eq!(flown.ok()[0].returns(), 1);
+    assert_broke_off_flew_back_acted_and_went_on(&flown.track);
+    assert!(flown.logs.contains("another autopilot on the link: ignored"), "{}", flown.logs);
+}
+
+/// Hostile traffic (bad checksums, unknown messages, other systems' and components' heartbeats,
+/// positions, acknowledgements and emergencies) changes nothing, with the system pinned or not.
+#[tokio::test(start_paused = true)]
+async fn hostile_traffic_on_the_link_changes_nothing() {
+    for (flavour, pinned) in [(Flavour::ArduPilot, "system_id = 1"), (Flavour::Px4, "")] {
+        let (flown, _dir) = Flight::new(flavour, pinned).faults(|f| f.junk = true).fly().await;
+        let m = flown.ok();
+        assert_eq!((m[0].goes(), m[0].returns()), (9, 1), "{flavour:?}");
+        assert_broke_off_flew_back_acted_and_went_on(&flown.track);
+        assert!(flown.logs.contains("\"system\":1,"), "the vehicle, system 1, was adopted: {}", flown.logs);
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn mission_start_from_another_system_is_refused() {
+    let flight = Flight::new(Flavour::Px4, "start = \"mission-start\"\ngcs_system_id = 255")
+        .method(Method::Stay)
+        .mock(|m| {
+            m.mission_start_after_s = Some(0.3);
+            m.gcs_system_id = 200;
+        })
+        .stop_after(30.0);
+    let (flown, _dir) = flight.fly().await;
+    let ack = flown.track.iter().find(|e| e["event"] == "mission_start_ack").expect("the mission start was answered");
+    assert_eq!(ack["result"], "MAV_RESULT_DENIED");
+    assert!(flown.result.is_ok(), "still waiting for a valid start when stopped: {:?}", flown.result);
+    assert!(!flown.track.iter().any(|e| e["event"] == "arm"), "armed on a refused start");
+    assert!(flown.logs.contains("mission start from an unknown system refused"), "{}", flown.logs);
+}
+
+#[tokio::test(start_paused = true)]
+async fn after_a_takeover_a_new_mission_start_is_refused_while_the_vehicle_is_armed() {
+    let mut flight = Flight::new(Flavour::Px4, "start = \"mission-start\"")
+        .faults(|f| f.mode_change.push(Faults::parse_mode_change("40:POSCTL").unwrap()))
+        .mock(|m| {
+            m.mission_start_after_s = Some(0.3);
+            m.mission_start_every_s = Some(1.0);
+        })
+        .stop_after(120.0);
+    flight.config.agent.missions = 0;
+    let (flown, _dir) = flight.fly().await;
+    assert!(flown.logs.contains("mission start refused: the vehicle is armed"), "{}", flown.logs);
+    assert!(
+        flown
+            .track
+            .iter()
+            .any(|e| e["event"] == "mission_start_ack" && e["result"] == "MAV_RESULT_TEMPORARILY_REJECTED"),
+        "the ground station heard no TEMPORARILY_REJECTED"
+    );
+    assert_eq!(flown.track.iter().filter(|e| e["event"] == "arm").count(), 1, "armed again after the takeover");
+}
+
+/// A vehicle armed in a mode the agent did not set (a pilot's, after a takeover) is not taken:
+/// the agent says why and flies nothing.
+#[tokio::test(start_paused = true)]
+async fn a_vehicle_that_is_still_armed_is_never_taken_for_a_mission() {
+    let dir = tempfile::tempdir().unwrap();
+    let flight =
+        Flight::new(Flavour::Px4, "").faults(|f| f.mode_change.push(Faults::parse_mode_change("40:POSCTL").unwrap()));
+    let runs = flight.fly_runs(&dir.path().join("state"), 2).await;
+    assert!(runs[0].err().contains("flight mode changed to POSCTL"), "{}", runs[0].said());
+    let taken_over_at = runs[0].track.last().unwrap()["t"].as_f64().unwrap();
+    assert!(runs[1].err().contains("not starting mission 2: the vehicle is armed in POSCTL"), "{}", runs[1].said());
+    let taken = runs[1]
+        .track
+        .iter()
+        .any(|e| e["t"].as_f64().unwrap() > taken_over_at && (e["event"] == "takeoff" || e["event"] == "goto"));
+    assert!(!taken, "the pilot's vehicle was taken");
+}
+
+/// A pilot who takes over while the agent waits for processing (a stay): the agent notices at
+/// once, cancels processing, never runs the action, and sends nothing more.
+#[tokio::test(start_paused = true)]
+async fn a_takeover_during_a_stay_cancels_the_payload() {
+    for (flavour, mode) in [(Flavour::ArduPilot, "LOITER"), (Flavour::Px4, "POSCTL")] {
+        // r1c1 is reached about 22 s after arming; processing there takes 50.
+        let change = Faults::parse_mode_change(&format!("30:{mode}")).unwrap();
+        let flight = Flight::new(flavour, "")
+            .method(Method::Stay)
+            .processing_takes(50.0)
+            .faults(move |f| f.mode_change.push(change));
+        let (flown, dir) = flight.fly().await;
+        assert!(flown.err().contains("control taken away"), "{}", flown.said());
+        assert!(flown.done.is_empty(), "{flavour:?}: the payload finished after the takeover: {:?}", flown.done);
+        let changed = flown.track.iter().find(|e| e["event"] == "mode" && e["mode"] == mode).expect("mode changed");
+        let log = mission_log(&dir.path().join("state"), "stay");
+        assert!(log[0]["reason"].as_str().unwrap().contains("control taken away"), "{}", log[0]);
+        let after = movement_after(&flown.track, changed["t"].as_f64().unwrap() + HEARD_WITHIN_S);
+        assert!(after.is_empty(), "commanded after the takeover: {after:?}");
+    }
+}
+
+/// ArduCopter's GUIDED resets the speed to WPNAV_SPEED (10 m/s) when its first position target
+/// arrives: the agent sets the cruise speed again then, and every leg flies at 4 m/s.
+#[tokio::test(start_paused = true)]
+async fn ardupilot_flies_the_cruise_speed_not_wpnav_speed() {
+    let (flown, _dir) = Flight::new(Flavour::ArduPilot, "").fly().await;
+    flown.ok();
+    let fastest = flown.track.iter().filter_map(|e| e["speed"].as_f64()).fold(0.0, f64::max);
+    assert!(fastest <= 4.05, "flew at {fastest} m/s, not the cruise speed 4");
+    let resets = flown.track.iter().filter(|e| e["why"] == "guided waypoint sub-mode").count();
+    assert_eq!(resets, 1, "the mock models ArduCopter's reset");
+}
+
+/// The take-off's ACK lost: the resend is answered FAILED (ArduCopter: already flying) or not at
+/// all (PX4). The vehicle is climbing, so the first one was obeyed and the mission goes on.
+#[tokio::test(start_paused = true)]
+async fn a_lost_takeoff_ack_is_not_fatal() {
+    for flavour in [Flavour::ArduPilot, Flavour::Px4] {
+        let lost = Faults::parse_lose_ack("MAV_CMD_NAV_TAKEOFF").unwrap();
+        let (flown, _dir) = Flight::new(flavour, "").faults(move |f| f.lose_ack.push(lost)).fly().await;
+        assert_eq!(flown.ok()[0].returns(), 1);
+        assert!(flown.track.iter().any(|e| e["event"] == "ack_lost"));
+        let takeoffs = flown
+            .track
+            .iter()
+            .filter(|e| e["command"] == "MAV_CMD_NAV_TAKEOFF" || e["event"] == "command_unanswered")
+            .count();
+        assert!(takeoffs >= 2, "{flavour:?}: the take-off was not resent");
+        if flavour == Flavour::ArduPilot {
+            // PX4 answers a take-off once hovering: only ArduCopter's FAILED needs explaining.
+            assert!(flown.logs.contains("it was obeyed"), "{}", flown.logs);
+        }
+    }
+}
+
+/// PX4's Hold from a ground station is a reposition to where the vehicle is, in the AUTO.LOITER
+/// the agent's own repositions use: only the autopilot's target shows it. The agent notices.
+#[tokio::test(start_paused = true)]
+async fn px4_a_ground_station_hold_mid_leg_is_a_takeover() {
+    let flight = Flight::new(Flavour::Px4, "").faults(|f| f.gcs_hold.push(Faults::parse_at("30").unwrap()));
+    let (flown, dir) = flight.fly().await;
+    assert!(flown.err().contains("the vehicle was sent elsewhere by someone else"), "{}", flown.said());
+    let held = flown.track.iter().find(|e| e["event"] == "gcs_hold").expect("held")["t"].as_f64().unwrap();
+    let after = movement_after(&flown.track, held + HEARD_WITHIN_S);
+    assert!(after.is_empty(), "commanded after the hold: {after:?}");
+    let log = mission_log(&dir.path().join("state"), "go");
+    assert!(log[0]["reason"].as_str().unwrap().contains("sent elsewhere"));
+}
+
+/// A Hold pressed during PX4's take-off switches it to AUTO.LOITER below the altitude.
+#[tokio::test(start_paused = true)]
+async fn px4_a_hold_during_the_take_off_is_a_takeover() {
+    let flight = Flight::new(Flavour::Px4, "")
+        .faults(|f| f.mode_change.push(Faults::parse_mode_change("3:AUTO.LOITER").unwrap()));
+    let (flown, _dir) = flight.fly().await;
+    assert!(flown.err().contains("the take-off was put on hold by someone else"), "{}", flown.said());
+    assert!(!flown.track.iter().any(|e| e["event"] == "goto" || e["event"] == "rtl"), "flew on after the hold");
+}
+
+/// A refusal is explained only by a message that belongs to it: not by ArduCopter's INFO
+/// "Arming motors" that came just before.
+#[tokio::test(start_paused = true)]
+async fn a_refusal_is_explained_only_by_its_own_message() {
+    let (flown, _dir) = Flight::new(Flavour::ArduPilot, "").faults(deny("MAV_CMD_NAV_TAKEOFF:FAILED")).fly().await;
+    let err = flown.err();
+    assert!(err.contains("take off: MAV_CMD_NAV_TAKEOFF: MAV_RESULT_FAILED"), "{err}");
+    assert!(!err.contains("(Arming motors)"), "{err}");
+}
+
+/// The mission time is the vehicle's own, from arming to disarm: not the wait for a fix.
+#[tokio::test(start_paused = true)]
+async fn the_mission_time_is_the_vehicles_own_from_arming_to_disarm() {
+    let (flown, _dir) = Flight::new(Flavour::ArduPilot, "").mock(|m| m.ready_after_s = 60.0).fly().await;
+    let time = flown.ok()[0].mission_time_s;
+    let t = |event: &str| flown.track.iter().find(|e| e["event"] == event).unwrap()["t"].as_f64().unwrap();
+    let flew = t("disarm") - t("arm");
+    // Telemetry at 10 Hz, a heartbeat period for the disarm.
+    assert!((time - flew).abs() < 1.5, "mission time {time} s, the vehicle flew {flew} s");
+    assert!(time > 100.0 && t("arm") > 60.0, "{time} s");
+}
+
+/// The ground station sees the agent: mission start, each decision, each fly-back, the summary.
+#[tokio::test(start_paused = true)]
+async fn the_ground_station_is_told_what_the_agent_does() {
+    let (flown, _dir) = Flight::new(Flavour::Px4, "").fly().await;
+    flown.ok();
+    let texts: Vec<&str> =
+        flown.track.iter().filter(|e| e["event"] == "companion_text").map(|e| e["text"].as_str().unwrap()).collect();
+    assert!(texts.contains(&"staygo: mission 1 start (go)"), "{texts:?}");
+    assert!(texts.contains(&"staygo: r1c1 GO"), "{texts:?}");
+    assert!(texts.contains(&"staygo: r2c2 event: flying back"), "{texts:?}");
+    assert!(texts.iter().any(|t| t.starts_with("staygo: mission 1 done")), "{texts:?}");
+    assert!(texts.iter().all(|t| t.len() <= 50));
+}
+
+/// Arming retried while pre-arm checks settle is said once, not once a second.
+#[tokio::test(start_paused = true)]
+async fn arming_retries_are_not_a_flood_of_log_lines() {
+    // Refused 8 times, as ArduCopter refuses until its EKF uses GPS.
+    let flight = Flight::new(Flavour::ArduPilot, "").faults(deny("MAV_CMD_COMPONENT_ARM_DISARM:FAILED:8"));
+    let (flown, _dir) = flight.fly().await;
+    flown.ok();
+    let said = flown.logs.lines().filter(|l| l.contains("arming refused")).count();
+    assert!((1..=2).contains(&said), "{said} lines: {}", flown.logs);
 }
