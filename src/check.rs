@@ -1,42 +1,162 @@
-//! Range checks for the numbers in the configuration, the plan and the learned state.
+//! Checks of the values read from files: the error they report, the trait every checked section
+//! implements, and the range checks for the numbers in the configuration, the plan and the learned
+//! state.
 //!
 //! Every numeric key has a documented inclusive range (`config/staygo.toml` gives each key's; a test
 //! holds the code to it). A value outside it is refused at load with one line naming the key, so a
 //! typo such as `connect_timeout_s = 1e308` or `acceleration = 1e-300` can neither panic (a
 //! duration too large for `Duration`) nor fly a mission of 10¹⁵² seconds.
 
-/// `Err` is `(key, problem)`; callers put the section and the file in front.
-pub type Checked = Result<(), (&'static str, String)>;
+use std::borrow::Cow;
+use std::fmt;
+
+/// A value that cannot be used: where it is (`mavlink.connect_timeout_s`, `points[3].lat`) and
+/// what is wrong with it.
+///
+/// A check names only what it knows, the key it looked at; each caller that holds the value inside
+/// something bigger extends the path ([`within`](Self::within), [`at_index`](Self::at_index)), and
+/// the file is put in front by whoever read it. Shown as `path: problem`, or the problem alone when
+/// the value is the whole input.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FieldError {
+    path: Vec<Segment>,
+    problem: String,
+}
+
+/// One step of a [`FieldError`]'s path.
+#[derive(Debug, Clone, PartialEq, Eq)]
+enum Segment {
+    /// A key of a table or struct (`mavlink`), or several already joined (`methods.dqn`).
+    Key(Cow<'static, str>),
+    /// An element of a list (`[3]`).
+    Index(usize),
+}
+
+impl FieldError {
+    /// `key`'s value has `problem`.
+    pub fn new(key: impl Into<Cow<'static, str>>, problem: impl Into<String>) -> Self {
+        FieldError { path: vec![Segment::Key(key.into())], problem: problem.into() }
+    }
+
+    /// The value checked itself has `problem`; the callers say where it is.
+    pub fn here(problem: impl Into<String>) -> Self {
+        FieldError { path: Vec::new(), problem: problem.into() }
+    }
+
+    /// The same problem, seen from the table or struct that holds the value under `key`.
+    pub fn within(mut self, key: impl Into<Cow<'static, str>>) -> Self {
+        self.path.insert(0, Segment::Key(key.into()));
+        self
+    }
+
+    /// The same problem, seen from the list that holds the value at `index`.
+    pub fn at_index(mut self, index: usize) -> Self {
+        self.path.insert(0, Segment::Index(index));
+        self
+    }
+
+    /// The path as users read it: `points[3].lat`; empty for the whole input.
+    pub fn path(&self) -> String {
+        let mut shown = String::new();
+        for segment in &self.path {
+            match segment {
+                Segment::Key(key) if shown.is_empty() => shown.push_str(key),
+                Segment::Key(key) => {
+                    shown.push('.');
+                    shown.push_str(key);
+                }
+                Segment::Index(i) => shown.push_str(&format!("[{i}]")),
+            }
+        }
+        shown
+    }
+
+    /// What is wrong, without the path.
+    pub fn problem(&self) -> &str {
+        &self.problem
+    }
+}
+
+impl fmt::Display for FieldError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.path.is_empty() { f.write_str(&self.problem) } else { write!(f, "{}: {}", self.path(), self.problem) }
+    }
+}
+
+impl std::error::Error for FieldError {}
+
+/// A section of a file (or a whole file) with values serde cannot check: ranges, ids, lists that
+/// must not be empty. `Err` names the first bad value, its path relative to the section.
+pub trait Validate {
+    /// What the check needs from outside the section: `()` for most; the cruise speed the go-slow
+    /// speeds must stay below, the number of points a scenario gives probabilities for.
+    type Context;
+
+    /// Checks every value against `context`.
+    fn validate_in(&self, context: Self::Context) -> Result<(), FieldError>;
+
+    /// Checks every value of a section that needs no context.
+    fn validate(&self) -> Result<(), FieldError>
+    where
+        Self: Validate<Context = ()>,
+    {
+        self.validate_in(())
+    }
+}
 
 /// Shows a number as a person would write it: `1e308`, not 309 digits.
 pub fn number(x: f64) -> String {
     if x != 0.0 && x.is_finite() && !(1e-4..1e7).contains(&x.abs()) { format!("{x:e}") } else { format!("{x}") }
 }
 
-/// `key`'s value `x` must be a finite number in `min..=max` (`unit` follows the numbers, e.g. `" s"`).
-pub fn float(key: &'static str, x: f64, min: f64, max: f64, unit: &str) -> Checked {
-    if x.is_finite() && (min..=max).contains(&x) {
-        Ok(())
-    } else {
-        Err((key, format!("{}{unit} is out of range {}..={}{unit}", number(x), number(min), number(max))))
+/// The range checks of every numeric key; `Err` names the key alone, and callers extend the path.
+pub mod range {
+    use super::{FieldError, number};
+
+    /// `key`'s value `x` must be a finite number in `min..=max` (`unit` follows the numbers, e.g. `" s"`).
+    pub fn float(key: &'static str, x: f64, min: f64, max: f64, unit: &str) -> Result<(), FieldError> {
+        if x.is_finite() && (min..=max).contains(&x) {
+            Ok(())
+        } else {
+            Err(FieldError::new(
+                key,
+                format!("{}{unit} is out of range {}..={}{unit}", number(x), number(min), number(max)),
+            ))
+        }
+    }
+
+    /// [`float`] for an `f32` key (the RL agents' rates and coefficients).
+    pub fn float32(key: &'static str, x: f32, min: f64, max: f64, unit: &str) -> Result<(), FieldError> {
+        // Through its shortest decimal form, so that `1e30` is shown as written, not widened.
+        let widened = x.to_string().parse::<f64>().unwrap_or(f64::NAN);
+        float(key, widened, min, max, unit)
+    }
+
+    /// `key`'s whole-number value `n` must be in `min..=max`.
+    pub fn whole(key: &'static str, n: u64, min: u64, max: u64, unit: &str) -> Result<(), FieldError> {
+        if (min..=max).contains(&n) {
+            Ok(())
+        } else {
+            Err(FieldError::new(key, format!("{n}{unit} is out of range {min}..={max}{unit}")))
+        }
+    }
+
+    /// [`whole`] for a `usize` key.
+    pub fn count(key: &'static str, n: usize, min: u64, max: u64, unit: &str) -> Result<(), FieldError> {
+        whole(key, n as u64, min, max, unit)
     }
 }
 
-/// [`float`] for an `f32` key (the RL agents' rates and coefficients).
-pub fn float32(key: &'static str, x: f32, min: f64, max: f64, unit: &str) -> Checked {
-    // Through its shortest decimal form, so that `1e30` is shown as written, not widened.
-    let widened = x.to_string().parse::<f64>().unwrap_or(f64::NAN);
-    float(key, widened, min, max, unit)
+/// [`range::float`] answering `(key, problem)`, for `MavlinkConfig::validate` alone: it still has
+/// that shape while `vehicle::mavlink` is being split (its last line returns this function's result
+/// as its own, so no shim can stand between). Goes when it returns a [`FieldError`].
+pub fn float(key: &'static str, x: f64, min: f64, max: f64, unit: &str) -> Result<(), (&'static str, String)> {
+    range::float(key, x, min, max, unit).map_err(|e| (key, e.problem))
 }
 
-/// `key`'s whole-number value `n` must be in `min..=max`.
-pub fn whole(key: &'static str, n: u64, min: u64, max: u64, unit: &str) -> Checked {
-    if (min..=max).contains(&n) { Ok(()) } else { Err((key, format!("{n}{unit} is out of range {min}..={max}{unit}"))) }
-}
-
-/// [`whole`] for a `usize` key.
-pub fn count(key: &'static str, n: usize, min: u64, max: u64, unit: &str) -> Checked {
-    whole(key, n as u64, min, max, unit)
+/// [`range::whole`] answering `(key, problem)`; see [`float`].
+pub fn whole(key: &'static str, n: u64, min: u64, max: u64, unit: &str) -> Result<(), (&'static str, String)> {
+    range::whole(key, n, min, max, unit).map_err(|e| (key, e.problem))
 }
 
 /// Where `value` holds a number that is not finite (NaN or infinite), as a path such as
@@ -294,15 +414,81 @@ mod tests {
 
     #[test]
     fn ranges_are_inclusive_and_refuse_what_is_not_a_number() {
+        use range::{count, float, float32, whole};
+        let refused = |key: &'static str, problem: &str| Err(FieldError::new(key, problem));
         assert_eq!(float("t", 5.0, 0.1, 5.0, " s"), Ok(()));
         assert_eq!(float("t", 0.1, 0.1, 5.0, " s"), Ok(()));
-        assert_eq!(float("t", 1e308, 0.1, 86400.0, " s"), Err(("t", "1e308 s is out of range 0.1..=86400 s".into())));
-        assert_eq!(float("a", 1e-300, 0.1, 20.0, ""), Err(("a", "1e-300 is out of range 0.1..=20".into())));
+        assert_eq!(float("t", 1e308, 0.1, 86400.0, " s"), refused("t", "1e308 s is out of range 0.1..=86400 s"));
+        assert_eq!(float("a", 1e-300, 0.1, 20.0, ""), refused("a", "1e-300 is out of range 0.1..=20"));
         assert!(float("t", f64::NAN, 0.0, 1.0, "").is_err());
         assert!(float("t", f64::INFINITY, 0.0, f64::MAX, "").is_err());
-        assert_eq!(whole("n", 0, 1, 10, ""), Err(("n", "0 is out of range 1..=10".into())));
+        assert_eq!(whole("n", 0, 1, 10, ""), refused("n", "0 is out of range 1..=10"));
         assert_eq!(count("n", 10, 1, 10, " missions"), Ok(()));
-        assert_eq!(float32("lr", 1e30, 1e-9, 1.0, ""), Err(("lr", "1e30 is out of range 1e-9..=1".into())));
+        assert_eq!(float32("lr", 1e30, 1e-9, 1.0, ""), refused("lr", "1e30 is out of range 1e-9..=1"));
+    }
+
+    #[test]
+    fn a_field_error_path_grows_outwards_and_shows_as_users_read_it() {
+        let e = FieldError::new("connect_timeout_s", "1e308 s is out of range 1..=86400 s").within("mavlink");
+        assert_eq!(e.path(), "mavlink.connect_timeout_s");
+        assert_eq!(e.problem(), "1e308 s is out of range 1..=86400 s");
+        assert_eq!(e.to_string(), "mavlink.connect_timeout_s: 1e308 s is out of range 1..=86400 s");
+
+        let e = FieldError::new("lat", "91 is not a latitude").at_index(3).within("points");
+        assert_eq!(e.to_string(), "points[3].lat: 91 is not a latitude");
+        let e = FieldError::here("0.5 is not a probability").at_index(2).at_index(7).within("missions");
+        assert_eq!(e.to_string(), "missions[7][2]: 0.5 is not a probability");
+        assert_eq!(FieldError::new("a", "x").at_index(0).to_string(), "[0].a: x");
+        // A key may already be a joined path: the text is the same as one segment at a time.
+        assert_eq!(FieldError::new("k", "x").within("methods.dqn").to_string(), "methods.dqn.k: x");
+        assert_eq!(
+            FieldError::new("k", "x").within("methods.dqn").path(),
+            FieldError::new("k", "x").within("dqn").within("methods").path()
+        );
+    }
+
+    #[test]
+    fn a_field_error_without_a_path_is_its_problem_alone() {
+        let e = FieldError::here("a plan needs at least one point of interest");
+        assert_eq!(e.path(), "");
+        assert_eq!(e.to_string(), "a plan needs at least one point of interest");
+        assert_eq!(e.clone().within("points").to_string(), "points: a plan needs at least one point of interest");
+        assert_ne!(e.clone().within("a").within("b"), e.within("b").within("a"));
+    }
+
+    #[test]
+    fn the_trait_passes_its_context_and_needs_none_for_most() {
+        struct Speeds(Vec<f64>);
+        impl Validate for Speeds {
+            type Context = f64;
+            fn validate_in(&self, cruise: f64) -> Result<(), FieldError> {
+                match self.0.iter().position(|&v| v >= cruise) {
+                    Some(i) => Err(FieldError::here(format!("{} m/s is not below {cruise}", self.0[i])).at_index(i)),
+                    None => Ok(()),
+                }
+            }
+        }
+        struct Missions(u64);
+        impl Validate for Missions {
+            type Context = ();
+            fn validate_in(&self, (): ()) -> Result<(), FieldError> {
+                range::whole("missions", self.0, 0, 10, "")
+            }
+        }
+        assert_eq!(Speeds(vec![1.0, 5.0]).validate_in(4.0).unwrap_err().to_string(), "[1]: 5 m/s is not below 4");
+        assert!(Speeds(vec![1.0, 5.0]).validate_in(6.0).is_ok());
+        assert_eq!(
+            Missions(11).validate().unwrap_err().within("agent").to_string(),
+            "agent.missions: 11 is out of range 0..=10"
+        );
+        assert!(Missions(10).validate().is_ok());
+    }
+
+    #[test]
+    fn the_checks_for_the_mavlink_section_keep_the_key_and_problem_shape() {
+        assert_eq!(float("t", 1e308, 0.1, 86400.0, " s"), Err(("t", "1e308 s is out of range 0.1..=86400 s".into())));
+        assert_eq!(whole("n", 0, 1, 10, ""), Err(("n", "0 is out of range 1..=10".into())));
+        assert_eq!(float("t", 5.0, 0.1, 5.0, " s"), Ok(()));
     }
 
     #[test]

@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::check::{FieldError, Validate};
 use crate::decision::{Method, MethodParams};
 use crate::flight::FlightModel;
 use crate::payload::command::PayloadConfig;
@@ -140,48 +141,29 @@ impl Config {
             problem,
         };
         let config: Config = parse_toml(text).map_err(|e| invalid(e.location, e.field, e.problem))?;
-        config.validate().map_err(|(field, problem)| invalid(String::new(), field, problem))?;
+        config.validate().map_err(|e| invalid(String::new(), e.path(), e.problem().to_string()))?;
         Ok(config)
     }
+}
 
-    /// Checks values serde cannot; `Err` is `(key, problem)`.
-    pub fn validate(&self) -> Result<(), (String, String)> {
-        crate::check::whole("missions", self.agent.missions, 0, 1_000_000, "")
-            .map_err(|(key, problem)| (format!("agent.{key}"), problem))?;
-        if let Err((field, problem)) = self.flight.validate() {
-            return Err((format!("flight.{field}"), problem));
-        }
+/// Checks the values serde cannot, section by section; `Err`'s path starts at the section.
+impl Validate for Config {
+    type Context = ();
+
+    fn validate_in(&self, (): ()) -> Result<(), FieldError> {
+        crate::check::range::whole("missions", self.agent.missions, 0, 1_000_000, "").map_err(|e| e.within("agent"))?;
+        self.flight.validate().map_err(|e| e.within("flight"))?;
         if !(0.0..=1.0).contains(&self.sim.event_prob) {
-            return Err(("sim.event_prob".into(), format!("{} is not a probability (0..=1)", self.sim.event_prob)));
+            let problem = format!("{} is not a probability (0..=1)", self.sim.event_prob);
+            return Err(FieldError::new("event_prob", problem).within("sim"));
         }
-        if let Err((field, problem)) = self.mavlink.validate() {
-            return Err((format!("mavlink.{field}"), problem));
-        }
-        if let Err((field, problem)) = self.payload.validate() {
-            return Err((format!("payload.{field}"), problem));
-        }
-        let m = &self.methods;
-        let methods = [
-            ("perceptron", m.perceptron.validate()),
-            ("regression", m.regression.validate()),
-            ("bayes", m.bayes.validate()),
-            ("dqn", m.dqn.validate()),
-            ("a2c", m.a2c.validate()),
-            ("ppo", m.ppo.validate()),
-        ];
-        for (method, checked) in methods {
-            if let Err((field, problem)) = checked {
-                return Err((format!("methods.{method}.{field}"), problem));
-            }
-        }
-        // The speeds must fit the cruise speed only for the methods that fly them: lowering the
-        // cruise speed must not break a configuration that never goes slowly.
-        if self.agent.method.goes_slowly()
-            && let Err((field, problem)) = self.methods.go_slow.validate(self.flight.cruise_speed)
-        {
-            return Err((format!("methods.go_slow.{field}"), problem));
-        }
-        Ok(())
+        // `MavlinkConfig::validate` still answers `(key, problem)`.
+        self.mavlink.validate().map_err(|(key, problem)| FieldError::new(key, problem).within("mavlink"))?;
+        self.payload.validate().map_err(|e| e.within("payload"))?;
+        // The go-slow speeds must fit the cruise speed only for the methods that fly them: lowering
+        // the cruise speed must not break a configuration that never goes slowly.
+        let slow_below = self.agent.method.goes_slowly().then_some(self.flight.cruise_speed);
+        self.methods.validate_in(slow_below).map_err(|e| e.within("methods"))
     }
 }
 

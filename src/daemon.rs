@@ -70,11 +70,7 @@ pub async fn run<P: Payload>(
             signal = shutdown.wait() => return Err(stopped(signal, "while waiting for the vehicle's home")),
         }),
     };
-    let route = plan.route(home).map_err(|(field, problem)| PlanError::Invalid {
-        file: plan_path.to_path_buf(),
-        field,
-        problem,
-    })?;
+    let route = plan.route(home).map_err(|error| PlanError::Invalid { file: plan_path.to_path_buf(), error })?;
     let mut agent = Agent::open(route, config.flight, method, &config.methods, None, &config.agent.state_dir)?;
     if let Some(mission) = agent.interrupted() {
         // The last run stopped mid-mission: its vehicle may still be in the air, with nobody

@@ -7,6 +7,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::check::{FieldError, Validate};
+
 /// Flight constants (SPEC §3). Every field is configuration (`[flight]` in the TOML config).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -57,17 +59,21 @@ pub struct SlowLeg {
     pub ret_t: f64,
 }
 
-impl FlightModel {
-    /// Checks every constant is in its range (`config/staygo.toml`); `Err` is `(key, problem)`.
-    pub fn validate(&self) -> crate::check::Checked {
-        use crate::check::float;
+/// Every constant must be in its range (`config/staygo.toml`).
+impl Validate for FlightModel {
+    type Context = ();
+
+    fn validate_in(&self, (): ()) -> Result<(), FieldError> {
+        use crate::check::range::float;
         float("cruise_speed", self.cruise_speed, 0.1, 30.0, " m/s")?;
         float("acceleration", self.acceleration, 0.1, 20.0, " m/s²")?;
         float("climb_rate", self.climb_rate, 0.1, 20.0, " m/s")?;
         float("descent_rate", self.descent_rate, 0.1, 20.0, " m/s")?;
         float("arrival_tolerance", self.arrival_tolerance, 0.05, 50.0, " m")
     }
+}
 
+impl FlightModel {
     /// The same vehicle flying at cruise speed `speed` (`None`: unchanged).
     pub fn with_cruise_speed(self, speed: Option<f64>) -> FlightModel {
         FlightModel { cruise_speed: speed.unwrap_or(self.cruise_speed), ..self }
@@ -329,9 +335,9 @@ mod tests {
     #[test]
     fn validate_names_the_bad_field() {
         let m = FlightModel { acceleration: 0.0, ..FlightModel::default() };
-        assert_eq!(m.validate(), Err(("acceleration", "0 m/s² is out of range 0.1..=20 m/s²".to_string())));
+        assert_eq!(m.validate(), Err(FieldError::new("acceleration", "0 m/s² is out of range 0.1..=20 m/s²")));
         let m = FlightModel { acceleration: 1e-300, ..FlightModel::default() };
-        assert_eq!(m.validate().unwrap_err().0, "acceleration");
+        assert_eq!(m.validate().unwrap_err().path(), "acceleration");
         assert!(FlightModel::default().validate().is_ok());
     }
 }

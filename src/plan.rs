@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::check::{FieldError, Validate};
 use crate::geo::{Enu, LocalFrame, MAX_RANGE_M};
 
 /// A plan file as written on disk.
@@ -82,8 +83,8 @@ pub enum PlanError {
     #[error("{file}: {}{problem}", crate::field_prefix(.field))]
     Syntax { file: PathBuf, field: String, problem: String },
     /// The JSON has the right shape but a value is wrong.
-    #[error("{file}: {field}: {problem}")]
-    Invalid { file: PathBuf, field: String, problem: String },
+    #[error("{file}: {error}")]
+    Invalid { file: PathBuf, error: FieldError },
 }
 
 /// One waypoint of a route, geographic and local.
@@ -151,36 +152,34 @@ pub fn parse(path: &Path, text: &str) -> Result<PlanFile, PlanError> {
         problem: crate::one_line(&e.inner().to_string()),
     })?;
     de.end().map_err(|e| PlanError::Syntax { file: path.into(), field: String::new(), problem: e.to_string() })?;
-    plan.validate().map_err(|(field, problem)| PlanError::Invalid { file: path.into(), field, problem })?;
+    plan.validate().map_err(|error| PlanError::Invalid { file: path.into(), error })?;
     Ok(plan)
 }
 
-type FieldProblem = (String, String);
-
-fn check_lat(field: &str, lat: f64) -> Result<(), FieldProblem> {
+fn check_lat(lat: f64) -> Result<(), FieldError> {
     if lat.is_finite() && (-90.0..=90.0).contains(&lat) {
         Ok(())
     } else {
-        Err((field.into(), format!("{lat} is not a latitude (-90..=90)")))
+        Err(FieldError::new("lat", format!("{lat} is not a latitude (-90..=90)")))
     }
 }
 
-fn check_lon(field: &str, lon: f64) -> Result<(), FieldProblem> {
+fn check_lon(lon: f64) -> Result<(), FieldError> {
     if lon.is_finite() && (-180.0..=180.0).contains(&lon) {
         Ok(())
     } else {
-        Err((field.into(), format!("{lon} is not a longitude (-180..=180)")))
+        Err(FieldError::new("lon", format!("{lon} is not a longitude (-180..=180)")))
     }
 }
 
 /// Heights above home a multicopter survey can use, metres.
 const ALTITUDE_RANGE: std::ops::RangeInclusive<f64> = 1.0..=1000.0;
 
-fn check_altitude(field: &str, alt: f64) -> Result<(), FieldProblem> {
+fn check_altitude(key: &'static str, alt: f64) -> Result<(), FieldError> {
     if alt.is_finite() && ALTITUDE_RANGE.contains(&alt) {
         Ok(())
     } else {
-        Err((field.into(), format!("{alt} m is not a usable altitude above home (1..=1000 m)")))
+        Err(FieldError::new(key, format!("{alt} m is not a usable altitude above home (1..=1000 m)")))
     }
 }
 
@@ -201,56 +200,55 @@ pub fn is_safe_id(id: &str) -> bool {
 /// The most points of interest a plan may have.
 pub const MAX_POINTS: usize = 100_000;
 
-impl PlanFile {
-    /// Checks every value; `Err` is `(field path, problem)`.
-    pub fn validate(&self) -> Result<(), FieldProblem> {
+/// Checks every value; `Err`'s path is the plan file's (`points[3].lat`).
+impl Validate for PlanFile {
+    type Context = ();
+
+    fn validate_in(&self, (): ()) -> Result<(), FieldError> {
         if self.name.trim().is_empty() {
-            return Err(("name".into(), "must not be empty".into()));
+            return Err(FieldError::new("name", "must not be empty"));
         }
         if self.name.chars().count() > 200 || self.name.contains(char::is_control) {
-            return Err(("name".into(), "must be 1 to 200 characters, none of them control characters".into()));
+            return Err(FieldError::new("name", "must be 1 to 200 characters, none of them control characters"));
         }
         check_altitude("altitude", self.altitude)?;
         if let Some(home) = &self.home {
-            check_lat("home.lat", home.lat)?;
-            check_lon("home.lon", home.lon)?;
+            let in_home = |e: FieldError| e.within("home");
+            check_lat(home.lat).map_err(in_home)?;
+            check_lon(home.lon).map_err(in_home)?;
             if let Some(alt) = home.alt.filter(|a| !a.is_finite() || a.abs() > 10_000.0) {
-                return Err(("home.alt".into(), format!("{alt} m is not an altitude AMSL")));
+                return Err(FieldError::new("alt", format!("{alt} m is not an altitude AMSL")).within("home"));
             }
         }
         let t = &self.timing;
-        for (field, value, min) in
-            [("timing.senseT", t.sense_t, 0.0), ("timing.procT", t.proc_t, 0.0), ("timing.actT", t.act_t, 0.0)]
-        {
+        for (key, value, min) in [("senseT", t.sense_t, 0.0), ("procT", t.proc_t, 0.0), ("actT", t.act_t, 0.0)] {
             if !(value.is_finite() && value >= min && value <= 3600.0) {
-                return Err((field.into(), format!("{value} s is not a duration (0..=3600 s)")));
+                let problem = format!("{value} s is not a duration (0..=3600 s)");
+                return Err(FieldError::new(key, problem).within("timing"));
             }
         }
         if self.points.is_empty() {
-            return Err(("points".into(), "a plan needs at least one point of interest".into()));
+            return Err(FieldError::new("points", "a plan needs at least one point of interest"));
         }
         if self.points.len() > MAX_POINTS {
-            return Err((
-                "points".into(),
-                format!("{} points of interest; a plan may have at most {MAX_POINTS}", self.points.len()),
-            ));
+            let problem = format!("{} points of interest; a plan may have at most {MAX_POINTS}", self.points.len());
+            return Err(FieldError::new("points", problem));
         }
         let mut seen: HashMap<String, usize> = HashMap::new();
         for (i, p) in self.points.iter().enumerate() {
-            check_lat(&format!("points[{i}].lat"), p.lat)?;
-            check_lon(&format!("points[{i}].lon"), p.lon)?;
+            let in_point = |e: FieldError| e.at_index(i).within("points");
+            check_lat(p.lat).map_err(in_point)?;
+            check_lon(p.lon).map_err(in_point)?;
             if let Some(alt) = p.alt {
-                check_altitude(&format!("points[{i}].alt"), alt)?;
+                check_altitude("alt", alt).map_err(in_point)?;
             }
             let id = self.point_id(i);
             if !is_safe_id(&id) {
-                return Err((format!("points[{i}].id"), format!("{id:?} is not an id ({ID_RULE})")));
+                return Err(in_point(FieldError::new("id", format!("{id:?} is not an id ({ID_RULE})"))));
             }
             if let Some(first) = seen.insert(id.clone(), i) {
-                return Err((
-                    format!("points[{i}].id"),
-                    format!("duplicate id {id:?} (first used by points[{first}])"),
-                ));
+                let problem = format!("duplicate id {id:?} (first used by points[{first}])");
+                return Err(in_point(FieldError::new("id", problem)));
             }
         }
         if let Some(home) = &self.home {
@@ -258,16 +256,17 @@ impl PlanFile {
             for (i, p) in self.points.iter().enumerate() {
                 let d = frame.to_enu(p.lat, p.lon, 0.0).norm();
                 if d > MAX_RANGE_M {
-                    return Err((
-                        format!("points[{i}]"),
-                        format!("{:.1} km from home; points must be within {} km", d / 1000.0, MAX_RANGE_M / 1000.0),
-                    ));
+                    let problem =
+                        format!("{:.1} km from home; points must be within {} km", d / 1000.0, MAX_RANGE_M / 1000.0);
+                    return Err(FieldError::here(problem).at_index(i).within("points"));
                 }
             }
         }
         Ok(())
     }
+}
 
+impl PlanFile {
     /// The id of point `i`: its own, or `p{i+1}`.
     pub fn point_id(&self, i: usize) -> String {
         self.points[i].id.clone().unwrap_or_else(|| format!("p{}", i + 1))
@@ -275,9 +274,9 @@ impl PlanFile {
 
     /// Places the plan in the local frame around `home` (the plan's own, unless overridden by the
     /// vehicle's). `Err` when neither exists.
-    pub fn route(&self, home_override: Option<GeoPoint>) -> Result<Route, FieldProblem> {
+    pub fn route(&self, home_override: Option<GeoPoint>) -> Result<Route, FieldError> {
         let home = home_override.or(self.home).ok_or_else(|| {
-            ("home".to_string(), "missing: the simulated vehicle needs a home point to take off from".to_string())
+            FieldError::new("home", "missing: the simulated vehicle needs a home point to take off from")
         })?;
         let frame = LocalFrame::new(home.lat, home.lon);
         let points: Vec<Waypoint> = (0..self.points.len())
@@ -419,7 +418,7 @@ mod tests {
     fn route_without_home_names_the_field() {
         let no_home = demo().replace(r#""home": {"lat": 52.0, "lon": 5.0}, "#, "");
         let plan = parse(Path::new("p.json"), &no_home).unwrap();
-        assert_eq!(plan.route(None).unwrap_err().0, "home");
+        assert_eq!(plan.route(None).unwrap_err().path(), "home");
         let home = GeoPoint { lat: 52.0, lon: 5.0, alt: None };
         assert!(plan.route(Some(home)).is_ok());
     }

@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use serde_json::Value;
 
+use crate::check::Validate;
 use crate::plan::{GeoPoint, PlanFile, PlanPoint, Timing};
 
 /// A mission file format [`import`] understands.
@@ -112,7 +113,7 @@ pub fn import_text(path: &Path, text: &str, name: Option<&str>) -> Result<PlanFi
         None => path.file_stem().map_or_else(|| "imported".to_string(), |s| s.to_string_lossy().into_owned()),
     };
     let (plan, sources) = assemble(mission, name).map_err(|f| f.into_error(path))?;
-    plan.validate().map_err(|(field, problem)| Fault::invalid(sources.locate(&field), problem).into_error(path))?;
+    plan.validate().map_err(|e| Fault::invalid(sources.locate(&e.path()), e.problem()).into_error(path))?;
     Ok(plan)
 }
 

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use proptest::prelude::*;
 
 use staygo_agent::agent::Agent;
+use staygo_agent::check::Validate;
 use staygo_agent::clock::VirtualClock;
 use staygo_agent::config::Config;
 use staygo_agent::decision::{Method, MethodParams};
@@ -145,7 +146,7 @@ proptest! {
         match loaded {
             Ok(p) => {
                 sane_plan(&p)?;
-                if let Err((field, problem)) = p.route(None) { one_line(format!("{field}: {problem}"))? }
+                if let Err(err) = p.route(None) { one_line(err)? }
             }
             Err(err) => one_line(err)?,
         }
@@ -209,7 +210,7 @@ proptest! {
         let dir = tempfile::tempdir().unwrap();
         let scenario = file(dir.path(), "s.json", &mutate(&seed("tests/corpus/scenario.json"), &e));
         match Scenario::load(&scenario, 9) {
-            Ok(s) => prop_assert!(s.validate(9).is_ok()),
+            Ok(s) => prop_assert!(s.validate_in(9).is_ok()),
             Err(err) => one_line(err)?,
         }
         let faults = file(dir.path(), "f.toml", &mutate(&seed("tests/corpus/faults.toml"), &e));

@@ -3,6 +3,7 @@
 
 use proptest::prelude::*;
 
+use staygo_agent::check::Validate;
 use staygo_agent::clock::VirtualClock;
 mod common;
 

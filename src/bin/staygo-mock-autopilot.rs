@@ -7,6 +7,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
+use staygo_agent::check::Validate;
 use staygo_agent::flight::FlightModel;
 use staygo_agent::mock::{self, Faults, MockConfig};
 use staygo_agent::plan::GeoPoint;

@@ -8,6 +8,7 @@ use std::path::Path;
 use anyhow::Context as _;
 use serde_json::json;
 
+use staygo_agent::check::Validate;
 use staygo_agent::config::{Config, LogFormat, SimConfig};
 use staygo_agent::decision::{Decision, Method};
 use staygo_agent::mission::MissionReport;
@@ -76,10 +77,10 @@ fn configure(args: &RunArgs) -> anyhow::Result<Config> {
         config.log.format = f;
         by_flag.push("log.format");
     }
-    config.validate().map_err(|(field, problem)| match (by_flag.contains(&field.as_str()), &args.config) {
-        (true, _) => anyhow::anyhow!("--{}: {problem}", flag_of(&field)),
-        (false, Some(file)) => anyhow::anyhow!("{}: {field}: {problem}", file.display()),
-        (false, None) => anyhow::anyhow!("{field}: {problem} (the default; set it with --config)"),
+    config.validate().map_err(|e| match (by_flag.contains(&e.path().as_str()), &args.config) {
+        (true, _) => anyhow::anyhow!("--{}: {}", flag_of(&e.path()), e.problem()),
+        (false, Some(file)) => anyhow::anyhow!("{}: {e}", file.display()),
+        (false, None) => anyhow::anyhow!("{e} (the default; set it with --config)"),
     })?;
     Ok(config)
 }
@@ -122,9 +123,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
                     tracing::warn!("{flag} applies to --autopilot mavlink only: ignored in the simulator");
                 }
             }
-            let route = plan_file
-                .route(None)
-                .map_err(|(field, problem)| anyhow::anyhow!("{}: {field}: {problem}", plan_path.display()))?;
+            let route = plan_file.route(None).map_err(|e| anyhow::anyhow!("{}: {e}", plan_path.display()))?;
             let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
             runtime.block_on(async {
                 let mut shutdown = Shutdown::on_signals();

@@ -28,6 +28,7 @@ use std::collections::VecDeque;
 
 use serde::{Deserialize, Serialize};
 
+use crate::check::{FieldError, Validate};
 use crate::decision::go_slow::{SlowSpeed, best_of_three};
 use crate::decision::{
     Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, check_points, load_versioned, save_versioned,
@@ -92,10 +93,11 @@ impl Default for BayesParams {
     }
 }
 
-impl BayesParams {
-    /// `Err` is `(field, problem)`.
-    pub fn validate(&self) -> crate::check::Checked {
-        use crate::check::{count, float};
+impl Validate for BayesParams {
+    type Context = ();
+
+    fn validate_in(&self, (): ()) -> Result<(), FieldError> {
+        use crate::check::range::{count, float};
         float("radius_m", self.radius_m, 0.01, 100_000.0, " m")?;
         float("sigma_m", self.sigma_m, 0.01, 100_000.0, " m")?;
         count("memory", self.memory, 1, 64, " missions")?;

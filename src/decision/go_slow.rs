@@ -16,6 +16,7 @@
 
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
+use crate::check::{FieldError, Validate};
 use crate::decision::{Decision, Geometry};
 use crate::flight::FlightModel;
 use crate::geo::Enu;
@@ -66,20 +67,25 @@ impl Default for GoSlowParams {
     }
 }
 
-impl GoSlowParams {
-    /// Checks every speed is a positive number below `cruise_speed`; `Err` is `(key, problem)`.
-    pub fn validate(&self, cruise_speed: f64) -> Result<(), (&'static str, String)> {
+/// Every speed must be a positive number below the cruise speed, the context.
+impl Validate for GoSlowParams {
+    type Context = f64;
+
+    fn validate_in(&self, cruise_speed: f64) -> Result<(), FieldError> {
         if self.speeds.is_empty() {
-            return Err(("speeds", "is empty: give at least one speed in m/s".into()));
+            return Err(FieldError::new("speeds", "is empty: give at least one speed in m/s"));
         }
         match self.speeds.iter().find(|v| !(v.is_finite() && **v >= 0.01 && **v < cruise_speed)) {
-            Some(v) => {
-                Err(("speeds", format!("{v} m/s must be at least 0.01 and below the cruise speed {cruise_speed}")))
-            }
+            Some(v) => Err(FieldError::new(
+                "speeds",
+                format!("{v} m/s must be at least 0.01 and below the cruise speed {cruise_speed}"),
+            )),
             None => Ok(()),
         }
     }
+}
 
+impl GoSlowParams {
     /// The speeds below `cruise_speed` as decisions can carry them, fastest first (ties keep the
     /// faster one).
     pub fn slow_speeds(&self, cruise_speed: f64) -> Vec<SlowSpeed> {
@@ -204,9 +210,9 @@ mod tests {
 
     #[test]
     fn speeds_are_checked_and_sorted_fastest_first() {
-        assert!(GoSlowParams::default().validate(4.0).is_ok());
-        assert_eq!(GoSlowParams { speeds: vec![] }.validate(4.0).unwrap_err().0, "speeds");
-        let err = GoSlowParams { speeds: vec![2.0, 4.0] }.validate(4.0).unwrap_err().1;
+        assert!(GoSlowParams::default().validate_in(4.0).is_ok());
+        assert_eq!(GoSlowParams { speeds: vec![] }.validate_in(4.0).unwrap_err().path(), "speeds");
+        let err = GoSlowParams { speeds: vec![2.0, 4.0] }.validate_in(4.0).unwrap_err().problem().to_string();
         assert_eq!(err, "4 m/s must be at least 0.01 and below the cruise speed 4");
         assert_eq!(speeds(&[1.0, 3.0, 3.0, 2.0, 4.5]).iter().map(|v| v.m_s()).collect::<Vec<_>>(), [3.0, 2.0, 1.0]);
         let json = serde_json::to_string(&Decision::GoSlow(SlowSpeed::from_m_s(2.5).unwrap())).unwrap();

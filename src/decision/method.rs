@@ -8,6 +8,7 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
+use crate::check::FieldError;
 use crate::decision::{
     Decision, DecisionError, DecisionMethod, Geometry, MethodParams, bayes, fixed, go_slow, knowledgeable, perceptron,
     regression, rl, two_bit,
@@ -234,10 +235,8 @@ fn slow_speeds(geometry: &Geometry, params: &MethodParams) -> Result<Vec<go_slow
     let cruise = geometry.flight.cruise_speed;
     let speeds = params.go_slow.slow_speeds(cruise);
     if speeds.is_empty() {
-        return Err(DecisionError::Params(format!(
-            "methods.go_slow.speeds: none of {:?} m/s is below the cruise speed {cruise} m/s",
-            params.go_slow.speeds
-        )));
+        let problem = format!("none of {:?} m/s is below the cruise speed {cruise} m/s", params.go_slow.speeds);
+        return Err(DecisionError::Params(FieldError::new("speeds", problem).within("go_slow").within("methods")));
     }
     Ok(speeds)
 }

@@ -18,6 +18,7 @@ pub mod two_bit;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
+use crate::check::{FieldError, Validate};
 use crate::flight::FlightModel;
 use crate::geo::Enu;
 use crate::plan::Route;
@@ -98,9 +99,9 @@ pub enum DecisionError {
     NeedsTruth(&'static str),
     #[error("stored state does not fit: {0}")]
     Incompatible(String),
-    /// The method's parameters do not allow it (the key and the problem).
+    /// The method's parameters do not allow it.
     #[error("{0}")]
-    Params(String),
+    Params(FieldError),
     /// The learner holds a number that is not finite (it diverged): its state cannot be saved.
     #[error("the learner diverged: {0} is not a finite number")]
     NotFinite(String),
@@ -154,6 +155,25 @@ pub struct MethodParams {
     pub dqn: rl::dqn::DqnParams,
     pub a2c: rl::a2c::A2cParams,
     pub ppo: rl::ppo::PpoParams,
+}
+
+/// Every method's parameters; the go-slow speeds only when the context gives the cruise speed
+/// they must stay below (the method flown goes slowly).
+impl Validate for MethodParams {
+    type Context = Option<f64>;
+
+    fn validate_in(&self, slow_below: Option<f64>) -> Result<(), FieldError> {
+        self.perceptron.validate().map_err(|e| e.within("perceptron"))?;
+        self.regression.validate().map_err(|e| e.within("regression"))?;
+        self.bayes.validate().map_err(|e| e.within("bayes"))?;
+        self.dqn.validate().map_err(|e| e.within("dqn"))?;
+        self.a2c.validate().map_err(|e| e.within("a2c"))?;
+        self.ppo.validate().map_err(|e| e.within("ppo"))?;
+        match slow_below {
+            Some(cruise_speed) => self.go_slow.validate_in(cruise_speed).map_err(|e| e.within("go_slow")),
+            None => Ok(()),
+        }
+    }
 }
 
 /// A method's state on disk: `{"version": N, …its fields…}`.

@@ -16,6 +16,7 @@ use std::collections::VecDeque;
 
 use serde::{Deserialize, Serialize};
 
+use crate::check::{FieldError, Validate};
 use crate::decision::{
     Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, check_points, load_versioned, save_versioned,
 };
@@ -46,10 +47,11 @@ impl Default for PerceptronParams {
     }
 }
 
-impl PerceptronParams {
-    /// `Err` is `(field, problem)`.
-    pub fn validate(&self) -> Result<(), (&'static str, String)> {
-        use crate::check::{count, float};
+impl Validate for PerceptronParams {
+    type Context = ();
+
+    fn validate_in(&self, (): ()) -> Result<(), FieldError> {
+        use crate::check::range::{count, float};
         float("bias", self.bias, -1e6, 1e6, "")?;
         float("radius_m", self.radius_m, 0.01, 100_000.0, " m")?;
         count("history", self.history, 1, 64, " missions")?;
@@ -260,7 +262,7 @@ mod tests {
     #[test]
     fn params_are_validated() {
         let bad = PerceptronParams { history: 0, ..PerceptronParams::default() };
-        assert_eq!(bad.validate().unwrap_err().0, "history");
+        assert_eq!(bad.validate().unwrap_err().path(), "history");
         assert!(PerceptronParams::default().validate().is_ok());
     }
 }

@@ -17,6 +17,7 @@ use std::collections::VecDeque;
 
 use serde::{Deserialize, Serialize};
 
+use crate::check::{FieldError, Validate};
 use crate::decision::knowledgeable::decide_with;
 use crate::decision::{
     Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, check_points, load_versioned, save_versioned,
@@ -42,9 +43,11 @@ impl Default for RegressionParams {
     }
 }
 
-impl RegressionParams {
-    pub fn validate(&self) -> Result<(), (&'static str, String)> {
-        use crate::check::{count, float};
+impl Validate for RegressionParams {
+    type Context = ();
+
+    fn validate_in(&self, (): ()) -> Result<(), FieldError> {
+        use crate::check::range::{count, float};
         count("window", self.window, 1, 1000, " missions")?;
         count("max_depth", self.max_depth, 1, 32, "")?;
         float("anomaly_threshold", self.anomaly_threshold, 0.0, 1000.0, "")

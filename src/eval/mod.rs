@@ -17,6 +17,7 @@ pub mod traces;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use crate::check::Validate;
 use crate::decision::{Method, MethodParams};
 use crate::flight::FlightModel;
 use crate::plan::Route;
@@ -55,7 +56,7 @@ pub fn study_route() -> Route {
 pub fn experiment_route(path: Option<&Path>) -> Result<Route, EvalError> {
     let Some(path) = path else { return Ok(study_route()) };
     let plan = crate::plan::load(path).map_err(|e| EvalError::Input(e.to_string()))?;
-    plan.route(None).map_err(|(field, problem)| EvalError::Input(format!("{}: {field}: {problem}", path.display())))
+    plan.route(None).map_err(|e| EvalError::Input(format!("{}: {e}", path.display())))
 }
 
 /// The scenarios `spec` names — `all`, `study` (the four of the study), `none` (only files), or a
@@ -141,7 +142,7 @@ impl Experiment {
         let ids = self.ids();
         let mut events = Vec::new();
         for s in &self.scenarios {
-            s.validate(ids.len()).map_err(|e| EvalError::Input(format!("scenario {}: {e}", s.name)))?;
+            s.validate_in(ids.len()).map_err(|e| EvalError::Input(format!("scenario {}: {e}", s.name)))?;
             let mut runs = Vec::with_capacity(self.runs);
             for r in 0..self.runs {
                 let e = match &self.traces {

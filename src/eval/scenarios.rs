@@ -27,6 +27,7 @@ use rand::rngs::ChaCha8Rng;
 use rand::{RngExt, SeedableRng};
 use serde::{Deserialize, Serialize};
 
+use crate::check::{FieldError, Validate};
 use crate::geo::Enu;
 
 /// Probabilities in units of 0.05.
@@ -179,27 +180,8 @@ impl Scenario {
                 crate::one_line(&e.inner().to_string())
             ))
         })?;
-        s.validate(points).map_err(fail)?;
+        s.validate_in(points).map_err(|e| fail(e.to_string()))?;
         Ok(s)
-    }
-
-    /// `Err` names the field.
-    pub fn validate(&self, points: usize) -> Result<(), String> {
-        if self.name.is_empty() || self.name.contains(['/', '\\']) || self.name.starts_with('.') {
-            return Err(format!("name: {:?} cannot name a folder", self.name));
-        }
-        if self.missions.is_empty() {
-            return Err("missions: at least one mission".into());
-        }
-        for (k, m) in self.missions.iter().enumerate() {
-            if m.len() != points {
-                return Err(format!("missions[{k}]: {} probabilities for {points} points", m.len()));
-            }
-            if let Some((i, p)) = m.iter().enumerate().find(|(_, p)| !(0.0..=1.0).contains(*p)) {
-                return Err(format!("missions[{k}][{i}]: {p} is not a probability (0..=1)"));
-            }
-        }
-        Ok(())
     }
 
     pub fn to_json(&self) -> String {
@@ -214,6 +196,30 @@ impl Scenario {
             serde_json::Value::from(self.description.as_str()),
             rows.join(",\n")
         )
+    }
+}
+
+/// A folder name, and one probability in 0..=1 per point (the context) for every mission.
+impl Validate for Scenario {
+    type Context = usize;
+
+    fn validate_in(&self, points: usize) -> Result<(), FieldError> {
+        if self.name.is_empty() || self.name.contains(['/', '\\']) || self.name.starts_with('.') {
+            return Err(FieldError::new("name", format!("{:?} cannot name a folder", self.name)));
+        }
+        if self.missions.is_empty() {
+            return Err(FieldError::new("missions", "at least one mission"));
+        }
+        for (k, m) in self.missions.iter().enumerate() {
+            let in_mission = |e: FieldError| e.at_index(k).within("missions");
+            if m.len() != points {
+                return Err(in_mission(FieldError::here(format!("{} probabilities for {points} points", m.len()))));
+            }
+            if let Some((i, p)) = m.iter().enumerate().find(|(_, p)| !(0.0..=1.0).contains(*p)) {
+                return Err(in_mission(FieldError::here(format!("{p} is not a probability (0..=1)")).at_index(i)));
+            }
+        }
+        Ok(())
     }
 }
 

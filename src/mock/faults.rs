@@ -37,6 +37,8 @@ use rand::rngs::ChaCha8Rng;
 use rand::{RngExt, SeedableRng};
 use serde::{Deserialize, Serialize};
 
+use crate::check::{FieldError, Validate};
+
 /// The autopilot goes silent for a while.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -151,28 +153,6 @@ impl Faults {
         Ok(faults)
     }
 
-    pub fn validate(&self) -> Result<(), String> {
-        if !(0.0..1.0).contains(&self.drop) {
-            return Err(format!("drop: {} must be in 0..1", self.drop));
-        }
-        for (i, d) in self.deny.iter().enumerate() {
-            if parse_result(&d.result).is_none() {
-                return Err(format!(
-                    "deny[{i}].result: {:?} is not DENIED, UNSUPPORTED, FAILED, TEMPORARILY_REJECTED or IN_PROGRESS",
-                    d.result
-                ));
-            }
-            check_command(&d.command).map_err(|e| format!("deny[{i}].command: {e}"))?;
-        }
-        for (i, c) in self.ignore.iter().enumerate() {
-            check_command(&c.command).map_err(|e| format!("ignore[{i}].command: {e}"))?;
-        }
-        for (i, c) in self.lose_ack.iter().enumerate() {
-            check_command(&c.command).map_err(|e| format!("lose_ack[{i}].command: {e}"))?;
-        }
-        Ok(())
-    }
-
     /// `--deny CMD:RESULT[:COUNT]`.
     pub fn parse_deny(s: &str) -> Result<Denial, String> {
         let mut parts = s.split(':');
@@ -230,6 +210,33 @@ impl Faults {
     /// Whether the heartbeat is silenced `t` seconds after arming.
     pub fn silent_at(&self, t: Option<f64>) -> bool {
         t.is_some_and(|t| self.heartbeat_stop.iter().any(|h| t >= h.at_s && t < h.at_s + h.duration_s))
+    }
+}
+
+/// A drop rate below 1, results the mock can answer with, commands it answers.
+impl Validate for Faults {
+    type Context = ();
+
+    fn validate_in(&self, (): ()) -> Result<(), FieldError> {
+        if !(0.0..1.0).contains(&self.drop) {
+            return Err(FieldError::new("drop", format!("{} must be in 0..1", self.drop)));
+        }
+        let unknown = |list: &'static str, i: usize, e: String| FieldError::new("command", e).at_index(i).within(list);
+        for (i, d) in self.deny.iter().enumerate() {
+            if parse_result(&d.result).is_none() {
+                let problem =
+                    format!("{:?} is not DENIED, UNSUPPORTED, FAILED, TEMPORARILY_REJECTED or IN_PROGRESS", d.result);
+                return Err(FieldError::new("result", problem).at_index(i).within("deny"));
+            }
+            check_command(&d.command).map_err(|e| unknown("deny", i, e))?;
+        }
+        for (i, c) in self.ignore.iter().enumerate() {
+            check_command(&c.command).map_err(|e| unknown("ignore", i, e))?;
+        }
+        for (i, c) in self.lose_ack.iter().enumerate() {
+            check_command(&c.command).map_err(|e| unknown("lose_ack", i, e))?;
+        }
+        Ok(())
     }
 }
 
@@ -375,7 +382,7 @@ mod tests {
             deny: vec![Denial { command: "MAV_CMD_X".into(), result: "NOPE".into(), count: 1 }],
             ..Default::default()
         };
-        assert!(bad.validate().unwrap_err().starts_with("deny[0].result"));
+        assert!(bad.validate().unwrap_err().to_string().starts_with("deny[0].result"));
         assert!(Faults::parse_deny("MAV_CMD_BOGUS:DENIED").unwrap_err().contains("not a command the mock answers"));
         assert!(Faults::parse_deny("MAV_CMD_NAV_LAND:MAYBE").unwrap_err().contains("not a MAV_RESULT"));
         assert!(Faults::parse_ignore("MAV_CMD_NAV_TAKEOF").is_err());

@@ -24,6 +24,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use tokio::io::AsyncReadExt as _;
 
+use crate::check::{FieldError, Validate};
 use crate::payload::{Capture, Payload, PayloadError};
 use crate::plan::Waypoint;
 
@@ -76,18 +77,22 @@ impl Default for PayloadConfig {
     }
 }
 
-impl PayloadConfig {
-    /// `Err` is `(key, problem)`.
-    pub fn validate(&self) -> Result<(), (&'static str, String)> {
-        use crate::check::float;
+/// Time-outs in range, and no command that is empty.
+impl Validate for PayloadConfig {
+    type Context = ();
+
+    fn validate_in(&self, (): ()) -> Result<(), FieldError> {
+        use crate::check::range::float;
         float("sense_timeout_s", self.sense_timeout_s, 0.1, 86400.0, " s")?;
         float("process_timeout_s", self.process_timeout_s, 0.1, 86400.0, " s")?;
         float("act_timeout_s", self.act_timeout_s, 0.1, 86400.0, " s")?;
         for (key, cmd) in [("sense", &self.sense), ("process", &self.process), ("act", &self.act)] {
             match cmd {
-                Some(CommandLine::Shell(s)) if s.trim().is_empty() => return Err((key, "empty command".into())),
+                Some(CommandLine::Shell(s)) if s.trim().is_empty() => {
+                    return Err(FieldError::new(key, "empty command"));
+                }
                 Some(CommandLine::Argv(v)) if v.first().is_none_or(|p| p.is_empty()) => {
-                    return Err((key, "empty argument list".into()));
+                    return Err(FieldError::new(key, "empty argument list"));
                 }
                 _ => {}
             }
@@ -558,8 +563,8 @@ mod tests {
     #[test]
     fn empty_commands_and_bad_timeouts_are_config_errors() {
         let c = PayloadConfig { act: Some(CommandLine::Argv(vec![])), ..PayloadConfig::default() };
-        assert_eq!(c.validate().unwrap_err().0, "act");
+        assert_eq!(c.validate().unwrap_err().path(), "act");
         let c = PayloadConfig { process_timeout_s: 0.0, ..PayloadConfig::default() };
-        assert_eq!(c.validate().unwrap_err().0, "process_timeout_s");
+        assert_eq!(c.validate().unwrap_err().path(), "process_timeout_s");
     }
 }

@@ -6,6 +6,7 @@
 use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::check::{FieldError, Validate};
 use crate::decision::rl::nn::BatchBackprop;
 use crate::decision::rl::optim::{RmsProp, Sparsity, clip_scale};
 use crate::decision::rl::policies::{ActorCritic, Cursor, RolloutPasses};
@@ -51,9 +52,11 @@ impl Default for A2cParams {
     }
 }
 
-impl A2cParams {
-    /// Checks values serde cannot; `Err` is `(key, problem)`.
-    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+/// Checks the values serde cannot.
+impl Validate for A2cParams {
+    type Context = ();
+
+    fn validate_in(&self, (): ()) -> Result<(), FieldError> {
         use crate::decision::rl::check::*;
         rate("learning_rate", self.learning_rate)?;
         count("n_steps", self.n_steps, 1, 1_000_000, "")?;

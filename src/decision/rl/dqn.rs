@@ -9,6 +9,7 @@ use rand::RngExt;
 use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::check::{FieldError, Validate};
 use crate::decision::rl::buffers::{Distinct, ReplayBuffer};
 use crate::decision::rl::nn::{Activation, BatchBackprop, BatchTrace, Init, Mlp, Trace};
 use crate::decision::rl::optim::{Adam, Sparsity, clip_scale};
@@ -64,9 +65,11 @@ impl Default for DqnParams {
     }
 }
 
-impl DqnParams {
-    /// Checks values serde cannot; `Err` is `(key, problem)`.
-    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+/// Checks the values serde cannot.
+impl Validate for DqnParams {
+    type Context = ();
+
+    fn validate_in(&self, (): ()) -> Result<(), FieldError> {
         use crate::decision::rl::check::*;
         rate("learning_rate", self.learning_rate)?;
         unit("gamma", f64::from(self.gamma))?;

@@ -276,44 +276,45 @@ pub fn softmax(logits: &[f32]) -> Distribution {
 }
 
 /// The checks of the agents' hyper-parameters that serde cannot make (each agent's `validate`);
-/// `Err` is `(key, problem)`, as the other methods' parameters.
+/// `Err` names the key, as the other methods' parameters.
 pub(crate) mod check {
-    pub use crate::check::{Checked, count, float, float32, whole};
+    pub use crate::check::FieldError;
+    pub use crate::check::range::{count, float, float32, whole};
 
     /// A learning rate.
-    pub fn rate(key: &'static str, x: f32) -> Checked {
+    pub fn rate(key: &'static str, x: f32) -> Result<(), FieldError> {
         float32(key, x, 1e-9, 1.0, "")
     }
 
     /// A number in [0, 1] (discounts, λ, ε-greedy rates, fractions).
-    pub fn unit(key: &'static str, x: f64) -> Checked {
+    pub fn unit(key: &'static str, x: f64) -> Result<(), FieldError> {
         float(key, x, 0.0, 1.0, "")
     }
 
     /// Timesteps of re-training per mission.
-    pub fn timesteps(n: u64) -> Checked {
+    pub fn timesteps(n: u64) -> Result<(), FieldError> {
         whole("timesteps", n, 1, 10_000_000, "")
     }
 
     /// A global gradient-norm clip.
-    pub fn max_grad_norm(x: f32) -> Checked {
+    pub fn max_grad_norm(x: f32) -> Result<(), FieldError> {
         float32("max_grad_norm", x, 1e-6, 1e6, "")
     }
 
     /// An optimiser's ε.
-    pub fn eps(key: &'static str, x: f32) -> Checked {
+    pub fn eps(key: &'static str, x: f32) -> Result<(), FieldError> {
         float32(key, x, 1e-12, 1.0, "")
     }
 
     /// A loss coefficient.
-    pub fn coefficient(key: &'static str, x: f32) -> Checked {
+    pub fn coefficient(key: &'static str, x: f32) -> Result<(), FieldError> {
         float32(key, x, 0.0, 1000.0, "")
     }
 
     /// Hidden layers: at least one, each of 1..=1024 units.
-    pub fn net_arch(net: &[usize]) -> Checked {
+    pub fn net_arch(net: &[usize]) -> Result<(), FieldError> {
         if net.is_empty() || net.len() > 8 || net.iter().any(|&w| !(1..=1024).contains(&w)) {
-            return Err(("net_arch", format!("{net:?} must be 1 to 8 hidden layers of 1..=1024 units")));
+            return Err(FieldError::new("net_arch", format!("{net:?} must be 1 to 8 hidden layers of 1..=1024 units")));
         }
         Ok(())
     }

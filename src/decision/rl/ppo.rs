@@ -6,6 +6,7 @@
 use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::check::{FieldError, Validate};
 use crate::decision::rl::a2c::{LossTerm, actor_critic_gradient, normalize};
 use crate::decision::rl::buffers::Distinct;
 use crate::decision::rl::nn::BatchBackprop;
@@ -57,9 +58,11 @@ impl Default for PpoParams {
     }
 }
 
-impl PpoParams {
-    /// Checks values serde cannot; `Err` is `(key, problem)`.
-    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+/// Checks the values serde cannot.
+impl Validate for PpoParams {
+    type Context = ();
+
+    fn validate_in(&self, (): ()) -> Result<(), FieldError> {
         use crate::decision::rl::check::*;
         rate("learning_rate", self.learning_rate)?;
         count("n_steps", self.n_steps, 1, 1_000_000, "")?;
