@@ -123,7 +123,7 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<(), String> {
     let mut faults = match &cli.faults {
-        Some(path) => Faults::load(path)?,
+        Some(path) => Faults::load(path).map_err(|e| e.to_string())?,
         None => Faults::default(),
     };
     if let Some(d) = cli.drop {

@@ -38,6 +38,7 @@ use rand::{RngExt, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::check::{FieldError, Validate};
+use crate::config::ConfigError;
 
 /// The autopilot goes silent for a while.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -120,13 +121,40 @@ pub struct Faults {
     pub second_autopilot: bool,
 }
 
+/// A fault names a command the mock never answers: it would never match (a typo, most often).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{name:?} is not a command the mock answers ({known})")]
+pub struct UnknownCommand {
+    pub name: String,
+    /// The commands it answers, comma-separated.
+    pub known: String,
+}
+
+/// A fault flag's value that cannot be used (clap shows it after the flag).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FlagError {
+    #[error("{value:?}: expected {shape}")]
+    Shape { value: String, shape: &'static str },
+    /// One part of the value: `part` is not a `what` (a count, a number of seconds, a MAV_RESULT).
+    #[error("{value:?}: {part:?} is not a {what}")]
+    Part { value: String, part: String, what: &'static str },
+    #[error("{value:?} is not a number of seconds")]
+    Seconds { value: String },
+    /// The command in a longer value.
+    #[error("{value:?}: {command}")]
+    CommandIn { value: String, command: UnknownCommand },
+    /// The value is the command.
+    #[error(transparent)]
+    Command(#[from] UnknownCommand),
+}
+
 /// A command name a fault may name: one the mock answers (a typo would otherwise never match).
-fn check_command(name: &str) -> Result<(), String> {
+fn check_command(name: &str) -> Result<(), UnknownCommand> {
     if super::airframe::commands().any(|c| format!("{c:?}") == name) {
         return Ok(());
     }
     let names: Vec<String> = super::airframe::commands().map(|c| format!("{c:?}")).collect();
-    Err(format!("{name:?} is not a command the mock answers ({})", names.join(", ")))
+    Err(UnknownCommand { name: name.to_string(), known: names.join(", ") })
 }
 
 /// Parses a `MAV_RESULT_*` name, with or without its prefix.
@@ -144,60 +172,67 @@ pub fn parse_result(name: &str) -> Option<MavResult> {
 
 impl Faults {
     /// Reads a faults file; errors name the file and the key.
-    pub fn load(path: &Path) -> Result<Self, String> {
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let text = crate::files::read_text(path, crate::files::limit::CONFIG)
-            .map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
-        let faults: Faults = crate::config::parse_toml(&text)
-            .map_err(|e| format!("{}: {}{}: {}", path.display(), e.location, e.field, e.problem))?;
-        faults.validate().map_err(|e| format!("{}: {e}", path.display()))?;
+            .map_err(|source| ConfigError::Io { file: path.into(), source })?;
+        let invalid = |location: String, field: String, problem: String| ConfigError::Invalid {
+            file: path.into(),
+            location,
+            field,
+            problem,
+        };
+        let faults: Faults = crate::config::parse_toml(&text).map_err(|e| invalid(e.location, e.field, e.problem))?;
+        faults.validate().map_err(|e| invalid(String::new(), e.path(), e.problem().to_string()))?;
         Ok(faults)
     }
 
     /// `--deny CMD:RESULT[:COUNT]`.
-    pub fn parse_deny(s: &str) -> Result<Denial, String> {
+    pub fn parse_deny(s: &str) -> Result<Denial, FlagError> {
+        let value = || s.to_string();
         let mut parts = s.split(':');
         let command = parts.next().unwrap_or_default().to_string();
-        let result = parts.next().ok_or_else(|| format!("{s:?}: expected CMD:RESULT[:COUNT]"))?.to_string();
+        let result =
+            parts.next().ok_or_else(|| FlagError::Shape { value: value(), shape: "CMD:RESULT[:COUNT]" })?.to_string();
         let count = match parts.next() {
-            Some(c) => c.parse().map_err(|_| format!("{s:?}: {c:?} is not a count"))?,
+            Some(c) => c.parse().map_err(|_| FlagError::Part { value: value(), part: c.into(), what: "count" })?,
             None => 1,
         };
-        check_command(&command).map_err(|e| format!("{s:?}: {e}"))?;
+        check_command(&command).map_err(|command| FlagError::CommandIn { value: value(), command })?;
         if parse_result(&result).is_none() {
-            return Err(format!("{s:?}: {result:?} is not a MAV_RESULT"));
+            return Err(FlagError::Part { value: value(), part: result, what: "MAV_RESULT" });
         }
         Ok(Denial { command, result, count })
     }
 
     /// `--heartbeat-stop AT:DURATION`.
-    pub fn parse_heartbeat_stop(s: &str) -> Result<HeartbeatStop, String> {
-        let (at, dur) = s.split_once(':').ok_or_else(|| format!("{s:?}: expected AT:DURATION (seconds)"))?;
-        let num = |x: &str| x.parse::<f64>().map_err(|_| format!("{s:?}: {x:?} is not a number of seconds"));
-        Ok(HeartbeatStop { at_s: num(at)?, duration_s: num(dur)? })
+    pub fn parse_heartbeat_stop(s: &str) -> Result<HeartbeatStop, FlagError> {
+        let (at, dur) =
+            s.split_once(':').ok_or_else(|| FlagError::Shape { value: s.into(), shape: "AT:DURATION (seconds)" })?;
+        Ok(HeartbeatStop { at_s: seconds_in(s, at)?, duration_s: seconds_in(s, dur)? })
     }
 
     /// `--mode-change AT:MODE`.
-    pub fn parse_mode_change(s: &str) -> Result<ModeChange, String> {
-        let (at, mode) = s.split_once(':').ok_or_else(|| format!("{s:?}: expected AT:MODE"))?;
-        let at_s = at.parse().map_err(|_| format!("{s:?}: {at:?} is not a number of seconds"))?;
-        Ok(ModeChange { at_s, mode: mode.to_string() })
+    pub fn parse_mode_change(s: &str) -> Result<ModeChange, FlagError> {
+        let (at, mode) = s.split_once(':').ok_or_else(|| FlagError::Shape { value: s.into(), shape: "AT:MODE" })?;
+        Ok(ModeChange { at_s: seconds_in(s, at)?, mode: mode.to_string() })
     }
 
     /// `--disarm-at AT` / `--critical-at AT`.
-    pub fn parse_at(s: &str) -> Result<At, String> {
-        s.parse().map(|at_s| At { at_s }).map_err(|_| format!("{s:?} is not a number of seconds"))
+    pub fn parse_at(s: &str) -> Result<At, FlagError> {
+        s.parse().map(|at_s| At { at_s }).map_err(|_| FlagError::Seconds { value: s.into() })
     }
 
     /// `--lose-ack CMD[:COUNT]`.
-    pub fn parse_lose_ack(s: &str) -> Result<LostAck, String> {
+    pub fn parse_lose_ack(s: &str) -> Result<LostAck, FlagError> {
         let (command, count) = s.split_once(':').map_or((s, "1"), |(c, n)| (c, n));
-        let count = count.parse().map_err(|_| format!("{s:?}: {count:?} is not a count"))?;
-        check_command(command).map_err(|e| format!("{s:?}: {e}"))?;
+        let count =
+            count.parse().map_err(|_| FlagError::Part { value: s.into(), part: count.into(), what: "count" })?;
+        check_command(command).map_err(|e| FlagError::CommandIn { value: s.into(), command: e })?;
         Ok(LostAck { command: command.to_string(), count })
     }
 
     /// `--ignore CMD`.
-    pub fn parse_ignore(s: &str) -> Result<Ignore, String> {
+    pub fn parse_ignore(s: &str) -> Result<Ignore, FlagError> {
         check_command(s)?;
         Ok(Ignore { command: s.to_string() })
     }
@@ -213,6 +248,11 @@ impl Faults {
     }
 }
 
+/// `part` of flag value `value`, read as a number of seconds.
+fn seconds_in(value: &str, part: &str) -> Result<f64, FlagError> {
+    part.parse().map_err(|_| FlagError::Part { value: value.into(), part: part.into(), what: "number of seconds" })
+}
+
 /// A drop rate below 1, results the mock can answer with, commands it answers.
 impl Validate for Faults {
     type Context = ();
@@ -221,7 +261,9 @@ impl Validate for Faults {
         if !(0.0..1.0).contains(&self.drop) {
             return Err(FieldError::new("drop", format!("{} must be in 0..1", self.drop)));
         }
-        let unknown = |list: &'static str, i: usize, e: String| FieldError::new("command", e).at_index(i).within(list);
+        let unknown = |list: &'static str, i: usize, e: UnknownCommand| {
+            FieldError::new("command", e.to_string()).at_index(i).within(list)
+        };
         for (i, d) in self.deny.iter().enumerate() {
             if parse_result(&d.result).is_none() {
                 let problem =
@@ -383,8 +425,25 @@ mod tests {
             ..Default::default()
         };
         assert!(bad.validate().unwrap_err().to_string().starts_with("deny[0].result"));
-        assert!(Faults::parse_deny("MAV_CMD_BOGUS:DENIED").unwrap_err().contains("not a command the mock answers"));
-        assert!(Faults::parse_deny("MAV_CMD_NAV_LAND:MAYBE").unwrap_err().contains("not a MAV_RESULT"));
+        let refused = |e: FlagError| e.to_string();
+        assert!(
+            refused(Faults::parse_deny("MAV_CMD_BOGUS:DENIED").unwrap_err()).contains("not a command the mock answers")
+        );
+        assert_eq!(
+            refused(Faults::parse_deny("MAV_CMD_NAV_LAND:MAYBE").unwrap_err()),
+            "\"MAV_CMD_NAV_LAND:MAYBE\": \"MAYBE\" is not a MAV_RESULT"
+        );
+        assert_eq!(refused(Faults::parse_deny("X").unwrap_err()), "\"X\": expected CMD:RESULT[:COUNT]");
+        assert_eq!(refused(Faults::parse_at("soon").unwrap_err()), "\"soon\" is not a number of seconds");
+        assert_eq!(
+            refused(Faults::parse_heartbeat_stop("10:x").unwrap_err()),
+            "\"10:x\": \"x\" is not a number of seconds"
+        );
+        assert!(
+            refused(Faults::parse_lose_ack("MAV_CMD_X:1").unwrap_err())
+                .starts_with("\"MAV_CMD_X:1\": \"MAV_CMD_X\" is not a command")
+        );
+        assert!(refused(Faults::parse_ignore("MAV_CMD_X").unwrap_err()).starts_with("\"MAV_CMD_X\" is not a command"));
         assert!(Faults::parse_ignore("MAV_CMD_NAV_TAKEOF").is_err());
         assert!(Faults::parse_ignore("MAV_CMD_DO_CHANGE_SPEED").is_ok());
     }
@@ -393,7 +452,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("faults.toml");
         std::fs::write(&path, text).unwrap();
-        let e = Faults::load(&path).unwrap_err();
+        let e = Faults::load(&path).unwrap_err().to_string();
         assert!(e.starts_with(&path.display().to_string()), "{e}");
         e[path.display().to_string().len()..].to_string()
     }
