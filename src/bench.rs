@@ -58,6 +58,19 @@ pub struct Timings {
     pub state_digest: u64,
 }
 
+/// Why a benchmark could not run: each cause says itself.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    #[error(transparent)]
+    Method(#[from] DecisionError),
+    #[error(transparent)]
+    Runtime(#[from] std::io::Error),
+    #[error(transparent)]
+    Mission(#[from] mission::MissionError),
+    #[error(transparent)]
+    State(#[from] serde_json::Error),
+}
+
 /// Flies `missions` missions of `route` with events at probability `p` everywhere, timing `method`.
 pub fn run(
     route: &Route,
@@ -66,25 +79,22 @@ pub fn run(
     params: &MethodParams,
     missions: u64,
     p: f64,
-) -> Result<Timings, String> {
+) -> Result<Timings, BenchError> {
     let source = EventSource::Probabilities { p: vec![p; route.points.len()], seed: 1 };
     let geometry = Geometry::from_route(route, flight);
     let inner = match source.truth() {
         Some(truth) => method.build_with_truth(geometry, params, truth),
         None => method.build(geometry, params),
-    }
-    .map_err(|e| e.to_string())?;
+    }?;
     let mut timed = Timed { inner, train_s: Vec::new(), decide_s: Vec::new() };
-    let runtime = tokio::runtime::Builder::new_current_thread().build().map_err(|e| e.to_string())?;
+    let runtime = tokio::runtime::Builder::new_current_thread().build()?;
     for k in 1..=missions {
         let clock = VirtualClock::new();
         let mut vehicle = SimVehicle::new(flight, clock.clone());
         let mut payload = SimPayload::new(clock, route.timing, source.clone());
-        runtime
-            .block_on(mission::fly_mission(route, &mut vehicle, &mut payload, &mut timed, k))
-            .map_err(|e| e.to_string())?;
+        runtime.block_on(mission::fly_mission(route, &mut vehicle, &mut payload, &mut timed, k))?;
     }
-    let state = serde_json::to_string(&timed.save().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
+    let state = serde_json::to_string(&timed.save()?)?;
     Ok(Timings {
         train_s: timed.train_s,
         decide_s: timed.decide_s,

@@ -19,20 +19,32 @@ const FONT_PATHS: &[&str] = &[
     "/usr/share/fonts/dejavu/DejaVuSans.ttf",
 ];
 
+/// Why a plot was not drawn (the evaluation warns and goes on).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PlotError {
+    #[error("no TrueType font found (set STAYGO_FONT, or apt-get install fonts-dejavu-core)")]
+    NoFont,
+    /// The font at `path` cannot be read or used.
+    #[error("{path}: {problem}")]
+    Font { path: String, problem: String },
+    /// `plotters` failed to draw or to write the file.
+    #[error("{0}")]
+    Drawing(String),
+}
+
 /// Registers a font for plotters once; `Err` says why plots cannot have text.
-fn font() -> Result<(), String> {
-    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
+fn font() -> Result<(), PlotError> {
+    static FONT: OnceLock<Result<(), PlotError>> = OnceLock::new();
     FONT.get_or_init(|| {
         let candidates: Vec<String> =
             std::env::var("STAYGO_FONT").into_iter().chain(FONT_PATHS.iter().map(|s| s.to_string())).collect();
-        let path = candidates.iter().find(|p| Path::new(p).is_file()).ok_or_else(|| {
-            "no TrueType font found (set STAYGO_FONT, or apt-get install fonts-dejavu-core)".to_string()
-        })?;
-        let bytes = std::fs::read(path).map_err(|e| format!("{path}: {e}"))?;
+        let path = candidates.iter().find(|p| Path::new(p).is_file()).ok_or(PlotError::NoFont)?;
+        let unusable = |problem: String| PlotError::Font { path: path.clone(), problem };
+        let bytes = std::fs::read(path).map_err(|e| unusable(e.to_string()))?;
         // Fonts live as long as the process: plotters keeps a reference.
         let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
         plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
-            .map_err(|_| format!("{path}: not a usable font"))
+            .map_err(|_| unusable("not a usable font".into()))
     })
     .clone()
 }
@@ -64,8 +76,8 @@ fn panel(
     y_label: &str,
     data: &[(String, Vec<f64>)],
     scale: f64,
-) -> Result<(), String> {
-    let e = |e: DrawingAreaErrorKind<_>| e.to_string();
+) -> Result<(), PlotError> {
+    let e = |e: DrawingAreaErrorKind<_>| PlotError::Drawing(e.to_string());
     let missions = data.first().map_or(1, |(_, v)| v.len()).max(2);
     let values = data.iter().flat_map(|(_, v)| v.iter().map(|x| x * scale));
     let (lo, hi) = values.fold((0.0f64, 0.0f64), |(lo, hi), x| (lo.min(x), hi.max(x)));
@@ -138,9 +150,9 @@ fn panel(
 }
 
 /// Draws `result` into `path` (PNG, 1400 × 900).
-pub fn draw(path: &Path, result: &ScenarioResult) -> Result<(), String> {
+pub fn draw(path: &Path, result: &ScenarioResult) -> Result<(), PlotError> {
     font()?;
-    let e = |e: DrawingAreaErrorKind<_>| e.to_string();
+    let e = |e: DrawingAreaErrorKind<_>| PlotError::Drawing(e.to_string());
     let root = BitMapBackend::new(path, (1400, 900)).into_drawing_area();
     root.fill(&WHITE).map_err(e)?;
     let (top, bottom) = root.split_vertically(450);

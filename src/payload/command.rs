@@ -291,14 +291,19 @@ fn last_json_line(out: &str) -> Option<serde_json::Value> {
     out.lines().rev().map(str::trim).find(|l| !l.is_empty()).and_then(|l| serde_json::from_str(l).ok())
 }
 
+/// Processing printed no `{"event": true|false}` as its last line; `start` is the first 80
+/// characters it printed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("expected {{\"event\": true|false}} as the last line, got {start:?}")]
+pub struct UnreadableOutput {
+    pub start: String,
+}
+
 /// Reads processing's `{"event": true|false}`.
-pub fn parse_process_output(out: &str) -> Result<bool, String> {
+pub fn parse_process_output(out: &str) -> Result<bool, UnreadableOutput> {
     match last_json_line(out).as_ref().and_then(|v| v.get("event")).and_then(serde_json::Value::as_bool) {
         Some(e) => Ok(e),
-        None => {
-            let shown: String = out.trim().chars().take(80).collect();
-            Err(format!("expected {{\"event\": true|false}} as the last line, got {shown:?}"))
-        }
+        None => Err(UnreadableOutput { start: out.trim().chars().take(80).collect() }),
     }
 }
 
@@ -389,7 +394,7 @@ impl Payload for CommandPayload {
         // Spawned, so that it runs while the vehicle flies whether or not anyone polls it yet.
         let task = AbortOnDrop(tokio::spawn(async move {
             let out = run("process", &cmd, &ctx, timeout).await.map_err(fail)?;
-            parse_process_output(&out).map_err(fail)
+            parse_process_output(&out).map_err(|e| fail(e.to_string()))
         }));
         Box::pin(async move {
             let mut task = task;

@@ -125,7 +125,7 @@ pub fn actor_critic_gradient(dist: &Distribution, t: &LossTerm) -> ([f32; N_ACTI
 impl Agent for A2c {
     type Params = A2cParams;
 
-    fn conforms(&self, fresh: &A2c) -> Result<(), String> {
+    fn conforms(&self, fresh: &A2c) -> Result<(), FieldError> {
         use crate::decision::rl::same;
         same("actor network", &self.policy.actor, &fresh.policy.actor)?;
         same("critic network", &self.policy.critic, &fresh.policy.critic)?;

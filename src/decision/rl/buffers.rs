@@ -6,6 +6,7 @@ use base64::engine::general_purpose::STANDARD as B64;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use std::collections::VecDeque;
 
+use crate::check::FieldError;
 use crate::decision::rl::OutcomeEnv;
 
 /// The distinct observations of a minibatch, in order of first appearance. The networks are
@@ -128,9 +129,12 @@ impl ReplayBuffer {
     /// The reward table of the transition in slot `i`: slots fill in order, then wrap at `pos`.
     /// Whether every mission the buffer holds has `n_obs` points: a buffer from another plan would
     /// index past the networks' inputs.
-    pub fn fits(&self, n_obs: usize) -> Result<(), String> {
+    pub fn fits(&self, n_obs: usize) -> Result<(), FieldError> {
         match self.tables.iter().find(|t| t.rewards.len() != n_obs) {
-            Some(t) => Err(format!("replay buffer: a mission of {} points, the plan has {n_obs}", t.rewards.len())),
+            Some(t) => Err(FieldError::new(
+                "replay buffer",
+                format!("a mission of {} points, the plan has {n_obs}", t.rewards.len()),
+            )),
             None => Ok(()),
         }
     }

@@ -186,7 +186,7 @@ impl Agent for Dqn {
     /// 2: the compact replay buffer (steps and reward tables instead of full transitions).
     const STATE_VERSION: u32 = 2;
 
-    fn conforms(&self, fresh: &Dqn) -> Result<(), String> {
+    fn conforms(&self, fresh: &Dqn) -> Result<(), FieldError> {
         use crate::decision::rl::same;
         same("q network", &self.q, &fresh.q)?;
         same("params", self.params.len(), fresh.params.len())?;

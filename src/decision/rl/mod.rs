@@ -23,6 +23,7 @@ use rand::rngs::ChaCha8Rng;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
+use crate::check::FieldError;
 use crate::decision::{
     Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, check_points, load_versioned, save_versioned,
 };
@@ -115,12 +116,17 @@ pub trait Agent: Sized + Clone + Serialize + DeserializeOwned + Send {
     /// Whether a stored agent has the shape of `fresh`, one built for the same plan and
     /// parameters: the same networks, parameter and optimiser vectors of the same lengths. A state
     /// file's numbers are not trusted to index anything until this holds.
-    fn conforms(&self, fresh: &Self) -> Result<(), String>;
+    /// `Err` names the part that differs.
+    fn conforms(&self, fresh: &Self) -> Result<(), FieldError>;
 }
 
 /// `Err` naming `what` unless `a == b`.
-pub(crate) fn same<T: PartialEq + std::fmt::Debug>(what: &str, a: T, b: T) -> Result<(), String> {
-    if a == b { Ok(()) } else { Err(format!("{what}: {a:?}, expected {b:?} for this plan and these parameters")) }
+pub(crate) fn same<T: PartialEq + std::fmt::Debug>(what: &'static str, a: T, b: T) -> Result<(), FieldError> {
+    if a == b {
+        Ok(())
+    } else {
+        Err(FieldError::new(what, format!("{a:?}, expected {b:?} for this plan and these parameters")))
+    }
 }
 
 /// The parts of every agent's configuration the method wrapper needs.
@@ -233,7 +239,7 @@ where
         }
         if let Some(agent) = &s.agent {
             let fresh = A::new(self.geometry.len(), &self.params, &mut self.rng(0));
-            agent.conforms(&fresh).map_err(DecisionError::Incompatible)?;
+            agent.conforms(&fresh).map_err(|e| DecisionError::Incompatible(e.to_string()))?;
             if let Some(at) = crate::check::first_non_finite(agent) {
                 return Err(DecisionError::Incompatible(format!("{at} is not a finite number")));
             }

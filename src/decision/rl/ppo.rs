@@ -107,7 +107,7 @@ fn surrogate_weight(ratio: f32, advantage: f32, clip: f32) -> f32 {
 impl Agent for Ppo {
     type Params = PpoParams;
 
-    fn conforms(&self, fresh: &Ppo) -> Result<(), String> {
+    fn conforms(&self, fresh: &Ppo) -> Result<(), FieldError> {
         use crate::decision::rl::same;
         same("actor network", &self.policy.actor, &fresh.policy.actor)?;
         same("critic network", &self.policy.critic, &fresh.policy.critic)?;
