@@ -136,8 +136,7 @@ impl Fault {
 
     fn into_error(self, file: &Path) -> ImportError {
         // Messages quote bits of the input; a stray newline would break the one-line promise.
-        let one_line = |s: String| if s.contains(['\n', '\r']) { s.replace(['\n', '\r'], " ") } else { s };
-        let (file, at, problem) = (file.to_path_buf(), one_line(self.at), one_line(self.problem));
+        let (file, at, problem) = (file.to_path_buf(), crate::one_line(&self.at), crate::one_line(&self.problem));
         if self.unsupported {
             ImportError::Unsupported { file, at, problem }
         } else {
