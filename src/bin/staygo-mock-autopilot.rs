@@ -7,6 +7,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
+use staygo_agent::check::Validate;
 use staygo_agent::flight::FlightModel;
 use staygo_agent::mock::{self, Faults, MockConfig};
 use staygo_agent::plan::GeoPoint;
@@ -122,7 +123,7 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<(), String> {
     let mut faults = match &cli.faults {
-        Some(path) => Faults::load(path)?,
+        Some(path) => Faults::load(path).map_err(|e| e.to_string())?,
         None => Faults::default(),
     };
     if let Some(d) = cli.drop {

@@ -24,6 +24,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use tokio::io::AsyncReadExt as _;
 
+use crate::check::{FieldError, Validate};
 use crate::payload::{Capture, Payload, PayloadError};
 use crate::plan::Waypoint;
 
@@ -76,18 +77,22 @@ impl Default for PayloadConfig {
     }
 }
 
-impl PayloadConfig {
-    /// `Err` is `(key, problem)`.
-    pub fn validate(&self) -> Result<(), (&'static str, String)> {
-        use crate::check::float;
+/// Time-outs in range, and no command that is empty.
+impl Validate for PayloadConfig {
+    type Context = ();
+
+    fn validate_in(&self, (): ()) -> Result<(), FieldError> {
+        use crate::check::range::float;
         float("sense_timeout_s", self.sense_timeout_s, 0.1, 86400.0, " s")?;
         float("process_timeout_s", self.process_timeout_s, 0.1, 86400.0, " s")?;
         float("act_timeout_s", self.act_timeout_s, 0.1, 86400.0, " s")?;
         for (key, cmd) in [("sense", &self.sense), ("process", &self.process), ("act", &self.act)] {
             match cmd {
-                Some(CommandLine::Shell(s)) if s.trim().is_empty() => return Err((key, "empty command".into())),
+                Some(CommandLine::Shell(s)) if s.trim().is_empty() => {
+                    return Err(FieldError::new(key, "empty command"));
+                }
                 Some(CommandLine::Argv(v)) if v.first().is_none_or(|p| p.is_empty()) => {
-                    return Err((key, "empty argument list".into()));
+                    return Err(FieldError::new(key, "empty argument list"));
                 }
                 _ => {}
             }
@@ -286,14 +291,19 @@ fn last_json_line(out: &str) -> Option<serde_json::Value> {
     out.lines().rev().map(str::trim).find(|l| !l.is_empty()).and_then(|l| serde_json::from_str(l).ok())
 }
 
+/// Processing printed no `{"event": true|false}` as its last line; `start` is the first 80
+/// characters it printed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("expected {{\"event\": true|false}} as the last line, got {start:?}")]
+pub struct UnreadableOutput {
+    pub start: String,
+}
+
 /// Reads processing's `{"event": true|false}`.
-pub fn parse_process_output(out: &str) -> Result<bool, String> {
+pub fn parse_process_output(out: &str) -> Result<bool, UnreadableOutput> {
     match last_json_line(out).as_ref().and_then(|v| v.get("event")).and_then(serde_json::Value::as_bool) {
         Some(e) => Ok(e),
-        None => {
-            let shown: String = out.trim().chars().take(80).collect();
-            Err(format!("expected {{\"event\": true|false}} as the last line, got {shown:?}"))
-        }
+        None => Err(UnreadableOutput { start: out.trim().chars().take(80).collect() }),
     }
 }
 
@@ -384,7 +394,7 @@ impl Payload for CommandPayload {
         // Spawned, so that it runs while the vehicle flies whether or not anyone polls it yet.
         let task = AbortOnDrop(tokio::spawn(async move {
             let out = run("process", &cmd, &ctx, timeout).await.map_err(fail)?;
-            parse_process_output(&out).map_err(fail)
+            parse_process_output(&out).map_err(|e| fail(e.to_string()))
         }));
         Box::pin(async move {
             let mut task = task;
@@ -558,8 +568,8 @@ mod tests {
     #[test]
     fn empty_commands_and_bad_timeouts_are_config_errors() {
         let c = PayloadConfig { act: Some(CommandLine::Argv(vec![])), ..PayloadConfig::default() };
-        assert_eq!(c.validate().unwrap_err().0, "act");
+        assert_eq!(c.validate().unwrap_err().path(), "act");
         let c = PayloadConfig { process_timeout_s: 0.0, ..PayloadConfig::default() };
-        assert_eq!(c.validate().unwrap_err().0, "process_timeout_s");
+        assert_eq!(c.validate().unwrap_err().path(), "process_timeout_s");
     }
 }

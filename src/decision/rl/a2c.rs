@@ -6,6 +6,7 @@
 use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::check::{FieldError, Validate};
 use crate::decision::rl::nn::BatchBackprop;
 use crate::decision::rl::optim::{RmsProp, Sparsity, clip_scale};
 use crate::decision::rl::policies::{ActorCritic, Cursor, RolloutPasses};
@@ -51,9 +52,11 @@ impl Default for A2cParams {
     }
 }
 
-impl A2cParams {
-    /// Checks values serde cannot; `Err` is `(key, problem)`.
-    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+/// Checks the values serde cannot.
+impl Validate for A2cParams {
+    type Context = ();
+
+    fn validate_in(&self, (): ()) -> Result<(), FieldError> {
         use crate::decision::rl::check::*;
         rate("learning_rate", self.learning_rate)?;
         count("n_steps", self.n_steps, 1, 1_000_000, "")?;
@@ -122,7 +125,7 @@ pub fn actor_critic_gradient(dist: &Distribution, t: &LossTerm) -> ([f32; N_ACTI
 impl Agent for A2c {
     type Params = A2cParams;
 
-    fn conforms(&self, fresh: &A2c) -> Result<(), String> {
+    fn conforms(&self, fresh: &A2c) -> Result<(), FieldError> {
         use crate::decision::rl::same;
         same("actor network", &self.policy.actor, &fresh.policy.actor)?;
         same("critic network", &self.policy.critic, &fresh.policy.critic)?;

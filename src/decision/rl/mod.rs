@@ -23,6 +23,7 @@ use rand::rngs::ChaCha8Rng;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
+use crate::check::FieldError;
 use crate::decision::{
     Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, check_points, load_versioned, save_versioned,
 };
@@ -115,12 +116,17 @@ pub trait Agent: Sized + Clone + Serialize + DeserializeOwned + Send {
     /// Whether a stored agent has the shape of `fresh`, one built for the same plan and
     /// parameters: the same networks, parameter and optimiser vectors of the same lengths. A state
     /// file's numbers are not trusted to index anything until this holds.
-    fn conforms(&self, fresh: &Self) -> Result<(), String>;
+    /// `Err` names the part that differs.
+    fn conforms(&self, fresh: &Self) -> Result<(), FieldError>;
 }
 
 /// `Err` naming `what` unless `a == b`.
-pub(crate) fn same<T: PartialEq + std::fmt::Debug>(what: &str, a: T, b: T) -> Result<(), String> {
-    if a == b { Ok(()) } else { Err(format!("{what}: {a:?}, expected {b:?} for this plan and these parameters")) }
+pub(crate) fn same<T: PartialEq + std::fmt::Debug>(what: &'static str, a: T, b: T) -> Result<(), FieldError> {
+    if a == b {
+        Ok(())
+    } else {
+        Err(FieldError::new(what, format!("{a:?}, expected {b:?} for this plan and these parameters")))
+    }
 }
 
 /// The parts of every agent's configuration the method wrapper needs.
@@ -233,7 +239,7 @@ where
         }
         if let Some(agent) = &s.agent {
             let fresh = A::new(self.geometry.len(), &self.params, &mut self.rng(0));
-            agent.conforms(&fresh).map_err(DecisionError::Incompatible)?;
+            agent.conforms(&fresh).map_err(|e| DecisionError::Incompatible(e.to_string()))?;
             if let Some(at) = crate::check::first_non_finite(agent) {
                 return Err(DecisionError::Incompatible(format!("{at} is not a finite number")));
             }
@@ -276,44 +282,45 @@ pub fn softmax(logits: &[f32]) -> Distribution {
 }
 
 /// The checks of the agents' hyper-parameters that serde cannot make (each agent's `validate`);
-/// `Err` is `(key, problem)`, as the other methods' parameters.
+/// `Err` names the key, as the other methods' parameters.
 pub(crate) mod check {
-    pub use crate::check::{Checked, count, float, float32, whole};
+    pub use crate::check::FieldError;
+    pub use crate::check::range::{count, float, float32, whole};
 
     /// A learning rate.
-    pub fn rate(key: &'static str, x: f32) -> Checked {
+    pub fn rate(key: &'static str, x: f32) -> Result<(), FieldError> {
         float32(key, x, 1e-9, 1.0, "")
     }
 
     /// A number in [0, 1] (discounts, λ, ε-greedy rates, fractions).
-    pub fn unit(key: &'static str, x: f64) -> Checked {
+    pub fn unit(key: &'static str, x: f64) -> Result<(), FieldError> {
         float(key, x, 0.0, 1.0, "")
     }
 
     /// Timesteps of re-training per mission.
-    pub fn timesteps(n: u64) -> Checked {
+    pub fn timesteps(n: u64) -> Result<(), FieldError> {
         whole("timesteps", n, 1, 10_000_000, "")
     }
 
     /// A global gradient-norm clip.
-    pub fn max_grad_norm(x: f32) -> Checked {
+    pub fn max_grad_norm(x: f32) -> Result<(), FieldError> {
         float32("max_grad_norm", x, 1e-6, 1e6, "")
     }
 
     /// An optimiser's ε.
-    pub fn eps(key: &'static str, x: f32) -> Checked {
+    pub fn eps(key: &'static str, x: f32) -> Result<(), FieldError> {
         float32(key, x, 1e-12, 1.0, "")
     }
 
     /// A loss coefficient.
-    pub fn coefficient(key: &'static str, x: f32) -> Checked {
+    pub fn coefficient(key: &'static str, x: f32) -> Result<(), FieldError> {
         float32(key, x, 0.0, 1000.0, "")
     }
 
     /// Hidden layers: at least one, each of 1..=1024 units.
-    pub fn net_arch(net: &[usize]) -> Checked {
+    pub fn net_arch(net: &[usize]) -> Result<(), FieldError> {
         if net.is_empty() || net.len() > 8 || net.iter().any(|&w| !(1..=1024).contains(&w)) {
-            return Err(("net_arch", format!("{net:?} must be 1 to 8 hidden layers of 1..=1024 units")));
+            return Err(FieldError::new("net_arch", format!("{net:?} must be 1 to 8 hidden layers of 1..=1024 units")));
         }
         Ok(())
     }
