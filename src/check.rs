@@ -147,18 +147,6 @@ pub mod range {
     }
 }
 
-/// [`range::float`] answering `(key, problem)`, for `MavlinkConfig::validate` alone: it still has
-/// that shape while `vehicle::mavlink` is being split (its last line returns this function's result
-/// as its own, so no shim can stand between). Goes when it returns a [`FieldError`].
-pub fn float(key: &'static str, x: f64, min: f64, max: f64, unit: &str) -> Result<(), (&'static str, String)> {
-    range::float(key, x, min, max, unit).map_err(|e| (key, e.problem))
-}
-
-/// [`range::whole`] answering `(key, problem)`; see [`float`].
-pub fn whole(key: &'static str, n: u64, min: u64, max: u64, unit: &str) -> Result<(), (&'static str, String)> {
-    range::whole(key, n, min, max, unit).map_err(|e| (key, e.problem))
-}
-
 /// Where `value` holds a number that is not finite (NaN or infinite), as a path such as
 /// `agent.q.params[1203]`; `None` if every number is finite.
 ///
@@ -485,10 +473,12 @@ mod tests {
     }
 
     #[test]
-    fn the_checks_for_the_mavlink_section_keep_the_key_and_problem_shape() {
-        assert_eq!(float("t", 1e308, 0.1, 86400.0, " s"), Err(("t", "1e308 s is out of range 0.1..=86400 s".into())));
-        assert_eq!(whole("n", 0, 1, 10, ""), Err(("n", "0 is out of range 1..=10".into())));
-        assert_eq!(float("t", 5.0, 0.1, 5.0, " s"), Ok(()));
+    fn range_checks_name_the_key_and_the_range() {
+        let e = range::float("t", 1e308, 0.1, 86400.0, " s").unwrap_err();
+        assert_eq!(e.within("mavlink").to_string(), "mavlink.t: 1e308 s is out of range 0.1..=86400 s");
+        assert_eq!(range::whole("n", 0, 1, 10, "").unwrap_err().to_string(), "n: 0 is out of range 1..=10");
+        assert_eq!(range::float("t", 5.0, 0.1, 5.0, " s"), Ok(()));
+        assert!(range::float("t", f64::NAN, 0.1, 5.0, " s").is_err());
     }
 
     #[test]

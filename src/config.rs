@@ -158,7 +158,7 @@ impl Validate for Config {
             return Err(FieldError::new("event_prob", problem).within("sim"));
         }
         // `MavlinkConfig::validate` still answers `(key, problem)`.
-        self.mavlink.validate().map_err(|(key, problem)| FieldError::new(key, problem).within("mavlink"))?;
+        self.mavlink.validate().map_err(|e| e.within("mavlink"))?;
         self.payload.validate().map_err(|e| e.within("payload"))?;
         // The go-slow speeds must fit the cruise speed only for the methods that fly them: lowering
         // the cruise speed must not break a configuration that never goes slowly.

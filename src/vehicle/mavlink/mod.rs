@@ -26,6 +26,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
 
+use crate::check::{FieldError, Validate};
 use crate::flight::FlightModel;
 use crate::geo::LocalFrame;
 use crate::plan::{GeoPoint, Waypoint};
@@ -119,11 +120,12 @@ impl Default for MavlinkConfig {
     }
 }
 
-impl MavlinkConfig {
-    /// `Err` is `(key, problem)`.
-    pub fn validate(&self) -> Result<(), (&'static str, String)> {
-        use crate::check::{float, whole};
-        Endpoint::parse(&self.connect).map_err(|e| ("connect", e.to_string()))?;
+impl Validate for MavlinkConfig {
+    type Context = ();
+
+    fn validate_in(&self, (): ()) -> Result<(), FieldError> {
+        use crate::check::range::{float, whole};
+        Endpoint::parse(&self.connect).map_err(|e| FieldError::new("connect", e.to_string()))?;
         whole("gcs_system_id", u64::from(self.gcs_system_id), 1, 255, "")?;
         float("heartbeat_timeout_s", self.heartbeat_timeout_s, 0.5, 60.0, " s")?;
         float("link_wait_s", self.link_wait_s, 1.0, 3600.0, " s")?;
