@@ -5,11 +5,18 @@
 //! vehicle's system id. One reader task ([`link::Link`]) fans messages out; a telemetry task keeps the
 //! latest state in a `watch` channel; every wait checks the link and whether someone else took
 //! control, so the agent stops commanding at once when it should (SPEC §9).
+//!
+//! The files: `link` (the transports and framing), `telemetry` (what the autopilot says and
+//! whom to trust), `command` (the ACK/retry protocol), `start` (mission starts from the ground
+//! station), `flavour/` (what differs between PX4 and ArduPilot, one method per step), `signing`;
+//! this one has the configuration and the [`Vehicle`] impl.
 
+mod command;
 pub mod flavour;
 pub mod link;
 mod memory;
 pub mod signing;
+mod start;
 mod telemetry;
 
 use std::sync::Arc;
@@ -19,8 +26,8 @@ use std::time::Duration;
 use tokio::time::Instant;
 
 use mavlink::dialects::ardupilotmega::{
-    COMMAND_ACK_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavResult,
-    MavSeverity, MavState, MavType, SET_POSITION_TARGET_GLOBAL_INT_DATA, STATUSTEXT_DATA,
+    COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavSeverity, MavState, MavType,
+    STATUSTEXT_DATA,
 };
 use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
@@ -32,8 +39,9 @@ use crate::geo::LocalFrame;
 use crate::plan::{GeoPoint, Waypoint};
 use crate::vehicle::{AbortAction, Vehicle, VehicleError, check_speed};
 pub use flavour::Flavour;
-use flavour::{Goto, GotoTarget, Order};
+use flavour::{Goto, GotoTarget};
 use link::{Endpoint, Link};
+use start::{StartGate, StartGuard, answer_mission_starts};
 use telemetry::track_telemetry;
 pub use telemetry::{Autopilot, Fix, Telemetry};
 
@@ -146,71 +154,6 @@ const ECHO_GRACE: Duration = Duration::from_secs(1);
 const ELSEWHERE_M: f64 = 5.0;
 /// How far below the take-off altitude a PX4 switch to LOITER counts as a Hold, m.
 const TAKEOFF_HOLD_MARGIN_M: f64 = 3.0;
-
-/// Mission starts from the ground station, answered at any time so the ground station always
-/// hears back: accepted only while the agent waits for one.
-struct StartGate {
-    waiting: AtomicBool,
-    accepted_tx: tokio::sync::mpsc::Sender<()>,
-    accepted: tokio::sync::Mutex<tokio::sync::mpsc::Receiver<()>>,
-}
-
-/// Marks the agent as waiting for a start while it lives.
-struct StartGuard<'a>(&'a StartGate);
-
-impl<'a> StartGuard<'a> {
-    fn open(gate: &'a StartGate) -> Self {
-        gate.waiting.store(true, Ordering::SeqCst);
-        StartGuard(gate)
-    }
-}
-
-impl Drop for StartGuard<'_> {
-    fn drop(&mut self) {
-        self.0.waiting.store(false, Ordering::SeqCst);
-    }
-}
-
-/// Answers every `MAV_CMD_MISSION_START` addressed to the companion: DENIED from anyone but
-/// `gcs`, TEMPORARILY_REJECTED while the vehicle is armed (after a link loss or a takeover it is
-/// the pilot's) or while the agent is busy (connecting, flying), ACCEPTED while it waits.
-async fn answer_mission_starts(link: Arc<Link>, telemetry: watch::Receiver<Telemetry>, gate: Arc<StartGate>, gcs: u8) {
-    let mut messages = link.subscribe();
-    loop {
-        let (header, msg) = match messages.recv().await {
-            Ok(m) => m,
-            Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
-            Err(tokio::sync::broadcast::error::RecvError::Closed) => return,
-        };
-        let MavMessage::COMMAND_LONG(cmd) = msg else { continue };
-        let us = link.system_id();
-        let for_us = (cmd.target_system == us || cmd.target_system == 0)
-            && (cmd.target_component == COMPANION_COMPONENT || cmd.target_component == 0);
-        if cmd.command != MavCmd::MAV_CMD_MISSION_START || !for_us {
-            continue;
-        }
-        let from_gcs = header.system_id == u32::from(gcs);
-        let armed = telemetry.borrow().armed;
-        let result = if !from_gcs {
-            tracing::warn!(from = header.system_id, gcs, "mission start from an unknown system refused");
-            MavResult::MAV_RESULT_DENIED
-        } else if armed {
-            tracing::warn!("mission start refused: the vehicle is armed; land and disarm first");
-            MavResult::MAV_RESULT_TEMPORARILY_REJECTED
-        } else if gate.waiting.swap(false, Ordering::SeqCst) {
-            tracing::info!(gcs, "mission start received");
-            let _ = gate.accepted_tx.try_send(());
-            MavResult::MAV_RESULT_ACCEPTED
-        } else {
-            tracing::info!("mission start refused: not ready for one (connecting, or a mission is being flown)");
-            MavResult::MAV_RESULT_TEMPORARILY_REJECTED
-        };
-        let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: cmd.command, result });
-        if let Err(e) = link.send(&ack).await {
-            tracing::warn!(error = %e, "mission start not acknowledged");
-        }
-    }
-}
 
 /// Metres between a fix and a waypoint, horizontally and vertically.
 fn offset(fix: &Fix, wp: &Waypoint) -> (f64, f64) {
@@ -620,191 +563,6 @@ impl MavlinkVehicle {
             // Wake on news, or after a while anyway so that silence is noticed.
             let _ = tokio::time::timeout(Duration::from_millis(100), self.telemetry.changed()).await;
         }
-    }
-
-    /// The autopilot's explanation of a refusal: the last STATUSTEXT since `since` that is a
-    /// warning or worse. An INFO line ("Arming motors") announces what happens, it explains nothing.
-    fn refusal_reason(&self, since: Instant) -> Option<String> {
-        let t = self.telemetry.borrow();
-        t.status_texts
-            .iter()
-            .rev()
-            .take_while(|(at, _, _)| *at >= since)
-            .find(|(_, severity, _)| *severity as u8 <= MavSeverity::MAV_SEVERITY_WARNING as u8)
-            .map(|(_, _, text)| text.clone())
-    }
-
-    /// Sends a command and waits for its COMMAND_ACK (SPEC §8): resend with `confirmation`
-    /// incremented on silence, wait longer on IN_PROGRESS, back off and retry on
-    /// TEMPORARILY_REJECTED, give up on DENIED / UNSUPPORTED / FAILED.
-    async fn command(
-        &mut self,
-        step: &'static str,
-        command: MavCmd,
-        make: impl Fn(u8) -> MavMessage,
-    ) -> Result<(), VehicleError> {
-        self.command_unless(step, command, make, |_| false).await
-    }
-
-    /// [`MavlinkVehicle::command`], for a command whose effect `done` can see: a resend refused,
-    /// or unanswered, while `done` holds means the first send was obeyed and its ACK was lost
-    /// (ArduCopter answers a resent take-off FAILED once it is climbing; PX4 does not answer it).
-    async fn command_unless(
-        &mut self,
-        step: &'static str,
-        command: MavCmd,
-        make: impl Fn(u8) -> MavMessage,
-        done: impl Fn(&Telemetry) -> bool,
-    ) -> Result<(), VehicleError> {
-        let first_sent = Instant::now();
-        let obeyed = |v: &Self, sends: u32| {
-            let yes = sends > 1 && done(&v.telemetry.borrow());
-            if yes {
-                tracing::info!(step, ?command, "no ACK for the first send, but the vehicle is doing it: it was obeyed");
-            }
-            yes
-        };
-        let mut acks = self.link.subscribe();
-        let ack_wait = Duration::from_secs_f64(self.config.command_timeout_s);
-        let retries = self.config.command_retries;
-        let (mut sends, mut rejections) = (0u32, 0u32);
-        'send: loop {
-            self.check()?;
-            let confirmation = u8::try_from(sends.min(255)).unwrap_or(u8::MAX);
-            self.link.send(&make(confirmation)).await.map_err(|e| VehicleError::Link(format!("{step}: {e}")))?;
-            sends += 1;
-            let mut deadline = tokio::time::Instant::now() + ack_wait;
-            loop {
-                let next = tokio::time::timeout_at(deadline, acks.recv()).await;
-                let (header, msg) = match next {
-                    Ok(Ok(m)) => m,
-                    Ok(Err(tokio::sync::broadcast::error::RecvError::Lagged(_))) => continue,
-                    Ok(Err(tokio::sync::broadcast::error::RecvError::Closed)) => {
-                        return Err(VehicleError::Link("link closed".into()));
-                    }
-                    Err(_) if sends <= retries => {
-                        tracing::debug!(step, ?command, attempt = sends, "no COMMAND_ACK; resending");
-                        continue 'send;
-                    }
-                    Err(_) => {
-                        if obeyed(self, sends) {
-                            return Ok(());
-                        }
-                        let hint = self.signing_hint().map(|h| format!(" ({h})")).unwrap_or_default();
-                        return Err(VehicleError::Refused {
-                            step,
-                            why: format!("no COMMAND_ACK for {command:?} after {sends} tries{hint}"),
-                        });
-                    }
-                };
-                let MavMessage::COMMAND_ACK(ack) = msg else { continue };
-                if ack.command != command || header.system_id != u32::from(self.autopilot.0) {
-                    continue;
-                }
-                match ack.result {
-                    MavResult::MAV_RESULT_ACCEPTED => return Ok(()),
-                    MavResult::MAV_RESULT_IN_PROGRESS => deadline = tokio::time::Instant::now() + 10 * ack_wait,
-                    MavResult::MAV_RESULT_TEMPORARILY_REJECTED if rejections < retries => {
-                        rejections += 1;
-                        let backoff = ack_wait.mul_f64(f64::from(1u32 << rejections.min(5)) / 2.0);
-                        tracing::info!(step, ?command, ?backoff, "temporarily rejected; retrying");
-                        tokio::time::sleep(backoff).await;
-                        sends = 0;
-                        continue 'send;
-                    }
-                    _ if obeyed(self, sends) => return Ok(()),
-                    result => {
-                        let reason = match self.refusal_reason(first_sent) {
-                            Some(text) => format!(" ({text})"),
-                            None => {
-                                self.flavour.steps().silent_refusal().map(|s| format!(" ({s})")).unwrap_or_default()
-                            }
-                        };
-                        return Err(VehicleError::Refused { step, why: format!("{command:?}: {result:?}{reason}") });
-                    }
-                }
-            }
-        }
-    }
-
-    /// `MAV_CMD_DO_CHANGE_SPEED` to the cruise speed currently set: ground speed (param 1 = 1),
-    /// throttle unchanged (-1). Both autopilots apply it to the target being flown to at once.
-    async fn send_cruise_speed(&mut self, step: &'static str) -> Result<(), VehicleError> {
-        let u = self.flavour.unused();
-        let v = self.flight.with_cruise_speed(self.speed).cruise_speed as f32;
-        self.command_long(step, MavCmd::MAV_CMD_DO_CHANGE_SPEED, [1.0, v, -1.0, u, u, u, u]).await
-    }
-
-    async fn command_long(&mut self, step: &'static str, command: MavCmd, p: [f32; 7]) -> Result<(), VehicleError> {
-        let (target_system, target_component) = self.autopilot;
-        self.command(step, command, |confirmation| {
-            MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-                param1: p[0],
-                param2: p[1],
-                param3: p[2],
-                param4: p[3],
-                param5: p[4],
-                param6: p[5],
-                param7: p[6],
-                command,
-                target_system,
-                target_component,
-                confirmation,
-            })
-        })
-        .await
-    }
-
-    async fn set_mode(&mut self, step: &'static str, custom: u32) -> Result<(), VehicleError> {
-        self.expect_mode(custom);
-        let params = self.flavour.steps().set_mode_params(custom);
-        self.command_long(step, MavCmd::MAV_CMD_DO_SET_MODE, params).await
-    }
-
-    /// From now on `custom` is no takeover.
-    fn expect_mode(&mut self, custom: u32) {
-        if !self.expected_modes.contains(&custom) {
-            self.expected_modes.push(custom);
-        }
-    }
-
-    /// Carries out one of the flavour's orders.
-    async fn obey(&mut self, order: Order) -> Result<(), VehicleError> {
-        match order {
-            Order::SetMode { step, mode } => self.set_mode(step, mode).await,
-            Order::Command { step, command, params, enters } => {
-                if let Some(mode) = enters {
-                    self.expect_mode(mode);
-                }
-                self.command_long(step, command, params).await
-            }
-        }
-    }
-
-    /// Sends a position target, which has no ACK, until the autopilot echoes it back (resending
-    /// up to `command_retries` times if it is lost).
-    async fn send_until_echoed(
-        &mut self,
-        target: &Waypoint,
-        position_target: SET_POSITION_TARGET_GLOBAL_INT_DATA,
-    ) -> Result<(), VehicleError> {
-        let msg = MavMessage::SET_POSITION_TARGET_GLOBAL_INT(position_target);
-        for _ in 0..=self.config.command_retries {
-            let sent = Instant::now();
-            self.link.send(&msg).await.map_err(|e| VehicleError::Link(format!("goto: {e}")))?;
-            let wait = Duration::from_secs_f64(self.config.command_timeout_s);
-            let echoed = |t: &Telemetry| {
-                t.target_echo.is_some_and(|(at, la, lo)| {
-                    at > sent && (la - target.lat).abs() < 2e-7 && (lo - target.lon).abs() < 2e-7
-                })
-            };
-            match self.wait_until("goto", wait, echoed).await {
-                Ok(()) => return Ok(()),
-                Err(VehicleError::Timeout { .. }) => continue,
-                Err(e) => return Err(e),
-            }
-        }
-        Err(VehicleError::Refused { step: "goto", why: "position target not echoed: is the vehicle in GUIDED?".into() })
     }
 
     /// Home AMSL: PX4 takes AMSL altitudes.
