@@ -856,3 +856,47 @@ async fn arming_retries_are_not_a_flood_of_log_lines() {
     let said = flown.logs.lines().filter(|l| l.contains("arming refused")).count();
     assert!((1..=2).contains(&said), "{said} lines: {}", flown.logs);
 }
+
+fn key_file(dir: &Path, name: &str, secret: &str, mode: u32) -> PathBuf {
+    let path = dir.join(name);
+    std::fs::write(&path, secret.repeat(32)).unwrap();
+    std::fs::set_permissions(&path, std::os::unix::fs::PermissionsExt::from_mode(mode)).unwrap();
+    path
+}
+
+/// Signing that does not match is named, not a silent wait: an unsigned autopilot, an unkeyed
+/// agent, another key, a key file others can read. (Both sides keyed flies: tests/daemon_mock.rs.)
+#[tokio::test(start_paused = true)]
+async fn mavlink_signing_mismatches_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let key = key_file(dir.path(), "mavlink.key", "a1", 0o600);
+    let other = key_file(dir.path(), "other.key", "b2", 0o600);
+    let keyed = |key: &Path| format!("signing_key = \"{}\"\nconnect_timeout_s = 2", key.display());
+    let signing = |key: PathBuf| move |m: &mut MockConfig| m.signing_key = Some(key);
+
+    // The agent signs, the autopilot not: its unsigned heartbeats are dropped.
+    let (flown, _d) = Flight::new(Flavour::Px4, &keyed(&key)).fly().await;
+    let err = flown.err();
+    assert!(err.contains("no multicopter autopilot heartbeat"), "{err}");
+    assert!(err.contains("unsigned frames arrived and were dropped: the autopilot does not sign"), "{err}");
+    assert!(!flown.track.iter().any(|e| e["event"] == "command"), "the autopilot obeyed an unsigned peer");
+
+    // The autopilot signs and the agent does not: said at once.
+    let (flown, _d) = Flight::new(Flavour::Px4, "connect_timeout_s = 5").mock(signing(key.clone())).fly().await;
+    let err = flown.err();
+    let unkeyed = "the autopilot signs its messages (MAVLink 2 signing) and mavlink.signing_key is not set";
+    assert!(err.contains(unkeyed), "{err}");
+    assert!(!flown.track.iter().any(|e| e["event"] == "arm"));
+
+    // Both sign, with different keys: frames it cannot trust, and why.
+    let (flown, _d) = Flight::new(Flavour::Px4, &keyed(&other)).mock(signing(key.clone())).fly().await;
+    let err = flown.err();
+    assert!(err.contains("frames arrived signed with another key: check that mavlink.signing_key"), "{err}");
+
+    // A key others can read is refused before anything is sent.
+    let open = key_file(dir.path(), "open.key", "a1", 0o644);
+    let (flown, _d) = Flight::new(Flavour::Px4, &keyed(&open)).fly().await;
+    let err = flown.err();
+    assert!(err.contains("mavlink.signing_key:") && err.contains("(mode 0644); run chmod 600"), "{err}");
+    assert!(!flown.track.iter().any(|e| e["event"] == "command"));
+}

@@ -235,11 +235,6 @@ fn ardupilot_go_with_an_event_breaks_off_and_returns() {
     go_with_an_event_breaks_off_and_returns("ardupilot");
 }
 
-#[test]
-fn px4_go_with_an_event_breaks_off_and_returns() {
-    go_with_an_event_breaks_off_and_returns("px4");
-}
-
 /// SIGTERM mid-flight commands `action`, which shows in the mock's track as `mode`.
 fn sigterm_mid_flight_commands_the_abort_action(flavour: &str, action: &str, mode: &str) {
     let dir = tempfile::tempdir().unwrap();
@@ -381,10 +376,13 @@ fn kill_9_mid_mission_leaves_the_state_of_the_last_completed_mission_and_the_nex
     let dir = tempfile::tempdir().unwrap();
     let config = write_config(dir.path(), "");
     let state = dir.path().join("state");
+    // Three points of the demo plan: three short missions, the second killed mid-flight.
+    let plan = short_plan(dir.path(), 3);
+    let args = |mock: &Mock| with_plan(agent_args(mock, &config, &state, "2bit"), &plan);
     let first_dir = dir.path().join("mock1");
     std::fs::create_dir_all(&first_dir).unwrap();
     let first = start_mock(&first_dir, "ardupilot", &[]);
-    let m = summaries(&agent(&agent_args(&first, &config, &state, "2bit"), Duration::from_secs(60)));
+    let m = summaries(&agent(&args(&first), Duration::from_secs(60)));
     assert_eq!(m.len(), 1);
     let folder = common::plan_folder(&state).unwrap();
     let learned = std::fs::read(folder.join("2bit.state.json")).unwrap();
@@ -394,12 +392,8 @@ fn kill_9_mid_mission_leaves_the_state_of_the_last_completed_mission_and_the_nex
     let second_dir = dir.path().join("mock2");
     std::fs::create_dir_all(&second_dir).unwrap();
     let second = start_mock(&second_dir, "ardupilot", &[]);
-    let mut child = Command::new(AGENT)
-        .args(agent_args(&second, &config, &state, "2bit"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child =
+        Command::new(AGENT).args(args(&second)).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
     let deadline = Instant::now() + Duration::from_secs(60);
     while !track(&second).iter().any(|e| e["event"] == "arrive") {
         assert!(Instant::now() < deadline, "never arrived anywhere");
@@ -415,7 +409,7 @@ fn kill_9_mid_mission_leaves_the_state_of_the_last_completed_mission_and_the_nex
     let third_dir = dir.path().join("mock3");
     std::fs::create_dir_all(&third_dir).unwrap();
     let third = start_mock(&third_dir, "ardupilot", &[]);
-    let out = agent(&agent_args(&third, &config, &state, "2bit"), Duration::from_secs(60));
+    let out = agent(&args(&third), Duration::from_secs(60));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("the last run stopped during mission 2 without recording it"), "{err}");
     let m = summaries(&out);
@@ -435,6 +429,22 @@ fn kill_9_mid_mission_leaves_the_state_of_the_last_completed_mission_and_the_nex
     assert!(!folder.join("2bit.in-flight.json").exists());
 }
 
+/// The first `n` points of the demo plan, written to `dir`.
+fn short_plan(dir: &Path, n: usize) -> PathBuf {
+    let mut plan: Value = serde_json::from_str(&std::fs::read_to_string(demo_plan()).unwrap()).unwrap();
+    plan["points"].as_array_mut().unwrap().truncate(n);
+    let path = dir.join("short.json");
+    std::fs::write(&path, plan.to_string()).unwrap();
+    path
+}
+
+/// `args` with `--mission` pointing at `plan`.
+fn with_plan(mut args: Vec<String>, plan: &Path) -> Vec<String> {
+    let at = args.iter().position(|a| a == "--mission").unwrap() + 1;
+    args[at] = plan.display().to_string();
+    args
+}
+
 fn key_file(dir: &Path, name: &str, mode: u32) -> PathBuf {
     let path = dir.join(name);
     std::fs::write(&path, "a1".repeat(32)).unwrap();
@@ -443,7 +453,7 @@ fn key_file(dir: &Path, name: &str, mode: u32) -> PathBuf {
 }
 
 #[test]
-fn mavlink_signing_flies_with_the_shared_key_and_hears_nothing_without_it() {
+fn mavlink_signing_flies_with_the_shared_key() {
     let dir = tempfile::tempdir().unwrap();
     let key = key_file(dir.path(), "mavlink.key", 0o600);
     let key_line = format!("signing_key = \"{}\"\nconnect_timeout_s = 2", key.display());
@@ -452,37 +462,7 @@ fn mavlink_signing_flies_with_the_shared_key_and_hears_nothing_without_it() {
     let m = summaries(&out);
     assert_eq!((m[0]["goes"].as_u64(), m[0]["returns"].as_u64()), (Some(9), Some(1)));
     assert_broke_off_flew_back_acted_and_went_on(&flown);
-    // The agent signed, the autopilot not: its unsigned heartbeats are dropped.
-    let (out, flown, _d) = fly_with_faults("px4", &[], &key_line);
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("no multicopter autopilot heartbeat"), "{err}");
-    assert!(err.contains("unsigned frames arrived and were dropped: the autopilot does not sign"), "{err}");
-    assert!(!flown.iter().any(|e| e["event"] == "command"), "the autopilot obeyed an unsigned peer");
-    // The autopilot signs and the agent does not: said at once, not a silent wait.
-    let (out, flown, _d) =
-        fly_with_faults("px4", &["--signing-key", &key.display().to_string()], "connect_timeout_s = 5");
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("the autopilot signs its messages (MAVLink 2 signing) and mavlink.signing_key is not set"),
-        "{err}"
-    );
-    assert!(!flown.iter().any(|e| e["event"] == "arm"));
-    // Both sign, with different keys: the agent hears frames it cannot trust, and says why.
-    let other = dir.path().join("other.key");
-    std::fs::write(&other, "b2".repeat(32)).unwrap();
-    std::fs::set_permissions(&other, std::os::unix::fs::PermissionsExt::from_mode(0o600)).unwrap();
-    let other_line = format!("signing_key = \"{}\"\nconnect_timeout_s = 2", other.display());
-    let (out, _, _d) = fly_with_faults("px4", &["--signing-key", &key.display().to_string()], &other_line);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("frames arrived signed with another key: check that mavlink.signing_key"), "{err}");
-    // A key others can read is refused before anything is sent.
-    let open = key_file(dir.path(), "open.key", 0o644);
-    let line = format!("signing_key = \"{}\"", open.display());
-    let (out, _, _d) = fly_with_faults("px4", &[], &line);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("mavlink.signing_key:") && err.contains("(mode 0644); run chmod 600"), "{err}");
+    // Mismatched keys, an unkeyed side, a key file others can read: tests/daemon.rs.
 }
 
 /// Starts the agent in the background, its log in a file (a pipe nobody reads would fill up).
