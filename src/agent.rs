@@ -276,7 +276,7 @@ impl Agent {
     /// A mission that fails, or that `shutdown` interrupts, is logged with its reason and leaves the
     /// learned state as it was; the vehicle is then told `abort` (hold, RTL or land) — unless the
     /// failure was that somebody else took control or the link is gone, when the agent stops
-    /// commanding altogether (SPEC §9).
+    /// commanding altogether (docs/state.md#crash-safety-the-write-ahead-log).
     pub async fn fly<V: Vehicle, P: Payload>(
         &mut self,
         vehicle: &mut V,

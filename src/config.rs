@@ -31,7 +31,7 @@ pub struct Config {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AgentConfig {
-    /// Decision method (SPEC §5).
+    /// Decision method (docs/methods.md#the-methods).
     pub method: Method,
     /// Missions to fly in one run; 0 = until stopped.
     pub missions: u64,

@@ -1,4 +1,4 @@
-//! The daemon (SPEC §7, §9): missions flown through a real (or mock) autopilot, one after another,
+//! The daemon (docs/daemon.md#between-missions, docs/daemon.md#safety-and-failure-behaviour): missions flown through a real (or mock) autopilot, one after another,
 //! with the between-missions safety policy — a vehicle left in the air by a run that stopped
 //! mid-mission is brought down, a mission never starts from a vehicle that is armed or flying,
 //! a mission given up after a link loss is never resumed, and with `--start mission-start` every

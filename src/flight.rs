@@ -1,4 +1,4 @@
-//! The kinematic flight model of SPEC §3, shared by the simulated vehicle, the mock autopilot and the
+//! The kinematic flight model of docs/methods.md#the-flight-model, shared by the simulated vehicle, the mock autopilot and the
 //! decision methods' `retT`, so what the learners assume is what the simulated vehicle does.
 //!
 //! A multicopter flies straight legs with a trapezoidal speed profile: it accelerates at `a` up to the
@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::check::{FieldError, Validate};
 
-/// Flight constants (SPEC §3). Every field is configuration (`[flight]` in the TOML config).
+/// Flight constants (docs/methods.md#the-flight-model). Every field is configuration (`[flight]` in the TOML config).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FlightModel {
@@ -84,7 +84,7 @@ impl FlightModel {
         self.cruise_speed * self.cruise_speed / self.acceleration
     }
 
-    /// Rest-to-rest time over `x` metres (SPEC §3):
+    /// Rest-to-rest time over `x` metres (docs/methods.md#the-flight-model):
     /// `T(x) = 2·sqrt(x/a)` if `x < v²/a`, else `x/v + v/a`.
     pub fn rest_to_rest_t(&self, x: f64) -> f64 {
         let (v, a) = (self.cruise_speed, self.acceleration);
@@ -168,7 +168,7 @@ impl FlightModel {
         }
     }
 
-    /// A go at the slower cruise speed `speed` (SPEC §2's third decision, "go slowly") on a leg of
+    /// A go at the slower cruise speed `speed` (docs/methods.md#the-mission-and-its-time's third decision, "go slowly") on a leg of
     /// `leg` metres while processing takes `proc_t` seconds: what it costs if processing finds
     /// nothing (the vehicle speeds up to the cruise speed for the rest of the leg) and the time to be
     /// back if it finds an event (brake from the slower speed, fly back at the cruise speed).
@@ -193,7 +193,7 @@ impl FlightModel {
         (speed / a, speed * speed / (2.0 * a))
     }
 
-    /// `retT(i, procT)` of SPEC §3: the time, from the moment processing at `wp_i` reports an event,
+    /// `retT(i, procT)` of docs/methods.md#the-flight-model: the time, from the moment processing at `wp_i` reports an event,
     /// for a drone that left `wp_i` on a leg of `leg` metres `proc_t` seconds earlier to be back at
     /// `wp_i`: brake, then fly rest-to-rest back over `s + u²/2a`.
     pub fn ret_t(&self, leg: f64, proc_t: f64) -> f64 {
@@ -213,7 +213,7 @@ impl FlightModel {
     }
 }
 
-/// The event probability above which staying is cheaper (SPEC §2): `procT / (procT + retT)`.
+/// The event probability above which staying is cheaper (docs/methods.md#the-mission-and-its-time): `procT / (procT + retT)`.
 pub fn stay_threshold(proc_t: f64, ret_t: f64) -> f64 {
     proc_t / (proc_t + ret_t)
 }

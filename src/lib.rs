@@ -31,7 +31,7 @@ pub mod trace;
 pub mod vehicle;
 
 /// Makes a message one line: control characters (a newline inside a bad key of a file, say) are
-/// written as escapes, so every error stays the one line SPEC §9 asks for.
+/// written as escapes, so every error stays the one line docs/cli.md#errors asks for.
 pub fn one_line(s: &str) -> String {
     s.chars().map(|c| if c.is_control() { c.escape_default().to_string() } else { c.to_string() }).collect()
 }

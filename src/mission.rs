@@ -1,4 +1,4 @@
-//! The mission executor: SPEC §4's control logic (the paper's Algorithm 1), written once.
+//! The mission executor: docs/daemon.md#the-mission-loop's control logic (the paper's Algorithm 1), written once.
 //!
 //! It is generic over the three seams — [`Vehicle`], [`Payload`] and [`DecisionMethod`] — and knows
 //! nothing of MAVLink, files or learning. It reads like the pseudo-code it implements.
@@ -107,7 +107,7 @@ fn decision_word(d: Decision) -> &'static str {
     }
 }
 
-/// Flies mission number `mission` over `route` (SPEC §4).
+/// Flies mission number `mission` over `route` (docs/daemon.md#the-mission-loop).
 pub async fn fly_mission<V, P, M>(
     route: &Route,
     vehicle: &mut V,

@@ -1,4 +1,4 @@
-//! A multicopter's motion under the flight model (SPEC §3), in closed form: where it is and how fast
+//! A multicopter's motion under the flight model (docs/methods.md#the-flight-model), in closed form: where it is and how fast
 //! it moves at any time, without integrating. The simulated vehicle and the mock autopilot both fly
 //! with it, so what the learners assume is what both vehicles do.
 //!

@@ -1,4 +1,4 @@
-//! The mission plan: the JSON file an operator writes (SPEC §7), its validation, and the [`Route`]
+//! The mission plan: the JSON file an operator writes (docs/cli.md#the-plan-file), its validation, and the [`Route`]
 //! the rest of the agent flies, with every point placed in the local frame around home.
 //!
 //! Validation runs before anything flies, and each [`PlanError`] names the file, the field and the
@@ -55,7 +55,7 @@ pub struct PlanPoint {
     pub alt: Option<f64>,
 }
 
-/// Durations at each point of interest, seconds (SPEC §2: `senseT`, `procT`, `actT`).
+/// Durations at each point of interest, seconds (docs/methods.md#the-mission-and-its-time: `senseT`, `procT`, `actT`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Timing {
@@ -68,7 +68,7 @@ pub struct Timing {
 }
 
 impl Default for Timing {
-    /// The study's values (SPEC §6).
+    /// The study's values (docs/results.md#the-evaluations-setup).
     fn default() -> Self {
         Timing { sense_t: 1.0, proc_t: 10.0, act_t: 10.0 }
     }
@@ -100,7 +100,7 @@ pub struct Waypoint {
 }
 
 /// A validated plan placed in the local frame: what the mission executor, the vehicles and the
-/// decision methods work with. `wp_1` and `wp_N` of SPEC §2 are `home` (at mission altitude),
+/// decision methods work with. `wp_1` and `wp_N` of docs/methods.md#the-mission-and-its-time are `home` (at mission altitude),
 /// `wp_2 … wp_{N-1}` are `points`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Route {

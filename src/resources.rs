@@ -1,4 +1,4 @@
-//! What this process has used so far: peak resident memory and CPU time (SPEC §10 asks the daemon to
+//! What this process has used so far: peak resident memory and CPU time (docs/results.md#memory-and-cpu asks the daemon to
 //! stay under 20 MB resident while flying, and to measure it).
 
 /// Resource use of the whole process since it started.

@@ -1,5 +1,5 @@
 //! Graceful shutdown: a tiny handle, passed down explicitly, that resolves when SIGINT or SIGTERM
-//! arrives, so a mission in flight can be given up properly (SPEC §9) instead of the process dying.
+//! arrives, so a mission in flight can be given up properly (docs/daemon.md#safety-and-failure-behaviour) instead of the process dying.
 
 use std::sync::Arc;
 

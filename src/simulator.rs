@@ -1,4 +1,4 @@
-//! The simulator (SPEC §1): the agent's missions flown against the simulated vehicle and payload,
+//! The simulator (ARCHITECTURE.md): the agent's missions flown against the simulated vehicle and payload,
 //! in virtual time, learning and keeping state exactly as on a drone. `staygo-agent --autopilot
 //! sim` is this function with the configuration and a printer for the summaries.
 

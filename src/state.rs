@@ -1,4 +1,4 @@
-//! Persistent learned state and the mission log (SPEC §7), per (plan fingerprint, method), kept so
+//! Persistent learned state and the mission log (docs/state.md), per (plan fingerprint, method), kept so
 //! that the two can never disagree, whatever instant the process dies at.
 //!
 //! Layout under the state directory: `staygo.lock` (held by the agent for its whole life) and, per
@@ -359,7 +359,7 @@ impl StateStore {
     /// Replaces the state file atomically.
     pub fn save(&self, state: &StoredState) -> Result<(), StateError> {
         // Streamed to the file: a DQN state with a full replay buffer is megabytes, and the daemon
-        // should not hold a second copy of it as text (SPEC §10: 20 MB resident).
+        // should not hold a second copy of it as text (docs/results.md#memory-and-cpu: 20 MB resident).
         self.write_atomically_with("state", &self.state_file, |w| {
             serde_json::to_writer_pretty(&mut *w, state).map_err(std::io::Error::other)?;
             w.write_all(b"\n")

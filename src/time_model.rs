@@ -1,4 +1,4 @@
-//! SPEC §2's closed-form mission time, for given decisions and events.
+//! docs/methods.md#the-mission-and-its-time's closed-form mission time, for given decisions and events.
 //!
 //! `missionT = Σ flyT(i, i+1) + Σ visitT_i`, with
 //! `visitT_i = senseT + procT + e·actT` for a stay and `senseT + e·(procT + retT + actT)` for a go.

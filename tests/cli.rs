@@ -436,7 +436,7 @@ fn the_summary_reports_the_process_memory_and_cpu() {
         let (peak, now, cpu) = (s["peak_rss_mb"].as_f64(), s["rss_mb"].as_f64(), s["cpu_s"].as_f64());
         if cfg!(target_os = "linux") {
             let (peak, now, cpu) = (peak.unwrap(), now.unwrap(), cpu.unwrap());
-            // SPEC §10's budget for the daemon is 20 MB resident.
+            // docs/results.md#memory-and-cpu's budget for the daemon is 20 MB resident.
             assert!(peak > 1.0 && peak < 20.0 && now > 0.0 && now <= peak + 0.5 && cpu >= 0.0, "{s}");
         }
     }

@@ -1,4 +1,4 @@
-//! The mission executor's control flow (SPEC §4) against the simulated vehicle: break-off and
+//! The mission executor's control flow (docs/daemon.md#the-mission-loop) against the simulated vehicle: break-off and
 //! return after a go, payload failures that are recorded but never learned from.
 
 use std::pin::Pin;

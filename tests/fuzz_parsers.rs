@@ -1,4 +1,4 @@
-//! Every file parser against mutated inputs (SPEC §9: bad input never panics, the error is one
+//! Every file parser against mutated inputs (docs/cli.md#errors: bad input never panics, the error is one
 //! line, and what is accepted is sane). The seeds are the small valid files in `tests/corpus/` and
 //! the examples; proptest mutates them byte by byte (replace, insert, delete, truncate) with bytes
 //! that matter to the formats — invalid UTF-8 included — and shrinks any failure to a minimal

@@ -1,4 +1,4 @@
-//! The simulated mission, flown by the real mission executor, takes exactly SPEC §2's closed-form
+//! The simulated mission, flown by the real mission executor, takes exactly docs/methods.md#the-mission-and-its-time's closed-form
 //! mission time, for any geometry, timing, decisions and events.
 
 use proptest::prelude::*;

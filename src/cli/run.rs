@@ -180,7 +180,7 @@ fn summary_line(report: &MissionReport, summary: Summary) -> String {
             "events": report.events(),
             "returns": report.returns(),
             "decisions": decision_string(report),
-            // Of the whole process so far (SPEC §10: under 20 MB resident while flying).
+            // Of the whole process so far (docs/results.md#memory-and-cpu: under 20 MB resident while flying).
             "peak_rss_mb": usage.map(|u| u.0),
             "rss_mb": usage.and_then(|u| u.1),
             "cpu_s": usage.map(|u| u.2),

@@ -1,5 +1,5 @@
 //! `bayes`: a change-aware, spatially pooled Bayesian estimate of each point's event probability,
-//! decided with SPEC §2's inequality (see `docs/bayes.md` for the idea and the maths).
+//! decided with docs/methods.md#the-decision-rule's inequality (see `docs/bayes.md` for the idea and the maths).
 //!
 //! For point `i` the evidence is the outcomes `x_{j,a}` (1 event, 0 none) of its neighbours `j`
 //! (distance `d_ij < radius_m`) in the `a`-th most recent mission (`a = 0` the newest), weighted
@@ -315,7 +315,7 @@ impl DecisionMethod for Bayes {
         } else if self.run[point] > 0 && p * self.geometry.ret_t(point, proc_t) < (1.0 - p) * proc_t {
             Decision::Go
         } else {
-            // No evidence yet, or an event likely enough: stay (SPEC §4's first mission stays too).
+            // No evidence yet, or an event likely enough: stay (docs/daemon.md#the-mission-loop's first mission stays too).
             Decision::Stay
         }
     }

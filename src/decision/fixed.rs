@@ -1,4 +1,4 @@
-//! The static references `stay` and `go` (SPEC §5): the same decision everywhere, always.
+//! The static references `stay` and `go` (docs/methods.md#stay-go-and-go-slow): the same decision everywhere, always.
 
 use serde::{Deserialize, Serialize};
 

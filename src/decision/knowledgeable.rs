@@ -1,5 +1,5 @@
-//! `knowledgeable` (SPEC §5): the idealised reference. It is told each point's true current event
-//! probability `p` (simulation only) and applies SPEC §2's inequality: stay iff
+//! `knowledgeable` (docs/methods.md#knowledgeable): the idealised reference. It is told each point's true current event
+//! probability `p` (simulation only) and applies docs/methods.md#the-decision-rule's inequality: stay iff
 //! `p · retT ≥ (1 − p) · procT` (ties stay). It is not an oracle: it still loses when the coin falls
 //! the other way.
 
@@ -30,7 +30,7 @@ struct State {
     p: Vec<f64>,
 }
 
-/// SPEC §2: stay iff `p · retT ≥ (1 − p) · procT`.
+/// docs/methods.md#the-decision-rule: stay iff `p · retT ≥ (1 − p) · procT`.
 pub fn decide_with(p: f64, proc_t: f64, ret_t: f64) -> Decision {
     if p * ret_t >= (1.0 - p) * proc_t { Decision::Stay } else { Decision::Go }
 }

@@ -1,4 +1,4 @@
-//! The decision-method seam (SPEC §5): at each point of interest, stay or go.
+//! The decision-method seam (docs/methods.md#the-method-interface): at each point of interest, stay or go.
 //!
 //! Every method sees the mission through the same five calls — `mission_begin`, `decide`,
 //! `feedback`, `mission_end` and save/load of its whole state — so the mission executor never knows
@@ -77,7 +77,7 @@ impl Geometry {
         self.positions.is_empty()
     }
 
-    /// `retT(i, procT)` of SPEC §3 for point of interest `i`.
+    /// `retT(i, procT)` of docs/methods.md#the-flight-model for point of interest `i`.
     pub fn ret_t(&self, i: usize, proc_t: f64) -> f64 {
         self.flight.ret_t(self.next_leg[i], proc_t)
     }
@@ -110,7 +110,7 @@ pub enum DecisionError {
     Unwritable(String),
 }
 
-/// A way of choosing stay or go (SPEC §5).
+/// A way of choosing stay or go (docs/methods.md#the-method-interface).
 pub trait DecisionMethod: Send {
     /// The method's name, as on the command line.
     fn name(&self) -> &'static str;

@@ -1,4 +1,4 @@
-//! `perceptron` (SPEC §5): a spatial perceptron per point of interest.
+//! `perceptron` (docs/methods.md#perceptron): a spatial perceptron per point of interest.
 //!
 //! Point `i` looks at its neighbours `N_i = {j : dist(wp_i, wp_j) < D}` (itself included), each
 //! with its `H` most recent outcomes `x_{j,h}` (+1 event, −1 none, newest first):
@@ -27,7 +27,7 @@ const VERSION: u32 = 1;
 /// may come out a hair shorter; distances within this many metres of `D` count as not less than `D`.
 const RADIUS_TOLERANCE_M: f64 = 0.01;
 
-/// The perceptron's parameters (config `[methods.perceptron]`); defaults are SPEC §5's.
+/// The perceptron's parameters (config `[methods.perceptron]`); defaults are docs/methods.md#perceptron's.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PerceptronParams {

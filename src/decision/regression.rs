@@ -1,9 +1,9 @@
-//! `regression` (SPEC §5): the baseline of Polychronis, Koutsoubelias & Lalis ("Should I Stay or
+//! `regression` (docs/methods.md#regression): the baseline of Polychronis, Koutsoubelias & Lalis ("Should I Stay or
 //! Should I Go", arXiv 2409.04764), as reconstructed here.
 //!
 //! Per point, a CART decision-tree regressor (squared error, one feature: the mission index) is fitted
 //! to the outcomes in a sliding memory of the last `window` missions and predicts the event
-//! probability of the next mission; SPEC §2's inequality decides. With one feature and a query
+//! probability of the next mission; docs/methods.md#the-decision-rule's inequality decides. With one feature and a query
 //! beyond every training index, the prediction is the mean of the right-most leaf: the tree finds
 //! the most recent regime. An anomaly detector clears every point's memory (keeping the newest
 //! mission) when the mean absolute difference between a mission's outcomes and the probabilities

@@ -1,4 +1,4 @@
-//! `2bit` (SPEC §5): per point a 2-bit saturating counter, as in a branch predictor.
+//! `2bit` (docs/methods.md#2bit): per point a 2-bit saturating counter, as in a branch predictor.
 //!
 //! States 0b00..=0b11; the high bit is the prediction (1 = go). No event moves the counter up
 //! (towards go), an event moves it down. It starts at 0b01: stay, one quiet mission from going.

@@ -1,4 +1,4 @@
-//! The study's metrics (SPEC §6): per mission, the decisions opposite to `knowledgeable`'s and the
+//! The study's metrics (docs/results.md#the-evaluations-setup): per mission, the decisions opposite to `knowledgeable`'s and the
 //! relative mission-time increase `(T_method − T_knowledgeable) / T_knowledgeable`, both averaged
 //! over the runs; per method and scenario, the maximum and the median of the per-mission increase,
 //! ignoring the first mission (when no method knows anything yet).

@@ -1,4 +1,4 @@
-//! The evaluation (SPEC §6): reproduces the study. Every (scenario, run, method) flies the mission
+//! The evaluation (docs/results.md#reproducing-the-study): reproduces the study. Every (scenario, run, method) flies the mission
 //! loop against the simulated vehicle and payload with events drawn once per run and replayed to
 //! every method; the metrics compare each method with the knowledgeable reference.
 //!

@@ -1,4 +1,4 @@
-//! Per-scenario plots (SPEC §6): opposite decisions (top) and mission-time increase (bottom) per
+//! Per-scenario plots (docs/results.md#reading-the-plots): opposite decisions (top) and mission-time increase (bottom) per
 //! mission, one line per method, each with a box plot of its per-mission values (missions 2..N)
 //! beside it. PNG, drawn with `plotters`.
 //!

@@ -1,4 +1,4 @@
-//! Event-probability scenarios (SPEC §6): one probability map per mission.
+//! Event-probability scenarios (docs/results.md#scenarios): one probability map per mission.
 //!
 //! The study's patterns are a documented reconstruction (the published figures' exact states are
 //! not available). Probabilities are computed in whole steps of 0.05 (integers of 1/20) so that no

@@ -1,4 +1,4 @@
-//! Event traces of the evaluation (SPEC §6): for each scenario and run, the events are drawn once,
+//! Event traces of the evaluation (docs/results.md#the-evaluations-setup): for each scenario and run, the events are drawn once,
 //! offline, from the scenario's probabilities, stored, and replayed to every method, so every method
 //! meets exactly the same events.
 //!

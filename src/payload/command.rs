@@ -1,4 +1,4 @@
-//! The command payload (SPEC §7): sensing, processing and action are the operator's own programs.
+//! The command payload (docs/daemon.md#the-payload-commands): sensing, processing and action are the operator's own programs.
 //!
 //! Each is a command line from the config, as a string (run by `sh -c`, placeholders shell-quoted)
 //! or an argument list (run directly). Placeholders: `{point}` (id), `{index}` (1-based), `{lat}`,

@@ -1,4 +1,4 @@
-//! The payload seam of the mission executor (SPEC §4, §7): sense at a point, process the data
+//! The payload seam of the mission executor (docs/daemon.md#the-mission-loop, docs/daemon.md#the-payload-commands): sense at a point, process the data
 //! concurrently with the flight, act on an event.
 //!
 //! Implementations: [`sim::SimPayload`] draws events from a probability map or replays an event

@@ -1,4 +1,4 @@
-//! The vehicle seam of the mission executor (SPEC §4): what the mission loop asks of a drone.
+//! The vehicle seam of the mission executor (docs/daemon.md#the-mission-loop): what the mission loop asks of a drone.
 //!
 //! Its methods read like the paper's pseudo-code. Implementations: [`sim::SimVehicle`] flies the
 //! flight model in virtual time; [`mavlink::MavlinkVehicle`] drives a PX4 or ArduPilot autopilot.
@@ -35,7 +35,7 @@ pub enum VehicleError {
     Link(String),
 }
 
-/// What to make the vehicle do when the agent gives up a mission (SPEC §9).
+/// What to make the vehicle do when the agent gives up a mission (docs/daemon.md#safety-and-failure-behaviour).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum AbortAction {

@@ -1,7 +1,7 @@
-//! The simulated vehicle: flies SPEC §3's flight model ([`Motion`]) in virtual time.
+//! The simulated vehicle: flies docs/methods.md#the-flight-model's flight model ([`Motion`]) in virtual time.
 //!
 //! Arrival moves the shared [`VirtualClock`] to the arrival time, so no real time passes and the
-//! simulated mission time equals SPEC §2's closed form.
+//! simulated mission time equals docs/methods.md#the-mission-and-its-time's closed form.
 
 use crate::clock::VirtualClock;
 use crate::flight::FlightModel;

@@ -1,4 +1,4 @@
-//! A2C as Stable-Baselines3 2.x implements it (SPEC §5.1): rollouts of `n_steps` with actions
+//! A2C as Stable-Baselines3 2.x implements it (docs/methods.md#a2c): rollouts of `n_steps` with actions
 //! sampled from the policy, GAE(λ = 1) returns, one gradient step per rollout on
 //! `−mean(A·log π(a)) + vf_coef·MSE(R, V)` (entropy coefficient 0, no advantage normalisation),
 //! global gradient clipping, PyTorch RMSprop (α = 0.99, ε = 1e-5 outside the square root).

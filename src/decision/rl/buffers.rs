@@ -61,7 +61,7 @@ impl Distinct {
 /// episode) and the reward is a function of the mission's outcomes, the point and the action. So a
 /// transition is its observation and action in two bytes, and the buffer keeps the reward table of
 /// every mission whose transitions it still holds. A full buffer of a million transitions is 2 MB,
-/// not 10: the daemon stays well inside SPEC §10's 20 MB, and its state file is small enough to
+/// not 10: the daemon stays well inside docs/results.md#memory-and-cpu's 20 MB, and its state file is small enough to
 /// rewrite after every mission.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct ReplayBuffer {

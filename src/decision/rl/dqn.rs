@@ -1,4 +1,4 @@
-//! DQN as Stable-Baselines3 2.x implements it (SPEC §5.1): `learning_starts` random steps, then
+//! DQN as Stable-Baselines3 2.x implements it (docs/methods.md#dqn): `learning_starts` random steps, then
 //! ε-greedy collection with one gradient step every `train_freq` steps on a minibatch sampled
 //! uniformly from the replay buffer, Huber loss against `r + γ·(1 − done)·max Q_target(s')`, global
 //! gradient clipping, Adam, and a hard target copy every `target_update_interval` steps (a counter

@@ -1,4 +1,4 @@
-//! Reinforcement-learning agents (SPEC §5.1): DQN, A2C and PPO, faithful to Stable-Baselines3 2.x,
+//! Reinforcement-learning agents (docs/methods.md#reinforcement-learning-agents): DQN, A2C and PPO, faithful to Stable-Baselines3 2.x,
 //! in the library's own shape — one module per algorithm, the shared parts (networks, optimisers,
 //! buffers, policies, the environment) beside them, hyper-parameters as one plain struct each with
 //! the published defaults.

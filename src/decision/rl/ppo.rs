@@ -1,4 +1,4 @@
-//! PPO as Stable-Baselines3 2.x implements it (SPEC §5.1): rollouts of `n_steps` (2048), GAE(0.95),
+//! PPO as Stable-Baselines3 2.x implements it (docs/methods.md#ppo): rollouts of `n_steps` (2048), GAE(0.95),
 //! then `n_epochs` passes over shuffled minibatches of `batch_size` with per-minibatch advantage
 //! normalisation, the clipped surrogate `−min(A·r, A·clip(r, 1 ± ε))`, an unclipped value loss,
 //! global gradient clipping and Adam (ε = 1e-5).

@@ -28,7 +28,7 @@ impl MavlinkVehicle {
             .map(|(_, _, text)| text.clone())
     }
 
-    /// Sends a command and waits for its COMMAND_ACK (SPEC §8): resend with `confirmation`
+    /// Sends a command and waits for its COMMAND_ACK (docs/daemon.md#commands-and-acknowledgements): resend with `confirmation`
     /// incremented on silence, wait longer on IN_PROGRESS, back off and retry on
     /// TEMPORARILY_REJECTED, give up on DENIED / UNSUPPORTED / FAILED.
     pub(super) async fn command(

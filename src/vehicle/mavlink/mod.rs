@@ -1,10 +1,10 @@
 //! The MAVLink vehicle: drives a PX4 or ArduPilot multicopter through the same seam as the
-//! simulator (SPEC §8).
+//! simulator (docs/daemon.md#mavlink-behaviour).
 //!
 //! A companion heartbeat goes out at 1 Hz as `MAV_TYPE_ONBOARD_CONTROLLER`, component 191, with the
 //! vehicle's system id. One reader task ([`link::Link`]) fans messages out; a telemetry task keeps the
 //! latest state in a `watch` channel; every wait checks the link and whether someone else took
-//! control, so the agent stops commanding at once when it should (SPEC §9).
+//! control, so the agent stops commanding at once when it should (docs/daemon.md#safety-and-failure-behaviour).
 //!
 //! The files: `link` (the transports and framing), `telemetry` (what the autopilot says and
 //! whom to trust), `command` (the ACK/retry protocol), `start` (mission starts from the ground
@@ -80,7 +80,7 @@ pub struct MavlinkConfig {
     pub signing_key: Option<std::path::PathBuf>,
     /// What starts each mission (`--start`).
     pub start: StartTrigger,
-    /// What the vehicle does when the agent gives a mission up (SPEC §9).
+    /// What the vehicle does when the agent gives a mission up (docs/daemon.md#safety-and-failure-behaviour).
     pub abort_action: AbortAction,
     /// No autopilot heartbeat for this long means the link is lost, s.
     pub heartbeat_timeout_s: f64,
@@ -448,7 +448,7 @@ impl MavlinkVehicle {
         }
     }
 
-    /// After a link loss (SPEC §9): waits up to `mavlink.link_wait_s` for the autopilot's heartbeat
+    /// After a link loss (docs/daemon.md#safety-and-failure-behaviour): waits up to `mavlink.link_wait_s` for the autopilot's heartbeat
     /// to come back, sending nothing but the companion's heartbeat, and says what the vehicle is
     /// doing then — it may have failsafed, so the mission is not resumed. `None` if the link stays
     /// down.
@@ -474,7 +474,7 @@ impl MavlinkVehicle {
         ))
     }
 
-    /// Fails if the link is lost or someone else took control (SPEC §9).
+    /// Fails if the link is lost or someone else took control (docs/daemon.md#safety-and-failure-behaviour).
     fn check(&self) -> Result<(), VehicleError> {
         let t = self.telemetry.borrow();
         let silent = t.last_heartbeat.map_or(f64::INFINITY, |h| h.elapsed().as_secs_f64());

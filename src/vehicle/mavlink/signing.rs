@@ -1,4 +1,4 @@
-//! MAVLink 2 message signing (SPEC §9): the shared secret comes from a key file that only its owner
+//! MAVLink 2 message signing (docs/daemon.md#mavlink-2-signing): the shared secret comes from a key file that only its owner
 //! may read. With a key, every message sent is signed and unsigned or wrongly signed messages are
 //! dropped on receipt.
 //!

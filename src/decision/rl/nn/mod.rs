@@ -1,4 +1,4 @@
-//! A small dense network of our own (SPEC §5.1): the agents' networks have ≈ 10–20 k parameters
+//! A small dense network of our own (docs/methods.md#reinforcement-learning-agents): the agents' networks have ≈ 10–20 k parameters
 //! and one-hot inputs, where a general tensor library would spend its time on overhead.
 //!
 //! An [`Mlp`] is a layout, not the numbers: parameters and gradients live in flat `f32` slices

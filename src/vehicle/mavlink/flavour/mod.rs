@@ -1,4 +1,4 @@
-//! What differs between PX4 and ArduPilot Copter, kept in one place (SPEC §8).
+//! What differs between PX4 and ArduPilot Copter, kept in one place (docs/daemon.md#per-autopilot).
 //!
 //! [`Steps`] has one method per step of a mission where the two autopilots want different things:
 //! the flight-mode numbers and names, how unused command parameters are filled, what to do before
