@@ -15,22 +15,7 @@ fn example(name: &str) -> PathBuf {
 
 /// Runs the agent with `args`, killing it if it takes longer than a minute.
 fn agent(args: &[&str]) -> Output {
-    let mut child = Command::new(BIN)
-        .args(args)
-        .env("RUST_LOG", "info")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("agent starts");
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while child.try_wait().expect("wait").is_none() {
-        if Instant::now() > deadline {
-            child.kill().ok();
-            panic!("staygo-agent {args:?} did not finish within 60 s");
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let out = child.wait_with_output().expect("output");
+    let out = common::run_bounded(Command::new(BIN).args(args).env("RUST_LOG", "info"), Duration::from_secs(60));
     if args.windows(2).any(|w| w == ["--log-format", "json"]) {
         common::json_log_lines(&String::from_utf8_lossy(&out.stderr));
     }
@@ -549,4 +534,14 @@ fn no_log_event_has_a_field_named_message() {
         }
     }
     assert!(offenders.is_empty(), "{offenders:#?}");
+}
+
+/// The shared runner reads a child's output while it runs: more than a pipe holds cannot block it.
+#[test]
+fn the_bounded_runner_takes_more_output_than_a_pipe_holds() {
+    let out = common::run_bounded(
+        Command::new("sh").args(["-c", "head -c 300000 /dev/zero; head -c 300000 /dev/zero >&2"]),
+        Duration::from_secs(30),
+    );
+    assert_eq!((out.stdout.len(), out.stderr.len()), (300_000, 300_000));
 }

@@ -9,7 +9,7 @@
 use std::os::unix::process::ExitStatusExt as _;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use serde_json::Value;
 
@@ -28,20 +28,11 @@ fn repo(path: &str) -> PathBuf {
 /// Runs the agent, killing it after a minute (every wait here is bounded).
 fn run(args: &[&str], crash_at: Option<&str>) -> Output {
     let mut cmd = Command::new(BIN);
-    cmd.args(args).env("RUST_LOG", "info").stdout(Stdio::piped()).stderr(Stdio::piped());
+    cmd.args(args).env("RUST_LOG", "info");
     if let Some(step) = crash_at {
         cmd.env("STAYGO_CRASH_AT", step);
     }
-    let mut child = cmd.spawn().expect("agent starts");
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while child.try_wait().expect("wait").is_none() {
-        if Instant::now() > deadline {
-            child.kill().ok();
-            panic!("staygo-agent {args:?} did not finish within 60 s");
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    let out = child.wait_with_output().expect("output");
+    let out = common::run_bounded(&mut cmd, Duration::from_secs(60));
     if crash_at.is_none() {
         common::json_log_lines(&String::from_utf8_lossy(&out.stderr));
     }

@@ -116,17 +116,7 @@ output_dir = "{out}"
 
 /// Runs the agent to the end, killing it after `limit`.
 fn agent(args: &[String], limit: Duration) -> Output {
-    let mut child = Command::new(AGENT).args(args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
-    let deadline = Instant::now() + limit;
-    while child.try_wait().unwrap().is_none() {
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            let out = child.wait_with_output().unwrap();
-            panic!("agent did not finish within {limit:?}: {}", String::from_utf8_lossy(&out.stderr));
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let out = child.wait_with_output().unwrap();
+    let out = common::run_bounded(Command::new(AGENT).args(args), limit);
     common::json_log_lines(&String::from_utf8_lossy(&out.stderr));
     out
 }

@@ -1,9 +1,11 @@
 //! The evaluation end to end: the real mission loop for every (scenario, run, method), the metrics
 //! against knowledgeable, and the files it writes.
 
+mod common;
+
 use std::path::Path;
-use std::process::{Command, Output, Stdio};
-use std::time::{Duration, Instant};
+use std::process::{Command, Output};
+use std::time::Duration;
 
 use staygo_agent::decision::{Geometry, Method, MethodParams};
 use staygo_agent::eval::{Experiment, metrics, scenarios};
@@ -63,16 +65,7 @@ fn two_bit_and_perceptron_learn_to_go_when_events_are_rare() {
 }
 
 fn run(args: &[&str]) -> Output {
-    let mut child = Command::new(BIN).args(args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
-    let deadline = Instant::now() + Duration::from_secs(120);
-    while child.try_wait().unwrap().is_none() {
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            panic!("experiment did not finish in 120 s");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let out = child.wait_with_output().unwrap();
+    let out = common::run_bounded(Command::new(BIN).args(args), Duration::from_secs(120));
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     out
 }

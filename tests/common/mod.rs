@@ -116,3 +116,26 @@ pub fn json_log_lines(stderr: &str) -> Vec<serde_json::Value> {
     }
     lines
 }
+
+/// Runs `cmd` to its end with its output captured, killing it (and failing the test) after
+/// `limit`. Output is read while the child runs, so a child that writes more than a pipe holds
+/// (64 KiB) cannot block on it.
+#[allow(dead_code)]
+pub fn run_bounded(cmd: &mut std::process::Command, limit: std::time::Duration) -> std::process::Output {
+    use std::process::Stdio;
+    let child = cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("the program starts");
+    let pid = child.id();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(child.wait_with_output());
+    });
+    match rx.recv_timeout(limit) {
+        Ok(out) => out.expect("the program's output"),
+        Err(_) => {
+            let _ = std::process::Command::new("kill").args(["-KILL", &pid.to_string()]).status();
+            let out = rx.recv_timeout(std::time::Duration::from_secs(10)).ok().and_then(Result::ok);
+            let stderr = out.map(|o| String::from_utf8_lossy(&o.stderr).into_owned()).unwrap_or_default();
+            panic!("{cmd:?} did not finish within {limit:?}; killed. Its stderr:\n{stderr}");
+        }
+    }
+}
