@@ -52,8 +52,9 @@ fn kind(meta: &std::fs::Metadata) -> &'static str {
 
 /// Opens `path` for reading if it is a regular file, without blocking on a FIFO.
 fn open_regular(path: &Path) -> io::Result<(File, u64)> {
+    use nix::fcntl::OFlag;
     use std::os::unix::fs::OpenOptionsExt as _;
-    let file = OpenOptions::new().read(true).custom_flags(libc::O_NONBLOCK | libc::O_NOCTTY).open(path)?;
+    let file = OpenOptions::new().read(true).custom_flags((OFlag::O_NONBLOCK | OFlag::O_NOCTTY).bits()).open(path)?;
     let meta = file.metadata()?;
     if !meta.is_file() {
         return Err(io::Error::new(io::ErrorKind::InvalidInput, format!("{}, not a regular file", kind(&meta))));
@@ -109,9 +110,7 @@ mod tests {
     fn devices_fifos_and_directories_are_refused_without_blocking() {
         let dir = tempfile::tempdir().unwrap();
         let fifo = dir.path().join("fifo");
-        let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
-        // SAFETY: mkfifo only creates a file at a path we own.
-        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        nix::unistd::mkfifo(&fifo, nix::sys::stat::Mode::S_IRUSR | nix::sys::stat::Mode::S_IWUSR).unwrap();
         assert_eq!(read(&fifo, 10).unwrap_err().to_string(), "a named pipe (FIFO), not a regular file");
         assert_eq!(read(Path::new("/dev/zero"), 10).unwrap_err().to_string(), "a character device, not a regular file");
         assert_eq!(read(dir.path(), 10).unwrap_err().to_string(), "a directory, not a regular file");

@@ -30,24 +30,24 @@ impl Usage {
 /// The process's usage now, from `getrusage`; `None` where the platform does not say.
 #[cfg(unix)]
 pub fn usage() -> Option<Usage> {
-    // SAFETY: `getrusage` fills the zeroed struct we own; RUSAGE_SELF is always valid.
-    let ru = unsafe {
-        let mut ru: libc::rusage = std::mem::zeroed();
-        if libc::getrusage(libc::RUSAGE_SELF, &mut ru) != 0 {
-            return None;
-        }
-        ru
-    };
-    let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    use nix::sys::resource::{UsageWho, getrusage};
+    use nix::sys::time::TimeValLike as _;
+    let ru = getrusage(UsageWho::RUSAGE_SELF).ok()?;
+    let secs = |t: nix::sys::time::TimeVal| t.num_microseconds() as f64 * 1e-6;
     // Linux's ru_maxrss (KiB) also counts the pages a forking parent shared before the exec, so a
     // process started by a large one (a test harness) reports the parent's size: prefer this
     // program's own high-water mark. macOS reports ru_maxrss in bytes.
     let peak = match peak_of_this_image() {
         Some(mb) => mb,
-        None if cfg!(target_os = "macos") => ru.ru_maxrss as f64 / 1e6,
-        None => ru.ru_maxrss as f64 * 1024.0 / 1e6,
+        None if cfg!(target_os = "macos") => ru.max_rss() as f64 / 1e6,
+        None => ru.max_rss() as f64 * 1024.0 / 1e6,
     };
-    Some(Usage { peak_rss_mb: peak, rss_mb: resident_now(), user_s: secs(ru.ru_utime), system_s: secs(ru.ru_stime) })
+    Some(Usage {
+        peak_rss_mb: peak,
+        rss_mb: resident_now(),
+        user_s: secs(ru.user_time()),
+        system_s: secs(ru.system_time()),
+    })
 }
 
 /// `VmHWM` of `/proc/self/status`, MB: the peak resident size since this program was loaded.
@@ -63,8 +63,7 @@ fn peak_of_this_image() -> Option<f64> {
 fn resident_now() -> Option<f64> {
     let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
     let pages: f64 = statm.split_whitespace().nth(1)?.parse().ok()?;
-    // SAFETY: sysconf has no preconditions.
-    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
+    let page = nix::unistd::sysconf(nix::unistd::SysconfVar::PAGE_SIZE).ok()??;
     (page > 0).then(|| pages * page as f64 / 1e6)
 }
 

@@ -157,10 +157,7 @@ pub fn crash_point(step: &str) {
         && name == step
         && HITS.fetch_add(1, Ordering::SeqCst) + 1 == *n
     {
-        // SAFETY: kill only sends a signal, to this very process.
-        unsafe {
-            libc::kill(libc::getpid(), libc::SIGKILL);
-        }
+        let _ = nix::sys::signal::kill(nix::unistd::getpid(), nix::sys::signal::Signal::SIGKILL);
     }
 }
 

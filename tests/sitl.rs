@@ -14,6 +14,8 @@
 //! and the mission-start test uses a ground station written with pymavlink (`sitl/gcs.py`), in a
 //! venv the test makes under `target/`.
 
+use nix::sys::signal::{Signal, killpg};
+use nix::unistd::Pid;
 use std::io::{BufRead, BufReader};
 use std::net::UdpSocket;
 use std::os::unix::process::CommandExt as _;
@@ -99,18 +101,14 @@ impl Sitl {
 
 impl Drop for Sitl {
     fn drop(&mut self) {
-        let group = self.child.id() as i32;
-        // SAFETY: signals to the simulator's own process group, made at spawn.
-        unsafe {
-            libc::killpg(group, libc::SIGTERM);
-        }
+        let group = Pid::from_raw(self.child.id() as i32);
+        // The simulator's own process group, made at spawn.
+        let _ = killpg(group, Signal::SIGTERM);
         let deadline = Instant::now() + Duration::from_secs(5);
         while self.child.try_wait().ok().flatten().is_none() && Instant::now() < deadline {
             std::thread::sleep(Duration::from_millis(50));
         }
-        unsafe {
-            libc::killpg(group, libc::SIGKILL);
-        }
+        let _ = killpg(group, Signal::SIGKILL);
         let _ = self.child.wait();
     }
 }
@@ -593,10 +591,7 @@ fn sigterm_mid_leg_returns_to_launch(flavour: Flavour, test: &str) {
     let mut agent = spawn_agent(&setup.args("go", 1, &[]), &log);
     wait_mid_leg(&setup, &mut agent, &log);
     assert!(gcs.last().ground_speed > 1.0, "not mid-leg: {:?}", gcs.last());
-    // SAFETY: a signal to our own child.
-    unsafe {
-        libc::kill(agent.id() as i32, libc::SIGTERM);
-    }
+    nix::sys::signal::kill(Pid::from_raw(agent.id() as i32), Signal::SIGTERM).unwrap();
     let status = agent.wait().unwrap();
     let err = std::fs::read_to_string(&log).unwrap();
     assert!(status.success(), "{err}");

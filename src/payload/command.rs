@@ -17,6 +17,8 @@
 //! killed) or prints anything else is a [`PayloadError`]: the mission goes on as configured and
 //! nothing is learned from it.
 
+use nix::sys::signal::{Signal, killpg};
+use nix::unistd::Pid;
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::time::Duration;
@@ -234,10 +236,7 @@ struct GroupKiller(Option<i32>);
 impl Drop for GroupKiller {
     fn drop(&mut self) {
         if let Some(pgid) = self.0 {
-            // SAFETY: killpg only sends a signal; the group is the command's own.
-            unsafe {
-                libc::killpg(pgid, libc::SIGKILL);
-            }
+            let _ = killpg(Pid::from_raw(pgid), Signal::SIGKILL);
             tracing::info!(pgid, "payload command cancelled and killed");
         }
     }
@@ -255,10 +254,7 @@ impl<T> Drop for AbortOnDrop<T> {
 /// Kills a command and everything it started in its process group.
 fn kill_group(group: Option<i32>, child: &mut tokio::process::Child) {
     if let Some(pgid) = group {
-        // SAFETY: killpg only sends a signal; the group is the child's own, made at spawn.
-        unsafe {
-            libc::killpg(pgid, libc::SIGKILL);
-        }
+        let _ = killpg(Pid::from_raw(pgid), Signal::SIGKILL);
     }
     let _ = child.start_kill();
 }
@@ -527,8 +523,8 @@ mod tests {
             drop(processing);
             let group: i32 = std::fs::read_to_string(&pid_file).unwrap().trim().parse().unwrap();
             let deadline = std::time::Instant::now() + Duration::from_secs(10);
-            // SAFETY: signal 0 only asks whether the group still exists.
-            while unsafe { libc::killpg(group, 0) } == 0 {
+            // No signal: only whether the group still exists.
+            while nix::sys::signal::killpg(nix::unistd::Pid::from_raw(group), None).is_ok() {
                 assert!(std::time::Instant::now() < deadline, "the command's group outlived the mission");
                 tokio::time::sleep(Duration::from_millis(10)).await;
             }
