@@ -157,17 +157,14 @@ fn check_command(name: &str) -> Result<(), UnknownCommand> {
     Err(UnknownCommand { name: name.to_string(), known: names.join(", ") })
 }
 
-/// Parses a `MAV_RESULT_*` name, with or without its prefix.
+/// Parses a `MAV_RESULT_*` name, with or without its prefix: any answer the dialect defines but
+/// `ACCEPTED`, which is no fault.
 pub fn parse_result(name: &str) -> Option<MavResult> {
-    let bare = name.trim().trim_start_matches("MAV_RESULT_").to_ascii_uppercase();
-    Some(match bare.as_str() {
-        "DENIED" => MavResult::MAV_RESULT_DENIED,
-        "UNSUPPORTED" => MavResult::MAV_RESULT_UNSUPPORTED,
-        "FAILED" => MavResult::MAV_RESULT_FAILED,
-        "TEMPORARILY_REJECTED" => MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
-        "IN_PROGRESS" => MavResult::MAV_RESULT_IN_PROGRESS,
-        _ => return None,
-    })
+    use num_traits::FromPrimitive as _;
+    let upper = name.trim().to_ascii_uppercase();
+    let wanted = format!("MAV_RESULT_{}", upper.trim_start_matches("MAV_RESULT_"));
+    // The dialect's values are small and dense: 0 (ACCEPTED) to 9 today.
+    (1..=255u32).filter_map(MavResult::from_u32).find(|r| format!("{r:?}") == wanted)
 }
 
 impl Faults {
@@ -393,6 +390,16 @@ impl FaultPlayer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn results_are_the_dialects_names_but_accepted() {
+        assert_eq!(parse_result("DENIED"), Some(MavResult::MAV_RESULT_DENIED));
+        assert_eq!(parse_result(" mav_result_temporarily_rejected"), Some(MavResult::MAV_RESULT_TEMPORARILY_REJECTED));
+        assert_eq!(parse_result("IN_PROGRESS"), Some(MavResult::MAV_RESULT_IN_PROGRESS));
+        assert_eq!(parse_result("CANCELLED"), Some(MavResult::MAV_RESULT_CANCELLED), "every answer the dialect has");
+        assert_eq!(parse_result("ACCEPTED"), None, "no fault");
+        assert_eq!(parse_result("NOPE"), None);
+    }
 
     #[test]
     fn a_faults_file_parses() {
