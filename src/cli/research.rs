@@ -12,6 +12,8 @@ use super::{BenchCommand, ExperimentArgs, SweepCommand};
 fn threads(jobs: Option<usize>) -> anyhow::Result<usize> {
     match jobs {
         Some(0) => bail!("--jobs: must be at least 1"),
+        // A build without the `research` feature has no thread pool.
+        _ if !cfg!(feature = "research") => Ok(1),
         Some(n) => Ok(n),
         None => Ok(std::thread::available_parallelism().map_or(1, |n| n.get())),
     }

@@ -7,6 +7,8 @@
 //! `summary.json`.
 
 pub mod metrics;
+// Without the `research` feature (a companion-computer build), no plotting library: `draw` says so.
+#[cfg_attr(not(feature = "research"), path = "plots_off.rs")]
 pub mod plots;
 pub mod report;
 pub mod runner;

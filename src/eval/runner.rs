@@ -12,7 +12,9 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+#[cfg(feature = "research")]
 use indicatif::{ProgressBar, ProgressStyle};
+#[cfg(feature = "research")]
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -231,33 +233,44 @@ pub fn run_all(
         let line = format!("resuming: {count} of {} runs reused from {}, {to_fly} to fly", jobs.len(), dir.display());
         let _ = writeln!(std::io::stderr().lock(), "{line}");
     }
-    let bar = ProgressBar::new(to_fly as u64);
     let cost: f64 = jobs.iter().zip(&reused).filter(|(_, r)| r.is_none()).map(|(job, _)| job.expected_cost()).sum();
     let lines = Progress::new(to_fly, cost, !std::io::stderr().is_terminal());
-    bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} runs, {eta} left")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads.max(1)).build().map_err(|e| e.to_string())?;
-    let results: Vec<Result<Vec<MissionOutcome>, String>> = pool.install(|| {
-        jobs.par_iter()
-            .zip(reused)
-            .map(|(job, reused)| {
-                if let Some(missions) = reused {
-                    return Ok(missions);
-                }
-                let missions = fly(route, flight, job)?;
-                if let Some((path, key)) = &job.saved {
-                    save(path, key, &missions)?;
-                }
-                bar.inc(1);
-                lines.one_more(job.expected_cost());
-                Ok(missions)
-            })
-            .collect()
-    });
-    bar.finish_and_clear();
+    #[cfg(feature = "research")]
+    let bar = {
+        let bar = ProgressBar::new(to_fly as u64);
+        bar.set_style(
+            ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} runs, {eta} left")
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        bar
+    };
+    let each = |(job, reused): (&Job, Option<Vec<MissionOutcome>>)| {
+        if let Some(missions) = reused {
+            return Ok(missions);
+        }
+        let missions = fly(route, flight, job)?;
+        if let Some((path, key)) = &job.saved {
+            save(path, key, &missions)?;
+        }
+        #[cfg(feature = "research")]
+        bar.inc(1);
+        lines.one_more(job.expected_cost());
+        Ok(missions)
+    };
+    #[cfg(feature = "research")]
+    let results: Vec<Result<Vec<MissionOutcome>, String>> = {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads.max(1)).build().map_err(|e| e.to_string())?;
+        let results = pool.install(|| jobs.par_iter().zip(reused).map(each).collect());
+        bar.finish_and_clear();
+        results
+    };
+    // Without `research` (no rayon): one job after another, whatever `threads` says.
+    #[cfg(not(feature = "research"))]
+    let results: Vec<Result<Vec<MissionOutcome>, String>> = {
+        let _ = threads;
+        jobs.iter().zip(reused).map(each).collect()
+    };
     results.into_iter().collect()
 }
 
