@@ -191,7 +191,10 @@ impl MavlinkVehicle {
         for _ in 0..=self.config.command_retries {
             let sent = Instant::now();
             self.link.send(&msg).await.map_err(|e| VehicleError::Link(format!("goto: {e}")))?;
-            let wait = Duration::from_secs_f64(self.config.command_timeout_s);
+            // The echo comes with the next streamed POSITION_TARGET_GLOBAL_INT, requested at half the
+            // telemetry rate: wait for three of them at least, whatever the command time-out.
+            let stream_period = 2.0 / self.config.telemetry_hz;
+            let wait = Duration::from_secs_f64(self.config.command_timeout_s.max(3.0 * stream_period));
             let echoed = |t: &Telemetry| {
                 t.target_echo.is_some_and(|(at, la, lo)| {
                     at > sent && (la - target.lat).abs() < 2e-7 && (lo - target.lon).abs() < 2e-7

@@ -268,6 +268,8 @@ impl MavlinkVehicle {
                 }
             }
         }));
+        let heartbeat_timeout = Duration::from_secs_f64(config.heartbeat_timeout_s);
+        tasks.push(tokio::spawn(telemetry::watch_heartbeats(telemetry_tx.clone(), heartbeat_timeout)));
         let (accepted_tx, accepted) = tokio::sync::mpsc::channel(1);
         let starts = Arc::new(StartGate {
             waiting: AtomicBool::new(false),
@@ -476,7 +478,11 @@ impl MavlinkVehicle {
 
     /// Fails if the link is lost or someone else took control (docs/daemon.md#safety-and-failure-behaviour).
     fn check(&self) -> Result<(), VehicleError> {
-        let t = self.telemetry.borrow();
+        self.check_with(&self.telemetry.borrow())
+    }
+
+    /// [`MavlinkVehicle::check`] against the telemetry `t`.
+    fn check_with(&self, t: &Telemetry) -> Result<(), VehicleError> {
         let silent = t.last_heartbeat.map_or(f64::INFINITY, |h| h.elapsed().as_secs_f64());
         if silent > self.config.heartbeat_timeout_s {
             return Err(VehicleError::LinkLost { secs: silent });
@@ -494,7 +500,7 @@ impl MavlinkVehicle {
             if matches!(t.system_status, Some(MavState::MAV_STATE_CRITICAL | MavState::MAV_STATE_EMERGENCY)) {
                 return Err(VehicleError::Overridden(format!("system status {:?}", t.system_status)));
             }
-            if let Some(why) = self.hold_in_takeoff(&t).or_else(|| self.sent_elsewhere(&t)) {
+            if let Some(why) = self.hold_in_takeoff(t).or_else(|| self.sent_elsewhere(t)) {
                 return Err(VehicleError::Overridden(why));
             }
         }
@@ -544,24 +550,27 @@ impl MavlinkVehicle {
         })
     }
 
-    /// Waits until `done` holds, checking the link and control on the way.
+    /// Waits until `done` holds, checking the link and control with every news on the way (the
+    /// heartbeat watchdog makes silence news too).
     async fn wait_until(
         &mut self,
         step: &'static str,
         timeout: Duration,
         mut done: impl FnMut(&Telemetry) -> bool,
     ) -> Result<(), VehicleError> {
-        let deadline = Instant::now() + timeout;
-        loop {
-            self.check()?;
-            if done(&self.telemetry.borrow()) {
-                return Ok(());
+        let mut news = self.telemetry.clone();
+        let mut failed = None;
+        let settled = news.wait_for(|t| match self.check_with(t) {
+            Err(e) => {
+                failed = Some(e);
+                true
             }
-            if Instant::now() > deadline {
-                return Err(VehicleError::Timeout { step, secs: timeout.as_secs_f64() });
-            }
-            // Wake on news, or after a while anyway so that silence is noticed.
-            let _ = tokio::time::timeout(Duration::from_millis(100), self.telemetry.changed()).await;
+            Ok(()) => done(t),
+        });
+        match tokio::time::timeout(timeout, settled).await {
+            Err(_) => Err(VehicleError::Timeout { step, secs: timeout.as_secs_f64() }),
+            Ok(Err(_)) => Err(VehicleError::Link("the telemetry task stopped".into())),
+            Ok(Ok(_)) => failed.map_or(Ok(()), Err),
         }
     }
 
@@ -883,13 +892,14 @@ impl Vehicle for MavlinkVehicle {
 
     async fn control_lost(&self) -> VehicleError {
         let mut news = self.telemetry.clone();
-        loop {
-            if let Err(e) = self.check() {
-                return e;
-            }
-            // Wake on news, or after a while anyway so that silence is noticed.
-            let _ = tokio::time::timeout(Duration::from_millis(100), news.changed()).await;
-        }
+        let mut lost = None;
+        let _ = news
+            .wait_for(|t| {
+                lost = self.check_with(t).err();
+                lost.is_some()
+            })
+            .await;
+        lost.unwrap_or_else(|| VehicleError::Link("the telemetry task stopped".into()))
     }
 
     /// STATUSTEXT from the companion, severity INFO, for the ground station's message list:

@@ -4,6 +4,10 @@
 use mavlink::dialects::ardupilotmega::{
     HEARTBEAT_DATA, MavAutopilot, MavMessage, MavModeFlag, MavSeverity, MavState, MavType,
 };
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::sync::watch;
 use tokio::time::Instant;
 
 use super::Flavour;
@@ -209,6 +213,33 @@ pub(super) fn track_telemetry(tel: &mut Telemetry, header: &mavlink::MavHeader, 
     }
 }
 
+/// Makes a silent link news: once no heartbeat has come for `timeout`, wakes everyone waiting on
+/// the telemetry (they then see the silence in `last_heartbeat`), and again after each heartbeat
+/// that is followed by silence. Without it a wait would learn of a lost link only from the next
+/// message, which may never come.
+pub(super) async fn watch_heartbeats(tx: Arc<watch::Sender<Telemetry>>, timeout: Duration) {
+    let mut news = tx.subscribe();
+    loop {
+        let last = news.borrow_and_update().last_heartbeat;
+        // Just past the time-out, so that the silence counts as longer than it.
+        let due = last.unwrap_or_else(Instant::now) + timeout + Duration::from_millis(1);
+        let silent = tokio::select! {
+            _ = tokio::time::sleep_until(due) => true,
+            heard = news.wait_for(|t| t.last_heartbeat != last) => match heard {
+                Ok(_) => false,
+                Err(_) => return,
+            },
+        };
+        if silent {
+            tx.send_modify(|_| {});
+            // Nothing more to say until a heartbeat comes.
+            if news.wait_for(|t| t.last_heartbeat != last).await.is_err() {
+                return;
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use mavlink::MavHeader;
@@ -295,5 +326,26 @@ mod tests {
         assert_eq!(tel.fix_in_this_mode(), None, "a heartbeat in the same mode is no position");
         track_telemetry(&mut tel, &from(1, 1), &at_height(20.0), 0);
         assert_eq!(tel.fix_in_this_mode().map(|f| f.rel_alt), Some(20.0));
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn silence_is_news_once_the_time_out_has_passed() {
+        let timeout = Duration::from_secs(3);
+        let (tx, mut news) = watch::channel(Telemetry { last_heartbeat: Some(Instant::now()), ..Default::default() });
+        let tx = Arc::new(tx);
+        news.borrow_and_update();
+        tokio::spawn(watch_heartbeats(tx.clone(), timeout));
+        let start = Instant::now();
+        news.changed().await.unwrap();
+        let woke = start.elapsed();
+        assert!(woke > timeout && woke < timeout + Duration::from_millis(10), "{woke:?}");
+        let again = tokio::time::timeout(Duration::from_secs(60), news.changed()).await;
+        assert!(again.is_err(), "said once per silence, not over and over");
+        // A heartbeat, then silence again: news again a time-out after that heartbeat.
+        tx.send_modify(|t| t.last_heartbeat = Some(Instant::now()));
+        news.borrow_and_update();
+        let heard = Instant::now();
+        news.changed().await.unwrap();
+        assert!(heard.elapsed() > timeout && heard.elapsed() < timeout + Duration::from_millis(10));
     }
 }
