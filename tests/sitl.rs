@@ -838,9 +838,19 @@ impl LossyProxy {
     }
 
     /// Stops it; the datagrams passed and dropped, each way.
-    fn stop(self) -> Vec<(u64, u64)> {
+    fn stop(mut self) -> Vec<(u64, u64)> {
         self.stop.store(true, Ordering::Relaxed);
-        self.threads.into_iter().map(|t| t.join().unwrap()).collect()
+        self.threads.drain(..).map(|t| t.join().unwrap()).collect()
+    }
+}
+
+impl Drop for LossyProxy {
+    /// A test that failed with the proxy running must not leave its port bound for the next ones.
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
     }
 }
 

@@ -591,10 +591,25 @@ impl MavlinkVehicle {
         // Pre-arm checks take a while to settle (ArduCopter: until its EKF uses GPS, about 40 s of
         // its clock): say each new reason once, then again only every ARM_LOG_EVERY.
         let mut said: Option<(String, Instant)> = None;
+        // ArduCopter gives a pre-arm reason once, not with every refusal of a retry (seen on SITL:
+        // "Arm: Gyros inconsistent", then a bare FAILED): a bare refusal is the last one explained.
+        let mut explained: Option<String> = None;
         loop {
             match self.command_long("arm", MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [1.0, 0.0, u, u, u, u, u]).await {
                 Ok(()) => break,
-                Err(VehicleError::Refused { why, .. }) if Instant::now() < deadline => {
+                Err(VehicleError::Refused { why, .. }) => {
+                    let why = if why.contains(" (") {
+                        explained = Some(why.clone());
+                        why
+                    } else {
+                        explained.clone().unwrap_or(why)
+                    };
+                    if Instant::now() >= deadline {
+                        return Err(VehicleError::Refused {
+                            step: "arm",
+                            why: format!("still refused after {:.0} s: {why}", self.config.arm_timeout_s),
+                        });
+                    }
                     let repeat = said.as_ref().is_some_and(|(w, at)| *w == why && at.elapsed() < ARM_LOG_EVERY);
                     if !repeat {
                         tracing::info!(
@@ -604,12 +619,6 @@ impl MavlinkVehicle {
                         said = Some((why, Instant::now()));
                     }
                     tokio::time::sleep(Duration::from_secs(1)).await;
-                }
-                Err(VehicleError::Refused { why, .. }) => {
-                    return Err(VehicleError::Refused {
-                        step: "arm",
-                        why: format!("still refused after {:.0} s: {why}", self.config.arm_timeout_s),
-                    });
                 }
                 Err(e) => return Err(e),
             }
@@ -779,7 +788,6 @@ impl Vehicle for MavlinkVehicle {
 
     async fn goto(&mut self, target: &Waypoint) -> Result<(), VehicleError> {
         self.check()?;
-        let set_at = Instant::now();
         // Until the new target is taken, neither it nor the old one tells an override.
         self.target = None;
         let speed = self.flight.with_cruise_speed(self.speed).cruise_speed;
@@ -795,6 +803,10 @@ impl Vehicle for MavlinkVehicle {
                 self.command("goto", command.command, |_| MavMessage::COMMAND_INT(command.clone())).await?;
             }
         }
+        // Taken now: the grace for echoes of the old target starts here, not at the first send (on
+        // a lossy link the resends can take longer than the grace; seen on PX4 SITL, whose
+        // navigator takes up a reposition a moment after acknowledging it).
+        let set_at = Instant::now();
         let distance = self.telemetry.borrow().fix.map_or(0.0, |f| offset(&f, target).0);
         let deadline =
             Instant::now() + Self::allowance(self.flight.with_cruise_speed(self.speed).rest_to_rest_t(distance));
