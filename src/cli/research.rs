@@ -19,6 +19,11 @@ fn threads(jobs: Option<usize>) -> anyhow::Result<usize> {
     }
 }
 
+/// `n` and `what`, plural unless one: "1 scenario", "4 scenarios".
+fn count(n: usize, what: &str) -> String {
+    if n == 1 { format!("1 {what}") } else { format!("{n} {what}s") }
+}
+
 /// Warnings and errors only: the research commands print their results on stdout.
 fn init_plain_logs() {
     tracing_subscriber::fmt()
@@ -56,12 +61,12 @@ pub fn experiment(args: ExperimentArgs) -> anyhow::Result<()> {
     let summary = exp.run(&args.out)?;
     print!("{}", eval::report::table(&summary));
     eprintln!(
-        "{} scenarios × {} runs × {} methods in {:.1} s on {} threads; outputs in {}",
-        exp.scenarios.len(),
-        exp.runs,
-        exp.methods.len(),
+        "{} × {} × {} in {:.1} s on {}; outputs in {}",
+        count(exp.scenarios.len(), "scenario"),
+        count(exp.runs, "run"),
+        count(exp.methods.len(), "method"),
         started.elapsed().as_secs_f64(),
-        exp.threads,
+        count(exp.threads, "thread"),
         args.out.display()
     );
     Ok(())

@@ -52,6 +52,46 @@ pub fn median(xs: &[f64]) -> f64 {
     }
 }
 
+/// What a box plot of some values draws: the box from the first to the third quartile with the
+/// median in it, whiskers to the most extreme values within 1.5 × IQR of the box (never beyond
+/// the data, as a whisker at the fence itself would be), every value outside them, and the
+/// maximum (the table's headline figure) whether it is an outlier or not.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BoxStats {
+    pub q1: f64,
+    pub median: f64,
+    pub q3: f64,
+    pub low: f64,
+    pub high: f64,
+    pub outliers: Vec<f64>,
+    pub max: f64,
+}
+
+/// The `p`-quantile of sorted `v` by linear interpolation between order statistics (NumPy's and
+/// R's default, type 7).
+fn quantile(v: &[f64], p: f64) -> f64 {
+    let h = (v.len() - 1) as f64 * p;
+    let (lo, hi) = (h.floor() as usize, h.ceil() as usize);
+    v[lo] + (h - lo as f64) * (v[hi] - v[lo])
+}
+
+/// [`BoxStats`] of `xs`; `None` for no values.
+pub fn box_stats(xs: &[f64]) -> Option<BoxStats> {
+    let mut v: Vec<f64> = xs.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let (q1, median, q3) = (quantile(&v, 0.25), quantile(&v, 0.5), quantile(&v, 0.75));
+    let iqr = q3 - q1;
+    let (lower_fence, upper_fence) = (q1 - 1.5 * iqr, q3 + 1.5 * iqr);
+    let inside = || v.iter().copied().filter(|&x| x >= lower_fence && x <= upper_fence);
+    let low = inside().fold(f64::INFINITY, f64::min);
+    let high = inside().fold(f64::NEG_INFINITY, f64::max);
+    let outliers = v.iter().copied().filter(|&x| x < lower_fence || x > upper_fence).collect();
+    Some(BoxStats { q1, median, q3, low, high, outliers, max: v[v.len() - 1] })
+}
+
 /// The table's figures, ignoring the first mission.
 pub fn figures(s: &Series) -> Figures {
     let inc = s.increase.get(1..).unwrap_or(&[]);
@@ -68,6 +108,28 @@ pub fn figures(s: &Series) -> Figures {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn whiskers_stay_within_the_data_and_outliers_are_kept() {
+        // Mostly 0 with a few large values: the box is flat at 0, and the maximum is an outlier.
+        let mut xs = vec![0.0; 36];
+        xs.extend([0.5, 2.0, 24.0]);
+        let b = box_stats(&xs).unwrap();
+        assert_eq!((b.q1, b.median, b.q3), (0.0, 0.0, 0.0));
+        assert_eq!((b.low, b.high), (0.0, 0.0), "whiskers at the data, not at fences of ±0");
+        assert_eq!(b.outliers, [0.5, 2.0, 24.0]);
+        assert_eq!(b.max, 24.0, "the headline figure is drawn");
+        // Spread data: quartiles by interpolation, whiskers at the extreme values inside the fences.
+        let b = box_stats(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 100.0]).unwrap();
+        assert_eq!((b.q1, b.median, b.q3), (3.0, 5.0, 7.0));
+        assert_eq!((b.low, b.high), (1.0, 8.0), "fences at -3 and 13; no whisker below the smallest value");
+        assert_eq!((b.outliers.as_slice(), b.max), ([100.0].as_slice(), 100.0));
+        // Counts of opposite decisions never get whiskers below 0 or above the most seen.
+        let b = box_stats(&[0.0, 0.0, 1.0, 80.0, 81.0, 81.0]).unwrap();
+        assert!(b.low >= 0.0 && b.high <= 81.0, "{b:?}");
+        assert_eq!(box_stats(&[]), None);
+        assert_eq!(box_stats(&[3.0]).map(|b| (b.low, b.high, b.max)), Some((3.0, 3.0, 3.0)));
+    }
 
     use crate::decision::Decision;
 

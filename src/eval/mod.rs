@@ -78,15 +78,33 @@ pub fn select_scenarios(
         "none" => Vec::new(),
         list => list.split(',').map(str::trim).filter(|s| !s.is_empty()).collect(),
     };
-    let mut chosen = Vec::new();
+    // Every output (trace, CSV, plot, kept runs) is named after its scenario: two of one name would
+    // overwrite each other.
+    let mut chosen: Vec<Scenario> = Vec::new();
     for name in names {
+        if name.ends_with(".json") || Path::new(name).is_file() {
+            return Err(EvalError::Input(format!(
+                "--scenarios: {name:?} is a file; give a scenario file with --scenario-file {name}"
+            )));
+        }
         let s = scenarios::builtin(name, &rings, seed).ok_or_else(|| {
             EvalError::Input(format!("--scenarios: unknown scenario {name:?}; choose from {}", all.join(", ")))
         })?;
+        if chosen.iter().any(|c| c.name == s.name) {
+            return Err(EvalError::Input(format!("--scenarios: {name} is named twice")));
+        }
         chosen.push(s);
     }
     for file in files {
-        chosen.push(Scenario::load(file, route.points.len()).map_err(|e| EvalError::Input(e.to_string()))?);
+        let s = Scenario::load(file, route.points.len()).map_err(|e| EvalError::Input(e.to_string()))?;
+        if chosen.iter().any(|c| c.name == s.name) {
+            return Err(EvalError::Input(format!(
+                "--scenario-file {}: name: {:?} is already taken by another chosen scenario (its outputs would overwrite the other's); rename it",
+                file.display(),
+                s.name
+            )));
+        }
+        chosen.push(s);
     }
     if chosen.is_empty() {
         return Err(EvalError::Input("--scenarios: nothing to evaluate".into()));
@@ -99,15 +117,17 @@ pub fn select_methods(spec: &str) -> Result<Vec<Method>, EvalError> {
     if spec == "all" {
         return Ok(Method::ALL.to_vec());
     }
-    spec.split(',')
-        .map(str::trim)
-        .filter(|s| !s.is_empty())
-        .map(|name| {
-            name.parse::<Method>().map_err(|_| {
-                EvalError::Input(format!("--methods: unknown method {name:?}; choose from {}", Method::names()))
-            })
-        })
-        .collect()
+    let mut chosen: Vec<Method> = Vec::new();
+    for name in spec.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+        let method = name.parse::<Method>().map_err(|_| {
+            EvalError::Input(format!("--methods: unknown method {name:?}; choose from {}", Method::names()))
+        })?;
+        if chosen.contains(&method) {
+            return Err(EvalError::Input(format!("--methods: {name} is named twice")));
+        }
+        chosen.push(method);
+    }
+    Ok(chosen)
 }
 
 /// Why the evaluation could not finish.
@@ -258,5 +278,48 @@ impl Experiment {
         let json = serde_json::to_string_pretty(&summary).map_err(|e| EvalError::Run(e.to_string()))?;
         write(&out.join("summary.json"), &(json + "\n"))?;
         Ok(summary)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn err<T: std::fmt::Debug>(r: Result<T, EvalError>) -> String {
+        r.unwrap_err().to_string()
+    }
+
+    #[test]
+    fn a_method_named_twice_is_refused() {
+        assert_eq!(err(select_methods("2bit, go,2bit")), "--methods: 2bit is named twice");
+        assert_eq!(select_methods("2bit,go").unwrap(), [Method::TwoBit, Method::Go]);
+    }
+
+    #[test]
+    fn two_scenarios_of_one_name_are_refused() {
+        let (route, flight) = (study_route(), FlightModel::default());
+        assert_eq!(
+            err(select_scenarios("A-fast,A-fast", &[], &route, flight, 1)),
+            "--scenarios: A-fast is named twice"
+        );
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("mine.json");
+        let builtin = select_scenarios("A-fast", &[], &route, flight, 1).unwrap().remove(0);
+        std::fs::write(&file, builtin.to_json()).unwrap();
+        let e = err(select_scenarios("study", std::slice::from_ref(&file), &route, flight, 1));
+        assert!(
+            e.starts_with(&format!("--scenario-file {}: name: \"A-fast\" is already taken", file.display())),
+            "{e}"
+        );
+        let e = err(select_scenarios("none", &[file.clone(), file.clone()], &route, flight, 1));
+        assert!(e.contains("is already taken"), "the same file twice: {e}");
+        assert_eq!(select_scenarios("none", std::slice::from_ref(&file), &route, flight, 1).unwrap().len(), 1);
+    }
+
+    #[test]
+    fn a_file_given_as_a_scenario_name_points_to_the_flag_for_files() {
+        let (route, flight) = (study_route(), FlightModel::default());
+        let e = err(select_scenarios("A-fast,mine.json", &[], &route, flight, 1));
+        assert_eq!(e, "--scenarios: \"mine.json\" is a file; give a scenario file with --scenario-file mine.json");
     }
 }

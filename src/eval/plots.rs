@@ -10,6 +10,7 @@ use std::sync::OnceLock;
 
 use plotters::prelude::*;
 
+use crate::eval::metrics;
 use crate::eval::report::ScenarioResult;
 
 const FONT_PATHS: &[&str] = &[
@@ -98,53 +99,59 @@ fn panel(
         .label_style(("sans-serif", 13))
         .draw()
         .map_err(e)?;
-    for (i, (method, v)) in data.iter().enumerate() {
+    for (i, (_, v)) in data.iter().enumerate() {
         let c = colour(i);
         chart
             .draw_series(LineSeries::new(
                 v.iter().enumerate().map(|(k, x)| ((k + 1) as f64, x * scale)),
                 c.stroke_width(2),
             ))
-            .map_err(e)?
-            .label(method.as_str())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
+            .map_err(e)?;
     }
-    chart
-        .configure_series_labels()
-        .label_font(("sans-serif", 13))
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::UpperRight)
-        .draw()
-        .map_err(e)?;
     let names: Vec<String> = data.iter().map(|(m, _)| m.clone()).collect();
+    let n = names.len().max(1);
     let mut bx = ChartBuilder::on(boxes)
         .caption("missions 2..N", ("sans-serif", 15))
         .margin(10)
-        .x_label_area_size(35)
+        // Room for the names, written upright: side by side they overlap.
+        .x_label_area_size(95)
         .y_label_area_size(45)
-        .build_cartesian_2d((0..names.len() as i32 - 1).into_segmented(), lo as f32..hi as f32)
+        .build_cartesian_2d(-0.5f64..n as f64 - 0.5, lo..hi)
         .map_err(e)?;
     bx.configure_mesh()
         .disable_x_mesh()
+        .x_labels(n + 1)
         .label_style(("sans-serif", 10))
+        .x_label_style(("sans-serif", 11).into_font().transform(FontTransform::Rotate90))
         .y_label_formatter(&|y| format!("{y:.1}"))
-        .x_label_formatter(&|v| match v {
-            SegmentValue::CenterOf(i) => names.get(*i as usize).cloned().unwrap_or_default(),
-            _ => String::new(),
+        .x_label_formatter(&|x| {
+            let i = x.round();
+            if (x - i).abs() < 1e-6 && i >= 0.0 {
+                names.get(i as usize).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
         })
         .draw()
         .map_err(e)?;
     for (i, (_, v)) in data.iter().enumerate() {
         let tail: Vec<f64> = v.iter().skip(1).map(|x| x * scale).collect();
-        if tail.is_empty() {
-            continue;
-        }
-        let q = Quartiles::new(&tail);
-        bx.draw_series(std::iter::once(
-            Boxplot::new_vertical(SegmentValue::CenterOf(i as i32), &q).width(18).style(colour(i).stroke_width(2)),
-        ))
+        let Some(b) = metrics::box_stats(&tail) else { continue };
+        let (x, c) = (i as f64, colour(i));
+        let w = 0.3;
+        let line = |points: Vec<(f64, f64)>| PathElement::new(points, c.stroke_width(2));
+        bx.draw_series([
+            line(vec![(x - w, b.q1), (x + w, b.q1), (x + w, b.q3), (x - w, b.q3), (x - w, b.q1)]),
+            line(vec![(x - w, b.median), (x + w, b.median)]),
+            line(vec![(x, b.q3), (x, b.high)]),
+            line(vec![(x, b.q1), (x, b.low)]),
+            line(vec![(x - w / 2.0, b.high), (x + w / 2.0, b.high)]),
+            line(vec![(x - w / 2.0, b.low), (x + w / 2.0, b.low)]),
+        ])
         .map_err(e)?;
+        bx.draw_series(b.outliers.iter().map(|&y| Circle::new((x, y), 3, c.stroke_width(1)))).map_err(e)?;
+        // The maximum, the table's headline figure, marked whether it is an outlier or not.
+        bx.draw_series(std::iter::once(TriangleMarker::new((x, b.max), 6, c.filled()))).map_err(e)?;
     }
     Ok(())
 }
@@ -155,9 +162,17 @@ pub fn draw(path: &Path, result: &ScenarioResult) -> Result<(), PlotError> {
     let e = |e: DrawingAreaErrorKind<_>| PlotError::Drawing(e.to_string());
     let root = BitMapBackend::new(path, (1400, 900)).into_drawing_area();
     root.fill(&WHITE).map_err(e)?;
-    let (top, bottom) = root.split_vertically(450);
-    let (top_lines, top_boxes) = top.split_horizontally(1000);
-    let (bottom_lines, bottom_boxes) = bottom.split_horizontally(1000);
+    // The curves on the left, one legend for both panels in a strip of its own (over the curves it
+    // would hide some), the box plots on the right.
+    let (left, rest) = root.split_horizontally(900);
+    let (legend, right) = rest.split_horizontally(150);
+    let (top_lines, bottom_lines) = left.split_vertically(450);
+    let (top_boxes, bottom_boxes) = right.split_vertically(450);
+    for (i, s) in result.series.iter().enumerate() {
+        let y = 60 + 20 * i as i32;
+        legend.draw(&PathElement::new(vec![(5, y), (30, y)], colour(i).stroke_width(3))).map_err(e)?;
+        legend.draw(&Text::new(s.method.clone(), (36, y - 7), ("sans-serif", 13))).map_err(e)?;
+    }
     let opposite: Vec<(String, Vec<f64>)> =
         result.series.iter().map(|s| (s.method.clone(), s.opposite.clone())).collect();
     let increase: Vec<(String, Vec<f64>)> =

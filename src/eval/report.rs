@@ -78,6 +78,8 @@ fn method_table(summary: &Summary, cell: impl Fn(&Figures) -> String) -> String 
         let _ = write!(out, "| {method} |");
         for s in &summary.scenarios {
             match s.results.iter().find(|r| &r.method == method) {
+                // Missions 2..N of a one-mission scenario are none: no figure, not a 0.
+                Some(_) if s.missions < 2 => out.push_str(" n/a |"),
                 Some(r) => {
                     let _ = write!(out, " {} |", cell(&r.figures));
                 }
@@ -108,13 +110,14 @@ pub fn table(summary: &Summary) -> String {
 pub fn csv(result: &ScenarioResult) -> String {
     let mut out = String::from("mission");
     for s in &result.series {
-        let _ = write!(out, ",{m}_opposite,{m}_increase", m = s.method);
+        // The increase in percent, as in the table: a bare fraction beside a table in % misleads.
+        let _ = write!(out, ",{m}_opposite,{m}_increase_pct", m = s.method);
     }
     out.push('\n');
     for k in 0..result.missions {
         let _ = write!(out, "{}", k + 1);
         for s in &result.series {
-            let _ = write!(out, ",{:.4},{:.6}", s.opposite[k], s.increase[k]);
+            let _ = write!(out, ",{:.4},{:.4}", s.opposite[k], 100.0 * s.increase[k]);
         }
         out.push('\n');
     }
@@ -144,5 +147,36 @@ mod tests {
         assert!(t.contains("| 2bit | 12.3 % / 4.6 % |"), "{t}");
         assert!(t.contains("| go | – |"), "{t}");
         assert!(t.contains("| 2bit | 3.2 |") || t.contains("| 2bit | 3.3 |"), "{t}");
+    }
+
+    #[test]
+    fn a_one_mission_scenario_has_no_figures_to_show() {
+        let f = Figures { max_increase: 0.0, median_increase: 0.0, mean_increase: 0.0, mean_opposite: 0.0 };
+        let s = Summary {
+            seed: 1,
+            runs: 2,
+            plan: "grid9x9".into(),
+            methods: vec!["go".into()],
+            scenarios: vec![ScenarioSummary {
+                scenario: "once".into(),
+                missions: 1,
+                results: vec![MethodFigures { method: "go".into(), figures: f }],
+            }],
+        };
+        let t = table(&s);
+        assert!(t.contains("| go | n/a |") && !t.contains("0.0 %"), "{t}");
+    }
+
+    #[test]
+    fn the_csv_says_its_units() {
+        let series = crate::eval::metrics::Series { method: "go".into(), opposite: vec![2.0], increase: vec![0.0525] };
+        let r = ScenarioResult {
+            scenario: "s".into(),
+            description: String::new(),
+            missions: 1,
+            series: vec![series],
+            figures: Vec::new(),
+        };
+        assert_eq!(csv(&r), "mission,go_opposite,go_increase_pct\n1,2.0000,5.2500\n");
     }
 }

@@ -235,15 +235,21 @@ pub fn run_all(
     }
     let cost: f64 = jobs.iter().zip(&reused).filter(|(_, r)| r.is_none()).map(|(job, _)| job.expected_cost()).sum();
     let lines = Progress::new(to_fly, cost, !std::io::stderr().is_terminal());
+    if to_fly > 0 {
+        let _ = writeln!(std::io::stderr().lock(), "{}", estimate_line(to_fly, cost, threads));
+    }
+    // The bar counts expected cost (milliseconds of one core), not runs: its time left is then
+    // weighted as the line's is, where one DQN run costs as much as thousands of 2bit runs.
     #[cfg(feature = "research")]
-    let bar = {
-        let bar = ProgressBar::new(to_fly as u64);
+    let (bar, flown) = {
+        let bar = ProgressBar::new((cost * 1000.0).ceil() as u64);
         bar.set_style(
-            ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} runs, {eta} left")
+            ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {msg}, {eta} left")
                 .unwrap_or_else(|_| ProgressStyle::default_bar())
                 .progress_chars("=> "),
         );
-        bar
+        bar.set_message(format!("0/{to_fly} runs"));
+        (bar, std::sync::atomic::AtomicUsize::new(0))
     };
     let each = |(job, reused): (&Job, Option<Vec<MissionOutcome>>)| {
         if let Some(missions) = reused {
@@ -254,7 +260,11 @@ pub fn run_all(
             save(path, key, &missions)?;
         }
         #[cfg(feature = "research")]
-        bar.inc(1);
+        {
+            let n = flown.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            bar.set_message(format!("{n}/{to_fly} runs"));
+            bar.inc((job.expected_cost() * 1000.0) as u64);
+        }
         lines.one_more(job.expected_cost());
         Ok(missions)
     };
@@ -321,12 +331,21 @@ fn time_left(elapsed_s: f64, done: f64, total: f64) -> f64 {
     if done > 0.0 { elapsed_s / done * (total - done).max(0.0) } else { 0.0 }
 }
 
+fn hms(s: f64) -> String {
+    let s = s.round() as u64;
+    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+}
+
+/// Before flying: `to fly: 480 runs, about 1:02:10 on 2 threads (estimated from each method's cost)`.
+fn estimate_line(runs: usize, cost_s: f64, threads: usize) -> String {
+    let threads = threads.max(1);
+    let per = if threads == 1 { "1 thread".to_string() } else { format!("{threads} threads") };
+    let what = if runs == 1 { "1 run".to_string() } else { format!("{runs} runs") };
+    format!("to fly: {what}, about {} on {per} (estimated from each method's cost)", hms(cost_s / threads as f64))
+}
+
 /// `runs: 12/480 flown (2.5 %), 0:10:03 elapsed, about 6:31:58 left`.
 fn progress_line(done: usize, total: usize, elapsed_s: f64, left_s: f64) -> String {
-    let hms = |s: f64| {
-        let s = s.round() as u64;
-        format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
-    };
     let pct = 100.0 * done as f64 / total.max(1) as f64;
     format!("runs: {done}/{total} flown ({pct:.1} %), {} elapsed, about {} left", hms(elapsed_s), hms(left_s))
 }
@@ -334,6 +353,18 @@ fn progress_line(done: usize, total: usize, elapsed_s: f64, left_s: f64) -> Stri
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_estimate_before_flying_shares_the_cost_among_the_threads() {
+        assert_eq!(
+            estimate_line(480, 7460.0, 2),
+            "to fly: 480 runs, about 1:02:10 on 2 threads (estimated from each method's cost)"
+        );
+        assert_eq!(
+            estimate_line(1, 5.0, 1),
+            "to fly: 1 run, about 0:00:05 on 1 thread (estimated from each method's cost)"
+        );
+    }
 
     #[test]
     fn the_time_left_follows_the_expected_cost_not_the_run_count() {
