@@ -337,10 +337,12 @@ impl Setup {
         .unwrap();
         std::fs::set_permissions(&process, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
         let config = d.join("staygo.toml");
+        // 1 s unless the test sets its own.
+        let timeout = if extra.contains("command_timeout_s") { "" } else { "command_timeout_s = 1.0\n" };
         std::fs::write(
             &config,
             format!(
-                "[mavlink]\nconnect = \"{connect}\"\ncommand_timeout_s = 1.0\n{extra}\n[log]\nformat = \"json\"\n\
+                "[mavlink]\nconnect = \"{connect}\"\n{timeout}{extra}\n[log]\nformat = \"json\"\n\
                  [payload]\nprocess = \"{}\"\nact = \"sleep {ACT_S}; touch {}/acted-$STAYGO_POINT\"\noutput_dir = \"{}\"\n",
                 process.display(),
                 d.display(),
@@ -873,7 +875,11 @@ fn lossy_link_still_flies(flavour: Flavour, test: &str) {
     let agent = free_port();
     let proxy = LossyProxy::start(listen, agent, 0.2);
     let sitl = start_sitl(flavour, &path, listen);
-    let setup = Setup::new(&format!("udpin:127.0.0.1:{agent}"), "command_retries = 10\nheartbeat_timeout_s = 5");
+    // ArduCopter disarms 10 s of its clock after arming without a take-off: 2 s of ours at the
+    // speed-up of 5, where the default 1 s time-out leaves one resend of a lost take-off. A time-out
+    // of 0.3 s gives about six, as a real vehicle has ten at the default.
+    let config = "command_retries = 10\ncommand_timeout_s = 0.3\nheartbeat_timeout_s = 5";
+    let setup = Setup::new(&format!("udpin:127.0.0.1:{agent}"), config);
     let log = setup.file("agent.log");
     let out = run_agent(&setup.args("go", 1, &[]), &log, Duration::from_secs(600));
     let m = summaries(&out, &log);
