@@ -298,4 +298,56 @@ mod tests {
         };
         assert_eq!(run(), run());
     }
+
+    /// What crosses `learn` calls in continue mode, as SB3's `learn(reset_num_timesteps=False)`
+    /// between missions: the target-copy counter and the replay buffer persist; the step count of
+    /// the call restarts, and with it the warm-up (and the ε schedule, computed from it).
+    #[test]
+    fn counters_buffer_and_warm_up_across_learn_calls() {
+        let p = DqnParams { timesteps: 1_500, learning_starts: 100, train_freq: 4, ..small() };
+        let env = OutcomeEnv::new(&[Some(true), Some(false)], &[10.0; 2], &[13.2; 2]);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut a = Dqn::new(2, &p, &mut rng);
+        a.learn(&env, &p, &mut rng);
+        assert_eq!((a.n_calls, a.buffer.len(), a.updates), (1_500, 1_500, (1_500 - 100) / 4));
+        a.learn(&env, &p, &mut rng);
+        assert_eq!(a.n_calls, 3_000, "the target-copy counter persists across calls");
+        assert_eq!(a.buffer.len(), 3_000, "the replay buffer persists across calls");
+        // A warm-up that did not restart would give (3 000 − 100) / 4 = 725.
+        assert_eq!(a.updates, 2 * ((1_500 - 100) / 4), "the warm-up restarts with each call");
+        assert!((a.exploration_rate - p.exploration_final_eps).abs() < 1e-12);
+    }
+
+    /// The target network is copied every `target_update_interval` steps counted across calls:
+    /// with 900 steps a call and an interval of 1 000, the first copy falls 100 steps into the
+    /// second call; a counter reset per call would never copy.
+    #[test]
+    fn the_target_is_copied_on_the_counter_across_calls() {
+        let p = DqnParams { timesteps: 900, learning_starts: 100, ..small() };
+        let env = OutcomeEnv::new(&[Some(true), Some(false)], &[10.0; 2], &[13.2; 2]);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut a = Dqn::new(2, &p, &mut rng);
+        let initial = a.target.clone();
+        a.learn(&env, &p, &mut rng);
+        assert_eq!(a.target, initial, "no copy in the first 900 steps");
+        assert_ne!(a.params, initial, "trained meanwhile");
+        a.learn(&env, &p, &mut rng);
+        assert_ne!(a.target, initial, "copied at step 1 000, 100 steps into the second call");
+        assert_ne!(a.target, a.params, "and trained on for 800 steps since");
+    }
+
+    /// The gradient is clipped to `max_grad_norm` before the optimiser sees it.
+    #[test]
+    fn the_gradient_is_clipped_to_max_grad_norm() {
+        let env = OutcomeEnv::new(&[Some(true), Some(false)], &[10.0; 2], &[13.2; 2]);
+        let run = |max_grad_norm: f32| {
+            let p = DqnParams { timesteps: 2_000, max_grad_norm, ..small() };
+            let mut rng = ChaCha8Rng::seed_from_u64(7);
+            let mut a = Dqn::new(2, &p, &mut rng);
+            a.learn(&env, &p, &mut rng);
+            a.params
+        };
+        assert_ne!(run(1e-4), run(1e6), "a small max_grad_norm changes training: the clip is applied");
+        assert_eq!(run(1e6), run(1e9), "a norm never reached changes nothing");
+    }
 }
