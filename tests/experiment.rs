@@ -186,3 +186,47 @@ fn bad_experiment_input_is_one_line() {
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(err.contains("s.json: missions[0]: 2 probabilities for 81 points"), "{err}");
 }
+
+/// Replayed events say so: `summary.json` and `table.md` name the traces, not a seed that drew
+/// nothing.
+#[test]
+fn a_replay_says_what_was_replayed() {
+    let dir = tempfile::tempdir().unwrap();
+    let (one, replay) = (dir.path().join("one"), dir.path().join("replay"));
+    let common = ["experiment", "--scenarios", "A-fast", "--methods", "2bit", "--runs", "2"];
+    run(&[&common[..], &["--out", one.to_str().unwrap()]].concat());
+    let traces = one.join("traces");
+    run(&[&common[..], &["--out", replay.to_str().unwrap(), "--traces", traces.to_str().unwrap()]].concat());
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(replay.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["replayed"], traces.display().to_string());
+    let table = std::fs::read_to_string(replay.join("table.md")).unwrap();
+    assert!(table.contains(&format!("events replayed from {}", traces.display())), "{table}");
+    let drawn: serde_json::Value = serde_json::from_slice(&std::fs::read(one.join("summary.json")).unwrap()).unwrap();
+    assert!(drawn.get("replayed").is_none(), "a run that drew its events says its seed only");
+}
+
+/// A smaller run into the same `--out` removes what the bigger one wrote and it did not (the
+/// manifest says what each run produced), and leaves the kept runs and anybody else's files alone.
+#[test]
+fn a_smaller_run_into_the_same_folder_leaves_no_stale_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("results");
+    let at = |f: &str| out.join(f);
+    let out_s = out.to_str().unwrap();
+    run(&["experiment", "--scenarios", "A-fast,B-fast", "--methods", "2bit", "--runs", "3", "--out", out_s]);
+    assert!(at("B-fast.csv").is_file() && at("traces/A-fast/run-03.csv").is_file());
+    std::fs::write(at("notes.txt"), "mine").unwrap();
+    let kept: Vec<_> = std::fs::read_dir(at("runs/B-fast")).unwrap().collect();
+    run(&["experiment", "--scenarios", "A-fast", "--methods", "2bit", "--runs", "2", "--out", out_s]);
+    for stale in
+        ["B-fast.csv", "plots/B-fast.png", "scenarios/B-fast.json", "traces/B-fast", "traces/A-fast/run-03.csv"]
+    {
+        assert!(!at(stale).exists(), "{stale} left beside the new summary");
+    }
+    for fresh in ["A-fast.csv", "traces/A-fast/run-02.csv", "table.md", "manifest.json"] {
+        assert!(at(fresh).exists(), "{fresh} written");
+    }
+    assert_eq!(std::fs::read_to_string(at("notes.txt")).unwrap(), "mine", "a file no manifest names stays");
+    assert_eq!(std::fs::read_dir(at("runs/B-fast")).unwrap().count(), kept.len(), "the kept runs stay");
+}

@@ -263,7 +263,8 @@ impl Experiment {
             });
         }
         let names: Vec<String> = self.methods.iter().map(|m| m.name().to_string()).collect();
-        let summary = report::summary(self.seed, self.runs, &self.route.name, &names, &results);
+        let mut summary = report::summary(self.seed, self.runs, &self.route.name, &names, &results);
+        summary.replayed = self.traces.as_ref().map(|dir| dir.display().to_string());
         for r in &results {
             write(&out.join(format!("{}.csv", r.scenario)), &report::csv(r))?;
             let png = out.join("plots").join(format!("{}.png", r.scenario));
@@ -277,8 +278,66 @@ impl Experiment {
         write(&out.join("table.md"), &report::table(&summary))?;
         let json = serde_json::to_string_pretty(&summary).map_err(|e| EvalError::Run(e.to_string()))?;
         write(&out.join("summary.json"), &(json + "\n"))?;
+        self.replace_manifest(out)?;
         Ok(summary)
     }
+
+    /// What this run wrote under `out`, relative to it (the kept runs under `runs/` aside: a cache).
+    fn outputs(&self) -> Vec<PathBuf> {
+        let mut files: Vec<PathBuf> = ["table.md", "summary.json", MANIFEST].iter().map(PathBuf::from).collect();
+        for s in &self.scenarios {
+            files.push(format!("{}.csv", s.name).into());
+            files.push(Path::new("plots").join(format!("{}.png", s.name)));
+            files.push(Path::new("scenarios").join(format!("{}.json", s.name)));
+            files.extend((0..self.runs).map(|r| traces::path(Path::new("traces"), &s.name, r)));
+        }
+        files
+    }
+
+    /// Writes `manifest.json` (what this run produced) and removes what the previous run's manifest
+    /// listed and this run did not produce: a smaller run into the same `--out` would otherwise
+    /// leave old CSVs, plots and traces beside the new summary. Files no manifest names are left
+    /// alone.
+    fn replace_manifest(&self, out: &Path) -> Result<(), EvalError> {
+        let path = out.join(MANIFEST);
+        let old: Vec<PathBuf> = std::fs::read_to_string(&path)
+            .ok()
+            .and_then(|text| serde_json::from_str::<Manifest>(&text).ok())
+            .map(|m| m.produced)
+            .unwrap_or_default();
+        let produced = self.outputs();
+        let text = serde_json::to_string_pretty(&Manifest { produced: produced.clone() })
+            .map_err(|e| EvalError::Run(e.to_string()))?;
+        write(&path, &(text + "\n"))?;
+        for stale in old.iter().filter(|p| !produced.contains(p)) {
+            // Only plain relative paths inside `out`, never the kept runs.
+            let inside = stale.components().all(|c| matches!(c, std::path::Component::Normal(_)));
+            if !inside || stale.starts_with("runs") {
+                continue;
+            }
+            let file = out.join(stale);
+            match std::fs::remove_file(&file) {
+                Ok(()) => {
+                    tracing::info!(file = %file.display(), "stale output of an earlier run removed");
+                    if let Some(parent) = file.parent().filter(|p| *p != out) {
+                        // An emptied trace folder goes too; a non-empty one stays.
+                        let _ = std::fs::remove_dir(parent);
+                    }
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(source) => return Err(EvalError::Io { path: file, source }),
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The list of outputs a run wrote under its `--out`.
+const MANIFEST: &str = "manifest.json";
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Manifest {
+    produced: Vec<PathBuf>,
 }
 
 #[cfg(test)]

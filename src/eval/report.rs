@@ -24,6 +24,9 @@ pub struct ScenarioResult {
 #[derive(Debug, Clone, Serialize)]
 pub struct Summary {
     pub seed: u64,
+    /// The traces folder the events were replayed from (`--traces`): then `seed` drew nothing.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub replayed: Option<String>,
     pub runs: usize,
     pub plan: String,
     pub methods: Vec<String>,
@@ -47,6 +50,7 @@ pub struct MethodFigures {
 pub fn summary(seed: u64, runs: usize, plan: &str, methods: &[String], results: &[ScenarioResult]) -> Summary {
     Summary {
         seed,
+        replayed: None,
         runs,
         plan: plan.to_string(),
         methods: methods.to_vec(),
@@ -94,12 +98,15 @@ fn method_table(summary: &Summary, cell: impl Fn(&Figures) -> String) -> String 
 /// Methods × scenarios, "max / median" time increase vs knowledgeable, like the study's table, then
 /// the mean opposite decisions.
 pub fn table(summary: &Summary) -> String {
+    let events = match &summary.replayed {
+        Some(dir) => format!("events replayed from {dir}"),
+        None => format!("seed {}", summary.seed),
+    };
     format!(
         "# Mission-time increase vs knowledgeable: max / median over missions 2..N\n\n\
-         {} runs per scenario, seed {}, plan {}.\n\n{}\n\
+         {} runs per scenario, {events}, plan {}.\n\n{}\n\
          Mean opposite decisions per mission (of the points), missions 2..N:\n\n{}",
         summary.runs,
-        summary.seed,
         summary.plan,
         method_table(summary, |f| format!("{} / {}", pct(f.max_increase), pct(f.median_increase))),
         method_table(summary, |f| format!("{:.1}", f.mean_opposite)),
@@ -133,6 +140,7 @@ mod tests {
         let f = Figures { max_increase: 0.123, median_increase: 0.0456, mean_increase: 0.05, mean_opposite: 3.25 };
         let s = Summary {
             seed: 1,
+            replayed: None,
             runs: 20,
             plan: "grid9x9".into(),
             methods: vec!["2bit".into(), "go".into()],
@@ -154,6 +162,7 @@ mod tests {
         let f = Figures { max_increase: 0.0, median_increase: 0.0, mean_increase: 0.0, mean_opposite: 0.0 };
         let s = Summary {
             seed: 1,
+            replayed: None,
             runs: 2,
             plan: "grid9x9".into(),
             methods: vec!["go".into()],
