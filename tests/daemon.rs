@@ -900,3 +900,15 @@ async fn mavlink_signing_mismatches_are_named() {
     assert!(err.contains("mavlink.signing_key:") && err.contains("(mode 0644); run chmod 600"), "{err}");
     assert!(!flown.track.iter().any(|e| e["event"] == "command"));
 }
+
+/// PX4 takes a reposition up a moment after acknowledging it, so an echo of the old target may
+/// follow the ACK. When the reposition needed a resend (here the first send goes unanswered), that
+/// echo comes more than the grace after the first send: the grace counts from acceptance, so it is
+/// no takeover.
+#[tokio::test(start_paused = true)]
+async fn px4_a_reposition_taken_after_a_resend_is_no_takeover() {
+    let once = Faults::parse_ignore("MAV_CMD_DO_REPOSITION:1").unwrap();
+    let (flown, _dir) = Flight::new(Flavour::Px4, "").faults(move |f| f.ignore.push(once)).fly().await;
+    assert_eq!(flown.ok()[0].returns(), 1, "{}", flown.logs);
+    assert_eq!(flown.track.iter().filter(|e| e["event"] == "command_ignored").count(), 1);
+}

@@ -52,8 +52,8 @@ struct Cli {
     /// Switch to MODE as a pilot would, AT simulated seconds after first arming.
     #[arg(long, value_name = "AT:MODE", value_parser = Faults::parse_mode_change)]
     mode_change: Vec<mock::faults::ModeChange>,
-    /// Never answer this command.
-    #[arg(long, value_name = "MAV_CMD_…", value_parser = Faults::parse_ignore)]
+    /// Never answer this command (or only its first COUNT sends).
+    #[arg(long, value_name = "CMD[:COUNT]", value_parser = Faults::parse_ignore)]
     ignore: Vec<mock::faults::Ignore>,
     /// Disarm by itself (a motor failure) at AT simulated seconds after first arming.
     #[arg(long, value_name = "AT", value_parser = Faults::parse_at)]

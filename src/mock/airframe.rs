@@ -70,6 +70,9 @@ pub fn commands() -> impl Iterator<Item = MavCmd> {
     HANDLERS.iter().map(|(command, _)| *command)
 }
 
+/// How long PX4's navigator takes to take up a reposition after acknowledging it, simulated s.
+const NAVIGATOR_LAG_S: f64 = 0.3;
+
 /// The vehicle the mock flies.
 #[derive(Debug)]
 pub struct Airframe {
@@ -92,6 +95,9 @@ pub struct Airframe {
     mode: u32,
     /// The position target being flown to, `(lat, lon, alt above home)`: POSITION_TARGET_GLOBAL_INT.
     target: Option<(f64, f64, f64)>,
+    /// PX4's navigator takes a reposition up a moment after the command is acknowledged (seen on
+    /// SITL): until then its setpoint, and the echo, is still the old target.
+    old_target_until: Option<((f64, f64, f64), f64)>,
     /// ArduCopter's GUIDED is in its waypoint sub-mode (a position target came since take-off).
     guided_wp: bool,
     /// Message intervals requested with `MAV_CMD_SET_MESSAGE_INTERVAL`, by message id.
@@ -127,6 +133,7 @@ impl Airframe {
                 Flavour::Px4 => px4::LOITER,
             },
             target: None,
+            old_target_until: None,
             guided_wp: false,
             streams: BTreeMap::new(),
             track: Vec::new(),
@@ -304,6 +311,8 @@ impl Airframe {
         }
         if self.flavour == Flavour::Px4 {
             self.mode = px4::TAKEOFF;
+            // PX4's setpoint is the take-off point above home, then the hold there.
+            self.target = Some((self.home.lat, self.home.lon, alt));
         }
         self.motion = self.motion.vertical_to(self.now, alt, self.flight.climb_rate);
         self.took_off = true;
@@ -356,7 +365,11 @@ impl Airframe {
             self.mode = px4::LOITER;
         }
         let rel = self.relative(f64::from(z), frame);
+        let old = self.target;
         self.fly_to(f64::from(x) * 1e-7, f64::from(y) * 1e-7, rel);
+        if self.flavour == Flavour::Px4 {
+            self.old_target_until = old.map(|old| (old, self.now + NAVIGATOR_LAG_S));
+        }
         Some(MavResult::MAV_RESULT_ACCEPTED)
     }
 
@@ -576,7 +589,10 @@ impl Airframe {
                 },
             }),
             87 => {
-                let (lat, lon, alt) = self.target?;
+                let (lat, lon, alt) = match self.old_target_until {
+                    Some((old, until)) if now < until => old,
+                    _ => self.target?,
+                };
                 MavMessage::POSITION_TARGET_GLOBAL_INT(POSITION_TARGET_GLOBAL_INT_DATA {
                     time_boot_ms: boot_ms,
                     lat_int: deg7(lat),

@@ -78,6 +78,9 @@ pub struct LostAck {
 #[serde(deny_unknown_fields)]
 pub struct Ignore {
     pub command: String,
+    /// How many sends are ignored; all of them if not given.
+    #[serde(default)]
+    pub count: Option<u32>,
 }
 
 /// A mode change nobody asked the agent about.
@@ -229,9 +232,21 @@ impl Faults {
     }
 
     /// `--ignore CMD`.
+    /// `CMD` (every send ignored) or `CMD:COUNT` (the first COUNT sends).
     pub fn parse_ignore(s: &str) -> Result<Ignore, FlagError> {
-        check_command(s)?;
-        Ok(Ignore { command: s.to_string() })
+        let (command, count) = match s.split_once(':') {
+            Some((command, n)) => {
+                let n = n.trim().parse::<u32>().map_err(|_| FlagError::Part {
+                    value: s.to_string(),
+                    part: n.to_string(),
+                    what: "count",
+                })?;
+                (command, Some(n))
+            }
+            None => (s, None),
+        };
+        check_command(command)?;
+        Ok(Ignore { command: command.to_string(), count })
     }
 
     /// Whether the system status is critical `t` seconds after arming.
@@ -308,6 +323,8 @@ pub struct FaultPlayer {
     faults: Faults,
     deny_left: Vec<u32>,
     lose_left: Vec<u32>,
+    /// Sends of each ignored command still to ignore (`None`: all).
+    ignore_left: Vec<Option<u32>>,
     mode_changes_done: Vec<bool>,
     gcs_holds_done: Vec<bool>,
     disarms_done: Vec<bool>,
@@ -319,6 +336,7 @@ impl FaultPlayer {
         FaultPlayer {
             deny_left: faults.deny.iter().map(|d| d.count).collect(),
             lose_left: faults.lose_ack.iter().map(|d| d.count).collect(),
+            ignore_left: faults.ignore.iter().map(|i| i.count).collect(),
             mode_changes_done: vec![false; faults.mode_change.len()],
             gcs_holds_done: vec![false; faults.gcs_hold.len()],
             disarms_done: vec![false; faults.disarm.len()],
@@ -338,8 +356,15 @@ impl FaultPlayer {
 
     /// What happens to the command named `name` (`MAV_CMD_…`).
     pub fn command(&mut self, name: &str) -> Verdict {
-        if self.faults.ignore.iter().any(|i| i.command == name) {
-            return Verdict::Ignore;
+        if let Some(i) = self.faults.ignore.iter().position(|i| i.command == name) {
+            match &mut self.ignore_left[i] {
+                None => return Verdict::Ignore,
+                Some(left) if *left > 0 => {
+                    *left -= 1;
+                    return Verdict::Ignore;
+                }
+                Some(_) => {}
+            }
         }
         let denied = self.faults.deny.iter().position(|d| d.command == name).filter(|&i| self.deny_left[i] > 0);
         match denied {
@@ -477,10 +502,21 @@ mod tests {
     }
 
     #[test]
+    fn an_ignore_with_a_count_ignores_only_the_first_sends() {
+        let once = Faults::parse_ignore("MAV_CMD_DO_REPOSITION:1").unwrap();
+        assert_eq!(once.count, Some(1));
+        assert_eq!(Faults::parse_ignore("MAV_CMD_DO_REPOSITION").unwrap().count, None);
+        assert!(Faults::parse_ignore("MAV_CMD_DO_REPOSITION:x").is_err());
+        let mut player = FaultPlayer::new(Faults { ignore: vec![once], ..Default::default() }, 1);
+        assert_eq!(player.command("MAV_CMD_DO_REPOSITION"), Verdict::Ignore);
+        assert_eq!(player.command("MAV_CMD_DO_REPOSITION"), Verdict::Execute);
+    }
+
+    #[test]
     fn the_player_denies_and_loses_only_as_often_as_scripted_and_fires_timed_faults_once() {
         let faults = Faults {
             deny: vec![Denial { command: "MAV_CMD_NAV_TAKEOFF".into(), result: "FAILED".into(), count: 2 }],
-            ignore: vec![Ignore { command: "MAV_CMD_NAV_LAND".into() }],
+            ignore: vec![Ignore { command: "MAV_CMD_NAV_LAND".into(), count: None }],
             lose_ack: vec![LostAck { command: "MAV_CMD_DO_SET_MODE".into(), count: 1 }],
             mode_change: vec![ModeChange { at_s: 5.0, mode: "LOITER".into() }],
             gcs_hold: vec![At { at_s: 7.0 }],
