@@ -68,6 +68,20 @@ impl MissionReport {
         self.points.iter().map(|p| p.decision).collect()
     }
 
+    /// `S`/`G`/`g` (stay, go, go slowly) per point (`-` where no decision was taken), in route
+    /// order: what the summary line prints.
+    pub fn decision_string(&self) -> String {
+        self.decisions()
+            .into_iter()
+            .map(|d| match d {
+                Some(Decision::Stay) => 'S',
+                Some(Decision::Go) => 'G',
+                Some(Decision::GoSlow(_)) => 'g',
+                None => '-',
+            })
+            .collect()
+    }
+
     fn count(&self, f: impl Fn(&PointRecord) -> bool) -> usize {
         self.points.iter().filter(|p| f(p)).count()
     }

@@ -6,6 +6,8 @@
 
 mod common;
 
+use common::track::{assert_broke_off_flew_back_acted_and_went_on, at, is_goto_to, metres, mission_log, point};
+
 use std::future::Future;
 use std::path::{Path, PathBuf};
 use std::pin::Pin;
@@ -297,71 +299,6 @@ impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for Logs {
     }
 }
 
-/// `S`/`G`/`g` per point, as the summary line prints them.
-fn decisions(report: &MissionReport) -> String {
-    use staygo_agent::decision::Decision;
-    report
-        .decisions()
-        .into_iter()
-        .map(|d| match d {
-            Some(Decision::Stay) => 'S',
-            Some(Decision::Go) => 'G',
-            Some(Decision::GoSlow(_)) => 'g',
-            None => '-',
-        })
-        .collect()
-}
-
-/// The mission log of `method` under `state`.
-fn mission_log(state: &Path, method: &str) -> Vec<Value> {
-    let Some(folder) = common::plan_folder(state) else { return Vec::new() };
-    let text = std::fs::read_to_string(folder.join(format!("{method}.missions.jsonl"))).unwrap_or_default();
-    text.lines().map(|l| serde_json::from_str(l).unwrap()).collect()
-}
-
-/// Metres between two lat/lon pairs (small distances).
-fn metres(a: (f64, f64), b: (f64, f64)) -> f64 {
-    let dn = (a.0 - b.0).to_radians() * 6_371_000.0;
-    let de = (a.1 - b.1).to_radians() * 6_371_000.0 * a.0.to_radians().cos();
-    dn.hypot(de)
-}
-
-fn at(v: &Value) -> (f64, f64) {
-    (v["lat"].as_f64().unwrap(), v["lon"].as_f64().unwrap())
-}
-
-fn target(v: &Value) -> Option<(f64, f64)> {
-    Some((v["target"]["lat"].as_f64()?, v["target"]["lon"].as_f64()?))
-}
-
-fn point(id: &str) -> (f64, f64) {
-    let p = demo_plan().points.into_iter().find(|p| p.id.as_deref() == Some(id)).unwrap();
-    (p.lat, p.lon)
-}
-
-/// Whether track entry `e` sends the vehicle to `p`.
-fn is_goto_to(e: &Value, p: (f64, f64)) -> bool {
-    e["event"] == "goto" && target(e).is_some_and(|t| metres(t, p) < 0.5)
-}
-
-/// The go-then-event sequence at r2c2: left for r2c1, broke off mid-leg, flew back, acted, went on.
-fn assert_broke_off_flew_back_acted_and_went_on(track: &[Value]) {
-    let (r2c2, r2c1) = (point("r2c2"), point("r2c1"));
-    let leave = track.iter().position(|e| is_goto_to(e, r2c1)).expect("went on towards r2c1");
-    let back = leave + track[leave..].iter().position(|e| is_goto_to(e, r2c2)).expect("was sent back to r2c2");
-    let e = &track[back];
-    assert!(e["speed"].as_f64().unwrap() > 0.5, "broke off while flying: {e}");
-    let from_r2c2 = metres(at(e), r2c2);
-    assert!(from_r2c2 > 2.0 && from_r2c2 < 48.0, "broke off mid-leg, {from_r2c2:.1} m out: {e}");
-    let arrived = back + track[back..].iter().position(|e| e["event"] == "arrive").expect("arrived back");
-    assert!(metres(at(&track[arrived]), r2c2) < 1.0, "arrived back at r2c2: {}", track[arrived]);
-    let again = arrived + track[arrived..].iter().position(|e| is_goto_to(e, r2c1)).expect("went on again");
-    let hovered = track[again]["t"].as_f64().unwrap() - track[arrived]["t"].as_f64().unwrap();
-    assert!(hovered >= ACT_S, "hovered {hovered:.1} s at r2c2 while acting");
-    let reached = again + track[again..].iter().position(|e| e["event"] == "arrive").expect("reached r2c1");
-    assert!(metres(at(&track[reached]), r2c1) < 1.0);
-}
-
 /// Simulated time of the first arming in a track.
 fn armed_at(flown: &[Value]) -> f64 {
     flown.iter().find(|e| e["event"] == "arm").expect("armed")["t"].as_f64().unwrap()
@@ -393,7 +330,7 @@ async fn go_with_an_event_breaks_off_and_returns() {
         let m = flown.ok();
         assert_eq!(m.len(), 1);
         assert_eq!((m[0].goes(), m[0].events(), m[0].returns()), (9, 1, 1), "{flavour:?}");
-        assert_broke_off_flew_back_acted_and_went_on(&flown.track);
+        assert_broke_off_flew_back_acted_and_went_on(&flown.track, ACT_S);
         let events: Vec<&str> = flown.track.iter().filter_map(|e| e["event"].as_str()).collect();
         for step in ["arm", "takeoff", "land", "landed", "disarm"] {
             assert!(events.contains(&step), "{flavour:?}: no {step} in the track");
@@ -416,9 +353,9 @@ async fn a_slow_go_changes_speed_mid_leg() {
         let (flown, _dir) = flight.fly().await;
         let m = flown.ok();
         assert_eq!((m[0].slow_goes(), m[0].returns()), (9, 1), "{flavour:?}");
-        assert_eq!(decisions(&m[0]), "ggggggggg");
+        assert_eq!(m[0].decision_string(), "ggggggggg");
         let track = &flown.track;
-        assert_broke_off_flew_back_acted_and_went_on(track);
+        assert_broke_off_flew_back_acted_and_went_on(track, ACT_S);
         let changes: Vec<(usize, f64)> = track
             .iter()
             .enumerate()
@@ -479,9 +416,9 @@ async fn stays_then_learns_to_go_across_runs(flavour: Flavour, mission_start: bo
         assert!(sent < armed, "armed only after the ground station said start");
     }
     let m1 = first.ok();
-    assert_eq!((m1[0].mission, decisions(&m1[0]).as_str()), (1, "SSSSSSSSS"));
+    assert_eq!((m1[0].mission, m1[0].decision_string().as_str()), (1, "SSSSSSSSS"));
     let m2 = second.ok();
-    assert_eq!((m2[0].mission, decisions(&m2[0]).as_str(), m2[0].returns()), (2, "GGGGSGGGG", 0));
+    assert_eq!((m2[0].mission, m2[0].decision_string().as_str(), m2[0].returns()), (2, "GGGGSGGGG", 0));
     assert_eq!(mission_log(&state, "2bit").len(), 2);
 }
 
@@ -656,7 +593,7 @@ async fn a_second_autopilot_on_the_link_is_never_adopted_by_guess() {
     let (flown, _dir) =
         Flight::new(Flavour::ArduPilot, "system_id = 1").faults(|f| f.second_autopilot = true).fly().await;
     assert_eq!(flown.ok()[0].returns(), 1);
-    assert_broke_off_flew_back_acted_and_went_on(&flown.track);
+    assert_broke_off_flew_back_acted_and_went_on(&flown.track, ACT_S);
     assert!(flown.logs.contains("another autopilot on the link: ignored"), "{}", flown.logs);
 }
 
@@ -668,7 +605,7 @@ async fn hostile_traffic_on_the_link_changes_nothing() {
         let (flown, _dir) = Flight::new(flavour, pinned).faults(|f| f.junk = true).fly().await;
         let m = flown.ok();
         assert_eq!((m[0].goes(), m[0].returns()), (9, 1), "{flavour:?}");
-        assert_broke_off_flew_back_acted_and_went_on(&flown.track);
+        assert_broke_off_flew_back_acted_and_went_on(&flown.track, ACT_S);
         assert!(flown.logs.contains("\"system\":1,"), "the vehicle, system 1, was adopted: {}", flown.logs);
     }
 }

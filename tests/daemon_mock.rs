@@ -12,6 +12,8 @@
 
 mod common;
 
+use common::track::assert_broke_off_flew_back_acted_and_went_on;
+
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -153,50 +155,6 @@ fn track(mock: &Mock) -> Vec<Value> {
     text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
 }
 
-/// Metres between two lat/lon pairs (small distances).
-fn metres(a: (f64, f64), b: (f64, f64)) -> f64 {
-    let dn = (a.0 - b.0).to_radians() * 6_371_000.0;
-    let de = (a.1 - b.1).to_radians() * 6_371_000.0 * a.0.to_radians().cos();
-    dn.hypot(de)
-}
-
-fn at(v: &Value) -> (f64, f64) {
-    (v["lat"].as_f64().unwrap(), v["lon"].as_f64().unwrap())
-}
-
-fn target(v: &Value) -> Option<(f64, f64)> {
-    Some((v["target"]["lat"].as_f64()?, v["target"]["lon"].as_f64()?))
-}
-
-fn point(id: &str) -> (f64, f64) {
-    let plan: Value = serde_json::from_str(&std::fs::read_to_string(demo_plan()).unwrap()).unwrap();
-    let p = plan["points"].as_array().unwrap().iter().find(|p| p["id"] == id).unwrap();
-    (p["lat"].as_f64().unwrap(), p["lon"].as_f64().unwrap())
-}
-
-/// Whether track entry `e` sends the vehicle to `p`.
-fn is_goto_to(e: &Value, p: (f64, f64)) -> bool {
-    e["event"] == "goto" && target(e).is_some_and(|t| metres(t, p) < 0.5)
-}
-
-/// The go-then-event sequence at r2c2: left for r2c1, broke off mid-leg, flew back, acted, went on.
-fn assert_broke_off_flew_back_acted_and_went_on(track: &[Value]) {
-    let (r2c2, r2c1) = (point("r2c2"), point("r2c1"));
-    let leave = track.iter().position(|e| is_goto_to(e, r2c1)).expect("went on towards r2c1");
-    let back = leave + track[leave..].iter().position(|e| is_goto_to(e, r2c2)).expect("was sent back to r2c2");
-    let e = &track[back];
-    assert!(e["speed"].as_f64().unwrap() > 0.5, "broke off while flying: {e}");
-    let from_r2c2 = metres(at(e), r2c2);
-    assert!(from_r2c2 > 2.0 && from_r2c2 < 48.0, "broke off mid-leg, {from_r2c2:.1} m out: {e}");
-    let arrived = back + track[back..].iter().position(|e| e["event"] == "arrive").expect("arrived back");
-    assert!(metres(at(&track[arrived]), r2c2) < 1.0, "arrived back at r2c2: {}", track[arrived]);
-    let again = arrived + track[arrived..].iter().position(|e| is_goto_to(e, r2c1)).expect("went on again");
-    let hovered = track[again]["t"].as_f64().unwrap() - track[arrived]["t"].as_f64().unwrap();
-    assert!(hovered >= 0.8 * ACT_S * SPEEDUP, "hovered {hovered:.1} s at r2c2 while acting");
-    let reached = again + track[again..].iter().position(|e| e["event"] == "arrive").expect("reached r2c1");
-    assert!(metres(at(&track[reached]), r2c1) < 1.0);
-}
-
 fn go_with_an_event_breaks_off_and_returns(flavour: &str) {
     let dir = tempfile::tempdir().unwrap();
     let mock = start_mock(dir.path(), flavour, &[]);
@@ -206,7 +164,7 @@ fn go_with_an_event_breaks_off_and_returns(flavour: &str) {
     assert_eq!(m.len(), 1);
     assert_eq!((m[0]["goes"].as_u64(), m[0]["events"].as_u64(), m[0]["returns"].as_u64()), (Some(9), Some(1), Some(1)));
     let flown = track(&mock);
-    assert_broke_off_flew_back_acted_and_went_on(&flown);
+    assert_broke_off_flew_back_acted_and_went_on(&flown, 0.8 * ACT_S * SPEEDUP);
     let events: Vec<&str> = flown.iter().filter_map(|e| e["event"].as_str()).collect();
     for step in ["arm", "takeoff", "land", "landed", "disarm"] {
         assert!(events.contains(&step), "{flavour}: no {step} in the track");
@@ -276,18 +234,6 @@ fn fly_with_faults(flavour: &str, faults: &[&str], config: &str) -> (Output, Vec
     let out = agent(&agent_args(&mock, &config, &dir.path().join("state"), "go"), Duration::from_secs(120));
     let flown = track(&mock);
     (out, flown, dir)
-}
-
-fn mission_log(dir: &Path) -> Vec<Value> {
-    mission_log_of(dir, "go")
-}
-
-/// The mission log of `method` under `dir/state`.
-fn mission_log_of(dir: &Path, method: &str) -> Vec<Value> {
-    let state = dir.join("state");
-    let Some(folder) = common::plan_folder(&state) else { return Vec::new() };
-    let text = std::fs::read_to_string(folder.join(format!("{method}.missions.jsonl"))).unwrap_or_default();
-    text.lines().map(|l| serde_json::from_str(l).unwrap()).collect()
 }
 
 /// A `tcpin` link waits for the autopilot to connect, says so, and gives up on time.
@@ -451,7 +397,7 @@ fn mavlink_signing_flies_with_the_shared_key() {
     let (out, flown, _d) = fly_with_faults("px4", &["--signing-key", &key.display().to_string()], &key_line);
     let m = summaries(&out);
     assert_eq!((m[0]["goes"].as_u64(), m[0]["returns"].as_u64()), (Some(9), Some(1)));
-    assert_broke_off_flew_back_acted_and_went_on(&flown);
+    assert_broke_off_flew_back_acted_and_went_on(&flown, 0.8 * ACT_S * SPEEDUP);
     // Mismatched keys, an unkeyed side, a key file others can read: tests/daemon.rs.
 }
 
@@ -499,7 +445,7 @@ fn a_restart_after_a_kill_mid_flight_brings_the_abandoned_vehicle_home(flavour: 
     assert!(after.iter().any(|e| e["event"] == "rtl"), "no RTL: {after:?}");
     assert!(after.iter().any(|e| e["event"] == "disarm"), "never disarmed");
     assert!(!after.iter().any(|e| e["event"] == "takeoff" || e["event"] == "arm"), "a new mission was started");
-    let log = mission_log(dir.path());
+    let log = common::track::mission_log(&dir.path().join("state"), "go");
     assert_eq!(log[0]["outcome"], "interrupted", "{log:?}");
 }
 

@@ -10,7 +10,7 @@ use serde_json::json;
 
 use staygo_agent::check::Validate;
 use staygo_agent::config::{Config, LogFormat, SimConfig};
-use staygo_agent::decision::{Decision, Method};
+use staygo_agent::decision::Method;
 use staygo_agent::mission::MissionReport;
 use staygo_agent::payload::command::CommandPayload;
 use staygo_agent::plan;
@@ -152,20 +152,6 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `S`/`G`/`g` (stay, go, go slowly) per point (`-` where no decision was taken), in route order.
-fn decision_string(report: &MissionReport) -> String {
-    report
-        .decisions()
-        .into_iter()
-        .map(|d| match d {
-            Some(Decision::Stay) => 'S',
-            Some(Decision::Go) => 'G',
-            Some(Decision::GoSlow(_)) => 'g',
-            None => '-',
-        })
-        .collect()
-}
-
 /// The summary of a mission, as a line of text or one JSON object.
 fn summary_line(report: &MissionReport, summary: Summary) -> String {
     let usage = staygo_agent::resources::usage().map(|u| u.reported());
@@ -179,7 +165,7 @@ fn summary_line(report: &MissionReport, summary: Summary) -> String {
             "slow_goes": report.slow_goes(),
             "events": report.events(),
             "returns": report.returns(),
-            "decisions": decision_string(report),
+            "decisions": report.decision_string(),
             // Of the whole process so far (docs/results.md#memory-and-cpu: under 20 MB resident while flying).
             "peak_rss_mb": usage.map(|u| u.0),
             "rss_mb": usage.and_then(|u| u.1),
@@ -199,7 +185,7 @@ fn summary_line(report: &MissionReport, summary: Summary) -> String {
             },
             report.events(),
             report.returns(),
-            decision_string(report)
+            report.decision_string()
         ),
     }
 }

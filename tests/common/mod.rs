@@ -1,5 +1,7 @@
 //! What several integration tests share.
 
+pub mod track;
+
 use staygo_agent::decision::{Decision, DecisionError, DecisionMethod, MissionBrief};
 
 /// Decides from a script, so a test chooses every decision, and remembers what it was told.
