@@ -9,9 +9,14 @@
 //! missions flown to the end are ever learned from. Rolling back from the file rather than from a
 //! copy kept in memory spares the daemon a second copy of a large learner (a DQN replay buffer).
 //! Mission numbers strictly increase: an aborted or interrupted mission keeps its number.
+//!
+//! It also keeps the vehicle's flight-time calibration (docs/calibration.md), apart from the
+//! method's state: each mission is flown with the calibration in force, and its measured legs are
+//! added after it.
 
 use std::path::Path;
 
+use crate::calibration::{Calibration, CalibrationParams, Prediction};
 use crate::decision::{DecisionError, DecisionMethod, Geometry, Method, MethodParams, MissionBrief, Truth};
 use crate::flight::FlightModel;
 use crate::mission::{self, MissionError, MissionReport};
@@ -46,7 +51,7 @@ pub enum AgentError {
 /// the same calls in the same order, with the decisions and events of the record. The methods are
 /// deterministic given their state and these calls, so this gives the state the mission left.
 fn relearn(method: &mut dyn DecisionMethod, record: &MissionRecord, proc_t: f64) -> Result<(), DecisionError> {
-    method.mission_begin(&MissionBrief { mission: record.mission })?;
+    method.mission_begin(&MissionBrief { mission: record.mission, scale: record.scale })?;
     for (i, point) in record.points.iter().enumerate() {
         let Some(decided) = point.decision else { continue };
         let again = method.decide(i, proc_t);
@@ -79,6 +84,10 @@ pub struct Agent {
     fresh: MethodFactory,
     /// The mission the last run was flying when it stopped (its in-flight note, found at start).
     interrupted: Option<u64>,
+    /// The configured flight model, and the vehicle's calibration of it.
+    flight: FlightModel,
+    calibration: Calibration,
+    calibration_params: CalibrationParams,
     /// Held while the agent lives: one agent per state directory.
     _lock: DirLock,
 }
@@ -102,14 +111,20 @@ impl Agent {
             Some(truth) => method.build_with_truth(geometry.clone(), &params, truth.clone()),
             None => method.build(geometry.clone(), &params),
         };
-        Self::open_with(route, Box::new(fresh), state_dir)
+        Self::open_with(route, flight, Box::new(fresh), state_dir)
     }
 
     /// [`Agent::open`] with any method: `fresh` builds it.
-    pub fn open_with(route: Route, fresh: MethodFactory, state_dir: &Path) -> Result<Self, AgentError> {
+    pub fn open_with(
+        route: Route,
+        flight: FlightModel,
+        fresh: MethodFactory,
+        state_dir: &Path,
+    ) -> Result<Self, AgentError> {
         let lock = DirLock::acquire(state_dir)?;
         let method = fresh()?;
         let store = StateStore::open(state_dir, &route, method.name())?;
+        let calibration = store.load_calibration()?;
         let mut agent = Agent {
             route,
             store,
@@ -119,6 +134,9 @@ impl Agent {
             next_mission: 1,
             fresh,
             interrupted: None,
+            flight,
+            calibration,
+            calibration_params: CalibrationParams::default(),
             _lock: lock,
         };
         let trusted = agent.restore()?;
@@ -270,6 +288,38 @@ impl Agent {
         self.missions_completed
     }
 
+    /// How the calibration is used (`[calibration]`); on, with the defaults, unless told.
+    pub fn calibrate_with(&mut self, params: CalibrationParams) {
+        self.calibration_params = params;
+    }
+
+    pub fn calibration(&self) -> &Calibration {
+        &self.calibration
+    }
+
+    /// What the next mission's decisions assume of the flight times.
+    pub fn prediction(&self) -> Prediction {
+        Prediction { flight: self.flight, scale: self.calibration.scale(&self.calibration_params) }
+    }
+
+    /// Adds a flown mission's legs to the calibration and saves it. A calibration that cannot be
+    /// saved is only a warning: the mission is recorded all the same, and the legs are in its record.
+    fn calibrate_from(&mut self, report: &MissionReport) {
+        self.calibration.add(&report.legs, &self.calibration_params);
+        if let Err(e) = self.store.save_calibration(&self.calibration) {
+            tracing::warn!(error = %e, "the flight-time calibration could not be saved");
+        }
+        let scale = self.calibration.scale(&self.calibration_params);
+        tracing::info!(
+            mission = report.mission,
+            leg_factor = scale.leg,
+            fly_back_factor = scale.ret,
+            legs = self.calibration.legs.len(),
+            fly_backs = self.calibration.fly_backs.len(),
+            "flight times calibrated"
+        );
+    }
+
     /// Flies the next mission, then records it in the log and, if it was learned from, saves the
     /// learned state.
     ///
@@ -288,13 +338,21 @@ impl Agent {
         self.store.taking_off(mission)?;
         // The number is used from now on, whatever becomes of the mission.
         self.next_mission = mission + 1;
-        tracing::info!(mission, method = self.method.name(), "mission starting");
+        let prediction = self.prediction();
+        tracing::info!(
+            mission,
+            method = self.method.name(),
+            leg_factor = prediction.scale.leg,
+            fly_back_factor = prediction.scale.ret,
+            "mission starting"
+        );
         let flown = tokio::select! {
-            result = mission::fly_mission(&self.route, vehicle, payload, self.method.as_mut(), mission) => result,
+            result = mission::fly_mission(&self.route, &prediction, vehicle, payload, self.method.as_mut(), mission) => result,
             signal = shutdown.wait() => Err(MissionError::Stopped(signal)),
         };
         match flown {
             Ok(report) => {
+                self.calibrate_from(&report);
                 self.learn_from(&report)?;
                 crate::resources::release_free_memory();
                 let usage = crate::resources::usage().map(|u| u.reported());
@@ -393,7 +451,10 @@ impl Agent {
             learned: outcome == Outcome::Learned,
             state_before: self.last_learned,
             mission_time_s: report.map(|r| r.mission_time_s),
+            predicted_time_s: report.and_then(|r| r.predicted_time_s),
+            scale: report.map(|r| r.scale).unwrap_or_default(),
             points: report.map(|r| r.points.clone()).unwrap_or_default(),
+            legs: report.map(|r| r.legs.clone()).unwrap_or_default(),
             reason,
             plan: self.route.name.clone(),
             plan_fingerprint: self.route.fingerprint_hex(),
@@ -466,8 +527,12 @@ mod tests {
     }
 
     fn fly_one(agent: &mut Agent) -> MissionReport {
+        fly_one_as(agent, &crate::vehicle::sim::SimFlight::default())
+    }
+
+    fn fly_one_as(agent: &mut Agent, sim: &crate::vehicle::sim::SimFlight) -> MissionReport {
         let clock = VirtualClock::new();
-        let mut vehicle = SimVehicle::new(FlightModel::default(), clock.clone());
+        let mut vehicle = SimVehicle::new(FlightModel::default(), clock.clone()).flying_as(sim);
         let source = EventSource::Probabilities { p: vec![0.5; 2], seed: 1 };
         let mut payload = SimPayload::new(clock, agent.route().timing, source);
         let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
@@ -477,7 +542,7 @@ mod tests {
     #[test]
     fn a_diverged_learner_is_never_saved_and_the_last_good_state_is_kept() {
         let dir = tempfile::tempdir().unwrap();
-        let mut agent = Agent::open_with(route(), diverging(), dir.path()).unwrap();
+        let mut agent = Agent::open_with(route(), FlightModel::default(), diverging(), dir.path()).unwrap();
         fly_one(&mut agent);
         let good = std::fs::read_to_string(agent.store().state_file()).unwrap();
         fly_one(&mut agent);
@@ -494,7 +559,37 @@ mod tests {
         fly_one(&mut agent);
         assert_eq!(agent.missions_completed(), 2);
         drop(agent);
-        let reopened = Agent::open_with(route(), diverging(), dir.path()).unwrap();
+        let reopened = Agent::open_with(route(), FlightModel::default(), diverging(), dir.path()).unwrap();
         assert_eq!((reopened.missions_completed(), reopened.next_mission()), (2, 4));
+    }
+
+    /// The calibration belongs to the vehicle: a mission of one method calibrates the next
+    /// method's decisions, and it reads back after a restart.
+    #[test]
+    fn the_calibration_outlives_a_change_of_method() {
+        let dir = tempfile::tempdir().unwrap();
+        let slow = FlightModel { cruise_speed: 2.0, ..FlightModel::default() };
+        let sim = crate::vehicle::sim::SimFlight { flight: Some(slow), arrival_hold_s: 2.0 };
+        let params = CalibrationParams { min_samples: 2, ..CalibrationParams::default() };
+        let mut agent = Agent::open_with(route(), FlightModel::default(), diverging(), dir.path()).unwrap();
+        agent.calibrate_with(params);
+        assert_eq!(agent.prediction().scale, Default::default());
+        // It stays at both points: home → 1 → 2 → home, three legs timed.
+        let report = fly_one_as(&mut agent, &sim);
+        assert_eq!(report.legs.len(), 3);
+        let scale = agent.prediction().scale;
+        assert!(scale.leg > 1.5 && scale.ret == 1.0, "{scale:?}");
+        drop(agent);
+        let two_bit = Box::new(|| {
+            Method::TwoBit.build(Geometry::from_route(&route(), FlightModel::default()), &MethodParams::default())
+        });
+        let mut other = Agent::open_with(route(), FlightModel::default(), two_bit, dir.path()).unwrap();
+        other.calibrate_with(params);
+        assert_eq!(other.prediction().scale, scale);
+        assert_eq!(other.calibration().missions, 1);
+        let report = fly_one_as(&mut other, &sim);
+        assert_eq!(report.scale, scale, "the second method flew with the first one's calibration");
+        other.calibrate_with(CalibrationParams { enabled: false, ..params });
+        assert_eq!(other.prediction().scale, Default::default(), "off: the bare model");
     }
 }

@@ -92,7 +92,8 @@ pub fn run(
         let clock = VirtualClock::new();
         let mut vehicle = SimVehicle::new(flight, clock.clone());
         let mut payload = SimPayload::new(clock, route.timing, source.clone());
-        runtime.block_on(mission::fly_mission(route, &mut vehicle, &mut payload, &mut timed, k))?;
+        let prediction = crate::calibration::Prediction::uncalibrated(flight);
+        runtime.block_on(mission::fly_mission(route, &prediction, &mut vehicle, &mut payload, &mut timed, k))?;
     }
     let state = serde_json::to_string(&timed.save()?)?;
     Ok(Timings {

@@ -8,11 +8,13 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::calibration::CalibrationParams;
 use crate::check::{FieldError, Validate};
 use crate::decision::{Method, MethodParams};
 use crate::flight::FlightModel;
 use crate::payload::command::PayloadConfig;
 use crate::vehicle::mavlink::MavlinkConfig;
+use crate::vehicle::sim::SimFlight;
 
 /// The whole configuration.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -24,6 +26,7 @@ pub struct Config {
     pub mavlink: MavlinkConfig,
     pub payload: PayloadConfig,
     pub methods: MethodParams,
+    pub calibration: CalibrationParams,
     pub log: LogConfig,
 }
 
@@ -57,11 +60,13 @@ pub struct SimConfig {
     pub prob_map: Option<PathBuf>,
     /// Event trace (CSV) to replay instead of drawing events.
     pub events: Option<PathBuf>,
+    /// How the simulated vehicle flies, if not as `[flight]` (docs/calibration.md).
+    pub vehicle: SimFlight,
 }
 
 impl Default for SimConfig {
     fn default() -> Self {
-        SimConfig { seed: 1, event_prob: 0.3, prob_map: None, events: None }
+        SimConfig { seed: 1, event_prob: 0.3, prob_map: None, events: None, vehicle: SimFlight::default() }
     }
 }
 
@@ -157,6 +162,8 @@ impl Validate for Config {
             let problem = format!("{} is not a probability (0..=1)", self.sim.event_prob);
             return Err(FieldError::new("event_prob", problem).within("sim"));
         }
+        self.sim.vehicle.validate().map_err(|e| e.within("vehicle").within("sim"))?;
+        self.calibration.validate().map_err(|e| e.within("calibration"))?;
         // `MavlinkConfig::validate` still answers `(key, problem)`.
         self.mavlink.validate().map_err(|e| e.within("mavlink"))?;
         self.payload.validate().map_err(|e| e.within("payload"))?;
@@ -225,6 +232,11 @@ mod tests {
             ),
             "staygo.toml: methods.go_slow.speeds: 3 m/s must be at least 0.01 and below the cruise speed 3"
         );
+        // The simulated vehicle's own flight constants are checked as [flight]'s, under their path.
+        let slow = err("[sim.vehicle.flight]\ncruise_speed = 0.0\n");
+        assert!(slow.starts_with("staygo.toml: sim.vehicle.flight.cruise_speed: 0 "), "{slow}");
+        let typo = err("[sim.vehicle]\narrival_hold = 3.0\n");
+        assert!(typo.starts_with("staygo.toml: line 2: sim.vehicle.arrival_hold: unknown field"), "{typo}");
         // Not flying slowly, the speeds need not fit a lower cruise speed.
         assert!(Config::parse(Path::new("staygo.toml"), "[flight]\ncruise_speed = 3.0\n").is_ok());
         assert!(err("[agent\n").starts_with("staygo.toml: line 1: syntax:"), "{}", err("[agent\n"));

@@ -72,6 +72,7 @@ pub async fn run<P: Payload>(
     };
     let route = plan.route(home).map_err(|error| PlanError::Invalid { file: plan_path.to_path_buf(), error })?;
     let mut agent = Agent::open(route, config.flight, method, &config.methods, None, &config.agent.state_dir)?;
+    agent.calibrate_with(config.calibration);
     if let Some(mission) = agent.interrupted() {
         // The last run stopped mid-mission: its vehicle may still be in the air, with nobody
         // flying it.

@@ -7,6 +7,7 @@
 
 pub mod agent;
 pub mod bench;
+pub mod calibration;
 pub mod check;
 pub mod clock;
 pub mod config;

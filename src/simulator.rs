@@ -69,6 +69,7 @@ pub async fn run(
     let timing = route.timing;
     let mut agent =
         Agent::open(route, config.flight, method, &config.methods, source.truth(), &config.agent.state_dir)?;
+    agent.calibrate_with(config.calibration);
     if let (EventSource::Trace(trace), Some(path)) = (&source, &config.sim.events) {
         // Missions count across runs, so a trace that was long enough last time may not be now.
         let first = agent.next_mission();
@@ -88,7 +89,7 @@ pub async fn run(
         // A fresh vehicle on the ground and a clock at zero per mission: a mission's timings do
         // not depend on how many missions this run flew before it.
         let clock = VirtualClock::new();
-        let mut vehicle = SimVehicle::new(config.flight, clock.clone());
+        let mut vehicle = SimVehicle::new(config.flight, clock.clone()).flying_as(&config.sim.vehicle);
         let mut payload = SimPayload::new(clock, timing, source.clone());
         // A simulated mission takes microseconds: a stop is honoured between missions.
         let report = agent.fly(&mut vehicle, &mut payload, config.mavlink.abort_action, &mut Shutdown::never()).await?;

@@ -9,6 +9,10 @@
 //!   number of the last one; replaced atomically (temp file, fsync, rename, fsync of the folder).
 //! - `<method>.in-flight.json`: present while a mission is flown.
 //!
+//! and, for the vehicle whatever it flies, `vehicle.calibration.json`: its flight-time calibration
+//! (docs/calibration.md), replaced atomically after each mission flown to the end, before the
+//! mission is logged (what was measured was flown, whether learned from or not).
+//!
 //! At start, [`StateStore::reconcile_log`] repairs what a crash can leave: a record cut short is
 //! removed; a mission logged as learned but missing from the state is learned again from its
 //! record (the methods are deterministic given their state and the outcomes); a mission in flight
@@ -24,6 +28,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::calibration::{Calibration, LegTime, TimeScale};
 use crate::files;
 use crate::mission::PointRecord;
 use crate::plan::Route;
@@ -110,9 +115,18 @@ pub struct MissionRecord {
     /// From arming to disarmed on the ground, seconds, for a mission flown to the end.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mission_time_s: Option<f64>,
+    /// The mission time the calibrated flight model predicted for what was decided and found.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub predicted_time_s: Option<f64>,
+    /// The calibration the decisions used (docs/calibration.md): learning the record again uses it.
+    #[serde(default, skip_serializing_if = "TimeScale::is_identity")]
+    pub scale: TimeScale,
     /// What happened at each point, for a mission flown to the end.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub points: Vec<PointRecord>,
+    /// Each leg and fly-back timed: predicted and measured.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub legs: Vec<LegTime>,
     /// Why the mission was not learned from.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
@@ -204,9 +218,19 @@ pub struct StateStore {
     log_file: PathBuf,
     /// Present while a mission is being flown: found at start, it means the last run stopped.
     in_flight_file: PathBuf,
+    /// The vehicle's calibration, shared by every plan and method.
+    calibration_file: PathBuf,
     method: String,
     plan_name: String,
     fingerprint: String,
+}
+
+/// Where an unusable `file.json` is moved: `file.json.corrupt-<n>`, the first free `n`.
+fn aside(path: &Path) -> PathBuf {
+    (1..)
+        .map(|n| path.with_extension(format!("json.corrupt-{n}")))
+        .find(|p| !p.exists())
+        .unwrap_or_else(|| path.with_extension("json.corrupt"))
 }
 
 /// Keeps file names portable: letters, digits, `-` and `_`; everything else becomes `_`.
@@ -261,6 +285,7 @@ impl StateStore {
             state_file: dir.join(format!("{method_part}.state.json")),
             log_file: dir.join(format!("{method_part}.missions.jsonl")),
             in_flight_file: dir.join(format!("{method_part}.in-flight.json")),
+            calibration_file: state_dir.join("vehicle.calibration.json"),
             dir,
             method: method.to_string(),
             plan_name: route.name.clone(),
@@ -278,6 +303,45 @@ impl StateStore {
 
     pub fn in_flight_file(&self) -> &Path {
         &self.in_flight_file
+    }
+
+    pub fn calibration_file(&self) -> &Path {
+        &self.calibration_file
+    }
+
+    /// Reads the vehicle's calibration: a fresh one if there is none yet, or if the file is unusable
+    /// (then renamed aside, with a warning: it is measurements, relearnt in a few missions).
+    pub fn load_calibration(&self) -> Result<Calibration, StateError> {
+        let path = &self.calibration_file;
+        let problem = match files::read_text(path, files::limit::STATE) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Calibration::new()),
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::InvalidData | std::io::ErrorKind::FileTooLarge) => {
+                e.to_string()
+            }
+            Err(e) => return Err(io_err(path, "cannot read")(e)),
+            Ok(text) => match serde_json::from_str::<Calibration>(&text) {
+                Err(e) => format!("unreadable: {e}"),
+                Ok(c) => match c.check() {
+                    Ok(()) => return Ok(c),
+                    Err(e) => e.to_string(),
+                },
+            },
+        };
+        let to = aside(path);
+        fs::rename(path, &to).map_err(io_err(path, "cannot move the unusable calibration aside"))?;
+        tracing::warn!(
+            calibration = %path.display(), moved_to = %to.display(), reason = %crate::one_line(&problem),
+            "unusable flight-time calibration moved aside: the flight model is calibrated afresh"
+        );
+        Ok(Calibration::new())
+    }
+
+    /// Replaces the vehicle's calibration atomically.
+    pub fn save_calibration(&self, calibration: &Calibration) -> Result<(), StateError> {
+        self.write_atomically_with("calibration", &self.calibration_file, |w| {
+            serde_json::to_writer(&mut *w, calibration).map_err(std::io::Error::other)?;
+            w.write_all(b"\n")
+        })
     }
 
     pub fn method(&self) -> &str {
@@ -345,10 +409,7 @@ impl StateStore {
 
     /// Renames the state file to `<name>.corrupt-<n>` (the first free `n`) and says where.
     pub fn move_aside(&self, reason: &str) -> Result<Loaded, StateError> {
-        let to = (1..)
-            .map(|n| self.state_file.with_extension(format!("json.corrupt-{n}")))
-            .find(|p| !p.exists())
-            .unwrap_or_else(|| self.state_file.with_extension("json.corrupt"));
+        let to = aside(&self.state_file);
         fs::rename(&self.state_file, &to).map_err(io_err(&self.state_file, "cannot move the unusable state aside"))?;
         Ok(Loaded::MovedAside { to, reason: reason.to_string() })
     }
@@ -384,7 +445,7 @@ impl StateStore {
         drop(f);
         fs::rename(&tmp, path).map_err(io_err(path, "cannot replace"))?;
         crash_point(&format!("{what}.rename"));
-        sync_dir(&self.dir)?;
+        sync_dir(path.parent().unwrap_or(&self.dir))?;
         crash_point(&format!("{what}.dir-fsync"));
         Ok(())
     }
@@ -604,7 +665,10 @@ mod tests {
             learned: outcome == Outcome::Learned,
             state_before: mission - 1,
             mission_time_s: Some(100.0),
+            predicted_time_s: None,
+            scale: TimeScale::default(),
             points: Vec::new(),
+            legs: Vec::new(),
             reason: None,
             plan: store.plan_name.clone(),
             plan_fingerprint: store.fingerprint.clone(),
@@ -765,5 +829,30 @@ mod tests {
         );
         drop(first);
         assert!(DirLock::acquire(dir.path()).is_ok(), "released with its holder");
+    }
+
+    #[test]
+    fn the_calibration_is_the_vehicles_and_an_unusable_one_is_moved_aside() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = StateStore::open(dir.path(), &route(), "2bit").unwrap();
+        assert_eq!(store.load_calibration().unwrap(), Calibration::new());
+        let mut c = Calibration::new();
+        c.legs = [1.4, 1.5].into();
+        c.missions = 1;
+        store.save_calibration(&c).unwrap();
+        assert_eq!(store.calibration_file(), dir.path().join("vehicle.calibration.json"));
+        // Another method (and another plan) of the same vehicle reads it.
+        let other = StateStore::open(dir.path(), &route(), "perceptron").unwrap();
+        assert_eq!(other.load_calibration().unwrap(), c);
+        for bad in [
+            "{\"schema\": 1, \"missions\": 1, \"legs\": [1.4",
+            r#"{"schema": 1, "missions": 1, "legs": [9.0], "fly_backs": []}"#,
+        ] {
+            fs::write(store.calibration_file(), bad).unwrap();
+            assert_eq!(store.load_calibration().unwrap(), Calibration::new(), "{bad}");
+            assert!(!store.calibration_file().exists());
+        }
+        assert!(dir.path().join("vehicle.calibration.json.corrupt-1").exists());
+        assert!(dir.path().join("vehicle.calibration.json.corrupt-2").exists());
     }
 }

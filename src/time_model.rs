@@ -7,27 +7,35 @@
 //! A slow go (the third decision) costs `lost` without an event and `procT + retT(v') + actT` with
 //! one, from [`FlightModel::slow_leg`].
 
+use crate::calibration::Prediction;
 use crate::decision::Decision;
 use crate::flight::FlightModel;
 use crate::plan::Route;
 
 /// Mission time in seconds of `route` flown with `decisions` meeting `events` (one per point).
 pub fn mission_time(route: &Route, flight: &FlightModel, decisions: &[Decision], events: &[bool]) -> f64 {
+    predicted_mission_time(route, &Prediction::uncalibrated(*flight), decisions, events)
+}
+
+/// [`mission_time`] with the legs and fly-backs calibrated (docs/calibration.md); take-off and
+/// landing are the model's.
+pub fn predicted_mission_time(route: &Route, prediction: &Prediction, decisions: &[Decision], events: &[bool]) -> f64 {
     let t = &route.timing;
+    let (flight, k) = (&prediction.flight, prediction.scale);
     let mut total = flight.takeoff_t(route.altitude)
-        + flight.rest_to_rest_t(route.home.enu.distance(route.points[0].enu))
+        + k.leg * flight.rest_to_rest_t(route.home.enu.distance(route.points[0].enu))
         + flight.land_t(route.altitude);
     for (i, (&d, &e)) in decisions.iter().zip(events).enumerate() {
         let leg = route.leg_after(i);
-        let cruise_t = flight.rest_to_rest_t(leg);
+        let cruise_t = k.leg * flight.rest_to_rest_t(leg);
         let visit_t = match (d, e) {
             (Decision::Stay, e) => t.sense_t + t.proc_t + if e { t.act_t } else { 0.0 },
-            (Decision::Go, true) => t.sense_t + t.proc_t + flight.ret_t(leg, t.proc_t) + t.act_t,
+            (Decision::Go, true) => t.sense_t + t.proc_t + k.ret * flight.ret_t(leg, t.proc_t) + t.act_t,
             (Decision::Go, false) => t.sense_t + (t.proc_t - cruise_t).max(0.0),
             (Decision::GoSlow(v), true) => {
-                t.sense_t + t.proc_t + flight.slow_leg(leg, t.proc_t, v.m_s()).ret_t + t.act_t
+                t.sense_t + t.proc_t + k.ret * flight.slow_leg(leg, t.proc_t, v.m_s()).ret_t + t.act_t
             }
-            (Decision::GoSlow(v), false) => t.sense_t + flight.slow_leg(leg, t.proc_t, v.m_s()).lost,
+            (Decision::GoSlow(v), false) => t.sense_t + k.leg * flight.slow_leg(leg, t.proc_t, v.m_s()).lost,
         };
         total += visit_t + cruise_t;
     }

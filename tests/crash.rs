@@ -61,11 +61,18 @@ fn args<'a>(state: &'a str, method: &'a str, missions: &'a str, config: &'a str)
     ]
 }
 
-/// A configuration that keeps DQN's training short.
+/// A configuration that keeps DQN's training short, on a vehicle slower than the flight model, so
+/// that from mission 2 on the decisions use a calibration (and learning again must use the one the
+/// mission was flown with).
 fn config(dir: &Path) -> PathBuf {
     let path = dir.join("staygo.toml");
-    std::fs::write(&path, "[methods.dqn]\ntimesteps = 400\nlearning_starts = 50\ntarget_update_interval = 100\n")
-        .unwrap();
+    std::fs::write(
+        &path,
+        "[methods.dqn]\ntimesteps = 400\nlearning_starts = 50\ntarget_update_interval = 100\n\
+         [sim.vehicle]\narrival_hold_s = 3.0\n[sim.vehicle.flight]\ncruise_speed = 3.2\nacceleration = 1.5\n\
+         [calibration]\nmin_samples = 1\n",
+    )
+    .unwrap();
     path
 }
 
@@ -113,6 +120,12 @@ const STEPS: &[(&str, Option<&str>)] = &[
     ("note.tmp-fsync", None),
     ("note.rename", Some("without recording it")),
     ("note.dir-fsync", Some("without recording it")),
+    // The calibration is saved before the mission is logged: what was measured was flown.
+    ("calibration.tmp-create", Some("without recording it")),
+    ("calibration.tmp-write", Some("without recording it")),
+    ("calibration.tmp-fsync", Some("without recording it")),
+    ("calibration.rename", Some("without recording it")),
+    ("calibration.dir-fsync", Some("without recording it")),
     ("log.open", Some("without recording it")),
     ("log.write-half", Some("cut short")),
     ("log.write", Some("learned it again from its record")),
@@ -184,11 +197,15 @@ fn an_rl_agent_is_learned_again_bit_for_bit() {
     let cfg = config(dir.path());
     let (state, cfg_s) = (dir.path().join("state"), cfg.display().to_string());
     let state_s = state.display().to_string();
-    let killed = run(&args(&state_s, "dqn", "3", &cfg_s), Some("state.tmp-write#2"));
+    let killed = run(&args(&state_s, "dqn", "3", &cfg_s), Some("state.tmp-write#3"));
     assert_eq!(killed.status.signal(), Some(9));
     let restart = run(&args(&state_s, "dqn", "1", &cfg_s), None);
     assert!(String::from_utf8_lossy(&restart.stderr).contains("learned it again from its record"));
-    assert_state_is_the_log(&state, "dqn", &cfg, "dqn");
+    let records = assert_state_is_the_log(&state, "dqn", &cfg, "dqn");
+    // Mission 3, the one learned again, was flown calibrated: its rewards weighed the slower retT.
+    let scale = &records[2]["scale"];
+    assert!(scale["ret"].as_f64().is_some_and(|k| k > 1.1), "mission 3 was not calibrated: {}", records[2]);
+    assert!(!records[2]["legs"].as_array().unwrap().is_empty());
 }
 
 /// `kill -9` at random instants of a long run, as an operator's power cuts would come.

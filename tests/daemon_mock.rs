@@ -176,6 +176,26 @@ fn go_with_an_event_breaks_off_and_returns(flavour: &str) {
     assert!(data.join("r2c2/acted").exists(), "the action ran at r2c2");
     assert!(!data.join("r2c1/acted").exists(), "and nowhere else");
     assert!(data.join("r1c1/image.txt").exists(), "sensing ran");
+    // Timed in the vehicle's clock (the mock's, 25× real time) for the calibration: the leg from
+    // home, the fly-back at r2c2 and the leg after its action; no go without an event.
+    let state = dir.path().join("state");
+    let log = std::fs::read_to_string(common::plan_folder(&state).unwrap().join("go.missions.jsonl")).unwrap();
+    let record: Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
+    let legs = record["legs"].as_array().unwrap();
+    let timed: Vec<(&str, &str)> =
+        legs.iter().map(|l| (l["kind"].as_str().unwrap(), l["to"].as_str().unwrap())).collect();
+    assert_eq!(timed, [("leg", "r1c1"), ("fly-back", "r2c2"), ("leg", "r2c1")], "{flavour}");
+    for leg in legs {
+        let (model, measured) = (leg["model_s"].as_f64().unwrap(), leg["measured_s"].as_f64().unwrap());
+        assert!(model > 5.0 && measured > 0.9 * model && measured < 4.0 * model, "{flavour}: {leg}");
+    }
+    assert!(record["predicted_time_s"].as_f64().is_some_and(|t| t > 100.0), "{record}");
+    let calibration: Value =
+        serde_json::from_str(&std::fs::read_to_string(state.join("vehicle.calibration.json")).unwrap()).unwrap();
+    assert_eq!(
+        (calibration["legs"].as_array().unwrap().len(), calibration["fly_backs"].as_array().unwrap().len()),
+        (2, 1)
+    );
 }
 
 #[test]

@@ -3,6 +3,7 @@
 
 use std::pin::Pin;
 
+use staygo_agent::calibration::Prediction;
 use staygo_agent::clock::VirtualClock;
 mod common;
 
@@ -36,7 +37,15 @@ fn a_go_followed_by_an_event_breaks_off_flies_back_acts_and_goes_on() {
     let trace = EventTrace { points: ids, missions: vec![events.clone()] };
     let mut payload = SimPayload::new(clock, route.timing, EventSource::Trace(trace));
     let mut method = Scripted::new(vec![Stay, Go, Go, Stay, Go, Go, Go, Go, Go]);
-    let report = block_on(fly_mission(&route, &mut vehicle, &mut payload, &mut method, 1)).unwrap();
+    let report = block_on(fly_mission(
+        &route,
+        &Prediction::uncalibrated(FlightModel::default()),
+        &mut vehicle,
+        &mut payload,
+        &mut method,
+        1,
+    ))
+    .unwrap();
 
     assert!(method.ended);
     assert_eq!(method.feedback.len(), 9);
@@ -86,11 +95,80 @@ fn failed_processing_is_recorded_not_learned_from_and_the_mission_goes_on() {
     let source = EventSource::Probabilities { p: vec![1.0; 9], seed: 1 };
     let mut payload = FailingAt { inner: SimPayload::new(clock, route.timing, source), point: 4 };
     let mut method = Scripted::new(vec![Decision::Go; 9]);
-    let report = block_on(fly_mission(&route, &mut vehicle, &mut payload, &mut method, 1)).unwrap();
+    let report = block_on(fly_mission(
+        &route,
+        &Prediction::uncalibrated(FlightModel::default()),
+        &mut vehicle,
+        &mut payload,
+        &mut method,
+        1,
+    ))
+    .unwrap();
     assert_eq!(method.feedback.len(), 8);
     assert!(method.feedback.iter().all(|&(i, _, e)| i != 4 && e));
     assert_eq!(report.points[4].event, None);
     assert_eq!(report.points[4].payload_error.as_deref(), Some("process: detector crashed"));
     assert!(!report.points[4].returned);
     assert_eq!(report.returns(), 8);
+}
+
+/// The executor times each leg whose arrival it waits for right away, and each fly-back, against
+/// a vehicle slower than the model; a go without an event is not timed (its arrival may come
+/// while processing is awaited).
+#[test]
+fn legs_and_fly_backs_are_timed_beside_what_the_model_and_the_calibration_predicted() {
+    use Decision::{Go, Stay};
+    use staygo_agent::calibration::{LegKind, TimeScale};
+    use staygo_agent::vehicle::sim::SimFlight;
+    let route = demo();
+    let model = FlightModel::default();
+    let real = FlightModel { cruise_speed: 3.2, acceleration: 1.5, ..model };
+    let sluggish = SimFlight { flight: Some(real), arrival_hold_s: 3.0 };
+    let clock = VirtualClock::new();
+    let mut vehicle = SimVehicle::new(model, clock.clone()).flying_as(&sluggish);
+    let ids = route.points.iter().map(|p| p.id.clone()).collect();
+    let events = vec![false, true, false, false, false, false, false, false, false];
+    let trace = EventTrace { points: ids, missions: vec![events] };
+    let mut payload = SimPayload::new(clock, route.timing, EventSource::Trace(trace));
+    let mut method = Scripted::new(vec![Stay, Go, Go, Stay, Go, Go, Go, Go, Go]);
+    let scale = TimeScale { leg: 1.5, ret: 1.3 };
+    let prediction = Prediction { flight: model, scale };
+    let report = block_on(fly_mission(&route, &prediction, &mut vehicle, &mut payload, &mut method, 1)).unwrap();
+
+    let timed: Vec<(LegKind, &str)> = report.legs.iter().map(|l| (l.kind, l.to.as_str())).collect();
+    let ids: Vec<&str> = route.points.iter().map(|p| p.id.as_str()).collect();
+    assert_eq!(
+        timed,
+        [
+            (LegKind::Leg, ids[0]),     // from home, after the take-off
+            (LegKind::Leg, ids[1]),     // after the stay at the first point
+            (LegKind::FlyBack, ids[1]), // the go at the second point found an event
+            (LegKind::Leg, ids[2]),     // after the action there
+            (LegKind::Leg, ids[4]),     // after the stay at the fourth; the go at the third is not timed
+        ]
+    );
+    let first_leg = route.home.enu.distance(route.points[0].enu);
+    let expected = [first_leg, route.leg_after(0), route.leg_after(1), route.leg_after(1), route.leg_after(3)];
+    let proc_t = route.timing.proc_t;
+    for (leg, distance) in report.legs.iter().zip(expected) {
+        assert!((leg.distance_m - distance).abs() < 1e-9, "{leg:?}");
+        let (model_s, real_s, k) = match leg.kind {
+            LegKind::Leg => (model.rest_to_rest_t(distance), real.rest_to_rest_t(distance), scale.leg),
+            // Sent back when processing reported, proc_t after it left.
+            LegKind::FlyBack => (model.ret_t(distance, proc_t), real.ret_t(distance, proc_t), scale.ret),
+        };
+        assert!((leg.model_s - model_s).abs() < 1e-9, "{leg:?}");
+        assert!((leg.predicted_s - k * model_s).abs() < 1e-9, "{leg:?}");
+        assert!((leg.measured_s - (real_s + 3.0)).abs() < 1e-9, "{leg:?}: the real flight and the hold");
+        assert!(leg.measured_s > leg.model_s * 1.2, "{leg:?}");
+    }
+    assert_eq!(report.scale, scale);
+    // Processing is timed at every point (the simulated payload takes procT).
+    assert!(report.points.iter().all(|p| p.proc_s.is_some_and(|s| (s - proc_t).abs() < 1e-9)), "{:?}", report.points);
+    // The mission time predicted for what was decided and found, with the calibration.
+    let decisions: Vec<Decision> = report.decisions().into_iter().map(Option::unwrap).collect();
+    let found: Vec<bool> = report.points.iter().map(|p| p.event.unwrap()).collect();
+    let predicted = staygo_agent::time_model::predicted_mission_time(&route, &prediction, &decisions, &found);
+    assert_eq!(report.predicted_time_s, Some(predicted));
+    assert!(predicted > staygo_agent::time_model::mission_time(&route, &model, &decisions, &found));
 }

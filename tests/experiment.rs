@@ -25,6 +25,8 @@ fn study(methods: &[&str], scenario: &str, runs: usize) -> Experiment {
         scenarios: vec![scenarios::builtin(scenario, &rings, 1).unwrap()],
         route,
         flight,
+        vehicle: Default::default(),
+        calibration: None,
         params: MethodParams::default(),
         methods: methods.iter().map(|s| s.parse::<Method>().unwrap()).collect(),
         runs,

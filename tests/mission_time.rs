@@ -3,6 +3,7 @@
 
 use proptest::prelude::*;
 
+use staygo_agent::calibration::Prediction;
 use staygo_agent::check::Validate;
 use staygo_agent::clock::VirtualClock;
 mod common;
@@ -47,7 +48,9 @@ fn fly(route: &Route, flight: FlightModel, decisions: Vec<Decision>, events: Vec
     let mut payload = SimPayload::new(clock, route.timing, EventSource::Trace(trace));
     let mut method = Scripted::new(decisions);
     let rt = tokio::runtime::Builder::new_current_thread().build().expect("runtime");
-    let report = rt.block_on(fly_mission(route, &mut vehicle, &mut payload, &mut method, 1)).expect("mission flies");
+    let report = rt
+        .block_on(fly_mission(route, &Prediction::uncalibrated(flight), &mut vehicle, &mut payload, &mut method, 1))
+        .expect("mission flies");
     report.mission_time_s
 }
 

@@ -4,6 +4,7 @@
 
 use std::path::Path;
 
+use staygo_agent::calibration::Prediction;
 use staygo_agent::clock::VirtualClock;
 use staygo_agent::decision::{self, Decision, DecisionMethod, Geometry, MethodParams};
 use staygo_agent::flight::FlightModel;
@@ -37,7 +38,16 @@ fn fly(route: &Route, method: &mut dyn DecisionMethod, from: u64, to: u64, p: f6
             let clock = VirtualClock::new();
             let mut vehicle = SimVehicle::new(FlightModel::default(), clock.clone());
             let mut payload = SimPayload::new(clock, route.timing, source.clone());
-            let report = rt.block_on(fly_mission(route, &mut vehicle, &mut payload, method, k)).unwrap();
+            let report = rt
+                .block_on(fly_mission(
+                    route,
+                    &Prediction::uncalibrated(FlightModel::default()),
+                    &mut vehicle,
+                    &mut payload,
+                    method,
+                    k,
+                ))
+                .unwrap();
             report.decisions().into_iter().map(|d| d.unwrap()).collect()
         })
         .collect()

@@ -94,6 +94,11 @@ pub struct ExperimentArgs {
     /// error says how many runs are missing and names the first.
     #[arg(long)]
     pub merge: bool,
+    /// Decide with the flight model calibrated by flying, as the daemon does (docs/calibration.md),
+    /// with `[calibration]`'s window and minimum; the study's evaluation is uncalibrated. Matters
+    /// when the simulated vehicle flies otherwise than the model (`[sim.vehicle]`).
+    #[arg(long)]
+    pub calibrate: bool,
 }
 
 #[derive(Debug, Subcommand)]

@@ -3,6 +3,7 @@
 
 use anyhow::{Context as _, bail};
 
+use staygo_agent::calibration::CalibrationParams;
 use staygo_agent::eval::{self, Experiment};
 
 use super::run::load_config;
@@ -48,6 +49,8 @@ pub fn experiment(args: ExperimentArgs) -> anyhow::Result<()> {
     let exp = Experiment {
         route,
         flight: config.flight,
+        vehicle: config.sim.vehicle,
+        calibration: args.calibrate.then_some(CalibrationParams { enabled: true, ..config.calibration }),
         params: config.methods.clone(),
         scenarios,
         methods,

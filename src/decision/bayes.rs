@@ -300,7 +300,8 @@ impl DecisionMethod for Bayes {
         if self.slow_speeds.is_empty() { "bayes" } else { "bayes-slow" }
     }
 
-    fn mission_begin(&mut self, _brief: &MissionBrief) -> Result<(), DecisionError> {
+    fn mission_begin(&mut self, brief: &MissionBrief) -> Result<(), DecisionError> {
+        self.geometry.begin(brief);
         self.pending.fill(None);
         self.proc_t.fill(None);
         self.shift = MissionShift::default();

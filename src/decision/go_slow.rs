@@ -101,15 +101,16 @@ impl GoSlowParams {
 /// module's table).
 pub fn expected_cost(geometry: &Geometry, point: usize, p: f64, proc_t: f64, decision: Decision) -> f64 {
     let leg = geometry.next_leg[point];
-    let flight = &geometry.flight;
+    let scale = geometry.scale;
     match decision {
         Decision::Stay => proc_t,
         Decision::Go => {
-            (1.0 - p) * (proc_t - flight.rest_to_rest_t(leg)).max(0.0) + p * (proc_t + flight.ret_t(leg, proc_t))
+            (1.0 - p) * (proc_t - geometry.leg_t(point)).max(0.0) + p * (proc_t + geometry.ret_t(point, proc_t))
         }
         Decision::GoSlow(v) => {
-            let slow = flight.slow_leg(leg, proc_t, v.m_s());
-            (1.0 - p) * slow.lost + p * (proc_t + slow.ret_t)
+            // The calibration is measured at the cruise speed; a slow leg is scaled alike.
+            let slow = geometry.flight.slow_leg(leg, proc_t, v.m_s());
+            (1.0 - p) * scale.leg * slow.lost + p * (proc_t + scale.ret * slow.ret_t)
         }
     }
 }
@@ -145,7 +146,7 @@ pub struct SweepRow {
 /// The expected costs of stay, go and the best slow go at `speeds` for each probability in `ps`, on a
 /// leg of `leg` metres with processing taking `proc_t` seconds.
 pub fn sweep(flight: FlightModel, leg: f64, proc_t: f64, speeds: &[SlowSpeed], ps: &[f64]) -> Vec<SweepRow> {
-    let g = Geometry { flight, positions: vec![Enu::default()], next_leg: vec![leg] };
+    let g = Geometry { flight, scale: Default::default(), positions: vec![Enu::default()], next_leg: vec![leg] };
     ps.iter()
         .filter_map(|&p| {
             let cost = |d| expected_cost(&g, 0, p, proc_t, d);

@@ -55,6 +55,7 @@ impl DecisionMethod for Knowledgeable {
     }
 
     fn mission_begin(&mut self, brief: &MissionBrief) -> Result<(), DecisionError> {
+        self.geometry.begin(brief);
         let p = (self.truth)(brief.mission).ok_or(DecisionError::NeedsTruth(self.name()))?;
         check_points("the probability map", p.len(), self.geometry.len())?;
         self.p = p;
@@ -112,9 +113,9 @@ mod tests {
             _ => None,
         });
         let mut m = Knowledgeable::new(line(2, 50.0), truth);
-        m.mission_begin(&MissionBrief { mission: 1 }).unwrap();
+        m.mission_begin(&MissionBrief::new(1)).unwrap();
         assert_eq!([m.decide(0, 10.0), m.decide(1, 10.0)], [Decision::Go, Decision::Stay]);
-        assert!(m.mission_begin(&MissionBrief { mission: 2 }).is_err(), "a map of the wrong size");
-        assert_eq!(m.mission_begin(&MissionBrief { mission: 3 }), Err(DecisionError::NeedsTruth("knowledgeable")));
+        assert!(m.mission_begin(&MissionBrief::new(2)).is_err(), "a map of the wrong size");
+        assert_eq!(m.mission_begin(&MissionBrief::new(3)), Err(DecisionError::NeedsTruth("knowledgeable")));
     }
 }

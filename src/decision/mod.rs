@@ -18,6 +18,7 @@ pub mod two_bit;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
+use crate::calibration::TimeScale;
 use crate::check::{FieldError, Validate};
 use crate::flight::FlightModel;
 use crate::geo::Enu;
@@ -53,6 +54,8 @@ impl Decision {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Geometry {
     pub flight: FlightModel,
+    /// The calibration in force this mission ([`MissionBrief::scale`]), on the model's times.
+    pub scale: TimeScale,
     /// Position of each point of interest in the local frame.
     pub positions: Vec<Enu>,
     /// Length of the leg leaving each point of interest, metres.
@@ -63,6 +66,7 @@ impl Geometry {
     pub fn from_route(route: &Route, flight: FlightModel) -> Self {
         Geometry {
             flight,
+            scale: TimeScale::default(),
             positions: route.points.iter().map(|p| p.enu).collect(),
             next_leg: (0..route.points.len()).map(|i| route.leg_after(i)).collect(),
         }
@@ -77,9 +81,21 @@ impl Geometry {
         self.positions.is_empty()
     }
 
-    /// `retT(i, procT)` of docs/methods.md#the-flight-model for point of interest `i`.
+    /// `retT(i, procT)` of docs/methods.md#the-flight-model for point of interest `i`, calibrated
+    /// (docs/calibration.md).
     pub fn ret_t(&self, i: usize, proc_t: f64) -> f64 {
-        self.flight.ret_t(self.next_leg[i], proc_t)
+        self.scale.ret * self.flight.ret_t(self.next_leg[i], proc_t)
+    }
+
+    /// The rest-to-rest time of the leg leaving point of interest `i`, calibrated.
+    pub fn leg_t(&self, i: usize) -> f64 {
+        self.scale.leg * self.flight.rest_to_rest_t(self.next_leg[i])
+    }
+
+    /// Takes the calibration a mission starts with: every method that weighs flight times calls this
+    /// in its `mission_begin`.
+    pub fn begin(&mut self, brief: &MissionBrief) {
+        self.scale = brief.scale;
     }
 }
 
@@ -88,6 +104,16 @@ impl Geometry {
 pub struct MissionBrief {
     /// Mission number, counted from 1 across runs.
     pub mission: u64,
+    /// How much longer than the flight model the vehicle flies (docs/calibration.md); the identity
+    /// when uncalibrated.
+    pub scale: TimeScale,
+}
+
+impl MissionBrief {
+    /// Mission `mission` with the bare flight model.
+    pub fn new(mission: u64) -> Self {
+        MissionBrief { mission, scale: TimeScale::default() }
+    }
 }
 
 /// Why a method cannot start, or cannot take a stored state.
@@ -225,6 +251,7 @@ pub(crate) mod test_support {
     pub fn line(n: usize, spacing: f64) -> Geometry {
         Geometry {
             flight: FlightModel::default(),
+            scale: TimeScale::default(),
             positions: (0..n).map(|i| Enu::new(i as f64 * spacing, 0.0, 20.0)).collect(),
             next_leg: vec![spacing; n],
         }
@@ -232,7 +259,7 @@ pub(crate) mod test_support {
 
     /// Flies one mission of outcomes through `method` and returns its decisions.
     pub fn fly(method: &mut dyn DecisionMethod, mission: u64, events: &[bool]) -> Vec<Decision> {
-        method.mission_begin(&MissionBrief { mission }).unwrap();
+        method.mission_begin(&MissionBrief::new(mission)).unwrap();
         let decisions = events
             .iter()
             .enumerate()

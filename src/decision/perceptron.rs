@@ -144,7 +144,8 @@ impl DecisionMethod for Perceptron {
         "perceptron"
     }
 
-    fn mission_begin(&mut self, _brief: &MissionBrief) -> Result<(), DecisionError> {
+    fn mission_begin(&mut self, brief: &MissionBrief) -> Result<(), DecisionError> {
+        self.geometry.begin(brief);
         self.pending.fill(None);
         self.train();
         Ok(())
@@ -203,7 +204,7 @@ mod tests {
                 positions.push(Enu::new(col as f64 * 50.0, row as f64 * 50.0, 20.0));
             }
         }
-        Geometry { flight: FlightModel::default(), positions, next_leg: vec![50.0; 81] }
+        Geometry { flight: FlightModel::default(), scale: Default::default(), positions, next_leg: vec![50.0; 81] }
     }
 
     #[test]
@@ -225,7 +226,7 @@ mod tests {
         let mut p = Perceptron::new(line(3, 50.0), PerceptronParams::default());
         // No history: y = B > 0, stay everywhere.
         assert_eq!(fly(&mut p, 1, &[true, false, false]), [Stay, Stay, Stay]);
-        p.mission_begin(&MissionBrief { mission: 2 }).unwrap();
+        p.mission_begin(&MissionBrief::new(2)).unwrap();
         // Point 0's newest outcome is +1: its own weight and nobody else's are raised.
         assert_eq!(p.weight(0, 0, 0), Some(1.1));
         assert_eq!(p.weight(0, 1, 0), Some(0.9));
@@ -243,7 +244,7 @@ mod tests {
         let mut p = Perceptron::new(line(3, 50.0), PerceptronParams::default());
         fly(&mut p, 1, &[true, true, true]);
         fly(&mut p, 2, &[true, true, true]);
-        p.mission_begin(&MissionBrief { mission: 3 }).unwrap();
+        p.mission_begin(&MissionBrief::new(3)).unwrap();
         // Every outcome agrees with every point's own: y = 0.001 + 6 · 13.2 · 1.1
         assert!((p.output(1, 10.0) - (0.001 + 6.0 * 13.2 * 1.1)).abs() < 1e-9);
         assert_eq!(p.decide(1, 10.0), Stay);

@@ -202,7 +202,8 @@ impl DecisionMethod for Regression {
         self.name
     }
 
-    fn mission_begin(&mut self, _brief: &MissionBrief) -> Result<(), DecisionError> {
+    fn mission_begin(&mut self, brief: &MissionBrief) -> Result<(), DecisionError> {
+        self.geometry.begin(brief);
         self.pending.fill(None);
         let depth = self.params.max_depth;
         for (p, mem) in self.state.predicted.iter_mut().zip(self.state.memory.iter_mut()) {

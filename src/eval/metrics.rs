@@ -15,6 +15,9 @@ pub struct Series {
     pub opposite: Vec<f64>,
     /// Mean relative time increase per mission (0.05 = 5 %).
     pub increase: Vec<f64>,
+    /// Mean mission time per mission, s: what compares setups whose references differ (a
+    /// calibrated and an uncalibrated experiment, docs/calibration.md).
+    pub time_s: Vec<f64>,
 }
 
 /// What the table shows for one method in one scenario.
@@ -24,6 +27,8 @@ pub struct Figures {
     pub median_increase: f64,
     pub mean_increase: f64,
     pub mean_opposite: f64,
+    /// Mean mission time, s.
+    pub mean_time_s: f64,
 }
 
 /// Averages over runs: `runs[r]` is run `r` of the method, `reference[r]` of knowledgeable.
@@ -32,13 +37,15 @@ pub fn series(method: &str, runs: &[&[MissionOutcome]], reference: &[&[MissionOu
     let n = runs.len().max(1) as f64;
     let mut opposite = vec![0.0; missions];
     let mut increase = vec![0.0; missions];
+    let mut time_s = vec![0.0; missions];
     for (run, refr) in runs.iter().zip(reference) {
         for (k, (m, r)) in run.iter().zip(refr.iter()).enumerate() {
             opposite[k] += m.decisions.iter().zip(&r.decisions).filter(|(a, b)| a != b).count() as f64 / n;
             increase[k] += (m.time_s - r.time_s) / r.time_s / n;
+            time_s[k] += m.time_s / n;
         }
     }
-    Series { method: method.to_string(), opposite, increase }
+    Series { method: method.to_string(), opposite, increase, time_s }
 }
 
 /// The median of `xs` (mean of the middle two for an even count); 0 for none.
@@ -102,6 +109,7 @@ pub fn figures(s: &Series) -> Figures {
         median_increase: median(inc),
         mean_increase: mean(inc),
         mean_opposite: mean(opp),
+        mean_time_s: mean(s.time_s.get(1..).unwrap_or(&[])),
     }
 }
 

@@ -19,10 +19,12 @@ pub mod traces;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use crate::calibration::CalibrationParams;
 use crate::check::Validate;
 use crate::decision::{Method, MethodParams};
 use crate::flight::FlightModel;
 use crate::plan::Route;
+use crate::vehicle::sim::SimFlight;
 use report::{ScenarioResult, Summary};
 use runner::{Job, Kept, MissionOutcome};
 use scenarios::Scenario;
@@ -32,6 +34,10 @@ use scenarios::Scenario;
 pub struct Experiment {
     pub route: Route,
     pub flight: FlightModel,
+    /// How the simulated vehicle flies, if not as `flight` (`[sim.vehicle]`).
+    pub vehicle: SimFlight,
+    /// Whether (and how) the decisions use the flight model calibrated by flying (`--calibrate`).
+    pub calibration: Option<CalibrationParams>,
     pub params: MethodParams,
     pub scenarios: Vec<Scenario>,
     pub methods: Vec<Method>,
@@ -214,6 +220,11 @@ pub struct Inputs {
 }
 
 impl Experiment {
+    /// How every run is flown.
+    pub fn setup(&self) -> runner::Setup {
+        runner::Setup { flight: self.flight, vehicle: self.vehicle, calibration: self.calibration }
+    }
+
     fn ids(&self) -> Vec<String> {
         self.route.points.iter().map(|p| p.id.clone()).collect()
     }
@@ -261,7 +272,7 @@ impl Experiment {
             Some(dir) if self.resume => Kept::Reuse(dir),
             _ => Kept::Ignore,
         };
-        let flown = runner::run_all(&self.route, self.flight, &jobs, self.threads, kept).map_err(|e| match kept {
+        let flown = runner::run_all(&self.route, &self.setup(), &jobs, self.threads, kept).map_err(|e| match kept {
             // Nothing is flown in a merge: the error is a run missing.
             Kept::Require(_) => EvalError::Input(format!(
                 "--merge: {e}; finish the shards that fly them, or leave out --merge to fly them here"
@@ -298,7 +309,7 @@ impl Experiment {
                     if let Some(dir) = saved {
                         let path =
                             dir.join(&self.scenarios[s].name).join(m.name()).join(format!("run-{:02}.json", r + 1));
-                        job.saved = Some((path, job.key(self.seed, &self.route, self.flight)));
+                        job.saved = Some((path, job.key(self.seed, &self.route, &self.setup())));
                     }
                     jobs.push(job);
                 }
@@ -331,7 +342,7 @@ impl Experiment {
         // A fold from +0: an empty shard's share is 0 %, not the -0 of an empty `sum`.
         let share = mine.iter().map(Job::expected_cost).fold(0.0, |a, c| a + c) / total.max(f64::MIN_POSITIVE);
         let reuse = if self.resume { Kept::Reuse(&kept) } else { Kept::Ignore };
-        runner::run_all(&self.route, self.flight, &mine, self.threads, reuse).map_err(EvalError::Run)?;
+        runner::run_all(&self.route, &self.setup(), &mine, self.threads, reuse).map_err(EvalError::Run)?;
         Ok(ShardDone { runs: mine.len(), of: jobs.len(), cost_share: share, kept })
     }
 
@@ -365,6 +376,8 @@ impl Experiment {
         let names: Vec<String> = self.methods.iter().map(|m| m.name().to_string()).collect();
         let mut summary = report::summary(self.seed, self.runs, &self.route.name, &names, &results);
         summary.replayed = self.traces.as_ref().map(|dir| dir.display().to_string());
+        summary.vehicle = self.vehicle;
+        summary.calibration = self.calibration;
         for r in &results {
             write(&out.join(format!("{}.csv", r.scenario)), &report::csv(r))?;
             let png = out.join("plots").join(format!("{}.png", r.scenario));

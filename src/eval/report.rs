@@ -8,7 +8,9 @@ use std::fmt::Write as _;
 
 use serde::Serialize;
 
+use crate::calibration::CalibrationParams;
 use crate::eval::metrics::{Figures, Series};
+use crate::vehicle::sim::SimFlight;
 
 /// One scenario's results, every method.
 #[derive(Debug, Clone, Serialize)]
@@ -27,6 +29,12 @@ pub struct Summary {
     /// The traces folder the events were replayed from (`--traces`): then `seed` drew nothing.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub replayed: Option<String>,
+    /// How the simulated vehicle flew, when not as the flight model (`[sim.vehicle]`).
+    #[serde(skip_serializing_if = "SimFlight::is_model")]
+    pub vehicle: SimFlight,
+    /// The calibration the decisions used (`--calibrate`), if any.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<CalibrationParams>,
     pub runs: usize,
     pub plan: String,
     pub methods: Vec<String>,
@@ -51,6 +59,8 @@ pub fn summary(seed: u64, runs: usize, plan: &str, methods: &[String], results: 
     Summary {
         seed,
         replayed: None,
+        vehicle: SimFlight::default(),
+        calibration: None,
         runs,
         plan: plan.to_string(),
         methods: methods.to_vec(),
@@ -102,15 +112,32 @@ pub fn table(summary: &Summary) -> String {
         Some(dir) => format!("events replayed from {dir}"),
         None => format!("seed {}", summary.seed),
     };
-    format!(
+    let mut flown = String::new();
+    if !summary.vehicle.is_model() {
+        flown.push_str(" The simulated vehicle flies otherwise than the flight model ([sim.vehicle]).");
+    }
+    if summary.calibration.is_some() {
+        flown.push_str(" Decisions use the flight model calibrated by flying (--calibrate).");
+    }
+    let mut out = format!(
         "# Mission-time increase vs knowledgeable: max / median over missions 2..N\n\n\
-         {} runs per scenario, {events}, plan {}.\n\n{}\n\
+         {} runs per scenario, {events}, plan {}.{flown}\n\n{}\n\
          Mean opposite decisions per mission (of the points), missions 2..N:\n\n{}",
         summary.runs,
         summary.plan,
         method_table(summary, |f| format!("{} / {}", pct(f.max_increase), pct(f.median_increase))),
         method_table(summary, |f| format!("{:.1}", f.mean_opposite)),
-    )
+    );
+    if !flown.is_empty() {
+        // knowledgeable weighs the times it assumes, so the increases compare methods within this
+        // setup only; the mission time itself compares setups.
+        let _ = write!(
+            out,
+            "\nMean mission time, s, missions 2..N:\n\n{}",
+            method_table(summary, |f| format!("{:.1}", f.mean_time_s))
+        );
+    }
+    out
 }
 
 /// Per mission: each method's mean opposite decisions and mean increase.
@@ -141,6 +168,8 @@ mod tests {
         Summary {
             seed: 1,
             replayed: None,
+            vehicle: SimFlight::default(),
+            calibration: None,
             runs: 20,
             plan: "grid9x9".into(),
             methods: methods.iter().map(|m| m.to_string()).collect(),
@@ -154,7 +183,13 @@ mod tests {
 
     #[test]
     fn the_table_has_a_row_per_method_and_a_column_per_scenario() {
-        let f = Figures { max_increase: 0.123, median_increase: 0.0456, mean_increase: 0.05, mean_opposite: 3.25 };
+        let f = Figures {
+            max_increase: 0.123,
+            median_increase: 0.0456,
+            mean_increase: 0.05,
+            mean_opposite: 3.25,
+            mean_time_s: 2500.0,
+        };
         let t = table(&one_scenario(41, &["2bit", "go"], f));
         assert!(t.contains("| method | A-fast |"), "{t}");
         assert!(t.contains("| 2bit | 12.3 % / 4.6 % |"), "{t}");
@@ -164,14 +199,25 @@ mod tests {
 
     #[test]
     fn a_one_mission_scenario_has_no_figures_to_show() {
-        let f = Figures { max_increase: 0.0, median_increase: 0.0, mean_increase: 0.0, mean_opposite: 0.0 };
+        let f = Figures {
+            max_increase: 0.0,
+            median_increase: 0.0,
+            mean_increase: 0.0,
+            mean_opposite: 0.0,
+            mean_time_s: 0.0,
+        };
         let t = table(&one_scenario(1, &["go"], f));
         assert!(t.contains("| go | n/a |") && !t.contains("0.0 %"), "{t}");
     }
 
     #[test]
     fn the_csv_says_its_units() {
-        let series = crate::eval::metrics::Series { method: "go".into(), opposite: vec![2.0], increase: vec![0.0525] };
+        let series = crate::eval::metrics::Series {
+            method: "go".into(),
+            opposite: vec![2.0],
+            increase: vec![0.0525],
+            time_s: vec![1000.0],
+        };
         let r = ScenarioResult {
             scenario: "s".into(),
             description: String::new(),

@@ -18,6 +18,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::calibration::{Calibration, CalibrationParams, Prediction};
 use crate::clock::VirtualClock;
 use crate::decision::go_slow::SlowSpeed;
 use crate::decision::{Decision, Geometry, Method, MethodParams};
@@ -25,7 +26,7 @@ use crate::flight::FlightModel;
 use crate::mission;
 use crate::payload::sim::{EventSource, SimPayload};
 use crate::plan::Route;
-use crate::vehicle::sim::SimVehicle;
+use crate::vehicle::sim::{SimFlight, SimVehicle};
 
 /// One mission as the evaluation sees it.
 #[derive(Debug, Clone, PartialEq)]
@@ -33,6 +34,23 @@ pub struct MissionOutcome {
     pub time_s: f64,
     /// Per point: what the method decided (`None` where it could not decide).
     pub decisions: Vec<Option<Decision>>,
+}
+
+/// How every run is flown: the flight model the methods assume, how the simulated vehicle really
+/// flies, and whether the decisions use the calibration of that model by flying
+/// (docs/calibration.md).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Setup {
+    pub flight: FlightModel,
+    pub vehicle: SimFlight,
+    pub calibration: Option<CalibrationParams>,
+}
+
+impl Setup {
+    /// The study's: the vehicle flies the model, and nothing is calibrated.
+    pub fn study(flight: FlightModel) -> Setup {
+        Setup { flight, vehicle: SimFlight::default(), calibration: None }
+    }
 }
 
 /// One run of a method through a scenario's missions.
@@ -63,6 +81,12 @@ pub struct RunKey {
     /// The flown method's own parameters ([`Method::parameters`]).
     pub parameters: serde_json::Value,
     pub flight: FlightModel,
+    /// How the simulated vehicle flew, when not as `flight` (absent from the study's keys).
+    #[serde(default, skip_serializing_if = "SimFlight::is_model")]
+    pub vehicle: SimFlight,
+    /// The calibration, when the decisions used one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<CalibrationParams>,
     /// The plan: its points' fingerprint, home, altitude and timing.
     pub plan: serde_json::Value,
     pub events_sha256: String,
@@ -85,7 +109,7 @@ impl Job {
     }
 
     /// The key of this run's kept file.
-    pub fn key(&self, seed: u64, route: &Route, flight: FlightModel) -> RunKey {
+    pub fn key(&self, seed: u64, route: &Route, setup: &Setup) -> RunKey {
         RunKey {
             format: 2,
             version: env!("CARGO_PKG_VERSION").to_string(),
@@ -93,7 +117,9 @@ impl Job {
             run: self.run,
             method: self.method,
             parameters: self.method.parameters(&self.params),
-            flight,
+            flight: setup.flight,
+            vehicle: setup.vehicle,
+            calibration: setup.calibration,
             plan: serde_json::json!({
                 "fingerprint": route.fingerprint_hex(),
                 "home": [route.home.lat, route.home.lon],
@@ -184,8 +210,10 @@ fn save(path: &Path, key: &RunKey, missions: &[MissionOutcome]) -> Result<(), St
     std::fs::rename(&tmp, path).map_err(fail)
 }
 
-/// Flies every mission of `job` with a fresh method, learning from mission to mission.
-pub fn fly(route: &Route, flight: FlightModel, job: &Job) -> Result<Vec<MissionOutcome>, String> {
+/// Flies every mission of `job` with a fresh method, learning from mission to mission (and, if the
+/// setup says so, calibrating the flight model from mission to mission).
+pub fn fly(route: &Route, setup: &Setup, job: &Job) -> Result<Vec<MissionOutcome>, String> {
+    let flight = setup.flight;
     let truth = EventSource::Replay { events: job.events.clone(), truth: job.truth.clone() }.truth();
     let geometry = Geometry::from_route(route, flight);
     let mut method = match truth {
@@ -196,14 +224,20 @@ pub fn fly(route: &Route, flight: FlightModel, job: &Job) -> Result<Vec<MissionO
     let runtime = tokio::runtime::Builder::new_current_thread().build().map_err(|e| e.to_string())?;
     let missions = job.events.len();
     let mut outcomes = Vec::with_capacity(missions);
+    let mut calibration = Calibration::new();
     for k in 1..=missions as u64 {
         let clock = VirtualClock::new();
-        let mut vehicle = SimVehicle::new(flight, clock.clone());
+        let mut vehicle = SimVehicle::new(flight, clock.clone()).flying_as(&setup.vehicle);
         let source = EventSource::Replay { events: job.events.clone(), truth: job.truth.clone() };
         let mut payload = SimPayload::new(clock, route.timing, source);
+        let scale = setup.calibration.map(|params| calibration.scale(&params)).unwrap_or_default();
+        let prediction = Prediction { flight, scale };
         let report = runtime
-            .block_on(mission::fly_mission(route, &mut vehicle, &mut payload, method.as_mut(), k))
+            .block_on(mission::fly_mission(route, &prediction, &mut vehicle, &mut payload, method.as_mut(), k))
             .map_err(|e| format!("{} mission {k}: {e}", job.method))?;
+        if let Some(params) = &setup.calibration {
+            calibration.add(&report.legs, params);
+        }
         outcomes.push(MissionOutcome { time_s: report.mission_time_s, decisions: report.decisions() });
     }
     Ok(outcomes)
@@ -227,7 +261,7 @@ pub enum Kept<'a> {
 /// a run not kept is an error that says how many and names the first.
 pub fn run_all(
     route: &Route,
-    flight: FlightModel,
+    setup: &Setup,
     jobs: &[Job],
     threads: usize,
     kept: Kept<'_>,
@@ -277,7 +311,7 @@ pub fn run_all(
         if let Some(missions) = reused {
             return Ok(missions);
         }
-        let missions = fly(route, flight, job)?;
+        let missions = fly(route, setup, job)?;
         if let Some((path, key)) = &job.saved {
             save(path, key, &missions)?;
         }

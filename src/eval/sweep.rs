@@ -25,6 +25,8 @@ pub fn regression(runs: usize, seed: u64, threads: usize) -> Result<String, Eval
     let exp = Experiment {
         route,
         flight,
+        vehicle: Default::default(),
+        calibration: None,
         params: MethodParams::default(),
         scenarios: chosen,
         methods: vec![Method::RegressionTuned],

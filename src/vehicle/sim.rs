@@ -2,7 +2,14 @@
 //!
 //! Arrival moves the shared [`VirtualClock`] to the arrival time, so no real time passes and the
 //! simulated mission time equals docs/methods.md#the-mission-and-its-time's closed form.
+//!
+//! It can also fly otherwise than the configured model ([`SimFlight`]: its own constants and a
+//! hold on arrival), as a real vehicle does, to show what the calibration (docs/calibration.md) is
+//! for.
 
+use serde::{Deserialize, Serialize};
+
+use crate::check::{FieldError, Validate};
 use crate::clock::VirtualClock;
 use crate::flight::FlightModel;
 use crate::geo::Enu;
@@ -19,10 +26,43 @@ pub struct TrackPoint {
     pub at: Enu,
 }
 
+/// `[sim.vehicle]`: how the simulated vehicle really flies, when not as the configured `[flight]`
+/// model the decisions assume.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimFlight {
+    /// Its own flight constants (`[sim.vehicle.flight]`; a key left out takes `[flight]`'s
+    /// default); unset: the configured model.
+    pub flight: Option<FlightModel>,
+    /// Seconds it takes on each arrival at a waypoint, after it has stopped, before it counts as
+    /// arrived (a real autopilot settles, and the agent waits for the position to hold).
+    pub arrival_hold_s: f64,
+}
+
+impl SimFlight {
+    /// Whether it flies exactly the configured model.
+    pub fn is_model(&self) -> bool {
+        *self == SimFlight::default()
+    }
+}
+
+impl Validate for SimFlight {
+    type Context = ();
+
+    fn validate_in(&self, (): ()) -> Result<(), FieldError> {
+        if let Some(flight) = &self.flight {
+            flight.validate().map_err(|e| e.within("flight"))?;
+        }
+        crate::check::range::float("arrival_hold_s", self.arrival_hold_s, 0.0, 60.0, " s")
+    }
+}
+
 /// A multicopter flying the flight model on a virtual clock.
 #[derive(Debug)]
 pub struct SimVehicle {
     flight: FlightModel,
+    /// Seconds of each horizontal arrival spent holding on the target ([`SimFlight::arrival_hold_s`]).
+    arrival_hold: f64,
     /// The cruise speed set by [`Vehicle::set_speed`], if not the configured one.
     speed: Option<f64>,
     clock: VirtualClock,
@@ -36,12 +76,18 @@ impl SimVehicle {
     pub fn new(flight: FlightModel, clock: VirtualClock) -> Self {
         SimVehicle {
             flight,
+            arrival_hold: 0.0,
             speed: None,
             clock,
             motion: Motion::Grounded { at: Enu::default() },
             target: String::new(),
             track: Vec::new(),
         }
+    }
+
+    /// The same vehicle flying as `sim` says rather than as the configured model.
+    pub fn flying_as(self, sim: &SimFlight) -> Self {
+        SimVehicle { flight: sim.flight.unwrap_or(self.flight), arrival_hold: sim.arrival_hold_s, ..self }
     }
 
     /// Everything the vehicle did, in order: take-off, each goto, arrival, landing.
@@ -107,7 +153,12 @@ impl Vehicle for SimVehicle {
 
     async fn wait_arrival(&mut self) -> Result<(), VehicleError> {
         if let Motion::Flying { .. } | Motion::Onward { .. } = self.motion {
+            let stopped = self.motion.ends_at();
             self.finish_manoeuvre();
+            // The hold starts when it stops; it may have passed already (while processing ran).
+            if let Some(stopped) = stopped {
+                self.clock.advance_to(stopped + self.arrival_hold);
+            }
             self.record("arrive");
         }
         Ok(())

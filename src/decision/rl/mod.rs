@@ -203,6 +203,7 @@ where
     }
 
     fn mission_begin(&mut self, brief: &MissionBrief) -> Result<(), DecisionError> {
+        self.geometry.begin(brief);
         self.state.mission = brief.mission;
         Ok(())
     }
