@@ -574,11 +574,11 @@ mod tests {
         let mut agent = Agent::open_with(route(), FlightModel::default(), diverging(), dir.path()).unwrap();
         agent.calibrate_with(params);
         assert_eq!(agent.prediction().scale, Default::default());
-        // It stays at both points: home → 1 → 2 → home, three legs timed.
+        // It stays at both points: the take-off, home → 1 → 2 → home, the landing.
         let report = fly_one_as(&mut agent, &sim);
-        assert_eq!(report.legs.len(), 3);
+        assert_eq!(report.legs.len(), 5);
         let scale = agent.prediction().scale;
-        assert!(scale.leg > 1.5 && scale.ret == 1.0, "{scale:?}");
+        assert!(scale.leg > 1.5 && scale.ret == 1.0 && scale.take_off == 1.0, "{scale:?}");
         drop(agent);
         let two_bit = Box::new(|| {
             Method::TwoBit.build(Geometry::from_route(&route(), FlightModel::default()), &MethodParams::default())

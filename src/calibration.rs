@@ -10,7 +10,8 @@
 //! weigh alike) over a window of the most recent samples: half of them can be wrong (a gust, a
 //! pilot's takeover) before it moves much, and an old vehicle's samples leave the window when it is
 //! repaired or replaced. Legs and fly-backs are kept apart: an arrival overhead weighs more on the
-//! shorter fly-back.
+//! shorter fly-back. Take-offs and landings are kept too: they do not weigh in any decision, but
+//! in the mission time and the battery a mission needs.
 
 use std::collections::VecDeque;
 
@@ -27,18 +28,32 @@ pub struct TimeScale {
     pub leg: f64,
     /// Factor on `retT`, the fly-back after a go.
     pub ret: f64,
+    /// Factor on the take-off's time (arming to mission altitude).
+    pub take_off: f64,
+    /// Factor on the landing's time (the landing command to disarmed).
+    pub landing: f64,
 }
 
 impl Default for TimeScale {
     /// The bare flight model.
     fn default() -> Self {
-        TimeScale { leg: 1.0, ret: 1.0 }
+        TimeScale { leg: 1.0, ret: 1.0, take_off: 1.0, landing: 1.0 }
     }
 }
 
 impl TimeScale {
     pub fn is_identity(&self) -> bool {
         *self == TimeScale::default()
+    }
+
+    /// The factor on times of `kind`.
+    pub fn of(&self, kind: LegKind) -> f64 {
+        match kind {
+            LegKind::Leg => self.leg,
+            LegKind::FlyBack => self.ret,
+            LegKind::TakeOff => self.take_off,
+            LegKind::Landing => self.landing,
+        }
     }
 }
 
@@ -56,12 +71,15 @@ impl Prediction {
     }
 }
 
-/// What was measured: a leg from one waypoint to the next, or a fly-back after a go.
+/// What was measured: a leg from one waypoint to the next, a fly-back after a go, the take-off or
+/// the landing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum LegKind {
     Leg,
     FlyBack,
+    TakeOff,
+    Landing,
 }
 
 /// One leg as flown, beside what the model and the calibration predicted for it (a line of the
@@ -69,9 +87,11 @@ pub enum LegKind {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LegTime {
     pub kind: LegKind,
-    /// The waypoint the leg ends at (a fly-back ends at the point it left).
+    /// The waypoint the leg ends at (a fly-back ends at the point it left; a take-off and a landing
+    /// name home).
     pub to: String,
-    /// Distance flown, m: a leg's length; for a fly-back, the leg the vehicle had left on.
+    /// Distance flown, m: a leg's length; for a fly-back, the leg the vehicle had left on; for a
+    /// take-off or a landing, the mission altitude.
     pub distance_m: f64,
     /// The bare flight model's time, s.
     pub model_s: f64,
@@ -140,6 +160,10 @@ pub struct Calibration {
     pub legs: VecDeque<f64>,
     /// measured/model of the most recent fly-backs, oldest first.
     pub fly_backs: VecDeque<f64>,
+    #[serde(default)]
+    pub take_offs: VecDeque<f64>,
+    #[serde(default)]
+    pub landings: VecDeque<f64>,
 }
 
 impl Calibration {
@@ -157,6 +181,8 @@ impl Calibration {
             let kept = match leg.kind {
                 LegKind::Leg => &mut self.legs,
                 LegKind::FlyBack => &mut self.fly_backs,
+                LegKind::TakeOff => &mut self.take_offs,
+                LegKind::Landing => &mut self.landings,
             };
             kept.push_back(r);
             while kept.len() > params.window {
@@ -176,7 +202,12 @@ impl Calibration {
             let recent = ratios.iter().rev().take(params.window);
             if ratios.len() >= params.min_samples.min(params.window) { log_median(recent.copied()) } else { 1.0 }
         };
-        TimeScale { leg: factor(&self.legs), ret: factor(&self.fly_backs) }
+        TimeScale {
+            leg: factor(&self.legs),
+            ret: factor(&self.fly_backs),
+            take_off: factor(&self.take_offs),
+            landing: factor(&self.landings),
+        }
     }
 
     /// Refuses a file whose numbers cannot be ratios of flight times.
@@ -187,7 +218,13 @@ impl Calibration {
                 format!("{} is not {SCHEMA}, the version this agent reads", self.schema),
             ));
         }
-        for (key, ratios) in [("legs", &self.legs), ("fly_backs", &self.fly_backs)] {
+        let kinds = [
+            ("legs", &self.legs),
+            ("fly_backs", &self.fly_backs),
+            ("take_offs", &self.take_offs),
+            ("landings", &self.landings),
+        ];
+        for (key, ratios) in kinds {
             if ratios.len() > 1000 {
                 return Err(FieldError::new(
                     key,

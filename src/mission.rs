@@ -157,10 +157,7 @@ impl Flying {
     }
 
     fn arrived(self, scale: TimeScale, now: f64) -> LegTime {
-        let k = match self.kind {
-            LegKind::Leg => scale.leg,
-            LegKind::FlyBack => scale.ret,
-        };
+        let k = scale.of(self.kind);
         LegTime {
             kind: self.kind,
             to: self.to,
@@ -194,11 +191,14 @@ where
 
     vehicle.report(&format!("staygo: mission {mission} start ({})", method.name())).await;
     let start = vehicle.arm_and_takeoff(route.altitude).await?;
+    let (home, altitude) = (route.home.id.clone(), route.altitude);
+    let take_off = prediction.flight.takeoff_t(altitude);
+    let up = Flying { kind: LegKind::TakeOff, to: home.clone(), distance_m: altitude, model_s: take_off, since: start };
+    let mut legs = vec![up.arrived(scale, vehicle.now())];
     let first = &route.points[0];
     let mut flying = Some(Flying::leg(prediction, first, route.home.enu.distance(first.enu), vehicle.now()));
     vehicle.goto(first).await?;
     let mut points = Vec::with_capacity(route.points.len());
-    let mut legs = Vec::with_capacity(route.points.len() + 1);
     for (i, wp) in route.points.iter().enumerate() {
         let next = route.next_after(i);
         vehicle.wait_arrival().await?;
@@ -294,7 +294,11 @@ where
     if let Some(leg) = flying.take() {
         legs.push(leg.arrived(scale, vehicle.now()));
     }
+    let landing = prediction.flight.land_t(altitude);
+    let down =
+        Flying { kind: LegKind::Landing, to: home, distance_m: altitude, model_s: landing, since: vehicle.now() };
     let end = vehicle.land_and_disarm().await?;
+    legs.push(down.arrived(scale, end));
     let mission_time_s = end - start;
     method.mission_end();
     let predicted_time_s = predicted_time(route, prediction, &points);

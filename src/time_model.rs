@@ -17,14 +17,14 @@ pub fn mission_time(route: &Route, flight: &FlightModel, decisions: &[Decision],
     predicted_mission_time(route, &Prediction::uncalibrated(*flight), decisions, events)
 }
 
-/// [`mission_time`] with the legs and fly-backs calibrated (docs/calibration.md); take-off and
-/// landing are the model's.
+/// [`mission_time`] with the take-off, the legs, the fly-backs and the landing calibrated
+/// (docs/calibration.md).
 pub fn predicted_mission_time(route: &Route, prediction: &Prediction, decisions: &[Decision], events: &[bool]) -> f64 {
     let t = &route.timing;
     let (flight, k) = (&prediction.flight, prediction.scale);
-    let mut total = flight.takeoff_t(route.altitude)
+    let mut total = k.take_off * flight.takeoff_t(route.altitude)
         + k.leg * flight.rest_to_rest_t(route.home.enu.distance(route.points[0].enu))
-        + flight.land_t(route.altitude);
+        + k.landing * flight.land_t(route.altitude);
     for (i, (&d, &e)) in decisions.iter().zip(events).enumerate() {
         let leg = route.leg_after(i);
         let cruise_t = k.leg * flight.rest_to_rest_t(leg);

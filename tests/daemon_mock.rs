@@ -184,18 +184,20 @@ fn go_with_an_event_breaks_off_and_returns(flavour: &str) {
     let legs = record["legs"].as_array().unwrap();
     let timed: Vec<(&str, &str)> =
         legs.iter().map(|l| (l["kind"].as_str().unwrap(), l["to"].as_str().unwrap())).collect();
-    assert_eq!(timed, [("leg", "r1c1"), ("fly-back", "r2c2"), ("leg", "r2c1")], "{flavour}");
+    assert_eq!(
+        timed,
+        [("take-off", "home"), ("leg", "r1c1"), ("fly-back", "r2c2"), ("leg", "r2c1"), ("landing", "home")],
+        "{flavour}"
+    );
     for leg in legs {
         let (model, measured) = (leg["model_s"].as_f64().unwrap(), leg["measured_s"].as_f64().unwrap());
-        assert!(model > 5.0 && measured > 0.9 * model && measured < 4.0 * model, "{flavour}: {leg}");
+        assert!(model > 5.0 && measured > 0.8 * model && measured < 4.0 * model, "{flavour}: {leg}");
     }
     assert!(record["predicted_time_s"].as_f64().is_some_and(|t| t > 100.0), "{record}");
     let calibration: Value =
         serde_json::from_str(&std::fs::read_to_string(state.join("vehicle.calibration.json")).unwrap()).unwrap();
-    assert_eq!(
-        (calibration["legs"].as_array().unwrap().len(), calibration["fly_backs"].as_array().unwrap().len()),
-        (2, 1)
-    );
+    let kept = |kind: &str| calibration[kind].as_array().unwrap().len();
+    assert_eq!((kept("take_offs"), kept("legs"), kept("fly_backs"), kept("landings")), (1, 2, 1, 1));
 }
 
 #[test]

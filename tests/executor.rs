@@ -122,7 +122,7 @@ fn legs_and_fly_backs_are_timed_beside_what_the_model_and_the_calibration_predic
     use staygo_agent::vehicle::sim::SimFlight;
     let route = demo();
     let model = FlightModel::default();
-    let real = FlightModel { cruise_speed: 3.2, acceleration: 1.5, ..model };
+    let real = FlightModel { cruise_speed: 3.2, acceleration: 1.5, climb_rate: 2.0, descent_rate: 1.0, ..model };
     let sluggish = SimFlight { flight: Some(real), arrival_hold_s: 3.0 };
     let clock = VirtualClock::new();
     let mut vehicle = SimVehicle::new(model, clock.clone()).flying_as(&sluggish);
@@ -131,7 +131,7 @@ fn legs_and_fly_backs_are_timed_beside_what_the_model_and_the_calibration_predic
     let trace = EventTrace { points: ids, missions: vec![events] };
     let mut payload = SimPayload::new(clock, route.timing, EventSource::Trace(trace));
     let mut method = Scripted::new(vec![Stay, Go, Go, Stay, Go, Go, Go, Go, Go]);
-    let scale = TimeScale { leg: 1.5, ret: 1.3 };
+    let scale = TimeScale { leg: 1.5, ret: 1.3, take_off: 1.2, landing: 1.1 };
     let prediction = Prediction { flight: model, scale };
     let report = block_on(fly_mission(&route, &prediction, &mut vehicle, &mut payload, &mut method, 1)).unwrap();
 
@@ -140,22 +140,30 @@ fn legs_and_fly_backs_are_timed_beside_what_the_model_and_the_calibration_predic
     assert_eq!(
         timed,
         [
+            (LegKind::TakeOff, route.home.id.as_str()),
             (LegKind::Leg, ids[0]),     // from home, after the take-off
             (LegKind::Leg, ids[1]),     // after the stay at the first point
             (LegKind::FlyBack, ids[1]), // the go at the second point found an event
             (LegKind::Leg, ids[2]),     // after the action there
             (LegKind::Leg, ids[4]),     // after the stay at the fourth; the go at the third is not timed
+            (LegKind::Landing, route.home.id.as_str()),
         ]
     );
+    let (up, down) = (&report.legs[0], &report.legs[6]);
+    let alt = route.altitude;
+    assert_eq!((up.model_s, up.measured_s), (model.takeoff_t(alt), real.takeoff_t(alt)));
+    assert_eq!((down.model_s, down.measured_s), (model.land_t(alt), real.land_t(alt)));
+    assert!((up.predicted_s - 1.2 * up.model_s).abs() < 1e-9 && (down.predicted_s - 1.1 * down.model_s).abs() < 1e-9);
     let first_leg = route.home.enu.distance(route.points[0].enu);
     let expected = [first_leg, route.leg_after(0), route.leg_after(1), route.leg_after(1), route.leg_after(3)];
     let proc_t = route.timing.proc_t;
-    for (leg, distance) in report.legs.iter().zip(expected) {
+    for (leg, distance) in report.legs[1..6].iter().zip(expected) {
         assert!((leg.distance_m - distance).abs() < 1e-9, "{leg:?}");
         let (model_s, real_s, k) = match leg.kind {
             LegKind::Leg => (model.rest_to_rest_t(distance), real.rest_to_rest_t(distance), scale.leg),
             // Sent back when processing reported, proc_t after it left.
             LegKind::FlyBack => (model.ret_t(distance, proc_t), real.ret_t(distance, proc_t), scale.ret),
+            other => panic!("{other:?} between the take-off and the landing"),
         };
         assert!((leg.model_s - model_s).abs() < 1e-9, "{leg:?}");
         assert!((leg.predicted_s - k * model_s).abs() < 1e-9, "{leg:?}");

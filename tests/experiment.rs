@@ -321,3 +321,51 @@ fn shards_merged_give_one_process_outputs_byte_for_byte() {
         assert!(merged[name] == *bytes, "{name} differs between one process and the merged shards");
     }
 }
+
+/// On a vehicle slower than the model (examples/sluggish.toml), the stay threshold `p*` falls
+/// from 0.43 to about 0.37. At p = 0.40 (examples/near-threshold.json) the reference on the bare
+/// model goes everywhere; calibrated by flying, it stays, as it should, and saves the difference.
+/// On a vehicle that flies the model, calibrating changes nothing.
+#[test]
+fn the_calibrated_reference_stays_where_a_slower_vehicle_should() {
+    use staygo_agent::calibration::CalibrationParams;
+    use staygo_agent::decision::Decision;
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let sluggish = staygo_agent::config::Config::load(&root.join("examples/sluggish.toml")).unwrap().sim.vehicle;
+    assert!(!sluggish.is_model());
+    let flown = |vehicle, calibration: Option<CalibrationParams>| {
+        let mut exp = study(&[], "A-fast", 2);
+        exp.scenarios = staygo_agent::eval::select_scenarios(
+            "none",
+            &[root.join("examples/near-threshold.json")],
+            &exp.route,
+            exp.flight,
+            1,
+        )
+        .unwrap();
+        (exp.vehicle, exp.calibration) = (vehicle, calibration);
+        let inputs = exp.inputs(None).unwrap();
+        let flown = exp.fly(&inputs, &[Method::Knowledgeable, Method::Stay], &exp.params, None).unwrap();
+        flown.into_iter().next().unwrap()
+    };
+    let mean_time = |runs: &[Vec<staygo_agent::eval::runner::MissionOutcome>]| {
+        let later: Vec<f64> = runs.iter().flat_map(|r| r[1..].iter().map(|m| m.time_s)).collect();
+        later.iter().sum::<f64>() / later.len() as f64
+    };
+    let later_decisions = |runs: &[Vec<staygo_agent::eval::runner::MissionOutcome>]| {
+        runs.iter().flat_map(|r| r[1..].iter().flat_map(|m| m.decisions.clone())).collect::<Vec<_>>()
+    };
+    let bare = flown(sluggish, None);
+    let calibrated = flown(sluggish, Some(CalibrationParams::default()));
+    assert!(later_decisions(&bare[0]).iter().all(|d| *d == Some(Decision::Go)));
+    assert!(later_decisions(&calibrated[0]).iter().all(|d| *d == Some(Decision::Stay)));
+    let (stay, bare_t, calibrated_t) = (mean_time(&bare[1]), mean_time(&bare[0]), mean_time(&calibrated[0]));
+    assert_eq!(calibrated_t, stay);
+    assert!(bare_t > stay + 30.0, "going costs {bare_t:.1} s against staying {stay:.1} s");
+
+    let model = staygo_agent::vehicle::sim::SimFlight::default();
+    let (off, on) = (flown(model, None), flown(model, Some(CalibrationParams::default())));
+    for (a, b) in off.iter().zip(&on) {
+        assert_eq!(a, b, "calibrating a vehicle that flies the model changed an outcome");
+    }
+}

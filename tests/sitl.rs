@@ -488,6 +488,92 @@ fn two_missions_at_the_cruise_speed(flavour: Flavour, test: &str) {
     }
 }
 
+/// The flight model calibrated by flying (docs/calibration.md): a mission of stays times every
+/// leg, the take-off and the landing; two missions of goes then fly calibrated, the second with its
+/// fly-back calibrated too. Each mission's time is predicted by the bare model and by the
+/// calibration in force, and the calibrated one must be the closer.
+fn calibration_brings_the_prediction_to_the_flown_time(flavour: Flavour, test: &str) {
+    let Some(path) = installed(flavour, test) else { return };
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let sitl = start_sitl(flavour, &path, agent_port(flavour));
+    let setup = Setup::new(&agent_connect(&sitl), "[calibration]\nmin_samples = 1\n");
+    let log = setup.file("agent.log");
+    for method in ["stay", "go", "go"] {
+        let out = run_agent(&setup.args(method, 1, &[]), &log, Duration::from_secs(600));
+        assert!(
+            out.status.success(),
+            "agent failed: {}{}",
+            std::fs::read_to_string(&log).unwrap_or_default(),
+            sitl.tail()
+        );
+    }
+    let records: Vec<Value> = ["stay", "go"].iter().flat_map(|m| setup.mission_log(m)).collect();
+    assert_eq!(records.len(), 3);
+    let route = staygo_agent::plan::load(&setup.plan).unwrap().route(None).unwrap();
+    let flight = staygo_agent::flight::FlightModel::default();
+    let mut errors = Vec::new();
+    for r in &records {
+        let measured = r["mission_time_s"].as_f64().unwrap();
+        let calibrated = r["predicted_time_s"].as_f64().unwrap();
+        let decisions: Vec<staygo_agent::decision::Decision> = r["points"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| serde_json::from_value(p["decision"].clone()).unwrap())
+            .collect();
+        let events: Vec<bool> = r["points"].as_array().unwrap().iter().map(|p| p["event"].as_bool().unwrap()).collect();
+        let model = staygo_agent::time_model::mission_time(&route, &flight, &decisions, &events);
+        let legs = r["legs"].as_array().unwrap();
+        let ratios: Vec<String> = legs
+            .iter()
+            .map(|l| {
+                format!(
+                    "{} {:.2}",
+                    l["kind"].as_str().unwrap(),
+                    l["measured_s"].as_f64().unwrap() / l["model_s"].as_f64().unwrap()
+                )
+            })
+            .collect();
+        println!(
+            "{test}: mission {} ({}): measured {measured:.1} s; bare model {model:.1} s ({:+.1} %); calibrated {calibrated:.1} s ({:+.1} %); scale {}; measured/model per leg: {}",
+            r["mission"],
+            r["method"].as_str().unwrap(),
+            100.0 * (model / measured - 1.0),
+            100.0 * (calibrated / measured - 1.0),
+            r["scale"],
+            ratios.join(", ")
+        );
+        errors.push(((model / measured - 1.0).abs(), (calibrated / measured - 1.0).abs()));
+    }
+    let calibration: Value = serde_json::from_str(
+        &std::fs::read_to_string(setup.dir.path().join("state/vehicle.calibration.json")).unwrap(),
+    )
+    .unwrap();
+    println!("{test}: calibration after three missions: {calibration}");
+    // Mission 1 flew the bare model: the two predictions are one.
+    assert!((errors[0].0 - errors[0].1).abs() < 1e-9, "{errors:?}");
+    for &(model, calibrated) in &errors[1..] {
+        assert!(calibrated < model, "the calibration did not bring the prediction closer: {errors:?}");
+    }
+    assert!(errors[2].1 < 0.10, "calibrated prediction more than 10 % off: {errors:?}");
+}
+
+#[test]
+fn ardupilot_calibration_brings_the_prediction_to_the_flown_time() {
+    calibration_brings_the_prediction_to_the_flown_time(
+        Flavour::ArduPilot,
+        "ardupilot_calibration_brings_the_prediction_to_the_flown_time",
+    );
+}
+
+#[test]
+fn px4_calibration_brings_the_prediction_to_the_flown_time() {
+    calibration_brings_the_prediction_to_the_flown_time(
+        Flavour::Px4,
+        "px4_calibration_brings_the_prediction_to_the_flown_time",
+    );
+}
+
 #[test]
 fn ardupilot_two_missions_at_the_cruise_speed() {
     two_missions_at_the_cruise_speed(Flavour::ArduPilot, "ardupilot_two_missions_at_the_cruise_speed");

@@ -854,12 +854,13 @@ impl Vehicle for MavlinkVehicle {
             return Err(match e {
                 VehicleError::Timeout { secs, .. } => {
                     let t = self.telemetry.borrow();
-                    let (off, speed) =
-                        t.fix.map_or((f64::NAN, f64::NAN), |f| (offset(&f, &target.waypoint).0, f.ground_speed));
+                    let ((off, up), speed) = t
+                        .fix
+                        .map_or(((f64::NAN, f64::NAN), f64::NAN), |f| (offset(&f, &target.waypoint), f.ground_speed));
                     VehicleError::Refused {
                         step: "wait for arrival",
                         why: format!(
-                            "not at {} after {secs:.0} s: {off:.1} m away at {speed:.1} m/s, in {}",
+                            "not at {} after {secs:.0} s: {off:.1} m away ({up:.1} m in height) at {speed:.1} m/s, in {}",
                             target.waypoint.id,
                             self.flavour.mode_name(t.custom_mode)
                         ),
