@@ -16,10 +16,11 @@
 
 use std::path::Path;
 
-use crate::calibration::{Calibration, CalibrationParams, Prediction};
+use crate::battery::BatteryParams;
+use crate::calibration::{Calibration, CalibrationParams, LegTime, Prediction};
 use crate::decision::{DecisionError, DecisionMethod, Geometry, Method, MethodParams, MissionBrief, Truth};
 use crate::flight::FlightModel;
-use crate::mission::{self, MissionError, MissionReport};
+use crate::mission::{self, BatteryPlan, FlightRecord, Flown, MissionError, MissionReport, Progress};
 use crate::payload::Payload;
 use crate::plan::Route;
 use crate::shutdown::Shutdown;
@@ -51,6 +52,13 @@ pub enum AgentError {
 /// the same calls in the same order, with the decisions and events of the record. The methods are
 /// deterministic given their state and these calls, so this gives the state the mission left.
 fn relearn(method: &mut dyn DecisionMethod, record: &MissionRecord, proc_t: f64) -> Result<(), DecisionError> {
+    replay_points(method, record, proc_t)?;
+    method.mission_end();
+    Ok(())
+}
+
+/// The calls of [`relearn`] up to the last point, without `mission_end`: a mission begun.
+fn replay_points(method: &mut dyn DecisionMethod, record: &MissionRecord, proc_t: f64) -> Result<(), DecisionError> {
     method.mission_begin(&MissionBrief { mission: record.mission, scale: record.scale })?;
     for (i, point) in record.points.iter().enumerate() {
         let Some(decided) = point.decision else { continue };
@@ -62,7 +70,6 @@ fn relearn(method: &mut dyn DecisionMethod, record: &MissionRecord, proc_t: f64)
             method.feedback(i, decided, event);
         }
     }
-    method.mission_end();
     Ok(())
 }
 
@@ -88,6 +95,9 @@ pub struct Agent {
     flight: FlightModel,
     calibration: Calibration,
     calibration_params: CalibrationParams,
+    /// `[battery]`, and the mission between two flights, if one is (docs/battery.md).
+    battery: BatteryParams,
+    progress: Option<Progress>,
     /// Held while the agent lives: one agent per state directory.
     _lock: DirLock,
 }
@@ -137,10 +147,23 @@ impl Agent {
             flight,
             calibration,
             calibration_params: CalibrationParams::default(),
+            battery: BatteryParams::default(),
+            progress: None,
             _lock: lock,
         };
         let trusted = agent.restore()?;
+        let progress = agent.store.load_progress()?;
+        if let (Some(p), Some(note)) = (&progress, agent.store.interrupted())
+            && note == p.mission
+            && agent.store.interrupted_flight() <= p.flights.len()
+        {
+            // That flight landed and its progress was kept; only its note was left behind.
+            agent.store.landed()?;
+        }
         agent.reconcile(trusted)?;
+        if let Some(p) = progress {
+            agent.resume(p)?;
+        }
         Ok(agent)
     }
 
@@ -238,6 +261,35 @@ impl Agent {
         Ok(())
     }
 
+    /// Takes up a mission a previous run left between two flights: the method sees its points
+    /// again (the same calls as when they were flown), and the next flight continues it. A mission
+    /// the log has closed meanwhile (interrupted in the air, say) is not taken up.
+    fn resume(&mut self, progress: Progress) -> Result<(), AgentError> {
+        if progress.mission < self.next_mission || progress.points.len() >= self.route.points.len() {
+            tracing::warn!(
+                mission = progress.mission,
+                "the mission left between flights was given up (its flight was interrupted): not continued"
+            );
+            self.store.remove_progress()?;
+            return Ok(());
+        }
+        let record = MissionRecord {
+            points: progress.points.clone(),
+            scale: progress.scale,
+            ..self.record(progress.mission, Outcome::Learned, None, None)
+        };
+        replay_points(self.method.as_mut(), &record, self.route.timing.proc_t)?;
+        tracing::info!(
+            mission = progress.mission,
+            flights = progress.flights.len(),
+            next_point = %self.route.points[progress.points.len()].id,
+            "a mission is between flights: the next start continues it"
+        );
+        self.next_mission = progress.mission + 1;
+        self.progress = Some(progress);
+        Ok(())
+    }
+
     /// Learns the mission `record` logged, which the state does not hold yet (the agent stopped
     /// between recording it and saving the state), and saves the state.
     fn learn_again(&mut self, record: &MissionRecord) -> Result<(), AgentError> {
@@ -293,6 +345,16 @@ impl Agent {
         self.calibration_params = params;
     }
 
+    /// The battery's reserve and prior drain (`[battery]`); the defaults unless told.
+    pub fn battery_with(&mut self, params: BatteryParams) {
+        self.battery = params;
+    }
+
+    /// The mission between two flights, if one is: the next [`Agent::fly`] continues it.
+    pub fn progress(&self) -> Option<&Progress> {
+        self.progress.as_ref()
+    }
+
     pub fn calibration(&self) -> &Calibration {
         &self.calibration
     }
@@ -304,14 +366,20 @@ impl Agent {
 
     /// Adds a flown mission's legs to the calibration and saves it. A calibration that cannot be
     /// saved is only a warning: the mission is recorded all the same, and the legs are in its record.
-    fn calibrate_from(&mut self, report: &MissionReport) {
-        self.calibration.add(&report.legs, &self.calibration_params);
+    fn calibrate_from(&mut self, mission: u64, legs: &[LegTime], flight: Option<&FlightRecord>) {
+        self.calibration.add(legs, &self.calibration_params);
+        if let Some(f) = flight
+            && let (Some(start), Some(end)) = (f.battery_start_pct, f.battery_end_pct)
+        {
+            self.calibration.drains.add(start, end, f.time_s, &self.battery);
+        }
         if let Err(e) = self.store.save_calibration(&self.calibration) {
             tracing::warn!(error = %e, "the flight-time calibration could not be saved");
         }
         let scale = self.calibration.scale(&self.calibration_params);
         tracing::info!(
-            mission = report.mission,
+            mission,
+            drain_pct_s = self.calibration.drains.estimate(&self.battery),
             leg_factor = scale.leg,
             fly_back_factor = scale.ret,
             legs = self.calibration.legs.len(),
@@ -333,27 +401,59 @@ impl Agent {
         payload: &mut P,
         abort: AbortAction,
         shutdown: &mut Shutdown,
-    ) -> Result<MissionReport, AgentError> {
-        let mission = self.next_mission;
-        self.store.taking_off(mission)?;
+    ) -> Result<Flown, AgentError> {
+        let resumed = self.progress.take();
+        let mission = resumed.as_ref().map_or(self.next_mission, |p| p.mission);
+        let flight = resumed.as_ref().map_or(1, |p| p.flights.len() + 1);
+        self.store.taking_off_for(mission, flight)?;
         // The number is used from now on, whatever becomes of the mission.
-        self.next_mission = mission + 1;
-        let prediction = self.prediction();
+        self.next_mission = self.next_mission.max(mission + 1);
+        // Every flight of a mission decides with the calibration it started with.
+        let prediction = match &resumed {
+            Some(p) => Prediction { flight: self.flight, scale: p.scale },
+            None => self.prediction(),
+        };
+        let progress = resumed.unwrap_or_else(|| Progress::new(mission, prediction.scale));
+        let timed_before = progress.legs.len();
+        let battery = self.battery.enabled.then(|| BatteryPlan {
+            reserve_pct: self.battery.reserve_pct,
+            drain_pct_s: self.calibration.drains.estimate(&self.battery),
+        });
         tracing::info!(
             mission,
+            flight,
+            from_point = progress.points.len(),
             method = self.method.name(),
             leg_factor = prediction.scale.leg,
             fly_back_factor = prediction.scale.ret,
+            battery_pct = vehicle.battery(),
+            drain_pct_s = battery.map(|b| b.drain_pct_s),
             "mission starting"
         );
         let flown = tokio::select! {
-            result = mission::fly_mission(&self.route, &prediction, vehicle, payload, self.method.as_mut(), mission) => result,
+            result = mission::fly_flight(&self.route, &prediction, battery, vehicle, payload, self.method.as_mut(), progress) => result,
             signal = shutdown.wait() => Err(MissionError::Stopped(signal)),
         };
         match flown {
-            Ok(report) => {
-                self.calibrate_from(&report);
+            Ok(Flown::Landed(progress)) => {
+                self.calibrate_from(mission, &progress.legs[timed_before..], progress.flights.last());
+                self.store.save_progress(&progress)?;
+                self.store.landed()?;
+                tracing::warn!(
+                    mission,
+                    flight,
+                    points_done = progress.points.len(),
+                    next_point = %self.route.points[progress.points.len()].id,
+                    battery_pct = progress.flights.last().and_then(|f| f.battery_end_pct),
+                    "landed for the battery: the next start continues the mission at the next point"
+                );
+                self.progress = Some(progress.clone());
+                Ok(Flown::Landed(progress))
+            }
+            Ok(Flown::Done(report)) => {
+                self.calibrate_from(mission, &report.legs[timed_before..], report.flights.last());
                 self.learn_from(&report)?;
+                self.store.remove_progress()?;
                 crate::resources::release_free_memory();
                 let usage = crate::resources::usage().map(|u| u.reported());
                 tracing::info!(
@@ -367,16 +467,20 @@ impl Agent {
                     slow_goes = report.slow_goes(),
                     events = report.events(),
                     returns = report.returns(),
+                    flights = report.flights.len(),
                     "mission complete"
                 );
-                Ok(report)
+                Ok(Flown::Done(report))
             }
             Err(source) => {
                 self.roll_back()?;
+                self.store.remove_progress()?;
                 tracing::error!(mission, reason = %source, "mission aborted; nothing learned from it");
+                // Refused before take-off for the battery: nothing to abort.
                 let hands_off = matches!(
                     source,
                     MissionError::Vehicle(VehicleError::Overridden(_) | VehicleError::LinkLost { .. })
+                        | MissionError::Battery(_)
                 );
                 let action = if hands_off { None } else { Some(abort) };
                 if let Some(action) = action
@@ -536,7 +640,11 @@ mod tests {
         let source = EventSource::Probabilities { p: vec![0.5; 2], seed: 1 };
         let mut payload = SimPayload::new(clock, agent.route().timing, source);
         let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-        runtime.block_on(agent.fly(&mut vehicle, &mut payload, AbortAction::Rtl, &mut Shutdown::never())).unwrap()
+        match runtime.block_on(agent.fly(&mut vehicle, &mut payload, AbortAction::Rtl, &mut Shutdown::never())).unwrap()
+        {
+            Flown::Done(report) => report,
+            Flown::Landed(p) => panic!("landed for the battery: {p:?}"),
+        }
     }
 
     #[test]
@@ -569,7 +677,7 @@ mod tests {
     fn the_calibration_outlives_a_change_of_method() {
         let dir = tempfile::tempdir().unwrap();
         let slow = FlightModel { cruise_speed: 2.0, ..FlightModel::default() };
-        let sim = crate::vehicle::sim::SimFlight { flight: Some(slow), arrival_hold_s: 2.0 };
+        let sim = crate::vehicle::sim::SimFlight { flight: Some(slow), arrival_hold_s: 2.0, battery_s: 0.0 };
         let params = CalibrationParams { min_samples: 2, ..CalibrationParams::default() };
         let mut agent = Agent::open_with(route(), FlightModel::default(), diverging(), dir.path()).unwrap();
         agent.calibrate_with(params);

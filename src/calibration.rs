@@ -164,6 +164,9 @@ pub struct Calibration {
     pub take_offs: VecDeque<f64>,
     #[serde(default)]
     pub landings: VecDeque<f64>,
+    /// The battery's drain of the recent flights, %/s (docs/battery.md).
+    #[serde(default)]
+    pub drains: crate::battery::Drains,
 }
 
 impl Calibration {
@@ -224,6 +227,11 @@ impl Calibration {
             ("take_offs", &self.take_offs),
             ("landings", &self.landings),
         ];
+        if let Some(i) = self.drains.0.iter().position(|d| !(d.is_finite() && *d > 0.0 && *d < 100.0)) {
+            return Err(FieldError::here(format!("{} is not a drain in %/s", self.drains.0[i]))
+                .at_index(i)
+                .within("drains"));
+        }
         for (key, ratios) in kinds {
             if ratios.len() > 1000 {
                 return Err(FieldError::new(

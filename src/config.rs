@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::battery::BatteryParams;
 use crate::calibration::CalibrationParams;
 use crate::check::{FieldError, Validate};
 use crate::decision::{Method, MethodParams};
@@ -27,6 +28,7 @@ pub struct Config {
     pub payload: PayloadConfig,
     pub methods: MethodParams,
     pub calibration: CalibrationParams,
+    pub battery: BatteryParams,
     pub log: LogConfig,
 }
 
@@ -164,6 +166,7 @@ impl Validate for Config {
         }
         self.sim.vehicle.validate().map_err(|e| e.within("vehicle").within("sim"))?;
         self.calibration.validate().map_err(|e| e.within("calibration"))?;
+        self.battery.validate().map_err(|e| e.within("battery"))?;
         // `MavlinkConfig::validate` still answers `(key, problem)`.
         self.mavlink.validate().map_err(|e| e.within("mavlink"))?;
         self.payload.validate().map_err(|e| e.within("payload"))?;

@@ -9,7 +9,7 @@ use std::path::Path;
 
 use crate::agent::{Agent, AgentError};
 use crate::config::Config;
-use crate::mission::{MissionError, MissionReport};
+use crate::mission::{Flown, MissionError, MissionReport};
 use crate::payload::Payload;
 use crate::plan::{PlanError, PlanFile};
 use crate::shutdown::Shutdown;
@@ -73,6 +73,7 @@ pub async fn run<P: Payload>(
     let route = plan.route(home).map_err(|error| PlanError::Invalid { file: plan_path.to_path_buf(), error })?;
     let mut agent = Agent::open(route, config.flight, method, &config.methods, None, &config.agent.state_dir)?;
     agent.calibrate_with(config.calibration);
+    agent.battery_with(config.battery);
     if let Some(mission) = agent.interrupted() {
         // The last run stopped mid-mission: its vehicle may still be in the air, with nobody
         // flying it.
@@ -104,7 +105,22 @@ pub async fn run<P: Payload>(
             }
         }
         match agent.fly(&mut vehicle, &mut payload, mavlink.abort_action, shutdown).await {
-            Ok(report) => on_mission(&report),
+            Ok(Flown::Done(report)) => on_mission(&report),
+            Ok(Flown::Landed(progress)) => {
+                // Not a mission flown: the next start continues this one after a battery swap.
+                if mavlink.start == StartTrigger::Now {
+                    tracing::warn!(
+                        mission = progress.mission,
+                        "landed for the battery; swap it and start the agent again to continue the mission"
+                    );
+                    return Ok(());
+                }
+                tracing::warn!(
+                    mission = progress.mission,
+                    "landed for the battery; waiting for the next mission start"
+                );
+                continue;
+            }
             Err(AgentError::Aborted { mission, source }) => {
                 if let Some(signal) = shutdown.requested() {
                     tracing::info!(mission, signal, "mission given up on request; exiting");

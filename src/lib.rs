@@ -6,6 +6,7 @@
 //! the [`decision`] method. The same core runs against a real autopilot and in the simulator.
 
 pub mod agent;
+pub mod battery;
 pub mod bench;
 pub mod calibration;
 pub mod check;

@@ -11,6 +11,7 @@ use std::future::Future;
 
 use serde::{Deserialize, Serialize};
 
+use crate::battery::Budget;
 use crate::calibration::{LegKind, LegTime, Prediction, TimeScale};
 use crate::decision::{Decision, DecisionError, DecisionMethod, MissionBrief};
 use crate::payload::{Payload, PayloadError};
@@ -36,6 +37,10 @@ pub struct PointRecord {
     /// How long processing took, s; `None` when there was none (sensing failed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub proc_s: Option<f64>,
+    /// The method said go, but the battery left made this point the flight's last: it stayed, and
+    /// the drone flew home after it (docs/battery.md).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub battery_stay: bool,
 }
 
 /// The outcome of one mission, as recorded in the mission log.
@@ -58,6 +63,9 @@ pub struct MissionReport {
     /// The legs and fly-backs timed, in the order flown.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub legs: Vec<LegTime>,
+    /// The flights, when the battery made it more than one (docs/battery.md).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub flights: Vec<FlightRecord>,
 }
 
 impl MissionReport {
@@ -118,6 +126,9 @@ pub enum MissionError {
     /// A stop was requested (the signal's name).
     #[error("stopped by {0}")]
     Stopped(&'static str),
+    /// The battery cannot cover the flight's first point and the way back (nothing was flown).
+    #[error("battery: {0}")]
+    Battery(String),
 }
 
 /// Runs payload work `work` while watching the vehicle: if the agent loses control meanwhile, the
@@ -169,8 +180,8 @@ impl Flying {
     }
 }
 
-/// Flies mission number `mission` over `route` (docs/daemon.md#the-mission-loop), its decisions
-/// weighing the flight times `prediction` gives.
+/// Flies mission number `mission` over `route` (docs/daemon.md#the-mission-loop) in one flight,
+/// its decisions weighing the flight times `prediction` gives.
 pub async fn fly_mission<V, P, M>(
     route: &Route,
     prediction: &Prediction,
@@ -184,60 +195,216 @@ where
     P: Payload,
     M: DecisionMethod + ?Sized,
 {
-    let scale = prediction.scale;
-    payload.begin_mission(mission)?;
-    method.mission_begin(&MissionBrief { mission, scale })?;
-    let proc_t = route.timing.proc_t;
+    let progress = Progress::new(mission, prediction.scale);
+    match fly_flight(route, prediction, None, vehicle, payload, method, progress).await? {
+        Flown::Done(report) => Ok(report),
+        Flown::Landed(_) => unreachable!("a flight without a battery plan never lands before the end"),
+    }
+}
 
-    vehicle.report(&format!("staygo: mission {mission} start ({})", method.name())).await;
+/// A mission between two flights (docs/battery.md): the points flown so far, what was timed, and
+/// the flights. The method has seen the same points (decide, feedback) and no `mission_end` yet.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Progress {
+    pub mission: u64,
+    /// The calibration the mission's decisions use, the same in every flight.
+    #[serde(default, skip_serializing_if = "TimeScale::is_identity")]
+    pub scale: TimeScale,
+    pub points: Vec<PointRecord>,
+    #[serde(default)]
+    pub legs: Vec<LegTime>,
+    pub flights: Vec<FlightRecord>,
+}
+
+impl Progress {
+    /// A mission not flown yet.
+    pub fn new(mission: u64, scale: TimeScale) -> Self {
+        Progress { mission, scale, points: Vec::new(), legs: Vec::new(), flights: Vec::new() }
+    }
+
+    /// Seconds flown in the flights so far.
+    pub fn flown_s(&self) -> f64 {
+        self.flights.iter().map(|f| f.time_s).sum()
+    }
+}
+
+/// One flight of a mission: which points it flew and the battery it took off and landed with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FlightRecord {
+    /// Index of the first and the last point of interest it flew.
+    pub first_point: usize,
+    pub last_point: usize,
+    /// From arming to disarmed, s of the vehicle's clock.
+    pub time_s: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub battery_start_pct: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub battery_end_pct: Option<f64>,
+}
+
+/// How a flight ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Flown {
+    /// The mission is over (the last flight landed at the end of the route).
+    Done(MissionReport),
+    /// The battery could not cover the next point: the drone landed at home, and the next flight
+    /// continues at the next point.
+    Landed(Progress),
+}
+
+/// What a flight may spend: the reserve and the drain (docs/battery.md).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BatteryPlan {
+    pub reserve_pct: f64,
+    /// %/s of flight.
+    pub drain_pct_s: f64,
+}
+
+/// Seconds of flight needed in the worst case from arriving at point `i` to disarmed at home:
+/// this point's visit with a fly-back, then (unless it is the last) the next leg and the next
+/// point's visit with a fly-back, the way home and the landing.
+pub fn worst_case_from(route: &Route, prediction: &Prediction, i: usize) -> f64 {
+    let (t, f, k) = (&route.timing, &prediction.flight, prediction.scale);
+    let visit = |j: usize| t.sense_t + t.proc_t + k.ret * f.ret_t(route.leg_after(j), t.proc_t) + t.act_t;
+    let home_from = |j: usize| k.leg * f.rest_to_rest_t(route.points[j].enu.distance(route.home.enu));
+    let landing = k.landing * f.land_t(route.altitude);
+    let onward = if i + 1 < route.points.len() {
+        k.leg * f.rest_to_rest_t(route.leg_after(i)) + visit(i + 1) + home_from(i + 1)
+    } else {
+        home_from(i)
+    };
+    visit(i) + onward + landing
+}
+
+/// Seconds of flight a flight starting at point `i` needs at least: take-off, the leg there, the
+/// worst case from there.
+pub fn worst_case_flight_to(route: &Route, prediction: &Prediction, i: usize) -> f64 {
+    let (f, k) = (&prediction.flight, prediction.scale);
+    k.take_off * f.takeoff_t(route.altitude)
+        + k.leg * f.rest_to_rest_t(route.home.enu.distance(route.points[i].enu))
+        + worst_case_from(route, prediction, i)
+}
+
+/// Flies the next flight of a mission: from `progress`'s next point on, to the end of the route,
+/// or, with a `battery` plan, until the battery left cannot cover the worst case from a point
+/// (docs/battery.md): that point is then flown as a stay, and the drone flies home and lands.
+pub async fn fly_flight<V, P, M>(
+    route: &Route,
+    prediction: &Prediction,
+    battery: Option<BatteryPlan>,
+    vehicle: &mut V,
+    payload: &mut P,
+    method: &mut M,
+    mut progress: Progress,
+) -> Result<Flown, MissionError>
+where
+    V: Vehicle,
+    P: Payload,
+    M: DecisionMethod + ?Sized,
+{
+    let mission = progress.mission;
+    let scale = progress.scale;
+    let from = progress.points.len();
+    let n = route.points.len();
+    payload.begin_mission(mission)?;
+    if from == 0 {
+        method.mission_begin(&MissionBrief { mission, scale })?;
+    }
+    let proc_t = route.timing.proc_t;
+    let budget = |vehicle: &V, plan: BatteryPlan| {
+        vehicle.battery().map(|remaining_pct| Budget {
+            remaining_pct,
+            drain_pct_s: plan.drain_pct_s,
+            reserve_pct: plan.reserve_pct,
+        })
+    };
+    let battery_start_pct = vehicle.battery();
+    if let Some(plan) = battery
+        && let Some(b) = budget(vehicle, plan)
+    {
+        let need = worst_case_flight_to(route, prediction, from);
+        if !b.covers(need) {
+            return Err(MissionError::Battery(format!(
+                "{:.0} % left cannot fly to {} and back with the {:.0} % reserve ({need:.0} s at {:.3} %/s would leave {:.0} %): swap the battery",
+                b.remaining_pct,
+                route.points[from].id,
+                b.reserve_pct,
+                b.drain_pct_s,
+                b.after(need)
+            )));
+        }
+    }
+
+    let flight = progress.flights.len() + 1;
+    let what =
+        if flight == 1 { "start".to_string() } else { format!("flight {flight} from {}", route.points[from].id) };
+    vehicle.report(&format!("staygo: mission {mission} {what} ({})", method.name())).await;
     let start = vehicle.arm_and_takeoff(route.altitude).await?;
+    // Times in the records count from the mission's start: the flights before this one, back to back.
+    let since = start - progress.flown_s();
     let (home, altitude) = (route.home.id.clone(), route.altitude);
     let take_off = prediction.flight.takeoff_t(altitude);
     let up = Flying { kind: LegKind::TakeOff, to: home.clone(), distance_m: altitude, model_s: take_off, since: start };
-    let mut legs = vec![up.arrived(scale, vehicle.now())];
-    let first = &route.points[0];
+    progress.legs.push(up.arrived(scale, vehicle.now()));
+    let first = &route.points[from];
     let mut flying = Some(Flying::leg(prediction, first, route.home.enu.distance(first.enu), vehicle.now()));
     vehicle.goto(first).await?;
-    let mut points = Vec::with_capacity(route.points.len());
-    for (i, wp) in route.points.iter().enumerate() {
-        let next = route.next_after(i);
+    let mut landed_early = false;
+    for (i, wp) in route.points.iter().enumerate().skip(from) {
         vehicle.wait_arrival().await?;
         if let Some(leg) = flying.take() {
-            legs.push(leg.arrived(scale, vehicle.now()));
+            progress.legs.push(leg.arrived(scale, vehicle.now()));
         }
+        // The last point of this flight if the battery cannot cover the worst case from here on.
+        let last_of_flight = i + 1 < n
+            && battery
+                .and_then(|plan| budget(vehicle, plan))
+                .is_some_and(|b| !b.covers(worst_case_from(route, prediction, i)));
+        let next = if last_of_flight { &route.home } else { route.next_after(i) };
         let mut record = PointRecord {
             id: wp.id.clone(),
             decision: None,
             event: None,
             returned: false,
             payload_error: None,
-            arrived_s: vehicle.now() - start,
+            arrived_s: vehicle.now() - since,
             left_s: 0.0,
             proc_s: None,
+            battery_stay: false,
         };
         let capture = match watched(vehicle, payload.sense(i, wp)).await? {
             Ok(capture) => capture,
             Err(e) => {
                 tracing::warn!(point = %wp.id, error = %e, "sensing failed; flying on");
                 record.payload_error = Some(format!("sense: {e}"));
-                record.left_s = vehicle.now() - start;
-                flying = Some(Flying::leg(prediction, next, route.leg_after(i), vehicle.now()));
+                record.left_s = vehicle.now() - since;
+                flying = Some(Flying::leg(prediction, next, wp.enu.distance(next.enu), vehicle.now()));
                 vehicle.goto(next).await?;
-                points.push(record);
+                progress.points.push(record);
+                if last_of_flight {
+                    landed_early = true;
+                    break;
+                }
                 continue;
             }
         };
         let processing_since = vehicle.now();
         let processing = payload.start_processing(i, capture);
-        let d = method.decide(i, proc_t);
+        let decided = method.decide(i, proc_t);
+        // Whatever the method says, the reserve is not the method's to spend.
+        let d = if last_of_flight { Decision::Stay } else { decided };
         record.decision = Some(d);
+        record.battery_stay = last_of_flight && decided != Decision::Stay;
         let estimate = method.estimate(i).map(|p| format!(" p={p:.2}")).unwrap_or_default();
         vehicle.report(&format!("staygo: {} {}{estimate}", wp.id, decision_word(d))).await;
+        if last_of_flight {
+            vehicle.report(&format!("staygo: battery low: home after {}", wp.id)).await;
+        }
         if let Decision::GoSlow(speed) = d {
             vehicle.set_speed(Some(speed.m_s())).await?;
         }
         if d.leaves() {
-            record.left_s = vehicle.now() - start;
+            record.left_s = vehicle.now() - since;
             vehicle.goto(next).await?;
         }
         let processed = watched(vehicle, processing).await?;
@@ -261,7 +428,7 @@ where
         if event {
             if d.leaves() {
                 record.returned = true;
-                let (leg, away) = (route.leg_after(i), vehicle.now() - start - record.left_s);
+                let (leg, away) = (route.leg_after(i), vehicle.now() - since - record.left_s);
                 let model_s = match d {
                     Decision::GoSlow(v) => prediction.flight.slow_leg(leg, away, v.m_s()).ret_t,
                     _ => prediction.flight.ret_t(leg, away),
@@ -276,7 +443,7 @@ where
                 vehicle.report(&format!("staygo: {} event: flying back", wp.id)).await;
                 vehicle.goto(wp).await?;
                 vehicle.wait_arrival().await?;
-                legs.push(back.arrived(scale, vehicle.now()));
+                progress.legs.push(back.arrived(scale, vehicle.now()));
             }
             if let Err(e) = watched(vehicle, payload.act(i, wp)).await? {
                 tracing::warn!(point = %wp.id, error = %e, "action failed; flying on");
@@ -284,32 +451,54 @@ where
             }
         }
         if d == Decision::Stay || event {
-            record.left_s = vehicle.now() - start;
-            flying = Some(Flying::leg(prediction, next, route.leg_after(i), vehicle.now()));
+            record.left_s = vehicle.now() - since;
+            let distance = wp.enu.distance(next.enu);
+            flying = Some(Flying::leg(prediction, next, distance, vehicle.now()));
             vehicle.goto(next).await?;
         }
-        points.push(record);
+        progress.points.push(record);
+        if last_of_flight {
+            landed_early = true;
+            break;
+        }
     }
     vehicle.wait_arrival().await?;
     if let Some(leg) = flying.take() {
-        legs.push(leg.arrived(scale, vehicle.now()));
+        progress.legs.push(leg.arrived(scale, vehicle.now()));
     }
     let landing = prediction.flight.land_t(altitude);
     let down =
         Flying { kind: LegKind::Landing, to: home, distance_m: altitude, model_s: landing, since: vehicle.now() };
+    let battery_end_pct = vehicle.battery();
     let end = vehicle.land_and_disarm().await?;
-    legs.push(down.arrived(scale, end));
-    let mission_time_s = end - start;
+    progress.legs.push(down.arrived(scale, end));
+    progress.flights.push(FlightRecord {
+        first_point: from,
+        last_point: progress.points.len() - 1,
+        time_s: end - start,
+        battery_start_pct,
+        battery_end_pct: vehicle.battery().or(battery_end_pct),
+    });
+    if landed_early {
+        let (done, next) = (progress.points.len(), &route.points[progress.points.len()].id);
+        vehicle
+            .report(&format!("staygo: mission {mission} flight {flight} landed: {done}/{n} points; next {next}"))
+            .await;
+        return Ok(Flown::Landed(progress));
+    }
     method.mission_end();
-    let predicted_time_s = predicted_time(route, prediction, &points);
+    let mission_time_s = progress.flown_s();
+    let predicted_time_s =
+        if progress.flights.len() == 1 { predicted_time(route, prediction, &progress.points) } else { None };
     let report = MissionReport {
         mission,
         method: method.name().to_string(),
         mission_time_s,
         predicted_time_s,
         scale,
-        points,
-        legs,
+        points: progress.points,
+        legs: progress.legs,
+        flights: progress.flights,
     };
     vehicle
         .report(&format!(
@@ -319,7 +508,7 @@ where
             report.returns()
         ))
         .await;
-    Ok(report)
+    Ok(Flown::Done(report))
 }
 
 /// The mission time `prediction` gives for what was decided and found at each point, if every point

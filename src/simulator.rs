@@ -5,7 +5,7 @@
 use crate::agent::{Agent, AgentError};
 use crate::clock::VirtualClock;
 use crate::config::Config;
-use crate::mission::MissionReport;
+use crate::mission::{Flown, MissionReport};
 use crate::payload::sim::{self, EventSource, SimInputError, SimPayload};
 use crate::plan::Route;
 use crate::shutdown::Shutdown;
@@ -70,6 +70,7 @@ pub async fn run(
     let mut agent =
         Agent::open(route, config.flight, method, &config.methods, source.truth(), &config.agent.state_dir)?;
     agent.calibrate_with(config.calibration);
+    agent.battery_with(config.battery);
     if let (EventSource::Trace(trace), Some(path)) = (&source, &config.sim.events) {
         // Missions count across runs, so a trace that was long enough last time may not be now.
         let first = agent.next_mission();
@@ -92,7 +93,10 @@ pub async fn run(
         let mut vehicle = SimVehicle::new(config.flight, clock.clone()).flying_as(&config.sim.vehicle);
         let mut payload = SimPayload::new(clock, timing, source.clone());
         // A simulated mission takes microseconds: a stop is honoured between missions.
-        let report = agent.fly(&mut vehicle, &mut payload, config.mavlink.abort_action, &mut Shutdown::never()).await?;
+        let flight = agent.fly(&mut vehicle, &mut payload, config.mavlink.abort_action, &mut Shutdown::never()).await?;
+        // A flight that landed for the battery is not a mission: the next, on a fresh vehicle
+        // (a full battery), continues it.
+        let Flown::Done(report) = flight else { continue };
         on_mission(&report);
         flown += 1;
     }

@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::calibration::{Calibration, LegTime, TimeScale};
 use crate::files;
-use crate::mission::PointRecord;
+use crate::mission::{PointRecord, Progress};
 use crate::plan::Route;
 
 /// Version of the state file's envelope (the method's own state carries its own version).
@@ -220,6 +220,8 @@ pub struct StateStore {
     in_flight_file: PathBuf,
     /// The vehicle's calibration, shared by every plan and method.
     calibration_file: PathBuf,
+    /// Present between two flights of a mission (docs/battery.md).
+    progress_file: PathBuf,
     method: String,
     plan_name: String,
     fingerprint: String,
@@ -244,6 +246,9 @@ fn file_name_part(s: &str) -> String {
 #[derive(Debug, Serialize, Deserialize)]
 struct InFlight {
     mission: u64,
+    /// Which flight of the mission (docs/battery.md): 1 unless the battery made it several.
+    #[serde(default = "first_flight")]
+    flight: usize,
     #[serde(default)]
     started_unix_s: u64,
     #[serde(default)]
@@ -251,6 +256,10 @@ struct InFlight {
     /// Why the mission's record could not be written, when that is how it ended.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     unrecorded: Option<String>,
+}
+
+fn first_flight() -> usize {
+    1
 }
 
 /// The in-flight note's size on disk: padded with spaces, so that it can later be overwritten in
@@ -286,6 +295,7 @@ impl StateStore {
             log_file: dir.join(format!("{method_part}.missions.jsonl")),
             in_flight_file: dir.join(format!("{method_part}.in-flight.json")),
             calibration_file: state_dir.join("vehicle.calibration.json"),
+            progress_file: dir.join(format!("{method_part}.progress.json")),
             dir,
             method: method.to_string(),
             plan_name: route.name.clone(),
@@ -452,7 +462,12 @@ impl StateStore {
 
     /// Notes that `mission` is being flown, until [`StateStore::landed`].
     pub fn taking_off(&self, mission: u64) -> Result<(), StateError> {
-        let note = InFlight { mission, started_unix_s: unix_now(), pid: std::process::id(), unrecorded: None };
+        self.taking_off_for(mission, 1)
+    }
+
+    /// Notes that flight `flight` of `mission` is being flown, until [`StateStore::landed`].
+    pub fn taking_off_for(&self, mission: u64, flight: usize) -> Result<(), StateError> {
+        let note = InFlight { mission, flight, started_unix_s: unix_now(), pid: std::process::id(), unrecorded: None };
         self.write_atomically_with("note", &self.in_flight_file, |w| w.write_all(&padded(&note)))
     }
 
@@ -502,6 +517,57 @@ impl StateStore {
             Err(_) => return Some(0),
         };
         Some(serde_json::from_str::<InFlight>(&text).map_or(0, |n| n.mission.min(MAX_MISSION)))
+    }
+
+    /// The flight of the mission the in-flight note is about (1 if it does not say).
+    pub fn interrupted_flight(&self) -> usize {
+        let text = files::read_text(&self.in_flight_file, files::limit::NOTE).unwrap_or_default();
+        serde_json::from_str::<InFlight>(&text).map_or(1, |n| n.flight)
+    }
+
+    pub fn progress_file(&self) -> &Path {
+        &self.progress_file
+    }
+
+    /// The mission between two flights, if one is (docs/battery.md). An unusable file is renamed
+    /// aside with a warning: that mission is then given up, and nothing was learned from it.
+    pub fn load_progress(&self) -> Result<Option<Progress>, StateError> {
+        let path = &self.progress_file;
+        let problem = match files::read_text(path, files::limit::STATE) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::InvalidData | std::io::ErrorKind::FileTooLarge) => {
+                e.to_string()
+            }
+            Err(e) => return Err(io_err(path, "cannot read")(e)),
+            Ok(text) => match serde_json::from_str::<Progress>(&text) {
+                Ok(p) => return Ok(Some(p)),
+                Err(e) => format!("unreadable: {e}"),
+            },
+        };
+        let to = aside(path);
+        fs::rename(path, &to).map_err(io_err(path, "cannot move the unusable progress aside"))?;
+        tracing::warn!(
+            progress = %path.display(), moved_to = %to.display(), reason = %crate::one_line(&problem),
+            "unusable progress of a mission between flights moved aside: that mission is given up"
+        );
+        Ok(None)
+    }
+
+    /// Keeps a mission's progress between two flights, atomically.
+    pub fn save_progress(&self, progress: &Progress) -> Result<(), StateError> {
+        self.write_atomically_with("progress", &self.progress_file, |w| {
+            serde_json::to_writer(&mut *w, progress).map_err(std::io::Error::other)?;
+            w.write_all(b"\n")
+        })
+    }
+
+    /// The mission is over (or given up): its progress goes.
+    pub fn remove_progress(&self) -> Result<(), StateError> {
+        match fs::remove_file(&self.progress_file) {
+            Ok(()) => sync_dir(&self.dir),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+            Err(e) => Err(io_err(&self.progress_file, "cannot remove")(e)),
+        }
     }
 
     /// Reads the end of the mission log, removing a last record cut short by a crash (which can

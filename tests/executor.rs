@@ -123,7 +123,7 @@ fn legs_and_fly_backs_are_timed_beside_what_the_model_and_the_calibration_predic
     let route = demo();
     let model = FlightModel::default();
     let real = FlightModel { cruise_speed: 3.2, acceleration: 1.5, climb_rate: 2.0, descent_rate: 1.0, ..model };
-    let sluggish = SimFlight { flight: Some(real), arrival_hold_s: 3.0 };
+    let sluggish = SimFlight { flight: Some(real), arrival_hold_s: 3.0, battery_s: 0.0 };
     let clock = VirtualClock::new();
     let mut vehicle = SimVehicle::new(model, clock.clone()).flying_as(&sluggish);
     let ids = route.points.iter().map(|p| p.id.clone()).collect();

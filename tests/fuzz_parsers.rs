@@ -119,6 +119,9 @@ fn open_and_fly(method: &str, bytes: &[u8]) -> Result<(), TestCaseError> {
     let report = runtime
         .block_on(agent.fly(&mut vehicle, &mut payload, AbortAction::Rtl, &mut Shutdown::never()))
         .map_err(|e| TestCaseError::fail(format!("a restored state could not fly: {e}")))?;
+    let staygo_agent::mission::Flown::Done(report) = report else {
+        return Err(TestCaseError::fail("a vehicle reporting no battery landed for the battery"));
+    };
     prop_assert_eq!(report.points.len(), route.points.len());
     prop_assert!(report.points.iter().all(|p| p.decision.is_some()));
     prop_assert_eq!(agent.missions_completed(), before + 1);

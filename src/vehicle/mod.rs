@@ -104,4 +104,9 @@ pub trait Vehicle: Send {
     /// Tells whoever watches the vehicle (the ground station) what the agent is doing, in a line of
     /// at most a few dozen characters. Best effort: nothing waits for it.
     fn report(&mut self, text: &str) -> impl Future<Output = ()> + Send;
+
+    /// The battery left, %, if the vehicle reports it (docs/battery.md).
+    fn battery(&self) -> Option<f64> {
+        None
+    }
 }

@@ -37,6 +37,9 @@ pub struct SimFlight {
     /// Seconds it takes on each arrival at a waypoint, after it has stopped, before it counts as
     /// arrived (a real autopilot settles, and the agent waits for the position to hold).
     pub arrival_hold_s: f64,
+    /// Seconds of flight on its full battery, drained linearly while armed; 0: it reports no
+    /// battery. Each simulated mission (each `--missions` step) starts on a full one.
+    pub battery_s: f64,
 }
 
 impl SimFlight {
@@ -53,7 +56,8 @@ impl Validate for SimFlight {
         if let Some(flight) = &self.flight {
             flight.validate().map_err(|e| e.within("flight"))?;
         }
-        crate::check::range::float("arrival_hold_s", self.arrival_hold_s, 0.0, 60.0, " s")
+        crate::check::range::float("arrival_hold_s", self.arrival_hold_s, 0.0, 60.0, " s")?;
+        crate::check::range::float("battery_s", self.battery_s, 0.0, 86_400.0, " s")
     }
 }
 
@@ -63,6 +67,11 @@ pub struct SimVehicle {
     flight: FlightModel,
     /// Seconds of each horizontal arrival spent holding on the target ([`SimFlight::arrival_hold_s`]).
     arrival_hold: f64,
+    /// Seconds of flight on a full battery (0: none reported), flown before the current flight,
+    /// and when the current one armed.
+    battery_s: f64,
+    flown_s: f64,
+    armed_at: Option<f64>,
     /// The cruise speed set by [`Vehicle::set_speed`], if not the configured one.
     speed: Option<f64>,
     clock: VirtualClock,
@@ -77,6 +86,9 @@ impl SimVehicle {
         SimVehicle {
             flight,
             arrival_hold: 0.0,
+            battery_s: 0.0,
+            flown_s: 0.0,
+            armed_at: None,
             speed: None,
             clock,
             motion: Motion::Grounded { at: Enu::default() },
@@ -87,7 +99,12 @@ impl SimVehicle {
 
     /// The same vehicle flying as `sim` says rather than as the configured model.
     pub fn flying_as(self, sim: &SimFlight) -> Self {
-        SimVehicle { flight: sim.flight.unwrap_or(self.flight), arrival_hold: sim.arrival_hold_s, ..self }
+        SimVehicle {
+            flight: sim.flight.unwrap_or(self.flight),
+            arrival_hold: sim.arrival_hold_s,
+            battery_s: sim.battery_s,
+            ..self
+        }
     }
 
     /// Everything the vehicle did, in order: take-off, each goto, arrival, landing.
@@ -125,6 +142,7 @@ impl Vehicle for SimVehicle {
             return Err(VehicleError::InvalidState { step: "take off", why: "already flying".into() });
         }
         let armed = self.clock.now();
+        self.armed_at = Some(armed);
         self.target = "takeoff".into();
         self.record("takeoff");
         self.motion = self.motion.vertical_to(self.clock.now(), altitude, self.flight.climb_rate);
@@ -173,6 +191,9 @@ impl Vehicle for SimVehicle {
         self.motion = self.motion.vertical_to(self.clock.now(), 0.0, self.flight.descent_rate);
         self.finish_manoeuvre();
         self.record("landed");
+        if let Some(armed) = self.armed_at.take() {
+            self.flown_s += self.clock.now() - armed;
+        }
         Ok(self.clock.now())
     }
 
@@ -188,6 +209,11 @@ impl Vehicle for SimVehicle {
     }
 
     async fn report(&mut self, _text: &str) {}
+
+    fn battery(&self) -> Option<f64> {
+        let flying = self.armed_at.map_or(0.0, |armed| self.clock.now() - armed);
+        (self.battery_s > 0.0).then(|| (100.0 * (1.0 - (self.flown_s + flying) / self.battery_s)).max(0.0))
+    }
 }
 
 #[cfg(test)]

@@ -53,6 +53,8 @@ const MSG_GLOBAL_POSITION_INT: f32 = 33.0;
 const MSG_POSITION_TARGET_GLOBAL_INT: f32 = 87.0;
 const MSG_HOME_POSITION: f32 = 242.0;
 const MSG_EXTENDED_SYS_STATE: f32 = 245.0;
+const MSG_SYS_STATUS: f32 = 1.0;
+const MSG_BATTERY_STATUS: f32 = 147.0;
 
 /// What starts a mission.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -322,6 +324,9 @@ impl MavlinkVehicle {
             (MSG_EXTENDED_SYS_STATE, 2.0 * interval_us),
             (MSG_HOME_POSITION, 1e6),
             (MSG_POSITION_TARGET_GLOBAL_INT, 2.0 * interval_us),
+            // ArduCopter streams neither by default (its SRn_ rates are 0); PX4 does.
+            (MSG_SYS_STATUS, 1e6),
+            (MSG_BATTERY_STATUS, 1e6),
         ];
         for (id, us) in streams {
             let u = vehicle.flavour.unused();
@@ -913,6 +918,10 @@ impl Vehicle for MavlinkVehicle {
             })
             .await;
         lost.unwrap_or_else(|| VehicleError::Link("the telemetry task stopped".into()))
+    }
+
+    fn battery(&self) -> Option<f64> {
+        self.telemetry.borrow().battery_pct
     }
 
     /// STATUSTEXT from the companion, severity INFO, for the ground station's message list:

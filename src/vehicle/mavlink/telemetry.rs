@@ -84,6 +84,11 @@ pub struct Telemetry {
     pub target_echo: Option<(Instant, f64, f64)>,
     /// The autopilot's own clock, seconds since boot, from its last timestamped position.
     pub boot_s: Option<f64>,
+    /// The battery left, %: BATTERY_STATUS of battery 0 where the autopilot sends it, else
+    /// SYS_STATUS; `None` while neither says (−1 is "unknown" in both).
+    pub battery_pct: Option<f64>,
+    /// Whether BATTERY_STATUS was heard: it then wins over SYS_STATUS.
+    battery_status_heard: bool,
     /// Messages heard from the adopted autopilot so far: orders what was heard when.
     heard: u64,
     /// The value of `heard` at the last position, and when `custom_mode` last changed: a position
@@ -120,6 +125,11 @@ impl Telemetry {
             self.heartbeat(&hb, at);
         }
     }
+}
+
+/// A `battery_remaining` field: 0–100 %, or unknown (−1, or anything else out of range).
+fn percent(remaining: i8) -> Option<f64> {
+    (0..=100).contains(&remaining).then_some(f64::from(remaining))
 }
 
 /// The vehicle side of the MAVLink vehicle: which messages to trust and what they mean.
@@ -206,6 +216,11 @@ pub(super) fn track_telemetry(tel: &mut Telemetry, header: &mavlink::MavHeader, 
             }
             tel.status_texts.push_back((Instant::now(), t.severity, text));
         }
+        MavMessage::BATTERY_STATUS(b) if b.id == 0 => {
+            tel.battery_status_heard = true;
+            tel.battery_pct = percent(b.battery_remaining);
+        }
+        MavMessage::SYS_STATUS(s) if !tel.battery_status_heard => tel.battery_pct = percent(s.battery_remaining),
         MavMessage::POSITION_TARGET_GLOBAL_INT(p) => {
             tel.target_echo = Some((Instant::now(), f64::from(p.lat_int) * 1e-7, f64::from(p.lon_int) * 1e-7));
         }
@@ -297,6 +312,28 @@ mod tests {
         assert_eq!(tel.autopilots, [Autopilot { system: 1, component: 1, flavour: Flavour::Px4 }]);
         assert_eq!(tel.not_autopilots.len(), 2, "the camera component and the plane: {:?}", tel.not_autopilots);
         assert!(tel.last_heartbeat.is_none(), "nothing is trusted before an autopilot is adopted");
+    }
+
+    #[test]
+    fn the_battery_is_battery_status_where_sent_else_sys_status_and_minus_one_is_unknown() {
+        use mavlink::dialects::ardupilotmega::{BATTERY_STATUS_DATA, SYS_STATUS_DATA};
+        let mut tel = adopted();
+        let sys = |pct: i8| MavMessage::SYS_STATUS(SYS_STATUS_DATA { battery_remaining: pct, ..Default::default() });
+        let bat = |id: u8, pct: i8| {
+            MavMessage::BATTERY_STATUS(BATTERY_STATUS_DATA { id, battery_remaining: pct, ..Default::default() })
+        };
+        assert_eq!(tel.battery_pct, None);
+        track_telemetry(&mut tel, &from(1, 1), &sys(-1), 0);
+        assert_eq!(tel.battery_pct, None, "-1: unknown");
+        track_telemetry(&mut tel, &from(1, 1), &sys(80), 0);
+        assert_eq!(tel.battery_pct, Some(80.0));
+        track_telemetry(&mut tel, &from(1, 1), &bat(1, 20), 0);
+        assert_eq!(tel.battery_pct, Some(80.0), "a second battery is not the flight battery");
+        track_telemetry(&mut tel, &from(1, 1), &bat(0, 75), 0);
+        track_telemetry(&mut tel, &from(1, 1), &sys(81), 0);
+        assert_eq!(tel.battery_pct, Some(75.0), "BATTERY_STATUS wins once heard");
+        track_telemetry(&mut tel, &from(2, 1), &bat(0, 10), 0);
+        assert_eq!(tel.battery_pct, Some(75.0), "another system's battery is not ours");
     }
 
     #[test]
