@@ -369,9 +369,9 @@ impl Agent {
     fn calibrate_from(&mut self, mission: u64, legs: &[LegTime], flight: Option<&FlightRecord>) {
         self.calibration.add(legs, &self.calibration_params);
         if let Some(f) = flight
-            && let (Some(start), Some(end)) = (f.battery_start_pct, f.battery_end_pct)
+            && let (Some(start), Some(end), Some(span)) = (f.battery_start_pct, f.battery_end_pct, f.battery_span_s)
         {
-            self.calibration.drains.add(start, end, f.time_s, &self.battery);
+            self.calibration.drains.add(start, end, span, &self.battery);
         }
         if let Err(e) = self.store.save_calibration(&self.calibration) {
             tracing::warn!(error = %e, "the flight-time calibration could not be saved");
@@ -559,6 +559,7 @@ impl Agent {
             scale: report.map(|r| r.scale).unwrap_or_default(),
             points: report.map(|r| r.points.clone()).unwrap_or_default(),
             legs: report.map(|r| r.legs.clone()).unwrap_or_default(),
+            flights: report.map(|r| r.flights.clone()).filter(|f| f.len() > 1).unwrap_or_default(),
             reason,
             plan: self.route.name.clone(),
             plan_fingerprint: self.route.fingerprint_hex(),

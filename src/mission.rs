@@ -63,7 +63,7 @@ pub struct MissionReport {
     /// The legs and fly-backs timed, in the order flown.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub legs: Vec<LegTime>,
-    /// The flights, when the battery made it more than one (docs/battery.md).
+    /// The flights: one, or more when the battery made it (docs/battery.md).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub flights: Vec<FlightRecord>,
 }
@@ -228,7 +228,7 @@ impl Progress {
     }
 }
 
-/// One flight of a mission: which points it flew and the battery it took off and landed with.
+/// One flight of a mission: which points it flew, and the battery at take-off and before landing.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FlightRecord {
     /// Index of the first and the last point of interest it flew.
@@ -240,6 +240,10 @@ pub struct FlightRecord {
     pub battery_start_pct: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub battery_end_pct: Option<f64>,
+    /// Seconds between the two readings: the flight's, or less when the vehicle said nothing of
+    /// its battery before arming.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub battery_span_s: Option<f64>,
 }
 
 /// How a flight ended.
@@ -318,7 +322,8 @@ where
             reserve_pct: plan.reserve_pct,
         })
     };
-    let battery_start_pct = vehicle.battery();
+    // The first reading and when: before arming if the vehicle has said already, else at altitude.
+    let mut first_reading = vehicle.battery().map(|pct| (pct, vehicle.now()));
     if let Some(plan) = battery
         && let Some(b) = budget(vehicle, plan)
     {
@@ -340,6 +345,7 @@ where
         if flight == 1 { "start".to_string() } else { format!("flight {flight} from {}", route.points[from].id) };
     vehicle.report(&format!("staygo: mission {mission} {what} ({})", method.name())).await;
     let start = vehicle.arm_and_takeoff(route.altitude).await?;
+    first_reading = first_reading.or_else(|| vehicle.battery().map(|pct| (pct, vehicle.now())));
     // Times in the records count from the mission's start: the flights before this one, back to back.
     let since = start - progress.flown_s();
     let (home, altitude) = (route.home.id.clone(), route.altitude);
@@ -469,15 +475,18 @@ where
     let landing = prediction.flight.land_t(altitude);
     let down =
         Flying { kind: LegKind::Landing, to: home, distance_m: altitude, model_s: landing, since: vehicle.now() };
-    let battery_end_pct = vehicle.battery();
+    // Read before landing: PX4's simulated battery refills on disarm, and the reading after it
+    // may already be the new one.
+    let last_reading = vehicle.battery().map(|pct| (pct, vehicle.now()));
     let end = vehicle.land_and_disarm().await?;
     progress.legs.push(down.arrived(scale, end));
     progress.flights.push(FlightRecord {
         first_point: from,
         last_point: progress.points.len() - 1,
         time_s: end - start,
-        battery_start_pct,
-        battery_end_pct: vehicle.battery().or(battery_end_pct),
+        battery_start_pct: first_reading.map(|r| r.0),
+        battery_end_pct: last_reading.map(|r| r.0),
+        battery_span_s: first_reading.zip(last_reading).map(|(first, last)| last.1 - first.1),
     });
     if landed_early {
         let (done, next) = (progress.points.len(), &route.points[progress.points.len()].id);

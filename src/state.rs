@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::calibration::{Calibration, LegTime, TimeScale};
 use crate::files;
-use crate::mission::{PointRecord, Progress};
+use crate::mission::{FlightRecord, PointRecord, Progress};
 use crate::plan::Route;
 
 /// Version of the state file's envelope (the method's own state carries its own version).
@@ -127,6 +127,9 @@ pub struct MissionRecord {
     /// Each leg and fly-back timed: predicted and measured.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub legs: Vec<LegTime>,
+    /// The flights, when the battery made the mission more than one (docs/battery.md).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub flights: Vec<FlightRecord>,
     /// Why the mission was not learned from.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
@@ -735,6 +738,7 @@ mod tests {
             scale: TimeScale::default(),
             points: Vec::new(),
             legs: Vec::new(),
+            flights: Vec::new(),
             reason: None,
             plan: store.plan_name.clone(),
             plan_fingerprint: store.fingerprint.clone(),

@@ -171,6 +171,8 @@ fn a_mission_in_several_flights_is_learned_once_and_survives_a_restart_between_t
     assert_eq!(agent.missions_completed(), 2);
     let log = std::fs::read_to_string(agent.store().log_file()).unwrap();
     assert_eq!(log.lines().count(), 2, "one record per mission, not per flight");
+    let record: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
+    assert_eq!(record["flights"].as_array().map(Vec::len), Some(first.flights.len()), "the log records the flights");
     assert!(agent.calibration().drains.0.len() >= 2, "each flight measured the drain");
     let drain = agent.calibration().drains.estimate(&battery);
     assert!((drain - 1.0 / 3.0).abs() < 1e-9, "100 % in 300 s: {drain}");

@@ -486,3 +486,67 @@ fn ardupilot_restart_after_a_kill_mid_flight_brings_the_vehicle_home() {
 fn px4_restart_after_a_kill_mid_flight_brings_the_vehicle_home() {
     a_restart_after_a_kill_mid_flight_brings_the_abandoned_vehicle_home("px4", "AUTO.LOITER");
 }
+
+/// A mission longer than the battery against the mock PX4 (whose simulated battery, as SIH's,
+/// refills on disarm): each run of the agent flies one flight, lands for the battery and stops
+/// (`start = "now"`); the next run continues at the next point. One mission in the log, every
+/// point once, learned once.
+#[test]
+fn a_mission_longer_than_the_battery_is_flown_one_flight_per_run_of_the_agent() {
+    let dir = tempfile::tempdir().unwrap();
+    let mock = start_mock(dir.path(), "px4", &["--battery-s", "260"]);
+    let config = write_config(dir.path(), "\n[battery]\nreserve_pct = 20.0\nendurance_s = 260.0\n");
+    let state = dir.path().join("state");
+    let args = agent_args(&mock, &config, &state, "stay");
+    let first = agent(&args, Duration::from_secs(120));
+    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    assert!(summaries(&first).is_empty(), "no mission finished in the first run");
+    let err = String::from_utf8_lossy(&first.stderr);
+    assert!(err.contains("landed for the battery"), "{err}");
+    let folder = common::plan_folder(&state).unwrap();
+    let progress: Value =
+        serde_json::from_str(&std::fs::read_to_string(folder.join("stay.progress.json")).unwrap()).unwrap();
+    let done = progress["points"].as_array().unwrap().len();
+    assert!((1..9).contains(&done), "{progress}");
+
+    // Each run flies one flight; the one that finishes the mission prints its summary.
+    let mut runs = 1;
+    let m = loop {
+        let next = agent(&args, Duration::from_secs(120));
+        runs += 1;
+        let m = summaries(&next);
+        if !m.is_empty() || runs >= 5 {
+            break m;
+        }
+    };
+    assert_eq!(m.len(), 1, "the mission ended within {runs} runs");
+    assert_eq!(m[0]["mission"], 1, "the same mission, continued");
+    assert!(!folder.join("stay.progress.json").exists());
+    let log = std::fs::read_to_string(folder.join("stay.missions.jsonl")).unwrap();
+    assert_eq!(log.lines().count(), 1, "one record for the mission: {log}");
+    let record: Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
+    let ids: Vec<&str> = record["points"].as_array().unwrap().iter().map(|p| p["id"].as_str().unwrap()).collect();
+    assert_eq!(ids, ["r1c1", "r1c2", "r1c3", "r2c3", "r2c2", "r2c1", "r3c1", "r3c2", "r3c3"], "every point once");
+    let flights = record["flights"].as_array().unwrap();
+    assert_eq!(flights.len(), runs, "{record}");
+    assert_eq!(flights[1]["first_point"], done);
+    for pair in flights.windows(2) {
+        assert_eq!(pair[1]["first_point"].as_u64().unwrap(), pair[0]["last_point"].as_u64().unwrap() + 1);
+    }
+    for f in flights {
+        let (start, end) = (f["battery_start_pct"].as_f64().unwrap(), f["battery_end_pct"].as_f64().unwrap());
+        assert!(start >= 95.0 && end >= 20.0, "landed above the reserve: {f}");
+    }
+    // The vehicle flew that many flights: as many arms and landings.
+    let flown = track(&mock);
+    let count = |what: &str| flown.iter().filter(|e| e["event"] == what).count();
+    assert_eq!((count("arm"), count("landed")), (runs, runs), "{flown:?}");
+    let calibration: Value =
+        serde_json::from_str(&std::fs::read_to_string(state.join("vehicle.calibration.json")).unwrap()).unwrap();
+    let drains = calibration["drains"].as_array().unwrap();
+    assert_eq!(drains.len(), runs, "each flight measured the drain: {flights:?}");
+    for d in drains {
+        // 100 % in 260 s of flight, in the readings' whole percent.
+        assert!((d.as_f64().unwrap() - 100.0 / 260.0).abs() < 0.05, "{d}");
+    }
+}

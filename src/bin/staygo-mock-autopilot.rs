@@ -31,6 +31,10 @@ struct Cli {
     /// MAVLink system id of the vehicle.
     #[arg(long, default_value_t = 1)]
     system_id: u8,
+    /// Simulated seconds of flight on a full battery, reported in SYS_STATUS and BATTERY_STATUS;
+    /// 0: none. PX4 swaps it on disarm (as SIH does), ArduPilot on MAV_CMD_BATTERY_RESET.
+    #[arg(long, default_value_t = 0.0)]
+    battery_s: f64,
     /// Simulated seconds until the position fix and home are there (arming is refused before).
     #[arg(long, default_value_t = 2.0)]
     ready_after: f64,
@@ -143,6 +147,9 @@ fn run(cli: Cli) -> Result<(), String> {
     if !(cli.speedup.is_finite() && cli.speedup > 0.0) {
         return Err(format!("--speedup: {} must be a positive number", cli.speedup));
     }
+    if !(cli.battery_s.is_finite() && (0.0..=86_400.0).contains(&cli.battery_s)) {
+        return Err(format!("--battery-s: {} must be 0 (none) to 86400 s", cli.battery_s));
+    }
     let config = MockConfig {
         flavour: cli.flavour,
         listen: cli.listen,
@@ -158,6 +165,7 @@ fn run(cli: Cli) -> Result<(), String> {
         mission_start_every_s: cli.mission_start_every,
         gcs_system_id: cli.gcs_system_id,
         signing_key: cli.signing_key,
+        battery_s: cli.battery_s,
     };
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| e.to_string())?;
     runtime.block_on(async {

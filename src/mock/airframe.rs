@@ -16,9 +16,9 @@ use std::collections::BTreeMap;
 use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::{
-    EXTENDED_SYS_STATE_DATA, GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA, HOME_POSITION_DATA, MavCmd, MavFrame,
-    MavLandedState, MavMessage, MavModeFlag, MavResult, MavSeverity, MavState, MavType, MavVtolState,
-    POSITION_TARGET_GLOBAL_INT_DATA, PositionTargetTypemask,
+    BATTERY_STATUS_DATA, EXTENDED_SYS_STATE_DATA, GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA, HOME_POSITION_DATA, MavCmd,
+    MavFrame, MavLandedState, MavMessage, MavModeFlag, MavResult, MavSeverity, MavState, MavType, MavVtolState,
+    POSITION_TARGET_GLOBAL_INT_DATA, PositionTargetTypemask, SYS_STATUS_DATA,
 };
 use serde_json::{Value, json};
 
@@ -63,6 +63,7 @@ const HANDLERS: &[(MavCmd, Handler)] = &[
     (MavCmd::MAV_CMD_NAV_LAND, Airframe::land),
     (MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH, Airframe::return_to_launch_command),
     (MavCmd::MAV_CMD_DO_REPOSITION, Airframe::reposition),
+    (MavCmd::MAV_CMD_BATTERY_RESET, Airframe::battery_reset),
 ];
 
 /// The commands the mock answers (any other is UNSUPPORTED).
@@ -106,6 +107,10 @@ pub struct Airframe {
     track: Vec<Value>,
     /// STATUSTEXTs not yet sent.
     texts: Vec<(MavSeverity, &'static str)>,
+    /// Seconds of flight on a full battery (0: no battery reported), and flown on this one in
+    /// flights before the current.
+    battery_s: f64,
+    battery_used_s: f64,
 }
 
 impl Airframe {
@@ -138,6 +143,8 @@ impl Airframe {
             streams: BTreeMap::new(),
             track: Vec::new(),
             texts: Vec::new(),
+            battery_s: 0.0,
+            battery_used_s: 0.0,
         }
     }
 
@@ -430,10 +437,38 @@ impl Airframe {
         self.record("mode", json!({}));
     }
 
+    /// A battery of `battery_s` seconds of flight, drained linearly while armed (0: none).
+    pub fn with_battery(self, battery_s: f64) -> Self {
+        Airframe { battery_s, ..self }
+    }
+
+    /// The battery left, %, if there is one.
+    pub fn battery_pct(&self, now: f64) -> Option<f64> {
+        let flying = self.armed_at.map_or(0.0, |armed| (now - armed).max(0.0));
+        (self.battery_s > 0.0).then(|| (100.0 * (1.0 - (self.battery_used_s + flying) / self.battery_s)).max(0.0))
+    }
+
+    /// `MAV_CMD_BATTERY_RESET` (ArduPilot, after a swap): param 2 is the new battery's charge, %.
+    fn battery_reset(&mut self, c: &Command) -> Option<MavResult> {
+        if self.flavour != Flavour::ArduPilot || self.armed || !(0.0..=100.0).contains(&c.params[1]) {
+            return Some(MavResult::MAV_RESULT_DENIED);
+        }
+        self.battery_used_s = (1.0 - f64::from(c.params[1]) / 100.0) * self.battery_s;
+        self.record("battery-reset", json!({"pct": c.params[1]}));
+        Some(MavResult::MAV_RESULT_ACCEPTED)
+    }
+
     /// Disarms at once (a motor failure, or commanded).
     pub fn disarm(&mut self, now: f64, why: &str) {
         self.now = now;
         if self.armed {
+            if let Some(armed) = self.armed_at {
+                self.battery_used_s += now - armed;
+            }
+            if self.flavour == Flavour::Px4 {
+                // PX4's SIH battery simulator refills on disarm.
+                self.battery_used_s = 0.0;
+            }
             self.armed = false;
             self.armed_at = None;
             self.record("disarm", json!({"why": why}));
@@ -548,6 +583,11 @@ impl Airframe {
         }
     }
 
+    /// `battery_remaining` as the autopilots send it: whole percent, −1 for none.
+    fn battery_remaining(&self, now: f64) -> i8 {
+        self.battery_pct(now).map_or(-1, |p| p.ceil().clamp(0.0, 100.0) as i8)
+    }
+
     /// Message `id` of the requested streams at `now`, if the vehicle has it to say.
     pub fn stream_message(&self, now: f64, id: u32) -> Option<MavMessage> {
         // The autopilot's clock: simulated time, as SITL's at a speed-up.
@@ -577,6 +617,19 @@ impl Airframe {
                 longitude: deg7(self.home.lon),
                 altitude: (self.home_amsl * 1000.0).round() as i32,
                 q: [1.0, 0.0, 0.0, 0.0],
+                ..Default::default()
+            }),
+            1 => MavMessage::SYS_STATUS(SYS_STATUS_DATA {
+                battery_remaining: self.battery_remaining(now),
+                ..Default::default()
+            }),
+            147 => MavMessage::BATTERY_STATUS(BATTERY_STATUS_DATA {
+                id: 0,
+                battery_remaining: self.battery_remaining(now),
+                current_consumed: -1,
+                energy_consumed: -1,
+                current_battery: -1,
+                voltages: [u16::MAX; 10],
                 ..Default::default()
             }),
             245 => MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {

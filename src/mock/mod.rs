@@ -65,6 +65,8 @@ pub struct MockConfig {
     pub gcs_system_id: u8,
     /// MAVLink 2 signing key file (the agent's must hold the same secret).
     pub signing_key: Option<PathBuf>,
+    /// Simulated seconds of flight on a full battery (0: none reported; docs/battery.md).
+    pub battery_s: f64,
 }
 
 impl MockConfig {
@@ -86,6 +88,7 @@ impl MockConfig {
             mission_start_every_s: None,
             gcs_system_id: GCS_SYSTEM,
             signing_key: None,
+            battery_s: 0.0,
         }
     }
 
@@ -156,7 +159,8 @@ pub async fn run(
     on_listening(link.local_addr());
     let now = Instant::now();
     let mut mock = Mock {
-        airframe: Airframe::new(cfg.flavour, cfg.home, cfg.flight, cfg.default_speed(), cfg.ready_after_s),
+        airframe: Airframe::new(cfg.flavour, cfg.home, cfg.flight, cfg.default_speed(), cfg.ready_after_s)
+            .with_battery(cfg.battery_s),
         player: FaultPlayer::new(cfg.faults.clone(), cfg.seed),
         gcs: GroundStation::new(cfg.mission_start_after_s, cfg.mission_start_every_s),
         track,
