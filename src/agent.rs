@@ -36,6 +36,10 @@ pub enum AgentError {
     Method(#[from] DecisionError),
     #[error("mission {mission} aborted: {source}")]
     Aborted { mission: u64, source: MissionError },
+    /// The vehicle was not asked to take off (the battery cannot fly the next point and back):
+    /// nothing was flown, logged or lost.
+    #[error("mission {mission} not flown: {reason}")]
+    NotFlown { mission: u64, reason: String },
     /// The mission was flown, but its record could not be written (a full disk, say): nothing was
     /// learned from it, and the next start logs it.
     #[error("mission {mission} was flown but could not be recorded: {source}; nothing was learned from it")]
@@ -405,20 +409,27 @@ impl Agent {
         let resumed = self.progress.take();
         let mission = resumed.as_ref().map_or(self.next_mission, |p| p.mission);
         let flight = resumed.as_ref().map_or(1, |p| p.flights.len() + 1);
-        self.store.taking_off_for(mission, flight)?;
-        // The number is used from now on, whatever becomes of the mission.
-        self.next_mission = self.next_mission.max(mission + 1);
         // Every flight of a mission decides with the calibration it started with.
         let prediction = match &resumed {
             Some(p) => Prediction { flight: self.flight, scale: p.scale },
             None => self.prediction(),
         };
-        let progress = resumed.unwrap_or_else(|| Progress::new(mission, prediction.scale));
-        let timed_before = progress.legs.len();
         let battery = self.battery.enabled.then(|| BatteryPlan {
             reserve_pct: self.battery.reserve_pct,
             drain_pct_s: self.calibration.drains.estimate(&self.battery),
         });
+        let from = resumed.as_ref().map_or(0, |p| p.points.len());
+        if let Err(reason) = mission::take_off_check(&self.route, &prediction, battery, vehicle.battery(), from) {
+            // Nothing was flown: the mission waits, as it was, for a battery that can.
+            self.progress = resumed;
+            tracing::error!(mission, flight, %reason, "not taking off");
+            return Err(AgentError::NotFlown { mission, reason: format!("battery: {reason}") });
+        }
+        self.store.taking_off_for(mission, flight)?;
+        // The number is used from now on, whatever becomes of the mission.
+        self.next_mission = self.next_mission.max(mission + 1);
+        let progress = resumed.unwrap_or_else(|| Progress::new(mission, prediction.scale));
+        let timed_before = progress.legs.len();
         tracing::info!(
             mission,
             flight,

@@ -121,6 +121,10 @@ pub async fn run<P: Payload>(
                 );
                 continue;
             }
+            Err(AgentError::NotFlown { mission, reason }) if mavlink.start == StartTrigger::MissionStart => {
+                tracing::warn!(mission, %reason, "waiting for the next mission start");
+                continue;
+            }
             Err(AgentError::Aborted { mission, source }) => {
                 if let Some(signal) = shutdown.requested() {
                     tracing::info!(mission, signal, "mission given up on request; exiting");

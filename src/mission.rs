@@ -289,6 +289,62 @@ pub fn worst_case_flight_to(route: &Route, prediction: &Prediction, i: usize) ->
         + worst_case_from(route, prediction, i)
 }
 
+/// The flights a mission of `route` takes on full batteries if it stays at every point (the check
+/// of [`fly_flight`] before each point, the battery drained as a stay drains it): the first and last
+/// point of each. `None` if a full battery cannot fly some point and back.
+pub fn flights_staying(route: &Route, prediction: &Prediction, plan: BatteryPlan) -> Option<Vec<(usize, usize)>> {
+    let (t, f, k) = (&route.timing, &prediction.flight, prediction.scale);
+    let full = Budget { remaining_pct: 100.0, drain_pct_s: plan.drain_pct_s, reserve_pct: plan.reserve_pct };
+    let n = route.points.len();
+    let mut flights = Vec::new();
+    let mut first = 0;
+    while first < n {
+        if !full.covers(worst_case_flight_to(route, prediction, first)) {
+            return None;
+        }
+        let mut flown_s = k.take_off * f.takeoff_t(route.altitude)
+            + k.leg * f.rest_to_rest_t(route.home.enu.distance(route.points[first].enu));
+        let mut last = first;
+        while last + 1 < n {
+            let now = Budget { remaining_pct: full.after(flown_s), ..full };
+            if !now.covers(worst_case_from(route, prediction, last)) {
+                break;
+            }
+            flown_s += t.sense_t + t.proc_t + k.leg * f.rest_to_rest_t(route.leg_after(last));
+            last += 1;
+        }
+        flights.push((first, last));
+        first = last + 1;
+    }
+    Some(flights)
+}
+
+/// Whether a flight may take off for point `from` with `battery_pct` left: it must cover the
+/// take-off, the leg there and the worst case from there above the reserve. Says why not, in one
+/// line. Passes when there is no plan or no reading.
+pub fn take_off_check(
+    route: &Route,
+    prediction: &Prediction,
+    battery: Option<BatteryPlan>,
+    battery_pct: Option<f64>,
+    from: usize,
+) -> Result<(), String> {
+    let (Some(plan), Some(remaining_pct)) = (battery, battery_pct) else { return Ok(()) };
+    let b = Budget { remaining_pct, drain_pct_s: plan.drain_pct_s, reserve_pct: plan.reserve_pct };
+    let need = worst_case_flight_to(route, prediction, from);
+    if b.covers(need) {
+        return Ok(());
+    }
+    Err(format!(
+        "{:.0} % left cannot fly to {} and back with the {:.0} % reserve ({need:.0} s at {:.3} %/s would leave {:.0} %): swap the battery",
+        b.remaining_pct,
+        route.points[from].id,
+        b.reserve_pct,
+        b.drain_pct_s,
+        b.after(need)
+    ))
+}
+
 /// Flies the next flight of a mission: from `progress`'s next point on, to the end of the route,
 /// or, with a `battery` plan, until the battery left cannot cover the worst case from a point
 /// (docs/battery.md): that point is then flown as a stay, and the drone flies home and lands.
@@ -324,21 +380,7 @@ where
     };
     // The first reading and when: before arming if the vehicle has said already, else at altitude.
     let mut first_reading = vehicle.battery().map(|pct| (pct, vehicle.now()));
-    if let Some(plan) = battery
-        && let Some(b) = budget(vehicle, plan)
-    {
-        let need = worst_case_flight_to(route, prediction, from);
-        if !b.covers(need) {
-            return Err(MissionError::Battery(format!(
-                "{:.0} % left cannot fly to {} and back with the {:.0} % reserve ({need:.0} s at {:.3} %/s would leave {:.0} %): swap the battery",
-                b.remaining_pct,
-                route.points[from].id,
-                b.reserve_pct,
-                b.drain_pct_s,
-                b.after(need)
-            )));
-        }
-    }
+    take_off_check(route, prediction, battery, vehicle.battery(), from).map_err(MissionError::Battery)?;
 
     let flight = progress.flights.len() + 1;
     let what =

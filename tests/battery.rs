@@ -209,3 +209,48 @@ fn a_mission_in_several_flights_is_learned_once_and_survives_a_restart_between_t
     let (a, b): (Vec<_>, Vec<_>) = (log.lines().map(strip).collect(), replayed_log.lines().map(strip).collect());
     assert_eq!(a, b, "the same records, flights and all");
 }
+
+/// A battery that cannot fly the next point and back is refused before take-off, and the mission
+/// waits as it was: nothing logged, nothing lost, the same number; a better battery continues it.
+#[test]
+fn a_refused_take_off_keeps_the_mission_between_flights() {
+    let route = demo();
+    let dir = tempfile::tempdir().unwrap();
+    let mut agent =
+        Agent::open(route.clone(), FlightModel::default(), Method::TwoBit, &MethodParams::default(), None, dir.path())
+            .unwrap();
+    let battery = BatteryParams { endurance_s: 300.0, reserve_pct: 20.0, ..BatteryParams::default() };
+    agent.battery_with(battery);
+    let sim = SimFlight { battery_s: 300.0, ..SimFlight::default() };
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let fly = |agent: &mut Agent| {
+        let clock = VirtualClock::new();
+        let mut v = SimVehicle::new(FlightModel::default(), clock.clone()).flying_as(&sim);
+        let source = EventSource::Probabilities { p: vec![0.5; 9], seed: 3 };
+        let mut payload = SimPayload::new(clock, route.timing, source);
+        let flown = rt.block_on(agent.fly(&mut v, &mut payload, AbortAction::Rtl, &mut Shutdown::never()));
+        (flown, v.track().len())
+    };
+    let (Ok(Flown::Landed(landed)), _) = fly(&mut agent) else { panic!("a 300 s battery lands before the end") };
+    // A reserve no battery can keep: refused, before arming.
+    agent.battery_with(BatteryParams { reserve_pct: 90.0, ..battery });
+    let (refused, track) = fly(&mut agent);
+    let e = refused.unwrap_err().to_string();
+    assert!(e.starts_with("mission 1 not flown: battery: 100 % left cannot fly to"), "{e}");
+    assert_eq!(track, 0, "the vehicle was never commanded");
+    assert_eq!(agent.progress(), Some(&landed), "the mission waits as it was");
+    assert!(!agent.store().in_flight_file().exists());
+    assert_eq!(std::fs::read_to_string(agent.store().log_file()).unwrap_or_default(), "", "nothing logged");
+    agent.battery_with(battery);
+    for flight in 2.. {
+        assert!(flight < 10, "no progress");
+        match fly(&mut agent).0.unwrap() {
+            Flown::Landed(_) => continue,
+            Flown::Done(report) => {
+                assert_eq!(report.mission, 1);
+                assert_eq!(report.points.len(), 9);
+                break;
+            }
+        }
+    }
+}

@@ -353,6 +353,59 @@ fn plan_import_and_validate() {
     assert!(String::from_utf8_lossy(&v.stdout).contains("9 points"));
 }
 
+/// `plan validate` says how many flights the plan takes, staying everywhere, with the battery of
+/// `[battery]` or the drain the vehicle measured (docs/battery.md).
+#[test]
+fn plan_validate_says_how_many_flights_the_battery_needs() {
+    let dir = tempfile::tempdir().unwrap();
+    let grid = example("grid9x9.json");
+    let validate = |extra: &[&str]| {
+        let mut args = vec!["plan", "validate", grid.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        let out = agent(&args);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout).trim_end().to_string()
+    };
+    let config = |endurance: f64| {
+        let path = dir.path().join(format!("battery-{endurance}.toml"));
+        std::fs::write(&path, format!("[battery]\nendurance_s = {endurance}\n")).unwrap();
+        path.display().to_string()
+    };
+    // The flights, as "first–last" point ids, must cover the route in order.
+    let flights_of = |line: &str| -> Vec<String> {
+        let list = line.rsplit_once("reserve: ").unwrap_or_else(|| panic!("{line}")).1;
+        list.split(", ").map(str::to_string).collect()
+    };
+    // The default battery, 1200 s of flight with a 25 % reserve: the survey, 2 207 s staying
+    // everywhere, takes at least 2 207 / 900 ≈ 2.5 flights.
+    let line = validate(&[]);
+    assert!(
+        line.contains("staying everywhere on a 1200 s battery (from endurance_s 1200 s) with a 25 % reserve"),
+        "{line}"
+    );
+    let flights = flights_of(&line);
+    assert!((3..=5).contains(&flights.len()), "{line}");
+    assert!(flights[0].starts_with("r1c1–") && flights.last().unwrap().ends_with("–r9c9"), "{line}");
+    let one = validate(&["--config", &config(7200.0)]);
+    assert!(one.contains("; 1 flight staying everywhere on a 7200 s battery"), "{one}");
+    let none = validate(&["--config", &config(60.0)]);
+    assert!(
+        none.contains("a full battery (60 s of flight, from endurance_s 60 s) cannot fly a point and back"),
+        "{none}"
+    );
+    // A vehicle that measured 0.1 %/s (a 1000 s battery) needs more flights than the prior says.
+    let state = dir.path().join("state");
+    std::fs::create_dir_all(&state).unwrap();
+    std::fs::write(
+        state.join("vehicle.calibration.json"),
+        r#"{"schema": 1, "missions": 1, "legs": [], "fly_backs": [], "drains": [0.1]}"#,
+    )
+    .unwrap();
+    let measured = validate(&["--state-dir", state.to_str().unwrap()]);
+    assert!(measured.contains("on a 1000 s battery (from the drain measured over 1 flight)"), "{measured}");
+    assert!(flights_of(&measured).len() > flights.len(), "{measured}");
+}
+
 #[test]
 fn bench_train_reports_median_and_max_per_mission() {
     let out = agent(&["bench", "train", "--method", "2bit", "--missions", "3"]);

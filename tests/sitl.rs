@@ -115,6 +115,12 @@ impl Drop for Sitl {
 
 /// Starts the simulator at the demo's home; the companion link goes to UDP `agent_port`.
 fn start_sitl(flavour: Flavour, path: &Path, agent_port: u16) -> Sitl {
+    start_sitl_with(flavour, path, agent_port, &[])
+}
+
+/// [`start_sitl`] with parameters set at boot: ArduPilot's from an extra defaults file, PX4's
+/// from `PX4_PARAM_*` variables.
+fn start_sitl_with(flavour: Flavour, path: &Path, agent_port: u16, params: &[(&str, f64)]) -> Sitl {
     let dir = tempfile::tempdir().unwrap();
     let s = speedup();
     let log = std::fs::File::create(dir.path().join("sitl.log")).unwrap();
@@ -123,13 +129,16 @@ fn start_sitl(flavour: Flavour, path: &Path, agent_port: u16) -> Sitl {
             let defaults = std::env::var_os("STAYGO_SITL_ARDUPILOT_DEFAULTS").map(PathBuf::from).unwrap_or_else(|| {
                 path.ancestors().nth(4).unwrap_or(path).join("Tools/autotest/default_params/copter.parm")
             });
+            let extra = dir.path().join("extra.parm");
+            let lines: String = params.iter().map(|(k, v)| format!("{k} {v}\n")).collect();
+            std::fs::write(&extra, lines).unwrap();
             let gcs_port = free_port();
             let mut cmd = Command::new(path);
             cmd.args(["--model", "quad", "--speedup", &s.to_string(), "-I", "0", "--sysid", "1"])
                 .arg("--home")
                 .arg(format!("{},{},{},0", HOME.0, HOME.1, HOME.2))
                 .arg("--defaults")
-                .arg(&defaults)
+                .arg(format!("{},{}", defaults.display(), extra.display()))
                 .args(["--serial0", "tcp:0"])
                 .arg("--serial1")
                 .arg(format!("udpclient:127.0.0.1:{agent_port}"))
@@ -150,6 +159,9 @@ fn start_sitl(flavour: Flavour, path: &Path, agent_port: u16) -> Sitl {
                 .env("PX4_HOME_LON", HOME.1.to_string())
                 .env("PX4_HOME_ALT", HOME.2.to_string())
                 .env("PX4_PARAM_SDLOG_MODE", "-1");
+            for (k, v) in params {
+                cmd.env(format!("PX4_PARAM_{k}"), v.to_string());
+            }
             assert_eq!(agent_port, 14540, "PX4 instance 0 sends its onboard link to 14540");
             (cmd, "udpout:127.0.0.1:18570".to_string())
         }
@@ -572,6 +584,74 @@ fn px4_calibration_brings_the_prediction_to_the_flown_time() {
         Flavour::Px4,
         "px4_calibration_brings_the_prediction_to_the_flown_time",
     );
+}
+
+/// A mission longer than the battery (docs/battery.md): the simulated battery lasts about 280 s
+/// (ArduCopter) or 300 s (PX4) of flight, the demo plan of stays about 280–320 s. Each run of the agent (`start = "now"`) flies
+/// one flight and lands above the reserve; between runs the battery is swapped (PX4 refills its
+/// own on disarm; ArduCopter is told `MAV_CMD_BATTERY_RESET`). The last run finishes the mission:
+/// one record, every point once, two or more flights.
+fn a_mission_longer_than_the_battery(flavour: Flavour, test: &str) {
+    let Some(path) = installed(flavour, test) else { return };
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let params: &[(&str, f64)] = match flavour {
+        // About 28 A at hover: 2200 mAh is about 280 s. With less, the far points of the demo
+        // plan cannot be flown to and back above the reserve.
+        Flavour::ArduPilot => &[("BATT_CAPACITY", 2200.0)],
+        // 100 % in 300 s armed, down to 0 (default floor 50 %). PX4 SIH flies its legs 35 % and
+        // its take-off and landing 2× longer than the model, so its flights fly fewer points.
+        Flavour::Px4 => &[("SIM_BAT_DRAIN", 300.0), ("SIM_BAT_MIN_PCT", 0.0)],
+    };
+    let sitl = start_sitl_with(flavour, &path, agent_port(flavour), params);
+    let gcs = Gcs::open(&sitl);
+    let setup = Setup::new(&agent_connect(&sitl), "[battery]\nreserve_pct = 25.0\nendurance_s = 200.0\n");
+    let log = setup.file("agent.log");
+    let mut runs = 0;
+    let finished = loop {
+        let out = run_agent(&setup.args("stay", 1, &[]), &log, Duration::from_secs(600));
+        runs += 1;
+        assert!(
+            out.status.success(),
+            "run {runs}: {}{}",
+            std::fs::read_to_string(&log).unwrap_or_default(),
+            sitl.tail()
+        );
+        let m = summaries(&out, &log);
+        if !m.is_empty() || runs == 8 {
+            break m;
+        }
+        if flavour == Flavour::ArduPilot {
+            // The operator swaps the battery and tells the autopilot so.
+            gcs.command(MavCmd::MAV_CMD_BATTERY_RESET, [1.0, 100.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        }
+        std::thread::sleep(Duration::from_secs(2));
+    };
+    assert_eq!(finished.len(), 1, "the mission did not end in {runs} runs: {}", sitl.tail());
+    let records = setup.mission_log("stay");
+    assert_eq!(records.len(), 1, "one record for the mission: {records:?}");
+    let r = &records[0];
+    let ids: Vec<&str> = r["points"].as_array().unwrap().iter().map(|p| p["id"].as_str().unwrap()).collect();
+    assert_eq!(ids, ["r1c1", "r1c2", "r1c3", "r2c3", "r2c2", "r2c1", "r3c1", "r3c2", "r3c3"], "every point once");
+    let flights = r["flights"].as_array().unwrap();
+    for f in flights {
+        println!("{test}: flight {f}");
+    }
+    println!("{test}: mission time {} s in {} flights", r["mission_time_s"], flights.len());
+    assert!(flights.len() >= 2, "{r}");
+    for f in flights {
+        let end = f["battery_end_pct"].as_f64().unwrap();
+        assert!(end >= 20.0, "landed with {end} %, below the 25 % reserve by more than the reading's noise: {f}");
+    }
+}
+
+#[test]
+fn ardupilot_a_mission_longer_than_the_battery() {
+    a_mission_longer_than_the_battery(Flavour::ArduPilot, "ardupilot_a_mission_longer_than_the_battery");
+}
+
+#[test]
+fn px4_a_mission_longer_than_the_battery() {
+    a_mission_longer_than_the_battery(Flavour::Px4, "px4_a_mission_longer_than_the_battery");
 }
 
 #[test]

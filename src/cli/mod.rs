@@ -159,9 +159,13 @@ pub enum PlanCommand {
     /// Check a plan file; prints a one-line summary, or the first error.
     Validate {
         file: PathBuf,
-        /// Configuration whose flight model estimates the mission time.
+        /// Configuration whose flight model estimates the mission time, and whose [battery] the
+        /// flights needed.
         #[arg(long, value_name = "FILE")]
         config: Option<PathBuf>,
+        /// The agent's state directory: its vehicle's calibration and measured drain are used.
+        #[arg(long, value_name = "DIR")]
+        state_dir: Option<PathBuf>,
     },
     /// Convert a QGroundControl .plan or Mission Planner .waypoints file into a plan.
     Import {

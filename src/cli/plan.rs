@@ -2,7 +2,9 @@
 
 use anyhow::Context as _;
 
+use staygo_agent::calibration::{Calibration, Prediction};
 use staygo_agent::decision::Decision;
+use staygo_agent::mission::{self, BatteryPlan};
 use staygo_agent::{plan, plan_import, time_model};
 
 use super::PlanCommand;
@@ -10,7 +12,7 @@ use super::run::load_config;
 
 pub fn run(action: PlanCommand) -> anyhow::Result<()> {
     match action {
-        PlanCommand::Validate { file, config } => {
+        PlanCommand::Validate { file, config, state_dir } => {
             let config = load_config(config.as_deref())?;
             let plan = plan::load(&file)?;
             let mut line = format!("{}: ok: plan {:?}, {} points", file.display(), plan.name, plan.points.len());
@@ -29,6 +31,7 @@ pub fn run(action: PlanCommand) -> anyhow::Result<()> {
                         go,
                         route.fingerprint_hex()
                     ));
+                    line.push_str(&flights(&route, &config, state_dir.as_deref())?);
                 }
                 Err(_) => line.push_str(", no home (the vehicle's will be used)"),
             }
@@ -48,4 +51,51 @@ pub fn run(action: PlanCommand) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// ", N flights of …": how many flights the plan takes on full batteries, staying everywhere,
+/// with the vehicle's calibration and drain from `state_dir` if it has them (docs/battery.md).
+fn flights(
+    route: &plan::Route,
+    config: &staygo_agent::config::Config,
+    state_dir: Option<&std::path::Path>,
+) -> anyhow::Result<String> {
+    let calibration = match state_dir.map(|d| d.join("vehicle.calibration.json")) {
+        Some(path) if path.exists() => {
+            let text = std::fs::read_to_string(&path).with_context(|| format!("{}: cannot read", path.display()))?;
+            let c: Calibration =
+                serde_json::from_str(&text).with_context(|| format!("{}: unreadable", path.display()))?;
+            c.check().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            c
+        }
+        _ => Calibration::new(),
+    };
+    let battery = &config.battery;
+    let drain = calibration.drains.estimate(battery);
+    let prediction = Prediction { flight: config.flight, scale: calibration.scale(&config.calibration) };
+    let plan = BatteryPlan { reserve_pct: battery.reserve_pct, drain_pct_s: drain };
+    let source = if calibration.drains.0.is_empty() {
+        format!("endurance_s {:.0} s", battery.endurance_s)
+    } else {
+        let n = calibration.drains.0.len();
+        format!("the drain measured over {n} flight{}", if n == 1 { "" } else { "s" })
+    };
+    let battery_s = 100.0 / drain;
+    Ok(match mission::flights_staying(route, &prediction, plan) {
+        None => format!(
+            "; a full battery ({battery_s:.0} s of flight, from {source}) cannot fly a point and back above the {:.0} % reserve",
+            battery.reserve_pct
+        ),
+        Some(f) => {
+            let each: Vec<String> =
+                f.iter().map(|(a, b)| format!("{}–{}", route.points[*a].id, route.points[*b].id)).collect();
+            format!(
+                "; {} flight{} staying everywhere on a {battery_s:.0} s battery (from {source}) with a {:.0} % reserve: {}",
+                f.len(),
+                if f.len() == 1 { "" } else { "s" },
+                battery.reserve_pct,
+                each.join(", ")
+            )
+        }
+    })
 }
