@@ -154,7 +154,7 @@ pub const SCHEMA: u32 = 1;
 #[serde(deny_unknown_fields)]
 pub struct Calibration {
     pub schema: u32,
-    /// Missions whose legs were added.
+    /// Flights whose legs were added (a mission is one flight unless the battery made it more).
     pub missions: u64,
     /// measured/model of the most recent legs, oldest first.
     pub legs: VecDeque<f64>,
