@@ -269,7 +269,15 @@ impl Agent {
     /// again (the same calls as when they were flown), and the next flight continues it. A mission
     /// the log has closed meanwhile (interrupted in the air, say) is not taken up.
     fn resume(&mut self, progress: Progress) -> Result<(), AgentError> {
-        if progress.mission < self.next_mission || progress.points.len() >= self.route.points.len() {
+        if let Err(problem) = progress.check(&self.route) {
+            tracing::warn!(
+                progress = %self.store.progress_file().display(), %problem,
+                "the progress of a mission between flights does not fit the plan: that mission is given up"
+            );
+            self.store.remove_progress()?;
+            return Ok(());
+        }
+        if progress.mission < self.next_mission {
             tracing::warn!(
                 mission = progress.mission,
                 "the mission left between flights was given up (its flight was interrupted): not continued"

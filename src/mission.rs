@@ -226,6 +226,31 @@ impl Progress {
     pub fn flown_s(&self) -> f64 {
         self.flights.iter().map(|f| f.time_s).sum()
     }
+
+    /// Whether this can be the progress of a mission of `route` between two flights, read from a
+    /// file: the route's first points in order, some left, flights that fly them, sane numbers.
+    pub fn check(&self, route: &Route) -> Result<(), String> {
+        let n = self.points.len();
+        if n == 0 || n >= route.points.len() {
+            return Err(format!("{n} points done of {}: not a mission between flights", route.points.len()));
+        }
+        if let Some(i) = (0..n).find(|&i| self.points[i].id != route.points[i].id) {
+            return Err(format!("points[{i}] is {:?}, not the plan's {:?}", self.points[i].id, route.points[i].id));
+        }
+        let k = self.scale;
+        if ![k.leg, k.ret, k.take_off, k.landing].iter().all(|f| (0.25..=4.0).contains(f)) {
+            return Err(format!("scale {k:?} is not a calibration (each factor 0.25..=4)"));
+        }
+        let flown: f64 = self.flown_s();
+        let covered = self.flights.last().map(|f| f.last_point + 1);
+        if self.flights.is_empty() || covered != Some(n) || !(0.0..1e7).contains(&flown) {
+            return Err(format!("flights {:?} do not fly the {n} points done", self.flights));
+        }
+        if !(1..=crate::state::MAX_MISSION).contains(&self.mission) {
+            return Err(format!("mission {} is out of range", self.mission));
+        }
+        Ok(())
+    }
 }
 
 /// One flight of a mission: which points it flew, and the battery at take-off and before landing.

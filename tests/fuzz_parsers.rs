@@ -251,6 +251,42 @@ proptest! {
     }
 }
 
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 96, failure_persistence: None, ..ProptestConfig::default() })]
+
+    /// A damaged calibration or progress file (docs/calibration.md, docs/battery.md) is used or
+    /// moved aside, never a panic nor a stop; the agent then flies its mission to the end.
+    #[test]
+    fn calibration_and_progress_files(e in edits(), progress in any::<bool>()) {
+        let route = demo_route();
+        let dir = tempfile::tempdir().unwrap();
+        let store = staygo_agent::state::StateStore::open(dir.path(), &route, "2bit").unwrap();
+        let (path, seed_file) = if progress {
+            (store.progress_file().to_path_buf(), "tests/corpus/2bit.progress.json")
+        } else {
+            (store.calibration_file().to_path_buf(), "tests/corpus/vehicle.calibration.json")
+        };
+        std::fs::write(&path, mutate(&seed(seed_file), &e)).unwrap();
+        let mut agent = Agent::open(route.clone(), FlightModel::default(), Method::TwoBit, &MethodParams::default(), None, dir.path())
+            .map_err(|e| TestCaseError::fail(format!("a damaged file stopped the agent: {e}")))?;
+        let s = agent.prediction().scale;
+        prop_assert!([s.leg, s.ret, s.take_off, s.landing].iter().all(|f| (0.25..=4.0).contains(f)), "{s:?}");
+        let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        let clock = VirtualClock::new();
+        let mut vehicle = SimVehicle::new(FlightModel::default(), clock.clone());
+        let mut payload = SimPayload::new(clock, route.timing, EventSource::Probabilities { p: vec![0.3; 9], seed: 1 });
+        let flown = runtime
+            .block_on(agent.fly(&mut vehicle, &mut payload, AbortAction::Rtl, &mut Shutdown::never()))
+            .map_err(|e| TestCaseError::fail(format!("could not fly: {e}")))?;
+        let staygo_agent::mission::Flown::Done(report) = flown else {
+            return Err(TestCaseError::fail("a vehicle reporting no battery landed for the battery"));
+        };
+        let ids: Vec<&str> = report.points.iter().map(|p| p.id.as_str()).collect();
+        prop_assert_eq!(ids, route.points.iter().map(|p| p.id.as_str()).collect::<Vec<_>>());
+        prop_assert!(report.mission_time_s.is_finite() && report.mission_time_s > 0.0);
+    }
+}
+
 /// The seeds themselves are valid: a mutation test is only as good as the inputs it starts from.
 #[test]
 fn the_corpus_is_valid() {
@@ -260,6 +296,17 @@ fn the_corpus_is_valid() {
     assert!(Scenario::load(&repo("tests/corpus/scenario.json"), 9).is_ok());
     assert!(Faults::load(&repo("tests/corpus/faults.toml")).is_ok());
     assert_eq!(parse_process_output(&text("tests/corpus/process-output.txt")), Ok(true));
+    // The progress and calibration seeds are taken up as they are.
+    let dir = tempfile::tempdir().unwrap();
+    let store = staygo_agent::state::StateStore::open(dir.path(), &demo_route(), "2bit").unwrap();
+    std::fs::copy(repo("tests/corpus/2bit.progress.json"), store.progress_file()).unwrap();
+    std::fs::copy(repo("tests/corpus/vehicle.calibration.json"), store.calibration_file()).unwrap();
+    let agent =
+        Agent::open(demo_route(), FlightModel::default(), Method::TwoBit, &MethodParams::default(), None, dir.path())
+            .unwrap();
+    assert_eq!(agent.progress().map(|p| (p.mission, p.points.len())), Some((3, 3)), "the progress seed is taken up");
+    assert_eq!(agent.calibration().legs.len(), 3, "the calibration seed is read");
+    drop(agent);
     for method in METHODS {
         let dir = tempfile::tempdir().unwrap();
         let store = staygo_agent::state::StateStore::open(dir.path(), &demo_route(), method).unwrap();
