@@ -495,11 +495,9 @@ impl Agent {
                 self.roll_back()?;
                 self.store.remove_progress()?;
                 tracing::error!(mission, reason = %source, "mission aborted; nothing learned from it");
-                // Refused before take-off for the battery: nothing to abort.
                 let hands_off = matches!(
                     source,
                     MissionError::Vehicle(VehicleError::Overridden(_) | VehicleError::LinkLost { .. })
-                        | MissionError::Battery(_)
                 );
                 let action = if hands_off { None } else { Some(abort) };
                 if let Some(action) = action
@@ -714,7 +712,7 @@ mod tests {
         let mut other = Agent::open_with(route(), FlightModel::default(), two_bit, dir.path()).unwrap();
         other.calibrate_with(params);
         assert_eq!(other.prediction().scale, scale);
-        assert_eq!(other.calibration().missions, 1);
+        assert_eq!(other.calibration().flights, 1);
         let report = fly_one_as(&mut other, &sim);
         assert_eq!(report.scale, scale, "the second method flew with the first one's calibration");
         other.calibrate_with(CalibrationParams { enabled: false, ..params });

@@ -69,6 +69,26 @@ impl Prediction {
     pub fn uncalibrated(flight: FlightModel) -> Self {
         Prediction { flight, scale: TimeScale::default() }
     }
+
+    /// A rest-to-rest leg of `x` metres, calibrated.
+    pub fn leg_t(&self, x: f64) -> f64 {
+        self.scale.leg * self.flight.rest_to_rest_t(x)
+    }
+
+    /// `retT` on a leg of `leg` metres left `t` seconds ago, calibrated.
+    pub fn ret_t(&self, leg: f64, t: f64) -> f64 {
+        self.scale.ret * self.flight.ret_t(leg, t)
+    }
+
+    /// The take-off to `altitude`, calibrated.
+    pub fn take_off_t(&self, altitude: f64) -> f64 {
+        self.scale.take_off * self.flight.takeoff_t(altitude)
+    }
+
+    /// The landing from `altitude`, calibrated.
+    pub fn landing_t(&self, altitude: f64) -> f64 {
+        self.scale.landing * self.flight.land_t(altitude)
+    }
 }
 
 /// What was measured: a leg from one waypoint to the next, a fly-back after a go, the take-off or
@@ -155,7 +175,7 @@ pub const SCHEMA: u32 = 1;
 pub struct Calibration {
     pub schema: u32,
     /// Flights whose legs were added (a mission is one flight unless the battery made it more).
-    pub missions: u64,
+    pub flights: u64,
     /// measured/model of the most recent legs, oldest first.
     pub legs: VecDeque<f64>,
     /// measured/model of the most recent fly-backs, oldest first.
@@ -174,7 +194,7 @@ impl Calibration {
         Calibration { schema: SCHEMA, ..Calibration::default() }
     }
 
-    /// Adds a mission's measured legs, keeping the `window` most recent of each kind.
+    /// Adds a flight's measured legs, keeping the `window` most recent of each kind.
     pub fn add(&mut self, legs: &[LegTime], params: &CalibrationParams) {
         for leg in legs {
             let Some(r) = leg.ratio() else {
@@ -192,7 +212,7 @@ impl Calibration {
                 kept.pop_front();
             }
         }
-        self.missions += 1;
+        self.flights += 1;
     }
 
     /// The factors the decisions use: each kind's robust estimate once it has `min_samples`, else 1
@@ -289,7 +309,7 @@ mod tests {
         assert!(close(c.scale(&params).leg, 2.1_f64.sqrt()));
         // Fly-backs are kept apart: none yet.
         assert_eq!(c.scale(&params).ret, 1.0);
-        assert_eq!((c.missions, c.legs.len(), c.fly_backs.len()), (3, 4, 0));
+        assert_eq!((c.flights, c.legs.len(), c.fly_backs.len()), (3, 4, 0));
         // Off: the model, whatever was measured.
         assert_eq!(c.scale(&CalibrationParams { enabled: false, ..params }), TimeScale::default());
     }

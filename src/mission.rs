@@ -126,9 +126,6 @@ pub enum MissionError {
     /// A stop was requested (the signal's name).
     #[error("stopped by {0}")]
     Stopped(&'static str),
-    /// The battery cannot cover the flight's first point and the way back (nothing was flown).
-    #[error("battery: {0}")]
-    Battery(String),
 }
 
 /// Runs payload work `work` while watching the vehicle: if the agent loses control meanwhile, the
@@ -293,12 +290,12 @@ pub struct BatteryPlan {
 /// this point's visit with a fly-back, then (unless it is the last) the next leg and the next
 /// point's visit with a fly-back, the way home and the landing.
 pub fn worst_case_from(route: &Route, prediction: &Prediction, i: usize) -> f64 {
-    let (t, f, k) = (&route.timing, &prediction.flight, prediction.scale);
-    let visit = |j: usize| t.sense_t + t.proc_t + k.ret * f.ret_t(route.leg_after(j), t.proc_t) + t.act_t;
-    let home_from = |j: usize| k.leg * f.rest_to_rest_t(route.points[j].enu.distance(route.home.enu));
-    let landing = k.landing * f.land_t(route.altitude);
+    let (t, p) = (&route.timing, prediction);
+    let visit = |j: usize| t.sense_t + t.proc_t + p.ret_t(route.leg_after(j), t.proc_t) + t.act_t;
+    let home_from = |j: usize| p.leg_t(route.points[j].enu.distance(route.home.enu));
+    let landing = p.landing_t(route.altitude);
     let onward = if i + 1 < route.points.len() {
-        k.leg * f.rest_to_rest_t(route.leg_after(i)) + visit(i + 1) + home_from(i + 1)
+        p.leg_t(route.leg_after(i)) + visit(i + 1) + home_from(i + 1)
     } else {
         home_from(i)
     };
@@ -308,17 +305,19 @@ pub fn worst_case_from(route: &Route, prediction: &Prediction, i: usize) -> f64 
 /// Seconds of flight a flight starting at point `i` needs at least: take-off, the leg there, the
 /// worst case from there.
 pub fn worst_case_flight_to(route: &Route, prediction: &Prediction, i: usize) -> f64 {
-    let (f, k) = (&prediction.flight, prediction.scale);
-    k.take_off * f.takeoff_t(route.altitude)
-        + k.leg * f.rest_to_rest_t(route.home.enu.distance(route.points[i].enu))
-        + worst_case_from(route, prediction, i)
+    up_and_to(route, prediction, i) + worst_case_from(route, prediction, i)
+}
+
+/// Seconds from arming to arriving at point `i`: the take-off and the leg from home.
+fn up_and_to(route: &Route, prediction: &Prediction, i: usize) -> f64 {
+    prediction.take_off_t(route.altitude) + prediction.leg_t(route.home.enu.distance(route.points[i].enu))
 }
 
 /// The flights a mission of `route` takes on full batteries if it stays at every point (the check
 /// of [`fly_flight`] before each point, the battery drained as a stay drains it): the first and last
 /// point of each. `None` if a full battery cannot fly some point and back.
 pub fn flights_staying(route: &Route, prediction: &Prediction, plan: BatteryPlan) -> Option<Vec<(usize, usize)>> {
-    let (t, f, k) = (&route.timing, &prediction.flight, prediction.scale);
+    let t = &route.timing;
     let full = Budget { remaining_pct: 100.0, drain_pct_s: plan.drain_pct_s, reserve_pct: plan.reserve_pct };
     let n = route.points.len();
     let mut flights = Vec::new();
@@ -327,15 +326,14 @@ pub fn flights_staying(route: &Route, prediction: &Prediction, plan: BatteryPlan
         if !full.covers(worst_case_flight_to(route, prediction, first)) {
             return None;
         }
-        let mut flown_s = k.take_off * f.takeoff_t(route.altitude)
-            + k.leg * f.rest_to_rest_t(route.home.enu.distance(route.points[first].enu));
+        let mut flown_s = up_and_to(route, prediction, first);
         let mut last = first;
         while last + 1 < n {
             let now = Budget { remaining_pct: full.after(flown_s), ..full };
             if !now.covers(worst_case_from(route, prediction, last)) {
                 break;
             }
-            flown_s += t.sense_t + t.proc_t + k.leg * f.rest_to_rest_t(route.leg_after(last));
+            flown_s += t.sense_t + t.proc_t + prediction.leg_t(route.leg_after(last));
             last += 1;
         }
         flights.push((first, last));
@@ -373,6 +371,8 @@ pub fn take_off_check(
 /// Flies the next flight of a mission: from `progress`'s next point on, to the end of the route,
 /// or, with a `battery` plan, until the battery left cannot cover the worst case from a point
 /// (docs/battery.md): that point is then flown as a stay, and the drone flies home and lands.
+/// Whether the flight may take off at all is the caller's to ask first ([`take_off_check`]): a
+/// refusal must leave the mission between flights as it was.
 pub async fn fly_flight<V, P, M>(
     route: &Route,
     prediction: &Prediction,
@@ -405,7 +405,6 @@ where
     };
     // The first reading and when: before arming if the vehicle has said already, else at altitude.
     let mut first_reading = vehicle.battery().map(|pct| (pct, vehicle.now()));
-    take_off_check(route, prediction, battery, vehicle.battery(), from).map_err(MissionError::Battery)?;
 
     let flight = progress.flights.len() + 1;
     let what =

@@ -908,15 +908,15 @@ mod tests {
         assert_eq!(store.load_calibration().unwrap(), Calibration::new());
         let mut c = Calibration::new();
         c.legs = [1.4, 1.5].into();
-        c.missions = 1;
+        c.flights = 1;
         store.save_calibration(&c).unwrap();
         assert_eq!(store.calibration_file(), dir.path().join("vehicle.calibration.json"));
         // Another method (and another plan) of the same vehicle reads it.
         let other = StateStore::open(dir.path(), &route(), "perceptron").unwrap();
         assert_eq!(other.load_calibration().unwrap(), c);
         for bad in [
-            "{\"schema\": 1, \"missions\": 1, \"legs\": [1.4",
-            r#"{"schema": 1, "missions": 1, "legs": [9.0], "fly_backs": []}"#,
+            "{\"schema\": 1, \"flights\": 1, \"legs\": [1.4",
+            r#"{"schema": 1, "flights": 1, "legs": [9.0], "fly_backs": []}"#,
         ] {
             fs::write(store.calibration_file(), bad).unwrap();
             assert_eq!(store.load_calibration().unwrap(), Calibration::new(), "{bad}");

@@ -21,16 +21,16 @@ pub fn mission_time(route: &Route, flight: &FlightModel, decisions: &[Decision],
 /// (docs/calibration.md).
 pub fn predicted_mission_time(route: &Route, prediction: &Prediction, decisions: &[Decision], events: &[bool]) -> f64 {
     let t = &route.timing;
-    let (flight, k) = (&prediction.flight, prediction.scale);
-    let mut total = k.take_off * flight.takeoff_t(route.altitude)
-        + k.leg * flight.rest_to_rest_t(route.home.enu.distance(route.points[0].enu))
-        + k.landing * flight.land_t(route.altitude);
+    let (p, flight, k) = (prediction, &prediction.flight, prediction.scale);
+    let mut total = p.take_off_t(route.altitude)
+        + p.leg_t(route.home.enu.distance(route.points[0].enu))
+        + p.landing_t(route.altitude);
     for (i, (&d, &e)) in decisions.iter().zip(events).enumerate() {
         let leg = route.leg_after(i);
-        let cruise_t = k.leg * flight.rest_to_rest_t(leg);
+        let cruise_t = p.leg_t(leg);
         let visit_t = match (d, e) {
             (Decision::Stay, e) => t.sense_t + t.proc_t + if e { t.act_t } else { 0.0 },
-            (Decision::Go, true) => t.sense_t + t.proc_t + k.ret * flight.ret_t(leg, t.proc_t) + t.act_t,
+            (Decision::Go, true) => t.sense_t + t.proc_t + p.ret_t(leg, t.proc_t) + t.act_t,
             (Decision::Go, false) => t.sense_t + (t.proc_t - cruise_t).max(0.0),
             (Decision::GoSlow(v), true) => {
                 t.sense_t + t.proc_t + k.ret * flight.slow_leg(leg, t.proc_t, v.m_s()).ret_t + t.act_t

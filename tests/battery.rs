@@ -13,7 +13,9 @@ use staygo_agent::calibration::Prediction;
 use staygo_agent::clock::VirtualClock;
 use staygo_agent::decision::{Decision, Method, MethodParams};
 use staygo_agent::flight::FlightModel;
-use staygo_agent::mission::{BatteryPlan, Flown, Progress, fly_flight, worst_case_from};
+use staygo_agent::mission::{
+    BatteryPlan, Flown, Progress, fly_flight, take_off_check, worst_case_flight_to, worst_case_from,
+};
 use staygo_agent::payload::sim::{EventSource, SimPayload};
 use staygo_agent::plan::{self, Route};
 use staygo_agent::shutdown::Shutdown;
@@ -109,23 +111,25 @@ fn a_point_is_the_flights_last_exactly_when_the_worst_case_would_eat_into_the_re
     assert!(rest.points.windows(2).all(|w| w[0].arrived_s < w[1].arrived_s));
 }
 
+/// A flight may take off only if the battery covers the take-off, the leg to its first point and
+/// the worst case from there above the reserve: exactly at that boundary it may, a hair beyond
+/// it not; with no plan or no reading there is nothing to check.
 #[test]
 fn a_battery_that_cannot_fly_the_first_point_and_back_is_refused_before_take_off() {
     let route = demo();
-    let clock = VirtualClock::new();
-    let mut v = vehicle(&clock, 60.0);
-    let mut payload = SimPayload::new(clock, route.timing, EventSource::Probabilities { p: vec![0.5; 9], seed: 1 });
-    let mut method = Scripted::new(vec![Decision::Go; 9]);
-    let plan = BatteryPlan { reserve_pct: 25.0, drain_pct_s: 100.0 / 60.0 };
     let prediction = Prediction::uncalibrated(FlightModel::default());
-    let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
-    let progress = Progress::new(1, Default::default());
-    let e = rt
-        .block_on(fly_flight(&route, &prediction, Some(plan), &mut v, &mut payload, &mut method, progress))
-        .unwrap_err()
-        .to_string();
-    assert!(e.starts_with("battery: 100 % left cannot fly to r1c1 and back with the 25 % reserve"), "{e}");
-    assert!(v.track().is_empty(), "it never armed");
+    let need = worst_case_flight_to(&route, &prediction, 2);
+    let drain_pct_s = 0.2;
+    let boundary = 100.0 - drain_pct_s * need;
+    let check = |reserve_pct: f64, pct: Option<f64>| {
+        take_off_check(&route, &prediction, Some(BatteryPlan { reserve_pct, drain_pct_s }), pct, 2)
+    };
+    assert_eq!(check(boundary, Some(100.0)), Ok(()));
+    let e = check(boundary + 1e-9, Some(100.0)).unwrap_err();
+    let expected = format!("100 % left cannot fly to {} and back with the", route.points[2].id);
+    assert!(e.starts_with(&expected) && e.ends_with("swap the battery"), "{e}");
+    assert_eq!(check(99.0, None), Ok(()), "no reading, no check");
+    assert_eq!(take_off_check(&route, &prediction, None, Some(1.0), 2), Ok(()), "no plan, no check");
 }
 
 /// The agent flies a mission in as many flights as the battery needs, learning once; a restart

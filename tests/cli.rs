@@ -398,7 +398,7 @@ fn plan_validate_says_how_many_flights_the_battery_needs() {
     std::fs::create_dir_all(&state).unwrap();
     std::fs::write(
         state.join("vehicle.calibration.json"),
-        r#"{"schema": 1, "missions": 1, "legs": [], "fly_backs": [], "drains": [0.1]}"#,
+        r#"{"schema": 1, "flights": 1, "legs": [], "fly_backs": [], "drains": [0.1]}"#,
     )
     .unwrap();
     let measured = validate(&["--state-dir", state.to_str().unwrap()]);

@@ -168,6 +168,9 @@ mod tests {
         assert!((f.max_increase - 0.2).abs() < 1e-12, "the first mission's 100 % is ignored");
         assert!((f.median_increase - 0.11).abs() < 1e-12);
         assert!((f.mean_opposite - 0.75).abs() < 1e-12);
+        // The method's own mission time, averaged over runs: 120 and 102 s after the first.
+        assert_eq!(s.time_s, [200.0, 120.0, 102.0]);
+        assert!((f.mean_time_s - 111.0).abs() < 1e-12);
     }
 
     #[test]

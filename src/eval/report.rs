@@ -195,6 +195,15 @@ mod tests {
         assert!(t.contains("| 2bit | 12.3 % / 4.6 % |"), "{t}");
         assert!(t.contains("| go | – |"), "{t}");
         assert!(t.contains("| 2bit | 3.2 |") || t.contains("| 2bit | 3.3 |"), "{t}");
+        // The study's setup: no mission times (the increase compares within it).
+        assert!(!t.contains("Mean mission time") && !t.contains("calibrated"), "{t}");
+        // Another setup says so, and adds the mean mission time, which compares across setups.
+        let mut other = one_scenario(41, &["2bit", "go"], f);
+        other.calibration = Some(CalibrationParams::default());
+        other.vehicle = SimFlight { arrival_hold_s: 3.0, ..SimFlight::default() };
+        let t = table(&other);
+        assert!(t.contains("flies otherwise than the flight model") && t.contains("calibrated by flying"), "{t}");
+        assert!(t.contains("Mean mission time, s, missions 2..N:") && t.contains("| 2bit | 2500.0 |"), "{t}");
     }
 
     #[test]
