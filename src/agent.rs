@@ -18,6 +18,7 @@ use std::path::Path;
 
 use crate::battery::BatteryParams;
 use crate::calibration::{Calibration, CalibrationParams, LegTime, Prediction};
+use crate::custody::{Custody, CustodyFile};
 use crate::decision::{DecisionError, DecisionMethod, Geometry, Method, MethodParams, MissionBrief, Truth};
 use crate::flight::FlightModel;
 use crate::mission::{self, BatteryPlan, FlightRecord, Flown, MissionError, MissionReport, Progress};
@@ -93,8 +94,6 @@ pub struct Agent {
     next_mission: u64,
     /// Builds the method afresh (for a fresh start and for rolling back).
     fresh: MethodFactory,
-    /// The mission the last run was flying when it stopped (its in-flight note, found at start).
-    interrupted: Option<u64>,
     /// The configured flight model, and the vehicle's calibration of it.
     flight: FlightModel,
     calibration: Calibration,
@@ -102,6 +101,9 @@ pub struct Agent {
     /// `[battery]`, and the mission between two flights, if one is (docs/battery.md).
     battery: BatteryParams,
     progress: Option<Progress>,
+    /// Who has the vehicle, kept by the daemon (docs/daemon.md#never-abandoning-the-vehicle); the
+    /// simulator's vehicle needs none.
+    custody: Option<CustodyFile>,
     /// Held while the agent lives: one agent per state directory.
     _lock: DirLock,
 }
@@ -136,6 +138,18 @@ impl Agent {
         state_dir: &Path,
     ) -> Result<Self, AgentError> {
         let lock = DirLock::acquire(state_dir)?;
+        Self::open_locked(lock, route, flight, fresh, state_dir)
+    }
+
+    /// [`Agent::open_with`] on a state directory whose lock the caller already holds (the daemon
+    /// takes it before it connects, to see to the vehicle first).
+    pub fn open_locked(
+        lock: DirLock,
+        route: Route,
+        flight: FlightModel,
+        fresh: MethodFactory,
+        state_dir: &Path,
+    ) -> Result<Self, AgentError> {
         let method = fresh()?;
         let store = StateStore::open(state_dir, &route, method.name())?;
         let calibration = store.load_calibration()?;
@@ -147,12 +161,12 @@ impl Agent {
             last_learned: 0,
             next_mission: 1,
             fresh,
-            interrupted: None,
             flight,
             calibration,
             calibration_params: CalibrationParams::default(),
             battery: BatteryParams::default(),
             progress: None,
+            custody: None,
             _lock: lock,
         };
         let trusted = agent.restore()?;
@@ -238,7 +252,6 @@ impl Agent {
             }
         }
         if let Some(note) = self.store.interrupted() {
-            self.interrupted = Some(note);
             let after = logged.max(self.last_learned);
             if note == 0 || note > after {
                 let mission = if note == 0 { after + 1 } else { note };
@@ -341,12 +354,6 @@ impl Agent {
         self.next_mission
     }
 
-    /// The mission the last run was flying when it stopped without finishing it (killed, crashed,
-    /// power lost), if it did: its vehicle may still be in the air.
-    pub fn interrupted(&self) -> Option<u64> {
-        self.interrupted
-    }
-
     /// Missions learned from, across runs.
     pub fn missions_completed(&self) -> u64 {
         self.missions_completed
@@ -355,6 +362,12 @@ impl Agent {
     /// How the calibration is used (`[calibration]`); on, with the defaults, unless told.
     pub fn calibrate_with(&mut self, params: CalibrationParams) {
         self.calibration_params = params;
+    }
+
+    /// Keeps the vehicle's custody in `file` around every flight: flying from before arming, handed
+    /// over or being brought down when a flight fails, cleared once landed.
+    pub fn keep_custody(&mut self, file: CustodyFile) {
+        self.custody = Some(file);
     }
 
     /// The battery's reserve and prior drain (`[battery]`); the defaults unless told.
@@ -433,6 +446,10 @@ impl Agent {
             tracing::error!(mission, flight, %reason, "not taking off");
             return Err(AgentError::NotFlown { mission, reason: format!("battery: {reason}") });
         }
+        if let Some(custody) = &self.custody {
+            // Before arming: whatever crashes from now on, the next start looks for the vehicle.
+            custody.set(&Custody::Flying { mission, flight })?;
+        }
         self.store.taking_off_for(mission, flight)?;
         // The number is used from now on, whatever becomes of the mission.
         self.next_mission = self.next_mission.max(mission + 1);
@@ -453,6 +470,10 @@ impl Agent {
             result = mission::fly_flight(&self.route, &prediction, battery, vehicle, payload, self.method.as_mut(), progress) => result,
             signal = shutdown.wait() => Err(MissionError::Stopped(signal)),
         };
+        if flown.is_ok() {
+            // Landed and disarmed.
+            self.set_custody(None);
+        }
         match flown {
             Ok(Flown::Landed(progress)) => {
                 self.calibrate_from(mission, &progress.legs[timed_before..], progress.flights.last());
@@ -500,6 +521,17 @@ impl Agent {
                     MissionError::Vehicle(VehicleError::Overridden(_) | VehicleError::LinkLost { .. })
                 );
                 let action = if hands_off { None } else { Some(abort) };
+                match (&source, action) {
+                    (MissionError::Vehicle(VehicleError::Overridden(why)), _) => {
+                        self.set_custody(Some(Custody::HandedOver { why: why.clone() }));
+                    }
+                    // Flying, as far as anyone knows: the next start looks.
+                    (_, None) => {}
+                    (_, Some(action)) => self.set_custody(Some(Custody::BringingDown {
+                        action,
+                        why: format!("mission {mission}: {source}"),
+                    })),
+                }
                 if let Some(action) = action
                     && let Err(e) = vehicle.abort(action).await
                 {
@@ -512,6 +544,20 @@ impl Agent {
                 self.store.landed()?;
                 Err(AgentError::Aborted { mission, source })
             }
+        }
+    }
+
+    /// Records the vehicle's custody, if kept (`None`: on the ground). A failure to write it never
+    /// stops the agent from commanding the vehicle: it is said, and the next start goes by the
+    /// vehicle's own state.
+    fn set_custody(&self, custody: Option<Custody>) {
+        let Some(file) = &self.custody else { return };
+        let done = match &custody {
+            Some(c) => file.set(c),
+            None => file.clear(),
+        };
+        if let Err(e) = done {
+            tracing::error!(error = %e, custody = ?custody, "the vehicle's custody could not be recorded");
         }
     }
 

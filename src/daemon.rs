@@ -1,19 +1,23 @@
 //! The daemon (docs/daemon.md#between-missions, docs/daemon.md#safety-and-failure-behaviour): missions flown through a real (or mock) autopilot, one after another,
-//! with the between-missions safety policy — a vehicle left in the air by a run that stopped
-//! mid-mission is brought down, a mission never starts from a vehicle that is armed or flying,
-//! a mission given up after a link loss is never resumed, and with `--start mission-start` every
-//! mission waits for the ground station's start. `staygo-agent --autopilot mavlink` is this
-//! function with the configuration, the command payload and a printer for the summaries.
+//! with the between-missions safety policy — a vehicle the agent may have left in the air is seen
+//! down before anything else (docs/daemon.md#never-abandoning-the-vehicle), a mission never starts
+//! from a vehicle that is armed or flying, a mission given up after a link loss is never resumed,
+//! and with `--start mission-start` every mission waits for the ground station's start.
+//! `staygo-agent --autopilot mavlink` is this function with the configuration, the command payload
+//! and a printer for the summaries.
 
 use std::path::Path;
 
 use crate::agent::{Agent, AgentError};
 use crate::config::Config;
+use crate::custody::{Custody, CustodyFile};
 use crate::mission::{Flown, MissionError, MissionReport};
 use crate::payload::Payload;
 use crate::plan::{PlanError, PlanFile};
+use crate::recovery::{self, Outcome, RecoveryError};
 use crate::shutdown::Shutdown;
 use crate::simulator::mission_count;
+use crate::state::{DirLock, StateError};
 use crate::vehicle::VehicleError;
 use crate::vehicle::mavlink::{MavlinkVehicle, StartTrigger};
 
@@ -28,13 +32,17 @@ pub enum DaemonError {
     Plan(#[from] PlanError),
     #[error(transparent)]
     Agent(#[from] AgentError),
+    #[error(transparent)]
+    State(#[from] StateError),
+    #[error(transparent)]
+    Recovery(#[from] RecoveryError),
     #[error("stopped by {signal} {when}")]
     Stopped { signal: &'static str, when: String },
-    /// The last run stopped mid-mission; its vehicle was dealt with; no new mission by itself.
+    /// The vehicle needed seeing to (brought down, or somebody else's); no new mission by itself.
     #[error(
-        "the last run stopped during mission {mission} and {what}; not starting a new mission by itself (start again once the vehicle is checked, or use --start mission-start)"
+        "{what}; not starting a new mission by itself (start again once the vehicle is checked, or use --start mission-start)"
     )]
-    Recovered { mission: u64, what: String },
+    Recovered { what: String },
     #[error("not starting mission {mission}: {why}")]
     NotReady { mission: u64, why: String },
     /// A mission was given up and there is nobody to say "go" again.
@@ -59,10 +67,17 @@ pub async fn run<P: Payload>(
     }
     let mavlink = config.mavlink.clone();
     let stopped = |signal, when: &str| DaemonError::Stopped { signal, when: when.to_string() };
+    // The state directory first: one agent per vehicle's files, and the vehicle's custody in them.
+    let state_dir = &config.agent.state_dir;
+    let lock = DirLock::acquire(state_dir)?;
+    let custody = CustodyFile::at(state_dir);
     let mut vehicle = tokio::select! {
         v = MavlinkVehicle::connect(mavlink.clone(), config.flight) => v?,
         signal = shutdown.wait() => return Err(stopped(signal, "before the autopilot was found")),
     };
+    // Before anything else (the plan's home, the learned state): a vehicle this agent, or an
+    // earlier run of it, may have left in the air.
+    let found = recovery::see_down(&mut vehicle, &custody, mavlink.abort_action, shutdown, "found at start").await?;
     let home = match plan.home {
         Some(_) => None,
         None => Some(tokio::select! {
@@ -71,27 +86,25 @@ pub async fn run<P: Payload>(
         }),
     };
     let route = plan.route(home).map_err(|error| PlanError::Invalid { file: plan_path.to_path_buf(), error })?;
-    let mut agent = Agent::open(route, config.flight, method, &config.methods, None, &config.agent.state_dir)?;
+    let geometry = crate::decision::Geometry::from_route(&route, config.flight);
+    let params = config.methods.clone();
+    let fresh = Box::new(move || method.build(geometry.clone(), &params));
+    let mut agent = Agent::open_locked(lock, route, config.flight, fresh, state_dir)?;
     agent.calibrate_with(config.calibration);
     agent.battery_with(config.battery);
-    if let Some(mission) = agent.interrupted() {
-        // The last run stopped mid-mission: its vehicle may still be in the air, with nobody
-        // flying it.
-        let recovered = tokio::select! {
-            r = vehicle.recover_abandoned(mavlink.abort_action) => r?,
-            signal = shutdown.wait() => return Err(stopped(signal, &format!("while recovering the vehicle of mission {mission}"))),
-        };
-        if let Some(what) = recovered {
-            tracing::warn!(mission, "{what}");
-            if mavlink.start == StartTrigger::Now {
-                return Err(DaemonError::Recovered { mission, what });
-            }
+    agent.keep_custody(custody.clone());
+    // Now that an interrupted mission is logged (reconciled at open): stop if the vehicle needed
+    // seeing to, rather than fly again by ourselves.
+    if let Some(what) = found.eventful() {
+        if mavlink.start == StartTrigger::Now {
+            return Err(DaemonError::Recovered { what });
         }
+        tracing::warn!("{what}; waiting for the ground station's start");
     }
     let mut flown = 0;
     while mission_count(config).is_none_or(|n| flown < n) {
         if mavlink.start == StartTrigger::Now
-            && let Some(why) = vehicle.not_ready()
+            && let Some(why) = vehicle.look().await.refusal()
         {
             return Err(DaemonError::NotReady { mission: agent.next_mission(), why });
         }
@@ -131,7 +144,8 @@ pub async fn run<P: Payload>(
                     return Ok(());
                 }
                 let mut reason = source.to_string();
-                if matches!(source, MissionError::Vehicle(VehicleError::LinkLost { .. })) {
+                let link_lost = matches!(source, MissionError::Vehicle(VehicleError::LinkLost { .. }));
+                let back = if link_lost {
                     let back = tokio::select! {
                         back = vehicle.wait_link_back() => back,
                         signal = shutdown.wait() => {
@@ -139,10 +153,37 @@ pub async fn run<P: Payload>(
                             return Err(stopped(signal, &when));
                         }
                     };
-                    let news =
-                        back.unwrap_or_else(|| format!("the link is still down after {:.0} s", mavlink.link_wait_s));
+                    let news = back
+                        .clone()
+                        .unwrap_or_else(|| format!("the link is still down after {:.0} s", mavlink.link_wait_s));
                     tracing::warn!(mission, "{news}; the mission is not resumed");
                     reason = format!("{reason}; {news}; not resumed");
+                    back
+                } else {
+                    None
+                };
+                // The vehicle is seen down: the abort action commanded is watched to the disarm
+                // (with its fall-backs if it stalls), and a vehicle the lost link left hovering in
+                // the agent's own mode is brought down. A takeover is left to whoever took it.
+                let mut taken_over = matches!(source, MissionError::Vehicle(VehicleError::Overridden(_)));
+                if back.is_some()
+                    && let Some(why) = vehicle.sent_elsewhere_meanwhile()
+                {
+                    tracing::warn!(mission, "{why}: while the link was down; left to whoever did it");
+                    custody.set(&Custody::HandedOver { why })?;
+                    taken_over = true;
+                }
+                if !taken_over && (!link_lost || back.is_some()) {
+                    let why = format!("mission {mission}: {reason}");
+                    let outcome =
+                        recovery::see_down(&mut vehicle, &custody, mavlink.abort_action, shutdown, &why).await?;
+                    match outcome {
+                        Outcome::OnGround { .. } => tracing::info!(mission, "the vehicle is down and disarmed"),
+                        other => {
+                            let what = other.eventful().unwrap_or_default();
+                            reason = format!("{reason}; {what}");
+                        }
+                    }
                 }
                 // Never resume blindly: without a ground station to say "go", stop here.
                 let last = mission_count(config).is_some_and(|n| flown + 1 >= n);

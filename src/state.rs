@@ -437,30 +437,13 @@ impl StateStore {
         })
     }
 
-    /// Writes a file through a temporary file, fsync and rename (and fsync of the folder): after a
-    /// crash the file is either the old one or the new one, never half of each. `what` names the
-    /// crash points of the steps.
     fn write_atomically_with(
         &self,
         what: &str,
         path: &Path,
         write: impl FnOnce(&mut std::io::BufWriter<File>) -> std::io::Result<()>,
     ) -> Result<(), StateError> {
-        let tmp = path.with_extension("json.tmp");
-        let f = File::create(&tmp).map_err(io_err(&tmp, "cannot create"))?;
-        crash_point(&format!("{what}.tmp-create"));
-        let mut w = std::io::BufWriter::new(f);
-        write(&mut w).map_err(io_err(&tmp, "cannot write"))?;
-        let f = w.into_inner().map_err(|e| io_err(&tmp, "cannot write")(e.into_error()))?;
-        crash_point(&format!("{what}.tmp-write"));
-        f.sync_all().map_err(io_err(&tmp, "cannot fsync"))?;
-        crash_point(&format!("{what}.tmp-fsync"));
-        drop(f);
-        fs::rename(&tmp, path).map_err(io_err(path, "cannot replace"))?;
-        crash_point(&format!("{what}.rename"));
-        sync_dir(path.parent().unwrap_or(&self.dir))?;
-        crash_point(&format!("{what}.dir-fsync"));
-        Ok(())
+        write_atomically(path.parent().unwrap_or(&self.dir), path, what, write)
     }
 
     /// Notes that `mission` is being flown, until [`StateStore::landed`].
@@ -642,6 +625,32 @@ impl StateStore {
     }
 }
 
+/// Writes a file in `dir` through a temporary file, fsync and rename (and fsync of the folder):
+/// after a crash the file is either the old one or the new one, never half of each. `what` names
+/// the crash points of the steps.
+pub(crate) fn write_atomically(
+    dir: &Path,
+    path: &Path,
+    what: &str,
+    write: impl FnOnce(&mut std::io::BufWriter<File>) -> std::io::Result<()>,
+) -> Result<(), StateError> {
+    let tmp = path.with_extension("json.tmp");
+    let f = File::create(&tmp).map_err(io_err(&tmp, "cannot create"))?;
+    crash_point(&format!("{what}.tmp-create"));
+    let mut w = std::io::BufWriter::new(f);
+    write(&mut w).map_err(io_err(&tmp, "cannot write"))?;
+    let f = w.into_inner().map_err(|e| io_err(&tmp, "cannot write")(e.into_error()))?;
+    crash_point(&format!("{what}.tmp-write"));
+    f.sync_all().map_err(io_err(&tmp, "cannot fsync"))?;
+    crash_point(&format!("{what}.tmp-fsync"));
+    drop(f);
+    fs::rename(&tmp, path).map_err(io_err(path, "cannot replace"))?;
+    crash_point(&format!("{what}.rename"));
+    sync_dir(dir)?;
+    crash_point(&format!("{what}.dir-fsync"));
+    Ok(())
+}
+
 /// Reads a file's lines backwards from `end`, in chunks: the last lines of a long file without
 /// reading the rest. `partial` is the length of a last line without its newline.
 struct ReverseLines<'a> {
@@ -708,7 +717,7 @@ impl<'a> ReverseLines<'a> {
 
 /// Makes a rename durable: fsync the directory holding it (a no-op where directories cannot be
 /// opened as files).
-fn sync_dir(dir: &Path) -> Result<(), StateError> {
+pub(crate) fn sync_dir(dir: &Path) -> Result<(), StateError> {
     match File::open(dir) {
         Ok(d) => d.sync_all().map_err(io_err(dir, "cannot fsync")),
         Err(_) => Ok(()),

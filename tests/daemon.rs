@@ -133,13 +133,20 @@ impl Flight {
         self
     }
 
-    /// Stopped as by SIGTERM once the track holds a line `seen` says yes to.
+    /// The first run stopped as by SIGTERM once the track holds a line `seen` says yes to.
     fn stop_when(mut self, seen: impl Fn(&Value) -> bool + Send + Sync + 'static) -> Flight {
         self.stop = Stop::When(Arc::new(seen));
         self
     }
 
-    /// Stopped as by SIGTERM after `seconds` of the run.
+    /// The first run killed (as by `kill -9`: the daemon dropped mid-step, no abort, no cleanup)
+    /// once the track holds a line `seen` says yes to; later runs fly to their end.
+    fn kill_first_when(mut self, seen: impl Fn(&Value) -> bool + Send + Sync + 'static) -> Flight {
+        self.stop = Stop::KillFirst(Arc::new(seen));
+        self
+    }
+
+    /// The first run stopped as by SIGTERM after `seconds` of it.
     fn stop_after(mut self, seconds: f64) -> Flight {
         self.stop = Stop::After(Duration::from_secs_f64(seconds));
         self
@@ -171,10 +178,17 @@ impl Flight {
         config.agent.state_dir = state.to_path_buf();
         let (plan_path, plan) = (demo_plan_path(), demo_plan());
         let mut flown = Vec::new();
-        for _ in 0..runs {
+        for run in 0..runs {
             let (mut shutdown, trigger) = Shutdown::manual();
+            let mut kill = None;
+            // Only the first run is stopped; later ones fly to their end.
             let watcher = match &self.stop {
+                _ if run > 0 => None,
                 Stop::Never => None,
+                Stop::KillFirst(seen) => {
+                    kill = Some(seen.clone());
+                    None
+                }
                 Stop::When(seen) => Some(tokio::spawn(stop_on(track.clone(), seen.clone(), trigger))),
                 Stop::After(wait) => Some(tokio::spawn(stop_after(*wait, trigger))),
             };
@@ -183,10 +197,27 @@ impl Flight {
             let mut reports: Vec<MissionReport> = Vec::new();
             let on_mission = |r: &MissionReport| reports.push(r.clone());
             let run = staygo_agent::daemon::run(&config, &plan_path, &plan, payload, &mut shutdown, on_mission);
+            let killed = {
+                let track = track.clone();
+                async move {
+                    match kill {
+                        Some(seen) => loop {
+                            if track.lines().iter().any(|l| seen(l)) {
+                                return;
+                            }
+                            tokio::time::sleep(Duration::from_millis(50)).await;
+                        },
+                        None => std::future::pending().await,
+                    }
+                }
+            };
             // Bounded: a day of virtual time.
-            let result = match tokio::time::timeout(Duration::from_secs(86_400), run).await {
-                Ok(result) => result.map_err(|e| e.to_string()),
-                Err(_) => Err("still flying after a virtual day".to_string()),
+            let result = tokio::select! {
+                r = tokio::time::timeout(Duration::from_secs(86_400), run) => match r {
+                    Ok(result) => result.map_err(|e| e.to_string()),
+                    Err(_) => Err("still flying after a virtual day".to_string()),
+                },
+                () = killed => Err("killed".to_string()),
             };
             if let Some(w) = watcher {
                 w.abort();
@@ -210,13 +241,15 @@ impl Flight {
     }
 }
 
-/// When a flight is stopped as by SIGTERM.
+/// When the first run of a flight is stopped: as by SIGTERM, or killed.
 enum Stop {
     Never,
     /// Once the track holds a line this says yes to.
     When(Arc<dyn Fn(&Value) -> bool + Send + Sync>),
     /// After this much (virtual) time.
     After(Duration),
+    /// The first run killed once the track holds such a line.
+    KillFirst(Arc<dyn Fn(&Value) -> bool + Send + Sync>),
 }
 
 /// Requests the stop once the track holds a line `seen` says yes to.
@@ -469,27 +502,66 @@ async fn a_pilot_mode_change_aborts_and_the_agent_sends_no_further_target() {
     assert!(!state_files.join("go.state.json").exists(), "an aborted mission is not learned from");
 }
 
+/// Commands sent (or position targets given) after `t`, in the mock's track.
+fn commands_after(track: &[Value], t: f64) -> Vec<&Value> {
+    track
+        .iter()
+        .filter(|e| e["event"] == "command" || e["event"] == "goto" || e["event"] == "command_ignored")
+        .filter(|e| e["t"].as_f64().unwrap() > t)
+        .collect()
+}
+
+/// A link lost mid-mission: the agent stops commanding at once and never resumes. When the link
+/// comes back with the vehicle hovering in the agent's own mode (nothing else took it meanwhile),
+/// nobody flies it: the agent brings it down with the abort action (docs/daemon.md#never-abandoning-the-vehicle).
 #[tokio::test(start_paused = true)]
 async fn link_loss_stops_commanding_and_a_returning_link_does_not_resume_the_mission() {
     // Silent from 40 s after arming for 10 s: the agent gives up after 3 s, then hears the vehicle
-    // again within its 20 s wait and only reports what it is doing.
+    // again within its 20 s wait.
     let flight = Flight::new(Flavour::Px4, "link_wait_s = 20")
         .faults(|f| f.heartbeat_stop.push(Faults::parse_heartbeat_stop("40:10").unwrap()));
     let (flown, dir) = flight.fly().await;
     let said = flown.said();
     assert!(flown.err().contains("link lost"), "{said}");
     assert!(said.contains("link back after"), "{said}");
-    assert!(said.contains("the vehicle is armed in"), "{said}");
-    let deadline = armed_at(&flown.track) + 40.0 + 3.0 + 1.5;
-    let late: Vec<&Value> = flown
-        .track
-        .iter()
-        .filter(|e| e["event"] == "command" || e["event"] == "goto")
-        .filter(|e| e["t"].as_f64().unwrap() > deadline)
+    assert!(said.contains("the vehicle is armed in AUTO.LOITER"), "{said}");
+    let lost = armed_at(&flown.track) + 40.0;
+    let silent: Vec<&Value> = commands_after(&flown.track, lost + 3.0 + 1.5)
+        .into_iter()
+        .filter(|e| e["t"].as_f64().unwrap() < lost + 10.0)
         .collect();
-    assert!(late.is_empty(), "commands after the link was lost, or after it came back: {late:?}");
+    assert!(silent.is_empty(), "commands while the link was lost: {silent:?}");
+    let back: Vec<&Value> = commands_after(&flown.track, lost + 10.0);
+    assert!(back.iter().all(|e| e["command"] == "MAV_CMD_NAV_RETURN_TO_LAUNCH"), "the mission was resumed: {back:?}");
+    assert!(!back.is_empty(), "the hovering vehicle was left with nobody flying it");
+    assert!(flown.track.iter().any(|e| e["event"] == "disarm" && e["t"].as_f64().unwrap() > lost), "never came down");
+    assert!(said.contains("abandoned; bringing it down with rtl"), "{said}");
     let aborted = mission_log(&dir.path().join("state"), "go")[0]["reason"].as_str().unwrap().to_string();
     assert!(aborted.contains("link lost") && !aborted.contains("abort action"), "{aborted}");
+    assert!(!dir.path().join("state/vehicle.custody.json").exists(), "the vehicle is down: nothing left to watch");
+}
+
+/// While the link is down, somebody else takes the vehicle: a pilot's mode switch, or a ground
+/// station's Hold on PX4 (in the agent's own AUTO.LOITER: only its target tells). When the link
+/// comes back the agent commands nothing.
+#[tokio::test(start_paused = true)]
+async fn a_vehicle_taken_over_while_the_link_was_down_is_left_alone() {
+    for (what, fault) in [("a mode switch", "mode"), ("a Hold", "hold")] {
+        let flight = Flight::new(Flavour::Px4, "link_wait_s = 20").faults(move |f| {
+            f.heartbeat_stop.push(Faults::parse_heartbeat_stop("40:10").unwrap());
+            match fault {
+                "mode" => f.mode_change.push(Faults::parse_mode_change("45:POSCTL").unwrap()),
+                _ => f.gcs_hold.push(Faults::parse_at("45").unwrap()),
+            }
+        });
+        let (flown, dir) = flight.fly().await;
+        let said = flown.said();
+        assert!(said.contains("link back after"), "{what}: {said}");
+        let after = commands_after(&flown.track, armed_at(&flown.track) + 43.5);
+        assert!(after.is_empty(), "{what}: the agent commanded a vehicle somebody else had: {after:?}");
+        let custody = std::fs::read_to_string(dir.path().join("state/vehicle.custody.json")).unwrap();
+        assert!(custody.contains("handed-over"), "{what}: {custody}");
+    }
 }
 
 #[tokio::test(start_paused = true)]
@@ -659,7 +731,9 @@ async fn a_vehicle_that_is_still_armed_is_never_taken_for_a_mission() {
     let runs = flight.fly_runs(&dir.path().join("state"), 2).await;
     assert!(runs[0].err().contains("flight mode changed to POSCTL"), "{}", runs[0].said());
     let taken_over_at = runs[0].track.last().unwrap()["t"].as_f64().unwrap();
-    assert!(runs[1].err().contains("not starting mission 2: the vehicle is armed in POSCTL"), "{}", runs[1].said());
+    let err = runs[1].err();
+    assert!(err.contains("the vehicle is armed in POSCTL"), "{}", runs[1].said());
+    assert!(err.contains("left to whoever flies it; not starting a new mission by itself"), "{}", runs[1].said());
     let taken = runs[1]
         .track
         .iter()
@@ -848,4 +922,115 @@ async fn px4_a_reposition_taken_after_a_resend_is_no_takeover() {
     let (flown, _dir) = Flight::new(Flavour::Px4, "").faults(move |f| f.ignore.push(once)).fly().await;
     assert_eq!(flown.ok()[0].returns(), 1, "{}", flown.logs);
     assert_eq!(flown.track.iter().filter(|e| e["event"] == "command_ignored").count(), 1);
+}
+
+/// The agent was killed mid-leg, far from home, and PX4's return to launch is long (it climbs to
+/// RTL_RETURN_ALT, 60 m, flies back and descends): the restart commands it, waits for the home
+/// before measuring the way back, and sees it through to the disarm — its bound is the flight
+/// model's way home with the return altitude, in the vehicle's clock, extended while the vehicle
+/// makes progress (issue 26, item 3: 42 s of wall clock, for a 70 s return).
+#[tokio::test(start_paused = true)]
+async fn a_restart_sees_a_long_return_through_to_the_disarm() {
+    let dir = tempfile::tempdir().unwrap();
+    let flight = Flight::new(Flavour::Px4, "").method(Method::Stay).kill_first_when(|e| {
+        // Mid-leg to r1c3, the far corner's row.
+        e["event"] == "goto" && e["target"]["lon"].as_f64().is_some_and(|lon| lon > 22.9288)
+    });
+    let runs = flight.fly_runs(&dir.path().join("state"), 2).await;
+    assert_eq!(runs[0].result, Err("killed".to_string()));
+    let said = runs[1].said();
+    assert!(runs[1].err().contains("not starting a new mission by itself"), "{said}");
+    assert!(said.contains("abandoned; bringing it down with rtl"), "{said}");
+    assert!(said.contains("watching the vehicle come down"), "{said}");
+    let killed_at = runs[0].track.last().unwrap()["t"].as_f64().unwrap();
+    let after: Vec<&Value> = runs[1].track.iter().filter(|e| e["t"].as_f64().unwrap() > killed_at).collect();
+    let rtl = after.iter().find(|e| e["event"] == "rtl").expect("RTL commanded");
+    assert_eq!(rtl["rtl_alt"], 60.0, "PX4 climbs to its return altitude");
+    let disarm = after.iter().find(|e| e["event"] == "disarm").expect("seen to the disarm");
+    let took = disarm["t"].as_f64().unwrap() - rtl["t"].as_f64().unwrap();
+    assert!(took > 60.0, "a long return: {took:.0} s");
+    assert!(said.contains("the vehicle is down and disarmed"), "{said}");
+    assert!(said.contains("about 77 s by the flight model"), "the return's climb and descent counted: {said}");
+    assert!(!dir.path().join("state/vehicle.custody.json").exists());
+}
+
+/// A refused return to launch falls back to landing; with returning and landing both refused the
+/// agent holds, tells the ground station, and tries again until one is accepted — in the next
+/// start too (issue 26, item 2).
+#[tokio::test(start_paused = true)]
+async fn a_refused_return_falls_back_to_landing_and_then_to_holding_and_trying_again() {
+    // PX4: RTL denied, LAND accepted.
+    let flight = Flight::new(Flavour::Px4, "")
+        .method(Method::Stay)
+        .faults(deny("MAV_CMD_NAV_RETURN_TO_LAUNCH:DENIED:20"))
+        .stop_when(|e| e["event"] == "arrive");
+    let (flown, _dir) = flight.fly().await;
+    let said = flown.said();
+    assert!(said.contains("rtl refused; trying land"), "{said}");
+    assert!(
+        flown.track.iter().any(|e| e["event"] == "mode" && e["mode"] == "AUTO.LAND" || e["event"] == "land"),
+        "landed"
+    );
+    let texts: Vec<&str> =
+        flown.track.iter().filter(|e| e["event"] == "companion_text").filter_map(|e| e["text"].as_str()).collect();
+    assert!(texts.contains(&"staygo: rtl refused; trying land"), "the ground station is told: {texts:?}");
+    assert!(texts.contains(&"staygo: landing where it is"), "{texts:?}");
+
+    // PX4 again, returning and landing both refused four times: the stop leaves it holding; the
+    // next start finds it abandoned, holds, tries again every 15 s, and the fifth return is taken.
+    let dir = tempfile::tempdir().unwrap();
+    let flight = Flight::new(Flavour::Px4, "")
+        .method(Method::Stay)
+        .faults(|f| {
+            deny("MAV_CMD_NAV_RETURN_TO_LAUNCH:DENIED:4")(f);
+            deny("MAV_CMD_NAV_LAND:DENIED:4")(f);
+        })
+        .stop_when(|e| e["event"] == "arrive");
+    let runs = flight.fly_runs(&dir.path().join("state"), 2).await;
+    let said = runs[0].said();
+    assert!(runs[0].result.is_ok(), "{said}");
+    assert!(said.contains("land refused; trying hold") && said.contains("holding where it is"), "{said}");
+    let stopped_at = runs[0].track.last().unwrap()["t"].as_f64().unwrap();
+    assert!(!runs[0].track.iter().any(|e| e["event"] == "disarm"), "still in the air after the first run");
+    let said = runs[1].said();
+    assert!(said.contains("abandoned; bringing it down with rtl"), "{said}");
+    let after: Vec<&Value> = runs[1].track.iter().filter(|e| e["t"].as_f64().unwrap() > stopped_at).collect();
+    let rtl_answers: Vec<&str> = after
+        .iter()
+        .filter(|e| e["event"] == "command" && e["command"] == "MAV_CMD_NAV_RETURN_TO_LAUNCH")
+        .map(|e| e["result"].as_str().unwrap())
+        .collect();
+    assert_eq!(rtl_answers, ["MAV_RESULT_DENIED", "MAV_RESULT_DENIED", "MAV_RESULT_DENIED", "MAV_RESULT_ACCEPTED"]);
+    assert!(after.iter().any(|e| e["event"] == "disarm"), "brought down in the end");
+    assert!(!dir.path().join("state/vehicle.custody.json").exists());
+}
+
+/// With `start = "mission-start"` a restart that finds the vehicle abandoned brings it down and
+/// then waits for the ground station, instead of exiting (issue 26, item 3); a start pressed while
+/// the vehicle is still coming down is refused, and the next one flies.
+#[tokio::test(start_paused = true)]
+async fn with_mission_start_a_recovery_then_waits_for_the_ground_station() {
+    let dir = tempfile::tempdir().unwrap();
+    let toml = "[agent]\nmissions = 1\n[mavlink]\nstart = \"mission-start\"\n";
+    let flight = Flight::with_config(Flavour::ArduPilot, toml)
+        .method(Method::Stay)
+        .mock(|m| {
+            m.mission_start_after_s = Some(0.5);
+            m.mission_start_every_s = Some(5.0);
+        })
+        .kill_first_when(|e| e["event"] == "arrive");
+    let runs = flight.fly_runs(&dir.path().join("state"), 2).await;
+    assert_eq!(runs[0].result, Err("killed".to_string()));
+    let said = runs[1].said();
+    assert!(said.contains("abandoned; bringing it down with rtl"), "{said}");
+    assert!(said.contains("waiting for the ground station's start"), "{said}");
+    let m = runs[1].ok();
+    assert_eq!(m.iter().map(|r| r.mission).collect::<Vec<_>>(), [2], "the next mission, flown after the start");
+    let starts: Vec<&str> = runs[1]
+        .track
+        .iter()
+        .filter(|e| e["event"] == "mission_start_ack")
+        .map(|e| e["result"].as_str().unwrap())
+        .collect();
+    assert!(starts.contains(&"MAV_RESULT_TEMPORARILY_REJECTED"), "a start while coming down is refused: {starts:?}");
 }

@@ -441,39 +441,65 @@ fn wait_track(mock: &Mock, limit: Duration, what: &str, until: impl Fn(&[Value])
     }
 }
 
-/// After `kill -9` mid-leg the vehicle hovers with nobody flying it. The next start sees the
-/// interrupted mission, finds the vehicle armed in the agent's own mode, commands the abort action
-/// (RTL), waits for it to land and disarm, and does not start a new mission by itself.
+/// Runs the agent until it ends or kills itself at crash point `step` (`STAYGO_CRASH_AT`).
+fn agent_crashing_at(args: &[String], step: &str, limit: Duration) -> Output {
+    common::run_bounded(Command::new(AGENT).args(args).env("STAYGO_CRASH_AT", step), limit)
+}
+
+/// After `kill -9` mid-leg the vehicle hovers with nobody flying it. Every later start must bring
+/// it down, whatever crashes when: here the first restart is killed right after it wrote that it
+/// brings the vehicle down (before any command), the second right after its RTL was accepted, and
+/// the third sees the return through to the disarm — and none starts a new mission
+/// (docs/daemon.md#never-abandoning-the-vehicle).
 fn a_restart_after_a_kill_mid_flight_brings_the_abandoned_vehicle_home(flavour: &str, mode: &str) {
     let dir = tempfile::tempdir().unwrap();
     let mock = start_mock(dir.path(), flavour, &[]);
     let config = write_config(dir.path(), "");
     let state = dir.path().join("state");
-    let mut first = spawn_agent(&agent_args(&mock, &config, &state, "go"), &dir.path().join("first.log"));
+    let args = agent_args(&mock, &config, &state, "go");
+    let mut first = spawn_agent(&args, &dir.path().join("first.log"));
     wait_track(&mock, Duration::from_secs(60), "a leg flown", |t| {
         t.iter().filter(|e| e["event"] == "goto").count() >= 3
     });
     first.kill().unwrap();
     first.wait().unwrap();
     let killed_at = track(&mock).last().unwrap()["t"].as_f64().unwrap();
-    let out = agent(&agent_args(&mock, &config, &state, "go"), Duration::from_secs(120));
+    let custody = state.join("vehicle.custody.json");
+    assert!(std::fs::read_to_string(&custody).unwrap().contains("\"flying\""), "the custody of a mission in flight");
+
+    let killed = |out: &Output| {
+        use std::os::unix::process::ExitStatusExt as _;
+        out.status.signal() == Some(9)
+    };
+    let out = agent_crashing_at(&args, "custody.rename", Duration::from_secs(60));
+    assert!(killed(&out), "not killed at custody.rename: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(std::fs::read_to_string(&custody).unwrap().contains("bringing-down"));
+    let after_kill = |t: &Value| t["t"].as_f64().unwrap() > killed_at;
+    assert!(
+        !track(&mock).iter().any(|e| after_kill(e) && e["event"] == "rtl"),
+        "commanded before its custody was written"
+    );
+
+    let out = agent_crashing_at(&args, "recovery.commanded", Duration::from_secs(60));
+    assert!(killed(&out), "not killed at recovery.commanded: {}", String::from_utf8_lossy(&out.stderr));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(&format!("the vehicle is armed in {mode}")), "{err}");
+    assert!(err.contains("abandoned; bringing it down with rtl"), "{err}");
+
+    let out = agent(&args, Duration::from_secs(120));
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains(&format!("left the vehicle armed in {mode}")), "{err}");
-    assert!(err.contains("abandoned; commanding rtl"), "{err}");
+    assert!(err.contains("the vehicle is coming down (the agent's command): seeing it to the ground"), "{err}");
     assert!(err.contains("not starting a new mission by itself"), "{err}");
-    // The agent saw the disarm before it exited; the mock's track file may show it a moment later
-    // (seen under load: the agent was done before the track had the entry).
-    assert!(err.contains("brought down with rtl, now disarmed"), "{err}");
-    let after_kill = |t: &Value| t["t"].as_f64().unwrap() > killed_at;
     let flown = wait_track(&mock, Duration::from_secs(10), "the disarm in the track", |t| {
         t.iter().any(|e| after_kill(e) && e["event"] == "disarm")
     });
     let after: Vec<&Value> = flown.iter().filter(|e| after_kill(e)).collect();
-    assert!(after.iter().any(|e| e["event"] == "rtl"), "no RTL: {after:?}");
-    assert!(after.iter().any(|e| e["event"] == "disarm"), "never disarmed");
+    assert_eq!(after.iter().filter(|e| e["event"] == "rtl").count(), 1, "one RTL: {after:?}");
     assert!(!after.iter().any(|e| e["event"] == "takeoff" || e["event"] == "arm"), "a new mission was started");
+    assert!(!custody.exists(), "the vehicle is down: its custody is over");
     let log = common::track::mission_log(&dir.path().join("state"), "go");
+    assert_eq!(log.len(), 1, "{log:?}");
     assert_eq!(log[0]["outcome"], "interrupted", "{log:?}");
 }
 
@@ -485,6 +511,27 @@ fn ardupilot_restart_after_a_kill_mid_flight_brings_the_vehicle_home() {
 #[test]
 fn px4_restart_after_a_kill_mid_flight_brings_the_vehicle_home() {
     a_restart_after_a_kill_mid_flight_brings_the_abandoned_vehicle_home("px4", "AUTO.LOITER");
+}
+
+/// A vehicle armed in the agent's own mode is abandoned whatever the files say: an agent on
+/// another state directory (no custody, no in-flight note) still brings it down.
+#[test]
+fn a_vehicle_hovering_in_the_agents_mode_is_brought_down_whatever_the_files_say() {
+    let dir = tempfile::tempdir().unwrap();
+    let mock = start_mock(dir.path(), "ardupilot", &[]);
+    let config = write_config(dir.path(), "");
+    let mut first =
+        spawn_agent(&agent_args(&mock, &config, &dir.path().join("state"), "go"), &dir.path().join("first.log"));
+    wait_track(&mock, Duration::from_secs(60), "a leg flown", |t| {
+        t.iter().filter(|e| e["event"] == "goto").count() >= 3
+    });
+    first.kill().unwrap();
+    first.wait().unwrap();
+    let out = agent(&agent_args(&mock, &config, &dir.path().join("elsewhere"), "go"), Duration::from_secs(120));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("abandoned; bringing it down with rtl"), "{err}");
+    wait_track(&mock, Duration::from_secs(10), "the disarm in the track", |t| t.iter().any(|e| e["event"] == "disarm"));
 }
 
 /// A mission longer than the battery against the mock PX4 (whose simulated battery, as SIH's,

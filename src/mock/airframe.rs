@@ -29,8 +29,9 @@ use crate::plan::GeoPoint;
 use crate::vehicle::mavlink::Flavour;
 use crate::vehicle::mavlink::flavour::{copter, px4};
 
-/// ArduCopter's disarm delay after arming without a take-off, s.
-const ARDUPILOT_IDLE_DISARM_S: f64 = 10.0;
+/// The disarm delay after arming without a take-off, s: ArduCopter's (DISARM_DELAY) and PX4's
+/// (COM_DISARM_PRFLT) defaults.
+const IDLE_DISARM_S: f64 = 10.0;
 /// Delay before disarming once landed, s.
 const LANDED_DISARM_S: f64 = 1.0;
 /// The force-disarm magic number of `MAV_CMD_COMPONENT_ARM_DISARM`'s param 2.
@@ -74,6 +75,21 @@ pub fn commands() -> impl Iterator<Item = MavCmd> {
 /// How long PX4's navigator takes to take up a reposition after acknowledging it, simulated s.
 const NAVIGATOR_LAG_S: f64 = 0.3;
 
+/// ArduCopter's `RTL_ALT` default, cm above home, and PX4's `RTL_RETURN_ALT`, m.
+const RTL_ALT_CM: f32 = 1500.0;
+const RTL_RETURN_ALT_M: f32 = 60.0;
+
+/// How far a hovering PX4's altitude estimate is from its setpoint, m: a Hold at the agent's point
+/// takes it as the altitude to hold at.
+const HOVER_ERROR_M: f64 = 0.03;
+
+/// The phase of a return to launch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Return {
+    Climbing,
+    Home,
+}
+
 /// The vehicle the mock flies.
 #[derive(Debug)]
 pub struct Airframe {
@@ -92,7 +108,8 @@ pub struct Airframe {
     first_armed_at: Option<f64>,
     took_off: bool,
     landed_at: Option<f64>,
-    returning: bool,
+    /// A return to launch under way: climbing to the return altitude first, or on the way home.
+    returning: Option<Return>,
     mode: u32,
     /// The position target being flown to, `(lat, lon, alt above home)`: POSITION_TARGET_GLOBAL_INT.
     target: Option<(f64, f64, f64)>,
@@ -132,7 +149,7 @@ impl Airframe {
             first_armed_at: None,
             took_off: false,
             landed_at: None,
-            returning: false,
+            returning: None,
             mode: match flavour {
                 Flavour::ArduPilot => copter::STABILIZE,
                 Flavour::Px4 => px4::LOITER,
@@ -409,7 +426,10 @@ impl Airframe {
                 self.hold();
                 let stop = self.motion.ends_at().map_or(self.motion.state_at(now).0, |end| self.motion.state_at(end).0);
                 let (lat, lon) = self.frame.to_lat_lon(stop);
-                self.target = Some((lat, lon, stop.up));
+                // PX4 holds at its estimate of where it is, which a real vehicle hovering at the
+                // agent's point is never exactly on: the mock's own hover is exact, so it gives its
+                // Hold the estimator's error.
+                self.target = Some((lat, lon, stop.up + HOVER_ERROR_M));
                 self.record("gcs_hold", json!({"target": {"lat": lat, "lon": lon}}));
             }
             Flavour::ArduPilot => {
@@ -488,7 +508,7 @@ impl Airframe {
         let to = self.frame.to_enu(lat, lon, rel_alt);
         self.motion = self.motion.fly_to(self.now, to, self.flight);
         self.target = Some((lat, lon, rel_alt));
-        self.returning = false;
+        self.returning = None;
         self.record("goto", json!({"target": {"lat": lat, "lon": lon, "alt": rel_alt}}));
     }
 
@@ -509,16 +529,42 @@ impl Airframe {
             self.motion = self.motion.fly_to(now, stop, self.flight);
         }
         self.target = None;
-        self.returning = false;
+        self.returning = None;
     }
 
+    /// Both autopilots climb to their return altitude first if lower (ArduCopter's `RTL_ALT`, PX4's
+    /// `RTL_RETURN_ALT`), stopping where they are, then fly home and land.
     fn return_to_launch(&mut self) {
         let now = self.now;
-        let up = self.motion.state_at(now).0.up;
-        self.motion = self.motion.fly_to(now, Enu::new(0.0, 0.0, up), self.flight);
-        self.returning = true;
+        let (pos, vel) = self.motion.state_at(now);
+        let rtl_alt = self.rtl_altitude();
+        if pos.up < rtl_alt - 0.5 {
+            let stop = if vel.norm() > 0.0 { self.motion.fly_to(now, pos, self.flight).state_at(now).0 } else { pos };
+            self.motion = Motion::Hovering { at: stop }.vertical_to(now, rtl_alt, self.flight.climb_rate);
+            self.returning = Some(Return::Climbing);
+        } else {
+            self.motion = self.motion.fly_to(now, Enu::new(0.0, 0.0, pos.up), self.flight);
+            self.returning = Some(Return::Home);
+        }
         self.target = None;
-        self.record("rtl", json!({}));
+        self.record("rtl", json!({"rtl_alt": rtl_alt}));
+    }
+
+    /// The return altitude, m above home: the autopilots' defaults.
+    fn rtl_altitude(&self) -> f64 {
+        match self.flavour {
+            Flavour::ArduPilot => f64::from(RTL_ALT_CM) / 100.0,
+            Flavour::Px4 => f64::from(RTL_RETURN_ALT_M),
+        }
+    }
+
+    /// A parameter, as `PARAM_REQUEST_READ` asks for it: the few the agent reads.
+    pub fn param(&self, name: &str) -> Option<f32> {
+        match (self.flavour, name) {
+            (Flavour::ArduPilot, "RTL_ALT") => Some(RTL_ALT_CM),
+            (Flavour::Px4, "RTL_RETURN_ALT") => Some(RTL_RETURN_ALT_M),
+            _ => None,
+        }
     }
 
     /// Lets time pass until `now`: manoeuvres end, PX4 holds after its take-off, a return to
@@ -530,6 +576,12 @@ impl Airframe {
         self.motion = self.motion.settled(now);
         if self.motion != before {
             match (before, self.motion) {
+                (Motion::Vertical { .. }, Motion::Hovering { .. }) if self.returning == Some(Return::Climbing) => {
+                    let up = self.motion.state_at(now).0.up;
+                    self.motion = self.motion.fly_to(now, Enu::new(0.0, 0.0, up), self.flight);
+                    self.returning = Some(Return::Home);
+                    self.record("rtl_climbed", json!({}));
+                }
                 (Motion::Vertical { .. }, Motion::Hovering { .. }) => {
                     if self.mode == px4::TAKEOFF && self.flavour == Flavour::Px4 {
                         self.mode = px4::LOITER;
@@ -538,8 +590,7 @@ impl Airframe {
                 }
                 (Motion::Flying { .. } | Motion::Onward { .. }, Motion::Hovering { .. }) => {
                     self.record("arrive", json!({}));
-                    if self.returning {
-                        self.returning = false;
+                    if self.returning.take().is_some() {
                         self.start_landing();
                     }
                 }
@@ -553,10 +604,12 @@ impl Airframe {
         if self.armed && self.landed_at.is_some_and(|t| now - t >= LANDED_DISARM_S) {
             self.disarm(now, "landed");
         }
-        let idle = self.armed_at.is_some_and(|t| now - t >= ARDUPILOT_IDLE_DISARM_S);
-        if self.flavour == Flavour::ArduPilot && self.armed && !self.took_off && idle {
+        let idle = self.armed_at.is_some_and(|t| now - t >= IDLE_DISARM_S);
+        if self.armed && !self.took_off && idle {
             self.disarm(now, "no take-off within 10 s");
-            self.texts.push((MavSeverity::MAV_SEVERITY_INFO, "Disarming motors"));
+            if self.flavour == Flavour::ArduPilot {
+                self.texts.push((MavSeverity::MAV_SEVERITY_INFO, "Disarming motors"));
+            }
         }
     }
 
@@ -646,13 +699,20 @@ impl Airframe {
                     Some((old, until)) if now < until => old,
                     _ => self.target?,
                 };
+                // PX4 sends its setpoint's altitude AMSL (MAV_FRAME_GLOBAL_INT, as the float it was
+                // given), ArduPilot above home.
+                #[allow(deprecated)]
+                let (alt, coordinate_frame) = match self.flavour {
+                    Flavour::Px4 => ((self.home_amsl + alt) as f32, MavFrame::MAV_FRAME_GLOBAL_INT),
+                    Flavour::ArduPilot => (alt as f32, MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT),
+                };
                 MavMessage::POSITION_TARGET_GLOBAL_INT(POSITION_TARGET_GLOBAL_INT_DATA {
                     time_boot_ms: boot_ms,
                     lat_int: deg7(lat),
                     lon_int: deg7(lon),
-                    alt: alt as f32,
+                    alt,
                     type_mask: PositionTargetTypemask::from_bits_truncate(0x0DF8),
-                    coordinate_frame: MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                    coordinate_frame,
                     ..Default::default()
                 })
             }

@@ -20,7 +20,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::{
-    COMMAND_ACK_DATA, COMMAND_LONG_DATA, MavCmd, MavMessage, MavResult, STATUSTEXT_DATA,
+    COMMAND_ACK_DATA, COMMAND_LONG_DATA, MavCmd, MavMessage, MavParamType, MavResult, PARAM_VALUE_DATA, STATUSTEXT_DATA,
 };
 use serde_json::json;
 use tokio::time::Instant;
@@ -244,6 +244,19 @@ impl Mock {
             MavMessage::COMMAND_INT(c) if ours(c.target_system) => {
                 let p = [c.param1, c.param2, c.param3, c.param4, f32::NAN, f32::NAN, f32::NAN];
                 self.command(Command { command: c.command, params: p, int: Some((c.x, c.y, c.z, c.frame)) }).await;
+            }
+            MavMessage::PARAM_REQUEST_READ(r) if ours(r.target_system) => {
+                let name = r.param_id.to_str().unwrap_or("").trim_end_matches('\0').to_string();
+                if let Some(value) = self.airframe.param(&name) {
+                    let answer = PARAM_VALUE_DATA {
+                        param_value: value,
+                        param_count: 1,
+                        param_index: 0,
+                        param_id: name.as_str().into(),
+                        param_type: MavParamType::MAV_PARAM_TYPE_REAL32,
+                    };
+                    self.send(MavMessage::PARAM_VALUE(answer)).await;
+                }
             }
             MavMessage::SET_POSITION_TARGET_GLOBAL_INT(t) if ours(t.target_system) => {
                 let (lat, lon) = (f64::from(t.lat_int) * 1e-7, f64::from(t.lon_int) * 1e-7);

@@ -23,8 +23,8 @@ pub enum VehicleError {
     #[error("{step}: {why}")]
     Refused { step: &'static str, why: String },
     /// A step did not finish in the time the flight model allows.
-    #[error("{step}: not done after {secs:.0} s")]
-    Timeout { step: &'static str, secs: f64 },
+    #[error("{step}: not done after {secs:.0} s{}", if *.vehicle_clock { " of the vehicle's clock" } else { "" })]
+    Timeout { step: &'static str, secs: f64, vehicle_clock: bool },
     /// No heartbeat from the autopilot for too long: stop commanding.
     #[error("link lost: no autopilot heartbeat for {secs:.1} s")]
     LinkLost { secs: f64 },
@@ -56,6 +56,24 @@ impl fmt::Display for AbortAction {
             AbortAction::Land => "land",
         })
     }
+}
+
+/// What a flight mode means for the agent (docs/daemon.md#never-abandoning-the-vehicle;
+/// each autopilot sorts its own modes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModeKind {
+    /// A mode the agent leaves the vehicle in while it flies a mission (ArduCopter's GUIDED, PX4's
+    /// AUTO.LOITER and AUTO.TAKEOFF).
+    Own,
+    /// Returning to launch: the autopilot flies home and lands by itself.
+    Returning,
+    /// Landing where it is.
+    Landing,
+    /// Holding in a mode that is not the agent's own (ArduCopter's LOITER, BRAKE): the agent's last
+    /// resort when returning and landing are refused, or a pilot's.
+    Holding,
+    /// Anything else: somebody flies it.
+    Other,
 }
 
 /// Refuses a cruise speed for [`Vehicle::set_speed`] that is not a positive number of m/s.

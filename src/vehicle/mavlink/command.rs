@@ -196,11 +196,11 @@ impl MavlinkVehicle {
             let stream_period = 2.0 / self.config.telemetry_hz;
             let wait = Duration::from_secs_f64(self.config.command_timeout_s.max(3.0 * stream_period));
             let echoed = |t: &Telemetry| {
-                t.target_echo.is_some_and(|(at, la, lo)| {
-                    at > sent && (la - target.lat).abs() < 2e-7 && (lo - target.lon).abs() < 2e-7
+                t.target_echo.is_some_and(|e| {
+                    e.at > sent && (e.lat() - target.lat).abs() < 2e-7 && (e.lon() - target.lon).abs() < 2e-7
                 })
             };
-            match self.wait_until("goto", wait, echoed).await {
+            match self.wait_until_wall("goto", wait, echoed).await {
                 Ok(()) => return Ok(()),
                 Err(VehicleError::Timeout { .. }) => continue,
                 Err(e) => return Err(e),

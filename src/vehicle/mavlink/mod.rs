@@ -11,6 +11,7 @@
 //! station), `flavour/` (what differs between PX4 and ArduPilot, one method per step), `signing`;
 //! this one has the configuration and the [`Vehicle`] impl.
 
+mod bring_down;
 mod command;
 pub mod flavour;
 pub mod link;
@@ -38,12 +39,13 @@ use crate::flight::FlightModel;
 use crate::geo::LocalFrame;
 use crate::plan::{GeoPoint, Waypoint};
 use crate::vehicle::{AbortAction, Vehicle, VehicleError, check_speed};
+pub use bring_down::{Seen, Watched, fallbacks};
 pub use flavour::Flavour;
 use flavour::{Goto, GotoTarget};
 use link::{Endpoint, Link};
 use start::{StartGate, StartGuard, answer_mission_starts};
 use telemetry::track_telemetry;
-pub use telemetry::{Autopilot, Fix, Telemetry};
+pub use telemetry::{Autopilot, Echo, Fix, Telemetry};
 
 /// MAV_COMP_ID_ONBOARD_COMPUTER: the companion's component id.
 pub const COMPANION_COMPONENT: u8 = 191;
@@ -152,8 +154,6 @@ impl Validate for MavlinkConfig {
 
 /// After a new target, how long echoes of the old one may still arrive (real time).
 const ECHO_GRACE: Duration = Duration::from_secs(1);
-/// How far from the agent's target the autopilot's own target must be to count as sent elsewhere.
-const ELSEWHERE_M: f64 = 5.0;
 /// How far below the take-off altitude a PX4 switch to LOITER counts as a Hold, m.
 const TAKEOFF_HOLD_MARGIN_M: f64 = 3.0;
 
@@ -168,8 +168,11 @@ fn offset(fix: &Fix, wp: &Waypoint) -> (f64, f64) {
 #[derive(Debug, Clone)]
 struct Target {
     waypoint: Waypoint,
+    /// What was sent for it: the autopilot's target must then be this one.
+    goto: Goto,
     set_at: Instant,
-    deadline: Instant,
+    /// When arriving is overdue, s of the vehicle's clock.
+    deadline_s: f64,
     arrived: bool,
 }
 
@@ -194,6 +197,11 @@ pub struct MavlinkVehicle {
     expected_modes: Vec<u32>,
     /// Whether the agent has the vehicle armed and is commanding it.
     in_control: bool,
+    /// Whether it is bringing the vehicle down ([`MavlinkVehicle::bring_down`]): a critical status
+    /// (a failsafe's) then does not stop it.
+    bringing_down: bool,
+    /// The autopilot's return-to-launch altitude, once read, m above home.
+    rtl_alt: Option<f64>,
     starts: Arc<StartGate>,
     /// The take-off altitude while climbing to it.
     climbing_to: Option<f64>,
@@ -303,6 +311,8 @@ impl MavlinkVehicle {
             target: None,
             expected_modes: Vec::new(),
             in_control: false,
+            bringing_down: false,
+            rtl_alt: None,
             starts,
             climbing_to: None,
             takeoff_seen: AtomicBool::new(false),
@@ -435,9 +445,11 @@ impl MavlinkVehicle {
         match tokio::time::timeout(Duration::from_secs_f64(wait_s), news.wait_for(|t| t.home.is_some())).await {
             Ok(Ok(t)) => t.home.ok_or_else(|| VehicleError::Link("no home".into())),
             Ok(Err(_)) => Err(VehicleError::Link("link closed".into())),
-            Err(_) => {
-                Err(VehicleError::Timeout { step: "wait for the vehicle's home (the plan has none)", secs: wait_s })
-            }
+            Err(_) => Err(VehicleError::Timeout {
+                step: "wait for the vehicle's home (the plan has none)",
+                secs: wait_s,
+                vehicle_clock: false,
+            }),
         }
     }
 
@@ -461,24 +473,27 @@ impl MavlinkVehicle {
     /// down.
     pub async fn wait_link_back(&mut self) -> Option<String> {
         self.in_control = false;
-        self.target = None;
         let lost = Instant::now();
         let deadline = lost + Duration::from_secs_f64(self.config.link_wait_s);
         tracing::warn!(wait_s = self.config.link_wait_s, "link lost: commanding nothing, waiting for the link");
         let mut news = self.telemetry.clone();
         let back = news.wait_for(|t| t.last_heartbeat.is_some_and(|h| h > lost));
-        let Ok(Ok(t)) = tokio::time::timeout_at(deadline, back).await else { return None };
-        let state = if t.armed { "armed" } else { "disarmed" };
-        let height = match (t.on_ground, &t.fix) {
-            (Some(true), _) => "on the ground".to_string(),
-            (_, Some(fix)) => format!("{:.0} m above home", fix.rel_alt),
-            _ => "at an unknown height".to_string(),
-        };
-        let mode = self.flavour.mode_name(t.custom_mode);
-        Some(format!(
-            "link back after {:.1} s: the vehicle is {state} in {mode}, {height}",
-            lost.elapsed().as_secs_f64()
-        ))
+        if !matches!(tokio::time::timeout_at(deadline, back).await, Ok(Ok(_))) {
+            return None;
+        }
+        let back_after = lost.elapsed().as_secs_f64();
+        let seen = self.look().await;
+        // The autopilot's target since the link came back, if it sends one: whether somebody sent the
+        // vehicle elsewhere meanwhile ([`MavlinkVehicle::sent_elsewhere_meanwhile`]).
+        let heard = Instant::now();
+        let _ = tokio::time::timeout(ECHO_GRACE, news.wait_for(|t| t.target_echo.is_some_and(|e| e.at > heard))).await;
+        Some(format!("link back after {back_after:.1} s: the vehicle is {}", seen.words()))
+    }
+
+    /// After the link came back: whether the autopilot's target is no longer the agent's last one
+    /// (somebody sent the vehicle elsewhere, a PX4 Hold included, while the agent could not hear).
+    pub fn sent_elsewhere_meanwhile(&self) -> Option<String> {
+        self.sent_elsewhere(&self.telemetry.borrow())
     }
 
     /// Fails if the link is lost or someone else took control (docs/daemon.md#safety-and-failure-behaviour).
@@ -501,6 +516,9 @@ impl MavlinkVehicle {
                     "flight mode changed to {} by someone else",
                     self.flavour.mode_name(t.custom_mode)
                 )));
+            }
+            if self.bringing_down {
+                return Ok(());
             }
             if matches!(t.system_status, Some(MavState::MAV_STATE_CRITICAL | MavState::MAV_STATE_EMERGENCY)) {
                 return Err(VehicleError::Overridden(format!("system status {:?}", t.system_status)));
@@ -537,27 +555,64 @@ impl MavlinkVehicle {
         })
     }
 
-    /// The autopilot flies somewhere else than the agent's last target: somebody sent it there (a
+    /// The autopilot flies somewhere else than the agent's last target: somebody sent it there. A
     /// ground station's Hold on PX4 is a reposition to where the vehicle is, in the very mode the
-    /// agent's own repositions use).
+    /// agent's own repositions use: when the vehicle hovers at the agent's point, only the exact
+    /// numbers of the autopilot's target tell it from the agent's own ([`Steps::target_is_ours`](flavour::Steps::target_is_ours)).
     fn sent_elsewhere(&self, t: &Telemetry) -> Option<String> {
         let target = self.target.as_ref()?;
-        let (at, lat, lon) = t.target_echo?;
-        if at < target.set_at + ECHO_GRACE {
+        let echo = t.target_echo?;
+        if echo.at < target.set_at + ECHO_GRACE || self.flavour.steps().target_is_ours(&target.goto, &echo) {
             return None;
         }
-        let off = LocalFrame::new(target.waypoint.lat, target.waypoint.lon).to_enu(lat, lon, 0.0).norm();
-        (off > ELSEWHERE_M.max(3.0 * self.flight.arrival_tolerance)).then(|| {
-            format!(
-                "the vehicle was sent elsewhere by someone else: it flies to {lat:.7}, {lon:.7}, {off:.0} m from the agent's target {}",
-                target.waypoint.id
-            )
-        })
+        let off = LocalFrame::new(target.waypoint.lat, target.waypoint.lon).to_enu(echo.lat(), echo.lon(), 0.0).norm();
+        Some(format!(
+            "the vehicle was sent elsewhere by someone else (a Hold?): it flies to {:.7}, {:.7} at {:.2} m, {off:.1} m from the agent's target {}",
+            echo.lat(),
+            echo.lon(),
+            echo.alt,
+            target.waypoint.id
+        ))
     }
 
     /// Waits until `done` holds, checking the link and control with every news on the way (the
-    /// heartbeat watchdog makes silence news too).
+    /// heartbeat watchdog makes silence news too), for at most `secs` of the vehicle's own clock
+    /// (docs/daemon.md#whose-clock): a simulator at a speed-up, or a vehicle whose telemetry lags,
+    /// is given the time it needs in its own seconds, not the wall's. If the vehicle's clock stops
+    /// (no timestamped telemetry, a reboot), the wall clock ends the wait at three times as long.
     async fn wait_until(
+        &mut self,
+        step: &'static str,
+        secs: f64,
+        mut done: impl FnMut(&Telemetry) -> bool,
+    ) -> Result<(), VehicleError> {
+        let until = self.now() + secs;
+        let mut news = self.telemetry.clone();
+        let mut failed = None;
+        let mut late = false;
+        let settled = news.wait_for(|t| match self.check_with(t) {
+            Err(e) => {
+                failed = Some(e);
+                true
+            }
+            Ok(()) if done(t) => true,
+            Ok(()) => {
+                late = t.boot_s.is_some_and(|b| b >= until);
+                late
+            }
+        });
+        let backstop = Duration::from_secs_f64(3.0 * secs + 30.0);
+        match tokio::time::timeout(backstop, settled).await {
+            Err(_) => Err(VehicleError::Timeout { step, secs: backstop.as_secs_f64(), vehicle_clock: false }),
+            Ok(Err(_)) => Err(VehicleError::Link("the telemetry task stopped".into())),
+            Ok(Ok(_)) if late && failed.is_none() => Err(VehicleError::Timeout { step, secs, vehicle_clock: true }),
+            Ok(Ok(_)) => failed.map_or(Ok(()), Err),
+        }
+    }
+
+    /// [`MavlinkVehicle::wait_until`] for a wait on the link rather than on the vehicle's motion (an
+    /// echo, an acknowledged mode): bounded by the wall clock.
+    async fn wait_until_wall(
         &mut self,
         step: &'static str,
         timeout: Duration,
@@ -573,7 +628,7 @@ impl MavlinkVehicle {
             Ok(()) => done(t),
         });
         match tokio::time::timeout(timeout, settled).await {
-            Err(_) => Err(VehicleError::Timeout { step, secs: timeout.as_secs_f64() }),
+            Err(_) => Err(VehicleError::Timeout { step, secs: timeout.as_secs_f64(), vehicle_clock: false }),
             Ok(Err(_)) => Err(VehicleError::Link("the telemetry task stopped".into())),
             Ok(Ok(_)) => failed.map_or(Ok(()), Err),
         }
@@ -584,9 +639,11 @@ impl MavlinkVehicle {
         self.home().and_then(|h| h.alt).unwrap_or(0.0)
     }
 
-    /// Generous time for a manoeuvre the flight model says takes `t` seconds.
-    fn allowance(t: f64) -> Duration {
-        Duration::from_secs_f64(2.0 * t + 15.0)
+    /// Generous time for a manoeuvre the flight model says takes `t` seconds, s of the vehicle's
+    /// clock: twice the model (real vehicles fly slower than it: docs/calibration.md) and 15 s for
+    /// the autopilot's own settling.
+    fn allowance(t: f64) -> f64 {
+        2.0 * t + 15.0
     }
 
     async fn arm(&mut self) -> Result<(), VehicleError> {
@@ -628,90 +685,12 @@ impl MavlinkVehicle {
                 Err(e) => return Err(e),
             }
         }
-        self.wait_until("arm", Duration::from_secs(5), |t| t.armed).await
-    }
-
-    /// What the vehicle is doing, in words: "disarmed in STABILIZE, on the ground".
-    pub fn state_words(&self) -> String {
-        let t = self.telemetry.borrow();
-        let state = if t.armed { "armed" } else { "disarmed" };
-        let height = match (t.on_ground, &t.fix) {
-            (Some(true), _) => "on the ground".to_string(),
-            (_, Some(fix)) => format!("{:.1} m above home", fix.rel_alt),
-            _ => "at an unknown height".to_string(),
-        };
-        format!("{state} in {}, {height}", self.flavour.mode_name(t.custom_mode))
-    }
-
-    /// Why the vehicle cannot be taken for a mission, if it cannot: it is armed or in the air (a
-    /// pilot's, a landing in progress, or a mission of an earlier run).
-    pub fn not_ready(&self) -> Option<String> {
-        let t = self.telemetry.borrow();
-        let airborne = t.on_ground == Some(false) || t.fix.is_some_and(|f| f.rel_alt > AIRBORNE_M);
-        (t.armed || airborne).then(|| {
-            drop(t);
-            format!(
-                "the vehicle is {}: the agent starts only from a vehicle disarmed on the ground",
-                self.state_words()
-            )
-        })
-    }
-
-    /// The modes the agent leaves the vehicle in while it flies a mission: a vehicle armed in one of
-    /// them, found at start after the agent stopped mid-mission, is its own, abandoned.
-    fn own_flight_mode(&self, custom: u32) -> bool {
-        self.flavour.steps().own_flight_mode(custom)
-    }
-
-    /// After a restart that found the agent had stopped mid-mission: if the vehicle is still armed
-    /// in the agent's own flight mode, nobody flies it — command `action` (RTL by default) instead
-    /// of leaving it to hover until its battery fails, and wait for it to be disarmed on the
-    /// ground. A vehicle in another mode is a pilot's, and is left alone. Returns what was done.
-    pub async fn recover_abandoned(&mut self, action: AbortAction) -> Result<Option<String>, VehicleError> {
-        let wait = Duration::from_secs_f64(self.config.ready_timeout_s);
-        let _ = self.wait_until("hear the vehicle", wait, |t| t.fix.is_some()).await;
-        let (armed, mode) = {
-            let t = self.telemetry.borrow();
-            (t.armed, t.custom_mode)
-        };
-        if !armed {
-            return Ok(None);
-        }
-        let state = self.state_words();
-        if !self.own_flight_mode(mode) {
-            tracing::warn!(
-                state = %state,
-                "the last run stopped mid-mission and the vehicle is {state}: a mode the agent did not leave it in, so somebody else flies it; not touched"
-            );
-            return Ok(Some(format!("the vehicle was {state}: left to whoever flies it")));
-        }
-        tracing::warn!(
-            %action, state = %state,
-            "the last run stopped mid-mission and left the vehicle {state}: abandoned; commanding {action}"
-        );
-        self.report(&format!("staygo: abandoned mission: {action}")).await;
-        self.in_control = true;
-        self.expected_modes = vec![mode];
-        self.abort(action).await?;
-        if action == AbortAction::Hold {
-            return Ok(Some(format!("the vehicle was {state}: commanded to hold")));
-        }
-        let altitude = self.telemetry.borrow().fix.map_or(0.0, |f| f.rel_alt);
-        let home = self.home().map(|h| (h.lat, h.lon));
-        let distance = match (self.telemetry.borrow().fix, home) {
-            (Some(f), Some((lat, lon))) => LocalFrame::new(lat, lon).to_enu(f.lat, f.lon, 0.0).norm(),
-            _ => 0.0,
-        };
-        let back = self.flight.rest_to_rest_t(distance) + self.flight.land_t(altitude);
-        self.wait_until("land the abandoned vehicle", Self::allowance(back), |t| !t.armed).await?;
-        Ok(Some(format!("the vehicle was {state}: brought down with {action}, now disarmed")))
+        self.wait_until_wall("arm", Duration::from_secs(5), |t| t.armed).await
     }
 }
 
 /// Between two log lines saying arming is still refused for the same reason.
 const ARM_LOG_EVERY: Duration = Duration::from_secs(10);
-/// Above home by more than this, a vehicle is in the air whatever its landed state says, m.
-const AIRBORNE_M: f64 = 2.0;
 /// The longest STATUSTEXT: MAVLink's 50 characters.
 const STATUSTEXT_LEN: usize = 50;
 
@@ -724,12 +703,13 @@ impl Vehicle for MavlinkVehicle {
 
     async fn arm_and_takeoff(&mut self, altitude: f64) -> Result<f64, VehicleError> {
         self.in_control = false;
+        self.bringing_down = false;
         self.target = None;
-        let ready = Duration::from_secs_f64(self.config.ready_timeout_s);
+        let ready = self.config.ready_timeout_s;
         tracing::info!("waiting for a position fix and a home position");
         self.wait_until("wait for position fix and home", ready, |t| t.fix.is_some() && t.home.is_some()).await?;
         self.home = self.telemetry.borrow().home;
-        if let Some(why) = self.not_ready() {
+        if let Some(why) = self.look().await.refusal() {
             return Err(VehicleError::InvalidState { step: "start the mission", why });
         }
         let u = self.flavour.unused();
@@ -738,7 +718,7 @@ impl Vehicle for MavlinkVehicle {
         self.expected_modes = before.expected;
         if let Some(mode) = before.enter {
             self.set_mode("set GUIDED", mode).await?;
-            self.wait_until("enter GUIDED", Duration::from_secs(5), |t| t.custom_mode == mode).await?;
+            self.wait_until_wall("enter GUIDED", Duration::from_secs(5), |t| t.custom_mode == mode).await?;
         }
         self.arm().await?;
         let armed_at = self.now();
@@ -797,7 +777,8 @@ impl Vehicle for MavlinkVehicle {
         self.target = None;
         let speed = self.flight.with_cruise_speed(self.speed).cruise_speed;
         let to = GotoTarget { waypoint: target, home_amsl: self.home_amsl(), speed, autopilot: self.autopilot };
-        match self.flavour.steps().goto(to) {
+        let goto = self.flavour.steps().goto(to);
+        match goto.clone() {
             Goto::Echoed(position_target) => {
                 self.send_until_echoed(target, position_target).await?;
                 if std::mem::take(&mut self.speed_after_first_target) {
@@ -813,9 +794,9 @@ impl Vehicle for MavlinkVehicle {
         // navigator takes up a reposition a moment after acknowledging it).
         let set_at = Instant::now();
         let distance = self.telemetry.borrow().fix.map_or(0.0, |f| offset(&f, target).0);
-        let deadline =
-            Instant::now() + Self::allowance(self.flight.with_cruise_speed(self.speed).rest_to_rest_t(distance));
-        self.target = Some(Target { waypoint: target.clone(), set_at, deadline, arrived: false });
+        let deadline_s =
+            self.now() + Self::allowance(self.flight.with_cruise_speed(self.speed).rest_to_rest_t(distance));
+        self.target = Some(Target { waypoint: target.clone(), goto, set_at, deadline_s, arrived: false });
         Ok(())
     }
 
@@ -834,7 +815,7 @@ impl Vehicle for MavlinkVehicle {
         // time holds as long as a real vehicle would.
         let hold = self.config.arrival_hold_s;
         let mut since: Option<f64> = None;
-        let timeout = target.deadline.saturating_duration_since(Instant::now());
+        let timeout = (target.deadline_s - self.now()).max(0.0);
         let waypoint = target.waypoint.clone();
         let started = Instant::now();
         let mut within = move |t: &Telemetry| {
@@ -905,7 +886,8 @@ impl Vehicle for MavlinkVehicle {
             return Ok(());
         }
         tracing::warn!(%action, "abort: commanding the vehicle");
-        self.obey(self.flavour.steps().abort(action)).await
+        self.take_charge();
+        self.bring_down(action).await.map(|_| ())
     }
 
     async fn control_lost(&self) -> VehicleError {

@@ -26,6 +26,27 @@ pub struct Fix {
     pub ground_speed: f64,
 }
 
+/// The position the autopilot flies to, as its `POSITION_TARGET_GLOBAL_INT` says: when it was
+/// heard, latitude and longitude in 1e-7 degrees, and the altitude in `frame`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Echo {
+    pub at: Instant,
+    pub lat_int: i32,
+    pub lon_int: i32,
+    pub alt: f32,
+    pub frame: mavlink::dialects::ardupilotmega::MavFrame,
+}
+
+impl Echo {
+    pub fn lat(&self) -> f64 {
+        f64::from(self.lat_int) * 1e-7
+    }
+
+    pub fn lon(&self) -> f64 {
+        f64::from(self.lon_int) * 1e-7
+    }
+}
+
 /// An autopilot heard on the link: its system, component and family.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Autopilot {
@@ -81,7 +102,7 @@ pub struct Telemetry {
     pub status_texts: std::collections::VecDeque<(Instant, MavSeverity, String)>,
     /// The last POSITION_TARGET_GLOBAL_INT: the position the autopilot is flying to (ArduPilot's
     /// echo of a GUIDED target, PX4's current setpoint).
-    pub target_echo: Option<(Instant, f64, f64)>,
+    pub target_echo: Option<Echo>,
     /// The autopilot's own clock, seconds since boot, from its last timestamped position.
     pub boot_s: Option<f64>,
     /// The battery left, %: BATTERY_STATUS of battery 0 where the autopilot sends it, else
@@ -95,6 +116,9 @@ pub struct Telemetry {
     /// older than the mode change says nothing about where the vehicle was in the new mode.
     fix_heard: u64,
     mode_heard: u64,
+    /// The value of `heard` when the arming state last changed, and at the last landed state.
+    arm_heard: u64,
+    landed_heard: u64,
 }
 
 /// How many STATUSTEXTs are kept to explain a refusal.
@@ -104,7 +128,11 @@ impl Telemetry {
     /// What a heartbeat of the adopted autopilot says.
     fn heartbeat(&mut self, hb: &HEARTBEAT_DATA, at: Instant) {
         self.last_heartbeat = Some(at);
-        self.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+        let armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+        if armed != self.armed {
+            self.arm_heard = self.heard;
+        }
+        self.armed = armed;
         if self.custom_mode != hb.custom_mode {
             self.mode_heard = self.heard;
         }
@@ -116,6 +144,14 @@ impl Telemetry {
     /// last position may be from before the switch, from where the vehicle was in the old mode.
     pub fn fix_in_this_mode(&self) -> Option<Fix> {
         self.fix.filter(|_| self.fix_heard > self.mode_heard)
+    }
+
+    /// Whether a position, and a landed state if the autopilot sends them, were heard since the
+    /// arming state and the mode last changed: on a lossy link, the last position heard may be one
+    /// from before a landing, still high above home (docs/daemon.md#between-missions).
+    pub fn settled(&self) -> bool {
+        let since = self.arm_heard.max(self.mode_heard);
+        self.fix_heard > since && (self.landed_heard == 0 || self.landed_heard > since)
     }
 
     /// Trusts `autopilot` from now on, starting from its last heartbeat.
@@ -202,6 +238,7 @@ pub(super) fn track_telemetry(tel: &mut Telemetry, header: &mavlink::MavHeader, 
         }
         MavMessage::EXTENDED_SYS_STATE(s) => {
             use mavlink::dialects::ardupilotmega::MavLandedState::*;
+            tel.landed_heard = tel.heard;
             tel.on_ground = match s.landed_state {
                 MAV_LANDED_STATE_ON_GROUND => Some(true),
                 MAV_LANDED_STATE_UNDEFINED => None,
@@ -222,7 +259,13 @@ pub(super) fn track_telemetry(tel: &mut Telemetry, header: &mavlink::MavHeader, 
         }
         MavMessage::SYS_STATUS(s) if !tel.battery_status_heard => tel.battery_pct = percent(s.battery_remaining),
         MavMessage::POSITION_TARGET_GLOBAL_INT(p) => {
-            tel.target_echo = Some((Instant::now(), f64::from(p.lat_int) * 1e-7, f64::from(p.lon_int) * 1e-7));
+            tel.target_echo = Some(Echo {
+                at: Instant::now(),
+                lat_int: p.lat_int,
+                lon_int: p.lon_int,
+                alt: p.alt,
+                frame: p.coordinate_frame,
+            });
         }
         _ => {}
     }

@@ -5,8 +5,8 @@ use mavlink::dialects::ardupilotmega::{
     MavFrame, MavModeFlag, PositionTargetTypemask, SET_POSITION_TARGET_GLOBAL_INT_DATA,
 };
 
-use super::{BeforeArming, Goto, GotoTarget, Order, Steps};
-use crate::vehicle::AbortAction;
+use super::{BeforeArming, Echo, Goto, GotoTarget, Order, Steps};
+use crate::vehicle::{AbortAction, ModeKind};
 
 pub const STABILIZE: u32 = 0;
 pub const AUTO: u32 = 3;
@@ -15,12 +15,16 @@ pub const LOITER: u32 = 5;
 pub const RTL: u32 = 6;
 pub const LAND: u32 = 9;
 pub const BRAKE: u32 = 17;
+pub const SMART_RTL: u32 = 21;
 
 /// `SET_POSITION_TARGET_GLOBAL_INT` type mask: position only (ignore velocity, acceleration, yaw).
 const POSITION_ONLY: u16 = 0x0DF8;
 
 /// ArduPilot Copter's steps.
 pub struct ArduCopter;
+
+/// How far from the agent's target ArduCopter's own must be to count as sent elsewhere, m.
+const ELSEWHERE_M: f64 = 5.0;
 
 impl Steps for ArduCopter {
     fn unused(&self) -> f32 {
@@ -36,6 +40,7 @@ impl Steps for ArduCopter {
             (RTL, "RTL"),
             (LAND, "LAND"),
             (BRAKE, "BRAKE"),
+            (SMART_RTL, "SMART_RTL"),
         ]
     }
 
@@ -83,6 +88,18 @@ impl Steps for ArduCopter {
         })
     }
 
+    /// ArduCopter's Hold from a ground station is a mode switch (LOITER or BRAKE), seen as one; a
+    /// target moved by more than a few metres is somebody's "go here".
+    fn target_is_ours(&self, sent: &Goto, echo: &Echo) -> bool {
+        match sent {
+            Goto::Echoed(p) => {
+                let frame = crate::geo::LocalFrame::new(f64::from(p.lat_int) * 1e-7, f64::from(p.lon_int) * 1e-7);
+                frame.to_enu(echo.lat(), echo.lon(), 0.0).norm() <= ELSEWHERE_M
+            }
+            Goto::Acked(_) => true,
+        }
+    }
+
     fn land(&self) -> Order {
         Order::SetMode { step: "set LAND", mode: LAND }
     }
@@ -99,8 +116,19 @@ impl Steps for ArduCopter {
         LOITER
     }
 
-    fn own_flight_mode(&self, custom: u32) -> bool {
-        custom == GUIDED
+    fn mode_kind(&self, custom: u32) -> ModeKind {
+        match custom {
+            GUIDED => ModeKind::Own,
+            RTL | SMART_RTL => ModeKind::Returning,
+            LAND => ModeKind::Landing,
+            LOITER | BRAKE => ModeKind::Holding,
+            _ => ModeKind::Other,
+        }
+    }
+
+    /// `RTL_ALT`, cm above home (ArduCopter's default 1500).
+    fn rtl_altitude_param(&self) -> (&'static str, f64, f64) {
+        ("RTL_ALT", 0.01, 15.0)
     }
 
     fn silent_refusal(&self) -> Option<&'static str> {

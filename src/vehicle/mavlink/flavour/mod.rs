@@ -15,8 +15,9 @@ use serde::{Deserialize, Serialize};
 
 pub use ardupilot as copter;
 
+use super::telemetry::Echo;
 use crate::plan::Waypoint;
-use crate::vehicle::AbortAction;
+use crate::vehicle::{AbortAction, ModeKind};
 
 /// The autopilot family, told apart by the heartbeat's `autopilot` field.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -101,6 +102,10 @@ pub trait Steps: Sync {
     /// How to go to a waypoint.
     fn goto(&self, to: GotoTarget<'_>) -> Goto;
 
+    /// Whether the autopilot's target `echo` is the one `sent` asked for: if not, somebody else
+    /// sent the vehicle somewhere (docs/daemon.md#safety-and-failure-behaviour).
+    fn target_is_ours(&self, sent: &Goto, echo: &Echo) -> bool;
+
     /// How to land at the end of a mission.
     fn land(&self) -> Order;
 
@@ -110,9 +115,14 @@ pub trait Steps: Sync {
     /// The mode to hold position in.
     fn hold_mode(&self) -> u32;
 
-    /// Whether the agent leaves the vehicle in `custom` while it flies a mission: a vehicle armed
-    /// in one of them, found at start after the agent stopped mid-mission, is its own, abandoned.
-    fn own_flight_mode(&self, custom: u32) -> bool;
+    /// What `custom` means for custody (docs/daemon.md#never-abandoning-the-vehicle): the agent's
+    /// own mode (a vehicle armed in it with nobody flying it is abandoned), returning, landing,
+    /// holding, or somebody else's.
+    fn mode_kind(&self, custom: u32) -> ModeKind;
+
+    /// The autopilot's parameter holding the altitude its return to launch climbs to (if lower),
+    /// the factor to metres, and its default, m.
+    fn rtl_altitude_param(&self) -> (&'static str, f64, f64);
 
     /// What to say when a command is refused with no STATUSTEXT to explain it.
     fn silent_refusal(&self) -> Option<&'static str>;

@@ -3,8 +3,8 @@
 
 use mavlink::dialects::ardupilotmega::{COMMAND_INT_DATA, MavCmd, MavFrame, MavModeFlag};
 
-use super::{BeforeArming, Goto, GotoTarget, Order, Steps};
-use crate::vehicle::AbortAction;
+use super::{BeforeArming, Echo, Goto, GotoTarget, Order, Steps};
+use crate::vehicle::{AbortAction, ModeKind};
 
 pub const MAIN_POSCTL: u32 = 3;
 pub const MAIN_AUTO: u32 = 4;
@@ -107,16 +107,29 @@ impl Steps for Px4 {
         })
     }
 
+    /// PX4 keeps a reposition's numbers as they came: its target's latitude and longitude are the
+    /// command's to a unit of 1e-7° (its conversions truncate), the altitude the same float. A
+    /// ground station's Hold is a reposition to the vehicle's stop point at its current altitude,
+    /// which a hovering vehicle never holds exactly (docs/daemon.md#per-autopilot).
+    fn target_is_ours(&self, sent: &Goto, echo: &Echo) -> bool {
+        match sent {
+            Goto::Acked(c) => {
+                (echo.lat_int - c.x).abs() <= 2 && (echo.lon_int - c.y).abs() <= 2 && (echo.alt - c.z).abs() <= 0.05
+            }
+            Goto::Echoed(_) => true,
+        }
+    }
+
     fn land(&self) -> Order {
         Order::Command { step: "land", command: MavCmd::MAV_CMD_NAV_LAND, params: [UNUSED; 7], enters: Some(LAND) }
     }
 
     fn abort(&self, action: AbortAction) -> Order {
-        let command = |step, command| Order::Command { step, command, params: [UNUSED; 7], enters: None };
+        let command = |step, command, mode| Order::Command { step, command, params: [UNUSED; 7], enters: Some(mode) };
         match action {
             AbortAction::Hold => Order::SetMode { step: "hold", mode: LOITER },
-            AbortAction::Rtl => command("return to launch", MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH),
-            AbortAction::Land => command("land", MavCmd::MAV_CMD_NAV_LAND),
+            AbortAction::Rtl => command("return to launch", MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH, RTL),
+            AbortAction::Land => command("land", MavCmd::MAV_CMD_NAV_LAND, LAND),
         }
     }
 
@@ -124,8 +137,20 @@ impl Steps for Px4 {
         LOITER
     }
 
-    fn own_flight_mode(&self, custom: u32) -> bool {
-        custom == LOITER || custom == TAKEOFF
+    /// PX4's Hold is AUTO.LOITER, the mode of the agent's own repositions: a hold the agent commands
+    /// is its own mode too.
+    fn mode_kind(&self, custom: u32) -> ModeKind {
+        match custom {
+            LOITER | TAKEOFF => ModeKind::Own,
+            RTL => ModeKind::Returning,
+            LAND => ModeKind::Landing,
+            _ => ModeKind::Other,
+        }
+    }
+
+    /// `RTL_RETURN_ALT`, m above home (PX4's default 60 m).
+    fn rtl_altitude_param(&self) -> (&'static str, f64, f64) {
+        ("RTL_RETURN_ALT", 1.0, 60.0)
     }
 
     fn silent_refusal(&self) -> Option<&'static str> {
