@@ -801,14 +801,24 @@ async fn a_lost_takeoff_ack_is_not_fatal() {
 /// the agent's own repositions use: only the autopilot's target shows it. The agent notices.
 #[tokio::test(start_paused = true)]
 async fn px4_a_ground_station_hold_mid_leg_is_a_takeover() {
-    let flight = Flight::new(Flavour::Px4, "").faults(|f| f.gcs_hold.push(Faults::parse_at("30").unwrap()));
-    let (flown, dir) = flight.fly().await;
-    assert!(flown.err().contains("the vehicle was sent elsewhere by someone else"), "{}", flown.said());
-    let held = flown.track.iter().find(|e| e["event"] == "gcs_hold").expect("held")["t"].as_f64().unwrap();
-    let after = movement_after(&flown.track, held + HEARD_WITHIN_S);
-    assert!(after.is_empty(), "commanded after the hold: {after:?}");
-    let log = mission_log(&dir.path().join("state"), "go");
-    assert!(log[0]["reason"].as_str().unwrap().contains("sent elsewhere"));
+    // 30 s after arming: mid-leg. 10 s: 4 m short of r1c1, within a few metres of the agent's
+    // target. 15 and 25 s: hovering at r1c1 in a stay, exactly where the agent holds it too
+    // (issue 26, item 4: the agent flew on, or timed out and commanded RTL over the pilot's Hold).
+    for at in ["30", "10", "15", "25"] {
+        let flight = Flight::new(Flavour::Px4, "")
+            .method(Method::Stay)
+            .processing_takes(12.0)
+            .faults(move |f| f.gcs_hold.push(Faults::parse_at(at).unwrap()));
+        let (flown, dir) = flight.fly().await;
+        assert!(flown.err().contains("the vehicle was sent elsewhere by someone else"), "{at}: {}", flown.said());
+        let held = flown.track.iter().find(|e| e["event"] == "gcs_hold").expect("held")["t"].as_f64().unwrap();
+        let after = movement_after(&flown.track, held + HEARD_WITHIN_S);
+        assert!(after.is_empty(), "{at}: commanded after the hold: {after:?}");
+        let log = mission_log(&dir.path().join("state"), "stay");
+        assert!(log[0]["reason"].as_str().unwrap().contains("sent elsewhere"), "{at}: {}", log[0]);
+        let custody = std::fs::read_to_string(dir.path().join("state/vehicle.custody.json")).unwrap();
+        assert!(custody.contains("handed-over"), "{at}: the pilot's: {custody}");
+    }
 }
 
 /// A Hold pressed during PX4's take-off switches it to AUTO.LOITER below the altitude.
@@ -1033,4 +1043,22 @@ async fn with_mission_start_a_recovery_then_waits_for_the_ground_station() {
         .map(|e| e["result"].as_str().unwrap())
         .collect();
     assert!(starts.contains(&"MAV_RESULT_TEMPORARILY_REJECTED"), "a start while coming down is refused: {starts:?}");
+}
+
+/// Back-to-back missions on a fast, lossy link: right after a landing the last position heard
+/// may be one from the descent. The next mission waits for a position heard since the disarm
+/// instead of refusing a vehicle on the ground (issue 26, item 5: "the vehicle is disarmed in
+/// LAND, on the ground: the agent starts only from a vehicle disarmed on the ground").
+#[tokio::test(start_paused = true)]
+async fn back_to_back_missions_on_a_fast_lossy_link_are_not_refused_on_stale_telemetry() {
+    for (flavour, speedup) in [(Flavour::ArduPilot, 50.0), (Flavour::Px4, 50.0), (Flavour::Px4, 10.0)] {
+        let toml = "[agent]\nmissions = 3\n[mavlink]\ncommand_retries = 10\ncommand_timeout_s = 0.05\n";
+        let flight = Flight::with_config(flavour, toml).method(Method::Stay).processing_takes(1.0).mock(move |m| {
+            m.speedup = speedup;
+        });
+        let flight = flight.faults(|f| f.drop = 0.2);
+        let (flown, _dir) = flight.fly().await;
+        let said = flown.said();
+        assert_eq!(flown.ok().len(), 3, "{flavour:?} at {speedup}: {said}");
+    }
 }

@@ -114,7 +114,7 @@ impl Steps for Px4 {
     fn target_is_ours(&self, sent: &Goto, echo: &Echo) -> bool {
         match sent {
             Goto::Acked(c) => {
-                (echo.lat_int - c.x).abs() <= 2 && (echo.lon_int - c.y).abs() <= 2 && (echo.alt - c.z).abs() <= 0.05
+                (echo.lat_int - c.x).abs() <= 2 && (echo.lon_int - c.y).abs() <= 2 && (echo.alt - c.z).abs() <= 0.005
             }
             Goto::Echoed(_) => true,
         }
