@@ -71,6 +71,9 @@ pub async fn run<P: Payload>(
     let state_dir = &config.agent.state_dir;
     let lock = DirLock::acquire(state_dir)?;
     let custody = CustodyFile::at(state_dir);
+    for killed in payload.take_over(state_dir) {
+        tracing::warn!("killed {killed}: a payload command the last run left running");
+    }
     let mut vehicle = tokio::select! {
         v = MavlinkVehicle::connect(mavlink.clone(), config.flight) => v?,
         signal = shutdown.wait() => return Err(stopped(signal, "before the autopilot was found")),
@@ -93,6 +96,7 @@ pub async fn run<P: Payload>(
     agent.calibrate_with(config.calibration);
     agent.battery_with(config.battery);
     agent.keep_custody(custody.clone());
+    payload.outputs_for(&agent.store().plan_folder_name(), method.name());
     // Now that an interrupted mission is logged (reconciled at open): stop if the vehicle needed
     // seeing to, rather than fly again by ourselves.
     if let Some(what) = found.eventful() {

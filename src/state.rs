@@ -290,7 +290,10 @@ impl StateStore {
     /// Opens (creating if needed) the store for `method` flying `route` under `state_dir`.
     pub fn open(state_dir: &Path, route: &Route, method: &str) -> Result<Self, StateError> {
         let fingerprint = route.fingerprint_hex();
-        let dir = state_dir.join(format!("{}-{fingerprint}", file_name_part(&route.name)));
+        let named = state_dir.join(format!("{}-{fingerprint}", file_name_part(&route.name)));
+        // The same survey under another name keeps its state: its folder is found by the
+        // fingerprint, whatever name it was first flown under.
+        let dir = if named.is_dir() { named } else { Self::folder_of(state_dir, &fingerprint).unwrap_or(named) };
         fs::create_dir_all(&dir).map_err(io_err(&dir, "cannot create the state directory"))?;
         let method_part = file_name_part(method);
         Ok(StateStore {
@@ -304,6 +307,27 @@ impl StateStore {
             plan_name: route.name.clone(),
             fingerprint,
         })
+    }
+
+    /// The folder of an earlier name of the plan with `fingerprint`, if there is one.
+    fn folder_of(state_dir: &Path, fingerprint: &str) -> Option<PathBuf> {
+        let suffix = format!("-{fingerprint}");
+        let mut found: Vec<PathBuf> = fs::read_dir(state_dir)
+            .ok()?
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_str().is_some_and(|n| n.ends_with(&suffix)))
+            .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
+            .map(|e| e.path())
+            .collect();
+        found.sort();
+        let dir = found.into_iter().next()?;
+        tracing::info!(folder = %dir.display(), "the plan was flown under another name: its learned state is kept there");
+        Some(dir)
+    }
+
+    /// The plan's folder's name: `<plan name>-<fingerprint>`, of the name it was first flown under.
+    pub fn plan_folder_name(&self) -> String {
+        self.dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
     }
 
     pub fn state_file(&self) -> &Path {
@@ -767,6 +791,23 @@ mod tests {
         store.landed().unwrap();
         std::fs::write(&store.in_flight_file, "{garbage").unwrap();
         assert_eq!(store.interrupted(), Some(0), "an unreadable note still means interrupted");
+    }
+
+    #[test]
+    fn a_renamed_plan_keeps_its_state() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = StateStore::open(dir.path(), &route(), "2bit").unwrap();
+        store.save(&store.envelope(1, 1, serde_json::json!({"version": 1}))).unwrap();
+        let mut renamed = route();
+        renamed.name = "the same survey".into();
+        let again = StateStore::open(dir.path(), &renamed, "2bit").unwrap();
+        assert_eq!(again.state_file(), store.state_file(), "found by its fingerprint");
+        assert!(matches!(again.load().unwrap(), Loaded::State(_)));
+        let text = r#"{"name": "t 1", "home": {"lat": 52.0, "lon": 5.0}, "altitude": 20,
+            "points": [{"lat": 52.0006, "lon": 5.0}]}"#;
+        let moved = plan::parse(Path::new("p"), text).unwrap().route(None).unwrap();
+        let other = StateStore::open(dir.path(), &moved, "2bit").unwrap();
+        assert_ne!(other.state_file(), store.state_file(), "a moved point is another plan");
     }
 
     #[test]

@@ -172,7 +172,9 @@ fn go_with_an_event_breaks_off_and_returns(flavour: &str) {
     let arrivals: Vec<&Value> = flown.iter().filter(|e| e["event"] == "arrive").collect();
     assert!(arrivals.len() >= 11, "every point, the return and home: {}", arrivals.len());
     assert!(arrivals.iter().all(|e| (e["alt"].as_f64().unwrap() - 20.0).abs() < 0.5), "at mission altitude");
-    let data = dir.path().join("data/mission-000001");
+    // Outputs go under the plan's folder (named as in the state directory) and the method's.
+    let plan_folder = common::plan_folder(&dir.path().join("state")).unwrap();
+    let data = dir.path().join("data").join(plan_folder.file_name().unwrap()).join("go/mission-000001");
     assert!(data.join("r2c2/acted").exists(), "the action ran at r2c2");
     assert!(!data.join("r2c1/acted").exists(), "and nowhere else");
     assert!(data.join("r1c1/image.txt").exists(), "sensing ran");
@@ -595,5 +597,59 @@ fn a_mission_longer_than_the_battery_is_flown_one_flight_per_run_of_the_agent() 
     for d in drains {
         // 100 % in 260 s of flight, in the readings' whole percent.
         assert!((d.as_f64().unwrap() - 100.0 / 260.0).abs() < 0.05, "{d}");
+    }
+}
+
+/// Whether process `pid` is alive (no signal sent).
+fn alive(pid: i32) -> bool {
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), None).is_ok()
+}
+
+/// A payload command running when the agent is killed dies with it (its parent-death signal),
+/// and what it started in the background is killed by the next start, from the process groups
+/// the agent recorded (issue 26, item 7: both were reparented to PID 1 and ran on).
+#[test]
+fn payload_commands_die_with_a_killed_agent() {
+    let dir = tempfile::tempdir().unwrap();
+    let mock = start_mock(dir.path(), "px4", &[]);
+    let pids = dir.path().join("pids");
+    let script = dir.path().join("slow.sh");
+    std::fs::write(&script, format!("#!/bin/sh\nsleep 300 &\necho \"$$ $!\" > {}\nwait\n", pids.display())).unwrap();
+    let mut perms = std::fs::metadata(&script).unwrap().permissions();
+    std::os::unix::fs::PermissionsExt::set_mode(&mut perms, 0o755);
+    std::fs::set_permissions(&script, perms).unwrap();
+    let config = write_config(dir.path(), "");
+    let text = std::fs::read_to_string(&config).unwrap();
+    let text = text.lines().map(|l| {
+        if l.starts_with("process = ") { format!("process = [\"{}\"]", script.display()) } else { l.to_string() }
+    });
+    std::fs::write(&config, text.collect::<Vec<_>>().join("\n") + "\nprocess_timeout_s = 600\n").unwrap();
+    let args = agent_args(&mock, &config, &dir.path().join("state"), "stay");
+    let mut first = spawn_agent(&args, &dir.path().join("first.log"));
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let (shell, background) = loop {
+        let text = std::fs::read_to_string(&pids).unwrap_or_default();
+        let ids: Vec<i32> = text.split_whitespace().filter_map(|p| p.parse().ok()).collect();
+        if ids.len() == 2 && text.ends_with('\n') {
+            break (ids[0], ids[1]);
+        }
+        assert!(Instant::now() < deadline, "processing never started");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    first.kill().unwrap();
+    first.wait().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while alive(shell) {
+        assert!(Instant::now() < deadline, "the processing command outlived the agent");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(alive(background), "what it started in the background runs on until the next start");
+    let out = agent(&args, Duration::from_secs(120));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("a payload command the last run left running"), "{err}");
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while alive(background) {
+        assert!(Instant::now() < deadline, "the restart left the dead agent's payload running");
+        std::thread::sleep(Duration::from_millis(20));
     }
 }

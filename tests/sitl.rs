@@ -800,9 +800,11 @@ fn kill_9_mid_leg_then_restart(flavour: Flavour, test: &str) {
     let out = run_agent(&setup.args("go", 1, &[]), &restart_log, Duration::from_secs(300));
     let err = std::fs::read_to_string(&restart_log).unwrap();
     assert!(!out.status.success(), "{err}");
-    assert!(err.contains("abandoned; commanding rtl"), "{err}");
+    assert!(err.contains("abandoned; bringing it down with rtl"), "{err}");
     assert!(err.contains("not starting a new mission by itself"), "{err}");
-    assert!(!gcs.last().armed, "still armed after the restart: {:?}", gcs.last());
+    // The agent saw the disarm; the ground station's link hears of it with the autopilot's next
+    // heartbeat on that link, which PX4 schedules per link.
+    gcs.wait_for(Duration::from_secs(10), "disarmed on the ground station's link", |s| !s.armed);
     assert_eq!(setup.mission_log("go")[0]["outcome"], "interrupted");
     println!("{test}: restart found the abandoned vehicle, brought it home with RTL, disarmed");
 }

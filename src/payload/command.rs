@@ -152,11 +152,108 @@ fn shell_quote(s: &str) -> String {
 
 /// The most a command may print on stdout, bytes: processing's answer is one short line.
 const MAX_OUTPUT: usize = 1 << 20;
+/// After a command exits, how long what is left in its output pipe is still read.
+const DRAIN_GRACE: Duration = Duration::from_millis(500);
 /// How much of a command's stderr goes into the agent's log: its last lines.
 const STDERR_TAIL: usize = 4096;
 
+/// The process groups of the payload commands running, kept in a file of the state directory so
+/// that a restart after `kill -9` can kill what the dead agent left running
+/// (docs/daemon.md#the-payload-commands). Each group is recorded with its leader's start time: only
+/// processes of that group started since then and carrying the payload's environment are killed,
+/// so a group id the system has since given to an unrelated process is never signalled.
+#[derive(Debug, Clone)]
+pub struct GroupLedger {
+    path: PathBuf,
+    live: std::sync::Arc<std::sync::Mutex<Vec<(i32, u64)>>>,
+}
+
+/// A process's group and start time (clock ticks after boot): `/proc/<pid>/stat` fields 5 and 22.
+fn group_and_start(pid: i32) -> Option<(i32, u64)> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // After the command name, which is in parentheses and may hold anything.
+    let fields: Vec<&str> = stat[stat.rfind(')')? + 1..].split_whitespace().collect();
+    Some((fields.get(2)?.parse().ok()?, fields.get(19)?.parse().ok()?))
+}
+
+/// Whether a process was started by a payload command: its environment carries the placeholders'
+/// variables (inherited by what the command starts).
+fn started_by_payload(pid: i32) -> bool {
+    std::fs::read(format!("/proc/{pid}/environ"))
+        .is_ok_and(|env| env.split(|&b| b == 0).any(|var| var.starts_with(b"STAYGO_MISSION=")))
+}
+
+/// The processes still in the payload group `pgid` whose leader started at `started`: in the
+/// group, started since, and started by a payload command. The leader itself may be gone (it was
+/// killed with the agent), and a group id reused by an unrelated process is never one of ours:
+/// its processes carry no payload environment.
+fn left_in_group(pgid: i32, started: u64) -> Vec<i32> {
+    let Ok(entries) = std::fs::read_dir("/proc") else { return Vec::new() };
+    entries
+        .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<i32>().ok())
+        .filter(|&pid| group_and_start(pid).is_some_and(|(g, t)| g == pgid && t >= started) && started_by_payload(pid))
+        .collect()
+}
+
+impl GroupLedger {
+    pub const NAME: &'static str = "payload.groups";
+
+    /// The ledger in `state_dir`; first kills what an earlier run's payload commands left running.
+    /// Returns the ledger and what was killed, for the log.
+    pub fn take_over(state_dir: &Path) -> (GroupLedger, Vec<String>) {
+        let path = state_dir.join(Self::NAME);
+        let mut killed = Vec::new();
+        let text = crate::files::read_text(&path, crate::files::limit::NOTE).unwrap_or_default();
+        for line in text.lines() {
+            let mut fields = line.split_whitespace().map(str::parse::<i64>);
+            let (Some(Ok(pgid)), Some(Ok(started))) = (fields.next(), fields.next()) else { continue };
+            let (Ok(pgid), Ok(started)) = (i32::try_from(pgid), u64::try_from(started)) else { continue };
+            if pgid <= 1 {
+                continue;
+            }
+            let pids = left_in_group(pgid, started);
+            for &pid in &pids {
+                let _ = nix::sys::signal::kill(Pid::from_raw(pid), Signal::SIGKILL);
+            }
+            if !pids.is_empty() {
+                killed.push(format!("process group {pgid} ({} processes)", pids.len()));
+            }
+        }
+        let _ = std::fs::remove_file(&path);
+        (GroupLedger { path, live: Default::default() }, killed)
+    }
+
+    fn add(&self, pgid: i32) {
+        if let Some((_, started)) = group_and_start(pgid) {
+            self.edit(|live| live.push((pgid, started)));
+        }
+    }
+
+    fn remove(&self, pgid: i32) {
+        self.edit(|live| live.retain(|(g, _)| *g != pgid));
+    }
+
+    /// Rewrites the file from the live groups (no fsync: it only matters while the machine runs).
+    fn edit(&self, change: impl FnOnce(&mut Vec<(i32, u64)>)) {
+        let Ok(mut live) = self.live.lock() else { return };
+        change(&mut live);
+        let text: String = live.iter().map(|(g, t)| format!("{g} {t}\n")).collect();
+        let tmp = self.path.with_extension("tmp");
+        let written = std::fs::write(&tmp, text).and_then(|()| std::fs::rename(&tmp, &self.path));
+        if let Err(e) = written {
+            tracing::warn!(ledger = %self.path.display(), error = %e, "the payload's process groups could not be recorded");
+        }
+    }
+}
+
 /// Runs `cmd` with `ctx`, killing it after `timeout`; returns its stdout.
-async fn run(step: &'static str, cmd: &CommandLine, ctx: &Context, timeout: Duration) -> Result<String, String> {
+async fn run(
+    step: &'static str,
+    cmd: &CommandLine,
+    ctx: &Context,
+    timeout: Duration,
+    ledger: Option<&GroupLedger>,
+) -> Result<String, String> {
     let mut command = match cmd {
         CommandLine::Shell(s) => {
             let mut c = tokio::process::Command::new("sh");
@@ -174,8 +271,28 @@ async fn run(step: &'static str, cmd: &CommandLine, ctx: &Context, timeout: Dura
     }
     // Its own process group, so that a time-out kills what a shell started too, not just the shell.
     command.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).kill_on_drop(true).process_group(0);
+    let agent = std::process::id();
+    // SAFETY: between fork and exec only async-signal-safe calls: prctl and getppid.
+    unsafe {
+        command.pre_exec(move || {
+            // Killed with the agent, however it dies (`kill -9` included); and if it died before
+            // this line ran, at once.
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL as libc::c_ulong) != 0
+                || libc::getppid() as u32 != agent
+            {
+                libc::_exit(137);
+            }
+            Ok(())
+        });
+    }
     let mut child = command.spawn().map_err(|e| format!("cannot start: {e}"))?;
     let group = child.id().and_then(|id| i32::try_from(id).ok());
+    if let (Some(ledger), Some(pgid)) = (ledger, group) {
+        ledger.add(pgid);
+    }
+    // What the group left behind (a child in the background) is killed with it, whatever ends the
+    // command: its end, a time-out, or the mission dropping it.
+    let _recorded = Recorded(ledger.cloned(), group);
     // If this future is dropped (the agent lost control of the vehicle mid-wait), the command
     // and everything it started go with it.
     let mut cancel = GroupKiller(group);
@@ -184,21 +301,40 @@ async fn run(step: &'static str, cmd: &CommandLine, ctx: &Context, timeout: Dura
     let finished = tokio::time::timeout(timeout, async {
         let mut out = Vec::new();
         let mut total = 0usize;
-        if let Some(s) = stdout.as_mut() {
-            // Kept up to the cap, so a runaway command cannot fill memory; read to the end past it
-            // (and dropped), so the command never blocks on a full pipe.
-            let mut chunk = [0u8; 8192];
-            loop {
-                let n = s.read(&mut chunk).await.map_err(|e| e.to_string())?;
-                if n == 0 {
-                    break;
+        let mut status = None;
+        // Once the command has exited, what is still in the pipe is read for a moment more: a
+        // child it left in the background may hold the pipe open for ever.
+        let mut drain_until: Option<tokio::time::Instant> = None;
+        let mut chunk = [0u8; 8192];
+        let mut open = stdout.is_some();
+        while open || status.is_none() {
+            let read = async {
+                match (stdout.as_mut(), drain_until) {
+                    (Some(s), Some(until)) => tokio::time::timeout_at(until, s.read(&mut chunk)).await.ok(),
+                    (Some(s), None) => Some(s.read(&mut chunk).await),
+                    (None, _) => std::future::pending().await,
                 }
-                total += n;
-                let room = MAX_OUTPUT.saturating_sub(out.len()).min(n);
-                out.extend_from_slice(&chunk[..room]);
+            };
+            tokio::select! {
+                n = read, if open => match n {
+                    // Kept up to the cap, so a runaway command cannot fill memory; read to the
+                    // end past it (and dropped), so the command never blocks on a full pipe.
+                    Some(Ok(n)) if n > 0 => {
+                        total += n;
+                        let room = MAX_OUTPUT.saturating_sub(out.len()).min(n);
+                        out.extend_from_slice(&chunk[..room]);
+                    }
+                    Some(Err(e)) => return Err(e.to_string()),
+                    // The end of the pipe, or the drain's time is up.
+                    _ => open = false,
+                },
+                st = child.wait(), if status.is_none() => {
+                    status = Some(st.map_err(|e| e.to_string())?);
+                    drain_until = Some(tokio::time::Instant::now() + DRAIN_GRACE);
+                }
             }
         }
-        let status = child.wait().await.map_err(|e| e.to_string())?;
+        let status = status.ok_or_else(|| "no exit status".to_string())?;
         Ok::<_, String>((status, out, total))
     })
     .await;
@@ -226,6 +362,17 @@ async fn run(step: &'static str, cmd: &CommandLine, ctx: &Context, timeout: Dura
         Err(_) => {
             tracing::warn!(step, secs = timeout.as_secs_f64(), "command timed out and was killed");
             Err(format!("no result within {:.0} s (killed)", timeout.as_secs_f64()))
+        }
+    }
+}
+
+/// Takes a command's process group out of the ledger once it is over.
+struct Recorded(Option<GroupLedger>, Option<i32>);
+
+impl Drop for Recorded {
+    fn drop(&mut self) {
+        if let (Some(ledger), Some(pgid)) = (&self.0, self.1) {
+            ledger.remove(pgid);
         }
     }
 }
@@ -306,30 +453,46 @@ pub fn parse_process_output(out: &str) -> Result<bool, UnreadableOutput> {
 /// Sense, process and act by running the configured commands.
 pub struct CommandPayload {
     config: PayloadConfig,
+    /// Where the running commands' process groups are recorded (the daemon's state directory).
+    ledger: Option<GroupLedger>,
     mission: u64,
-    /// The placeholders of the point last sensed, for its processing.
+    /// The folders between `output_dir` and a mission's: the plan's and the method's
+    /// ([`Payload::outputs_for`]), so that two plans or methods never share one.
+    outputs: Vec<String>,
+    /// The placeholders of the point last sensed, for its processing and its action.
     sensed: Option<(usize, Context)>,
+    acting: Option<(usize, Context)>,
 }
 
 impl CommandPayload {
     pub fn new(config: PayloadConfig) -> Self {
-        CommandPayload { config, mission: 0, sensed: None }
+        CommandPayload { config, ledger: None, mission: 0, outputs: Vec::new(), sensed: None, acting: None }
     }
 
+    /// The placeholders of `point` at `at`, with `{out}` a folder made for it now: fresh (never
+    /// one that exists: an earlier mission's outputs are never written over), inside `output_dir`,
+    /// and reached through no symbolic link (docs/daemon.md#the-payload-commands).
     fn context(&self, point: usize, at: &Waypoint) -> Result<Context, PayloadError> {
+        let fail = |why: String| PayloadError::Command { step: "sense", why, assume_event: false };
         // Plans are validated, but this is where an id becomes a path: never outside output_dir.
         if !crate::plan::is_safe_id(&at.id) {
-            return Err(PayloadError::Command {
-                step: "sense",
-                why: format!("point id {:?} cannot name a folder ({})", at.id, crate::plan::ID_RULE),
-                assume_event: false,
-            });
+            return Err(fail(format!("point id {:?} cannot name a folder ({})", at.id, crate::plan::ID_RULE)));
         }
-        let out = self.config.output_dir.join(format!("mission-{:06}", self.mission)).join(&at.id);
-        std::fs::create_dir_all(&out).map_err(|e| PayloadError::Command {
-            step: "sense",
-            why: format!("cannot create {}: {e}", out.display()),
-            assume_event: false,
+        let root = &self.config.output_dir;
+        std::fs::create_dir_all(root).map_err(|e| fail(format!("cannot create {}: {e}", root.display())))?;
+        let mut dir = root.clone();
+        let mission = format!("mission-{:06}", self.mission);
+        for part in self.outputs.iter().map(String::as_str).chain([mission.as_str()]) {
+            dir.push(part);
+            real_dir(&dir).map_err(fail)?;
+        }
+        let out = dir.join(&at.id);
+        std::fs::create_dir(&out).map_err(|e| match e.kind() {
+            std::io::ErrorKind::AlreadyExists => fail(format!(
+                "{} exists already: a point's outputs go into a fresh folder, never over another's (remove it, or point payload.output_dir elsewhere)",
+                out.display()
+            )),
+            _ => fail(format!("cannot create {}: {e}", out.display())),
         })?;
         Ok(Context {
             pairs: vec![
@@ -349,6 +512,24 @@ impl CommandPayload {
     }
 }
 
+/// Makes `dir` a directory if it is not one yet; refuses a symbolic link or anything else there.
+fn real_dir(dir: &Path) -> Result<(), String> {
+    match std::fs::symlink_metadata(dir) {
+        Ok(m) if m.is_dir() => Ok(()),
+        Ok(m) if m.file_type().is_symlink() => {
+            Err(format!("{} is a symbolic link: payload outputs are never written through one", dir.display()))
+        }
+        Ok(_) => Err(format!("{} is not a directory", dir.display())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => match std::fs::create_dir(dir) {
+            Ok(()) => Ok(()),
+            // Made meanwhile (another point of the same mission, say): as good, if a directory.
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => real_dir(dir),
+            Err(e) => Err(format!("cannot create {}: {e}", dir.display())),
+        },
+        Err(e) => Err(format!("cannot read {}: {e}", dir.display())),
+    }
+}
+
 impl Payload for CommandPayload {
     type Processing = std::pin::Pin<Box<dyn Future<Output = Result<bool, PayloadError>> + Send>>;
 
@@ -357,20 +538,30 @@ impl Payload for CommandPayload {
         Ok(())
     }
 
+    fn outputs_for(&mut self, plan: &str, method: &str) {
+        self.outputs = vec![plan.to_string(), method.to_string()];
+    }
+
+    fn take_over(&mut self, state_dir: &Path) -> Vec<String> {
+        let (ledger, killed) = GroupLedger::take_over(state_dir);
+        self.ledger = Some(ledger);
+        killed
+    }
+
     async fn sense(&mut self, point: usize, at: &Waypoint) -> Result<Capture, PayloadError> {
         let ctx = self.context(point, at)?;
         let default = Self::out_dir(&ctx);
         self.sensed = Some((point, ctx.clone()));
+        self.acting = Some((point, ctx.with_capture(&default)));
         let Some(cmd) = &self.config.sense else { return Ok(Capture { path: Some(default) }) };
         let timeout = Duration::from_secs_f64(self.config.sense_timeout_s);
-        let out = run("sense", cmd, &ctx, timeout).await.map_err(|why| PayloadError::Command {
-            step: "sense",
-            why,
-            assume_event: false,
-        })?;
+        let out = run("sense", cmd, &ctx, timeout, self.ledger.as_ref())
+            .await
+            .map_err(|why| PayloadError::Command { step: "sense", why, assume_event: false })?;
         let path = last_json_line(&out)
             .and_then(|v| v.get("capture").and_then(|c| c.as_str()).map(PathBuf::from))
             .unwrap_or(default);
+        self.acting = Some((point, ctx.with_capture(&path)));
         Ok(Capture { path: Some(path) })
     }
 
@@ -388,8 +579,9 @@ impl Payload for CommandPayload {
         }
         .with_capture(&capture_path);
         // Spawned, so that it runs while the vehicle flies whether or not anyone polls it yet.
+        let ledger = self.ledger.clone();
         let task = AbortOnDrop(tokio::spawn(async move {
-            let out = run("process", &cmd, &ctx, timeout).await.map_err(fail)?;
+            let out = run("process", &cmd, &ctx, timeout, ledger.as_ref()).await.map_err(fail)?;
             parse_process_output(&out).map_err(|e| fail(e.to_string()))
         }));
         Box::pin(async move {
@@ -400,11 +592,17 @@ impl Payload for CommandPayload {
         })
     }
 
+    /// The action runs with the point's placeholders as sensing left them, `{capture}` included,
+    /// in the same `{out}`.
     async fn act(&mut self, point: usize, at: &Waypoint) -> Result<(), PayloadError> {
         let Some(cmd) = self.config.act.clone() else { return Ok(()) };
-        let ctx = self.context(point, at)?;
+        let ctx = match self.acting.take() {
+            Some((p, ctx)) if p == point => ctx,
+            // Never sensed here (the mission loop acts only after sensing): a folder of its own.
+            _ => self.context(point, at)?,
+        };
         let timeout = Duration::from_secs_f64(self.config.act_timeout_s);
-        run("act", &cmd, &ctx, timeout).await.map(|_| ()).map_err(|why| PayloadError::Command {
+        run("act", &cmd, &ctx, timeout, self.ledger.as_ref()).await.map(|_| ()).map_err(|why| PayloadError::Command {
             step: "act",
             why,
             assume_event: false,
@@ -533,13 +731,13 @@ mod tests {
 
     #[test]
     fn a_crash_garbage_or_a_hang_is_an_error_and_the_hang_is_killed() {
-        let dir = tempfile::tempdir().unwrap();
-        let crash = block_on(process(&mut payload(dir.path(), "exit 3"))).unwrap_err();
+        let dirs: Vec<tempfile::TempDir> = (0..3).map(|_| tempfile::tempdir().unwrap()).collect();
+        let crash = block_on(process(&mut payload(dirs[0].path(), "exit 3"))).unwrap_err();
         assert!(crash.to_string().contains("exited with"), "{crash}");
-        let garbage = block_on(process(&mut payload(dir.path(), "echo maybe"))).unwrap_err();
+        let garbage = block_on(process(&mut payload(dirs[1].path(), "echo maybe"))).unwrap_err();
         assert!(garbage.to_string().contains("expected {\"event\""), "{garbage}");
         let started = std::time::Instant::now();
-        let hang = block_on(process(&mut payload(dir.path(), "sleep 30"))).unwrap_err();
+        let hang = block_on(process(&mut payload(dirs[2].path(), "sleep 30"))).unwrap_err();
         assert!(hang.to_string().contains("killed"), "{hang}");
         assert!(started.elapsed() < Duration::from_secs(10));
         assert!(!hang.assume_event());
@@ -559,6 +757,111 @@ mod tests {
         let mut p = payload(dir.path(), "test \"$STAYGO_CAPTURE\" = /tmp/pic.jpg && echo '{\"event\": false}'");
         p.config.sense = Some(CommandLine::Argv(vec!["echo".into(), "{\"capture\": \"/tmp/pic.jpg\"}".into()]));
         assert_eq!(block_on(process(&mut p)), Ok(false));
+    }
+
+    /// Whether process group `pgid` still has a process in it (no signal sent).
+    fn group_alive(pgid: i32) -> bool {
+        killpg(Pid::from_raw(pgid), None).is_ok()
+    }
+
+    #[test]
+    fn a_restart_kills_the_groups_an_earlier_run_recorded_and_only_those() {
+        let dir = tempfile::tempdir().unwrap();
+        let spawn = |payload: bool| {
+            let mut c = std::process::Command::new("sleep");
+            c.arg("30");
+            if payload {
+                c.env("STAYGO_MISSION", "1");
+            }
+            std::os::unix::process::CommandExt::process_group(&mut c, 0);
+            c.spawn().unwrap()
+        };
+        let (ledger, killed) = GroupLedger::take_over(dir.path());
+        assert!(killed.is_empty());
+        // A payload group left running; one that ended (forgotten); a recorded group id now held
+        // by an unrelated process (no payload environment).
+        let (mut left, mut ended, mut unrelated) = (spawn(true), spawn(true), spawn(false));
+        let (g1, g2, g3) = (left.id() as i32, ended.id() as i32, unrelated.id() as i32);
+        for g in [g1, g2, g3] {
+            ledger.add(g);
+        }
+        ledger.remove(g2);
+        drop(ledger);
+        let (_, killed) = GroupLedger::take_over(dir.path());
+        assert_eq!(killed, [format!("process group {g1} (1 processes)")]);
+        assert!(left.wait().is_ok());
+        assert!(!group_alive(g1), "the recorded group was killed");
+        assert!(group_alive(g2) && group_alive(g3), "only what the ledger holds, and only a payload's");
+        for c in [&mut ended, &mut unrelated] {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+        assert!(!dir.path().join(GroupLedger::NAME).exists());
+    }
+
+    #[test]
+    fn a_command_is_recorded_while_it_runs_and_forgotten_when_done() {
+        let dir = tempfile::tempdir().unwrap();
+        let ledger = dir.path().join(GroupLedger::NAME);
+        // The shell is its group's leader: its pid is the group id.
+        let check = format!(
+            "if grep -q \"^$$ \" {}; then echo '{{\"event\": true}}'; else echo '{{\"event\": false}}'; fi",
+            ledger.display()
+        );
+        let mut p = payload(dir.path(), &check);
+        let killed = p.take_over(dir.path());
+        assert!(killed.is_empty());
+        assert_eq!(block_on(process(&mut p)), Ok(true), "recorded while it ran");
+        assert_eq!(std::fs::read_to_string(ledger).unwrap(), "", "forgotten when done");
+    }
+
+    #[test]
+    fn a_background_child_holding_stdout_does_not_hold_up_the_answer() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut p = payload(dir.path(), "sleep 30 & echo '{\"event\": true}'");
+        p.config.process_timeout_s = 20.0;
+        let started = std::time::Instant::now();
+        assert_eq!(block_on(process(&mut p)), Ok(true));
+        assert!(started.elapsed() < Duration::from_secs(5), "waited for the background child: {:?}", started.elapsed());
+    }
+
+    #[test]
+    fn the_action_has_the_capture_and_the_points_own_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut p = payload(dir.path(), "echo '{\"event\": true}'");
+        p.config.sense = Some(CommandLine::Argv(vec!["echo".into(), "{\"capture\": \"/tmp/pic.jpg\"}".into()]));
+        p.config.act = Some(CommandLine::Shell(
+            "test {capture} = /tmp/pic.jpg && test \"$STAYGO_CAPTURE\" = /tmp/pic.jpg && touch {out}/acted".into(),
+        ));
+        block_on(async {
+            assert_eq!(process(&mut p).await, Ok(true));
+            p.act(0, &wp()).await.unwrap();
+        });
+        assert!(dir.path().join("mission-000003/r1c1/acted").exists(), "the action ran in the point's folder");
+    }
+
+    #[test]
+    fn outputs_go_into_fresh_folders_of_the_plan_and_method_never_through_a_link() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut p = payload(dir.path(), "echo '{\"event\": true}'");
+        p.outputs_for("survey-0123", "bayes");
+        block_on(p.sense(0, &wp())).unwrap();
+        assert!(dir.path().join("survey-0123/bayes/mission-000003/r1c1").is_dir());
+        // Another method flying the same plan writes elsewhere.
+        let mut other = payload(dir.path(), "echo '{\"event\": true}'");
+        other.outputs_for("survey-0123", "2bit");
+        block_on(other.sense(0, &wp())).unwrap();
+        assert!(dir.path().join("survey-0123/2bit/mission-000003/r1c1").is_dir());
+        // The same mission and point again: refused, never written over.
+        let e = block_on(p.sense(0, &wp())).unwrap_err().to_string();
+        assert!(e.contains("r1c1 exists already"), "{e}");
+        // A link in the way is refused, not followed.
+        let elsewhere = tempfile::tempdir().unwrap();
+        std::os::unix::fs::symlink(elsewhere.path(), dir.path().join("survey-0123/bayes/mission-000004")).unwrap();
+        p.begin_mission(4).unwrap();
+        let e = block_on(p.sense(0, &wp())).unwrap_err().to_string();
+        assert!(e.contains("mission-000004 is a symbolic link"), "{e}");
+        assert_eq!(std::fs::read_dir(elsewhere.path()).unwrap().count(), 0, "nothing written through the link");
     }
 
     #[test]

@@ -51,6 +51,17 @@ pub trait Payload: Send {
     /// Prepares for mission number `mission` (counted from 1 across runs).
     fn begin_mission(&mut self, mission: u64) -> Result<(), PayloadError>;
 
+    /// Names where this run's outputs go: the plan (its state folder's name) and the method, so
+    /// that two plans or methods with the same point ids never write into each other's folders.
+    fn outputs_for(&mut self, _plan: &str, _method: &str) {}
+
+    /// Takes over the daemon's state directory `state_dir`: what an earlier run left running (it
+    /// was killed mid-command) is killed, and what this one starts is recorded there. Says what was
+    /// killed. Nothing to do for a payload that starts no processes.
+    fn take_over(&mut self, _state_dir: &std::path::Path) -> Vec<String> {
+        Vec::new()
+    }
+
     /// Senses at point of interest `point` (index into the route's points), while hovering there.
     fn sense(&mut self, point: usize, at: &Waypoint) -> impl Future<Output = Result<Capture, PayloadError>> + Send;
 
