@@ -78,6 +78,24 @@ fn replay_points(method: &mut dyn DecisionMethod, record: &MissionRecord, proc_t
     Ok(())
 }
 
+/// The calibration file of before calibrations were kept per vehicle mixed the simulator's flights
+/// with the autopilots' (issue 26, item 11): it is renamed aside, once, and no vehicle uses it.
+fn set_unkeyed_calibration_aside(state_dir: &Path) {
+    let old = state_dir.join(crate::state::UNKEYED_CALIBRATION);
+    if old.is_file() {
+        let to = old.with_extension("json.before-per-vehicle");
+        match std::fs::rename(&old, &to) {
+            Ok(()) => tracing::warn!(
+                file = %old.display(), moved_to = %to.display(),
+                "the flight-time calibration is kept per vehicle now; the old one, which mixed the simulator's flights with the vehicle's, is set aside and not used"
+            ),
+            Err(e) => {
+                tracing::warn!(file = %old.display(), error = %e, "the old flight-time calibration could not be set aside")
+            }
+        }
+    }
+}
+
 /// Builds a fresh decision method.
 pub type MethodFactory = Box<dyn Fn() -> Result<Box<dyn DecisionMethod>, DecisionError> + Send>;
 
@@ -138,21 +156,38 @@ impl Agent {
         state_dir: &Path,
     ) -> Result<Self, AgentError> {
         let lock = DirLock::acquire(state_dir)?;
-        Self::open_locked(lock, route, flight, fresh, state_dir)
+        Self::open_locked(lock, route, flight, fresh, state_dir, crate::state::SIMULATOR)
     }
 
     /// [`Agent::open_with`] on a state directory whose lock the caller already holds (the daemon
-    /// takes it before it connects, to see to the vehicle first).
+    /// takes it before it connects, to see to the vehicle first), with the calibration of the
+    /// vehicle `vehicle` ([`crate::state::vehicle_key`]; the simulator's is
+    /// [`crate::state::SIMULATOR`]).
     pub fn open_locked(
         lock: DirLock,
         route: Route,
         flight: FlightModel,
         fresh: MethodFactory,
         state_dir: &Path,
+        vehicle: &str,
     ) -> Result<Self, AgentError> {
         let method = fresh()?;
-        let store = StateStore::open(state_dir, &route, method.name())?;
+        let store = StateStore::open(state_dir, &route, method.name(), vehicle)?;
+        set_unkeyed_calibration_aside(state_dir);
         let calibration = store.load_calibration()?;
+        tracing::info!(
+            vehicle,
+            file = %store.calibration_file().display(),
+            flights = calibration.flights,
+            legs = calibration.legs.len(),
+            fly_backs = calibration.fly_backs.len(),
+            take_offs = calibration.take_offs.len(),
+            landings = calibration.landings.len(),
+            drains = calibration.drains.0.len(),
+            "the flight-time calibration of vehicle {vehicle}: {} legs, {} fly-backs measured",
+            calibration.legs.len(),
+            calibration.fly_backs.len()
+        );
         let mut agent = Agent {
             route,
             store,

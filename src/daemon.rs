@@ -18,8 +18,8 @@ use crate::recovery::{self, Outcome, RecoveryError};
 use crate::shutdown::Shutdown;
 use crate::simulator::mission_count;
 use crate::state::{DirLock, StateError};
-use crate::vehicle::VehicleError;
 use crate::vehicle::mavlink::{MavlinkVehicle, StartTrigger};
+use crate::vehicle::{Vehicle, VehicleError};
 
 /// Why the daemon stopped short of the missions it was asked to fly.
 #[derive(Debug, thiserror::Error)]
@@ -45,6 +45,9 @@ pub enum DaemonError {
     Recovered { what: String },
     #[error("not starting mission {mission}: {why}")]
     NotReady { mission: u64, why: String },
+    /// The payload cannot run: found before anything was flown.
+    #[error("{0}")]
+    Payload(String),
     /// A mission was given up and there is nobody to say "go" again.
     #[error("mission {mission} aborted: {reason}")]
     Aborted { mission: u64, reason: String },
@@ -67,6 +70,10 @@ pub async fn run<P: Payload>(
     }
     let mavlink = config.mavlink.clone();
     let stopped = |signal, when: &str| DaemonError::Stopped { signal, when: when.to_string() };
+    // Fail on the ground: a payload that cannot run is found before anything is flown.
+    for found in payload.ready(None).map_err(|e| DaemonError::Payload(e.to_string()))? {
+        tracing::info!("{found}");
+    }
     // The state directory first: one agent per vehicle's files, and the vehicle's custody in them.
     let state_dir = &config.agent.state_dir;
     let lock = DirLock::acquire(state_dir)?;
@@ -92,7 +99,9 @@ pub async fn run<P: Payload>(
     let geometry = crate::decision::Geometry::from_route(&route, config.flight);
     let params = config.methods.clone();
     let fresh = Box::new(move || method.build(geometry.clone(), &params));
-    let mut agent = Agent::open_locked(lock, route, config.flight, fresh, state_dir)?;
+    let flavour = serde_json::to_value(vehicle.flavour()).ok().and_then(|v| v.as_str().map(String::from));
+    let key = crate::state::vehicle_key(flavour.as_deref().unwrap_or("autopilot"), vehicle.system_id(), vehicle.uid());
+    let mut agent = Agent::open_locked(lock, route, config.flight, fresh, state_dir, &key)?;
     agent.calibrate_with(config.calibration);
     agent.battery_with(config.battery);
     agent.keep_custody(custody.clone());
@@ -120,6 +129,16 @@ pub async fn run<P: Payload>(
                     return Ok(());
                 }
             }
+        }
+        let next = agent.progress().is_none().then(|| agent.next_mission());
+        if let Err(e) = payload.ready(next) {
+            // Found between missions (a program removed, a full disk): nothing is flown.
+            if mavlink.start == StartTrigger::Now {
+                return Err(DaemonError::NotReady { mission: agent.next_mission(), why: e.to_string() });
+            }
+            tracing::error!(mission = agent.next_mission(), error = %e, "not flying: the payload cannot run; waiting for the next mission start");
+            vehicle.report("staygo: not flying: payload cannot run").await;
+            continue;
         }
         match agent.fly(&mut vehicle, &mut payload, mavlink.abort_action, shutdown).await {
             Ok(Flown::Done(report)) => on_mission(&report),

@@ -90,6 +90,12 @@ impl MissionReport {
         self.count(|p| p.returned)
     }
 
+    /// Points whose sensing, processing or action failed, per step.
+    pub fn payload_failures(&self) -> PayloadFailures {
+        let failed = |step: &str| self.count(|p| p.payload_error.as_deref().is_some_and(|e| e.starts_with(step)));
+        PayloadFailures { sense: failed("sense:"), process: failed("process:"), act: failed("act:") }
+    }
+
     /// The decision at every point, `None` where none was taken.
     pub fn decisions(&self) -> Vec<Option<Decision>> {
         self.points.iter().map(|p| p.decision).collect()
@@ -111,6 +117,20 @@ impl MissionReport {
 
     fn count(&self, f: impl Fn(&PointRecord) -> bool) -> usize {
         self.points.iter().filter(|p| f(p)).count()
+    }
+}
+
+/// Points whose payload step failed, per step.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct PayloadFailures {
+    pub sense: usize,
+    pub process: usize,
+    pub act: usize,
+}
+
+impl PayloadFailures {
+    pub fn total(&self) -> usize {
+        self.sense + self.process + self.act
     }
 }
 
@@ -422,6 +442,19 @@ where
     let mut flying = Some(Flying::leg(prediction, first, route.home.enu.distance(first.enu), vehicle.now()));
     vehicle.goto(first).await?;
     let mut landed_early = false;
+    // Points in a row whose sensing or processing failed: a payload that keeps failing flies blind.
+    let mut failing = 0usize;
+    let allowed = payload.failures_allowed();
+    let mut keeps_failing = move |ok: bool, record: &PointRecord| {
+        failing = if ok { 0 } else { failing + 1 };
+        match allowed {
+            Some(n) if failing >= n => Err(MissionError::Payload(PayloadError::KeepsFailing {
+                count: failing,
+                last: record.payload_error.clone().unwrap_or_default(),
+            })),
+            _ => Ok(()),
+        }
+    };
     for (i, wp) in route.points.iter().enumerate().skip(from) {
         vehicle.wait_arrival().await?;
         if let Some(leg) = flying.take() {
@@ -449,6 +482,7 @@ where
             Err(e) => {
                 tracing::warn!(point = %wp.id, error = %e, "sensing failed; flying on");
                 record.payload_error = Some(format!("sense: {e}"));
+                keeps_failing(false, &record)?;
                 record.left_s = vehicle.now() - since;
                 flying = Some(Flying::leg(prediction, next, wp.enu.distance(next.enu), vehicle.now()));
                 vehicle.goto(next).await?;
@@ -493,6 +527,7 @@ where
                 e.assume_event()
             }
         };
+        keeps_failing(record.event.is_some(), &record)?;
         if let Decision::GoSlow(_) = d {
             // Processing is over: back to the cruise speed, on to wp_{i+1} or back to wp_i.
             vehicle.set_speed(None).await?;

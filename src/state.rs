@@ -245,6 +245,23 @@ fn file_name_part(s: &str) -> String {
     if cleaned.is_empty() { "plan".into() } else { cleaned }
 }
 
+/// The simulated vehicle's key: its calibration is never an autopilot's.
+pub const SIMULATOR: &str = "sim";
+
+/// The key of a vehicle's calibration (docs/calibration.md#one-per-vehicle): the autopilot family,
+/// its system id, and the unique id of its board (AUTOPILOT_VERSION's `uid`) where it gives one:
+/// `px4-sys1-0123456789abcdef`, `ardupilot-sys1`.
+pub fn vehicle_key(flavour: &str, system: u8, uid: Option<u64>) -> String {
+    match uid.filter(|u| *u != 0) {
+        Some(uid) => format!("{flavour}-sys{system}-{uid:016x}"),
+        None => format!("{flavour}-sys{system}"),
+    }
+}
+
+/// The calibration file of before calibrations were kept per vehicle: it mixed the simulator's
+/// flights with the autopilots'.
+pub const UNKEYED_CALIBRATION: &str = "vehicle.calibration.json";
+
 /// The in-flight note: which mission, since when, by which process.
 #[derive(Debug, Serialize, Deserialize)]
 struct InFlight {
@@ -287,8 +304,9 @@ fn padded(note: &InFlight) -> Vec<u8> {
 }
 
 impl StateStore {
-    /// Opens (creating if needed) the store for `method` flying `route` under `state_dir`.
-    pub fn open(state_dir: &Path, route: &Route, method: &str) -> Result<Self, StateError> {
+    /// Opens (creating if needed) the store for `method` flying `route` under `state_dir`, with the
+    /// calibration of `vehicle` ([`vehicle_key`]).
+    pub fn open(state_dir: &Path, route: &Route, method: &str, vehicle: &str) -> Result<Self, StateError> {
         let fingerprint = route.fingerprint_hex();
         let named = state_dir.join(format!("{}-{fingerprint}", file_name_part(&route.name)));
         // The same survey under another name keeps its state: its folder is found by the
@@ -300,7 +318,7 @@ impl StateStore {
             state_file: dir.join(format!("{method_part}.state.json")),
             log_file: dir.join(format!("{method_part}.missions.jsonl")),
             in_flight_file: dir.join(format!("{method_part}.in-flight.json")),
-            calibration_file: state_dir.join("vehicle.calibration.json"),
+            calibration_file: state_dir.join(format!("vehicle-{}.calibration.json", file_name_part(vehicle))),
             progress_file: dir.join(format!("{method_part}.progress.json")),
             dir,
             method: method.to_string(),
@@ -782,7 +800,7 @@ mod tests {
     #[test]
     fn the_in_flight_note_tells_an_interrupted_mission() {
         let dir = tempfile::tempdir().unwrap();
-        let store = StateStore::open(dir.path(), &route(), "2bit").unwrap();
+        let store = StateStore::open(dir.path(), &route(), "2bit", SIMULATOR).unwrap();
         assert_eq!(store.interrupted(), None);
         store.taking_off(7).unwrap();
         assert_eq!(store.interrupted(), Some(7));
@@ -796,24 +814,24 @@ mod tests {
     #[test]
     fn a_renamed_plan_keeps_its_state() {
         let dir = tempfile::tempdir().unwrap();
-        let store = StateStore::open(dir.path(), &route(), "2bit").unwrap();
+        let store = StateStore::open(dir.path(), &route(), "2bit", SIMULATOR).unwrap();
         store.save(&store.envelope(1, 1, serde_json::json!({"version": 1}))).unwrap();
         let mut renamed = route();
         renamed.name = "the same survey".into();
-        let again = StateStore::open(dir.path(), &renamed, "2bit").unwrap();
+        let again = StateStore::open(dir.path(), &renamed, "2bit", SIMULATOR).unwrap();
         assert_eq!(again.state_file(), store.state_file(), "found by its fingerprint");
         assert!(matches!(again.load().unwrap(), Loaded::State(_)));
         let text = r#"{"name": "t 1", "home": {"lat": 52.0, "lon": 5.0}, "altitude": 20,
             "points": [{"lat": 52.0006, "lon": 5.0}]}"#;
         let moved = plan::parse(Path::new("p"), text).unwrap().route(None).unwrap();
-        let other = StateStore::open(dir.path(), &moved, "2bit").unwrap();
+        let other = StateStore::open(dir.path(), &moved, "2bit", SIMULATOR).unwrap();
         assert_ne!(other.state_file(), store.state_file(), "a moved point is another plan");
     }
 
     #[test]
     fn saves_and_loads_atomically() {
         let dir = tempfile::tempdir().unwrap();
-        let store = StateStore::open(dir.path(), &route(), "2bit").unwrap();
+        let store = StateStore::open(dir.path(), &route(), "2bit", SIMULATOR).unwrap();
         assert_eq!(store.load().unwrap(), Loaded::Fresh);
         let state = store.envelope(3, 5, serde_json::json!({"version": 1}));
         store.save(&state).unwrap();
@@ -825,7 +843,7 @@ mod tests {
     #[test]
     fn a_schema_1_state_numbered_its_missions_by_the_count_learned() {
         let dir = tempfile::tempdir().unwrap();
-        let store = StateStore::open(dir.path(), &route(), "2bit").unwrap();
+        let store = StateStore::open(dir.path(), &route(), "2bit", SIMULATOR).unwrap();
         let mut state = store.envelope(4, 0, serde_json::json!({"version": 1}));
         state.schema = 1;
         let mut text = serde_json::to_value(&state).unwrap();
@@ -838,7 +856,7 @@ mod tests {
     #[test]
     fn out_of_range_mission_counts_are_moved_aside() {
         let dir = tempfile::tempdir().unwrap();
-        let store = StateStore::open(dir.path(), &route(), "2bit").unwrap();
+        let store = StateStore::open(dir.path(), &route(), "2bit", SIMULATOR).unwrap();
         for (completed, last) in [(u64::MAX, u64::MAX), (0, MAX_MISSION + 1), (5, 4)] {
             store.save(&store.envelope(completed, last, serde_json::json!({"version": 1}))).unwrap();
             let loaded = store.load().unwrap();
@@ -852,7 +870,7 @@ mod tests {
     #[test]
     fn a_truncated_file_is_moved_aside_never_overwritten() {
         let dir = tempfile::tempdir().unwrap();
-        let store = StateStore::open(dir.path(), &route(), "2bit").unwrap();
+        let store = StateStore::open(dir.path(), &route(), "2bit", SIMULATOR).unwrap();
         store.save(&store.envelope(3, 3, serde_json::json!({"version": 1}))).unwrap();
         let text = fs::read_to_string(store.state_file()).unwrap();
         fs::write(store.state_file(), &text[..text.len() / 2]).unwrap();
@@ -870,7 +888,7 @@ mod tests {
     #[test]
     fn another_methods_or_schemas_state_is_incompatible() {
         let dir = tempfile::tempdir().unwrap();
-        let store = StateStore::open(dir.path(), &route(), "2bit").unwrap();
+        let store = StateStore::open(dir.path(), &route(), "2bit", SIMULATOR).unwrap();
         let mut state = store.envelope(1, 1, serde_json::json!({}));
         state.method = "perceptron".into();
         store.save(&state).unwrap();
@@ -884,7 +902,7 @@ mod tests {
     #[test]
     fn the_log_gets_one_line_per_record_and_its_tail_is_the_last() {
         let dir = tempfile::tempdir().unwrap();
-        let store = StateStore::open(dir.path(), &route(), "go").unwrap();
+        let store = StateStore::open(dir.path(), &route(), "go", SIMULATOR).unwrap();
         assert_eq!(store.reconcile_log().unwrap(), LogTail::default(), "no log yet");
         store.append_log(&record(&store, 1, Outcome::Learned)).unwrap();
         store.append_log(&record(&store, 2, Outcome::Aborted)).unwrap();
@@ -901,7 +919,7 @@ mod tests {
     #[test]
     fn a_record_cut_short_is_removed_and_the_one_before_is_the_tail() {
         let dir = tempfile::tempdir().unwrap();
-        let store = StateStore::open(dir.path(), &route(), "go").unwrap();
+        let store = StateStore::open(dir.path(), &route(), "go", SIMULATOR).unwrap();
         for m in [4, 6] {
             store.append_log(&record(&store, m, Outcome::Learned)).unwrap();
         }
@@ -920,7 +938,7 @@ mod tests {
     #[test]
     fn the_tail_of_a_long_log_is_found_across_chunks_and_past_garbled_lines() {
         let dir = tempfile::tempdir().unwrap();
-        let store = StateStore::open(dir.path(), &route(), "go").unwrap();
+        let store = StateStore::open(dir.path(), &route(), "go", SIMULATOR).unwrap();
         let mut text = String::new();
         for m in 1..=3000 {
             text.push_str(&serde_json::to_string(&record(&store, m, Outcome::Learned)).unwrap());
@@ -954,15 +972,15 @@ mod tests {
     #[test]
     fn the_calibration_is_the_vehicles_and_an_unusable_one_is_moved_aside() {
         let dir = tempfile::tempdir().unwrap();
-        let store = StateStore::open(dir.path(), &route(), "2bit").unwrap();
+        let store = StateStore::open(dir.path(), &route(), "2bit", SIMULATOR).unwrap();
         assert_eq!(store.load_calibration().unwrap(), Calibration::new());
         let mut c = Calibration::new();
         c.legs = [1.4, 1.5].into();
         c.flights = 1;
         store.save_calibration(&c).unwrap();
-        assert_eq!(store.calibration_file(), dir.path().join("vehicle.calibration.json"));
+        assert_eq!(store.calibration_file(), dir.path().join("vehicle-sim.calibration.json"));
         // Another method (and another plan) of the same vehicle reads it.
-        let other = StateStore::open(dir.path(), &route(), "perceptron").unwrap();
+        let other = StateStore::open(dir.path(), &route(), "perceptron", SIMULATOR).unwrap();
         assert_eq!(other.load_calibration().unwrap(), c);
         for bad in [
             "{\"schema\": 1, \"flights\": 1, \"legs\": [1.4",
@@ -972,7 +990,11 @@ mod tests {
             assert_eq!(store.load_calibration().unwrap(), Calibration::new(), "{bad}");
             assert!(!store.calibration_file().exists());
         }
-        assert!(dir.path().join("vehicle.calibration.json.corrupt-1").exists());
-        assert!(dir.path().join("vehicle.calibration.json.corrupt-2").exists());
+        assert!(dir.path().join("vehicle-sim.calibration.json.corrupt-1").exists());
+        assert!(dir.path().join("vehicle-sim.calibration.json.corrupt-2").exists());
+        // Another vehicle's is its own.
+        let px4 = StateStore::open(dir.path(), &route(), "2bit", &vehicle_key("px4", 1, Some(0xabc))).unwrap();
+        assert_eq!(px4.calibration_file(), dir.path().join("vehicle-px4-sys1-0000000000000abc.calibration.json"));
+        assert_eq!(vehicle_key("ardupilot", 3, Some(0)), "ardupilot-sys3", "a uid of 0 is none");
     }
 }

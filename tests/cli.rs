@@ -397,12 +397,15 @@ fn plan_validate_says_how_many_flights_the_battery_needs() {
     let state = dir.path().join("state");
     std::fs::create_dir_all(&state).unwrap();
     std::fs::write(
-        state.join("vehicle.calibration.json"),
+        state.join("vehicle-sim.calibration.json"),
         r#"{"schema": 1, "flights": 1, "legs": [], "fly_backs": [], "drains": [0.1]}"#,
     )
     .unwrap();
     let measured = validate(&["--state-dir", state.to_str().unwrap()]);
-    assert!(measured.contains("on a 1000 s battery (from the drain measured over 1 flight)"), "{measured}");
+    assert!(
+        measured.contains("on a 1000 s battery (from the drain of vehicle sim measured over 1 flight)"),
+        "{measured}"
+    );
     assert!(flights_of(&measured).len() > flights.len(), "{measured}");
 }
 

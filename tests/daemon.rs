@@ -1062,3 +1062,39 @@ async fn back_to_back_missions_on_a_fast_lossy_link_are_not_refused_on_stale_tel
         assert_eq!(flown.ok().len(), 3, "{flavour:?} at {speedup}: {said}");
     }
 }
+
+/// The calibration belongs to a vehicle: the simulator's missions (the README's quick start) and
+/// an autopilot's (the mock demo) on one state directory keep theirs apart, and the agent says
+/// whose it uses (issue 26, item 11: 31 of 50 leg samples were the simulator's exact 1.000).
+#[tokio::test(start_paused = true)]
+async fn the_simulator_never_writes_into_an_autopilots_calibration() {
+    let dir = tempfile::tempdir().unwrap();
+    let state = dir.path().join("state");
+    let mut sim = Config::default();
+    sim.agent.state_dir = state.clone();
+    sim.agent.method = Method::Stay;
+    sim.agent.missions = 2;
+    let route = demo_plan().route(None).unwrap();
+    staygo_agent::simulator::run(&sim, route, &mut Shutdown::never(), |_| {}).await.unwrap();
+    let sim_file = state.join("vehicle-sim.calibration.json");
+    let sim_calibration: Value = serde_json::from_str(&std::fs::read_to_string(&sim_file).unwrap()).unwrap();
+    assert_eq!(sim_calibration["flights"], 2);
+    let runs = Flight::new(Flavour::Px4, "").method(Method::Stay).fly_runs(&state, 1).await;
+    assert_eq!(runs[0].ok().len(), 1);
+    let file = common::autopilot_calibration(&state);
+    let name = file.file_name().unwrap().to_str().unwrap().to_string();
+    assert_eq!(
+        name,
+        format!("vehicle-px4-sys1-{:016x}.calibration.json", staygo_agent::mock::airframe::MOCK_BOARD_UID)
+    );
+    let calibration: Value = serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+    assert_eq!(calibration["flights"], 1, "the autopilot's own flight only: {calibration}");
+    let legs = calibration["legs"].as_array().unwrap();
+    assert!(
+        !legs.is_empty() && legs.iter().all(|r| r.as_f64().unwrap() != 1.0),
+        "no simulator's exact 1.000: {legs:?}"
+    );
+    assert!(runs[0].logs.contains("the flight-time calibration of vehicle px4-sys1-"), "said whose");
+    let again: Value = serde_json::from_str(&std::fs::read_to_string(&sim_file).unwrap()).unwrap();
+    assert_eq!(again, sim_calibration, "the simulator's untouched");
+}

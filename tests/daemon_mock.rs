@@ -197,7 +197,7 @@ fn go_with_an_event_breaks_off_and_returns(flavour: &str) {
     }
     assert!(record["predicted_time_s"].as_f64().is_some_and(|t| t > 100.0), "{record}");
     let calibration: Value =
-        serde_json::from_str(&std::fs::read_to_string(state.join("vehicle.calibration.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(common::autopilot_calibration(&state)).unwrap()).unwrap();
     let kept = |kind: &str| calibration[kind].as_array().unwrap().len();
     assert_eq!((kept("take_offs"), kept("legs"), kept("fly_backs"), kept("landings")), (1, 2, 1, 1));
 }
@@ -302,12 +302,36 @@ fn a_hanging_crashing_or_babbling_processing_command_is_not_learned_from() {
     .unwrap();
     let mut text = std::fs::read_to_string(&config).unwrap();
     text.push_str("process_timeout_s = 1.0\non_process_failure = \"no-event\"\n");
-    std::fs::write(&config, text).unwrap();
+    std::fs::write(&config, &text).unwrap();
+    // Three failures in a row: by default the mission is given up, and the vehicle comes home
+    // (issue 26, item 9: it flew on blind and exited 0).
     let state = dir.path().join("state");
+    let out = agent(&agent_args(&mock, &config, &state, "2bit"), Duration::from_secs(120));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("3 points in a row whose sensing or processing failed"), "{err}");
+    let record = common::track::mission_log(&state, "2bit");
+    assert_eq!(record[0]["outcome"], "aborted", "{record:?}");
+    assert!(record[0]["reason"].as_str().unwrap().contains("(abort action: rtl)"), "{record:?}");
+    assert!(track(&mock).iter().any(|e| e["event"] == "rtl"), "sent home");
+    wait_track(&mock, Duration::from_secs(30), "the landing", |t| t.iter().any(|e| e["event"] == "disarm"));
+    // With no limit, the same failures are flown past and not learned from. A fresh state
+    // directory numbers its missions from 1 again: mission 1's outputs exist, and the agent
+    // refuses to start over them, on the ground.
+    text.push_str("max_consecutive_failures = 0\n");
+    std::fs::write(&config, &text).unwrap();
+    let state = dir.path().join("state-no-limit");
+    let out = agent(&agent_args(&mock, &config, &state, "2bit"), Duration::from_secs(60));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("mission-000001 exists already: the outputs of an earlier mission 1"), "{err}");
+    let output_dir = dir.path().join("data").display().to_string();
+    std::fs::write(&config, text.replace(&output_dir, &format!("{output_dir}-2"))).unwrap();
     let started = Instant::now();
     let out = agent(&agent_args(&mock, &config, &state, "2bit"), Duration::from_secs(120));
     let m = summaries(&out);
     assert_eq!(m.len(), 1, "the mission went on to the end");
+    assert_eq!(m[0]["payload_failures"], serde_json::json!({"sense": 0, "process": 3, "act": 0}), "{}", m[0]);
     let folder = common::plan_folder(&state).unwrap();
     let log: Value = serde_json::from_str(
         std::fs::read_to_string(folder.join("2bit.missions.jsonl")).unwrap().lines().next().unwrap(),
@@ -591,7 +615,7 @@ fn a_mission_longer_than_the_battery_is_flown_one_flight_per_run_of_the_agent() 
     let count = |what: &str| flown.iter().filter(|e| e["event"] == what).count();
     assert_eq!((count("arm"), count("landed")), (runs, runs), "{flown:?}");
     let calibration: Value =
-        serde_json::from_str(&std::fs::read_to_string(state.join("vehicle.calibration.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(common::autopilot_calibration(&state)).unwrap()).unwrap();
     let drains = calibration["drains"].as_array().unwrap();
     assert_eq!(drains.len(), runs, "each flight measured the drain: {flights:?}");
     for d in drains {

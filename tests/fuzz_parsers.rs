@@ -101,7 +101,8 @@ fn corpus_params() -> MethodParams {
 fn open_and_fly(method: &str, bytes: &[u8]) -> Result<(), TestCaseError> {
     let route = demo_route();
     let dir = tempfile::tempdir().unwrap();
-    let store = staygo_agent::state::StateStore::open(dir.path(), &route, method).unwrap();
+    let store =
+        staygo_agent::state::StateStore::open(dir.path(), &route, method, staygo_agent::state::SIMULATOR).unwrap();
     std::fs::write(store.state_file(), bytes).unwrap();
     let params = corpus_params();
     let method: Method = method.parse().unwrap();
@@ -260,7 +261,7 @@ proptest! {
     fn calibration_and_progress_files(e in edits(), progress in any::<bool>()) {
         let route = demo_route();
         let dir = tempfile::tempdir().unwrap();
-        let store = staygo_agent::state::StateStore::open(dir.path(), &route, "2bit").unwrap();
+        let store = staygo_agent::state::StateStore::open(dir.path(), &route, "2bit", staygo_agent::state::SIMULATOR).unwrap();
         let (path, seed_file) = if progress {
             (store.progress_file().to_path_buf(), "tests/corpus/2bit.progress.json")
         } else {
@@ -298,7 +299,9 @@ fn the_corpus_is_valid() {
     assert_eq!(parse_process_output(&text("tests/corpus/process-output.txt")), Ok(true));
     // The progress and calibration seeds are taken up as they are.
     let dir = tempfile::tempdir().unwrap();
-    let store = staygo_agent::state::StateStore::open(dir.path(), &demo_route(), "2bit").unwrap();
+    let store =
+        staygo_agent::state::StateStore::open(dir.path(), &demo_route(), "2bit", staygo_agent::state::SIMULATOR)
+            .unwrap();
     std::fs::copy(repo("tests/corpus/2bit.progress.json"), store.progress_file()).unwrap();
     std::fs::copy(repo("tests/corpus/vehicle.calibration.json"), store.calibration_file()).unwrap();
     let agent =
@@ -309,7 +312,9 @@ fn the_corpus_is_valid() {
     drop(agent);
     for method in METHODS {
         let dir = tempfile::tempdir().unwrap();
-        let store = staygo_agent::state::StateStore::open(dir.path(), &demo_route(), method).unwrap();
+        let store =
+            staygo_agent::state::StateStore::open(dir.path(), &demo_route(), method, staygo_agent::state::SIMULATOR)
+                .unwrap();
         std::fs::copy(repo(&format!("tests/corpus/{method}.state.json")), store.state_file()).unwrap();
         let m: Method = method.parse().unwrap();
         let agent = Agent::open(demo_route(), FlightModel::default(), m, &corpus_params(), None, dir.path()).unwrap();
@@ -328,7 +333,9 @@ fn an_rl_state_of_another_shape_or_with_nan_is_moved_aside() {
     nan["learner"]["agent"]["params"][0] = serde_json::Value::Null;
     for (what, state) in [("shape", other_shape), ("NaN", nan)] {
         let dir = tempfile::tempdir().unwrap();
-        let store = staygo_agent::state::StateStore::open(dir.path(), &demo_route(), "dqn").unwrap();
+        let store =
+            staygo_agent::state::StateStore::open(dir.path(), &demo_route(), "dqn", staygo_agent::state::SIMULATOR)
+                .unwrap();
         std::fs::write(store.state_file(), state.to_string()).unwrap();
         let agent =
             Agent::open(demo_route(), FlightModel::default(), Method::Dqn, &corpus_params(), None, dir.path()).unwrap();

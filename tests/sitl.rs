@@ -121,8 +121,12 @@ fn start_sitl(flavour: Flavour, path: &Path, agent_port: u16) -> Sitl {
 /// [`start_sitl`] with parameters set at boot: ArduPilot's from an extra defaults file, PX4's
 /// from `PX4_PARAM_*` variables.
 fn start_sitl_with(flavour: Flavour, path: &Path, agent_port: u16, params: &[(&str, f64)]) -> Sitl {
+    start_sitl_at(flavour, path, agent_port, params, speedup())
+}
+
+/// [`start_sitl_with`] at speed-up `s`, whatever `STAYGO_SITL_SPEEDUP` says.
+fn start_sitl_at(flavour: Flavour, path: &Path, agent_port: u16, params: &[(&str, f64)], s: f64) -> Sitl {
     let dir = tempfile::tempdir().unwrap();
-    let s = speedup();
     let log = std::fs::File::create(dir.path().join("sitl.log")).unwrap();
     let (mut cmd, gcs) = match flavour {
         Flavour::ArduPilot => {
@@ -277,7 +281,9 @@ impl Gcs {
             x: i32::MAX,
             y: i32::MAX,
             z: f32::NAN,
-            frame: MavFrame::MAV_FRAME_GLOBAL,
+            // PX4 takes COMMAND_INT only in this frame.
+            #[allow(deprecated)]
+            frame: MavFrame::MAV_FRAME_GLOBAL_INT,
             target_system: 1,
             target_component: 1,
             current: 0,
@@ -558,7 +564,7 @@ fn calibration_brings_the_prediction_to_the_flown_time(flavour: Flavour, test: &
         errors.push(((model / measured - 1.0).abs(), (calibrated / measured - 1.0).abs()));
     }
     let calibration: Value = serde_json::from_str(
-        &std::fs::read_to_string(setup.dir.path().join("state/vehicle.calibration.json")).unwrap(),
+        &std::fs::read_to_string(common::autopilot_calibration(&setup.dir.path().join("state"))).unwrap(),
     )
     .unwrap();
     println!("{test}: calibration after three missions: {calibration}");
@@ -783,10 +789,10 @@ fn px4_sigterm_mid_leg_returns_to_launch() {
 
 /// `kill -9` mid-leg leaves the vehicle hovering with nobody flying it; the restarted agent finds
 /// the interrupted mission, brings the vehicle home and does not fly again by itself.
-fn kill_9_mid_leg_then_restart(flavour: Flavour, test: &str) {
+fn kill_9_mid_leg_then_restart(flavour: Flavour, test: &str, s: f64) {
     let Some(path) = installed(flavour, test) else { return };
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let sitl = start_sitl(flavour, &path, agent_port(flavour));
+    let sitl = start_sitl_at(flavour, &path, agent_port(flavour), &[], s);
     let gcs = Gcs::open(&sitl);
     let setup = Setup::new(&agent_connect(&sitl), "");
     let log = setup.file("agent.log");
@@ -797,7 +803,8 @@ fn kill_9_mid_leg_then_restart(flavour: Flavour, test: &str) {
     std::thread::sleep(Duration::from_secs(2));
     assert!(gcs.last().armed && gcs.last().rel_alt > 10.0, "not left in the air: {:?}", gcs.last());
     let restart_log = setup.file("restart.log");
-    let out = run_agent(&setup.args("go", 1, &[]), &restart_log, Duration::from_secs(300));
+    let restarted = Instant::now();
+    let out = run_agent(&setup.args("go", 1, &[]), &restart_log, Duration::from_secs(600));
     let err = std::fs::read_to_string(&restart_log).unwrap();
     assert!(!out.status.success(), "{err}");
     assert!(err.contains("abandoned; bringing it down with rtl"), "{err}");
@@ -806,17 +813,32 @@ fn kill_9_mid_leg_then_restart(flavour: Flavour, test: &str) {
     // heartbeat on that link, which PX4 schedules per link.
     gcs.wait_for(Duration::from_secs(10), "disarmed on the ground station's link", |s| !s.armed);
     assert_eq!(setup.mission_log("go")[0]["outcome"], "interrupted");
-    println!("{test}: restart found the abandoned vehicle, brought it home with RTL, disarmed");
+    let watched = err.lines().find(|l| l.contains("watching the vehicle come down")).unwrap_or("");
+    let watched: Value = serde_json::from_str(watched).unwrap_or_default();
+    println!(
+        "{test}: restart at speed-up {s} found the abandoned vehicle, brought it home with RTL ({} s by the flight model, return altitude {} m), disarmed after {:.0} s (real)",
+        watched["fields"]["expected_s"],
+        watched["fields"]["rtl_alt_m"],
+        restarted.elapsed().as_secs_f64()
+    );
 }
 
 #[test]
 fn ardupilot_kill_9_mid_leg_then_restart() {
-    kill_9_mid_leg_then_restart(Flavour::ArduPilot, "ardupilot_kill_9_mid_leg_then_restart");
+    kill_9_mid_leg_then_restart(Flavour::ArduPilot, "ardupilot_kill_9_mid_leg_then_restart", speedup());
 }
 
 #[test]
 fn px4_kill_9_mid_leg_then_restart() {
-    kill_9_mid_leg_then_restart(Flavour::Px4, "px4_kill_9_mid_leg_then_restart");
+    kill_9_mid_leg_then_restart(Flavour::Px4, "px4_kill_9_mid_leg_then_restart", speedup());
+}
+
+/// The same at speed-up 1, where the vehicle's clock is the wall's: PX4's return from the far
+/// row (climb to RTL_RETURN_ALT, fly back, descend) takes over a minute, longer than the wall
+/// seconds the agent once gave it (issue 26, item 3: "not done after 42 s").
+#[test]
+fn px4_kill_9_mid_leg_then_restart_at_speed_up_1() {
+    kill_9_mid_leg_then_restart(Flavour::Px4, "px4_kill_9_mid_leg_then_restart_at_speed_up_1", 1.0);
 }
 
 /// QGroundControl's Hold (pause) on PX4 is a reposition to where the vehicle is, sent from the
@@ -850,6 +872,69 @@ fn px4_a_ground_station_hold_mid_leg_is_noticed() {
     // Held where it was, not flown on by the agent.
     std::thread::sleep(Duration::from_secs(2));
     assert!(gcs.last().ground_speed < 1.0, "still flying: {:?}", gcs.last());
+    gcs.command(MavCmd::MAV_CMD_NAV_LAND, [nan; 7]);
+    gcs.wait_for(Duration::from_secs(120), "landed and disarmed", |s| !s.armed);
+}
+
+/// QGroundControl's Hold pressed while the vehicle hovers at the agent's own point, 1 s into a
+/// stay's processing wait: the Hold is a reposition to where PX4 estimates it is, a few
+/// centimetres from the agent's own target, and only the exact numbers of PX4's target tell them
+/// apart (issue 26, item 4: the agent flew on 9.98 s later). The agent stops at once, kills
+/// processing and never runs the action; the Hold's target is printed beside the agent's.
+#[test]
+fn px4_a_ground_station_hold_during_a_stay_is_noticed() {
+    let test = "px4_a_ground_station_hold_during_a_stay_is_noticed";
+    let Some(path) = installed(Flavour::Px4, test) else { return };
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let sitl = start_sitl(Flavour::Px4, &path, agent_port(Flavour::Px4));
+    let gcs = Gcs::open(&sitl);
+    let setup = Setup::new(&agent_connect(&sitl), "");
+    let script =
+        std::fs::read_to_string(setup.file("process.sh")).unwrap().replace(&format!("sleep {PROCESS_S}"), "sleep 8");
+    std::fs::write(setup.file("process.sh"), script).unwrap();
+    let log = setup.file("agent.log");
+    let mut agent = spawn_agent(&setup.args("stay", 1, &[]), &log);
+    let started = setup.file("started-r1c2");
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !started.exists() {
+        assert!(
+            Instant::now() < deadline,
+            "never stayed at r1c2: {}",
+            std::fs::read_to_string(&log).unwrap_or_default()
+        );
+        assert!(
+            agent.try_wait().unwrap().is_none(),
+            "{}{}",
+            std::fs::read_to_string(&log).unwrap_or_default(),
+            sitl.tail()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    let held = Instant::now();
+    let nan = f32::NAN;
+    gcs.command_int(MavCmd::MAV_CMD_DO_REPOSITION, [-1.0, 1.0, 0.0, nan]);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while agent.try_wait().unwrap().is_none() {
+        assert!(Instant::now() < deadline, "the agent went on after the Hold{}", sitl.tail());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let noticed = held.elapsed();
+    let err = std::fs::read_to_string(&log).unwrap();
+    common::json_log_lines(&err);
+    let why = err.lines().find(|l| l.contains("sent elsewhere")).unwrap_or("");
+    let why: Value = serde_json::from_str(why).unwrap_or_default();
+    println!(
+        "{test}: Hold during a stay noticed after {:.2} s (real): {}",
+        noticed.as_secs_f64(),
+        why["fields"]["reason"]
+    );
+    assert!(err.contains("the vehicle was sent elsewhere by someone else"), "{err}");
+    assert!(noticed < Duration::from_secs(3), "noticed after {noticed:?}");
+    std::thread::sleep(Duration::from_secs(8));
+    assert!(!setup.file("finished-r1c2").exists(), "processing ran on after the Hold");
+    assert!(!setup.file("acted-r1c2").exists(), "the action ran after the Hold");
+    assert!(gcs.last().ground_speed < 1.0, "flown on: {:?}", gcs.last());
     gcs.command(MavCmd::MAV_CMD_NAV_LAND, [nan; 7]);
     gcs.wait_for(Duration::from_secs(120), "landed and disarmed", |s| !s.armed);
 }

@@ -53,6 +53,23 @@ pub fn run(action: PlanCommand) -> anyhow::Result<()> {
     }
 }
 
+/// The calibration a plan is judged with: of an autopilot if the state directory has one (the most
+/// recently flown), else the simulator's; its vehicle's key and file.
+fn vehicle_calibration(state_dir: &std::path::Path) -> Option<(String, std::path::PathBuf)> {
+    let mut found: Vec<(bool, std::time::SystemTime, String, std::path::PathBuf)> = std::fs::read_dir(state_dir)
+        .ok()?
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().to_str()?.to_string();
+            let key = name.strip_prefix("vehicle-")?.strip_suffix(".calibration.json")?.to_string();
+            let modified = e.metadata().ok()?.modified().ok()?;
+            Some((key != staygo_agent::state::SIMULATOR, modified, key, e.path()))
+        })
+        .collect();
+    found.sort();
+    found.pop().map(|(_, _, key, path)| (key, path))
+}
+
 /// ", N flights of …": how many flights the plan takes on full batteries, staying everywhere,
 /// with the vehicle's calibration and drain from `state_dir` if it has them (docs/battery.md).
 fn flights(
@@ -60,15 +77,15 @@ fn flights(
     config: &staygo_agent::config::Config,
     state_dir: Option<&std::path::Path>,
 ) -> anyhow::Result<String> {
-    let calibration = match state_dir.map(|d| d.join("vehicle.calibration.json")) {
-        Some(path) if path.exists() => {
+    let (calibration, vehicle) = match state_dir.and_then(vehicle_calibration) {
+        Some((vehicle, path)) => {
             let text = std::fs::read_to_string(&path).with_context(|| format!("{}: cannot read", path.display()))?;
             let c: Calibration =
                 serde_json::from_str(&text).with_context(|| format!("{}: unreadable", path.display()))?;
             c.check().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-            c
+            (c, Some(vehicle))
         }
-        _ => Calibration::new(),
+        None => (Calibration::new(), None),
     };
     let battery = &config.battery;
     let drain = calibration.drains.estimate(battery);
@@ -78,7 +95,8 @@ fn flights(
         format!("endurance_s {:.0} s", battery.endurance_s)
     } else {
         let n = calibration.drains.0.len();
-        format!("the drain measured over {n} flight{}", if n == 1 { "" } else { "s" })
+        let vehicle = vehicle.as_deref().unwrap_or("?");
+        format!("the drain of vehicle {vehicle} measured over {n} flight{}", if n == 1 { "" } else { "s" })
     };
     let battery_s = 100.0 / drain;
     Ok(match mission::flights_staying(route, &prediction, plan) {

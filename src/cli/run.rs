@@ -166,6 +166,7 @@ fn summary_line(report: &MissionReport, summary: Summary) -> String {
             "slow_goes": report.slow_goes(),
             "events": report.events(),
             "returns": report.returns(),
+            "payload_failures": report.payload_failures(),
             "decisions": report.decision_string(),
             // Of the whole process so far (docs/results.md#memory-and-cpu: under 20 MB resident while flying).
             "peak_rss_mb": usage.map(|u| u.0),
@@ -174,7 +175,7 @@ fn summary_line(report: &MissionReport, summary: Summary) -> String {
         })
         .to_string(),
         Summary::Text => format!(
-            "mission {} ({}): {:.1} s, {} stays, {} goes{}, {} events, {} returns  {}",
+            "mission {} ({}): {:.1} s, {} stays, {} goes{}, {} events, {} returns{}  {}",
             report.mission,
             report.method,
             report.mission_time_s,
@@ -186,6 +187,16 @@ fn summary_line(report: &MissionReport, summary: Summary) -> String {
             },
             report.events(),
             report.returns(),
+            match report.payload_failures() {
+                f if f.total() == 0 => String::new(),
+                f => format!(
+                    ", payload failed at {} points (sense {}, process {}, act {})",
+                    f.total(),
+                    f.sense,
+                    f.process,
+                    f.act
+                ),
+            },
             report.decision_string()
         ),
     }

@@ -16,9 +16,9 @@ use std::collections::BTreeMap;
 use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::{
-    BATTERY_STATUS_DATA, EXTENDED_SYS_STATE_DATA, GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA, HOME_POSITION_DATA, MavCmd,
-    MavFrame, MavLandedState, MavMessage, MavModeFlag, MavResult, MavSeverity, MavState, MavType, MavVtolState,
-    POSITION_TARGET_GLOBAL_INT_DATA, PositionTargetTypemask, SYS_STATUS_DATA,
+    AUTOPILOT_VERSION_DATA, BATTERY_STATUS_DATA, EXTENDED_SYS_STATE_DATA, GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA,
+    HOME_POSITION_DATA, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag, MavResult, MavSeverity, MavState,
+    MavType, MavVtolState, POSITION_TARGET_GLOBAL_INT_DATA, PositionTargetTypemask, SYS_STATUS_DATA,
 };
 use serde_json::{Value, json};
 
@@ -65,6 +65,7 @@ const HANDLERS: &[(MavCmd, Handler)] = &[
     (MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH, Airframe::return_to_launch_command),
     (MavCmd::MAV_CMD_DO_REPOSITION, Airframe::reposition),
     (MavCmd::MAV_CMD_BATTERY_RESET, Airframe::battery_reset),
+    (MavCmd::MAV_CMD_REQUEST_MESSAGE, Airframe::request_message),
 ];
 
 /// The commands the mock answers (any other is UNSUPPORTED).
@@ -80,8 +81,12 @@ const RTL_ALT_CM: f32 = 1500.0;
 const RTL_RETURN_ALT_M: f32 = 60.0;
 
 /// How far a hovering PX4's altitude estimate is from its setpoint, m: a Hold at the agent's point
-/// takes it as the altitude to hold at.
-const HOVER_ERROR_M: f64 = 0.03;
+/// takes it as the altitude to hold at. Measured on PX4 SIH (main, 2026): a Hold 1 s into a stay
+/// at r1c2 held at 104.44 m AMSL for the agent's 105.00, 0.2 m off horizontally.
+const HOVER_ERROR_M: f64 = -0.56;
+
+/// The mock's board's unique id (AUTOPILOT_VERSION.uid).
+pub const MOCK_BOARD_UID: u64 = 0x5354_4159_474f_0001;
 
 /// The phase of a return to launch.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -124,6 +129,8 @@ pub struct Airframe {
     track: Vec<Value>,
     /// STATUSTEXTs not yet sent.
     texts: Vec<(MavSeverity, &'static str)>,
+    /// Messages asked for (MAV_CMD_REQUEST_MESSAGE), not yet sent.
+    replies: Vec<MavMessage>,
     /// Seconds of flight on a full battery (0: no battery reported), and flown on this one in
     /// flights before the current.
     battery_s: f64,
@@ -160,6 +167,7 @@ impl Airframe {
             streams: BTreeMap::new(),
             track: Vec::new(),
             texts: Vec::new(),
+            replies: Vec::new(),
             battery_s: 0.0,
             battery_used_s: 0.0,
         }
@@ -205,6 +213,11 @@ impl Airframe {
     /// What happened since the last call: track lines, and STATUSTEXTs to send.
     pub fn drain(&mut self) -> (Vec<Value>, Vec<(MavSeverity, &'static str)>) {
         (std::mem::take(&mut self.track), std::mem::take(&mut self.texts))
+    }
+
+    /// Messages asked for since the last call, to send.
+    pub fn replies(&mut self) -> Vec<MavMessage> {
+        std::mem::take(&mut self.replies)
     }
 
     fn ready(&self) -> bool {
@@ -379,6 +392,11 @@ impl Airframe {
 
     fn reposition(&mut self, c: &Command) -> Option<MavResult> {
         let Some((x, y, z, frame)) = c.int else { return Some(MavResult::MAV_RESULT_COMMAND_INT_ONLY) };
+        // PX4 (main, 2026) takes a COMMAND_INT only in MAV_FRAME_GLOBAL_INT (seen on SITL).
+        #[allow(deprecated)]
+        if self.flavour == Flavour::Px4 && frame != MavFrame::MAV_FRAME_GLOBAL_INT {
+            return Some(MavResult::MAV_RESULT_COMMAND_UNSUPPORTED_MAV_FRAME);
+        }
         if !self.flying() {
             return Some(MavResult::MAV_RESULT_FAILED);
         }
@@ -466,6 +484,17 @@ impl Airframe {
     pub fn battery_pct(&self, now: f64) -> Option<f64> {
         let flying = self.armed_at.map_or(0.0, |armed| (now - armed).max(0.0));
         (self.battery_s > 0.0).then(|| (100.0 * (1.0 - (self.battery_used_s + flying) / self.battery_s)).max(0.0))
+    }
+
+    /// `MAV_CMD_REQUEST_MESSAGE`: AUTOPILOT_VERSION (148), with the board's unique id, as both
+    /// autopilots give it.
+    fn request_message(&mut self, c: &Command) -> Option<MavResult> {
+        if c.params[0] as u32 != 148 {
+            return Some(MavResult::MAV_RESULT_DENIED);
+        }
+        self.replies
+            .push(MavMessage::AUTOPILOT_VERSION(AUTOPILOT_VERSION_DATA { uid: MOCK_BOARD_UID, ..Default::default() }));
+        Some(MavResult::MAV_RESULT_ACCEPTED)
     }
 
     /// `MAV_CMD_BATTERY_RESET` (ArduPilot, after a swap): param 2 is the new battery's charge, %.
@@ -851,12 +880,15 @@ mod tests {
         a.execute(3.0, &arm());
         a.execute(3.0, &takeoff(105.0));
         a.step(30.0);
+        #[allow(deprecated)]
         let to = Command {
             command: MavCmd::MAV_CMD_DO_REPOSITION,
             params: [4.0, 1.0, f32::NAN, f32::NAN, 0.0, 0.0, 0.0],
-            int: Some((393_665_000, 229_280_000, 105.0, MavFrame::MAV_FRAME_GLOBAL)),
+            int: Some((393_665_000, 229_280_000, 105.0, MavFrame::MAV_FRAME_GLOBAL_INT)),
         };
         assert_eq!(a.execute(30.0, &Command { int: None, ..to.clone() }), Some(MAV_RESULT_COMMAND_INT_ONLY));
+        let global = Command { int: Some((393_665_000, 229_280_000, 105.0, MavFrame::MAV_FRAME_GLOBAL)), ..to.clone() };
+        assert_eq!(a.execute(30.0, &global), Some(MAV_RESULT_COMMAND_UNSUPPORTED_MAV_FRAME), "as PX4 main (2026)");
         assert_eq!(a.execute(30.0, &to), Some(MAV_RESULT_ACCEPTED));
         assert_eq!((a.mode(), a.cruise_speed()), (px4::LOITER, 4.0));
         let leg = 0.0005f64.to_radians() * 6_371_000.0;

@@ -289,6 +289,9 @@ impl Mock {
         // The STATUSTEXT explaining a refusal goes out before the refusal, as the autopilots do.
         self.publish().await;
         self.send(MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: command.command, result })).await;
+        for reply in self.airframe.replies() {
+            self.send(reply).await;
+        }
     }
 
     /// Advances the simulation and plays the scripted faults, then sends what is due: heartbeats,

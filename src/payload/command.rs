@@ -62,6 +62,9 @@ pub struct PayloadConfig {
     pub process_timeout_s: f64,
     pub act_timeout_s: f64,
     pub on_process_failure: OnFailure,
+    /// After this many points in a row whose sensing or processing failed, the mission is given up
+    /// and the vehicle sent home (0: never): a payload that keeps failing flies blind.
+    pub max_consecutive_failures: usize,
 }
 
 impl Default for PayloadConfig {
@@ -75,6 +78,7 @@ impl Default for PayloadConfig {
             process_timeout_s: 120.0,
             act_timeout_s: 60.0,
             on_process_failure: OnFailure::NoEvent,
+            max_consecutive_failures: 3,
         }
     }
 }
@@ -88,6 +92,7 @@ impl Validate for PayloadConfig {
         float("sense_timeout_s", self.sense_timeout_s, 0.1, 86400.0, " s")?;
         float("process_timeout_s", self.process_timeout_s, 0.1, 86400.0, " s")?;
         float("act_timeout_s", self.act_timeout_s, 0.1, 86400.0, " s")?;
+        crate::check::range::count("max_consecutive_failures", self.max_consecutive_failures, 0, 100_000, "")?;
         for (key, cmd) in [("sense", &self.sense), ("process", &self.process), ("act", &self.act)] {
             match cmd {
                 Some(CommandLine::Shell(s)) if s.trim().is_empty() => {
@@ -507,6 +512,13 @@ impl CommandPayload {
         })
     }
 
+    /// The folder of mission `mission`'s outputs.
+    fn mission_dir(&self, mission: u64) -> PathBuf {
+        let mut dir = self.config.output_dir.clone();
+        dir.extend(&self.outputs);
+        dir.join(format!("mission-{mission:06}"))
+    }
+
     fn out_dir(ctx: &Context) -> PathBuf {
         ctx.pairs.iter().find(|(n, _)| *n == "out").map(|(_, v)| PathBuf::from(v)).unwrap_or_default()
     }
@@ -536,6 +548,29 @@ impl Payload for CommandPayload {
     fn begin_mission(&mut self, mission: u64) -> Result<(), PayloadError> {
         self.mission = mission;
         Ok(())
+    }
+
+    fn ready(&self, next: Option<u64>) -> Result<Vec<String>, PayloadError> {
+        let mut found = super::ready::check(&self.config)?;
+        if let Some(mission) = next {
+            let dir = self.mission_dir(mission);
+            if std::fs::symlink_metadata(&dir).is_ok() {
+                return Err(super::ready::NotReady {
+                    key: "output_dir",
+                    what: format!(
+                        "{} exists already: the outputs of an earlier mission {mission} (was the state directory reset?); move it away, or set payload.output_dir elsewhere",
+                        dir.display()
+                    ),
+                }
+                .into());
+            }
+            found.push(format!("payload.output_dir: mission {mission} writes into {}", dir.display()));
+        }
+        Ok(found)
+    }
+
+    fn failures_allowed(&self) -> Option<usize> {
+        (self.config.max_consecutive_failures > 0).then_some(self.config.max_consecutive_failures)
     }
 
     fn outputs_for(&mut self, plan: &str, method: &str) {

@@ -5,6 +5,7 @@
 //! trace in virtual time; [`command::CommandPayload`] runs the operator's programs.
 
 pub mod command;
+pub mod ready;
 pub mod sim;
 
 use std::future::Future;
@@ -18,6 +19,14 @@ pub enum PayloadError {
     /// The simulated events ran out (an event trace shorter than the missions flown).
     #[error("{0}")]
     NoEvents(String),
+    /// A payload command cannot run (its program is missing, the output folder unwritable).
+    #[error(transparent)]
+    NotReady(#[from] ready::NotReady),
+    /// Sensing or processing failed at this many points in a row: the mission flies blind.
+    #[error(
+        "{count} points in a row whose sensing or processing failed (payload.max_consecutive_failures), the last: {last}"
+    )]
+    KeepsFailing { count: usize, last: String },
     /// An external sense/process/act command failed, hung, or printed something unreadable.
     #[error("{step}: {why}")]
     Command {
@@ -50,6 +59,19 @@ pub trait Payload: Send {
 
     /// Prepares for mission number `mission` (counted from 1 across runs).
     fn begin_mission(&mut self, mission: u64) -> Result<(), PayloadError>;
+
+    /// Whether the payload can run at all, checked on the ground before every mission
+    /// (docs/daemon.md#before-arming): what was found, one line each. `next` is the mission about
+    /// to begin (not one continued between flights), whose outputs must not exist yet.
+    fn ready(&self, _next: Option<u64>) -> Result<Vec<String>, PayloadError> {
+        Ok(Vec::new())
+    }
+
+    /// After how many points in a row whose sensing or processing failed the mission is given up
+    /// (docs/daemon.md#the-payload-commands); `None`: never.
+    fn failures_allowed(&self) -> Option<usize> {
+        None
+    }
 
     /// Names where this run's outputs go: the plan (its state folder's name) and the method, so
     /// that two plans or methods with the same point ids never write into each other's folders.

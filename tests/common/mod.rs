@@ -141,3 +141,21 @@ pub fn run_bounded(cmd: &mut std::process::Command, limit: std::time::Duration) 
         }
     }
 }
+
+/// The calibration file of the one autopilot a state directory has flown
+/// (`vehicle-<flavour>-sys<id>[-<uid>].calibration.json`).
+#[allow(dead_code)]
+pub fn autopilot_calibration(state: &std::path::Path) -> std::path::PathBuf {
+    let found: Vec<std::path::PathBuf> = std::fs::read_dir(state)
+        .unwrap()
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| {
+                n.starts_with("vehicle-") && n.ends_with(".calibration.json") && n != "vehicle-sim.calibration.json"
+            })
+        })
+        .collect();
+    assert_eq!(found.len(), 1, "one autopilot's calibration in {}: {found:?}", state.display());
+    found[0].clone()
+}

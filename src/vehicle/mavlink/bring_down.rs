@@ -31,6 +31,8 @@ const PROGRESS_UP_M: f64 = 0.5;
 /// While the vehicle holds because returning and landing were refused, how often they are tried
 /// again, s of the vehicle's clock.
 const HOLD_RETRY_S: f64 = 15.0;
+/// How long an accepted abort action is given to show in the autopilot's heartbeat (wall clock).
+const MODE_WAIT: Duration = Duration::from_secs(3);
 /// Between two log lines about a vehicle coming down, s of the vehicle's clock.
 const SAY_EVERY_S: f64 = 10.0;
 
@@ -184,6 +186,15 @@ impl MavlinkVehicle {
         for (i, &a) in chain.iter().enumerate() {
             match self.obey(self.flavour.steps().abort(a)).await {
                 Ok(()) => {
+                    // Accepted: the autopilot's next heartbeat shows the mode (so that whoever looks
+                    // next sees a return, not the mode it was in).
+                    let steps = self.flavour.steps();
+                    let taken = |t: &Telemetry| match a {
+                        AbortAction::Rtl => steps.mode_kind(t.custom_mode) == ModeKind::Returning,
+                        AbortAction::Land => steps.mode_kind(t.custom_mode) == ModeKind::Landing,
+                        AbortAction::Hold => t.custom_mode == steps.hold_mode(),
+                    };
+                    let _ = self.wait_until_wall("take the abort action", MODE_WAIT, taken).await;
                     tracing::warn!(action = %a, "bringing the vehicle down: {}", doing(a));
                     self.report(&format!("staygo: {}", doing(a))).await;
                     return Ok(a);

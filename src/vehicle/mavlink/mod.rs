@@ -202,6 +202,8 @@ pub struct MavlinkVehicle {
     bringing_down: bool,
     /// The autopilot's return-to-launch altitude, once read, m above home.
     rtl_alt: Option<f64>,
+    /// The autopilot's board's unique id (AUTOPILOT_VERSION), where it gives one.
+    uid: Option<u64>,
     starts: Arc<StartGate>,
     /// The take-off altitude while climbing to it.
     climbing_to: Option<f64>,
@@ -313,6 +315,7 @@ impl MavlinkVehicle {
             in_control: false,
             bringing_down: false,
             rtl_alt: None,
+            uid: None,
             starts,
             climbing_to: None,
             takeoff_seen: AtomicBool::new(false),
@@ -355,7 +358,46 @@ impl MavlinkVehicle {
                 tracing::warn!(message_id = id, error = %e, "telemetry rate not set");
             }
         }
+        vehicle.uid = vehicle.read_uid().await;
+        tracing::info!(uid = vehicle.uid.map(|u| format!("{u:016x}")), "the autopilot's board");
         Ok(vehicle)
+    }
+
+    /// The unique id of the autopilot's board (`AUTOPILOT_VERSION.uid`), asked for with
+    /// `MAV_CMD_REQUEST_MESSAGE`; `None` if it does not say (or says 0).
+    async fn read_uid(&mut self) -> Option<u64> {
+        let mut messages = self.link.subscribe();
+        let u = self.flavour.unused();
+        let asked = self.command_long(
+            "request AUTOPILOT_VERSION",
+            MavCmd::MAV_CMD_REQUEST_MESSAGE,
+            [148.0, u, u, u, u, u, 0.0],
+        );
+        if let Err(e) = asked.await {
+            tracing::debug!(error = %e, "AUTOPILOT_VERSION not given");
+            return None;
+        }
+        let sys = u32::from(self.autopilot.0);
+        let wait = Duration::from_secs_f64(2.0 * self.config.command_timeout_s);
+        let deadline = tokio::time::Instant::now() + wait;
+        while let Ok(Ok((header, msg))) = tokio::time::timeout_at(deadline, messages.recv()).await {
+            if let MavMessage::AUTOPILOT_VERSION(v) = msg
+                && header.system_id == sys
+            {
+                return (v.uid != 0).then_some(v.uid);
+            }
+        }
+        None
+    }
+
+    /// The autopilot's board's unique id, where it gives one.
+    pub fn uid(&self) -> Option<u64> {
+        self.uid
+    }
+
+    /// The autopilot's system id.
+    pub fn system_id(&self) -> u8 {
+        self.autopilot.0
     }
 
     pub fn flavour(&self) -> Flavour {

@@ -101,7 +101,10 @@ impl Steps for Px4 {
             command: MavCmd::MAV_CMD_DO_REPOSITION,
             target_system: to.autopilot.0,
             target_component: to.autopilot.1,
-            frame: MavFrame::MAV_FRAME_GLOBAL,
+            // PX4 (main, 2026) refuses any other frame for a COMMAND_INT with
+            // UNSUPPORTED_MAV_FRAME, MAV_FRAME_GLOBAL (which the dialect now prefers) included.
+            #[allow(deprecated)]
+            frame: MavFrame::MAV_FRAME_GLOBAL_INT,
             current: 0,
             autocontinue: 0,
         })
