@@ -13,7 +13,7 @@ use crate::config::Config;
 use crate::custody::{Custody, CustodyFile};
 use crate::mission::{Flown, MissionError, MissionReport};
 use crate::payload::Payload;
-use crate::plan::{PlanError, PlanFile};
+use crate::plan::PlanError;
 use crate::recovery::{self, Outcome, RecoveryError};
 use crate::shutdown::Shutdown;
 use crate::simulator::mission_count;
@@ -53,13 +53,13 @@ pub enum DaemonError {
     Aborted { mission: u64, reason: String },
 }
 
-/// Flies `config.agent.missions` missions (0: until stopped) of the plan in `plan_path` through
+/// Flies `config.agent.missions` missions (0: until stopped) of the plan in `plan_path` (read once
+/// the vehicle is seen to: a vehicle left in the air is brought down even if the plan is broken) through
 /// the autopilot `config.mavlink` names, with `payload`, calling `on_mission` with each mission's
 /// report. Returns normally when the missions are flown or `shutdown` is requested.
 pub async fn run<P: Payload>(
     config: &Config,
     plan_path: &Path,
-    plan: &PlanFile,
     mut payload: P,
     shutdown: &mut Shutdown,
     mut on_mission: impl FnMut(&MissionReport),
@@ -70,10 +70,6 @@ pub async fn run<P: Payload>(
     }
     let mavlink = config.mavlink.clone();
     let stopped = |signal, when: &str| DaemonError::Stopped { signal, when: when.to_string() };
-    // Fail on the ground: a payload that cannot run is found before anything is flown.
-    for found in payload.ready(None).map_err(|e| DaemonError::Payload(e.to_string()))? {
-        tracing::info!("{found}");
-    }
     // The state directory first: one agent per vehicle's files, and the vehicle's custody in them.
     let state_dir = &config.agent.state_dir;
     let lock = DirLock::acquire(state_dir)?;
@@ -85,9 +81,16 @@ pub async fn run<P: Payload>(
         v = MavlinkVehicle::connect(mavlink.clone(), config.flight) => v?,
         signal = shutdown.wait() => return Err(stopped(signal, "before the autopilot was found")),
     };
-    // Before anything else (the plan's home, the learned state): a vehicle this agent, or an
-    // earlier run of it, may have left in the air.
+    // Before anything else (the plan's home, the learned state, the payload): a vehicle this agent,
+    // or an earlier run of it, may have left in the air. Nothing that is wrong on the ground may
+    // stop this.
     let found = recovery::see_down(&mut vehicle, &custody, mavlink.abort_action, shutdown, "found at start").await?;
+    // Fail on the ground: a payload that cannot run is found before anything is flown.
+    for found in payload.ready(None).map_err(|e| DaemonError::Payload(e.to_string()))? {
+        tracing::info!("{found}");
+    }
+    // The plan too is read only now: a plan file broken meanwhile must not keep the vehicle up.
+    let plan = crate::plan::load(plan_path)?;
     let home = match plan.home {
         Some(_) => None,
         None => Some(tokio::select! {
@@ -99,8 +102,7 @@ pub async fn run<P: Payload>(
     let geometry = crate::decision::Geometry::from_route(&route, config.flight);
     let params = config.methods.clone();
     let fresh = Box::new(move || method.build(geometry.clone(), &params));
-    let flavour = serde_json::to_value(vehicle.flavour()).ok().and_then(|v| v.as_str().map(String::from));
-    let key = crate::state::vehicle_key(flavour.as_deref().unwrap_or("autopilot"), vehicle.system_id(), vehicle.uid());
+    let key = crate::state::vehicle_key(vehicle.flavour().key(), vehicle.system_id(), vehicle.uid());
     let mut agent = Agent::open_locked(lock, route, config.flight, fresh, state_dir, &key)?;
     agent.calibrate_with(config.calibration);
     agent.battery_with(config.battery);

@@ -25,6 +25,7 @@ pub mod motion;
 pub mod payload;
 pub mod plan;
 pub mod plan_import;
+pub mod preflight;
 pub mod recovery;
 pub mod resources;
 pub mod shutdown;

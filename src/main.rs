@@ -15,6 +15,7 @@ use cli::{Cli, Command};
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
+        Some(Command::Check(args)) => cli::check::run(args),
         Some(Command::Plan { action }) => cli::plan::run(action),
         Some(Command::Experiment(args)) => cli::research::experiment(args),
         Some(Command::Bench { what }) => cli::research::bench(what),

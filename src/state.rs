@@ -258,6 +258,27 @@ pub fn vehicle_key(flavour: &str, system: u8, uid: Option<u64>) -> String {
     }
 }
 
+/// `<state-dir>/vehicle-<key>.calibration.json`: the calibration of vehicle `vehicle`.
+pub fn calibration_file(state_dir: &Path, vehicle: &str) -> PathBuf {
+    state_dir.join(format!("vehicle-{}.calibration.json", file_name_part(vehicle)))
+}
+
+/// Reads vehicle `vehicle`'s calibration without changing anything (`staygo-agent check`): a fresh
+/// one if there is none; an unusable one is an error naming the file.
+pub fn read_calibration(state_dir: &Path, vehicle: &str) -> Result<Calibration, String> {
+    let path = calibration_file(state_dir, vehicle);
+    match files::read_text(&path, files::limit::STATE) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Calibration::new()),
+        Err(e) => Err(format!("{}: cannot read: {e}", path.display())),
+        Ok(text) => {
+            let c: Calibration =
+                serde_json::from_str(&text).map_err(|e| format!("{}: unreadable: {e}", path.display()))?;
+            c.check().map_err(|e| format!("{}: {e}", path.display()))?;
+            Ok(c)
+        }
+    }
+}
+
 /// The calibration file of before calibrations were kept per vehicle: it mixed the simulator's
 /// flights with the autopilots'.
 pub const UNKEYED_CALIBRATION: &str = "vehicle.calibration.json";
@@ -318,7 +339,7 @@ impl StateStore {
             state_file: dir.join(format!("{method_part}.state.json")),
             log_file: dir.join(format!("{method_part}.missions.jsonl")),
             in_flight_file: dir.join(format!("{method_part}.in-flight.json")),
-            calibration_file: state_dir.join(format!("vehicle-{}.calibration.json", file_name_part(vehicle))),
+            calibration_file: calibration_file(state_dir, vehicle),
             progress_file: dir.join(format!("{method_part}.progress.json")),
             dir,
             method: method.to_string(),

@@ -315,16 +315,40 @@ fn the_example_probability_map_and_trace_fit_the_demo_plan() {
     assert_eq!(events, [4, 4, 3, 4, 3], "the trace's rows");
 }
 
+/// A flag the chosen vehicle would ignore is refused with one line, and nothing is flown or written
+/// (issue 26, item 10: the simulator flew, rc 0, and wrote into the state directory). `--connect`
+/// alone means `--autopilot mavlink`.
 #[test]
-fn daemon_only_flags_in_the_simulator_are_ignored_with_a_warning() {
+fn flags_the_vehicle_would_ignore_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let plan = example("demo3x3.json");
-    let state = dir.path().to_str().unwrap();
-    let out = agent(&["--mission", plan.to_str().unwrap(), "--start", "mission-start", "--state-dir", state]);
-    assert!(out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("--start applies to --autopilot mavlink only: ignored in the simulator"), "{err}");
-    assert!(!err.contains("--connect applies"), "{err}");
+    let (plan, state) = (plan.to_str().unwrap(), dir.path().join("state"));
+    let state = state.to_str().unwrap();
+    for (flags, flag) in [
+        (vec!["--start", "mission-start"], "--start"),
+        (vec!["--abort-action", "land"], "--abort-action"),
+        (vec!["--autopilot", "sim", "--connect", "udpin:127.0.0.1:14550"], "--connect"),
+    ] {
+        let mut args = vec!["--mission", plan, "--state-dir", state];
+        args.extend(flags);
+        let err = one_line_error(&agent(&args));
+        assert!(err.contains(&format!("{flag}: applies to --autopilot mavlink only")), "{err}");
+    }
+    for (flags, flag) in [
+        (vec!["--event-prob", "0.3"], "--event-prob"),
+        (vec!["--seed", "4"], "--seed"),
+        (vec!["--events", "x.csv"], "--events"),
+    ] {
+        let mut args = vec!["--mission", plan, "--state-dir", state, "--autopilot", "mavlink"];
+        args.extend(flags);
+        let err = one_line_error(&agent(&args));
+        assert!(err.contains(&format!("{flag}: simulates events, for --autopilot sim only")), "{err}");
+    }
+    assert!(!dir.path().join("state").exists(), "nothing was written");
+    // --connect alone is a real autopilot: refused here for want of a processing command, not flown
+    // in the simulator.
+    let err = one_line_error(&agent(&["--mission", plan, "--state-dir", state, "--connect", "udpin:127.0.0.1:0"]));
+    assert!(err.contains("payload.process: a processing command is required with --autopilot mavlink"), "{err}");
 }
 
 #[test]

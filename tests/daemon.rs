@@ -176,7 +176,7 @@ impl Flight {
         let mut config = self.config;
         config.mavlink.connect = name;
         config.agent.state_dir = state.to_path_buf();
-        let (plan_path, plan) = (demo_plan_path(), demo_plan());
+        let plan_path = demo_plan_path();
         let mut flown = Vec::new();
         for run in 0..runs {
             let (mut shutdown, trigger) = Shutdown::manual();
@@ -196,7 +196,7 @@ impl Flight {
             let payload = TestPayload { events: self.events.clone(), process_s: self.process_s, done: done.clone() };
             let mut reports: Vec<MissionReport> = Vec::new();
             let on_mission = |r: &MissionReport| reports.push(r.clone());
-            let run = staygo_agent::daemon::run(&config, &plan_path, &plan, payload, &mut shutdown, on_mission);
+            let run = staygo_agent::daemon::run(&config, &plan_path, payload, &mut shutdown, on_mission);
             let killed = {
                 let track = track.clone();
                 async move {

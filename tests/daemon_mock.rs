@@ -553,6 +553,15 @@ fn a_vehicle_hovering_in_the_agents_mode_is_brought_down_whatever_the_files_say(
     });
     first.kill().unwrap();
     first.wait().unwrap();
+    // The unit's ExecStartPre: the vehicle in the air is the daemon's to see to, whatever else the
+    // check finds: it passes, and says so.
+    let mut check = agent_args(&mock, &config, &dir.path().join("elsewhere"), "go");
+    check.insert(0, "check".into());
+    check.retain(|a| a != "--summary" && a != "json");
+    let out = agent(&check, Duration::from_secs(60));
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{said}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(said.contains("note: the vehicle is armed in GUIDED"), "{said}");
     let out = agent(&agent_args(&mock, &config, &dir.path().join("elsewhere"), "go"), Duration::from_secs(120));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
@@ -676,4 +685,45 @@ fn payload_commands_die_with_a_killed_agent() {
         assert!(Instant::now() < deadline, "the restart left the dead agent's payload running");
         std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+/// `staygo-agent check`: what a run would need, checked without arming; a payload program that is
+/// not there fails it, and the run itself, on the ground, naming the path (issue 26, item 8: the
+/// vehicle took off, every point logged "sensing failed; flying on", and the run exited 0).
+#[test]
+fn check_and_a_run_fail_on_the_ground_for_a_missing_payload_program() {
+    let dir = tempfile::tempdir().unwrap();
+    let mock = start_mock(dir.path(), "ardupilot", &[]);
+    let config = write_config(dir.path(), "");
+    let state = dir.path().join("state");
+    let mut check = agent_args(&mock, &config, &state, "go");
+    check.insert(0, "check".into());
+    check.retain(|a| a != "--summary" && a != "json");
+    let out = agent(&check, Duration::from_secs(60));
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{said}{}", String::from_utf8_lossy(&out.stderr));
+    for line in ["ok: payload.process: ", "ok: autopilot: ArduPilot, system 1", "ok: plan home: 0 m", "ready: "] {
+        assert!(said.contains(line), "{line}: {said}");
+    }
+    // The README's own camera command, on a machine without it.
+    let text = std::fs::read_to_string(&config).unwrap();
+    let text: Vec<String> = text
+        .lines()
+        .map(|l| {
+            if l.starts_with("sense = ") {
+                "sense = \"libcamera-still -n -o {out}/image.jpg\"".into()
+            } else {
+                l.into()
+            }
+        })
+        .collect();
+    std::fs::write(&config, text.join("\n")).unwrap();
+    let out = agent(&check, Duration::from_secs(60));
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("payload.sense: libcamera-still: not found on PATH"), "{err}");
+    let out = agent(&agent_args(&mock, &config, &state, "go"), Duration::from_secs(60));
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("payload.sense: libcamera-still: not found on PATH"));
+    assert!(!track(&mock).iter().any(|e| e["event"] == "arm"), "armed with a payload that cannot run");
 }

@@ -2,6 +2,7 @@
 //! carry the commands out: [`run`] flies missions (the simulator or the daemon), [`plan`] checks and
 //! imports plans, [`research`] runs the evaluation, the benchmarks and the sweeps.
 
+pub mod check;
 pub mod plan;
 pub mod research;
 pub mod run;
@@ -31,6 +32,10 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Check everything that can be checked before a flight, without arming: the config, the plan,
+    /// the payload programs and folder, the state directory, the autopilot and its home, the
+    /// battery (the shipped unit's ExecStartPre=). Takes the same flags as a run.
+    Check(RunArgs),
     /// Check or convert mission plans.
     Plan {
         #[command(subcommand)]
@@ -187,9 +192,9 @@ pub struct RunArgs {
     /// Configuration file (TOML); defaults are those of config/staygo.toml.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Which vehicle to fly.
-    #[arg(long, value_enum, default_value_t = Autopilot::Sim)]
-    pub autopilot: Autopilot,
+    /// Which vehicle to fly [default: sim, or mavlink when --connect is given].
+    #[arg(long, value_enum)]
+    pub autopilot: Option<Autopilot>,
     /// MAVLink connection: udpin:HOST:PORT, udpout:HOST:PORT, tcpout:HOST:PORT, tcpin:HOST:PORT, serial:DEVICE:BAUD.
     #[arg(long, value_name = "URL")]
     pub connect: Option<String>,

@@ -27,7 +27,7 @@ pub fn load_config(path: Option<&Path>) -> anyhow::Result<Config> {
 }
 
 /// The configuration file with the flags applied.
-fn configure(args: &RunArgs) -> anyhow::Result<Config> {
+pub fn configure(args: &RunArgs) -> anyhow::Result<Config> {
     let mut config = load_config(args.config.as_deref())?;
     // The keys a flag set: a bad value is blamed on the flag if one set it, on the file otherwise.
     let mut by_flag: Vec<&str> = Vec::new();
@@ -104,25 +104,54 @@ fn init_logs(config: &Config) {
     }
 }
 
+/// Which vehicle the flags ask for: `--autopilot`, or MAVLink when `--connect` is given. A flag
+/// the other one would ignore is refused, so nothing is flown that the command line did not mean.
+pub fn autopilot(args: &RunArgs) -> anyhow::Result<Autopilot> {
+    let autopilot = args.autopilot.unwrap_or(if args.connect.is_some() { Autopilot::Mavlink } else { Autopilot::Sim });
+    let given = |flag: &'static str, set: bool| set.then_some(flag);
+    match autopilot {
+        Autopilot::Sim => {
+            let mavlink_only = [
+                given("--connect", args.connect.is_some()),
+                given("--start", args.start.is_some()),
+                given("--abort-action", args.abort_action.is_some()),
+            ];
+            if let Some(flag) = mavlink_only.into_iter().flatten().next() {
+                anyhow::bail!("{flag}: applies to --autopilot mavlink only; the simulator flies its own vehicle");
+            }
+        }
+        Autopilot::Mavlink => {
+            let sim_only = [
+                given("--event-prob", args.event_prob.is_some()),
+                given("--prob-map", args.prob_map.is_some()),
+                given("--events", args.events.is_some()),
+                given("--seed", args.seed.is_some()),
+            ];
+            if let Some(flag) = sim_only.into_iter().flatten().next() {
+                anyhow::bail!(
+                    "{flag}: simulates events, for --autopilot sim only; with a real autopilot the payload's processing finds them"
+                );
+            }
+        }
+    }
+    Ok(autopilot)
+}
+
 /// `staygo-agent --mission PLAN …`: flies the missions and prints a summary of each.
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
+    let autopilot = autopilot(&args)?;
     let config = configure(&args)?;
     init_logs(&config);
     let plan_path = args.mission.clone().context("--mission PLAN is required")?;
-    let plan_file = plan::load(&plan_path)?;
     let summary = args.summary;
     let print = move |report: &MissionReport| {
         let mut stdout = std::io::stdout().lock();
         // A closed stdout must not stop a mission: the line is only news.
         let _ = writeln!(stdout, "{}", summary_line(report, summary)).and_then(|()| stdout.flush());
     };
-    match args.autopilot {
+    match autopilot {
         Autopilot::Sim => {
-            for (flag, given) in [("--connect", args.connect.is_some()), ("--start", args.start.is_some())] {
-                if given {
-                    tracing::warn!("{flag} applies to --autopilot mavlink only: ignored in the simulator");
-                }
-            }
+            let plan_file = plan::load(&plan_path)?;
             let route = plan_file.route(None).map_err(|e| anyhow::anyhow!("{}: {e}", plan_path.display()))?;
             let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
             runtime.block_on(async {
@@ -131,7 +160,8 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
             })?;
         }
         Autopilot::Mavlink => {
-            // What cannot fly is refused before an autopilot is looked for.
+            // What cannot fly is refused before an autopilot is looked for. The plan is read by the
+            // daemon once it has seen to the vehicle: a vehicle left in the air comes first.
             let method = config.agent.method;
             if method.needs_truth() {
                 return Err(staygo_agent::daemon::DaemonError::SimulationOnly(method.name()).into());
@@ -145,7 +175,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
             runtime.block_on(async {
                 let mut shutdown = Shutdown::on_signals();
                 let payload = CommandPayload::new(config.payload.clone());
-                staygo_agent::daemon::run(&config, &plan_path, &plan_file, payload, &mut shutdown, print).await
+                staygo_agent::daemon::run(&config, &plan_path, payload, &mut shutdown, print).await
             })?;
         }
     }

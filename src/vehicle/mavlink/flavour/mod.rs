@@ -152,6 +152,22 @@ impl Flavour {
         }
     }
 
+    /// The family's name as its users write it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Flavour::Px4 => "PX4",
+            Flavour::ArduPilot => "ArduPilot",
+        }
+    }
+
+    /// The family in a file name: `px4`, `ardupilot`.
+    pub fn key(self) -> &'static str {
+        match self {
+            Flavour::Px4 => "px4",
+            Flavour::ArduPilot => "ardupilot",
+        }
+    }
+
     /// Unused command parameters: NaN for PX4 ("use the current value"), 0 for ArduPilot.
     pub fn unused(self) -> f32 {
         self.steps().unused()
