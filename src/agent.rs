@@ -431,7 +431,16 @@ impl Agent {
         if let Some(f) = flight
             && let (Some(start), Some(end), Some(span)) = (f.battery_start_pct, f.battery_end_pct, f.battery_span_s)
         {
-            self.calibration.drains.add(start, end, span, &self.battery);
+            // A sample describes its own flight: never a span longer than it.
+            if span <= f.time_s + 1.0 {
+                self.calibration.drains.add(start, end, span, &self.battery);
+            } else {
+                tracing::warn!(
+                    span_s = span,
+                    flight_s = f.time_s,
+                    "a battery span longer than its flight: not learned from"
+                );
+            }
         }
         if let Err(e) = self.store.save_calibration(&self.calibration) {
             tracing::warn!(error = %e, "the flight-time calibration could not be saved");

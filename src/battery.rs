@@ -53,6 +53,14 @@ impl Validate for BatteryParams {
 const MIN_FLIGHT_S: f64 = 30.0;
 const MIN_USED_PCT: f64 = 2.0;
 
+/// The drain the readings show over `flight_s` seconds of the flight under way, %/s: from
+/// `start_pct` at take-off to `now_pct`, once the flight has lasted [`MIN_FLIGHT_S`] and used
+/// [`MIN_USED_PCT`] (before, the readings' whole-percent steps would dominate).
+pub fn drain_seen(start_pct: f64, now_pct: f64, flight_s: f64) -> Option<f64> {
+    let used = start_pct - now_pct;
+    (flight_s >= MIN_FLIGHT_S && used >= MIN_USED_PCT).then(|| used / flight_s).filter(|d| d.is_finite() && *d < 100.0)
+}
+
 /// The vehicle's measured drains, %/s of flight, oldest first (kept in its calibration file).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Drains(pub VecDeque<f64>);

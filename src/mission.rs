@@ -416,22 +416,38 @@ where
         method.mission_begin(&MissionBrief { mission, scale })?;
     }
     let proc_t = route.timing.proc_t;
-    let budget = |vehicle: &V, plan: BatteryPlan| {
-        vehicle.battery().map(|remaining_pct| Budget {
-            remaining_pct,
-            drain_pct_s: plan.drain_pct_s,
-            reserve_pct: plan.reserve_pct,
-        })
-    };
-    // The first reading and when: before arming if the vehicle has said already, else at altitude.
-    let mut first_reading = vehicle.battery().map(|pct| (pct, vehicle.now()));
+    // The first reading: before arming if the vehicle has said already, else at altitude.
+    let first_reading = vehicle.battery();
 
     let flight = progress.flights.len() + 1;
     let what =
         if flight == 1 { "start".to_string() } else { format!("flight {flight} from {}", route.points[from].id) };
     vehicle.report(&format!("staygo: mission {mission} {what} ({})", method.name())).await;
     let start = vehicle.arm_and_takeoff(route.altitude).await?;
-    first_reading = first_reading.or_else(|| vehicle.battery().map(|pct| (pct, vehicle.now())));
+    // When the first reading counts from: the arming (what the vehicle drew on the ground before
+    // it is no flight's), or the first reading at altitude. A drain is measured over this flight
+    // only (issue 26, item 6: a 636 s span for a 158 s flight).
+    let first_reading = match first_reading {
+        Some(pct) => Some((pct, start)),
+        None => vehicle.battery().map(|pct| (pct, vehicle.now())),
+    };
+    // The drain this flight plans with: the worse of the learned one and what the readings show
+    // since take-off, once they show enough (docs/battery.md#the-drain).
+    let faster_said = std::cell::Cell::new(false);
+    let budget = |vehicle: &V, plan: BatteryPlan| {
+        let remaining_pct = vehicle.battery()?;
+        let seen = first_reading
+            .and_then(|(pct, at)| crate::battery::drain_seen(pct, remaining_pct, vehicle.now() - at))
+            .unwrap_or(0.0);
+        if seen > plan.drain_pct_s && !faster_said.replace(true) {
+            tracing::warn!(
+                seen_pct_s = seen,
+                planned_pct_s = plan.drain_pct_s,
+                "the battery drains faster than planned: planning with what the readings show"
+            );
+        }
+        Some(Budget { remaining_pct, drain_pct_s: plan.drain_pct_s.max(seen), reserve_pct: plan.reserve_pct })
+    };
     // Times in the records count from the mission's start: the flights before this one, back to back.
     let since = start - progress.flown_s();
     let (home, altitude) = (route.home.id.clone(), route.altitude);

@@ -1098,3 +1098,31 @@ async fn the_simulator_never_writes_into_an_autopilots_calibration() {
     let again: Value = serde_json::from_str(&std::fs::read_to_string(&sim_file).unwrap()).unwrap();
     assert_eq!(again, sim_calibration, "the simulator's untouched");
 }
+
+/// A battery that drains four times faster than `[battery] endurance_s` says: the drain is revised
+/// in flight from the readings, every flight lands above the reserve, and each flight's drain
+/// sample spans that flight only (issue 26, item 6: the first flight landed with 9 %, and a 636 s
+/// span for a 158 s flight went into the median).
+#[tokio::test(start_paused = true)]
+async fn a_battery_draining_faster_than_configured_still_lands_above_the_reserve() {
+    let dir = tempfile::tempdir().unwrap();
+    let toml = "[agent]\nmissions = 1\n[mavlink]\nstart = \"mission-start\"\n[battery]\nendurance_s = 1200.0\nreserve_pct = 25.0\n";
+    let flight = Flight::with_config(Flavour::Px4, toml).method(Method::Stay).mock(|m| {
+        m.battery_s = 300.0;
+        m.mission_start_after_s = Some(0.5);
+        m.mission_start_every_s = Some(20.0);
+    });
+    let runs = flight.fly_runs(&dir.path().join("state"), 1).await;
+    let said = runs[0].said();
+    assert_eq!(runs[0].ok().len(), 1, "{said}");
+    assert!(said.contains("the battery drains faster than planned"), "{said}");
+    let record = &mission_log(&dir.path().join("state"), "stay")[0];
+    let flights = record["flights"].as_array().unwrap();
+    assert!(flights.len() >= 2, "{record}");
+    for f in flights {
+        let end = f["battery_end_pct"].as_f64().unwrap();
+        assert!(end >= 22.0, "landed with {end} %, below the 25 % reserve (less a reading's steps): {f}");
+        let (span, time) = (f["battery_span_s"].as_f64().unwrap(), f["time_s"].as_f64().unwrap());
+        assert!(span <= time + 1e-6, "a sample longer than its flight: {f}");
+    }
+}
