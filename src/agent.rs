@@ -45,6 +45,19 @@ pub enum AgentError {
     /// learned from it, and the next start logs it.
     #[error("mission {mission} was flown but could not be recorded: {source}; nothing was learned from it")]
     Unrecorded { mission: u64, source: StateError },
+    /// The mission's record was written but the disk did not confirm it (fsync failed): whether it
+    /// is there is not known until the next start, which learns it from the log if it is, and
+    /// logs it as interrupted if not.
+    #[error(
+        "mission {mission} was flown and its record written, but the disk did not confirm it: {source}; the next start learns it from the mission log if the record is there, and logs it as interrupted if not"
+    )]
+    Unconfirmed { mission: u64, source: StateError },
+    /// Mission numbers would pass the limit a state may hold.
+    #[error(
+        "mission {mission} would pass the limit of {} missions a state directory holds: reset the learned state (move the plan's folder aside)",
+        crate::state::MAX_MISSION
+    )]
+    TooManyMissions { mission: u64 },
     /// The mission was learned from and logged, but the state could not be saved: the next start
     /// learns it again from the log.
     #[error(
@@ -473,6 +486,10 @@ impl Agent {
     ) -> Result<Flown, AgentError> {
         let resumed = self.progress.take();
         let mission = resumed.as_ref().map_or(self.next_mission, |p| p.mission);
+        if mission > crate::state::MAX_MISSION {
+            self.progress = resumed;
+            return Err(AgentError::TooManyMissions { mission });
+        }
         let flight = resumed.as_ref().map_or(1, |p| p.flights.len() + 1);
         // Every flight of a mission decides with the calibration it started with.
         let prediction = match &resumed {
@@ -614,7 +631,10 @@ impl Agent {
                 let record = self.record(mission, Outcome::Learned, Some(report), None);
                 if let Err(source) = self.record_or_note(record) {
                     self.roll_back()?;
-                    return Err(AgentError::Unrecorded { mission, source });
+                    return Err(match &source {
+                        StateError::Io { action: "cannot fsync", .. } => AgentError::Unconfirmed { mission, source },
+                        _ => AgentError::Unrecorded { mission, source },
+                    });
                 }
                 self.store.save(&state).map_err(|source| AgentError::Unsaved { mission, source })?;
                 self.missions_completed += 1;
@@ -777,6 +797,36 @@ mod tests {
         drop(agent);
         let reopened = Agent::open_with(route(), FlightModel::default(), diverging(), dir.path()).unwrap();
         assert_eq!((reopened.missions_completed(), reopened.next_mission()), (2, 4));
+    }
+
+    /// Mission numbers stop at the limit a state holds: the mission past it is refused, nothing is
+    /// written, and the state is not set aside (issue 26, item 15: the agent wrote past its own
+    /// limit, then refused its own state).
+    #[test]
+    fn no_mission_is_numbered_past_the_limit() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut agent = Agent::open_with(route(), FlightModel::default(), diverging(), dir.path()).unwrap();
+        fly_one(&mut agent);
+        let state = agent.store().state_file().to_path_buf();
+        let mut stored: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
+        stored["last_mission"] = crate::state::MAX_MISSION.into();
+        std::fs::write(&state, stored.to_string()).unwrap();
+        drop(agent);
+        let mut agent = Agent::open_with(route(), FlightModel::default(), diverging(), dir.path()).unwrap();
+        assert_eq!(agent.next_mission(), crate::state::MAX_MISSION + 1);
+        let log = std::fs::read_to_string(agent.store().log_file()).unwrap();
+        let clock = VirtualClock::new();
+        let mut vehicle = SimVehicle::new(FlightModel::default(), clock.clone());
+        let mut payload =
+            SimPayload::new(clock, agent.route().timing, EventSource::Probabilities { p: vec![0.5; 2], seed: 1 });
+        let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        let flown = runtime.block_on(agent.fly(&mut vehicle, &mut payload, AbortAction::Rtl, &mut Shutdown::never()));
+        let e = flown.unwrap_err().to_string();
+        assert!(e.contains("would pass the limit of 1000000000 missions"), "{e}");
+        assert_eq!(std::fs::read_to_string(agent.store().log_file()).unwrap(), log, "nothing logged");
+        drop(agent);
+        let reopened = Agent::open_with(route(), FlightModel::default(), diverging(), dir.path()).unwrap();
+        assert_eq!(reopened.missions_completed(), 1, "the state is kept, not set aside");
     }
 
     /// The calibration belongs to the vehicle: a mission of one method calibrates the next

@@ -95,7 +95,7 @@ impl CustodyFile {
     }
 
     pub fn read(&self) -> Found {
-        match files::read_text(&self.path, files::limit::NOTE) {
+        match files::read_own_text(&self.path, files::limit::NOTE) {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Found::Nothing,
             Err(e) => Found::Unreadable(format!("{}: cannot read: {e}", self.path.display())),
             Ok(text) => match serde_json::from_str::<Record>(&text) {

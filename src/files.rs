@@ -50,11 +50,16 @@ fn kind(meta: &std::fs::Metadata) -> &'static str {
     }
 }
 
-/// Opens `path` for reading if it is a regular file, without blocking on a FIFO.
-fn open_regular(path: &Path) -> io::Result<(File, u64)> {
+/// Opens `path` for reading if it is a regular file, without blocking on a FIFO (and, for a file
+/// of the agent's own, never through a symbolic link).
+fn open_regular(path: &Path, own: bool) -> io::Result<(File, u64)> {
     use nix::fcntl::OFlag;
     use std::os::unix::fs::OpenOptionsExt as _;
-    let file = OpenOptions::new().read(true).custom_flags((OFlag::O_NONBLOCK | OFlag::O_NOCTTY).bits()).open(path)?;
+    let mut flags = OFlag::O_NONBLOCK | OFlag::O_NOCTTY;
+    if own {
+        flags |= OFlag::O_NOFOLLOW;
+    }
+    let file = OpenOptions::new().read(true).custom_flags(flags.bits()).open(path).map_err(no_link)?;
     let meta = file.metadata()?;
     if !meta.is_file() {
         return Err(io::Error::new(io::ErrorKind::InvalidInput, format!("{}, not a regular file", kind(&meta))));
@@ -67,9 +72,40 @@ fn size(bytes: u64) -> String {
     if bytes >= 1 << 20 { format!("{} MiB", bytes >> 20) } else { format!("{bytes} bytes") }
 }
 
+/// The error of an open that met a symbolic link with `O_NOFOLLOW`, said so.
+fn no_link(e: io::Error) -> io::Error {
+    if e.raw_os_error() == Some(libc::ELOOP) {
+        io::Error::new(
+            io::ErrorKind::InvalidInput,
+            "a symbolic link: the agent's own files are never reached through one (remove the link)",
+        )
+    } else {
+        e
+    }
+}
+
+/// Opens one of the agent's own files (in the state directory) with `options`, never through a
+/// symbolic link: a link planted there would have the agent truncate or overwrite its target.
+pub fn open_own(path: &Path, options: &mut OpenOptions) -> io::Result<File> {
+    use nix::fcntl::OFlag;
+    use std::os::unix::fs::OpenOptionsExt as _;
+    // Nor blocked by a FIFO planted there.
+    let flags = OFlag::O_NOFOLLOW | OFlag::O_NONBLOCK | OFlag::O_NOCTTY;
+    options.custom_flags(flags.bits()).open(path).map_err(no_link)
+}
+
+/// [`read_text`] for one of the agent's own files: never through a symbolic link.
+pub fn read_own_text(path: &Path, max: u64) -> io::Result<String> {
+    text(read_from(path, max, true)?)
+}
+
 /// Reads the whole of regular file `path`, refusing one larger than `max` bytes.
 pub fn read(path: &Path, max: u64) -> io::Result<Vec<u8>> {
-    let (file, len) = open_regular(path)?;
+    read_from(path, max, false)
+}
+
+fn read_from(path: &Path, max: u64, own: bool) -> io::Result<Vec<u8>> {
+    let (file, len) = open_regular(path, own)?;
     let too_large = || io::Error::new(io::ErrorKind::FileTooLarge, format!("larger than {}", size(max)));
     if len > max {
         return Err(too_large());
@@ -85,8 +121,11 @@ pub fn read(path: &Path, max: u64) -> io::Result<Vec<u8>> {
 
 /// [`read`] as UTF-8 text.
 pub fn read_text(path: &Path, max: u64) -> io::Result<String> {
-    String::from_utf8(read(path, max)?)
-        .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("not UTF-8 text ({e})")))
+    text(read(path, max)?)
+}
+
+fn text(bytes: Vec<u8>) -> io::Result<String> {
+    String::from_utf8(bytes).map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("not UTF-8 text ({e})")))
 }
 
 #[cfg(test)]

@@ -182,34 +182,34 @@ pub fn crash_point(step: &str) {
 /// kernel however the process ends (`kill -9` included).
 #[derive(Debug)]
 pub struct DirLock {
-    _file: File,
+    _dir: File,
 }
 
 impl DirLock {
-    /// Locks `state_dir` (creating it), or says which process holds it.
+    /// Locks `state_dir` (creating it), or says which process holds it. The lock is on the
+    /// directory itself, which cannot be deleted from under a running agent the way a lock file
+    /// can (issue 26, item 13: a deleted `staygo.lock` let a second agent in); `staygo.lock` only
+    /// says who holds it.
     pub fn acquire(state_dir: &Path) -> Result<DirLock, StateError> {
         fs::create_dir_all(state_dir).map_err(io_err(state_dir, "cannot create the state directory"))?;
+        if fs::symlink_metadata(state_dir).is_ok_and(|m| m.file_type().is_symlink()) {
+            tracing::info!(dir = %state_dir.display(), "the state directory is a symbolic link: its target is used");
+        }
+        let dir = File::open(state_dir).map_err(io_err(state_dir, "cannot open the state directory"))?;
         let path = state_dir.join("staygo.lock");
-        let mut file = OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&path)
-            .map_err(io_err(&path, "cannot open the lock file"))?;
-        match file.try_lock() {
+        match dir.try_lock() {
             Ok(()) => {}
             Err(fs::TryLockError::WouldBlock) => {
-                let mut text = String::new();
-                let _ = (&file).take(64).read_to_string(&mut text);
-                return Err(StateError::Locked { dir: state_dir.to_path_buf(), pid: text.trim().parse().ok() });
+                let pid = files::read_own_text(&path, 64).ok().and_then(|t| t.trim().parse().ok());
+                return Err(StateError::Locked { dir: state_dir.to_path_buf(), pid });
             }
-            Err(fs::TryLockError::Error(e)) => return Err(io_err(&path, "cannot lock")(e)),
+            Err(fs::TryLockError::Error(e)) => return Err(io_err(state_dir, "cannot lock")(e)),
         }
         // Ours now: say who holds it, for the next one to report.
-        file.set_len(0).map_err(io_err(&path, "cannot write"))?;
+        let mut file = files::open_own(&path, OpenOptions::new().write(true).create(true).truncate(true))
+            .map_err(io_err(&path, "cannot write the lock file"))?;
         writeln!(file, "{}", std::process::id()).map_err(io_err(&path, "cannot write"))?;
-        Ok(DirLock { _file: file })
+        Ok(DirLock { _dir: dir })
     }
 }
 
@@ -267,7 +267,7 @@ pub fn calibration_file(state_dir: &Path, vehicle: &str) -> PathBuf {
 /// one if there is none; an unusable one is an error naming the file.
 pub fn read_calibration(state_dir: &Path, vehicle: &str) -> Result<Calibration, String> {
     let path = calibration_file(state_dir, vehicle);
-    match files::read_text(&path, files::limit::STATE) {
+    match files::read_own_text(&path, files::limit::STATE) {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Calibration::new()),
         Err(e) => Err(format!("{}: cannot read: {e}", path.display())),
         Ok(text) => {
@@ -333,6 +333,13 @@ impl StateStore {
         // The same survey under another name keeps its state: its folder is found by the
         // fingerprint, whatever name it was first flown under.
         let dir = if named.is_dir() { named } else { Self::folder_of(state_dir, &fingerprint).unwrap_or(named) };
+        if fs::symlink_metadata(&dir).is_ok_and(|m| m.file_type().is_symlink()) {
+            let link = std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                "a symbolic link: the agent's own files are never reached through one (remove the link)",
+            );
+            return Err(io_err(&dir, "cannot use the plan's folder")(link));
+        }
         fs::create_dir_all(&dir).map_err(io_err(&dir, "cannot create the state directory"))?;
         let method_part = file_name_part(method);
         Ok(StateStore {
@@ -389,7 +396,7 @@ impl StateStore {
     /// (then renamed aside, with a warning: it is measurements, relearnt in a few missions).
     pub fn load_calibration(&self) -> Result<Calibration, StateError> {
         let path = &self.calibration_file;
-        let problem = match files::read_text(path, files::limit::STATE) {
+        let problem = match files::read_own_text(path, files::limit::STATE) {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Calibration::new()),
             Err(e) if matches!(e.kind(), std::io::ErrorKind::InvalidData | std::io::ErrorKind::FileTooLarge) => {
                 e.to_string()
@@ -447,7 +454,7 @@ impl StateStore {
 
     /// Reads the state file; an unusable one is moved aside and reported in the result.
     pub fn load(&self) -> Result<Loaded, StateError> {
-        let text = match files::read_text(&self.state_file, files::limit::STATE) {
+        let text = match files::read_own_text(&self.state_file, files::limit::STATE) {
             Ok(text) => text,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Loaded::Fresh),
             Err(e) if matches!(e.kind(), std::io::ErrorKind::InvalidData | std::io::ErrorKind::FileTooLarge) => {
@@ -524,11 +531,11 @@ impl StateStore {
     /// place (no new file, no new block: this works on a full disk). Best effort: if even that
     /// fails, the next start still finds the note and logs the mission as interrupted.
     pub fn note_unrecorded(&self, reason: &str) {
-        let Ok(text) = files::read_text(&self.in_flight_file, files::limit::NOTE) else { return };
+        let Ok(text) = files::read_own_text(&self.in_flight_file, files::limit::NOTE) else { return };
         let Ok(mut note) = serde_json::from_str::<InFlight>(&text) else { return };
         note.unrecorded =
             Some(format!("flown, but its record could not be written ({reason}); nothing was learned from it"));
-        let written = OpenOptions::new().write(true).open(&self.in_flight_file).and_then(|mut f| {
+        let written = files::open_own(&self.in_flight_file, OpenOptions::new().write(true)).and_then(|mut f| {
             f.write_all(&padded(&note))?;
             f.sync_data()
         });
@@ -539,7 +546,7 @@ impl StateStore {
 
     /// What [`StateStore::note_unrecorded`] noted, if anything.
     pub fn unrecorded_reason(&self) -> Option<String> {
-        let text = files::read_text(&self.in_flight_file, files::limit::NOTE).ok()?;
+        let text = files::read_own_text(&self.in_flight_file, files::limit::NOTE).ok()?;
         serde_json::from_str::<InFlight>(&text).ok()?.unrecorded
     }
 
@@ -560,7 +567,7 @@ impl StateStore {
     /// The mission a previous run was flying when it stopped before recording it (killed, power
     /// lost): `Some(0)` if the note is unreadable. The note is left for [`StateStore::landed`].
     pub fn interrupted(&self) -> Option<u64> {
-        let text = match files::read_text(&self.in_flight_file, files::limit::NOTE) {
+        let text = match files::read_own_text(&self.in_flight_file, files::limit::NOTE) {
             Ok(text) => text,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return None,
             Err(_) => return Some(0),
@@ -570,7 +577,7 @@ impl StateStore {
 
     /// The flight of the mission the in-flight note is about (1 if it does not say).
     pub fn interrupted_flight(&self) -> usize {
-        let text = files::read_text(&self.in_flight_file, files::limit::NOTE).unwrap_or_default();
+        let text = files::read_own_text(&self.in_flight_file, files::limit::NOTE).unwrap_or_default();
         serde_json::from_str::<InFlight>(&text).map_or(1, |n| n.flight)
     }
 
@@ -582,7 +589,7 @@ impl StateStore {
     /// aside with a warning: that mission is then given up, and nothing was learned from it.
     pub fn load_progress(&self) -> Result<Option<Progress>, StateError> {
         let path = &self.progress_file;
-        let problem = match files::read_text(path, files::limit::STATE) {
+        let problem = match files::read_own_text(path, files::limit::STATE) {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
             Err(e) if matches!(e.kind(), std::io::ErrorKind::InvalidData | std::io::ErrorKind::FileTooLarge) => {
                 e.to_string()
@@ -623,7 +630,7 @@ impl StateStore {
     /// only be the mission being recorded when the agent died). Only the tail is read: a log of a
     /// year of missions is tens of megabytes.
     pub fn reconcile_log(&self) -> Result<LogTail, StateError> {
-        let mut file = match OpenOptions::new().read(true).write(true).open(&self.log_file) {
+        let mut file = match files::open_own(&self.log_file, OpenOptions::new().read(true).write(true)) {
             Ok(f) => f,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(LogTail::default()),
             Err(e) => return Err(io_err(&self.log_file, "cannot open")(e)),
@@ -665,10 +672,7 @@ impl StateStore {
     pub fn append_log(&self, record: &MissionRecord) -> Result<(), StateError> {
         let mut line = serde_json::to_vec(record).map_err(|e| io_err(&self.log_file, "cannot encode")(e.into()))?;
         line.push(b'\n');
-        let mut f = OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&self.log_file)
+        let mut f = files::open_own(&self.log_file, OpenOptions::new().create(true).append(true))
             .map_err(io_err(&self.log_file, "cannot open"))?;
         crash_point("log.open");
         let before = f.metadata().map_err(io_err(&self.log_file, "cannot read"))?.len();
@@ -698,7 +702,14 @@ pub(crate) fn write_atomically(
     write: impl FnOnce(&mut std::io::BufWriter<File>) -> std::io::Result<()>,
 ) -> Result<(), StateError> {
     let tmp = path.with_extension("json.tmp");
-    let f = File::create(&tmp).map_err(io_err(&tmp, "cannot create"))?;
+    // Made afresh, never through a link: one left by a crash (or planted) is removed first, and
+    // the new one must not exist (O_EXCL) — a link made in between is refused, not followed.
+    match fs::remove_file(&tmp) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(io_err(&tmp, "cannot remove")(e)),
+        _ => {}
+    }
+    let f = files::open_own(&tmp, OpenOptions::new().write(true).create_new(true))
+        .map_err(io_err(&tmp, "cannot create"))?;
     crash_point(&format!("{what}.tmp-create"));
     let mut w = std::io::BufWriter::new(f);
     write(&mut w).map_err(io_err(&tmp, "cannot write"))?;
@@ -715,7 +726,9 @@ pub(crate) fn write_atomically(
 }
 
 /// Reads a file's lines backwards from `end`, in chunks: the last lines of a long file without
-/// reading the rest. `partial` is the length of a last line without its newline.
+/// reading the rest. `partial` is the length of a last line without its newline. Linear in what it
+/// reads and bounded in memory, however long a line (issue 26, item 15: a 32 MiB tail without a
+/// newline took 18.8 s, each chunk copying all the ones after it).
 struct ReverseLines<'a> {
     file: &'a mut File,
     /// Bytes before `buf` not read yet.
@@ -723,58 +736,87 @@ struct ReverseLines<'a> {
     /// Read, not yet returned, the start of the file side first.
     buf: Vec<u8>,
     partial: u64,
+    /// Bytes read so far (the tests hold it to the file's length).
+    #[cfg(test)]
+    read: u64,
 }
 
 impl<'a> ReverseLines<'a> {
     const CHUNK: u64 = 64 * 1024;
+    /// The longest line returned whole, bytes; a longer one comes back empty (a garbled record,
+    /// looked past), not held in memory.
+    const LINE_MAX: usize = 64 << 20;
 
     fn new(file: &'a mut File, end: u64) -> std::io::Result<Self> {
-        let mut lines = ReverseLines { file, pos: end, buf: Vec::new(), partial: 0 };
-        // Up to the last newline: what follows it was never finished.
-        loop {
-            if let Some(nl) = lines.buf.iter().rposition(|&b| b == b'\n') {
-                lines.partial = (lines.buf.len() - nl - 1) as u64;
-                lines.buf.truncate(nl);
-                return Ok(lines);
-            }
-            if !lines.read_more()? {
-                lines.partial = lines.buf.len() as u64;
-                lines.buf.clear();
+        let mut lines = ReverseLines {
+            file,
+            pos: end,
+            buf: Vec::new(),
+            partial: 0,
+            #[cfg(test)]
+            read: 0,
+        };
+        // Back to the last newline, keeping nothing of what follows it: it was never finished.
+        while lines.pos > 0 {
+            let chunk = lines.read_chunk()?;
+            if let Some(nl) = chunk.iter().rposition(|&b| b == b'\n') {
+                lines.partial = end - (lines.pos + nl as u64 + 1);
+                lines.buf = chunk[..nl].to_vec();
                 return Ok(lines);
             }
         }
+        lines.partial = end;
+        Ok(lines)
     }
 
-    /// Reads the chunk before `buf`; false at the start of the file.
-    fn read_more(&mut self) -> std::io::Result<bool> {
-        if self.pos == 0 {
-            return Ok(false);
-        }
+    /// Reads the chunk before `pos` (moving `pos` back), and returns it.
+    fn read_chunk(&mut self) -> std::io::Result<Vec<u8>> {
         let n = Self::CHUNK.min(self.pos);
         self.pos -= n;
         let mut chunk = vec![0u8; n as usize];
         self.file.seek(SeekFrom::Start(self.pos))?;
         self.file.read_exact(&mut chunk)?;
-        chunk.extend_from_slice(&self.buf);
-        self.buf = chunk;
-        Ok(true)
+        #[cfg(test)]
+        {
+            self.read += n;
+        }
+        Ok(chunk)
     }
 
     /// The line before the ones returned so far, without its newline; `None` at the start.
     fn next_line(&mut self) -> std::io::Result<Option<Vec<u8>>> {
+        // The line's parts, the end of the line first; joined once.
+        let mut parts: Vec<Vec<u8>> = Vec::new();
+        let (mut len, mut too_long, mut any) = (0usize, false, false);
         loop {
             if let Some(nl) = self.buf.iter().rposition(|&b| b == b'\n') {
-                let line = self.buf.split_off(nl + 1);
+                let part = self.buf.split_off(nl + 1);
                 self.buf.truncate(nl);
-                return Ok(Some(line));
+                parts.push(part);
+                break;
             }
-            if !self.read_more()? {
-                if self.buf.is_empty() {
+            if self.pos == 0 {
+                if self.buf.is_empty() && !any {
                     return Ok(None);
                 }
-                return Ok(Some(std::mem::take(&mut self.buf)));
+                parts.push(std::mem::take(&mut self.buf));
+                break;
             }
+            let part = std::mem::take(&mut self.buf);
+            any = true;
+            len += part.len();
+            if len > Self::LINE_MAX {
+                too_long = true;
+            } else {
+                parts.push(part);
+            }
+            self.buf = self.read_chunk()?;
         }
+        if too_long {
+            return Ok(Some(Vec::new()));
+        }
+        parts.reverse();
+        Ok(Some(parts.concat()))
     }
 }
 
@@ -956,6 +998,26 @@ mod tests {
         assert_eq!(fs::read(store.log_file()).unwrap(), b"");
     }
 
+    /// A long last line without its newline (a record cut short, or garbage) is read once, not
+    /// once per chunk, and dropped; lines longer than a chunk come back whole.
+    #[test]
+    fn a_long_unterminated_tail_is_read_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("log");
+        let long_line = "x".repeat(200_000);
+        let tail = "y".repeat(4 << 20);
+        fs::write(&path, format!("first\n{long_line}\n{tail}")).unwrap();
+        let mut file = File::open(&path).unwrap();
+        let len = file.metadata().unwrap().len();
+        let mut lines = ReverseLines::new(&mut file, len).unwrap();
+        assert_eq!(lines.partial, tail.len() as u64);
+        assert!(lines.read <= len + ReverseLines::CHUNK, "read {} bytes of {len}", lines.read);
+        assert_eq!(lines.next_line().unwrap().unwrap().len(), long_line.len());
+        assert_eq!(lines.next_line().unwrap().unwrap(), b"first");
+        assert_eq!(lines.next_line().unwrap(), None);
+        assert!(lines.read <= len + 2 * ReverseLines::CHUNK, "read {} bytes of {len}", lines.read);
+    }
+
     #[test]
     fn the_tail_of_a_long_log_is_found_across_chunks_and_past_garbled_lines() {
         let dir = tempfile::tempdir().unwrap();
@@ -971,6 +1033,73 @@ mod tests {
         let tail = store.reconcile_log().unwrap();
         assert_eq!(tail.last_mission, Some(3000));
         assert_eq!(tail.last_learned.map(|r| r.mission), Some(3000));
+    }
+
+    /// A symbolic link planted in the state directory, in place of one of the agent's own files, is
+    /// refused with one line or replaced as a link, and its target is never written (issue 26, item
+    /// 12: six such cases truncated or overwrote their targets).
+    #[test]
+    fn links_planted_in_the_state_directory_are_never_followed() {
+        let dir = tempfile::tempdir().unwrap();
+        let victim = dir.path().join("victim");
+        let store = StateStore::open(dir.path(), &route(), "2bit", SIMULATOR).unwrap();
+        store.save(&store.envelope(1, 1, serde_json::json!({"version": 1}))).unwrap();
+        let state = dir.path().join("state");
+        std::fs::create_dir(&state).unwrap();
+        let store_in = StateStore::open(&state, &route(), "2bit", SIMULATOR).unwrap();
+        let link = |to: &Path| {
+            let _ = fs::remove_file(to);
+            fs::write(&victim, "precious").unwrap();
+            std::os::unix::fs::symlink(&victim, to).unwrap();
+        };
+        let untouched = || assert_eq!(fs::read_to_string(&victim).unwrap(), "precious");
+        // The lock file.
+        link(&state.join("staygo.lock"));
+        let e = DirLock::acquire(&state).unwrap_err().to_string();
+        assert!(e.contains("staygo.lock: cannot write the lock file: a symbolic link"), "{e}");
+        untouched();
+        fs::remove_file(state.join("staygo.lock")).unwrap();
+        // The mission log, appended to and reconciled.
+        link(store_in.log_file());
+        assert!(
+            store_in
+                .append_log(&record(&store_in, 1, Outcome::Learned))
+                .unwrap_err()
+                .to_string()
+                .contains("a symbolic link")
+        );
+        assert!(store_in.reconcile_log().unwrap_err().to_string().contains("a symbolic link"));
+        untouched();
+        fs::remove_file(store_in.log_file()).unwrap();
+        // The temporary file of an atomic write: the link is removed, the write goes on.
+        for tmp in
+            [store_in.state_file().with_extension("json.tmp"), store_in.calibration_file().with_extension("json.tmp")]
+        {
+            link(&tmp);
+            store_in.save(&store_in.envelope(1, 1, serde_json::json!({"version": 1}))).unwrap();
+            store_in.save_calibration(&Calibration::new()).unwrap();
+            untouched();
+        }
+        // The state file itself, and the in-flight note.
+        link(store_in.state_file());
+        assert!(store_in.load().unwrap_err().to_string().contains("a symbolic link"));
+        untouched();
+        link(store_in.in_flight_file());
+        store_in.note_unrecorded("disk full");
+        untouched();
+        let _ = store;
+    }
+
+    /// The lock is the directory's: deleting `staygo.lock` under a running agent lets no second one
+    /// in (issue 26, item 13).
+    #[test]
+    fn deleting_the_lock_file_lets_no_second_agent_in() {
+        let dir = tempfile::tempdir().unwrap();
+        let first = DirLock::acquire(dir.path()).unwrap();
+        fs::remove_file(dir.path().join("staygo.lock")).unwrap();
+        assert!(matches!(DirLock::acquire(dir.path()), Err(StateError::Locked { .. })));
+        drop(first);
+        assert!(DirLock::acquire(dir.path()).is_ok());
     }
 
     #[test]

@@ -398,7 +398,7 @@ fn plan_validate_says_how_many_flights_the_battery_needs() {
     // The flights, as "first–last" point ids, must cover the route in order.
     let flights_of = |line: &str| -> Vec<String> {
         let list = line.rsplit_once("reserve: ").unwrap_or_else(|| panic!("{line}")).1;
-        list.split(", ").map(str::to_string).collect()
+        list.split(';').next().unwrap().split(", ").map(str::to_string).collect()
     };
     // The default battery, 1200 s of flight with a 25 % reserve: the survey, 2 207 s staying
     // everywhere, takes at least 2 207 / 900 ≈ 2.5 flights.
@@ -409,6 +409,11 @@ fn plan_validate_says_how_many_flights_the_battery_needs() {
     );
     let flights = flights_of(&line);
     assert!((3..=5).contains(&flights.len()), "{line}");
+    // And what it costs the companion computer.
+    assert!(
+        line.contains("; costs 0.01 MB of mission log a mission, and the perceptron 0.0 MB for 18.8 neighbours"),
+        "{line}"
+    );
     assert!(flights[0].starts_with("r1c1–") && flights.last().unwrap().ends_with("–r9c9"), "{line}");
     let one = validate(&["--config", &config(7200.0)]);
     assert!(one.contains("; 1 flight staying everywhere on a 7200 s battery"), "{one}");

@@ -32,6 +32,7 @@ pub fn run(action: PlanCommand) -> anyhow::Result<()> {
                         route.fingerprint_hex()
                     ));
                     line.push_str(&flights(&route, &config, state_dir.as_deref())?);
+                    line.push_str(&cost(&route, &config));
                 }
                 Err(_) => line.push_str(", no home (the vehicle's will be used)"),
             }
@@ -51,6 +52,29 @@ pub fn run(action: PlanCommand) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// "; costs …": what the plan costs the agent on the companion computer: each mission's record in
+/// the log (about 150 bytes a point) and, for the perceptron, its neighbourhoods.
+fn cost(route: &plan::Route, config: &staygo_agent::config::Config) -> String {
+    let n = route.points.len();
+    let record_mb = 150.0 * n as f64 / 1e6;
+    let mut line = format!("; costs {record_mb:.2} MB of mission log a mission");
+    let params = &config.methods.perceptron;
+    let geometry = staygo_agent::decision::Geometry::from_route(route, config.flight);
+    let perceptron = staygo_agent::decision::perceptron::Perceptron::new(geometry, *params);
+    let (mean, most) = perceptron.neighbourhood_sizes();
+    let mb = 4.0 * mean * n as f64 / 1e6;
+    line.push_str(&format!(
+        ", and the perceptron {mb:.1} MB for {mean:.1} neighbours a point within {:.0} m (at most {most}{})",
+        params.radius_m,
+        if most >= params.max_neighbours {
+            format!(", capped by methods.perceptron.max_neighbours = {}", params.max_neighbours)
+        } else {
+            String::new()
+        }
+    ));
+    line
 }
 
 /// The calibration a plan is judged with: of an autopilot if the state directory has one (the most

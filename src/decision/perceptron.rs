@@ -39,11 +39,14 @@ pub struct PerceptronParams {
     pub history: usize,
     /// Training step `η`.
     pub learning_rate: f64,
+    /// The most neighbours a point's perceptron takes, the nearest first: bounds the memory of a
+    /// dense plan (the study's grid has at most 25 within 150 m).
+    pub max_neighbours: usize,
 }
 
 impl Default for PerceptronParams {
     fn default() -> Self {
-        PerceptronParams { bias: 0.001, radius_m: 150.0, history: 2, learning_rate: 0.1 }
+        PerceptronParams { bias: 0.001, radius_m: 150.0, history: 2, learning_rate: 0.1, max_neighbours: 128 }
     }
 }
 
@@ -55,7 +58,8 @@ impl Validate for PerceptronParams {
         float("bias", self.bias, -1e6, 1e6, "")?;
         float("radius_m", self.radius_m, 0.01, 100_000.0, " m")?;
         count("history", self.history, 1, 64, " missions")?;
-        float("learning_rate", self.learning_rate, 0.0, 0.999, "")
+        float("learning_rate", self.learning_rate, 0.0, 0.999, "")?;
+        count("max_neighbours", self.max_neighbours, 1, 4096, "")
     }
 }
 
@@ -64,12 +68,14 @@ impl Validate for PerceptronParams {
 pub struct Perceptron {
     geometry: Geometry,
     params: PerceptronParams,
-    /// `neighbours[i]`: the `j` with `dist(i, j) < D`, ascending, `i` included.
-    neighbours: Vec<Vec<usize>>,
+    /// `neighbours[i]`: the `j` with `dist(i, j) < D` (the `max_neighbours` nearest), ascending, `i`
+    /// included. As `u32`: a plan of 100 000 points keeps them in megabytes.
+    neighbours: Vec<Vec<u32>>,
     /// `history[j]`: outcomes of point `j`, newest first, at most `H`; +1 event, −1 none.
     history: Vec<VecDeque<i8>>,
-    /// `weights[i][k * H + h]`: weight of outcome `h` of neighbour `neighbours[i][k]`.
-    weights: Vec<Vec<f64>>,
+    /// The history the weights were last trained on, at `mission_begin`: the weights are a
+    /// function of it ([`Perceptron::weight_of`]), so none is stored.
+    trained: Vec<VecDeque<i8>>,
     /// Outcomes observed in the mission being flown, committed at `mission_end`.
     pending: Vec<Option<bool>>,
 }
@@ -79,31 +85,80 @@ struct State {
     history: Vec<VecDeque<i8>>,
 }
 
+/// The points within `radius` of each point (itself included), at most `max` of them (the nearest;
+/// ties by index), ascending: from a grid of `radius`-sized cells, so a plan of `n` points costs
+/// `n` times its neighbourhoods, not `n²`.
+fn neighbourhoods(positions: &[crate::geo::Enu], radius: f64, max: usize) -> Vec<Vec<u32>> {
+    use std::collections::HashMap;
+    let cell = |p: &crate::geo::Enu| ((p.east / radius).floor() as i64, (p.north / radius).floor() as i64);
+    let mut grid: HashMap<(i64, i64), Vec<u32>> = HashMap::new();
+    for (j, p) in positions.iter().enumerate() {
+        grid.entry(cell(p)).or_default().push(j as u32);
+    }
+    positions
+        .iter()
+        .map(|p| {
+            let (cx, cy) = cell(p);
+            let mut near: Vec<(f64, u32)> = (cx - 1..=cx + 1)
+                .flat_map(|x| (cy - 1..=cy + 1).map(move |y| (x, y)))
+                .filter_map(|c| grid.get(&c))
+                .flatten()
+                .map(|&j| (p.distance(positions[j as usize]), j))
+                .filter(|&(d, _)| d < radius - RADIUS_TOLERANCE_M)
+                .collect();
+            if near.len() > max {
+                near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                near.truncate(max);
+            }
+            let mut ids: Vec<u32> = near.into_iter().map(|(_, j)| j).collect();
+            ids.sort_unstable();
+            ids
+        })
+        .collect()
+}
+
 impl Perceptron {
     pub fn new(geometry: Geometry, params: PerceptronParams) -> Self {
         let n = geometry.len();
-        let neighbours = (0..n)
-            .map(|i| {
-                (0..n)
-                    .filter(|&j| {
-                        geometry.positions[i].distance(geometry.positions[j]) < params.radius_m - RADIUS_TOLERANCE_M
-                    })
-                    .collect::<Vec<_>>()
-            })
-            .collect::<Vec<_>>();
-        let weights = neighbours.iter().map(|nb| vec![1.0; nb.len() * params.history]).collect();
-        Perceptron { geometry, params, neighbours, history: vec![VecDeque::new(); n], weights, pending: vec![None; n] }
+        let neighbours = neighbourhoods(&geometry.positions, params.radius_m, params.max_neighbours);
+        Perceptron {
+            geometry,
+            params,
+            neighbours,
+            history: vec![VecDeque::new(); n],
+            trained: vec![VecDeque::new(); n],
+            pending: vec![None; n],
+        }
     }
 
     /// The neighbourhood `N_i`.
-    pub fn neighbours(&self, i: usize) -> &[usize] {
-        &self.neighbours[i]
+    pub fn neighbours(&self, i: usize) -> Vec<usize> {
+        self.neighbours[i].iter().map(|&j| j as usize).collect()
+    }
+
+    /// Neighbours per point, on average and at most: what a plan costs this method.
+    pub fn neighbourhood_sizes(&self) -> (f64, usize) {
+        let total: usize = self.neighbours.iter().map(Vec::len).sum();
+        let most = self.neighbours.iter().map(Vec::len).max().unwrap_or(0);
+        (total as f64 / self.neighbours.len().max(1) as f64, most)
+    }
+
+    /// The weight of outcome `h` of neighbour `j` in point `i`'s perceptron, as training left it
+    /// at the last `mission_begin`: reset to 1, then `+η` where the outcome equals `i`'s newest own
+    /// outcome, `−η` where it does not.
+    fn weight_of(&self, i: usize, j: usize, h: usize) -> f64 {
+        let eta = self.params.learning_rate;
+        match (self.trained[i].front(), self.trained[j].get(h)) {
+            (Some(own), Some(x)) if x == own => 1.0 + eta,
+            (Some(_), Some(_)) => 1.0 - eta,
+            _ => 1.0,
+        }
     }
 
     /// Weight `w_{j,h}` of point `i`'s perceptron (`j` a neighbour, `h = 0` the newest outcome).
     pub fn weight(&self, i: usize, j: usize, h: usize) -> Option<f64> {
-        let k = self.neighbours[i].iter().position(|&n| n == j)?;
-        self.weights[i].get(k * self.params.history + h).copied()
+        self.neighbours[i].iter().position(|&n| n as usize == j)?;
+        (h < self.params.history).then(|| self.weight_of(i, j, h))
     }
 
     /// The perceptron's output `y_i` for processing time `proc_t`.
@@ -111,31 +166,20 @@ impl Perceptron {
         let ret_t = self.geometry.ret_t(i, proc_t);
         let h_max = self.params.history;
         let mut y = self.params.bias;
-        for (k, &j) in self.neighbours[i].iter().enumerate() {
+        for &j in &self.neighbours[i] {
+            let j = j as usize;
             for (h, &x) in self.history[j].iter().take(h_max).enumerate() {
                 let q = if x > 0 { ret_t } else { proc_t };
-                y += f64::from(x) * q * self.weights[i][k * h_max + h];
+                y += f64::from(x) * q * self.weight_of(i, j, h);
             }
         }
         y
     }
 
-    /// Resets every weight to 1 and trains it once against the point's newest own outcome.
+    /// Resets every weight to 1 and trains it once against the point's newest own outcome: the
+    /// weights follow from the history as it is now ([`Perceptron::weight_of`]).
     fn train(&mut self) {
-        let (h_max, eta) = (self.params.history, self.params.learning_rate);
-        for i in 0..self.neighbours.len() {
-            let own = self.history[i].front().copied();
-            for (k, &j) in self.neighbours[i].iter().enumerate() {
-                for h in 0..h_max {
-                    let w = &mut self.weights[i][k * h_max + h];
-                    *w = match (own, self.history[j].get(h)) {
-                        (Some(own), Some(&x)) if x == own => 1.0 + eta,
-                        (Some(_), Some(_)) => 1.0 - eta,
-                        _ => 1.0,
-                    };
-                }
-            }
-        }
+        self.trained.clone_from(&self.history);
     }
 }
 
@@ -258,6 +302,34 @@ mod tests {
         let mut p = Perceptron::new(line(2, 50.0), PerceptronParams::default());
         // Point 0's event in this mission does not change point 1's decision in the same mission.
         assert_eq!(fly(&mut p, 1, &[true, true]), [Stay, Stay]);
+    }
+
+    /// The grid finds exactly the neighbourhoods of the definition, and a dense plan keeps only the
+    /// nearest `max_neighbours` (issue 26, item 15: 100 000 points on a 5 m grid took 6.87 GB).
+    #[test]
+    fn neighbourhoods_are_the_definitions_and_the_cap_keeps_the_nearest() {
+        let mut rng = 12345u64;
+        let mut next = || {
+            rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (rng >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let positions: Vec<Enu> = (0..400).map(|_| Enu::new(1000.0 * next() - 300.0, 800.0 * next(), 20.0)).collect();
+        let found = neighbourhoods(&positions, 150.0, usize::MAX);
+        for (i, p) in positions.iter().enumerate() {
+            let brute: Vec<u32> = (0..positions.len() as u32)
+                .filter(|&j| p.distance(positions[j as usize]) < 150.0 - RADIUS_TOLERANCE_M)
+                .collect();
+            assert_eq!(found[i], brute, "point {i}");
+        }
+        // A 5 m grid: hundreds within 150 m, the 64 nearest kept, itself among them.
+        let dense: Vec<Enu> =
+            (0..40 * 40).map(|k| Enu::new(5.0 * (k % 40) as f64, 5.0 * (k / 40) as f64, 20.0)).collect();
+        let capped = neighbourhoods(&dense, 150.0, 64);
+        let centre = 20 * 40 + 20;
+        assert_eq!(capped[centre].len(), 64);
+        assert!(capped[centre].contains(&(centre as u32)));
+        let farthest = capped[centre].iter().map(|&j| dense[centre].distance(dense[j as usize])).fold(0.0, f64::max);
+        assert!(farthest <= 25.0, "the nearest were kept: {farthest} m");
     }
 
     #[test]

@@ -208,7 +208,7 @@ impl GroupLedger {
     pub fn take_over(state_dir: &Path) -> (GroupLedger, Vec<String>) {
         let path = state_dir.join(Self::NAME);
         let mut killed = Vec::new();
-        let text = crate::files::read_text(&path, crate::files::limit::NOTE).unwrap_or_default();
+        let text = crate::files::read_own_text(&path, crate::files::limit::NOTE).unwrap_or_default();
         for line in text.lines() {
             let mut fields = line.split_whitespace().map(str::parse::<i64>);
             let (Some(Ok(pgid)), Some(Ok(started))) = (fields.next(), fields.next()) else { continue };
@@ -244,7 +244,11 @@ impl GroupLedger {
         change(&mut live);
         let text: String = live.iter().map(|(g, t)| format!("{g} {t}\n")).collect();
         let tmp = self.path.with_extension("tmp");
-        let written = std::fs::write(&tmp, text).and_then(|()| std::fs::rename(&tmp, &self.path));
+        // In the state directory: never through a link planted there.
+        let _ = std::fs::remove_file(&tmp);
+        let written = crate::files::open_own(&tmp, std::fs::OpenOptions::new().write(true).create_new(true))
+            .and_then(|mut f| std::io::Write::write_all(&mut f, text.as_bytes()))
+            .and_then(|()| std::fs::rename(&tmp, &self.path));
         if let Err(e) = written {
             tracing::warn!(ledger = %self.path.display(), error = %e, "the payload's process groups could not be recorded");
         }
@@ -838,15 +842,30 @@ mod tests {
     fn a_command_is_recorded_while_it_runs_and_forgotten_when_done() {
         let dir = tempfile::tempdir().unwrap();
         let ledger = dir.path().join(GroupLedger::NAME);
+        let pid_file = dir.path().join("pid");
         // The shell is its group's leader: its pid is the group id.
-        let check = format!(
-            "if grep -q \"^$$ \" {}; then echo '{{\"event\": true}}'; else echo '{{\"event\": false}}'; fi",
-            ledger.display()
-        );
-        let mut p = payload(dir.path(), &check);
-        let killed = p.take_over(dir.path());
-        assert!(killed.is_empty());
-        assert_eq!(block_on(process(&mut p)), Ok(true), "recorded while it ran");
+        let script = format!("echo $$ > {}; sleep 0.5; echo '{{\"event\": true}}'", pid_file.display());
+        let mut p = payload(dir.path(), &script);
+        p.config.process_timeout_s = 20.0;
+        assert!(p.take_over(dir.path()).is_empty());
+        block_on(async {
+            let capture = p.sense(0, &wp()).await.unwrap();
+            let processing = p.start_processing(0, capture);
+            let deadline = std::time::Instant::now() + Duration::from_secs(10);
+            let recorded = loop {
+                let pid = std::fs::read_to_string(&pid_file).unwrap_or_default();
+                let text = std::fs::read_to_string(&ledger).unwrap_or_default();
+                if pid.ends_with('\n') && text.lines().any(|l| l.split(' ').next() == Some(pid.trim())) {
+                    break true;
+                }
+                if std::time::Instant::now() > deadline {
+                    break false;
+                }
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            };
+            assert!(recorded, "not recorded while it ran");
+            assert_eq!(processing.await, Ok(true));
+        });
         assert_eq!(std::fs::read_to_string(ledger).unwrap(), "", "forgotten when done");
     }
 
