@@ -473,9 +473,19 @@ fn two_missions_at_the_cruise_speed(flavour: Flavour, test: &str) {
     let gcs = Gcs::open(&sitl);
     let setup = Setup::new(&agent_connect(&sitl), "");
     let log = setup.file("agent.log");
-    let out = run_agent(&setup.args("2bit", 2, &[]), &log, Duration::from_secs(600));
-    assert!(out.status.success(), "agent failed: {}{}", std::fs::read_to_string(&log).unwrap_or_default(), sitl.tail());
-    let m = summaries(&out, &log);
+    // One mission a run, on a fresh battery each.
+    let mut m = Vec::new();
+    for _ in 0..2 {
+        let out = run_agent(&setup.args("2bit", 1, &[]), &log, Duration::from_secs(600));
+        assert!(
+            out.status.success(),
+            "agent failed: {}{}",
+            std::fs::read_to_string(&log).unwrap_or_default(),
+            sitl.tail()
+        );
+        m.extend(summaries(&out, &log));
+        fresh_battery(flavour, &gcs);
+    }
     assert_eq!(m.len(), 2);
     assert_eq!(m[0]["decisions"], "SSSSSSSSS");
     assert_eq!(m[1]["decisions"], "GGGGSGGGG", "learned between the missions");
@@ -514,6 +524,7 @@ fn calibration_brings_the_prediction_to_the_flown_time(flavour: Flavour, test: &
     let Some(path) = installed(flavour, test) else { return };
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let sitl = start_sitl(flavour, &path, agent_port(flavour));
+    let gcs = Gcs::open(&sitl);
     let setup = Setup::new(&agent_connect(&sitl), "[calibration]\nmin_samples = 1\n");
     let log = setup.file("agent.log");
     for method in ["stay", "go", "go"] {
@@ -524,6 +535,7 @@ fn calibration_brings_the_prediction_to_the_flown_time(flavour: Flavour, test: &
             std::fs::read_to_string(&log).unwrap_or_default(),
             sitl.tail()
         );
+        fresh_battery(flavour, &gcs);
     }
     let records: Vec<Value> = ["stay", "go"].iter().flat_map(|m| setup.mission_log(m)).collect();
     assert_eq!(records.len(), 3);
@@ -626,11 +638,8 @@ fn a_mission_longer_than_the_battery(flavour: Flavour, test: &str) {
         if !m.is_empty() || runs == 8 {
             break m;
         }
-        if flavour == Flavour::ArduPilot {
-            // The operator swaps the battery and tells the autopilot so.
-            gcs.command(MavCmd::MAV_CMD_BATTERY_RESET, [1.0, 100.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
-        }
-        std::thread::sleep(Duration::from_secs(2));
+        // The operator swaps the battery and tells the autopilot so.
+        fresh_battery(flavour, &gcs);
     };
     assert_eq!(finished.len(), 1, "the mission did not end in {runs} runs: {}", sitl.tail());
     let records = setup.mission_log("stay");
@@ -647,6 +656,19 @@ fn a_mission_longer_than_the_battery(flavour: Flavour, test: &str) {
     for f in flights {
         let end = f["battery_end_pct"].as_f64().unwrap();
         assert!(end >= 20.0, "landed with {end} %, below the 25 % reserve by more than the reading's noise: {f}");
+        // A drain sample describes its own flight (issue 26, item 6: 552.9 s for a 145.0 s flight).
+        let (span, time) = (f["battery_span_s"].as_f64().unwrap(), f["time_s"].as_f64().unwrap());
+        assert!(span <= time + 1e-6, "a battery span longer than its flight: {f}");
+    }
+}
+
+/// ArduCopter SITL's simulated battery does not refill on disarm, as PX4 SIH's does: a test that
+/// means "a fresh battery" for its next mission swaps it, as an operator would (issue 26, item
+/// 16: without it, the agent rightly refused the second take-off with 33 % left).
+fn fresh_battery(flavour: Flavour, gcs: &Gcs) {
+    if flavour == Flavour::ArduPilot {
+        gcs.command(MavCmd::MAV_CMD_BATTERY_RESET, [1.0, 100.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        std::thread::sleep(Duration::from_secs(2));
     }
 }
 
@@ -670,6 +692,26 @@ fn px4_two_missions_at_the_cruise_speed() {
     two_missions_at_the_cruise_speed(Flavour::Px4, "px4_two_missions_at_the_cruise_speed");
 }
 
+/// Starts the agent staying everywhere, processing taking `process_s` real seconds, and waits until it
+/// stays at r1c2 (processing started there); returns the agent and its log.
+fn stay_at_r1c2(setup: &Setup, sitl: &Sitl, process_s: u32) -> (Child, PathBuf) {
+    let script = std::fs::read_to_string(setup.file("process.sh"))
+        .unwrap()
+        .replace(&format!("sleep {PROCESS_S}"), &format!("sleep {process_s}"));
+    std::fs::write(setup.file("process.sh"), script).unwrap();
+    let log = setup.file("agent.log");
+    let mut agent = spawn_agent(&setup.args("stay", 1, &[]), &log);
+    let started = setup.file("started-r1c2");
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !started.exists() {
+        let said = || std::fs::read_to_string(&log).unwrap_or_default();
+        assert!(Instant::now() < deadline, "never stayed at r1c2: {}", said());
+        assert!(agent.try_wait().unwrap().is_none(), "{}{}", said(), sitl.tail());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    (agent, log)
+}
+
 /// The pilot takes over while the agent waits for processing (a stay): the agent notices within a
 /// second or two, kills processing, never runs the action, sends nothing more.
 fn pilot_takeover_during_a_stay(flavour: Flavour, test: &str) {
@@ -679,27 +721,7 @@ fn pilot_takeover_during_a_stay(flavour: Flavour, test: &str) {
     let gcs = Gcs::open(&sitl);
     // Processing long enough to be interrupted.
     let setup = Setup::new(&agent_connect(&sitl), "");
-    let script =
-        std::fs::read_to_string(setup.file("process.sh")).unwrap().replace(&format!("sleep {PROCESS_S}"), "sleep 6");
-    std::fs::write(setup.file("process.sh"), script).unwrap();
-    let log = setup.file("agent.log");
-    let mut agent = spawn_agent(&setup.args("stay", 1, &[]), &log);
-    let started = setup.file("started-r1c2");
-    let deadline = Instant::now() + Duration::from_secs(300);
-    while !started.exists() {
-        assert!(
-            Instant::now() < deadline,
-            "never stayed at r1c2: {}",
-            std::fs::read_to_string(&log).unwrap_or_default()
-        );
-        assert!(
-            agent.try_wait().unwrap().is_none(),
-            "{}{}",
-            std::fs::read_to_string(&log).unwrap_or_default(),
-            sitl.tail()
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let (mut agent, log) = stay_at_r1c2(&setup, &sitl, 6);
     let (name, mode) = match flavour {
         // The pilot switches to LOITER (ArduCopter mode 5) and lands from there.
         Flavour::ArduPilot => ("LOITER", [1.0, 5.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
@@ -889,27 +911,7 @@ fn px4_a_ground_station_hold_during_a_stay_is_noticed() {
     let sitl = start_sitl(Flavour::Px4, &path, agent_port(Flavour::Px4));
     let gcs = Gcs::open(&sitl);
     let setup = Setup::new(&agent_connect(&sitl), "");
-    let script =
-        std::fs::read_to_string(setup.file("process.sh")).unwrap().replace(&format!("sleep {PROCESS_S}"), "sleep 8");
-    std::fs::write(setup.file("process.sh"), script).unwrap();
-    let log = setup.file("agent.log");
-    let mut agent = spawn_agent(&setup.args("stay", 1, &[]), &log);
-    let started = setup.file("started-r1c2");
-    let deadline = Instant::now() + Duration::from_secs(300);
-    while !started.exists() {
-        assert!(
-            Instant::now() < deadline,
-            "never stayed at r1c2: {}",
-            std::fs::read_to_string(&log).unwrap_or_default()
-        );
-        assert!(
-            agent.try_wait().unwrap().is_none(),
-            "{}{}",
-            std::fs::read_to_string(&log).unwrap_or_default(),
-            sitl.tail()
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let (mut agent, log) = stay_at_r1c2(&setup, &sitl, 8);
     std::thread::sleep(Duration::from_secs(1));
     let held = Instant::now();
     let nan = f32::NAN;

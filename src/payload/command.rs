@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 use tokio::io::AsyncReadExt as _;
 
 use crate::check::{FieldError, Validate};
-use crate::payload::{Capture, Payload, PayloadError};
+use crate::payload::{Capture, Payload, PayloadError, ready};
 use crate::plan::Waypoint;
 
 /// A command line: a string for `sh -c`, or an argument vector.
@@ -36,6 +36,21 @@ use crate::plan::Waypoint;
 pub enum CommandLine {
     Shell(String),
     Argv(Vec<String>),
+}
+
+impl CommandLine {
+    /// The programs it runs: its first argument, or for a shell string `sh` and the first word of
+    /// each of its commands ([`ready::shell_programs`]).
+    pub fn programs(&self) -> Vec<String> {
+        match self {
+            CommandLine::Argv(argv) => argv.first().cloned().into_iter().collect(),
+            CommandLine::Shell(line) => {
+                let mut p = vec!["sh".to_string()];
+                p.extend(ready::shell_programs(line));
+                p
+            }
+        }
+    }
 }
 
 /// What to do when processing fails.
@@ -555,11 +570,18 @@ impl Payload for CommandPayload {
     }
 
     fn ready(&self, next: Option<u64>) -> Result<Vec<String>, PayloadError> {
-        let mut found = super::ready::check(&self.config)?;
+        let mut found = Vec::new();
+        let c = &self.config;
+        for (key, command) in [("sense", &c.sense), ("process", &c.process), ("act", &c.act)] {
+            if let Some(command) = command {
+                found.extend(ready::check_programs(key, &command.programs())?);
+            }
+        }
+        found.push(ready::check_output_dir(&c.output_dir)?);
         if let Some(mission) = next {
             let dir = self.mission_dir(mission);
             if std::fs::symlink_metadata(&dir).is_ok() {
-                return Err(super::ready::NotReady {
+                return Err(ready::NotReady {
                     key: "output_dir",
                     what: format!(
                         "{} exists already: the outputs of an earlier mission {mission} (was the state directory reset?); move it away, or set payload.output_dir elsewhere",

@@ -5,8 +5,6 @@
 
 use std::path::{Path, PathBuf};
 
-use super::command::{CommandLine, PayloadConfig};
-
 /// What the shell runs by itself: nothing to look for on disk.
 const SHELL_WORDS: &[&str] = &[
     "!", "[", "[[", ":", ".", "{", "}", "(", ")", "alias", "break", "case", "cd", "command", "continue", "do", "done",
@@ -26,7 +24,7 @@ pub struct NotReady {
 /// The programs a shell command line starts: the first word of each simple command (split at
 /// `|`, `;`, `&` and newlines outside quotes), past variable assignments. Words holding
 /// placeholders or expansions are left alone: they are not known before the point.
-fn shell_programs(line: &str) -> Vec<String> {
+pub fn shell_programs(line: &str) -> Vec<String> {
     // Commands as lists of words, quotes removed.
     let mut commands: Vec<Vec<String>> = vec![Vec::new()];
     let mut word: Option<String> = None;
@@ -103,38 +101,31 @@ fn resolve(program: &str) -> Result<PathBuf, String> {
         .ok_or_else(|| format!("{program}: not found on PATH ({})", path.to_string_lossy()))
 }
 
-/// Checks the payload can run, before arming; says what was found, one line each.
-pub fn check(config: &PayloadConfig) -> Result<Vec<String>, NotReady> {
-    let mut found = Vec::new();
-    let commands = [("sense", &config.sense), ("process", &config.process), ("act", &config.act)];
-    for (key, command) in commands {
-        let Some(command) = command else { continue };
-        let programs = match command {
-            CommandLine::Argv(argv) => argv.first().cloned().into_iter().collect(),
-            CommandLine::Shell(line) => {
-                let mut p = vec!["sh".to_string()];
-                p.extend(shell_programs(line));
-                p
-            }
-        };
-        for program in programs {
-            let path = resolve(&program).map_err(|what| NotReady { key, what })?;
-            found.push(format!("payload.{key}: {program} is {}", path.display()));
-        }
-    }
-    let dir = &config.output_dir;
+/// Checks that `payload.<key>`'s programs can run; says what was found, one line each.
+pub fn check_programs(key: &'static str, programs: &[String]) -> Result<Vec<String>, NotReady> {
+    programs
+        .iter()
+        .map(|program| {
+            let path = resolve(program).map_err(|what| NotReady { key, what })?;
+            Ok(format!("payload.{key}: {program} is {}", path.display()))
+        })
+        .collect()
+}
+
+/// Checks that the output folder `dir` can be written (making it if need be).
+pub fn check_output_dir(dir: &Path) -> Result<String, NotReady> {
     let writable = std::fs::create_dir_all(dir).and_then(|()| {
         let probe = dir.join(format!(".staygo-write-test-{}", std::process::id()));
         std::fs::write(&probe, b"").and_then(|()| std::fs::remove_file(&probe))
     });
     writable.map_err(|e| NotReady { key: "output_dir", what: format!("{}: not writable: {e}", dir.display()) })?;
-    found.push(format!("payload.output_dir: {} is writable", dir.display()));
-    Ok(found)
+    Ok(format!("payload.output_dir: {} is writable", dir.display()))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::payload::command::CommandLine;
 
     #[test]
     fn the_programs_of_a_shell_line_are_its_commands_first_words() {
@@ -149,24 +140,26 @@ mod tests {
         assert_eq!(shell_programs("$DETECTOR {capture}"), Vec::<String>::new(), "an expansion is not known yet");
     }
 
-    fn config(dir: &Path, process: CommandLine) -> PayloadConfig {
-        PayloadConfig { process: Some(process), output_dir: dir.join("out"), ..PayloadConfig::default() }
+    /// The checks of a payload whose processing is `process`, writing under `dir/out`.
+    fn check(dir: &Path, process: CommandLine) -> Result<Vec<String>, NotReady> {
+        let mut found = check_programs("process", &process.programs())?;
+        found.push(check_output_dir(&dir.join("out"))?);
+        Ok(found)
     }
 
     #[test]
     fn a_missing_or_unexecutable_program_is_named_before_arming() {
         let dir = tempfile::tempdir().unwrap();
-        let missing = config(dir.path(), CommandLine::Argv(vec!["/usr/local/bin/detect-nothing".into()]));
-        let e = check(&missing).unwrap_err();
+        let e = check(dir.path(), CommandLine::Argv(vec!["/usr/local/bin/detect-nothing".into()])).unwrap_err();
         assert_eq!(e.key, "process");
         assert!(e.to_string().starts_with("payload.process: /usr/local/bin/detect-nothing: No such file"), "{e}");
         let script = dir.path().join("detect.sh");
         std::fs::write(&script, "#!/bin/sh\n").unwrap();
-        let e = check(&config(dir.path(), CommandLine::Argv(vec![script.display().to_string()]))).unwrap_err();
+        let e = check(dir.path(), CommandLine::Argv(vec![script.display().to_string()])).unwrap_err();
         assert!(e.to_string().contains("not executable by this user"), "{e}");
-        let e = check(&config(dir.path(), CommandLine::Shell("no-such-camera-tool -o {out}/x".into()))).unwrap_err();
+        let e = check(dir.path(), CommandLine::Shell("no-such-camera-tool -o {out}/x".into())).unwrap_err();
         assert!(e.to_string().contains("no-such-camera-tool: not found on PATH"), "{e}");
-        let ok = check(&config(dir.path(), CommandLine::Shell("echo '{\"event\": false}'".into()))).unwrap();
+        let ok = check(dir.path(), CommandLine::Shell("echo '{\"event\": false}'".into())).unwrap();
         assert!(ok.iter().any(|l| l.starts_with("payload.process: sh is")), "{ok:?}");
         assert!(dir.path().join("out").is_dir());
     }
@@ -175,9 +168,7 @@ mod tests {
     fn an_output_folder_that_cannot_be_written_is_named() {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("file"), "").unwrap();
-        let mut c = config(dir.path(), CommandLine::Shell("true".into()));
-        c.output_dir = dir.path().join("file/out");
-        let e = check(&c).unwrap_err();
+        let e = check(&dir.path().join("file"), CommandLine::Shell("true".into())).unwrap_err();
         assert_eq!(e.key, "output_dir");
         assert!(e.to_string().contains("file/out: not writable"), "{e}");
     }
