@@ -53,6 +53,9 @@ impl Validate for BatteryParams {
 const MIN_FLIGHT_S: f64 = 30.0;
 const MIN_USED_PCT: f64 = 2.0;
 
+/// How long after arming the reading that a flight's own drain is measured from is taken, s.
+pub const SETTLE_S: f64 = 20.0;
+
 /// The drain the readings show over `flight_s` seconds of the flight under way, %/s: from
 /// `start_pct` at take-off to `now_pct`, once the flight has lasted [`MIN_FLIGHT_S`] and used
 /// [`MIN_USED_PCT`] (before, the readings' whole-percent steps would dominate).

@@ -432,12 +432,20 @@ where
         None => vehicle.battery().map(|pct| (pct, vehicle.now())),
     };
     // The drain this flight plans with: the worse of the learned one and what the readings show
-    // since take-off, once they show enough (docs/battery.md#the-drain).
+    // in flight, once they show enough (docs/battery.md#the-drain).
+    // Measured from a reading taken once the climb's current draw has settled: a battery's reading
+    // sags at take-off, and PX4 SIH's default battery drops by half in its first minute, then holds.
     let faster_said = std::cell::Cell::new(false);
+    let reference: std::cell::Cell<Option<(f64, f64)>> = std::cell::Cell::new(None);
     let budget = |vehicle: &V, plan: BatteryPlan| {
         let remaining_pct = vehicle.battery()?;
-        let seen = first_reading
-            .and_then(|(pct, at)| crate::battery::drain_seen(pct, remaining_pct, vehicle.now() - at))
+        let now = vehicle.now();
+        if reference.get().is_none() && now - start >= crate::battery::SETTLE_S {
+            reference.set(Some((remaining_pct, now)));
+        }
+        let seen = reference
+            .get()
+            .and_then(|(pct, at)| crate::battery::drain_seen(pct, remaining_pct, now - at))
             .unwrap_or(0.0);
         if seen > plan.drain_pct_s && !faster_said.replace(true) {
             tracing::warn!(

@@ -370,7 +370,14 @@ async fn go_with_an_event_breaks_off_and_returns() {
         }
         let arrivals: Vec<&Value> = flown.track.iter().filter(|e| e["event"] == "arrive").collect();
         assert!(arrivals.len() >= 11, "every point, the return and home: {}", arrivals.len());
-        assert!(arrivals.iter().all(|e| (e["alt"].as_f64().unwrap() - 20.0).abs() < 0.5), "at mission altitude");
+        // 20 m above home: for PX4, above the home it corrects after take-off, so higher above the
+        // take-off point by the correction.
+        let home_raised = if flavour == Flavour::Px4 { staygo_agent::mock::airframe::HOME_CORRECTION_M } else { 0.0 };
+        let mission_alt = 20.0 + home_raised;
+        assert!(
+            arrivals.iter().all(|e| (e["alt"].as_f64().unwrap() - mission_alt).abs() < 0.5),
+            "{flavour:?}: at mission altitude: {arrivals:?}"
+        );
         let acted: Vec<&String> = flown.done.iter().filter(|d| d.starts_with("acted")).collect();
         assert_eq!(acted, ["acted 4"], "the action ran at r2c2 and nowhere else");
         assert_eq!(flown.done.iter().filter(|d| d.starts_with("processed")).count(), 9);
@@ -960,7 +967,11 @@ async fn a_restart_sees_a_long_return_through_to_the_disarm() {
     let took = disarm["t"].as_f64().unwrap() - rtl["t"].as_f64().unwrap();
     assert!(took > 60.0, "a long return: {took:.0} s");
     assert!(said.contains("the vehicle is down and disarmed"), "{said}");
-    assert!(said.contains("about 77 s by the flight model"), "the return's climb and descent counted: {said}");
+    // Up to 60 m, 77 m home, down 60 m: 16 + 21 + 40 s. Without the climb and the higher descent, 34 s.
+    let watched = said.lines().find(|l| l.contains("watching the vehicle come down")).unwrap_or("");
+    let watched: Value = serde_json::from_str(watched).unwrap_or_default();
+    let expected = watched["fields"]["expected_s"].as_f64().unwrap_or(0.0);
+    assert!((70.0..85.0).contains(&expected), "the return's climb and descent counted: {expected} s: {said}");
     assert!(!dir.path().join("state/vehicle.custody.json").exists());
 }
 

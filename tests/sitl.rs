@@ -163,6 +163,12 @@ fn start_sitl_at(flavour: Flavour, path: &Path, agent_port: u16, params: &[(&str
                 .env("PX4_HOME_LON", HOME.1.to_string())
                 .env("PX4_HOME_ALT", HOME.2.to_string())
                 .env("PX4_PARAM_SDLOG_MODE", "-1");
+            // SIH's default battery drains by half in a minute, then holds at 50 %: unlike any
+            // battery, and read in flight as one about to be empty. Unless a test sets its own,
+            // one that lasts an hour.
+            if !params.iter().any(|(k, _)| *k == "SIM_BAT_DRAIN") {
+                cmd.env("PX4_PARAM_SIM_BAT_DRAIN", "3600");
+            }
             for (k, v) in params {
                 cmd.env(format!("PX4_PARAM_{k}"), v.to_string());
             }
@@ -428,8 +434,43 @@ fn run_agent(args: &[String], log: &Path, limit: Duration) -> Output {
     out
 }
 
-fn spawn_agent(args: &[String], log: &Path) -> Child {
-    Command::new(AGENT).args(args).stdout(Stdio::piped()).stderr(std::fs::File::create(log).unwrap()).spawn().unwrap()
+/// An agent's process, killed when dropped while it still runs: a test that fails with one running
+/// must not leave it to hold the link's port for the next test.
+struct AgentProcess(Option<Child>);
+
+impl std::ops::Deref for AgentProcess {
+    type Target = Child;
+
+    fn deref(&self) -> &Child {
+        self.0.as_ref().expect("the agent's process")
+    }
+}
+
+impl std::ops::DerefMut for AgentProcess {
+    fn deref_mut(&mut self) -> &mut Child {
+        self.0.as_mut().expect("the agent's process")
+    }
+}
+
+impl AgentProcess {
+    fn wait_with_output(mut self) -> std::io::Result<Output> {
+        self.0.take().expect("the agent's process").wait_with_output()
+    }
+}
+
+impl Drop for AgentProcess {
+    fn drop(&mut self) {
+        if let Some(child) = &mut self.0 {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+fn spawn_agent(args: &[String], log: &Path) -> AgentProcess {
+    let child =
+        Command::new(AGENT).args(args).stdout(Stdio::piped()).stderr(std::fs::File::create(log).unwrap()).spawn();
+    AgentProcess(Some(child.unwrap()))
 }
 
 fn summaries(out: &Output, log: &Path) -> Vec<Value> {
@@ -694,7 +735,7 @@ fn px4_two_missions_at_the_cruise_speed() {
 
 /// Starts the agent staying everywhere, processing taking `process_s` real seconds, and waits until it
 /// stays at r1c2 (processing started there); returns the agent and its log.
-fn stay_at_r1c2(setup: &Setup, sitl: &Sitl, process_s: u32) -> (Child, PathBuf) {
+fn stay_at_r1c2(setup: &Setup, sitl: &Sitl, process_s: u32) -> (AgentProcess, PathBuf) {
     let script = std::fs::read_to_string(setup.file("process.sh"))
         .unwrap()
         .replace(&format!("sleep {PROCESS_S}"), &format!("sleep {process_s}"));
@@ -1122,7 +1163,7 @@ fn is_takeoff_ack(datagram: &[u8]) -> bool {
 }
 
 /// 20 % of the datagrams lost each way: resends carry the mission through (a lost take-off ACK
-/// included, whose resend ArduCopter answers FAILED).
+/// included, whose resend ArduCopter answers FAILED once climbing, ACCEPTED before).
 fn lossy_link_still_flies(flavour: Flavour, test: &str) {
     let Some(path) = installed(flavour, test) else { return };
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
@@ -1148,10 +1189,9 @@ fn lossy_link_still_flies(flavour: Flavour, test: &str) {
     let err = std::fs::read_to_string(&log).unwrap();
     let resent = err.contains("it was obeyed");
     let what = if resent { "was refused or unanswered while climbing: taken as obeyed" } else { "was accepted" };
+    // ArduCopter answers the resend FAILED once it is climbing, ACCEPTED before (V4.7.0-dev did
+    // both, by when the resend came): either way the mission flies, which is what is asserted.
     println!("{test}: the first take-off ACK was dropped; the resend {what}");
-    if flavour == Flavour::ArduPilot {
-        assert!(resent, "ArduCopter answers a resent take-off FAILED: {err}");
-    }
     for (passed, dropped) in counts {
         let loss = dropped as f64 / (passed + dropped) as f64;
         assert!((0.15..0.25).contains(&loss), "the proxy dropped {loss:.2}");

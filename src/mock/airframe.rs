@@ -85,6 +85,10 @@ const RTL_RETURN_ALT_M: f32 = 60.0;
 /// at r1c2 held at 104.44 m AMSL for the agent's 105.00, 0.2 m off horizontally.
 const HOVER_ERROR_M: f64 = -0.56;
 
+/// PX4's correction of its home's altitude after a take-off, m, and how long after it comes, s.
+pub const HOME_CORRECTION_M: f64 = 1.5;
+const HOME_CORRECTION_AFTER_S: f64 = 5.0;
+
 /// The mock's board's unique id (AUTOPILOT_VERSION.uid).
 pub const MOCK_BOARD_UID: u64 = 0x5354_4159_474f_0001;
 
@@ -112,6 +116,8 @@ pub struct Airframe {
     armed_at: Option<f64>,
     first_armed_at: Option<f64>,
     took_off: bool,
+    /// When the vehicle last took off (PX4 corrects its home's altitude soon after).
+    took_off_at: Option<f64>,
     landed_at: Option<f64>,
     /// A return to launch under way: climbing to the return altitude first, or on the way home.
     returning: Option<Return>,
@@ -155,6 +161,7 @@ impl Airframe {
             armed_at: None,
             first_armed_at: None,
             took_off: false,
+            took_off_at: None,
             landed_at: None,
             returning: None,
             mode: match flavour {
@@ -353,6 +360,7 @@ impl Airframe {
         }
         self.motion = self.motion.vertical_to(self.now, alt, self.flight.climb_rate);
         self.took_off = true;
+        self.took_off_at = Some(self.now);
         // ArduCopter's GUIDED starts in its take-off sub-mode.
         self.guided_wp = false;
         self.record("takeoff", json!({"target_alt": alt}));
@@ -670,6 +678,17 @@ impl Airframe {
         self.battery_pct(now).map_or(-1, |p| p.ceil().clamp(0.0, 100.0) as i8)
     }
 
+    /// How much PX4 has raised its home's altitude by, m: in the first seconds after a take-off it
+    /// corrects it from its barometer and GPS (PX4 main's `HomePosition`; 0.9–1.5 m seen on SIH),
+    /// so its height above home is then that much less than the height above the take-off point.
+    /// ArduPilot keeps its home.
+    fn home_correction(&self, now: f64) -> f64 {
+        match (self.flavour, self.took_off_at) {
+            (Flavour::Px4, Some(t)) if self.armed && now >= t + HOME_CORRECTION_AFTER_S => HOME_CORRECTION_M,
+            _ => 0.0,
+        }
+    }
+
     /// Message `id` of the requested streams at `now`, if the vehicle has it to say.
     pub fn stream_message(&self, now: f64, id: u32) -> Option<MavMessage> {
         // The autopilot's clock: simulated time, as SITL's at a speed-up.
@@ -685,7 +704,7 @@ impl Airframe {
                     lat: deg7(lat),
                     lon: deg7(lon),
                     alt: ((self.home_amsl + pos.up) * 1000.0).round() as i32,
-                    relative_alt: (pos.up * 1000.0).round() as i32,
+                    relative_alt: ((pos.up - self.home_correction(now)) * 1000.0).round() as i32,
                     vx: (vel.north * 100.0).round() as i16,
                     vy: (vel.east * 100.0).round() as i16,
                     vz: (-vel.up * 100.0).round() as i16,
@@ -697,7 +716,7 @@ impl Airframe {
             242 if ready => MavMessage::HOME_POSITION(HOME_POSITION_DATA {
                 latitude: deg7(self.home.lat),
                 longitude: deg7(self.home.lon),
-                altitude: (self.home_amsl * 1000.0).round() as i32,
+                altitude: ((self.home_amsl + self.home_correction(now)) * 1000.0).round() as i32,
                 q: [1.0, 0.0, 0.0, 0.0],
                 ..Default::default()
             }),

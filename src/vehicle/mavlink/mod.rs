@@ -163,6 +163,17 @@ fn offset(fix: &Fix, wp: &Waypoint) -> (f64, f64) {
     (frame.to_enu(fix.lat, fix.lon, 0.0).norm(), (fix.rel_alt - wp.alt).abs())
 }
 
+/// [`offset`] to where the vehicle was told to go: its height measured in the frame of the
+/// command. PX4 is sent AMSL altitudes and corrects its home's altitude after take-off (by a metre
+/// and more on SIH): its height above home then no longer says whether it got there.
+fn offset_to(fix: &Fix, target: &Target) -> (f64, f64) {
+    let (off, up) = offset(fix, &target.waypoint);
+    match &target.goto {
+        Goto::Acked(c) => (off, (fix.alt_amsl - f64::from(c.z)).abs()),
+        Goto::Echoed(_) => (off, up),
+    }
+}
+
 /// The target being flown to (or, once there, held), when it was set, and when arriving there is
 /// overdue.
 #[derive(Debug, Clone)]
@@ -678,7 +689,8 @@ impl MavlinkVehicle {
 
     /// Home AMSL: PX4 takes AMSL altitudes.
     fn home_amsl(&self) -> f64 {
-        self.home().and_then(|h| h.alt).unwrap_or(0.0)
+        // The autopilot's latest: PX4 corrects its home's altitude after take-off.
+        self.telemetry.borrow().home.or(self.home).and_then(|h| h.alt).unwrap_or(0.0)
     }
 
     /// Generous time for a manoeuvre the flight model says takes `t` seconds, s of the vehicle's
@@ -796,9 +808,15 @@ impl Vehicle for MavlinkVehicle {
             )
             .await;
         let climb = Self::allowance(self.flight.takeoff_t(altitude));
-        let reached = altitude - self.flight.arrival_tolerance.max(0.05 * altitude);
+        let below = self.flight.arrival_tolerance.max(0.05 * altitude);
+        // In the frame of the command: PX4 climbs to an AMSL altitude, and corrects its home's
+        // altitude during the climb, after which its height above home falls short of it.
+        let amsl = steps.takeoff_is_amsl();
+        let up = move |f: &Fix| {
+            if amsl { f.alt_amsl >= f64::from(takeoff_alt) - below } else { f.rel_alt >= altitude - below }
+        };
         let climbed = match sent {
-            Ok(()) => self.wait_until("take off", climb, |t| t.fix.is_some_and(|f| f.rel_alt >= reached)).await,
+            Ok(()) => self.wait_until("take off", climb, |t| t.fix.is_some_and(|f| up(&f))).await,
             Err(e) => Err(e),
         };
         self.climbing_to = None;
@@ -858,12 +876,12 @@ impl Vehicle for MavlinkVehicle {
         let hold = self.config.arrival_hold_s;
         let mut since: Option<f64> = None;
         let timeout = (target.deadline_s - self.now()).max(0.0);
-        let waypoint = target.waypoint.clone();
+        let aim = target.clone();
         let started = Instant::now();
         let mut within = move |t: &Telemetry| {
             let ok = t
                 .fix
-                .map(|f| (offset(&f, &waypoint), f.ground_speed))
+                .map(|f| (offset_to(&f, &aim), f.ground_speed))
                 .is_some_and(|((h, v), speed)| h <= tolerance && v <= tolerance.max(1.0) && speed <= slow);
             let now = t.boot_s.unwrap_or_else(|| started.elapsed().as_secs_f64());
             match (ok, since) {
@@ -880,11 +898,15 @@ impl Vehicle for MavlinkVehicle {
         };
         if let Err(e) = self.wait_until("wait for arrival", timeout, &mut within).await {
             return Err(match e {
+                // Not there because somebody sent it elsewhere: a takeover, not a failure of ours,
+                // so nothing is commanded over it (issue 26, item 4: RTL over a pilot's Hold).
+                VehicleError::Timeout { .. } if self.sent_elsewhere_meanwhile().is_some() => {
+                    VehicleError::Overridden(self.sent_elsewhere_meanwhile().unwrap_or_default())
+                }
                 VehicleError::Timeout { secs, .. } => {
                     let t = self.telemetry.borrow();
-                    let ((off, up), speed) = t
-                        .fix
-                        .map_or(((f64::NAN, f64::NAN), f64::NAN), |f| (offset(&f, &target.waypoint), f.ground_speed));
+                    let ((off, up), speed) =
+                        t.fix.map_or(((f64::NAN, f64::NAN), f64::NAN), |f| (offset_to(&f, &target), f.ground_speed));
                     VehicleError::Refused {
                         step: "wait for arrival",
                         why: format!(

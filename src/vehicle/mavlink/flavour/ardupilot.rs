@@ -59,6 +59,10 @@ impl Steps for ArduCopter {
         altitude as f32
     }
 
+    fn takeoff_is_amsl(&self) -> bool {
+        false
+    }
+
     fn after_climb(&self) -> Option<Vec<u32>> {
         None
     }

@@ -89,6 +89,9 @@ pub trait Steps: Sync {
     /// `MAV_CMD_NAV_TAKEOFF`'s altitude (param 7) for `altitude` m above a home `home_amsl` m AMSL.
     fn takeoff_altitude(&self, home_amsl: f64, altitude: f64) -> f32;
 
+    /// Whether that altitude is AMSL (else above home).
+    fn takeoff_is_amsl(&self) -> bool;
+
     /// The modes expected once the climb is done, if they change then.
     fn after_climb(&self) -> Option<Vec<u32>>;
 

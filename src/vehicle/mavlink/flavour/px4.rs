@@ -74,6 +74,10 @@ impl Steps for Px4 {
         (home_amsl + altitude) as f32
     }
 
+    fn takeoff_is_amsl(&self) -> bool {
+        true
+    }
+
     /// PX4 stays in AUTO.TAKEOFF until the climb has fully settled, then holds in AUTO.LOITER.
     fn after_climb(&self) -> Option<Vec<u32>> {
         Some(vec![TAKEOFF, LOITER])
