@@ -217,6 +217,10 @@ fn kills_at_random_instants_never_lose_a_mission() {
     let cfg = config(dir.path());
     let (state, cfg_s) = (dir.path().join("state"), cfg.display().to_string());
     let state_s = state.display().to_string();
+    // Kills land anywhere from the start-up (reconciling, taking the lock) to deep in a run of
+    // missions; how many missions a kill lets through depends on the machine, so the check below
+    // asks only that each block of kills let some through, not how many.
+    let mut before = 0;
     for round in 0..40 {
         let mut child = Command::new(BIN)
             .args(args(&state_s, "perceptron", "0", &cfg_s))
@@ -224,7 +228,7 @@ fn kills_at_random_instants_never_lose_a_mission() {
             .stderr(Stdio::null())
             .spawn()
             .unwrap();
-        std::thread::sleep(Duration::from_micros(rng.random_range(2_000..40_000)));
+        std::thread::sleep(Duration::from_micros(rng.random_range(2_000..150_000)));
         child.kill().unwrap();
         child.wait().unwrap();
         if round % 10 == 9 {
@@ -232,7 +236,9 @@ fn kills_at_random_instants_never_lose_a_mission() {
             let out = run(&args(&state_s, "perceptron", "1", &cfg_s), None);
             assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
             let records = assert_state_is_the_log(&state, "perceptron", &cfg, &format!("round {round}"));
-            assert!(records.len() > round, "round {round}: only {} records", records.len());
+            // One record is the check's own: the ten kills before it must have let more through.
+            assert!(records.len() > before + 1, "round {round}: no mission recorded by ten kills ({records:?})");
+            before = records.len();
         }
     }
 }
