@@ -38,6 +38,13 @@ pub enum Method {
     DqnReload,
     A2cFresh,
     PpoFresh,
+    DqnIndex,
+    A2cIndex,
+    PpoIndex,
+    DqnFreshIndex,
+    DqnReloadIndex,
+    A2cFreshIndex,
+    PpoFreshIndex,
     Knowledgeable,
     KnowledgeableSlow,
 }
@@ -52,7 +59,7 @@ pub enum RlKind {
 
 impl Method {
     /// Every method, in the order tables list them.
-    pub const ALL: [Method; 18] = [
+    pub const ALL: [Method; 25] = [
         Method::Stay,
         Method::Go,
         Method::GoSlow,
@@ -69,6 +76,13 @@ impl Method {
         Method::DqnReload,
         Method::A2cFresh,
         Method::PpoFresh,
+        Method::DqnIndex,
+        Method::A2cIndex,
+        Method::PpoIndex,
+        Method::DqnFreshIndex,
+        Method::DqnReloadIndex,
+        Method::A2cFreshIndex,
+        Method::PpoFreshIndex,
         Method::Knowledgeable,
         Method::KnowledgeableSlow,
     ];
@@ -95,6 +109,13 @@ impl Method {
             Method::DqnReload => "dqn-reload",
             Method::A2cFresh => "a2c-fresh",
             Method::PpoFresh => "ppo-fresh",
+            Method::DqnIndex => "dqn-index",
+            Method::A2cIndex => "a2c-index",
+            Method::PpoIndex => "ppo-index",
+            Method::DqnFreshIndex => "dqn-fresh-index",
+            Method::DqnReloadIndex => "dqn-reload-index",
+            Method::A2cFreshIndex => "a2c-fresh-index",
+            Method::PpoFreshIndex => "ppo-fresh-index",
             Method::Knowledgeable => "knowledgeable",
             Method::KnowledgeableSlow => "knowledgeable-slow",
         }
@@ -125,8 +146,41 @@ impl Method {
             Method::DqnReload => Some((RlKind::Dqn, Some(rl::Mode::Reload))),
             Method::A2cFresh => Some((RlKind::A2c, Some(rl::Mode::Fresh))),
             Method::PpoFresh => Some((RlKind::Ppo, Some(rl::Mode::Fresh))),
+            Method::DqnIndex => Some((RlKind::Dqn, None)),
+            Method::A2cIndex => Some((RlKind::A2c, None)),
+            Method::PpoIndex => Some((RlKind::Ppo, None)),
+            Method::DqnFreshIndex => Some((RlKind::Dqn, Some(rl::Mode::Fresh))),
+            Method::DqnReloadIndex => Some((RlKind::Dqn, Some(rl::Mode::Reload))),
+            Method::A2cFreshIndex => Some((RlKind::A2c, Some(rl::Mode::Fresh))),
+            Method::PpoFreshIndex => Some((RlKind::Ppo, Some(rl::Mode::Fresh))),
             _ => None,
         }
+    }
+
+    /// The observation its name fixes: `index` for the `-index` names, `None` (the config's
+    /// `observation`) for the others.
+    pub fn observation(self) -> Option<rl::Observation> {
+        matches!(
+            self,
+            Method::DqnIndex
+                | Method::A2cIndex
+                | Method::PpoIndex
+                | Method::DqnFreshIndex
+                | Method::DqnReloadIndex
+                | Method::A2cFreshIndex
+                | Method::PpoFreshIndex
+        )
+        .then_some(rl::Observation::Index)
+    }
+
+    /// `p` with what its name fixes applied (the observation of an `-index` name).
+    fn own_params(self, p: &MethodParams) -> std::borrow::Cow<'_, MethodParams> {
+        let Some(observation) = self.observation() else { return std::borrow::Cow::Borrowed(p) };
+        let mut own = p.clone();
+        own.dqn.observation = observation;
+        own.a2c.observation = observation;
+        own.ppo.observation = observation;
+        std::borrow::Cow::Owned(own)
     }
 
     /// The parameters it is built from, as data: what a kept run of it depends on besides the
@@ -136,6 +190,7 @@ impl Method {
         fn value<T: Serialize>(v: &T) -> serde_json::Value {
             serde_json::to_value(v).unwrap_or(serde_json::Value::Null)
         }
+        let p = &*self.own_params(p);
         match self {
             Method::Stay | Method::Go | Method::TwoBit | Method::Knowledgeable => serde_json::Value::Null,
             Method::GoSlow | Method::KnowledgeableSlow => value(&p.go_slow),
@@ -144,11 +199,13 @@ impl Method {
             Method::Perceptron => value(&p.perceptron),
             Method::Bayes => value(&p.bayes),
             Method::BayesSlow => serde_json::json!({"bayes": value(&p.bayes), "go_slow": value(&p.go_slow)}),
-            Method::Dqn | Method::DqnFresh | Method::DqnReload => {
-                serde_json::json!({"seed": p.seed, "dqn": value(&p.dqn)})
-            }
-            Method::A2c | Method::A2cFresh => serde_json::json!({"seed": p.seed, "a2c": value(&p.a2c)}),
-            Method::Ppo | Method::PpoFresh => serde_json::json!({"seed": p.seed, "ppo": value(&p.ppo)}),
+            // With what the name fixes applied: an `-index` name's parameters say `index`.
+            _ => match self.rl() {
+                Some((RlKind::Dqn, _)) => serde_json::json!({"seed": p.seed, "dqn": value(&p.dqn)}),
+                Some((RlKind::A2c, _)) => serde_json::json!({"seed": p.seed, "a2c": value(&p.a2c)}),
+                Some((RlKind::Ppo, _)) => serde_json::json!({"seed": p.seed, "ppo": value(&p.ppo)}),
+                None => serde_json::Value::Null,
+            },
         }
     }
 
@@ -189,6 +246,7 @@ impl Method {
         truth: Option<Truth>,
     ) -> Result<Box<dyn DecisionMethod>, DecisionError> {
         let truth = || truth.clone().ok_or(DecisionError::NeedsTruth(self.name()));
+        let params = &*self.own_params(params);
         Ok(match self {
             Method::Stay => Box::new(fixed::Fixed::new(Decision::Stay)),
             Method::Go => Box::new(fixed::Fixed::new(Decision::Go)),
@@ -212,7 +270,12 @@ impl Method {
                 let speeds = slow_speeds(&geometry, params)?;
                 Box::new(knowledgeable::Knowledgeable::new(geometry, truth()?).with_slow_speeds(speeds))
             }
-            Method::Dqn | Method::DqnFresh | Method::DqnReload => {
+            Method::Dqn
+            | Method::DqnFresh
+            | Method::DqnReload
+            | Method::DqnIndex
+            | Method::DqnFreshIndex
+            | Method::DqnReloadIndex => {
                 let mode = self.rl().and_then(|(_, m)| m).unwrap_or(params.dqn.mode);
                 Box::new(rl::RlMethod::<rl::dqn::Dqn>::new(
                     self.name(),
@@ -222,7 +285,7 @@ impl Method {
                     params.seed,
                 ))
             }
-            Method::A2c | Method::A2cFresh => {
+            Method::A2c | Method::A2cFresh | Method::A2cIndex | Method::A2cFreshIndex => {
                 let mode = self.rl().and_then(|(_, m)| m).unwrap_or(params.a2c.mode);
                 Box::new(rl::RlMethod::<rl::a2c::A2c>::new(
                     self.name(),
@@ -232,7 +295,7 @@ impl Method {
                     params.seed,
                 ))
             }
-            Method::Ppo | Method::PpoFresh => {
+            Method::Ppo | Method::PpoFresh | Method::PpoIndex | Method::PpoFreshIndex => {
                 let mode = self.rl().and_then(|(_, m)| m).unwrap_or(params.ppo.mode);
                 Box::new(rl::RlMethod::<rl::ppo::Ppo>::new(
                     self.name(),

@@ -7,10 +7,12 @@ use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::check::{FieldError, Validate};
-use crate::decision::rl::nn::BatchBackprop;
+use crate::decision::rl::nn::{BatchBackprop, Input};
 use crate::decision::rl::optim::{RmsProp, Sparsity, clip_scale};
 use crate::decision::rl::policies::{ActorCritic, Cursor, RolloutPasses};
-use crate::decision::rl::{Agent, Common, Distribution, Mode, N_ACTIONS, OutcomeEnv, sample_categorical};
+use crate::decision::rl::{
+    Agent, Common, Distribution, Mode, N_ACTIONS, Numbering, Observation, OutcomeEnv, sample_categorical,
+};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -28,6 +30,13 @@ pub struct A2cParams {
     pub net_arch: Vec<usize>,
     pub timesteps: u64,
     pub mode: Mode,
+    /// How the network sees the point: `one-hot` or `index` (what the method names without
+    /// `-index` use; those with it always use `index`).
+    #[serde(skip_serializing_if = "Observation::is_one_hot")]
+    pub observation: Observation,
+    /// The number `index` holds: `study` (k + 2), `zero` (k) or `normalised` ((k + 2) / (n + 2)).
+    #[serde(skip_serializing_if = "Numbering::is_study")]
+    pub index: Numbering,
     pub deterministic: bool,
 }
 
@@ -47,6 +56,8 @@ impl Default for A2cParams {
             net_arch: vec![64, 64],
             timesteps: 100_000,
             mode: Mode::Continue,
+            observation: Observation::OneHot,
+            index: Numbering::Study,
             deterministic: true,
         }
     }
@@ -79,6 +90,9 @@ impl Common for A2cParams {
     }
     fn deterministic(&self) -> bool {
         self.deterministic
+    }
+    fn input(&self, n: usize) -> Input {
+        self.observation.input(self.index, n)
     }
 }
 
@@ -135,7 +149,7 @@ impl Agent for A2c {
     }
 
     fn new(n_obs: usize, p: &A2cParams, rng: &mut ChaCha8Rng) -> A2c {
-        let policy = ActorCritic::new(n_obs, &p.net_arch, rng);
+        let policy = ActorCritic::new(p.input(n_obs), n_obs, &p.net_arch, rng);
         A2c { optim: RmsProp::new(policy.len(), p.learning_rate, p.alpha, p.rms_prop_eps), policy, updates: 0 }
     }
 

@@ -11,10 +11,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::check::{FieldError, Validate};
 use crate::decision::rl::buffers::{Distinct, ReplayBuffer};
-use crate::decision::rl::nn::{Activation, BatchBackprop, BatchTrace, Init, Mlp, Trace};
+use crate::decision::rl::nn::{Activation, BatchBackprop, BatchTrace, Init, Input, Mlp, Trace};
 use crate::decision::rl::optim::{Adam, Sparsity, clip_scale};
 use crate::decision::rl::policies::argmax;
-use crate::decision::rl::{Agent, Common, Mode, OutcomeEnv, linear_schedule};
+use crate::decision::rl::{Agent, Common, Mode, Numbering, Observation, OutcomeEnv, linear_schedule};
 
 /// DQN's hyper-parameters; defaults are the study's (and SB3's where it published none).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -37,6 +37,13 @@ pub struct DqnParams {
     /// Timesteps of re-training after each mission.
     pub timesteps: u64,
     pub mode: Mode,
+    /// How the network sees the point: `one-hot` or `index` (what the method names without
+    /// `-index` use; those with it always use `index`).
+    #[serde(skip_serializing_if = "Observation::is_one_hot")]
+    pub observation: Observation,
+    /// The number `index` holds: `study` (k + 2), `zero` (k) or `normalised` ((k + 2) / (n + 2)).
+    #[serde(skip_serializing_if = "Numbering::is_study")]
+    pub index: Numbering,
     /// Greedy decisions (`true`), or SB3's stochastic `predict` (ε-greedy).
     pub deterministic: bool,
 }
@@ -60,6 +67,8 @@ impl Default for DqnParams {
             net_arch: vec![64, 64],
             timesteps: 100_000,
             mode: Mode::Continue,
+            observation: Observation::OneHot,
+            index: Numbering::Study,
             deterministic: true,
         }
     }
@@ -95,6 +104,9 @@ impl Common for DqnParams {
     }
     fn deterministic(&self) -> bool {
         self.deterministic
+    }
+    fn input(&self, n: usize) -> Input {
+        self.observation.input(self.index, n)
     }
 }
 
@@ -194,7 +206,7 @@ impl Agent for Dqn {
         same("Adam m", self.optim.m.len(), fresh.params.len())?;
         same("Adam v", self.optim.v.len(), fresh.params.len())?;
         same("replay buffer capacity", self.buffer.capacity, fresh.buffer.capacity)?;
-        self.buffer.fits(self.q.inputs())
+        self.buffer.fits(self.q.observations())
     }
 
     /// SB3 saves neither the replay buffer nor anything of it; `_n_calls`, ε, the target network
@@ -204,7 +216,7 @@ impl Agent for Dqn {
     }
 
     fn new(n_obs: usize, p: &DqnParams, rng: &mut ChaCha8Rng) -> Dqn {
-        let q = Mlp::new(n_obs, &p.net_arch, 2, Activation::Relu, 0);
+        let q = Mlp::with_input(p.input(n_obs), n_obs, &p.net_arch, 2, Activation::Relu, 0);
         let mut params = vec![0f32; q.len()];
         q.init(&mut params, Init::PyTorchDefault, rng);
         Dqn {

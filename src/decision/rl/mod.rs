@@ -49,6 +49,56 @@ pub enum Mode {
     Reload,
 }
 
+/// How an agent sees the point it is at (docs/methods.md#observation-encodings).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Observation {
+    /// One input per point, 1 at the point: every point is learned apart.
+    #[default]
+    OneHot,
+    /// One input holding the point's number ([`Numbering`]): what a network fed the study's
+    /// "state is an integer i" as a gym `Box(1)` sees. What it learns at one point moves the
+    /// others.
+    Index,
+}
+
+/// Which number the `index` observation holds for the point at 0-based position `k` of `n`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Numbering {
+    /// The study's `i = k + 2` (2 ≤ i ≤ N − 1, the take-off being 1).
+    #[default]
+    Study,
+    /// `k` itself.
+    Zero,
+    /// The study's `i` over `N = n + 2`: in (0, 1).
+    Normalised,
+}
+
+impl Observation {
+    pub fn is_one_hot(&self) -> bool {
+        *self == Observation::OneHot
+    }
+
+    /// The network input for `n` points.
+    pub fn input(self, numbering: Numbering, n: usize) -> nn::Input {
+        match (self, numbering) {
+            (Observation::OneHot, _) => nn::Input::OneHot,
+            (Observation::Index, Numbering::Study) => nn::Input::Index { n_obs: n, first: 2.0, divisor: 1.0 },
+            (Observation::Index, Numbering::Zero) => nn::Input::Index { n_obs: n, first: 0.0, divisor: 1.0 },
+            (Observation::Index, Numbering::Normalised) => {
+                nn::Input::Index { n_obs: n, first: 2.0, divisor: (n + 2) as f32 }
+            }
+        }
+    }
+}
+
+impl Numbering {
+    pub fn is_study(&self) -> bool {
+        *self == Numbering::Study
+    }
+}
+
 /// The environment of one re-training: rewards per point and action, from the last outcomes.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OutcomeEnv {
@@ -142,6 +192,8 @@ pub(crate) fn same<T: PartialEq + std::fmt::Debug>(what: &'static str, a: T, b: 
 pub trait Common {
     fn mode(&self) -> Mode;
     fn deterministic(&self) -> bool;
+    /// The network input for `n` points.
+    fn input(&self, n: usize) -> nn::Input;
 }
 
 /// A decision method backed by an RL agent.
@@ -384,6 +436,102 @@ mod tests {
         let digests =
             [trained_digest::<dqn::Dqn>(dqn), trained_digest::<a2c::A2c>(a2c), trained_digest::<ppo::Ppo>(ppo)];
         assert_eq!(digests, ["c7429575c986a891", "bb76580bdac20388", "2e5699f9e5c13343"]);
+    }
+
+    /// The same for the `index` observation, pinned when it was added (both numberings' first
+    /// layer, study and 0-based; the 0-based one meets x = 0 at the first point).
+    #[test]
+    fn index_training_gives_the_pinned_bits() {
+        let index = Observation::Index;
+        let dqn =
+            dqn::DqnParams { timesteps: 2_000, target_update_interval: 500, observation: index, ..Default::default() };
+        let a2c = a2c::A2cParams { timesteps: 2_000, observation: index, ..Default::default() };
+        let ppo = ppo::PpoParams { timesteps: 256, n_steps: 256, observation: index, ..Default::default() };
+        let zero = Numbering::Zero;
+        let digests = [
+            trained_digest::<dqn::Dqn>(dqn.clone()),
+            trained_digest::<a2c::A2c>(a2c.clone()),
+            trained_digest::<ppo::Ppo>(ppo.clone()),
+            trained_digest::<dqn::Dqn>(dqn::DqnParams { index: zero, ..dqn }),
+            trained_digest::<a2c::A2c>(a2c::A2cParams { index: zero, ..a2c }),
+            trained_digest::<ppo::Ppo>(ppo::PpoParams { index: zero, ..ppo }),
+        ];
+        assert_eq!(
+            digests,
+            [
+                "88ac3395a7676b0b",
+                "00412339c6115da0",
+                "0928dce69c1c2964",
+                "c05017466c2dcb65",
+                "73d051deece87aa8",
+                "418d10b7eaeff888"
+            ]
+        );
+    }
+
+    /// Greedy decisions at `n` points after one `learn` on `outcomes` (no event → go pays).
+    fn decisions_after<A: Agent>(p: &A::Params, outcomes: &[Option<bool>], seed: u64) -> Vec<usize> {
+        let n = outcomes.len();
+        let env = OutcomeEnv::new(outcomes, &vec![10.0; n], &vec![13.2; n]);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut agent = A::new(n, p, &mut rng);
+        agent.learn(&env, p, &mut rng);
+        (0..n).map(|o| agent.predict(o, true, &mut rng)).collect()
+    }
+
+    /// The decision each outcome pays for: stay where there was an event, go where none.
+    fn best(outcomes: &[Option<bool>]) -> Vec<usize> {
+        outcomes.iter().map(|e| if *e == Some(true) { STAY } else { GO }).collect()
+    }
+
+    fn agreeing(a: &[usize], b: &[usize]) -> usize {
+        a.iter().zip(b).filter(|(x, y)| x == y).count()
+    }
+
+    /// What an `index` observation does: what is learned at one point moves the others. Where
+    /// most points share an outcome, one mission teaches the majority everywhere, the exceptions
+    /// included; one-hot learns each point apart and repeats every outcome. Where outcomes
+    /// alternate along the path, no function of the index with few pieces fits them, and
+    /// `index` gets about half right; one-hot still gets them all.
+    fn pools_over_the_path<A: Agent>(one_hot: A::Params, index: A::Params) {
+        let n = 24;
+        // Events at 3 points of 24 (as a probability 0.1 everywhere would give).
+        let mostly: Vec<Option<bool>> = (0..n).map(|i| Some(i % 8 == 5)).collect();
+        let alternating: Vec<Option<bool>> = (0..n).map(|i| Some(i % 2 == 0)).collect();
+        let (hot, idx) = (decisions_after::<A>(&one_hot, &mostly, 4), decisions_after::<A>(&index, &mostly, 4));
+        assert_eq!(hot, best(&mostly), "one-hot repeats each outcome");
+        assert!(idx.iter().filter(|&&d| d == GO).count() >= n - 1, "index goes (nearly) everywhere: {idx:?}");
+        let (hot, idx) =
+            (decisions_after::<A>(&one_hot, &alternating, 4), decisions_after::<A>(&index, &alternating, 4));
+        assert_eq!(hot, best(&alternating), "one-hot fits the alternation");
+        let right = agreeing(&idx, &best(&alternating));
+        assert!(right <= n * 3 / 4, "index cannot fit an alternation: {right} of {n} right, {idx:?}");
+    }
+
+    #[test]
+    fn index_pools_over_the_path_dqn() {
+        let p = dqn::DqnParams {
+            timesteps: 20_000,
+            target_update_interval: 1000,
+            learning_rate: 1e-3,
+            ..Default::default()
+        };
+        let index = dqn::DqnParams { observation: Observation::Index, ..p.clone() };
+        pools_over_the_path::<dqn::Dqn>(p, index);
+    }
+
+    #[test]
+    fn index_pools_over_the_path_a2c() {
+        let p = a2c::A2cParams { timesteps: 30_000, ..Default::default() };
+        let index = a2c::A2cParams { observation: Observation::Index, ..p.clone() };
+        pools_over_the_path::<a2c::A2c>(p, index);
+    }
+
+    #[test]
+    fn index_pools_over_the_path_ppo() {
+        let p = ppo::PpoParams { timesteps: 20_000, learning_rate: 3e-4, ..Default::default() };
+        let index = ppo::PpoParams { observation: Observation::Index, ..p.clone() };
+        pools_over_the_path::<ppo::Ppo>(p, index);
     }
 
     /// `reload` drops only a replay buffer: the on-policy agents have none, so it is refused there.

@@ -7,7 +7,7 @@ use rand::rngs::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::decision::rl::buffers::{Distinct, Rollout};
-use crate::decision::rl::nn::{Activation, BatchBackprop, BatchTrace, Init, Mlp, OneHotRows, Trace};
+use crate::decision::rl::nn::{Activation, BatchBackprop, BatchTrace, Init, Input, Mlp, OneHotRows, Trace};
 use crate::decision::rl::{Distribution, N_ACTIONS, OutcomeEnv, sample_categorical, softmax};
 
 /// Where the environment stands between rollouts of one `learn` call.
@@ -64,9 +64,9 @@ pub struct RolloutPasses {
 }
 
 impl ActorCritic {
-    pub fn new(n_obs: usize, hidden: &[usize], rng: &mut ChaCha8Rng) -> ActorCritic {
-        let actor = Mlp::new(n_obs, hidden, N_ACTIONS, Activation::Tanh, 0);
-        let critic = Mlp::new(n_obs, hidden, 1, Activation::Tanh, actor.end());
+    pub fn new(input: Input, n_obs: usize, hidden: &[usize], rng: &mut ChaCha8Rng) -> ActorCritic {
+        let actor = Mlp::with_input(input, n_obs, hidden, N_ACTIONS, Activation::Tanh, 0);
+        let critic = Mlp::with_input(input, n_obs, hidden, 1, Activation::Tanh, actor.end());
         let mut params = vec![0f32; critic.end()];
         let sqrt2 = 2f64.sqrt();
         actor.init(&mut params, Init::Orthogonal { hidden_gain: sqrt2, output_gain: 0.01 }, rng);
@@ -189,7 +189,7 @@ mod tests {
     #[test]
     fn a_rollout_from_distinct_passes_is_the_step_by_step_rollout() {
         let mut rng = ChaCha8Rng::seed_from_u64(4);
-        let policy = ActorCritic::new(3, &[16, 16], &mut rng);
+        let policy = ActorCritic::new(Input::OneHot, 3, &[16, 16], &mut rng);
         let env = OutcomeEnv::new(&[Some(true), Some(false), None], &[10.0; 3], &[13.0; 3]);
         let (n_steps, gamma, lambda) = (7, 0.99, 0.95);
         let (mut cursor, mut passes) = (Cursor { obs: 1, episode_start: false }, RolloutPasses::default());
@@ -226,7 +226,7 @@ mod tests {
     #[test]
     fn the_observation_after_the_rollout_needs_only_the_critic() {
         let mut rng = ChaCha8Rng::seed_from_u64(2);
-        let policy = ActorCritic::new(10, &[8, 8], &mut rng);
+        let policy = ActorCritic::new(Input::OneHot, 10, &[8, 8], &mut rng);
         let env = OutcomeEnv::new(&[Some(false); 10], &[10.0; 10], &[13.0; 10]);
         let (mut cursor, mut passes) = (Cursor::default(), RolloutPasses::default());
         policy.collect(&env, &mut cursor, 5, &mut passes, 0.99, 1.0, &mut rng);

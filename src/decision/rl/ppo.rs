@@ -9,10 +9,12 @@ use serde::{Deserialize, Serialize};
 use crate::check::{FieldError, Validate};
 use crate::decision::rl::a2c::{LossTerm, actor_critic_gradient, normalize};
 use crate::decision::rl::buffers::Distinct;
-use crate::decision::rl::nn::BatchBackprop;
+use crate::decision::rl::nn::{BatchBackprop, Input};
 use crate::decision::rl::optim::{Adam, clip_scale};
 use crate::decision::rl::policies::{ActorCritic, Cursor, EvalBatch, RolloutPasses};
-use crate::decision::rl::{Agent, Common, Mode, N_ACTIONS, OutcomeEnv, sample_categorical, softmax};
+use crate::decision::rl::{
+    Agent, Common, Mode, N_ACTIONS, Numbering, Observation, OutcomeEnv, sample_categorical, softmax,
+};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -32,6 +34,13 @@ pub struct PpoParams {
     pub net_arch: Vec<usize>,
     pub timesteps: u64,
     pub mode: Mode,
+    /// How the network sees the point: `one-hot` or `index` (what the method names without
+    /// `-index` use; those with it always use `index`).
+    #[serde(skip_serializing_if = "Observation::is_one_hot")]
+    pub observation: Observation,
+    /// The number `index` holds: `study` (k + 2), `zero` (k) or `normalised` ((k + 2) / (n + 2)).
+    #[serde(skip_serializing_if = "Numbering::is_study")]
+    pub index: Numbering,
     pub deterministic: bool,
 }
 
@@ -53,6 +62,8 @@ impl Default for PpoParams {
             net_arch: vec![64, 64],
             timesteps: 10_000,
             mode: Mode::Continue,
+            observation: Observation::OneHot,
+            index: Numbering::Study,
             deterministic: true,
         }
     }
@@ -88,6 +99,9 @@ impl Common for PpoParams {
     fn deterministic(&self) -> bool {
         self.deterministic
     }
+    fn input(&self, n: usize) -> Input {
+        self.observation.input(self.index, n)
+    }
 }
 
 /// A PPO agent: the actor-critic policy and its Adam state.
@@ -118,7 +132,7 @@ impl Agent for Ppo {
     }
 
     fn new(n_obs: usize, p: &PpoParams, rng: &mut ChaCha8Rng) -> Ppo {
-        let policy = ActorCritic::new(n_obs, &p.net_arch, rng);
+        let policy = ActorCritic::new(p.input(n_obs), n_obs, &p.net_arch, rng);
         Ppo { optim: Adam::new(policy.len(), p.learning_rate, p.adam_eps), policy, updates: 0 }
     }
 

@@ -419,9 +419,10 @@ fn through_nonzero(tanh: bool, delta: &mut [f32], ys: &[f32]) -> usize {
             let mut d = _mm256_loadu_ps(delta.as_ptr().add(c * 8));
             if tanh {
                 d = _mm256_mul_ps(d, _mm256_sub_ps(one, _mm256_mul_ps(y, y)));
+            } else {
+                d = _mm256_and_ps(d, _mm256_cmp_ps::<_CMP_NEQ_UQ>(y, zero));
             }
-            let keep = _mm256_cmp_ps::<_CMP_NEQ_UQ>(y, zero);
-            _mm256_storeu_ps(delta.as_mut_ptr().add(c * 8), _mm256_and_ps(d, keep));
+            _mm256_storeu_ps(delta.as_mut_ptr().add(c * 8), d);
         }
     }
     chunks * 8

@@ -44,8 +44,10 @@ pub(super) trait Kernels: Copy {
     /// [`tanh`](super::tanh) of every element.
     fn tanh_all(self, xs: &mut [f32]);
 
-    /// `delta[j] = f'(x_j) · delta[j]` where `ys[j]` is not zero, +0 where it is (see
-    /// [`Activation`](super::Activation)'s use in the backward passes).
+    /// `delta[j] = f'(x_j) · delta[j]` given the outputs `ys`. For ReLU, +0 where `ys[j]` is zero
+    /// (its derivative there); for tanh everywhere, zeros included (tanh′(0) = 1; the padding
+    /// lanes' deltas are +0 already, their weights being zero). See
+    /// [`Activation`](super::Activation)'s use in the backward passes.
     fn through_nonzero(self, tanh: bool, delta: &mut [f32], ys: &[f32]);
 
     /// [`sum_of_squares_blocks`](super::kernels::sum_of_squares_blocks) over the blocks of 32 in

@@ -59,7 +59,7 @@ impl Kernels for Portable {
     fn through_nonzero(self, tanh: bool, delta: &mut [f32], ys: &[f32]) {
         for (d, &y) in delta.iter_mut().zip(ys) {
             // A mask, not a branch: which outputs are zero is data-dependent and unpredictable.
-            let keep = 0u32.wrapping_sub(u32::from(y != 0.0));
+            let keep = 0u32.wrapping_sub(u32::from(tanh || y != 0.0));
             let scaled = if tanh { *d * (1.0 - y * y) } else { *d };
             *d = f32::from_bits(scaled.to_bits() & keep);
         }

@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{Activation, Mlp, OneHotRows};
+use super::{Activation, Input, Mlp, OneHotRows};
 
 /// Where one layer's weights and biases are in the flat parameter vector. Rows are padded to a
 /// multiple of 8 (`stride`) with weights that stay zero, so every loop runs whole 8-lane chunks: a
@@ -38,10 +38,26 @@ impl Layer {
 }
 
 impl Mlp {
-    /// The layout of a network starting at `start` in a flat vector.
+    /// The layout of a one-hot network starting at `start` in a flat vector.
     pub fn new(n_obs: usize, hidden: &[usize], n_out: usize, activation: Activation, start: usize) -> Mlp {
+        Mlp::with_input(Input::OneHot, n_obs, hidden, n_out, activation, start)
+    }
+
+    /// The layout of a network fed as `input` (whose own `n_obs`, for [`Input::Index`], wins).
+    pub fn with_input(
+        input: Input,
+        n_obs: usize,
+        hidden: &[usize],
+        n_out: usize,
+        activation: Activation,
+        start: usize,
+    ) -> Mlp {
         let pad = |w: usize| w.div_ceil(8) * 8;
-        let mut widths = vec![n_obs];
+        let first = match input {
+            Input::OneHot => n_obs,
+            Input::Index { .. } => 1,
+        };
+        let mut widths = vec![first];
         widths.extend_from_slice(hidden);
         widths.push(n_out);
         let mut offset = start;
@@ -56,7 +72,20 @@ impl Mlp {
                 layer
             })
             .collect();
-        Mlp { layers, activation, start, len: offset - start }
+        Mlp { layers, activation, input, start, len: offset - start }
+    }
+
+    /// How the observation is fed.
+    pub fn input(&self) -> Input {
+        self.input
+    }
+
+    /// Number of observations it takes (`0 ≤ o < observations()`).
+    pub fn observations(&self) -> usize {
+        match self.input {
+            Input::OneHot => self.inputs(),
+            Input::Index { n_obs, .. } => n_obs,
+        }
     }
 
     /// Number of parameters.
@@ -68,7 +97,7 @@ impl Mlp {
         self.len == 0
     }
 
-    /// Number of inputs (observations, one-hot).
+    /// Number of inputs: the observations for a one-hot network, 1 for an index one.
     pub fn inputs(&self) -> usize {
         self.layers.first().map_or(0, |l| l.inputs)
     }
@@ -86,7 +115,8 @@ impl Mlp {
     /// observations it goes through.
     pub fn one_hot_rows(&self) -> OneHotRows {
         let first = self.layers.first().copied().unwrap_or(Layer { inputs: 0, outputs: 0, stride: 0, offset: 0 });
-        OneHotRows { offset: first.offset, stride: first.stride, n_obs: first.inputs }
+        let n_obs = if self.input.is_one_hot() { first.inputs } else { 0 };
+        OneHotRows { offset: first.offset, stride: first.stride, n_obs }
     }
 }
 
@@ -110,5 +140,11 @@ impl OneHotRows {
         if self.row(self.n_obs).start > at {
             out.push(at..self.row(self.n_obs).start);
         }
+    }
+}
+
+impl Input {
+    pub fn is_one_hot(&self) -> bool {
+        matches!(self, Input::OneHot)
     }
 }

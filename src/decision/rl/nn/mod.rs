@@ -61,18 +61,46 @@ pub enum Init {
     Orthogonal { hidden_gain: f64, output_gain: f64 },
 }
 
-/// An MLP `one-hot(n_obs) → hidden… → n_out`, with `activation` after every hidden layer and a
+/// How an observation (a point's index `o`, `0 ≤ o < n_obs`) enters the network.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Input {
+    /// `n_obs` inputs, 1 at `o` and 0 elsewhere (SB3's preprocessing of a `Discrete(n)` space):
+    /// the first layer is a row lookup, its gradient touches one row.
+    #[default]
+    OneHot,
+    /// One input holding `x = (o + first) / divisor`, as SB3 sees a `Box(shape=(1,))` it does not
+    /// normalise: the first layer is `b + x·w`, its gradient `x·δ`.
+    Index { n_obs: usize, first: f32, divisor: f32 },
+}
+
+impl Input {
+    /// The value of the one input for observation `o` (`Index` only).
+    #[inline(always)]
+    pub fn x(self, o: usize) -> f32 {
+        match self {
+            Input::OneHot => 1.0,
+            Input::Index { first, divisor, .. } => (o as f32 + first) / divisor,
+        }
+    }
+}
+
+/// An MLP `input(n_obs) → hidden… → n_out`, with `activation` after every hidden layer and a
 /// linear output.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Mlp {
     layers: Vec<Layer>,
     activation: Activation,
+    /// How the observation is fed (absent from the state files written before it existed: one-hot).
+    #[serde(default, skip_serializing_if = "Input::is_one_hot")]
+    input: Input,
     /// Where this network starts in the caller's flat vector.
     start: usize,
     len: usize,
 }
 
-/// A network's first-layer weights: one row of `stride` floats per observation, from `offset`.
+/// A network's first-layer weights: one row of `stride` floats per observation, from `offset`
+/// (none, `n_obs` 0, for an [`Input::Index`] network, whose one row every sample touches).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct OneHotRows {
     pub offset: usize,

@@ -3,7 +3,7 @@
 //! the portable and the AVX2 builds are the same code and cannot drift apart.
 
 use super::dispatch::{Kernels, Op, dispatch};
-use super::{Activation, Backprop, BatchBackprop, BatchTrace, Layer, Mlp, Trace};
+use super::{Activation, Backprop, BatchBackprop, BatchTrace, Input, Layer, Mlp, Trace};
 
 impl Activation {
     /// Applies the activation to every element.
@@ -19,13 +19,29 @@ impl Activation {
         }
     }
 
-    /// `delta[j] = f'(x_j) · delta[j]` given the outputs `ys`, where `ys[j]` is not zero, and 0
-    /// where it is: a zero output passes no delta down (ReLU's derivative there is 0; for tanh
-    /// only the padding is exactly 0). With AVX2 an AND with a comparison mask (the compiler's
-    /// own version is a masked store, very slow on AMD's cores).
+    /// `delta[j] = f'(x_j) · delta[j]` given the outputs `ys`. A ReLU output of zero passes no
+    /// delta down (its derivative there is 0): with AVX2 an AND with a comparison mask (the
+    /// compiler's own version is a masked store, very slow on AMD's cores). A tanh output of
+    /// exactly zero passes it whole (tanh′(0) = 1): an index network fed x = 0 with zero biases,
+    /// as a fresh one is, has every first-layer output exactly 0, and reading those as "no
+    /// gradient" would lose observation 0's first update.
     #[inline(always)]
     fn through_nonzero<K: Kernels>(self, kern: K, delta: &mut [f32], ys: &[f32]) {
         kern.through_nonzero(self == Activation::Tanh, delta, ys)
+    }
+}
+
+/// Writes to `out` the indices of the inputs `xs` a delta passes down to through `activation`,
+/// returning how many: the non-zero ones for ReLU, every one for tanh.
+#[inline(always)]
+fn passing_indices(activation: Activation, xs: &[f32], out: &mut Vec<u32>) -> usize {
+    match activation {
+        Activation::Relu => nonzero_indices(xs, out),
+        Activation::Tanh => {
+            out.clear();
+            out.extend(0..xs.len() as u32);
+            xs.len()
+        }
     }
 }
 
@@ -79,7 +95,8 @@ impl Mlp {
     }
 
     /// The delta of the layer below `layer` for one sample: `below = (Wᵀ·d) ⊙ f'(input)` over the
-    /// non-zero inputs (the others stay 0). Leaves their indices in `nonzero` and returns how many.
+    /// inputs a delta passes to (the others stay 0). Leaves their indices in `nonzero` and returns
+    /// how many.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     fn delta_below<K: Kernels>(
@@ -93,7 +110,7 @@ impl Mlp {
         nonzero: &mut Vec<u32>,
     ) -> usize {
         let stride = layer.stride;
-        let n = nonzero_indices(input, nonzero);
+        let n = passing_indices(self.activation, input, nonzero);
         let rows = &nonzero[..n];
         if layer.outputs < 8 {
             // A narrow layer (the output heads) has zero padding lanes: summing only the real
@@ -135,8 +152,13 @@ impl Op for Forward<'_> {
             let weights = &params[layer.weights()];
             let stride = layer.stride;
             if l == 0 {
-                for (o, w) in out.iter_mut().zip(&weights[obs * stride..(obs + 1) * stride]) {
-                    *o += w;
+                match net.input {
+                    Input::OneHot => {
+                        for (o, w) in out.iter_mut().zip(&weights[obs * stride..(obs + 1) * stride]) {
+                            *o += w;
+                        }
+                    }
+                    Input::Index { .. } => kern.axpy(out, net.input.x(obs), &weights[..stride]),
                 }
             } else {
                 let input = &done[l - 1];
@@ -182,8 +204,13 @@ impl Op for Backward<'_> {
             kern.axpy(&mut grads[layer.biases()], 1.0, d);
             let (gw, weights) = (layer.weights(), &params[layer.weights()]);
             if l == 0 {
-                let row = layer.offset + trace.obs * layer.stride;
-                kern.axpy(&mut grads[row..row + layer.stride], 1.0, d);
+                match net.input {
+                    Input::OneHot => {
+                        let row = layer.offset + trace.obs * layer.stride;
+                        kern.axpy(&mut grads[row..row + layer.stride], 1.0, d);
+                    }
+                    Input::Index { .. } => kern.axpy(&mut grads[gw], net.input.x(trace.obs), d),
+                }
                 break;
             }
             let input = &trace.acts[l - 1];
@@ -229,8 +256,16 @@ impl Op for ForwardBatch<'_> {
             let (weights, bias) = (&params[layer.weights()], &params[layer.biases()]);
             if l == 0 {
                 for (row, &o) in out.chunks_exact_mut(stride).zip(obs) {
-                    for ((x, b), w) in row.iter_mut().zip(bias).zip(&weights[o * stride..(o + 1) * stride]) {
-                        *x = b + w;
+                    match net.input {
+                        Input::OneHot => {
+                            for ((x, b), w) in row.iter_mut().zip(bias).zip(&weights[o * stride..(o + 1) * stride]) {
+                                *x = b + w;
+                            }
+                        }
+                        Input::Index { .. } => {
+                            row.copy_from_slice(bias);
+                            kern.axpy(row, net.input.x(o), &weights[..stride]);
+                        }
                     }
                 }
             } else {
@@ -289,8 +324,11 @@ impl Op for BackwardBatch<'_> {
             }
             if l == 0 {
                 for (b, &o) in trace.obs[..batch].iter().enumerate() {
-                    let row = layer.offset + o * stride;
-                    kern.axpy(&mut grads[row..row + stride], 1.0, &delta[b * stride..(b + 1) * stride]);
+                    let (row, x) = match net.input {
+                        Input::OneHot => (layer.offset + o * stride, 1.0),
+                        Input::Index { .. } => (layer.offset, net.input.x(o)),
+                    };
+                    kern.axpy(&mut grads[row..row + stride], x, &delta[b * stride..(b + 1) * stride]);
                 }
                 break;
             }
@@ -318,7 +356,7 @@ impl Op for BackwardBatch<'_> {
             } else {
                 kern.dots(below_l, inputs, weights, inputs, delta, batch, stride);
             }
-            // Only inputs that are not zero pass a delta down (`delta_below` skips the others).
+            // For ReLU only inputs that are not zero pass a delta down (`delta_below` skips the others).
             net.activation.through_nonzero(kern, below_l, input);
             // ∂W[j] += Σ_b input_b[j] · delta_b: rows j of the weights, coefficients down the batch.
             kern.gemm_acc(&mut grads[layer.weights()], None, input, 1, inputs, delta, inputs, batch, stride);

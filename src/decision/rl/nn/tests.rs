@@ -368,3 +368,155 @@ fn dot_is_exact_on_small_integers_and_handles_tails() {
     let x: Vec<f32> = (0..13).map(|i| i as f32).collect();
     assert_eq!(dot(&x, &x), (0..13).map(|i| (i * i) as f32).sum::<f32>());
 }
+
+/// An index network, as the agents build one: `n` points, the study's numbering (x = o + 2).
+fn index_net(n: usize, hidden: &[usize], n_out: usize, activation: Activation, first: f32) -> Mlp {
+    Mlp::with_input(Input::Index { n_obs: n, first, divisor: 1.0 }, n, hidden, n_out, activation, 0)
+}
+
+/// The 1-input layer's gradient against central finite differences, at `obs`, after `init`.
+fn check_index_gradients(net: &Mlp, init: Init, obs: usize, seed: u64) -> usize {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut params = vec![0f32; net.len()];
+    net.init(&mut params, init, &mut rng);
+    let c = [0.7f32, -1.3, 0.4];
+    let loss = |p: &[f32]| {
+        let mut t = Trace::default();
+        net.forward(p, obs, &mut t);
+        t.output().iter().zip(&c).map(|(o, c)| f64::from(o * c)).sum::<f64>()
+    };
+    let mut trace = Trace::default();
+    net.forward(&params, obs, &mut trace);
+    let mut grads = vec![0f32; net.len()];
+    net.backward(&params, &trace, &c[..net.n_out()], &mut grads, &mut Backprop::default());
+    let h = 1e-3f32;
+    let mut checked = 0;
+    for i in 0..params.len() {
+        let mut plus = params.clone();
+        plus[i] += h;
+        let mut minus = params.clone();
+        minus[i] -= h;
+        let numeric = (loss(&plus) - loss(&minus)) / (2.0 * f64::from(h));
+        let analytic = f64::from(grads[i]);
+        assert!((numeric - analytic).abs() < 2e-3 * (1.0 + numeric.abs()), "param {i}: {analytic} vs {numeric}");
+        checked += usize::from(analytic != 0.0);
+    }
+    checked
+}
+
+#[test]
+fn index_gradients_match_finite_differences() {
+    for activation in [Activation::Relu, Activation::Tanh] {
+        // x = 6 and x = 2: the first layer's weights get x·δ, its biases δ.
+        for obs in [4, 0] {
+            let net = index_net(7, &[9, 6], 3, activation, 2.0);
+            let checked = check_index_gradients(&net, Init::PyTorchDefault, obs, 3);
+            assert!(checked > 15, "{activation:?} obs {obs}: only {checked} non-zero gradients");
+        }
+    }
+}
+
+/// The trap of a fresh A2C/PPO agent: x = 0 and zero biases make every tanh output of the first
+/// layer exactly 0, where tanh′ is 1, not 0: the first layer's biases must still get a gradient.
+#[test]
+fn a_tanh_output_of_exactly_zero_passes_its_gradient() {
+    let net = index_net(5, &[8, 8], 3, Activation::Tanh, 0.0);
+    let init = Init::Orthogonal { hidden_gain: 2f64.sqrt(), output_gain: 1.0 };
+    let mut params = vec![0f32; net.len()];
+    net.init(&mut params, init, &mut ChaCha8Rng::seed_from_u64(8));
+    let mut t = Trace::default();
+    net.forward(&params, 0, &mut t);
+    assert!(t.acts[0][..8].iter().all(|&a| a == 0.0), "x = 0 with zero biases: {:?}", t.acts[0]);
+    // The finite differences see the biases move the loss; the backward pass must too.
+    assert!(check_index_gradients(&net, init, 0, 8) > 10);
+    let mut g = vec![0f32; net.len()];
+    net.backward(&params, &t, &[0.7, -1.3, 0.4], &mut g, &mut Backprop::default());
+    let first = net.layers[0];
+    assert!(g[first.biases()][..8].iter().all(|&b| b != 0.0), "{:?}", &g[first.biases()]);
+    assert!(g[first.weights()].iter().all(|&w| w == 0.0), "x = 0: no weight gradient");
+    // The batched pass agrees.
+    let mut batch = BatchTrace::default();
+    net.forward_batch(&params, &[0], &mut batch);
+    let mut gb = vec![0f32; net.len()];
+    net.backward_batch(&params, &batch, &[0.7, -1.3, 0.4], &mut gb, &mut BatchBackprop::default());
+    assert_eq!(gb.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), g.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+}
+
+#[test]
+fn index_batched_passes_give_the_bits_of_sample_by_sample() {
+    let bits = |xs: &[f32]| xs.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for activation in [Activation::Relu, Activation::Tanh] {
+        for first in [0.0, 2.0] {
+            let mut rng = ChaCha8Rng::seed_from_u64(5);
+            let net = index_net(11, &[64, 64], 2, activation, first);
+            let mut params = vec![0f32; net.end()];
+            net.init(&mut params, Init::PyTorchDefault, &mut rng);
+            let obs = [3usize, 7, 3, 0, 10, 7, 7, 1, 5];
+            let mut batch = BatchTrace::default();
+            net.forward_batch(&params, &obs, &mut batch);
+            let d_outs: Vec<f32> = (0..obs.len() * 2).map(|i| ((i as f32) * 0.7).sin() * 0.1).collect();
+            let mut one_by_one = vec![0f32; net.end()];
+            for (b, &o) in obs.iter().enumerate() {
+                let mut t = Trace::default();
+                net.forward(&params, o, &mut t);
+                assert_eq!(bits(batch.output(b)), bits(t.output()), "{activation:?} output {b}");
+                net.backward(&params, &t, &d_outs[b * 2..b * 2 + 2], &mut one_by_one, &mut Backprop::default());
+            }
+            let mut batched = vec![0f32; net.end()];
+            net.backward_batch(&params, &batch, &d_outs, &mut batched, &mut BatchBackprop::default());
+            assert_eq!(bits(&batched), bits(&one_by_one), "{activation:?} first {first}");
+            // The samples move the one input row (but for ReLU units off at every sample).
+            let moved = batched[net.layers[0].weights()][..64].iter().filter(|&&g| g != 0.0).count();
+            assert!(moved > 20, "{activation:?}: {moved} of 64");
+        }
+    }
+}
+
+/// SB3's init of a `Linear(1, 64)`: orthogonal (a 64×1 matrix, so one unit column) times √2, zero
+/// bias; PyTorch's default for DQN: uniform in ±1/√1.
+#[test]
+fn the_one_input_layer_is_initialised_as_sb3_does() {
+    let net = index_net(81, &[64, 64], 2, Activation::Tanh, 2.0);
+    assert_eq!(net.inputs(), 1);
+    assert_eq!(net.observations(), 81);
+    assert_eq!(net.len(), 64 + 64 + 64 * 64 + 64 + 64 * 8 + 8);
+    let one_hot = Mlp::new(81, &[64, 64], 2, Activation::Tanh, 0);
+    assert!(net.len() * 2 < one_hot.len() + 64 * 8, "{} against {}", net.len(), one_hot.len());
+    let first = net.layers[0];
+    let mut worst = 0f64;
+    for seed in 0..20 {
+        let mut params = vec![1f32; net.len()];
+        net.init(
+            &mut params,
+            Init::Orthogonal { hidden_gain: 2f64.sqrt(), output_gain: 0.01 },
+            &mut ChaCha8Rng::seed_from_u64(seed),
+        );
+        let norm: f64 = params[first.weights()].iter().map(|&w| f64::from(w) * f64::from(w)).sum();
+        worst = worst.max((norm - 2.0).abs());
+        assert!(params[first.biases()].iter().all(|&b| b == 0.0));
+    }
+    assert!(worst < 1e-5, "|w|² = 2 for every seed, off by {worst}");
+    // PyTorch's default over many draws: uniform in ±1, variance 1/3.
+    let mut ws = Vec::new();
+    for seed in 0..50 {
+        let mut params = vec![0f32; net.len()];
+        net.init(&mut params, Init::PyTorchDefault, &mut ChaCha8Rng::seed_from_u64(seed));
+        ws.extend_from_slice(&params[first.weights()]);
+        ws.extend_from_slice(&params[first.biases()]);
+    }
+    assert!(ws.iter().all(|w| w.abs() <= 1.0));
+    let mean = ws.iter().map(|&w| f64::from(w)).sum::<f64>() / ws.len() as f64;
+    let var = ws.iter().map(|&w| (f64::from(w) - mean).powi(2)).sum::<f64>() / ws.len() as f64;
+    assert!(mean.abs() < 0.03 && (var - 1.0 / 3.0).abs() < 0.02, "mean {mean}, variance {var}");
+}
+
+/// An index network has no one-hot rows: the sparse-gradient bookkeeping leaves it whole.
+#[test]
+fn an_index_network_has_no_rows_to_skip() {
+    let net = index_net(9, &[8], 2, Activation::Relu, 2.0);
+    let rows = net.one_hot_rows();
+    assert_eq!(rows.n_obs, 0);
+    let mut out = Vec::new();
+    rows.others(&[0, 3], &mut out);
+    assert!(out.is_empty(), "{out:?}");
+}
