@@ -396,6 +396,45 @@ mod tests {
         assert_eq!(Method::Perceptron.parameters(&seeded), Method::Perceptron.parameters(&base));
     }
 
+    /// An `-index` name is its plain name seeing the point as a number: its key says so, its
+    /// learned state is refused by the plain name in words, and the config's `observation` is
+    /// what the plain names use.
+    #[test]
+    fn the_index_names_fix_the_observation() {
+        use crate::decision::test_support::fly;
+        let base = MethodParams::default();
+        for m in Method::ALL.into_iter().filter(|m| m.observation().is_some()) {
+            let plain: Method = m.name().trim_end_matches("-index").parse().unwrap();
+            assert_eq!(plain.rl(), m.rl(), "{m}");
+            assert_eq!(plain.observation(), None);
+            let key = m.parameters(&base).to_string();
+            assert!(key.contains(r#""observation":"index""#), "{m}: {key}");
+            assert!(!plain.parameters(&base).to_string().contains("observation"), "{plain}");
+        }
+        let small = MethodParams {
+            dqn: rl::dqn::DqnParams { timesteps: 300, learning_starts: 50, ..base.dqn.clone() },
+            ..base.clone()
+        };
+        let mut index = Method::DqnIndex.build(line(4, 50.0), &small).unwrap();
+        fly(&mut *index, 1, &[true, false, false, true]);
+        let state = index.save().unwrap();
+        let mut one_hot = Method::Dqn.build(line(4, 50.0), &small).unwrap();
+        let err = one_hot.load(state.clone()).unwrap_err().to_string();
+        assert!(
+            err.contains(
+                "q network: index (k + 2) over 4 points, 1 → 64 → 64 → 2 (relu), expected one-hot over 4 points"
+            ),
+            "{err}"
+        );
+        // The config's observation makes the plain name an index one.
+        let configured = MethodParams {
+            dqn: rl::dqn::DqnParams { observation: rl::Observation::Index, ..small.dqn.clone() },
+            ..small.clone()
+        };
+        let mut plain_index = Method::Dqn.build(line(4, 50.0), &configured).unwrap();
+        plain_index.load(state).unwrap();
+    }
+
     #[test]
     fn the_slow_methods_are_those_that_need_a_speed_below_the_cruise_speed() {
         let mut g = line(3, 50.0);

@@ -142,8 +142,8 @@ impl Agent for A2c {
 
     fn conforms(&self, fresh: &A2c) -> Result<(), FieldError> {
         use crate::decision::rl::same;
-        same("actor network", &self.policy.actor, &fresh.policy.actor)?;
-        same("critic network", &self.policy.critic, &fresh.policy.critic)?;
+        crate::decision::rl::same_network("actor network", &self.policy.actor, &fresh.policy.actor)?;
+        crate::decision::rl::same_network("critic network", &self.policy.critic, &fresh.policy.critic)?;
         same("params", self.policy.params.len(), fresh.policy.params.len())?;
         same("RMSprop averages", self.optim.square_avg.len(), fresh.policy.len())
     }

@@ -200,7 +200,7 @@ impl Agent for Dqn {
 
     fn conforms(&self, fresh: &Dqn) -> Result<(), FieldError> {
         use crate::decision::rl::same;
-        same("q network", &self.q, &fresh.q)?;
+        crate::decision::rl::same_network("q network", &self.q, &fresh.q)?;
         same("params", self.params.len(), fresh.params.len())?;
         same("target", self.target.len(), fresh.target.len())?;
         same("Adam m", self.optim.m.len(), fresh.params.len())?;

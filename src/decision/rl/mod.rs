@@ -188,6 +188,16 @@ pub(crate) fn same<T: PartialEq + std::fmt::Debug>(what: &'static str, a: T, b: 
     }
 }
 
+/// `Err` naming `what` unless the two networks have the same shape, said in words (the
+/// observation, then the widths) rather than as a dump of the layouts.
+pub(crate) fn same_network(what: &'static str, stored: &nn::Mlp, fresh: &nn::Mlp) -> Result<(), FieldError> {
+    if stored == fresh {
+        return Ok(());
+    }
+    let problem = format!("{}, expected {} for this plan and these parameters", stored.describe(), fresh.describe());
+    Err(FieldError::new(what, problem))
+}
+
 /// The parts of every agent's configuration the method wrapper needs.
 pub trait Common {
     fn mode(&self) -> Mode;

@@ -124,8 +124,8 @@ impl Agent for Ppo {
 
     fn conforms(&self, fresh: &Ppo) -> Result<(), FieldError> {
         use crate::decision::rl::same;
-        same("actor network", &self.policy.actor, &fresh.policy.actor)?;
-        same("critic network", &self.policy.critic, &fresh.policy.critic)?;
+        crate::decision::rl::same_network("actor network", &self.policy.actor, &fresh.policy.actor)?;
+        crate::decision::rl::same_network("critic network", &self.policy.critic, &fresh.policy.critic)?;
         same("params", self.policy.params.len(), fresh.policy.params.len())?;
         same("Adam m", self.optim.m.len(), fresh.policy.len())?;
         same("Adam v", self.optim.v.len(), fresh.policy.len())

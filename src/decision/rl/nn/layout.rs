@@ -80,6 +80,20 @@ impl Mlp {
         self.input
     }
 
+    /// Its shape in words: "one-hot over 9 points, 9 → 64 → 64 → 2 (relu)".
+    pub fn describe(&self) -> String {
+        let input = match self.input {
+            Input::OneHot => format!("one-hot over {} points", self.observations()),
+            Input::Index { n_obs, first, divisor: 1.0 } => {
+                format!("index (k + {first}) over {n_obs} points")
+            }
+            Input::Index { n_obs, first, divisor } => format!("index ((k + {first}) / {divisor}) over {n_obs} points"),
+        };
+        let mut widths = vec![self.inputs().to_string()];
+        widths.extend(self.layers.iter().map(|l| l.outputs.to_string()));
+        format!("{input}, {} ({:?})", widths.join(" → "), self.activation).to_lowercase()
+    }
+
     /// Number of observations it takes (`0 ≤ o < observations()`).
     pub fn observations(&self) -> usize {
         match self.input {
