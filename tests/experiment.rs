@@ -142,6 +142,27 @@ fn a_stopped_experiment_resumes_from_the_runs_it_finished() {
     // Without --resume nothing is reused: the first table again.
     let again = run(&[&args[..], &["--out", &out]].concat());
     assert_eq!(row(&again, "2bit"), row(&first, "2bit"));
+    // More runs: a kept run's key does not depend on how many runs there are.
+    let more: Vec<&str> = args.iter().map(|a| if *a == "2" { "3" } else { a }).collect();
+    let grown = run(&[&more[..], &["--out", &out, "--resume"]].concat());
+    let note = String::from_utf8_lossy(&grown.stderr);
+    assert!(note.contains("resuming: 6 of 9 runs reused"), "{note}");
+}
+
+/// A bare `experiment` is the classic set, seconds long; it says how long before it starts.
+#[test]
+fn a_bare_experiment_flies_the_classic_methods() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out").display().to_string();
+    let done = run(&["experiment", "--scenarios", "stationary-low", "--runs", "1", "--out", &out]);
+    let table = String::from_utf8_lossy(&done.stdout);
+    for method in ["stay", "2bit", "regression", "perceptron", "bayes", "bayes-slow"] {
+        assert!(table.contains(&format!("| {method} |")), "{method}: {table}");
+    }
+    let rl = ["| dqn", "| a2c", "| ppo"];
+    assert!(!table.lines().any(|l| rl.iter().any(|r| l.starts_with(r))), "{table}");
+    let note = String::from_utf8_lossy(&done.stderr);
+    assert!(note.contains("(from samples timed here)"), "{note}");
 }
 
 /// A kept run's key is data: every part of it must match for the run to be reused. A key of the

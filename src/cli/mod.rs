@@ -63,8 +63,9 @@ pub struct ExperimentArgs {
     /// A scenario from a file (JSON: name, description, missions); may be repeated.
     #[arg(long, value_name = "FILE")]
     pub scenario_file: Vec<PathBuf>,
-    /// all (the RL agents too: hours), or a comma-separated list of methods.
-    #[arg(long, default_value = "all")]
+    /// classic (every method but the RL agents: seconds), rl (the RL agents: hours), all, or a
+    /// comma-separated list of methods. The time it will take is said before it starts.
+    #[arg(long, default_value = "classic")]
     pub methods: String,
     /// Runs per scenario (each with its own events).
     #[arg(long, default_value_t = 20)]

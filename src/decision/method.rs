@@ -224,6 +224,39 @@ impl Method {
         }
     }
 
+    /// Parameters for timing a sample of it (`experiment`'s estimate): the RL agents re-trained
+    /// for a short stretch, whole rollouts for the on-policy ones, and how many times longer a
+    /// real re-training is. The other methods are timed as they are (factor 1).
+    pub fn timing_sample(self, p: &MethodParams) -> (MethodParams, f64) {
+        /// Timesteps of a sample's re-training, at most.
+        const SAMPLE: u64 = 2_000;
+        let mut sample = p.clone();
+        let factor = match self.rl() {
+            Some((RlKind::Dqn, _)) => {
+                // At least the warm-up and some updates past it.
+                let steps = p.dqn.timesteps.min(SAMPLE.max(p.dqn.learning_starts + 1_000));
+                sample.dqn.timesteps = steps;
+                p.dqn.timesteps as f64 / steps as f64
+            }
+            Some((RlKind::A2c, _)) => {
+                let rollout = p.a2c.n_steps as u64;
+                let rollouts = p.a2c.timesteps.div_ceil(rollout);
+                let taken = rollouts.min(SAMPLE.div_ceil(rollout)).max(1);
+                sample.a2c.timesteps = taken * rollout;
+                rollouts as f64 / taken as f64
+            }
+            Some((RlKind::Ppo, _)) => {
+                let rollout = p.ppo.n_steps as u64;
+                let rollouts = p.ppo.timesteps.div_ceil(rollout);
+                let taken = rollouts.min(SAMPLE.div_ceil(rollout)).max(1);
+                sample.ppo.timesteps = taken * rollout;
+                rollouts as f64 / taken as f64
+            }
+            None => 1.0,
+        };
+        (sample, factor)
+    }
+
     /// Builds it, fresh. The methods that need the truth are refused: see [`Method::build_with_truth`].
     pub fn build(self, geometry: Geometry, params: &MethodParams) -> Result<Box<dyn DecisionMethod>, DecisionError> {
         self.construct(geometry, params, None)
@@ -433,6 +466,26 @@ mod tests {
         };
         let mut plain_index = Method::Dqn.build(line(4, 50.0), &configured).unwrap();
         plain_index.load(state).unwrap();
+    }
+
+    /// A timing sample re-trains for a short stretch, in whole rollouts, and says how many times
+    /// longer the real re-training is; the other methods are timed as they are.
+    #[test]
+    fn a_timing_sample_is_a_short_retraining_scaled_up() {
+        let p = MethodParams::default();
+        let (s, k) = Method::DqnReload.timing_sample(&p);
+        assert_eq!((s.dqn.timesteps, k), (2_000, 50.0));
+        // PPO: 10 000 timesteps are 5 rollouts of 2 048; the sample is one.
+        let (s, k) = Method::PpoFreshIndex.timing_sample(&p);
+        assert_eq!((s.ppo.timesteps, k), (2_048, 5.0));
+        let (s, k) = Method::A2c.timing_sample(&p);
+        assert_eq!((s.a2c.timesteps, k), (2_000, 50.0));
+        // A re-training shorter than a sample is timed whole.
+        let short = MethodParams { dqn: rl::dqn::DqnParams { timesteps: 300, ..p.dqn.clone() }, ..p.clone() };
+        assert_eq!(Method::Dqn.timing_sample(&short).0.dqn.timesteps, 300);
+        assert_eq!(Method::Dqn.timing_sample(&short).1, 1.0);
+        let (s, k) = Method::Bayes.timing_sample(&p);
+        assert_eq!((s.bayes, k), (p.bayes, 1.0));
     }
 
     #[test]

@@ -18,6 +18,9 @@ pub struct Series {
     /// Mean mission time per mission, s: what compares setups whose references differ (a
     /// calibrated and an uncalibrated experiment, docs/calibration.md).
     pub time_s: Vec<f64>,
+    /// Per mission, the share of runs whose decisions were all the same (stay everywhere, or go
+    /// everywhere): what tells a learner from a constant.
+    pub uniform: Vec<f64>,
 }
 
 /// What the table shows for one method in one scenario.
@@ -29,6 +32,8 @@ pub struct Figures {
     pub mean_opposite: f64,
     /// Mean mission time, s.
     pub mean_time_s: f64,
+    /// The share of missions, over the runs, whose decisions were all the same.
+    pub uniform: f64,
 }
 
 /// Averages over runs: `runs[r]` is run `r` of the method, `reference[r]` of knowledgeable.
@@ -38,14 +43,25 @@ pub fn series(method: &str, runs: &[&[MissionOutcome]], reference: &[&[MissionOu
     let mut opposite = vec![0.0; missions];
     let mut increase = vec![0.0; missions];
     let mut time_s = vec![0.0; missions];
+    let mut uniform = vec![0.0; missions];
     for (run, refr) in runs.iter().zip(reference) {
         for (k, (m, r)) in run.iter().zip(refr.iter()).enumerate() {
             opposite[k] += m.decisions.iter().zip(&r.decisions).filter(|(a, b)| a != b).count() as f64 / n;
             increase[k] += (m.time_s - r.time_s) / r.time_s / n;
             time_s[k] += m.time_s / n;
+            uniform[k] += f64::from(u8::from(is_uniform(&m.decisions))) / n;
         }
     }
-    Series { method: method.to_string(), opposite, increase, time_s }
+    Series { method: method.to_string(), opposite, increase, time_s, uniform }
+}
+
+/// Whether every point decided got the same decision (points left undecided do not count).
+pub fn is_uniform<T: PartialEq>(decisions: &[Option<T>]) -> bool {
+    let mut decided = decisions.iter().flatten();
+    match decided.next() {
+        Some(first) => decided.all(|d| d == first),
+        None => true,
+    }
 }
 
 /// The median of `xs` (mean of the middle two for an even count); 0 for none.
@@ -110,12 +126,28 @@ pub fn figures(s: &Series) -> Figures {
         mean_increase: mean(inc),
         mean_opposite: mean(opp),
         mean_time_s: mean(s.time_s.get(1..).unwrap_or(&[])),
+        uniform: mean(s.uniform.get(1..).unwrap_or(&[])),
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_mission_is_uniform_when_every_decided_point_got_the_same_decision() {
+        use crate::decision::Decision::{Go, Stay};
+        assert!(is_uniform(&[Some(Go), None, Some(Go)]));
+        assert!(!is_uniform(&[Some(Go), Some(Stay), Some(Go)]));
+        assert!(is_uniform::<crate::decision::Decision>(&[None, None]));
+        let m = |d: Vec<Option<crate::decision::Decision>>| MissionOutcome { time_s: 100.0, decisions: d };
+        let refr = [m(vec![Some(Stay), Some(Go)]), m(vec![Some(Stay), Some(Go)])];
+        let constant = [m(vec![Some(Stay), Some(Stay)]), m(vec![Some(Go), Some(Go)])];
+        let learner = [m(vec![Some(Stay), Some(Stay)]), m(vec![Some(Stay), Some(Go)])];
+        let s = series("x", &[&constant, &learner], &[&refr, &refr]);
+        assert_eq!(s.uniform, [1.0, 0.5]);
+        assert_eq!(figures(&s).uniform, 0.5, "missions 2..N");
+    }
 
     #[test]
     fn whiskers_stay_within_the_data_and_outliers_are_kept() {

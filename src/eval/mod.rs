@@ -177,10 +177,14 @@ pub fn select_scenarios(
     Ok(chosen)
 }
 
-/// The methods `spec` names: `all`, or a comma-separated list.
+/// The methods `spec` names: `classic` (every method without an RL agent: seconds), `rl` (the
+/// RL agents: hours), `all`, or a comma-separated list.
 pub fn select_methods(spec: &str) -> Result<Vec<Method>, EvalError> {
-    if spec == "all" {
-        return Ok(Method::ALL.to_vec());
+    match spec {
+        "all" => return Ok(Method::ALL.to_vec()),
+        "classic" => return Ok(Method::ALL.into_iter().filter(|m| m.rl().is_none()).collect()),
+        "rl" => return Ok(Method::ALL.into_iter().filter(|m| m.rl().is_some()).collect()),
+        _ => {}
     }
     let mut chosen: Vec<Method> = Vec::new();
     for name in spec.split(',').map(str::trim).filter(|s| !s.is_empty()) {
@@ -497,6 +501,11 @@ mod tests {
     fn a_method_named_twice_is_refused() {
         assert_eq!(err(select_methods("2bit, go,2bit")), "--methods: 2bit is named twice");
         assert_eq!(select_methods("2bit,go").unwrap(), [Method::TwoBit, Method::Go]);
+        // The named sets: classic and rl split all between them.
+        let (classic, rl) = (select_methods("classic").unwrap(), select_methods("rl").unwrap());
+        assert!(classic.iter().all(|m| m.rl().is_none()) && rl.iter().all(|m| m.rl().is_some()));
+        assert_eq!(classic.len() + rl.len(), Method::ALL.len());
+        assert!(classic.contains(&Method::Bayes) && rl.contains(&Method::PpoFreshIndex));
     }
 
     #[test]

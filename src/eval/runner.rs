@@ -243,6 +243,69 @@ pub fn fly(route: &Route, setup: &Setup, job: &Job) -> Result<Vec<MissionOutcome
     Ok(outcomes)
 }
 
+/// Seconds of one core per mission, per method and scenario, timed here on samples
+/// ([`sample_costs`]): what the estimate and the time left are weighed with.
+#[derive(Debug, Clone, Default)]
+pub struct Costs {
+    per_mission: std::collections::HashMap<(Method, usize), f64>,
+}
+
+impl Costs {
+    /// The cost of flying `job`: its method's timed cost per mission in its scenario (or in
+    /// another scenario, or the method's rough constant) times its missions.
+    pub fn of(&self, job: &Job) -> f64 {
+        let timed = self
+            .per_mission
+            .get(&(job.method, job.scenario))
+            .or_else(|| self.per_mission.iter().find(|((m, _), _)| *m == job.method).map(|(_, c)| c));
+        match timed {
+            Some(c) => c * job.events.len() as f64,
+            None => job.expected_cost(),
+        }
+    }
+}
+
+/// Missions of an RL sample: each is one short re-training.
+const RL_SAMPLE_MISSIONS: usize = 3;
+
+/// Times a sample of every method among `jobs` on `threads` threads, so that the samples run as
+/// the runs will, with every core busy. A method without an RL agent flies one whole run per
+/// scenario (its cost may grow with the missions it has seen); an RL agent flies its first
+/// missions once with a short re-training ([`Method::timing_sample`]), scaled up to the real one.
+pub fn sample_costs(route: &Route, setup: &Setup, jobs: &[&Job], threads: usize) -> Costs {
+    let mut samples: Vec<(Job, usize, f64)> = Vec::new();
+    for job in jobs {
+        let rl = job.method.rl().is_some();
+        let known = samples.iter().any(|(s, _, _)| s.method == job.method && (rl || s.scenario == job.scenario));
+        if known {
+            continue;
+        }
+        let (params, factor) = job.method.timing_sample(&job.params);
+        let missions = if rl { RL_SAMPLE_MISSIONS.min(job.events.len()) } else { job.events.len() };
+        let events = Arc::new(job.events[..missions].to_vec());
+        let sample = Job { params, events, saved: None, ..(*job).clone() };
+        samples.push((sample, missions, factor));
+    }
+    let time = |(job, missions, factor): &(Job, usize, f64)| {
+        let started = Instant::now();
+        // A sample that fails costs its rough constant: the run itself will say why.
+        let ok = fly(route, setup, job).is_ok();
+        let per = started.elapsed().as_secs_f64() / (*missions).max(1) as f64 * factor;
+        ok.then_some(((job.method, job.scenario), per))
+    };
+    #[cfg(feature = "research")]
+    let timed: Vec<_> = match rayon::ThreadPoolBuilder::new().num_threads(threads.max(1)).build() {
+        Ok(pool) => pool.install(|| samples.par_iter().map(time).collect()),
+        Err(_) => samples.iter().map(time).collect(),
+    };
+    #[cfg(not(feature = "research"))]
+    let timed: Vec<_> = {
+        let _ = threads;
+        samples.iter().map(time).collect()
+    };
+    Costs { per_mission: timed.into_iter().flatten().collect() }
+}
+
 /// What [`run_all`] does with the runs kept in a folder.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kept<'a> {
@@ -289,7 +352,9 @@ pub fn run_all(
         let line = format!("resuming: {count} of {} runs reused from {}, {to_fly} to fly", jobs.len(), dir.display());
         let _ = writeln!(std::io::stderr().lock(), "{line}");
     }
-    let cost: f64 = jobs.iter().zip(&reused).filter(|(_, r)| r.is_none()).map(|(job, _)| job.expected_cost()).sum();
+    let flying: Vec<&Job> = jobs.iter().zip(&reused).filter(|(_, r)| r.is_none()).map(|(job, _)| job).collect();
+    let costs = if flying.is_empty() { Costs::default() } else { sample_costs(route, setup, &flying, threads) };
+    let cost: f64 = flying.iter().map(|job| costs.of(job)).sum();
     let lines = Progress::new(to_fly, cost, !std::io::stderr().is_terminal());
     if to_fly > 0 {
         let _ = writeln!(std::io::stderr().lock(), "{}", estimate_line(to_fly, cost, threads));
@@ -319,9 +384,9 @@ pub fn run_all(
         {
             let n = flown.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             bar.set_message(format!("{n}/{to_fly} runs"));
-            bar.inc((job.expected_cost() * 1000.0) as u64);
+            bar.inc((costs.of(job) * 1000.0) as u64);
         }
-        lines.one_more(job.expected_cost());
+        lines.one_more(costs.of(job));
         Ok(missions)
     };
     #[cfg(feature = "research")]
@@ -392,12 +457,12 @@ fn hms(s: f64) -> String {
     format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
 }
 
-/// Before flying: `to fly: 480 runs, about 1:02:10 on 2 threads (estimated from each method's cost)`.
+/// Before flying: `to fly: 480 runs, about 1:02:10 on 2 threads (from samples timed here)`.
 fn estimate_line(runs: usize, cost_s: f64, threads: usize) -> String {
     let threads = threads.max(1);
     let per = if threads == 1 { "1 thread".to_string() } else { format!("{threads} threads") };
     let what = if runs == 1 { "1 run".to_string() } else { format!("{runs} runs") };
-    format!("to fly: {what}, about {} on {per} (estimated from each method's cost)", hms(cost_s / threads as f64))
+    format!("to fly: {what}, about {} on {per} (from samples timed here)", hms(cost_s / threads as f64))
 }
 
 /// `runs: 12/480 flown (2.5 %), 0:10:03 elapsed, about 6:31:58 left`.
@@ -414,12 +479,9 @@ mod tests {
     fn the_estimate_before_flying_shares_the_cost_among_the_threads() {
         assert_eq!(
             estimate_line(480, 7460.0, 2),
-            "to fly: 480 runs, about 1:02:10 on 2 threads (estimated from each method's cost)"
+            "to fly: 480 runs, about 1:02:10 on 2 threads (from samples timed here)"
         );
-        assert_eq!(
-            estimate_line(1, 5.0, 1),
-            "to fly: 1 run, about 0:00:05 on 1 thread (estimated from each method's cost)"
-        );
+        assert_eq!(estimate_line(1, 5.0, 1), "to fly: 1 run, about 0:00:05 on 1 thread (from samples timed here)");
     }
 
     #[test]
