@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::check::FieldError;
 use crate::decision::{
     Decision, DecisionError, DecisionMethod, Geometry, MethodParams, bayes, fixed, go_slow, knowledgeable, perceptron,
-    regression, rl, two_bit,
+    regression, regression_pooled, rl, two_bit,
 };
 
 /// The true event probability of every point for mission `k` (counted from 1), which only a
@@ -28,6 +28,7 @@ pub enum Method {
     TwoBit,
     Regression,
     RegressionTuned,
+    RegressionPooled,
     Perceptron,
     Bayes,
     BayesSlow,
@@ -59,13 +60,14 @@ pub enum RlKind {
 
 impl Method {
     /// Every method, in the order tables list them.
-    pub const ALL: [Method; 25] = [
+    pub const ALL: [Method; 26] = [
         Method::Stay,
         Method::Go,
         Method::GoSlow,
         Method::TwoBit,
         Method::Regression,
         Method::RegressionTuned,
+        Method::RegressionPooled,
         Method::Perceptron,
         Method::Bayes,
         Method::BayesSlow,
@@ -99,6 +101,7 @@ impl Method {
             Method::TwoBit => "2bit",
             Method::Regression => "regression",
             Method::RegressionTuned => "regression-tuned",
+            Method::RegressionPooled => "regression-pooled",
             Method::Perceptron => "perceptron",
             Method::Bayes => "bayes",
             Method::BayesSlow => "bayes-slow",
@@ -196,6 +199,7 @@ impl Method {
             Method::GoSlow | Method::KnowledgeableSlow => value(&p.go_slow),
             Method::Regression => value(&p.regression),
             Method::RegressionTuned => value(&p.regression_tuned),
+            Method::RegressionPooled => value(&p.regression_pooled),
             Method::Perceptron => value(&p.perceptron),
             Method::Bayes => value(&p.bayes),
             Method::BayesSlow => serde_json::json!({"bayes": value(&p.bayes), "go_slow": value(&p.go_slow)}),
@@ -291,6 +295,9 @@ impl Method {
             Method::Regression => Box::new(regression::Regression::new(self.name(), geometry, params.regression)),
             Method::RegressionTuned => {
                 Box::new(regression::Regression::new(self.name(), geometry, params.regression_tuned.0))
+            }
+            Method::RegressionPooled => {
+                Box::new(regression_pooled::PooledRegression::new(geometry, params.regression_pooled))
             }
             Method::Perceptron => Box::new(perceptron::Perceptron::new(geometry, params.perceptron)),
             Method::Bayes => Box::new(bayes::Bayes::new(geometry, params.bayes)),

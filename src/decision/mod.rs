@@ -12,6 +12,7 @@ pub mod knowledgeable;
 pub mod method;
 pub mod perceptron;
 pub mod regression;
+pub mod regression_pooled;
 pub mod rl;
 pub mod two_bit;
 
@@ -177,6 +178,8 @@ pub struct MethodParams {
     pub perceptron: PerceptronParams,
     pub regression: RegressionParams,
     pub regression_tuned: TunedRegressionParams,
+    /// `[methods.regression_pooled]`: one tree over (point, mission); the predecessor's defaults.
+    pub regression_pooled: RegressionParams,
     pub bayes: bayes::BayesParams,
     pub go_slow: go_slow::GoSlowParams,
     pub dqn: rl::dqn::DqnParams,
@@ -193,6 +196,7 @@ impl Validate for MethodParams {
         self.perceptron.validate().map_err(|e| e.within("perceptron"))?;
         self.regression.validate().map_err(|e| e.within("regression"))?;
         self.regression_tuned.0.validate().map_err(|e| e.within("regression_tuned"))?;
+        self.regression_pooled.validate().map_err(|e| e.within("regression_pooled"))?;
         self.bayes.validate().map_err(|e| e.within("bayes"))?;
         self.dqn.validate().map_err(|e| e.within("dqn"))?;
         self.a2c.validate().map_err(|e| e.within("a2c"))?;
