@@ -152,6 +152,18 @@ pub fn predict_next(outcomes: &[bool], max_depth: usize) -> Option<f64> {
     (!node.is_empty()).then(|| node.iter().filter(|&&e| e).count() as f64 / node.len() as f64)
 }
 
+/// The anomaly detector: whether the mean absolute difference between the probabilities
+/// `predicted` for a mission and its outcomes exceeds `threshold` (points with either unknown do
+/// not count; a mission with none is no anomaly).
+pub(crate) fn is_anomaly(predicted: &[Option<f64>], outcomes: &[Option<bool>], threshold: f64) -> bool {
+    let errors: Vec<f64> = predicted
+        .iter()
+        .zip(outcomes)
+        .filter_map(|(p, e)| Some((p.as_ref()? - if (*e)? { 1.0 } else { 0.0 }).abs()))
+        .collect();
+    !errors.is_empty() && errors.iter().sum::<f64>() / errors.len() as f64 > threshold
+}
+
 /// The regression baseline for every point of interest.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Regression {
@@ -224,16 +236,7 @@ impl DecisionMethod for Regression {
     }
 
     fn mission_end(&mut self) {
-        let errors: Vec<f64> = self
-            .state
-            .predicted
-            .iter()
-            .zip(&self.pending)
-            .filter_map(|(p, e)| Some((p.as_ref()? - if (*e)? { 1.0 } else { 0.0 }).abs()))
-            .collect();
-        let anomaly =
-            !errors.is_empty() && errors.iter().sum::<f64>() / errors.len() as f64 > self.params.anomaly_threshold;
-        if anomaly {
+        if is_anomaly(&self.state.predicted, &self.pending, self.params.anomaly_threshold) {
             self.state.anomalies += 1;
             for mem in &mut self.state.memory {
                 mem.clear();

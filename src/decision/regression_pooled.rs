@@ -17,7 +17,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::decision::knowledgeable::decide_with;
-use crate::decision::regression::RegressionParams;
+use crate::decision::regression::{RegressionParams, is_anomaly};
 use crate::decision::{
     Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, check_points, load_versioned, save_versioned,
 };
@@ -177,16 +177,7 @@ impl DecisionMethod for PooledRegression {
     }
 
     fn mission_end(&mut self) {
-        let errors: Vec<f64> = self
-            .state
-            .predicted
-            .iter()
-            .zip(&self.pending)
-            .filter_map(|(p, e)| Some((p.as_ref()? - if (*e)? { 1.0 } else { 0.0 }).abs()))
-            .collect();
-        let anomaly =
-            !errors.is_empty() && errors.iter().sum::<f64>() / errors.len() as f64 > self.params.anomaly_threshold;
-        if anomaly {
+        if is_anomaly(&self.state.predicted, &self.pending, self.params.anomaly_threshold) {
             self.state.anomalies += 1;
             self.state.memory.clear();
         }

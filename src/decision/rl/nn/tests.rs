@@ -194,36 +194,9 @@ fn matrix_kernels_give_the_same_bits_with_and_without_avx2() {
     }
 }
 
-/// The loss `Σ c_k · out_k` and its gradient by central finite differences (in f64 around f32).
 fn check_gradients(activation: Activation) {
-    let mut rng = ChaCha8Rng::seed_from_u64(3);
     let net = Mlp::new(7, &[9, 6], 3, activation, 0);
-    let mut params = vec![0f32; net.len()];
-    net.init(&mut params, Init::PyTorchDefault, &mut rng);
-    let c = [0.7f32, -1.3, 0.4];
-    let loss = |p: &[f32]| {
-        let mut t = Trace::default();
-        net.forward(p, 4, &mut t);
-        t.output().iter().zip(&c).map(|(o, c)| f64::from(o * c)).sum::<f64>()
-    };
-    let mut trace = Trace::default();
-    net.forward(&params, 4, &mut trace);
-    let mut grads = vec![0f32; net.len()];
-    net.backward(&params, &trace, &c, &mut grads, &mut Backprop::default());
-    let h = 1e-3f32;
-    let mut checked = 0;
-    for i in 0..params.len() {
-        let mut plus = params.clone();
-        plus[i] += h;
-        let mut minus = params.clone();
-        minus[i] -= h;
-        let numeric = (loss(&plus) - loss(&minus)) / (2.0 * f64::from(h));
-        let analytic = f64::from(grads[i]);
-        assert!((numeric - analytic).abs() < 2e-3 * (1.0 + numeric.abs()), "param {i}: {analytic} vs {numeric}");
-        if analytic != 0.0 {
-            checked += 1;
-        }
-    }
+    let checked = check_net_gradients(&net, Init::PyTorchDefault, 4, 3);
     assert!(checked > 15, "only {checked} non-zero gradients");
 }
 
@@ -374,8 +347,9 @@ fn index_net(n: usize, hidden: &[usize], n_out: usize, activation: Activation, f
     Mlp::with_input(Input::Index { n_obs: n, first, divisor: 1.0 }, n, hidden, n_out, activation, 0)
 }
 
-/// The 1-input layer's gradient against central finite differences, at `obs`, after `init`.
-fn check_index_gradients(net: &Mlp, init: Init, obs: usize, seed: u64) -> usize {
+/// The loss `Σ c_k · out_k` at `obs` and its gradient by central finite differences (in f64 around
+/// f32), after `init`: every parameter agrees; returns how many gradients are not zero.
+fn check_net_gradients(net: &Mlp, init: Init, obs: usize, seed: u64) -> usize {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut params = vec![0f32; net.len()];
     net.init(&mut params, init, &mut rng);
@@ -410,7 +384,7 @@ fn index_gradients_match_finite_differences() {
         // x = 6 and x = 2: the first layer's weights get x·δ, its biases δ.
         for obs in [4, 0] {
             let net = index_net(7, &[9, 6], 3, activation, 2.0);
-            let checked = check_index_gradients(&net, Init::PyTorchDefault, obs, 3);
+            let checked = check_net_gradients(&net, Init::PyTorchDefault, obs, 3);
             assert!(checked > 15, "{activation:?} obs {obs}: only {checked} non-zero gradients");
         }
     }
@@ -428,7 +402,7 @@ fn a_tanh_output_of_exactly_zero_passes_its_gradient() {
     net.forward(&params, 0, &mut t);
     assert!(t.acts[0][..8].iter().all(|&a| a == 0.0), "x = 0 with zero biases: {:?}", t.acts[0]);
     // The finite differences see the biases move the loss; the backward pass must too.
-    assert!(check_index_gradients(&net, init, 0, 8) > 10);
+    assert!(check_net_gradients(&net, init, 0, 8) > 10);
     let mut g = vec![0f32; net.len()];
     net.backward(&params, &t, &[0.7, -1.3, 0.4], &mut g, &mut Backprop::default());
     let first = net.layers[0];
