@@ -163,17 +163,8 @@ impl Method {
     /// The observation its name fixes: `index` for the `-index` names, `None` (the config's
     /// `observation`) for the others.
     pub fn observation(self) -> Option<rl::Observation> {
-        matches!(
-            self,
-            Method::DqnIndex
-                | Method::A2cIndex
-                | Method::PpoIndex
-                | Method::DqnFreshIndex
-                | Method::DqnReloadIndex
-                | Method::A2cFreshIndex
-                | Method::PpoFreshIndex
-        )
-        .then_some(rl::Observation::Index)
+        // The name is the one place that says it.
+        self.name().ends_with("-index").then_some(rl::Observation::Index)
     }
 
     /// `p` with what its name fixes applied (the observation of an `-index` name).

@@ -268,30 +268,48 @@ impl Costs {
 /// Missions of an RL sample: each is one short re-training.
 const RL_SAMPLE_MISSIONS: usize = 3;
 
-/// Times a sample of every method among `jobs` on `threads` threads, so that the samples run as
-/// the runs will, with every core busy. A method without an RL agent flies one whole run per
-/// scenario (its cost may grow with the missions it has seen); an RL agent flies its first
-/// missions once with a short re-training ([`Method::timing_sample`]), scaled up to the real one.
-pub fn sample_costs(route: &Route, setup: &Setup, jobs: &[&Job], threads: usize) -> Costs {
-    let mut samples: Vec<(Job, usize, f64)> = Vec::new();
-    for job in jobs {
+/// One run's missions.
+type Run = Vec<MissionOutcome>;
+
+/// What [`sample_costs`] found: the costs, and the runs it flew whole (a classic method's
+/// sample is its first run in a scenario), by their index in the jobs, so they are not flown again.
+pub struct Sampled {
+    pub costs: Costs,
+    pub flown: Vec<(usize, Vec<MissionOutcome>)>,
+}
+
+/// Times a sample of every method among `jobs[i]` for `i` in `todo` on `threads` threads, so that
+/// the samples run as the runs will, with every core busy. A method without an RL agent flies its
+/// first run in each scenario whole (its cost may grow with the missions it has seen); an RL agent
+/// flies its first missions once with a short re-training ([`Method::timing_sample`]), scaled up
+/// to the real one.
+pub fn sample_costs(route: &Route, setup: &Setup, jobs: &[Job], todo: &[usize], threads: usize) -> Sampled {
+    // (index of the job, the sample to fly when it is not the job itself, missions, factor)
+    let mut samples: Vec<(usize, Option<Job>, usize, f64)> = Vec::new();
+    for &i in todo {
+        let job = &jobs[i];
         let rl = job.method.rl().is_some();
-        let known = samples.iter().any(|(s, _, _)| s.method == job.method && (rl || s.scenario == job.scenario));
+        let known =
+            samples.iter().any(|&(s, ..)| jobs[s].method == job.method && (rl || jobs[s].scenario == job.scenario));
         if known {
             continue;
         }
-        let (params, factor) = job.method.timing_sample(&job.params);
-        let missions = if rl { RL_SAMPLE_MISSIONS.min(job.events.len()) } else { job.events.len() };
-        let events = Arc::new(job.events[..missions].to_vec());
-        let sample = Job { params, events, saved: None, ..(*job).clone() };
-        samples.push((sample, missions, factor));
+        if rl {
+            let (params, factor) = job.method.timing_sample(&job.params);
+            let missions = RL_SAMPLE_MISSIONS.min(job.events.len());
+            let events = Arc::new(job.events[..missions].to_vec());
+            samples.push((i, Some(Job { params, events, saved: None, ..job.clone() }), missions, factor));
+        } else {
+            samples.push((i, None, job.events.len(), 1.0));
+        }
     }
-    let time = |(job, missions, factor): &(Job, usize, f64)| {
+    let time = |(i, sample, missions, factor): &(usize, Option<Job>, usize, f64)| {
+        let job = sample.as_ref().unwrap_or(&jobs[*i]);
         let started = Instant::now();
         // A sample that fails costs its rough constant: the run itself will say why.
-        let ok = fly(route, setup, job).is_ok();
+        let flown = fly(route, setup, job).ok()?;
         let per = started.elapsed().as_secs_f64() / (*missions).max(1) as f64 * factor;
-        ok.then_some(((job.method, job.scenario), per))
+        Some(((job.method, job.scenario), per, sample.is_none().then_some((*i, flown))))
     };
     #[cfg(feature = "research")]
     let timed: Vec<_> = match rayon::ThreadPoolBuilder::new().num_threads(threads.max(1)).build() {
@@ -303,7 +321,12 @@ pub fn sample_costs(route: &Route, setup: &Setup, jobs: &[&Job], threads: usize)
         let _ = threads;
         samples.iter().map(time).collect()
     };
-    Costs { per_mission: timed.into_iter().flatten().collect() }
+    let mut sampled = Sampled { costs: Costs::default(), flown: Vec::new() };
+    for (key, per, whole) in timed.into_iter().flatten() {
+        sampled.costs.per_mission.insert(key, per);
+        sampled.flown.extend(whole);
+    }
+    sampled
 }
 
 /// What [`run_all`] does with the runs kept in a folder.
@@ -352,9 +375,18 @@ pub fn run_all(
         let line = format!("resuming: {count} of {} runs reused from {}, {to_fly} to fly", jobs.len(), dir.display());
         let _ = writeln!(std::io::stderr().lock(), "{line}");
     }
-    let flying: Vec<&Job> = jobs.iter().zip(&reused).filter(|(_, r)| r.is_none()).map(|(job, _)| job).collect();
-    let costs = if flying.is_empty() { Costs::default() } else { sample_costs(route, setup, &flying, threads) };
-    let cost: f64 = flying.iter().map(|job| costs.of(job)).sum();
+    let todo: Vec<usize> = (0..jobs.len()).filter(|&i| reused[i].is_none()).collect();
+    let Sampled { costs, flown: sampled } = if todo.is_empty() {
+        Sampled { costs: Costs::default(), flown: Vec::new() }
+    } else {
+        sample_costs(route, setup, jobs, &todo, threads)
+    };
+    let cost: f64 = todo.iter().map(|&i| costs.of(&jobs[i])).sum();
+    // The runs the samples flew whole are flown: kept and counted below like the others.
+    let mut presampled: Vec<Option<Vec<MissionOutcome>>> = vec![None; jobs.len()];
+    for (i, missions) in sampled {
+        presampled[i] = Some(missions);
+    }
     let lines = Progress::new(to_fly, cost, !std::io::stderr().is_terminal());
     if to_fly > 0 {
         let _ = writeln!(std::io::stderr().lock(), "{}", estimate_line(to_fly, cost, threads));
@@ -372,11 +404,14 @@ pub fn run_all(
         bar.set_message(format!("0/{to_fly} runs"));
         (bar, std::sync::atomic::AtomicUsize::new(0))
     };
-    let each = |(job, reused): (&Job, Option<Vec<MissionOutcome>>)| {
+    let each = |((job, reused), sampled): ((&Job, Option<Run>), Option<Run>)| {
         if let Some(missions) = reused {
             return Ok(missions);
         }
-        let missions = fly(route, setup, job)?;
+        let missions = match sampled {
+            Some(missions) => missions,
+            None => fly(route, setup, job)?,
+        };
         if let Some((path, key)) = &job.saved {
             save(path, key, &missions)?;
         }
@@ -392,7 +427,7 @@ pub fn run_all(
     #[cfg(feature = "research")]
     let results: Vec<Result<Vec<MissionOutcome>, String>> = {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads.max(1)).build().map_err(|e| e.to_string())?;
-        let results = pool.install(|| jobs.par_iter().zip(reused).map(each).collect());
+        let results = pool.install(|| jobs.par_iter().zip(reused).zip(presampled).map(each).collect());
         bar.finish_and_clear();
         results
     };
@@ -400,7 +435,7 @@ pub fn run_all(
     #[cfg(not(feature = "research"))]
     let results: Vec<Result<Vec<MissionOutcome>, String>> = {
         let _ = threads;
-        jobs.iter().zip(reused).map(each).collect()
+        jobs.iter().zip(reused).zip(presampled).map(each).collect()
     };
     results.into_iter().collect()
 }

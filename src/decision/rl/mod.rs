@@ -518,6 +518,16 @@ mod tests {
         assert!(right <= n * 3 / 4, "index cannot fit an alternation: {right} of {n} right, {idx:?}");
     }
 
+    /// The three numberings of `index`, for the 0-based point `k` of `n`.
+    #[test]
+    fn each_numbering_feeds_its_number() {
+        let x = |numbering, k| Observation::Index.input(numbering, 8).x(k);
+        assert_eq!((x(Numbering::Study, 0), x(Numbering::Study, 7)), (2.0, 9.0));
+        assert_eq!((x(Numbering::Zero, 0), x(Numbering::Zero, 7)), (0.0, 7.0));
+        assert_eq!((x(Numbering::Normalised, 0), x(Numbering::Normalised, 7)), (0.2, 0.9));
+        assert_eq!(Observation::OneHot.input(Numbering::Zero, 8), nn::Input::OneHot);
+    }
+
     #[test]
     fn index_pools_over_the_path_dqn() {
         let p = dqn::DqnParams {
