@@ -19,8 +19,12 @@ pub struct Series {
     /// calibrated and an uncalibrated experiment, docs/calibration.md).
     pub time_s: Vec<f64>,
     /// Per mission, the share of runs whose decisions were all the same (stay everywhere, or go
-    /// everywhere): what tells a learner from a constant.
+    /// everywhere).
     pub uniform: Vec<f64>,
+    /// Per mission, the share of runs whose decisions were all the same while knowledgeable's were
+    /// not: what tells a constant from a learner on plans whose best decisions are often uniform
+    /// themselves (the study's plateaus).
+    pub uniform_alone: Vec<f64>,
 }
 
 /// What the table shows for one method in one scenario.
@@ -34,6 +38,9 @@ pub struct Figures {
     pub mean_time_s: f64,
     /// The share of missions, over the runs, whose decisions were all the same.
     pub uniform: f64,
+    /// The share of missions, over the runs, whose decisions were all the same and knowledgeable's
+    /// were not.
+    pub uniform_alone: f64,
 }
 
 /// Averages over runs: `runs[r]` is run `r` of the method, `reference[r]` of knowledgeable.
@@ -44,15 +51,18 @@ pub fn series(method: &str, runs: &[&[MissionOutcome]], reference: &[&[MissionOu
     let mut increase = vec![0.0; missions];
     let mut time_s = vec![0.0; missions];
     let mut uniform = vec![0.0; missions];
+    let mut uniform_alone = vec![0.0; missions];
     for (run, refr) in runs.iter().zip(reference) {
         for (k, (m, r)) in run.iter().zip(refr.iter()).enumerate() {
             opposite[k] += m.decisions.iter().zip(&r.decisions).filter(|(a, b)| a != b).count() as f64 / n;
             increase[k] += (m.time_s - r.time_s) / r.time_s / n;
             time_s[k] += m.time_s / n;
-            uniform[k] += f64::from(u8::from(is_uniform(&m.decisions))) / n;
+            let (same, best_same) = (is_uniform(&m.decisions), is_uniform(&r.decisions));
+            uniform[k] += f64::from(u8::from(same)) / n;
+            uniform_alone[k] += f64::from(u8::from(same && !best_same)) / n;
         }
     }
-    Series { method: method.to_string(), opposite, increase, time_s, uniform }
+    Series { method: method.to_string(), opposite, increase, time_s, uniform, uniform_alone }
 }
 
 /// Whether every point decided got the same decision (points left undecided do not count).
@@ -127,6 +137,7 @@ pub fn figures(s: &Series) -> Figures {
         mean_opposite: mean(opp),
         mean_time_s: mean(s.time_s.get(1..).unwrap_or(&[])),
         uniform: mean(s.uniform.get(1..).unwrap_or(&[])),
+        uniform_alone: mean(s.uniform_alone.get(1..).unwrap_or(&[])),
     }
 }
 
@@ -141,12 +152,17 @@ mod tests {
         assert!(!is_uniform(&[Some(Go), Some(Stay), Some(Go)]));
         assert!(is_uniform::<crate::decision::Decision>(&[None, None]));
         let m = |d: Vec<Option<crate::decision::Decision>>| MissionOutcome { time_s: 100.0, decisions: d };
-        let refr = [m(vec![Some(Stay), Some(Go)]), m(vec![Some(Stay), Some(Go)])];
+        // The reference is uniform in the first mission and not in the second.
+        let refr = [m(vec![Some(Stay), Some(Stay)]), m(vec![Some(Stay), Some(Go)])];
         let constant = [m(vec![Some(Stay), Some(Stay)]), m(vec![Some(Go), Some(Go)])];
         let learner = [m(vec![Some(Stay), Some(Stay)]), m(vec![Some(Stay), Some(Go)])];
         let s = series("x", &[&constant, &learner], &[&refr, &refr]);
         assert_eq!(s.uniform, [1.0, 0.5]);
-        assert_eq!(figures(&s).uniform, 0.5, "missions 2..N");
+        assert_eq!(s.uniform_alone, [0.0, 0.5], "uniform like the reference is not counted");
+        let f = figures(&s);
+        assert_eq!((f.uniform, f.uniform_alone), (0.5, 0.5), "missions 2..N");
+        let best = series("knowledgeable", &[&refr], &[&refr]);
+        assert_eq!(best.uniform_alone, [0.0, 0.0]);
     }
 
     #[test]

@@ -123,12 +123,13 @@ pub fn table(summary: &Summary) -> String {
         "# Mission-time increase vs knowledgeable: max / median over missions 2..N\n\n\
          {} runs per scenario, {events}, plan {}.{flown}\n\n{}\n\
          Mean opposite decisions per mission (of the points), missions 2..N:\n\n{}\n\
-         Uniform missions (the same decision at every point: a constant, not a learner), missions 2..N:\n\n{}",
+         Uniform missions: the same decision at every point, and in brackets those where knowledgeable's \
+         decisions differed between points (a constant, not a learner), missions 2..N:\n\n{}",
         summary.runs,
         summary.plan,
         method_table(summary, |f| format!("{} / {}", pct(f.max_increase), pct(f.median_increase))),
         method_table(summary, |f| format!("{:.1}", f.mean_opposite)),
-        method_table(summary, |f| format!("{:.0} %", 100.0 * f.uniform)),
+        method_table(summary, |f| format!("{:.0} % ({:.0} %)", 100.0 * f.uniform, 100.0 * f.uniform_alone)),
     );
     if !flown.is_empty() {
         // knowledgeable weighs the times it assumes, so the increases compare methods within this
@@ -192,13 +193,14 @@ mod tests {
             mean_opposite: 3.25,
             mean_time_s: 2500.0,
             uniform: 0.25,
+            uniform_alone: 0.1,
         };
         let t = table(&one_scenario(41, &["2bit", "go"], f));
         assert!(t.contains("| method | A-fast |"), "{t}");
         assert!(t.contains("| 2bit | 12.3 % / 4.6 % |"), "{t}");
         assert!(t.contains("| go | – |"), "{t}");
         assert!(t.contains("| 2bit | 3.2 |") || t.contains("| 2bit | 3.3 |"), "{t}");
-        assert!(t.contains("Uniform missions") && t.contains("| 2bit | 25 % |"), "{t}");
+        assert!(t.contains("Uniform missions") && t.contains("| 2bit | 25 % (10 %) |"), "{t}");
         // The study's setup: no mission times (the increase compares within it).
         assert!(!t.contains("Mean mission time") && !t.contains("calibrated"), "{t}");
         // Another setup says so, and adds the mean mission time, which compares across setups.
@@ -219,6 +221,7 @@ mod tests {
             mean_opposite: 0.0,
             mean_time_s: 0.0,
             uniform: 0.0,
+            uniform_alone: 0.0,
         };
         let t = table(&one_scenario(1, &["go"], f));
         assert!(t.contains("| go | n/a |") && !t.contains("0.0 %"), "{t}");
@@ -232,6 +235,7 @@ mod tests {
             increase: vec![0.0525],
             time_s: vec![1000.0],
             uniform: vec![1.0],
+            uniform_alone: vec![0.0],
         };
         let r = ScenarioResult {
             scenario: "s".into(),
