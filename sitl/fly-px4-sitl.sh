@@ -5,7 +5,7 @@
 #   sitl/fly-px4-sitl.sh [connection] [missions]
 set -euo pipefail
 cd "$(dirname "$0")/.."
-connect="${1:-udpin:0.0.0.0:14540}"
+connect="${1:-udpin:127.0.0.1:14540}"
 missions="${2:-1}"
 cargo build --release --quiet
 exec ./target/release/staygo-agent --mission examples/demo3x3.json --autopilot mavlink \

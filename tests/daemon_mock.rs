@@ -278,6 +278,36 @@ fn tcpin_gives_up_after_the_connect_timeout() {
     assert!(started.elapsed() < Duration::from_secs(20));
 }
 
+/// A `tcpin:HOST:0` link says which port it picked, and every wait for the autopilot says at once,
+/// and again every few seconds, what it waits for and on which link.
+#[test]
+fn waiting_for_the_autopilot_is_said_at_once_and_again_while_it_lasts() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = write_config(dir.path(), "connect_timeout_s = 6");
+    let mut args = agent_args(&Mock::none(), &config, &dir.path().join("state"), "go");
+    let at = args.iter().position(|a| a == "--connect").unwrap() + 1;
+    args[at] = "tcpin:127.0.0.1:0".into();
+    let out = agent(&args, Duration::from_secs(30));
+    let err = String::from_utf8_lossy(&out.stderr);
+    let said = err.split("waiting for the autopilot to connect on tcp 127.0.0.1:").nth(1).expect(&err);
+    let port: u16 = said.chars().take_while(char::is_ascii_digit).collect::<String>().parse().expect(&err);
+    assert_ne!(port, 0, "the port it listens on, not the 0 asked for");
+    assert!(err.contains("still waiting for the autopilot to connect on tcpin:127.0.0.1:0 (5 s of 6 s)"), "{err}");
+    // Listening for heartbeats that never come.
+    let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    args[at] = format!("udpin:127.0.0.1:{port}");
+    let out = agent(&args, Duration::from_secs(30));
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    let link = format!("udpin:127.0.0.1:{port}");
+    assert!(err.contains(&format!("waiting for an autopilot's heartbeat on {link}, up to 6 s")), "{err}");
+    assert!(
+        err.contains(&format!("still waiting for an autopilot's heartbeat on {link}: nothing heard yet (5 s of 6 s)")),
+        "{err}"
+    );
+    assert!(err.contains("no multicopter autopilot heartbeat"), "{err}");
+}
+
 /// The first array under `key` anywhere in `v`.
 fn find_array<'a>(v: &'a Value, key: &str) -> Option<&'a Vec<Value>> {
     match v {

@@ -196,7 +196,7 @@ pub struct RunArgs {
     /// Which vehicle to fly [default: sim, or mavlink when --connect is given].
     #[arg(long, value_enum)]
     pub autopilot: Option<Autopilot>,
-    /// MAVLink connection: udpin:HOST:PORT, udpout:HOST:PORT, tcpout:HOST:PORT, tcpin:HOST:PORT, serial:DEVICE:BAUD.
+    /// MAVLink connection, as MAVProxy or MAVSDK write it: udpin:HOST:PORT (listen), udpout:HOST:PORT (send), tcp:HOST:PORT, tcpin:HOST:PORT, /dev/ttyACM0,57600, udpin://:14540, serial:///dev/ttyACM0:57600 [default: udpin:127.0.0.1:14540]
     #[arg(long, value_name = "URL")]
     pub connect: Option<String>,
     /// What starts each mission with --autopilot mavlink.

@@ -1,10 +1,11 @@
 //! A MAVLink link: the transport chosen by a connection string, one reader task that fans every
 //! incoming message out to whoever listens, and sending with our own header.
 //!
-//! Connection strings are those MAVProxy and QGroundControl users know: `udpin:HOST:PORT` (listen;
-//! cannot send until the peer has sent), `udpout:HOST:PORT`, `tcpout:HOST:PORT`, `tcpin:HOST:PORT`
-//! and `serial:DEVICE:BAUD`; `memory:NAME` is the in-process transport of the tests
-//! ([`super::memory`]). A TCP link is rebuilt after EOF. Used by the agent's vehicle and by the
+//! Connection strings are those MAVProxy, pymavlink and MAVSDK users know ([`Endpoint::parse`]):
+//! `udpin:HOST:PORT` or `udp:` (listen; cannot send until the peer has sent), `udpout:HOST:PORT`,
+//! `tcp:HOST:PORT`, `tcpin:HOST:PORT`, `serial:DEVICE:BAUD` or `DEVICE,BAUD`, and MAVSDK's URLs
+//! (`udpin://:14540`, `tcp://HOST:PORT`, `serial:///dev/ttyACM0:57600`); `memory:NAME` is the
+//! in-process transport of the tests ([`super::memory`]). A TCP link is rebuilt after EOF. Used by the agent's vehicle and by the
 //! mock autopilot alike.
 
 use std::net::SocketAddr;
@@ -24,8 +25,9 @@ type Connection = mavlink::AsyncConnection<MavMessage>;
 /// How many incoming messages a slow listener may fall behind before it misses some.
 const FAN_OUT_CAPACITY: usize = 4096;
 
-const USAGE: &str =
-    "expected udpin:HOST:PORT, udpout:HOST:PORT, tcpout:HOST:PORT, tcpin:HOST:PORT, serial:DEVICE:BAUD or memory:NAME";
+/// The forms a user is told about (the tests' `memory:` is not one of them).
+const USAGE: &str = "expected udpin:HOST:PORT (listen), udpout:HOST:PORT (send), tcp:HOST:PORT, tcpin:HOST:PORT, \
+                     serial:DEVICE:BAUD, DEVICE,BAUD, or a MAVSDK URL (udpin://:14540, tcp://HOST:PORT, serial:///dev/ttyACM0:57600)";
 
 /// What can go wrong with a link.
 #[derive(Debug, thiserror::Error)]
@@ -78,30 +80,54 @@ impl std::str::FromStr for Endpoint {
 }
 
 impl Endpoint {
-    /// Parses `udpin:`, `udpout:`, `tcpout:`, `tcpin:`, `serial:` and `memory:` strings.
+    /// Parses a connection string in any of the forms MAVProxy, pymavlink and MAVSDK users type:
+    ///
+    /// - MAVProxy and pymavlink: `udpin:HOST:PORT` and `udp:HOST:PORT` listen, `udpout:HOST:PORT`
+    ///   sends, `tcp:HOST:PORT` connects, `tcpin:HOST:PORT` listens, `DEVICE,BAUD` is a serial port;
+    /// - MAVSDK: `udpin://[HOST]:PORT` and `udp://[HOST]:PORT` listen (no host: every interface),
+    ///   `udpout://HOST:PORT` sends, `tcp://` and `tcpout://HOST:PORT` connect,
+    ///   `tcpin://[HOST]:PORT` listens, `serial://DEVICE:BAUD` (`serial:///dev/ttyACM0:57600`);
+    /// - ours: `tcpout:HOST:PORT`, `serial:DEVICE:BAUD`, and `memory:NAME` for the tests.
     pub fn parse(s: &str) -> Result<Self, LinkError> {
         let bad = |problem: String| LinkError::Address { input: s.to_string(), problem };
-        let (scheme, rest) = s.split_once(':').ok_or_else(|| bad(USAGE.to_string()))?;
-        let host_port = |rest: &str| -> Result<String, LinkError> {
-            let (host, port) = rest.rsplit_once(':').ok_or_else(|| bad("missing :PORT".into()))?;
-            if host.is_empty() {
-                return Err(bad("missing HOST".into()));
+        // MAVProxy's serial form: a device path, a comma, the baud rate.
+        if let Some((device, baud)) = s.split_once(',').filter(|(device, _)| !device.contains(':')) {
+            return Ok(Endpoint::Serial { device: device.to_string(), baud: baud_rate(baud).map_err(bad)? });
+        }
+        if s.starts_with('/') || s.starts_with("COM") {
+            return Err(bad(format!("missing ,BAUD: a serial port is given as {s},57600 or serial:{s}:57600")));
+        }
+        let (scheme, rest, url) = match s.split_once("://") {
+            Some((scheme, rest)) => (scheme, rest, true),
+            None => {
+                let (scheme, rest) = s.split_once(':').ok_or_else(|| bad(USAGE.to_string()))?;
+                (scheme, rest, false)
             }
+        };
+        // A MAVSDK URL that listens may leave the host out: every interface, as MAVSDK binds it.
+        let host_port = |rest: &str, listens: bool| -> Result<String, LinkError> {
+            let (host, port) = rest.rsplit_once(':').ok_or_else(|| bad("missing :PORT".into()))?;
             port.parse::<u16>().map_err(|_| bad(format!("{port:?} is not a port")))?;
-            Ok(rest.to_string())
+            match host {
+                "" if url && listens => Ok(format!("0.0.0.0:{port}")),
+                "" => Err(bad("missing HOST".into())),
+                _ => Ok(rest.to_string()),
+            }
         };
         match scheme {
-            "udpin" => Ok(Endpoint::UdpIn(host_port(rest)?)),
-            "udpout" | "udp" => Ok(Endpoint::UdpOut(host_port(rest)?)),
-            "tcpout" | "tcp" => Ok(Endpoint::TcpOut(host_port(rest)?)),
-            "tcpin" => Ok(Endpoint::TcpIn(host_port(rest)?)),
+            "udpin" | "udp" => Ok(Endpoint::UdpIn(host_port(rest, true)?)),
+            "udpout" => Ok(Endpoint::UdpOut(host_port(rest, false)?)),
+            "tcpout" | "tcp" => Ok(Endpoint::TcpOut(host_port(rest, false)?)),
+            "tcpin" => Ok(Endpoint::TcpIn(host_port(rest, true)?)),
             "serial" => {
                 let (device, baud) = rest.rsplit_once(':').ok_or_else(|| bad("missing :BAUD".into()))?;
-                let baud = baud.parse().map_err(|_| bad(format!("{baud:?} is not a baud rate")))?;
-                Ok(Endpoint::Serial { device: device.to_string(), baud })
+                if device.is_empty() {
+                    return Err(bad("missing DEVICE".into()));
+                }
+                Ok(Endpoint::Serial { device: device.to_string(), baud: baud_rate(baud).map_err(bad)? })
             }
-            "memory" if !rest.is_empty() => Ok(Endpoint::Memory(rest.to_string())),
-            "memory" => Err(bad("missing NAME".into())),
+            "memory" if !url && !rest.is_empty() => Ok(Endpoint::Memory(rest.to_string())),
+            "memory" if !url => Err(bad("missing NAME".into())),
             _ => Err(bad(format!("unknown scheme {scheme:?}; {USAGE}"))),
         }
     }
@@ -111,8 +137,16 @@ impl Endpoint {
     }
 }
 
+fn baud_rate(baud: &str) -> Result<u32, String> {
+    match baud.parse() {
+        Ok(0) | Err(_) => Err(format!("{baud:?} is not a baud rate")),
+        Ok(b) => Ok(b),
+    }
+}
+
 /// Opens a network or serial transport, with the mavlink crate's own configurations. For `udpin`
-/// the socket is bound here, so port 0 picks a free port and [`Link::local_addr`] tells which.
+/// and `tcpin` the socket is bound here, so port 0 picks a free port and [`Link::local_addr`]
+/// tells which.
 async fn connect(endpoint: &Endpoint) -> std::io::Result<(Connection, Option<SocketAddr>)> {
     let conn = match endpoint {
         Endpoint::UdpIn(addr) => {
@@ -128,7 +162,14 @@ async fn connect(endpoint: &Endpoint) -> std::io::Result<(Connection, Option<Soc
             mavlink::TcpConfig::new(addr.clone(), mavlink::TcpMode::TcpOut).connect_async::<MavMessage>().await?
         }
         Endpoint::TcpIn(addr) => {
-            mavlink::TcpConfig::new(addr.clone(), mavlink::TcpMode::TcpIn).connect_async::<MavMessage>().await?
+            // Bound here, so that the port a `tcpin:HOST:0` picked can be said before the wait.
+            let listener = std::net::TcpListener::bind(addr)?;
+            let local = listener.local_addr()?;
+            tracing::info!(listening = %local, "waiting for the autopilot to connect on tcp {local}");
+            return Ok((
+                mavlink::TcpConfig::from_listener(listener)?.connect_async::<MavMessage>().await?,
+                Some(local),
+            ));
         }
         Endpoint::Serial { device, baud } => {
             mavlink::SerialConfig::new(device.clone(), *baud).connect_async::<MavMessage>().await?
@@ -257,7 +298,7 @@ impl Link {
         self.signing.is_some()
     }
 
-    /// The bound local address of a `udpin` link.
+    /// The bound local address of a `udpin` or `tcpin` link.
     pub fn local_addr(&self) -> Option<SocketAddr> {
         self.local_addr
     }
@@ -453,19 +494,51 @@ mod tests {
     fn connection_strings_as_mavproxy_users_know_them() {
         let ok = |s: &str| Endpoint::parse(s).unwrap();
         assert_eq!(ok("udpin:0.0.0.0:14540"), Endpoint::UdpIn("0.0.0.0:14540".into()));
+        assert_eq!(
+            ok("udp:127.0.0.1:14540"),
+            Endpoint::UdpIn("127.0.0.1:14540".into()),
+            "udp: listens, as in MAVProxy"
+        );
         assert_eq!(ok("udpout:127.0.0.1:14550"), Endpoint::UdpOut("127.0.0.1:14550".into()));
+        assert_eq!(ok("tcp:127.0.0.1:5760"), Endpoint::TcpOut("127.0.0.1:5760".into()));
         assert_eq!(ok("tcpout:127.0.0.1:5760"), Endpoint::TcpOut("127.0.0.1:5760".into()));
+        assert_eq!(ok("tcpin:0.0.0.0:5760"), Endpoint::TcpIn("0.0.0.0:5760".into()));
         assert_eq!(ok("serial:/dev/ttyAMA0:921600"), Endpoint::Serial { device: "/dev/ttyAMA0".into(), baud: 921_600 });
+        assert_eq!(ok("/dev/ttyACM0,57600"), Endpoint::Serial { device: "/dev/ttyACM0".into(), baud: 57_600 });
         assert_eq!(ok("memory:test"), Endpoint::Memory("test".into()));
         for s in ["udpin:0.0.0.0:14540", "tcpin:127.0.0.1:5760", "serial:/dev/ttyS0:57600", "memory:x"] {
             assert_eq!(ok(s).to_string(), s, "printed as parsed");
         }
         assert_eq!(problem("udpin:0.0.0.0"), "missing :PORT");
+        assert_eq!(problem("udpin::14540"), "missing HOST");
         assert!(problem("udpin:0.0.0.0:x").contains("is not a port"));
         assert!(problem("http://x").contains("unknown scheme"));
         assert!(problem("serial:/dev/ttyS0:fast").contains("is not a baud rate"));
+        assert!(problem("/dev/ttyS0,0").contains("is not a baud rate"));
+        assert!(problem("/dev/ttyACM0").contains("/dev/ttyACM0,57600"), "{}", problem("/dev/ttyACM0"));
         assert_eq!(problem("memory:"), "missing NAME");
         assert_eq!(Endpoint::parse("udpin:0.0.0.0").unwrap_err().to_string(), "\"udpin:0.0.0.0\": missing :PORT");
+    }
+
+    #[test]
+    fn connection_urls_as_mavsdk_users_know_them() {
+        let ok = |s: &str| Endpoint::parse(s).unwrap();
+        assert_eq!(ok("udp://:14540"), Endpoint::UdpIn("0.0.0.0:14540".into()), "no host: every interface");
+        assert_eq!(ok("udpin://0.0.0.0:14540"), Endpoint::UdpIn("0.0.0.0:14540".into()));
+        assert_eq!(ok("udpin://127.0.0.1:14540"), Endpoint::UdpIn("127.0.0.1:14540".into()));
+        assert_eq!(ok("udpout://192.168.1.12:14550"), Endpoint::UdpOut("192.168.1.12:14550".into()));
+        assert_eq!(ok("tcp://127.0.0.1:5760"), Endpoint::TcpOut("127.0.0.1:5760".into()));
+        assert_eq!(ok("tcpout://127.0.0.1:5760"), Endpoint::TcpOut("127.0.0.1:5760".into()));
+        assert_eq!(ok("tcpin://:5760"), Endpoint::TcpIn("0.0.0.0:5760".into()));
+        assert_eq!(ok("serial:///dev/ttyACM0:57600"), Endpoint::Serial { device: "/dev/ttyACM0".into(), baud: 57_600 });
+        // Sending needs somewhere to send to.
+        assert_eq!(problem("udpout://:14550"), "missing HOST");
+        assert_eq!(problem("tcp://:5760"), "missing HOST");
+        assert_eq!(problem("serial:///dev/ttyACM0"), "missing :BAUD");
+        assert!(problem("memory://x").contains("unknown scheme"), "the tests' transport is not a URL");
+        // The usage names what users type, not the tests' transport.
+        let usage = problem("nonsense");
+        assert!(usage.contains("udpin://:14540") && !usage.contains("memory"), "{usage}");
     }
 
     fn heartbeat() -> MavMessage {

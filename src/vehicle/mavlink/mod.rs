@@ -112,7 +112,7 @@ pub struct MavlinkConfig {
 impl Default for MavlinkConfig {
     fn default() -> Self {
         MavlinkConfig {
-            connect: "udpin:0.0.0.0:14540".into(),
+            connect: "udpin:127.0.0.1:14540".into(),
             system_id: 0,
             gcs_system_id: 255,
             signing_key: None,
@@ -154,6 +154,10 @@ impl Validate for MavlinkConfig {
 
 /// After a new target, how long echoes of the old one may still arrive (real time).
 const ECHO_GRACE: Duration = Duration::from_secs(1);
+
+/// How often a wait for the autopilot (its connection, its first heartbeat) says that it is still
+/// waiting, and on which link, as MAVProxy does.
+const WAIT_REPORT: Duration = Duration::from_secs(5);
 /// How far below the take-off altitude a PX4 switch to LOITER counts as a Hold, m.
 const TAKEOFF_HOLD_MARGIN_M: f64 = 3.0;
 
@@ -260,18 +264,27 @@ impl MavlinkVehicle {
         // connect, and must give up on time as every other wait does.
         let wait_s = config.connect_timeout_s;
         let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(wait_s);
-        if matches!(endpoint, Endpoint::TcpIn(_)) {
-            tracing::info!(connect = %config.connect, wait_s, "waiting for the autopilot to connect");
-        }
-        let opened = tokio::time::timeout_at(deadline, Link::open(&endpoint, initial_system, COMPANION_COMPONENT, key));
-        let link = match opened.await {
-            Ok(Ok(link)) => Arc::new(link),
-            Ok(Err(e)) => return Err(VehicleError::Link(format!("{}: {e}", config.connect))),
-            Err(_) => {
-                return Err(VehicleError::Link(format!(
-                    "{}: no autopilot connected within {wait_s:.0} s (mavlink.connect_timeout_s)",
-                    config.connect
-                )));
+        let opened = Link::open(&endpoint, initial_system, COMPANION_COMPONENT, key);
+        tokio::pin!(opened);
+        let since = tokio::time::Instant::now();
+        let mut say = tokio::time::interval_at(since + WAIT_REPORT, WAIT_REPORT);
+        let link = loop {
+            tokio::select! {
+                opened = &mut opened => match opened {
+                    Ok(link) => break Arc::new(link),
+                    Err(e) => return Err(VehicleError::Link(format!("{}: {e}", config.connect))),
+                },
+                _ = say.tick() => tracing::info!(
+                    "still waiting for the autopilot to connect on {} ({:.0} s of {wait_s:.0} s)",
+                    config.connect,
+                    since.elapsed().as_secs_f64()
+                ),
+                () = tokio::time::sleep_until(deadline) => {
+                    return Err(VehicleError::Link(format!(
+                        "{}: no autopilot connected within {wait_s:.0} s (mavlink.connect_timeout_s)",
+                        config.connect
+                    )));
+                }
             }
         };
         let (tx, rx) = watch::channel(Telemetry::default());
@@ -425,8 +438,33 @@ impl MavlinkVehicle {
         let wait_s = self.config.connect_timeout_s;
         let pinned = self.config.system_id;
         let wanted = move |a: &Autopilot| pinned == 0 || a.system == pinned;
-        let first = tokio::time::timeout_at(deadline, self.telemetry.wait_for(|t| t.autopilots.iter().any(wanted)));
-        let first = first.await.ok().and_then(|r| r.ok().and_then(|t| t.autopilots.iter().copied().find(wanted)));
+        let which = if pinned == 0 { "an autopilot's".to_string() } else { format!("autopilot system {pinned}'s") };
+        let on = match self.link.local_addr() {
+            Some(local) if !self.config.connect.contains(&local.to_string()) => {
+                format!("{} (listening on {local})", self.config.connect)
+            }
+            _ => self.config.connect.clone(),
+        };
+        tracing::info!("waiting for {which} heartbeat on {on}, up to {wait_s:.0} s");
+        let since = tokio::time::Instant::now();
+        let first = loop {
+            let until = (tokio::time::Instant::now() + WAIT_REPORT).min(deadline);
+            match tokio::time::timeout_at(until, self.telemetry.wait_for(|t| t.autopilots.iter().any(wanted))).await {
+                Ok(seen) => break seen.ok().and_then(|t| t.autopilots.iter().copied().find(wanted)),
+                Err(_) if until >= deadline => break None,
+                Err(_) => {
+                    let frames = self.link.signing_stats().accepted.load(std::sync::atomic::Ordering::Relaxed);
+                    let heard = match frames {
+                        0 => "nothing heard yet".to_string(),
+                        n => format!("{n} frames heard, none an autopilot's heartbeat"),
+                    };
+                    tracing::info!(
+                        "still waiting for {which} heartbeat on {on}: {heard} ({:.0} s of {wait_s:.0} s)",
+                        since.elapsed().as_secs_f64()
+                    );
+                }
+            }
+        };
         let Some(first) = first else {
             let mut why = format!("no multicopter autopilot heartbeat on {} within {wait_s:.0} s", self.config.connect);
             let heard: Vec<String> = self
