@@ -111,13 +111,16 @@ pub struct ExperimentArgs {
 pub enum BenchCommand {
     /// Re-training time per mission (median and max) on the study's 81-point plan.
     Train {
+        /// The method to train (any name --method takes; the RL agents are the ones that train).
         #[arg(long)]
         method: String,
+        /// Missions flown, each followed by the training it measures.
         #[arg(long, default_value_t = 10)]
         missions: u64,
         /// Event probability at every point.
         #[arg(long, default_value_t = 0.3)]
         event_prob: f64,
+        /// Configuration whose [methods.*] parameters are trained with.
         #[arg(long, value_name = "FILE")]
         config: Option<PathBuf>,
     },
@@ -127,12 +130,14 @@ pub enum BenchCommand {
 pub enum SweepCommand {
     /// The regression baseline's window, tree depth and anomaly threshold over the study's scenarios.
     Regression {
+        /// Runs per scenario, each with its own events.
         #[arg(long, default_value_t = 20)]
         runs: usize,
         /// Seed of the sweep's events: not the evaluation's default (1), so the defaults are not
         /// tuned on the very events they are then judged on.
         #[arg(long, default_value_t = 2)]
         seed: u64,
+        /// Threads (default: every core).
         #[arg(long)]
         jobs: Option<usize>,
         /// Where the sweep's table goes (also printed).
@@ -155,6 +160,7 @@ pub enum SweepCommand {
         /// Step of the event probability in the table.
         #[arg(long, default_value_t = 0.01)]
         p_step: f64,
+        /// Configuration whose flight model and [methods.go_slow] are used.
         #[arg(long, value_name = "FILE")]
         config: Option<PathBuf>,
     },
@@ -164,6 +170,7 @@ pub enum SweepCommand {
 pub enum PlanCommand {
     /// Check a plan file; prints a one-line summary, or the first error.
     Validate {
+        /// The plan (JSON) to check.
         file: PathBuf,
         /// Configuration whose flight model estimates the mission time, and whose [battery] the
         /// flights needed.
@@ -175,6 +182,7 @@ pub enum PlanCommand {
     },
     /// Convert a QGroundControl .plan or Mission Planner .waypoints file into a plan.
     Import {
+        /// The QGroundControl .plan or Mission Planner .waypoints file.
         file: PathBuf,
         /// The plan's name (default: the file's stem).
         #[arg(long)]
@@ -199,25 +207,25 @@ pub struct RunArgs {
     /// MAVLink connection, as MAVProxy or MAVSDK write it: udpin:HOST:PORT (listen), udpout:HOST:PORT (send), tcp:HOST:PORT, tcpin:HOST:PORT, /dev/ttyACM0,57600, udpin://:14540, serial:///dev/ttyACM0:57600 [default: udpin:127.0.0.1:14540]
     #[arg(long, value_name = "URL")]
     pub connect: Option<String>,
-    /// What starts each mission with --autopilot mavlink.
+    /// What starts each mission with --autopilot mavlink [default: now, or mavlink.start of --config].
     #[arg(long, value_enum)]
     pub start: Option<StartTrigger>,
-    /// What the vehicle does when a mission is given up.
+    /// What the vehicle does when a mission is given up [default: rtl, or mavlink.abort_action of --config].
     #[arg(long, value_enum)]
     pub abort_action: Option<AbortAction>,
-    /// Decision method: stay, go, 2bit, regression, regression-tuned, perceptron, bayes, dqn, a2c, ppo (and their -fresh forms, dqn-reload), knowledgeable (simulator only); go slowly too: go-slow, bayes-slow, knowledgeable-slow (simulator only).
+    /// Decision method (docs/methods.md): stay, go, go-slow, 2bit, regression, regression-tuned, regression-pooled, perceptron, bayes, bayes-slow, dqn, a2c, ppo, their -fresh forms, dqn-reload, each RL name with -index (dqn-index, ppo-fresh-index, …); knowledgeable and knowledgeable-slow in the simulator only [default: perceptron, or agent.method of --config].
     #[arg(long, value_name = "NAME")]
     pub method: Option<String>,
-    /// Missions to fly in this run; 0 = until stopped.
+    /// Missions to fly in this run; 0 = until stopped [default: 1, or agent.missions of --config].
     #[arg(long, value_name = "N")]
     pub missions: Option<u64>,
-    /// Where learned state and mission logs are kept.
+    /// Where learned state and mission logs are kept [default: staygo-state, or agent.state_dir of --config].
     #[arg(long, value_name = "DIR")]
     pub state_dir: Option<PathBuf>,
-    /// Seed of the simulated event draws.
+    /// Seed of the simulated event draws [default: 1, or sim.seed of --config].
     #[arg(long, value_name = "S")]
     pub seed: Option<u64>,
-    /// Simulated event probability at every point (0..=1).
+    /// Simulated event probability at every point, 0..=1 [default: 0.3, or sim.event_prob of --config].
     #[arg(long, value_name = "P", value_parser = parse_probability, conflicts_with_all = ["prob_map", "events"])]
     pub event_prob: Option<f64>,
     /// Simulated event probabilities per point: a JSON array in route order.
@@ -254,5 +262,61 @@ pub fn parse_probability(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
         Ok(p) if (0.0..=1.0).contains(&p) => Ok(p),
         _ => Err(format!("{s:?} is not a probability (0..=1)")),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    use super::Cli;
+    use staygo_agent::config::Config;
+
+    /// Every flag of every command, with its path (`sweep regression --runs`).
+    fn flags(cmd: &clap::Command, path: &str, out: &mut Vec<(String, clap::Arg)>) {
+        for arg in cmd.get_arguments() {
+            if !matches!(arg.get_id().as_str(), "help" | "version") {
+                out.push((format!("{path} --{}", arg.get_long().unwrap_or(arg.get_id().as_str())), arg.clone()));
+            }
+        }
+        for sub in cmd.get_subcommands() {
+            flags(sub, &format!("{path} {}", sub.get_name()), out);
+        }
+    }
+
+    #[test]
+    fn every_flag_says_what_it_does() {
+        let mut all = Vec::new();
+        flags(&Cli::command(), "staygo-agent", &mut all);
+        let silent: Vec<&String> = all.iter().filter(|(_, a)| a.get_help().is_none()).map(|(p, _)| p).collect();
+        assert!(silent.is_empty(), "flags without help: {silent:?}");
+    }
+
+    /// The defaults a run's flags fall back to live in the config, so the help says them in words:
+    /// they must be the config's.
+    #[test]
+    fn the_run_flags_say_the_configs_defaults() {
+        let d = Config::default();
+        let help = |long: &str| {
+            let cmd = Cli::command();
+            let arg = cmd.get_arguments().find(|a| a.get_long() == Some(long)).unwrap().clone();
+            arg.get_help().unwrap().to_string()
+        };
+        let expect = [
+            ("connect", d.mavlink.connect.clone()),
+            ("method", d.agent.method.name().to_string()),
+            ("missions", d.agent.missions.to_string()),
+            ("state-dir", d.agent.state_dir.display().to_string()),
+            ("seed", d.sim.seed.to_string()),
+            ("event-prob", d.sim.event_prob.to_string()),
+            ("start", "now".to_string()),
+            ("abort-action", "rtl".to_string()),
+        ];
+        for (long, value) in expect {
+            let text = help(long);
+            assert!(text.contains(&format!("[default: {value}")), "--{long}: {text:?} does not say {value}");
+        }
+        assert_eq!(d.mavlink.start, staygo_agent::vehicle::mavlink::StartTrigger::Now);
+        assert_eq!(d.mavlink.abort_action, staygo_agent::vehicle::AbortAction::Rtl);
     }
 }
