@@ -396,9 +396,49 @@ mod finite {
     }
 }
 
+/// " (did you mean \"perceptron\"?)" when one of `candidates` is a likely typo of `word`: the
+/// closest by edit distance, ignoring case, within a third of its length (at least 1); else "".
+pub fn did_you_mean<'a>(word: &str, candidates: impl IntoIterator<Item = &'a str>) -> String {
+    let lower = word.to_lowercase();
+    let best = candidates
+        .into_iter()
+        .map(|c| (edit_distance(&lower, &c.to_lowercase()), c))
+        .filter(|&(d, c)| d <= (c.chars().count() / 3).max(1))
+        .min_by_key(|&(d, _)| d);
+    best.map_or_else(String::new, |(_, c)| format!(" (did you mean {c:?}?)"))
+}
+
+/// Levenshtein distance in characters.
+fn edit_distance(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut diagonal = row[0];
+        row[0] = i + 1;
+        for (j, &cb) in b.iter().enumerate() {
+            let replaced = diagonal + usize::from(ca != cb);
+            diagonal = row[j + 1];
+            row[j + 1] = replaced.min(row[j] + 1).min(row[j + 1] + 1);
+        }
+    }
+    row[b.len()]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_typo_is_answered_with_the_closest_name_and_nonsense_with_nothing() {
+        let names = ["perceptron", "ppo", "ppo-fresh", "A-fast", "A-slow"];
+        assert_eq!(did_you_mean("perceptorn", names), " (did you mean \"perceptron\"?)");
+        assert_eq!(did_you_mean("a-fsat", names), " (did you mean \"A-fast\"?)");
+        assert_eq!(did_you_mean("ppo-frsh", names), " (did you mean \"ppo-fresh\"?)");
+        assert_eq!(did_you_mean("oracle", names), "");
+        assert_eq!(did_you_mean("pp", ["ppo", "dqn"]), " (did you mean \"ppo\"?)", "one edit is always close");
+        assert_eq!(edit_distance("kitten", "sitting"), 3);
+        assert_eq!(edit_distance("", "abc"), 3);
+    }
 
     #[test]
     fn ranges_are_inclusive_and_refuse_what_is_not_a_number() {

@@ -198,7 +198,10 @@ fn bad_experiment_input_is_one_line() {
     let bad = Command::new(BIN).args(["experiment", "--scenarios", "C-fast"]).output().unwrap();
     assert!(!bad.status.success());
     let err = String::from_utf8_lossy(&bad.stderr);
-    assert!(err.contains("--scenarios: unknown scenario \"C-fast\""), "{err}");
+    assert!(err.contains("--scenarios: unknown scenario \"C-fast\" (did you mean \"A-fast\"?)"), "{err}");
+    let bad = Command::new(BIN).args(["experiment", "--methods", "perceptorn"]).output().unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("--methods: unknown method \"perceptorn\" (did you mean \"perceptron\"?)"), "{err}");
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("s.json");
     std::fs::write(&file, r#"{"name": "x", "missions": [[0.5, 0.5]]}"#).unwrap();

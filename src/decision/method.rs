@@ -398,6 +398,11 @@ mod tests {
             format!("unknown method \"oracle\"; choose one of {}", Method::names())
         );
         assert!(serde_json::from_str::<Method>("\"oracle\"").unwrap_err().to_string().contains("unknown method"));
+        let typo = "dqn-frseh".parse::<Method>().unwrap_err().to_string();
+        assert!(
+            typo.starts_with("unknown method \"dqn-frseh\" (did you mean \"dqn-fresh\"?); choose one of"),
+            "{typo}"
+        );
     }
 
     #[test]

@@ -120,7 +120,11 @@ impl MissionBrief {
 /// Why a method cannot start, or cannot take a stored state.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DecisionError {
-    #[error("unknown method {0:?}; choose one of {list}", list = Method::names())]
+    #[error(
+        "unknown method {0:?}{hint}; choose one of {list}",
+        hint = crate::check::did_you_mean(.0, Method::ALL.iter().map(|m| m.name())),
+        list = Method::names()
+    )]
     UnknownMethod(String),
     #[error("method {0} needs the true event probabilities, which only the simulator has (use --event-prob)")]
     NeedsTruth(&'static str),

@@ -153,7 +153,8 @@ pub fn select_scenarios(
             )));
         }
         let s = scenarios::builtin(name, &rings, seed).ok_or_else(|| {
-            EvalError::Input(format!("--scenarios: unknown scenario {name:?}; choose from {}", all.join(", ")))
+            let hint = crate::check::did_you_mean(name, all.iter().copied());
+            EvalError::Input(format!("--scenarios: unknown scenario {name:?}{hint}; choose from {}", all.join(", ")))
         })?;
         if chosen.iter().any(|c| c.name == s.name) {
             return Err(EvalError::Input(format!("--scenarios: {name} is named twice")));
@@ -189,7 +190,8 @@ pub fn select_methods(spec: &str) -> Result<Vec<Method>, EvalError> {
     let mut chosen: Vec<Method> = Vec::new();
     for name in spec.split(',').map(str::trim).filter(|s| !s.is_empty()) {
         let method = name.parse::<Method>().map_err(|_| {
-            EvalError::Input(format!("--methods: unknown method {name:?}; choose from {}", Method::names()))
+            let hint = crate::check::did_you_mean(name, Method::ALL.iter().map(|m| m.name()));
+            EvalError::Input(format!("--methods: unknown method {name:?}{hint}; choose from {}", Method::names()))
         })?;
         if chosen.contains(&method) {
             return Err(EvalError::Input(format!("--methods: {name} is named twice")));
