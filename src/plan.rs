@@ -145,6 +145,16 @@ pub fn load(path: &Path) -> Result<PlanFile, PlanError> {
 
 /// Parses and validates plan JSON; `path` is only used in error messages.
 pub fn parse(path: &Path, text: &str) -> Result<PlanFile, PlanError> {
+    if let Some(kind) = planner_file(text) {
+        return Err(PlanError::Syntax {
+            file: path.into(),
+            field: String::new(),
+            problem: format!(
+                "{kind}, not a staygo plan: convert it with `staygo-agent plan import {} --out plan.json`",
+                path.display()
+            ),
+        });
+    }
     let mut de = serde_json::Deserializer::from_str(text);
     let plan: PlanFile = serde_path_to_error::deserialize(&mut de).map_err(|e| PlanError::Syntax {
         file: path.into(),
@@ -154,6 +164,16 @@ pub fn parse(path: &Path, text: &str) -> Result<PlanFile, PlanError> {
     de.end().map_err(|e| PlanError::Syntax { file: path.into(), field: String::new(), problem: e.to_string() })?;
     plan.validate().map_err(|error| PlanError::Invalid { file: path.into(), error })?;
     Ok(plan)
+}
+
+/// What a ground station's mission file is, if `text` is one: a plan file is neither.
+fn planner_file(text: &str) -> Option<&'static str> {
+    let body = text.trim_start_matches('\u{feff}').trim_start();
+    if body.starts_with("QGC WPL") {
+        return Some("a Mission Planner waypoints file");
+    }
+    let file_type = body.starts_with('{').then(|| serde_json::from_str::<serde_json::Value>(body).ok()).flatten()?;
+    (file_type.get("fileType").and_then(serde_json::Value::as_str) == Some("Plan")).then_some("a QGroundControl plan")
 }
 
 fn check_lat(lat: f64) -> Result<(), FieldError> {

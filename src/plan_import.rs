@@ -39,11 +39,19 @@ pub enum ImportError {
     Invalid { file: PathBuf, at: String, problem: String },
 }
 
+/// An imported plan, and what of the file it leaves out that the operator may have meant.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Imported {
+    pub plan: PlanFile,
+    /// One line each: speed changes, hold times, and the other items skipped, with where they are.
+    pub notes: Vec<String>,
+}
+
 /// Reads `path`, detects its format and imports it; see [`import_text`].
-pub fn import(path: &Path, name: Option<&str>) -> Result<PlanFile, ImportError> {
+pub fn import(path: &Path, name: Option<&str>) -> Result<Imported, ImportError> {
     let text = crate::files::read_text(path, crate::files::limit::IMPORT)
         .map_err(|source| ImportError::Io { file: path.into(), source })?;
-    import_text(path, &text, name)
+    import_noted(path, &text, name)
 }
 
 /// Tells the two formats apart by content first, because Mission Planner also saves `.txt` files and
@@ -96,6 +104,11 @@ pub fn detect(path: &Path, text: &str) -> Option<Format> {
 /// the first row); without one, or at latitude 0, longitude 0 (what planners write when they know no
 /// home), `home` stays `None` and the agent takes the vehicle's.
 pub fn import_text(path: &Path, text: &str, name: Option<&str>) -> Result<PlanFile, ImportError> {
+    import_noted(path, text, name).map(|i| i.plan)
+}
+
+/// [`import_text`], with the notes on what the plan leaves out.
+pub fn import_noted(path: &Path, text: &str, name: Option<&str>) -> Result<Imported, ImportError> {
     let format = detect(path, text).ok_or_else(|| {
         Fault::invalid(
             "line 1",
@@ -112,9 +125,10 @@ pub fn import_text(path: &Path, text: &str, name: Option<&str>) -> Result<PlanFi
         Some(n) => n.to_string(),
         None => path.file_stem().map_or_else(|| "imported".to_string(), |s| s.to_string_lossy().into_owned()),
     };
+    let notes = mission.notes();
     let (plan, sources) = assemble(mission, name).map_err(|f| f.into_error(path))?;
     plan.validate().map_err(|e| Fault::invalid(sources.locate(&e.path()), e.problem()).into_error(path))?;
-    Ok(plan)
+    Ok(Imported { plan, notes })
 }
 
 /// A problem found before the file name is attached.
@@ -224,12 +238,51 @@ struct Mission {
     waypoints: Vec<Wp>,
     /// Where "no waypoints" is reported.
     items_at: &'static str,
+    /// Items skipped: command and where.
+    skipped: Vec<(u32, Loc)>,
+    /// Waypoints with a hold time (param 1), s: which waypoint (1-based) and how long.
+    holds: Vec<(usize, f64)>,
 }
 
 const NAV_WAYPOINT: u32 = 16;
 const NAV_RETURN_TO_LAUNCH: u32 = 20;
 const NAV_LAND: u32 = 21;
 const NAV_TAKEOFF: u32 = 22;
+const DO_CHANGE_SPEED: u32 = 178;
+
+/// The name of a command the import skips, for its note.
+fn skipped_name(c: u32) -> String {
+    let name = match c {
+        NAV_RETURN_TO_LAUNCH => "NAV_RETURN_TO_LAUNCH",
+        NAV_LAND => "NAV_LAND",
+        112 => "CONDITION_DELAY",
+        113 => "CONDITION_CHANGE_ALT",
+        114 => "CONDITION_DISTANCE",
+        115 => "CONDITION_YAW",
+        176 => "DO_SET_MODE",
+        177 => "DO_JUMP",
+        179 => "DO_SET_HOME",
+        183 => "DO_SET_SERVO",
+        184 => "DO_REPEAT_SERVO",
+        189 => "DO_LAND_START",
+        195 => "DO_SET_ROI_LOCATION",
+        197 => "DO_SET_ROI_NONE",
+        201 => "DO_SET_ROI",
+        202 => "DO_DIGICAM_CONFIGURE",
+        203 => "DO_DIGICAM_CONTROL",
+        205 => "DO_MOUNT_CONTROL",
+        206 => "DO_SET_CAM_TRIGG_DIST",
+        214 => "DO_SET_CAM_TRIGG_INTERVAL",
+        530 => "SET_CAMERA_MODE",
+        1000 => "DO_GIMBAL_MANAGER_PITCHYAW",
+        2000 => "IMAGE_START_CAPTURE",
+        2001 => "IMAGE_STOP_CAPTURE",
+        2500 => "VIDEO_START_CAPTURE",
+        2501 => "VIDEO_STOP_CAPTURE",
+        _ => return format!("command {c}"),
+    };
+    name.to_string()
+}
 
 /// What an item contributes to the plan.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -347,7 +400,59 @@ fn height_above_home(loc: Loc, frame: u32, alt: f64, home_amsl: Option<f64>) -> 
 
 impl Mission {
     fn new(home: Option<Home>, items_at: &'static str) -> Self {
-        Mission { home, takeoff: None, waypoints: Vec::new(), items_at }
+        Mission { home, takeoff: None, waypoints: Vec::new(), items_at, skipped: Vec::new(), holds: Vec::new() }
+    }
+
+    /// Notes a waypoint's hold time, if it has one: the agent stays only when it decides to.
+    fn hold(&mut self, seconds: f64) {
+        if seconds > 0.0 {
+            self.holds.push((self.waypoints.len(), seconds));
+        }
+    }
+
+    /// What the plan leaves out, one line each: speed changes, hold times, and the rest skipped.
+    fn notes(&self) -> Vec<String> {
+        let at = |locs: Vec<Loc>| {
+            let mut places: Vec<String> = locs.iter().take(3).map(|l| l.at(Part::Whole)).collect();
+            if locs.len() > 3 {
+                places.push(format!("and {} more", locs.len() - 3));
+            }
+            places.join(", ")
+        };
+        let mut notes = Vec::new();
+        let speeds: Vec<Loc> = self.skipped.iter().filter(|(c, _)| *c == DO_CHANGE_SPEED).map(|&(_, l)| l).collect();
+        if !speeds.is_empty() {
+            notes.push(format!(
+                "speed changes (DO_CHANGE_SPEED) dropped at {}: the agent flies at flight.cruise_speed",
+                at(speeds)
+            ));
+        }
+        if !self.holds.is_empty() {
+            let mut held: Vec<String> =
+                self.holds.iter().take(3).map(|(wp, s)| format!("wp{wp} {}", crate::check::number(*s))).collect();
+            if self.holds.len() > 3 {
+                held.push(format!("and {} more", self.holds.len() - 3));
+            }
+            notes.push(format!(
+                "hold times dropped (s: {}): the agent stays at a point only when it decides to, for the processing",
+                held.join(", ")
+            ));
+        }
+        let mut others: Vec<(u32, Vec<Loc>)> = Vec::new();
+        for &(c, l) in self.skipped.iter().filter(|(c, _)| *c != DO_CHANGE_SPEED) {
+            match others.iter_mut().find(|(k, _)| *k == c) {
+                Some((_, locs)) => locs.push(l),
+                None => others.push((c, vec![l])),
+            }
+        }
+        for (c, locs) in others {
+            let why = match c {
+                NAV_RETURN_TO_LAUNCH | NAV_LAND => "the agent returns and lands by itself",
+                _ => "the agent does not run it",
+            };
+            notes.push(format!("{} ({c}) skipped at {}: {why}", skipped_name(c), at(locs)));
+        }
+        notes
     }
 
     /// Records a takeoff or waypoint item once its values have been read.
@@ -488,6 +593,7 @@ fn parse_qgc_plan(text: &str) -> Result<Mission, Fault> {
         let command = item.command.ok_or_else(|| Fault::invalid(loc.at(Part::Command), "missing"))?;
         let role = role(command).map_err(|p| Fault::unsupported(loc.at(Part::Whole), p))?;
         if role == Role::Skip {
+            mission.skipped.push((command, loc));
             continue;
         }
         let frame = item.frame.ok_or_else(|| Fault::invalid(loc.at(Part::Frame), "missing"))?;
@@ -511,6 +617,9 @@ fn parse_qgc_plan(text: &str) -> Result<Mission, Fault> {
             _ => None,
         };
         mission.add(role, loc, frame, position, alt)?;
+        if role == Role::Waypoint {
+            mission.hold(params[0].unwrap_or(0.0));
+        }
     }
     Ok(mission)
 }
@@ -605,6 +714,7 @@ fn parse_waypoints(text: &str) -> Result<Mission, Fault> {
         }
         let role = role(command).map_err(|p| Fault::unsupported(row.loc.at(Part::Whole), p))?;
         if role == Role::Skip {
+            mission.skipped.push((command, row.loc));
             continue;
         }
         let alt = row.number(10, "ALT")?;
@@ -613,6 +723,9 @@ fn parse_waypoints(text: &str) -> Result<Mission, Fault> {
             _ => None,
         };
         mission.add(role, row.loc, frame, position, alt)?;
+        if role == Role::Waypoint {
+            mission.hold(row.number(4, "P1")?);
+        }
     }
     Ok(mission)
 }
@@ -784,6 +897,37 @@ mod tests {
     fn a_qgc_plan_imports_points_ids_altitude_and_home() {
         let plan = import_text(Path::new("survey.plan"), PLAN, None).unwrap();
         assert_eq!(plan, expected("survey"));
+    }
+
+    /// What the plan cannot carry is said, with where it was: nothing is dropped without a word.
+    #[test]
+    fn speed_changes_hold_times_and_skipped_items_are_noted() {
+        let notes = import_noted(Path::new("survey.plan"), PLAN, None).unwrap().notes;
+        assert_eq!(
+            notes,
+            [
+                "speed changes (DO_CHANGE_SPEED) dropped at mission.items[1]: the agent flies at flight.cruise_speed",
+                "NAV_RETURN_TO_LAUNCH (20) skipped at mission.items[5]: the agent returns and lands by itself",
+            ]
+        );
+        let held =
+            WPL.replace("3\t0\t3\t16\t0\t", "3\t0\t3\t16\t5\t").replace("5\t0\t3\t16\t0\t", "5\t0\t3\t16\t2.5\t");
+        let extra: String = (7..12).map(|i| format!("{i}\t0\t0\t183\t1\t1500\t0\t0\t0\t0\t0\t1\r\n")).collect();
+        let notes = import_noted(Path::new("m.waypoints"), &(held + &extra), None).unwrap().notes;
+        assert_eq!(
+            notes[0],
+            "speed changes (DO_CHANGE_SPEED) dropped at line 4: the agent flies at flight.cruise_speed"
+        );
+        assert_eq!(
+            notes[1],
+            "hold times dropped (s: wp1 5, wp3 2.5): the agent stays at a point only when it decides to, for the processing"
+        );
+        assert_eq!(notes[2], "NAV_LAND (21) skipped at line 8: the agent returns and lands by itself");
+        assert_eq!(
+            notes[3],
+            "DO_SET_SERVO (183) skipped at line 9, line 10, line 11, and 2 more: the agent does not run it"
+        );
+        assert_eq!(notes.len(), 4);
     }
 
     #[test]
@@ -1106,8 +1250,8 @@ mod tests {
     #[test]
     fn the_example_files_import_cleanly() {
         let dir = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/examples/qgc"));
-        let from_plan = import(&dir.join("demo.plan"), None).unwrap();
-        let from_wpl = import(&dir.join("demo.waypoints"), None).unwrap();
+        let from_plan = import(&dir.join("demo.plan"), None).unwrap().plan;
+        let from_wpl = import(&dir.join("demo.waypoints"), None).unwrap().plan;
         assert_eq!(from_plan, from_wpl);
         assert_eq!(from_plan.name, "demo");
         assert_eq!(from_plan.home, Some(GeoPoint { lat: 39.366, lon: 22.928, alt: Some(85.0) }));

@@ -356,7 +356,8 @@ fn plan_import_and_validate() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("imported.json");
     for source in ["qgc/demo.plan", "qgc/demo.waypoints"] {
-        let r = agent(&["plan", "import", example(source).to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        let r =
+            agent(&["plan", "import", example(source).to_str().unwrap(), "--out", out.to_str().unwrap(), "--force"]);
         assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
         let plan: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
         assert_eq!(plan["points"].as_array().unwrap().len(), 4);
@@ -365,6 +366,18 @@ fn plan_import_and_validate() {
         assert!(v.status.success());
         let line = String::from_utf8_lossy(&v.stdout);
         assert!(line.contains(": ok: plan \"demo\", 4 points"), "{line}");
+    }
+    // An existing plan is not replaced without --force.
+    let again = agent(&["plan", "import", example("qgc/demo.plan").to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(!again.status.success());
+    assert!(
+        String::from_utf8_lossy(&again.stderr).contains("imported.json: already exists; give --force to replace it")
+    );
+    // A planner's file given where a plan is expected points to the import.
+    for source in ["qgc/demo.plan", "qgc/demo.waypoints"] {
+        let v = agent(&["plan", "validate", example(source).to_str().unwrap()]);
+        let err = one_line_error(&v);
+        assert!(err.contains("not a staygo plan: convert it with `staygo-agent plan import"), "{err}");
     }
     let bad = dir.path().join("bad.waypoints");
     std::fs::write(&bad, "QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t39.366\t22.928\t85\t1\n1\t0\t3\t16\t0\t0\n").unwrap();

@@ -214,6 +214,23 @@ fn bad_experiment_input_is_one_line() {
     assert!(err.contains("s.json: missions[0]: 2 probabilities for 81 points"), "{err}");
 }
 
+/// A font named on purpose and missing is said, not silently replaced by another.
+#[test]
+fn a_missing_staygo_font_is_said() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let ran = Command::new(BIN)
+        .args(["experiment", "--scenarios", "stationary-low", "--methods", "go", "--runs", "1", "--out"])
+        .arg(&out)
+        .env("STAYGO_FONT", dir.path().join("no-such-font.ttf"))
+        .output()
+        .unwrap();
+    assert!(ran.status.success(), "plots are skipped, the rest is written");
+    let err = String::from_utf8_lossy(&ran.stderr);
+    assert!(err.contains("no-such-font.ttf: no such file (STAYGO_FONT)"), "{err}");
+    assert!(out.join("table.md").is_file() && !out.join("plots/stationary-low.png").exists());
+}
+
 /// Replayed events say so: `summary.json` and `table.md` name the traces, not a seed that drew
 /// nothing.
 #[test]

@@ -166,7 +166,7 @@ proptest! {
         let bytes = mutate(&seed(seed_file), &e);
         let dir = tempfile::tempdir().unwrap();
         match plan_import::import(&file(dir.path(), name, &bytes), None) {
-            Ok(p) => sane_plan(&p)?,
+            Ok(p) => sane_plan(&p.plan)?,
             Err(err) => one_line(err)?,
         }
     }

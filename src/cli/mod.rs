@@ -187,9 +187,12 @@ pub enum PlanCommand {
         /// The plan's name (default: the file's stem).
         #[arg(long)]
         name: Option<String>,
-        /// Write the plan here instead of stdout.
+        /// Write the plan here instead of stdout (an existing file only with --force).
         #[arg(long, value_name = "FILE")]
         out: Option<PathBuf>,
+        /// Replace the --out file if it exists.
+        #[arg(long, requires = "out")]
+        force: bool,
     },
 }
 

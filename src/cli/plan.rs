@@ -39,11 +39,17 @@ pub fn run(action: PlanCommand) -> anyhow::Result<()> {
             println!("{line}");
             Ok(())
         }
-        PlanCommand::Import { file, name, out } => {
-            let plan = plan_import::import(&file, name.as_deref())?;
+        PlanCommand::Import { file, name, out, force } => {
+            let plan_import::Imported { plan, notes } = plan_import::import(&file, name.as_deref())?;
+            for note in &notes {
+                eprintln!("note: {}: {note}", file.display());
+            }
             let text = serde_json::to_string_pretty(&plan).context("cannot serialise the plan")? + "\n";
             match out {
                 Some(path) => {
+                    if path.exists() && !force {
+                        anyhow::bail!("{}: already exists; give --force to replace it", path.display());
+                    }
                     std::fs::write(&path, text).with_context(|| format!("{}: cannot write", path.display()))?;
                     eprintln!("{}: {} points imported into {}", file.display(), plan.points.len(), path.display());
                 }

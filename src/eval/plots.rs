@@ -37,8 +37,12 @@ pub enum PlotError {
 fn font() -> Result<(), PlotError> {
     static FONT: OnceLock<Result<(), PlotError>> = OnceLock::new();
     FONT.get_or_init(|| {
-        let candidates: Vec<String> =
-            std::env::var("STAYGO_FONT").into_iter().chain(FONT_PATHS.iter().map(|s| s.to_string())).collect();
+        // A font named on purpose and missing is a mistake to report, not a reason to fall back.
+        let chosen = std::env::var("STAYGO_FONT").ok().filter(|p| !p.is_empty());
+        if let Some(path) = chosen.as_ref().filter(|p| !Path::new(p).is_file()) {
+            return Err(PlotError::Font { path: path.clone(), problem: "no such file (STAYGO_FONT)".into() });
+        }
+        let candidates: Vec<String> = chosen.into_iter().chain(FONT_PATHS.iter().map(|s| s.to_string())).collect();
         let path = candidates.iter().find(|p| Path::new(p).is_file()).ok_or(PlotError::NoFont)?;
         let unusable = |problem: String| PlotError::Font { path: path.clone(), problem };
         let bytes = std::fs::read(path).map_err(|e| unusable(e.to_string()))?;
