@@ -64,6 +64,21 @@ mod tests {
         path
     }
 
+    /// docs/daemon.md's line that turns a MAVProxy passphrase (`signing setup PASSPHRASE`, whose
+    /// key is the passphrase's SHA-256) into a key file gives that key.
+    #[test]
+    fn a_mavproxy_passphrase_becomes_its_key_with_the_documented_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("mavlink.key");
+        let line = format!("umask 077; printf %s 'secret' | sha256sum | cut -c1-64 > {}", path.display());
+        let made = std::process::Command::new("sh").args(["-c", &line]).status().unwrap();
+        assert!(made.success());
+        let key = load_key(&path).unwrap();
+        let sha256_of_secret = "2bb80d537b1da3e38bd30361aa855686bde0eacd7162fef6a25fe97bf527a25b";
+        let hex: String = key.iter().map(|b| format!("{b:02x}")).collect();
+        assert_eq!(hex, sha256_of_secret);
+    }
+
     #[test]
     fn keys_raw_or_hex_and_only_private_files() {
         let dir = tempfile::tempdir().unwrap();
