@@ -19,10 +19,11 @@ use std::path::Path;
 use crate::battery::BatteryParams;
 use crate::calibration::{Calibration, CalibrationParams, LegTime, Prediction};
 use crate::custody::{Custody, CustodyFile};
-use crate::decision::{DecisionError, DecisionMethod, Geometry, Method, MethodParams, MissionBrief, Truth};
+use crate::decision::{DecisionError, DecisionMethod, Geometry, Method, MethodParams, MissionBrief};
 use crate::flight::FlightModel;
 use crate::mission::{self, BatteryPlan, FlightRecord, Flown, MissionError, MissionReport, Progress};
 use crate::payload::Payload;
+use crate::payload::sim::Truth;
 use crate::plan::Route;
 use crate::shutdown::Shutdown;
 use crate::state::{DirLock, Loaded, MissionRecord, Outcome, StateError, StateStore, StoredState, unix_now};
@@ -55,7 +56,7 @@ pub enum AgentError {
     /// Mission numbers would pass the limit a state may hold.
     #[error(
         "mission {mission} would pass the limit of {} missions a state directory holds: reset the learned state (move the plan's folder aside)",
-        crate::state::MAX_MISSION
+        crate::mission::MAX_MISSION
     )]
     TooManyMissions { mission: u64 },
     /// The mission was learned from and logged, but the state could not be saved: the next start
@@ -486,7 +487,7 @@ impl Agent {
     ) -> Result<Flown, AgentError> {
         let resumed = self.progress.take();
         let mission = resumed.as_ref().map_or(self.next_mission, |p| p.mission);
-        if mission > crate::state::MAX_MISSION {
+        if mission > crate::mission::MAX_MISSION {
             self.progress = resumed;
             return Err(AgentError::TooManyMissions { mission });
         }
@@ -809,11 +810,11 @@ mod tests {
         fly_one(&mut agent);
         let state = agent.store().state_file().to_path_buf();
         let mut stored: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
-        stored["last_mission"] = crate::state::MAX_MISSION.into();
+        stored["last_mission"] = crate::mission::MAX_MISSION.into();
         std::fs::write(&state, stored.to_string()).unwrap();
         drop(agent);
         let mut agent = Agent::open_with(route(), FlightModel::default(), diverging(), dir.path()).unwrap();
-        assert_eq!(agent.next_mission(), crate::state::MAX_MISSION + 1);
+        assert_eq!(agent.next_mission(), crate::mission::MAX_MISSION + 1);
         let log = std::fs::read_to_string(agent.store().log_file()).unwrap();
         let clock = VirtualClock::new();
         let mut vehicle = SimVehicle::new(FlightModel::default(), clock.clone());

@@ -44,6 +44,13 @@ pub struct AgentConfig {
     pub state_dir: PathBuf,
 }
 
+impl AgentConfig {
+    /// Missions to fly: `Some(n)`, or `None` for "until stopped".
+    pub fn mission_count(&self) -> Option<u64> {
+        (self.missions > 0).then_some(self.missions)
+    }
+}
+
 impl Default for AgentConfig {
     fn default() -> Self {
         AgentConfig { method: Method::Perceptron, missions: 1, state_dir: PathBuf::from("staygo-state") }

@@ -16,7 +16,6 @@ use crate::payload::Payload;
 use crate::plan::PlanError;
 use crate::recovery::{self, Outcome, RecoveryError};
 use crate::shutdown::Shutdown;
-use crate::simulator::mission_count;
 use crate::state::{DirLock, StateError};
 use crate::vehicle::mavlink::{MavlinkVehicle, StartTrigger};
 use crate::vehicle::{Vehicle, VehicleError};
@@ -117,7 +116,7 @@ pub async fn run<P: Payload>(
         tracing::warn!("{what}; waiting for the ground station's start");
     }
     let mut flown = 0;
-    while mission_count(config).is_none_or(|n| flown < n) {
+    while config.agent.mission_count().is_none_or(|n| flown < n) {
         if mavlink.start == StartTrigger::Now
             && let Some(why) = vehicle.look().await.refusal()
         {
@@ -211,7 +210,7 @@ pub async fn run<P: Payload>(
                     }
                 }
                 // Never resume blindly: without a ground station to say "go", stop here.
-                let last = mission_count(config).is_some_and(|n| flown + 1 >= n);
+                let last = config.agent.mission_count().is_some_and(|n| flown + 1 >= n);
                 if mavlink.start == StartTrigger::Now || last {
                     return Err(DaemonError::Aborted { mission, reason });
                 }

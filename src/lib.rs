@@ -28,6 +28,7 @@ pub mod plan_import;
 pub mod preflight;
 pub mod recovery;
 pub mod resources;
+pub mod seed;
 pub mod shutdown;
 pub mod simulator;
 pub mod state;

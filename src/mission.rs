@@ -13,10 +13,14 @@ use serde::{Deserialize, Serialize};
 
 use crate::battery::Budget;
 use crate::calibration::{LegKind, LegTime, Prediction, TimeScale};
+use crate::check::FieldError;
 use crate::decision::{Decision, DecisionError, DecisionMethod, MissionBrief};
 use crate::payload::{Payload, PayloadError};
 use crate::plan::{Route, Waypoint};
 use crate::vehicle::{Vehicle, VehicleError};
+
+/// The highest mission number a state or a log may hold: a mission a minute for 1 900 years.
+pub const MAX_MISSION: u64 = 1_000_000_000;
 
 /// What happened at one point of interest.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -246,25 +250,27 @@ impl Progress {
 
     /// Whether this can be the progress of a mission of `route` between two flights, read from a
     /// file: the route's first points in order, some left, flights that fly them, sane numbers.
-    pub fn check(&self, route: &Route) -> Result<(), String> {
+    pub fn check(&self, route: &Route) -> Result<(), FieldError> {
         let n = self.points.len();
         if n == 0 || n >= route.points.len() {
-            return Err(format!("{n} points done of {}: not a mission between flights", route.points.len()));
+            let problem = format!("{n} points done of {}: not a mission between flights", route.points.len());
+            return Err(FieldError::new("points", problem));
         }
         if let Some(i) = (0..n).find(|&i| self.points[i].id != route.points[i].id) {
-            return Err(format!("points[{i}] is {:?}, not the plan's {:?}", self.points[i].id, route.points[i].id));
+            let problem = format!("{:?}, not the plan's {:?}", self.points[i].id, route.points[i].id);
+            return Err(FieldError::new("id", problem).at_index(i).within("points"));
         }
         let k = self.scale;
         if ![k.leg, k.ret, k.take_off, k.landing].iter().all(|f| (0.25..=4.0).contains(f)) {
-            return Err(format!("scale {k:?} is not a calibration (each factor 0.25..=4)"));
+            return Err(FieldError::new("scale", format!("{k:?} is not a calibration (each factor 0.25..=4)")));
         }
         let flown: f64 = self.flown_s();
         let covered = self.flights.last().map(|f| f.last_point + 1);
         if self.flights.is_empty() || covered != Some(n) || !(0.0..1e7).contains(&flown) {
-            return Err(format!("flights {:?} do not fly the {n} points done", self.flights));
+            return Err(FieldError::new("flights", format!("{:?} do not fly the {n} points done", self.flights)));
         }
-        if !(1..=crate::state::MAX_MISSION).contains(&self.mission) {
-            return Err(format!("mission {} is out of range", self.mission));
+        if !(1..=MAX_MISSION).contains(&self.mission) {
+            return Err(FieldError::new("mission", format!("{} is out of range 1..={MAX_MISSION}", self.mission)));
         }
         Ok(())
     }
@@ -651,4 +657,60 @@ fn predicted_time(route: &Route, prediction: &Prediction, points: &[PointRecord]
     let decisions: Option<Vec<Decision>> = points.iter().map(|p| p.decision).collect();
     let events: Option<Vec<bool>> = points.iter().map(|p| p.event).collect();
     Some(crate::time_model::predicted_mission_time(route, prediction, &decisions?, &events?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn demo_route() -> Route {
+        let path = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/examples/demo3x3.json"));
+        crate::plan::load(path).unwrap().route(None).unwrap()
+    }
+
+    fn point(id: &str) -> PointRecord {
+        PointRecord {
+            id: id.into(),
+            decision: Some(Decision::Stay),
+            event: Some(false),
+            returned: false,
+            payload_error: None,
+            arrived_s: 10.0,
+            left_s: 20.0,
+            proc_s: Some(10.0),
+            battery_stay: true,
+        }
+    }
+
+    /// A mission between flights read back from a file is checked against the plan, and what does
+    /// not fit is named by its field.
+    #[test]
+    fn progress_between_flights_is_checked_field_by_field() {
+        let route = demo_route();
+        let mut p = Progress::new(3, TimeScale::default());
+        assert_eq!(
+            p.check(&route).unwrap_err().to_string(),
+            "points: 0 points done of 9: not a mission between flights"
+        );
+        p.points.push(point(&route.points[0].id));
+        p.flights.push(FlightRecord {
+            first_point: 0,
+            last_point: 0,
+            time_s: 60.0,
+            battery_start_pct: None,
+            battery_end_pct: None,
+            battery_span_s: None,
+        });
+        assert_eq!(p.check(&route), Ok(()));
+        let mut other = p.clone();
+        other.points[0].id = "elsewhere".into();
+        let e = other.check(&route).unwrap_err();
+        assert_eq!(e.path(), "points[0].id");
+        let mut other = p.clone();
+        other.mission = 0;
+        assert_eq!(other.check(&route).unwrap_err().to_string(), "mission: 0 is out of range 1..=1000000000");
+        let mut other = p.clone();
+        other.flights.clear();
+        assert_eq!(other.check(&route).unwrap_err().path(), "flights");
+    }
 }

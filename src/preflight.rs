@@ -121,7 +121,10 @@ pub async fn check<P: Payload>(config: &Config, plan_path: &Path, payload: &P) -
     let far = route.points.iter().map(|p| frame.to_enu(p.lat, p.lon, 0.0).norm()).fold(0.0, f64::max);
     report.ok.push(format!("plan: its farthest point is {far:.0} m from the vehicle's home"));
     let key = crate::state::vehicle_key(vehicle.flavour().key(), vehicle.system_id(), vehicle.uid());
-    let Some(calibration) = report.check(crate::state::read_calibration(state_dir, &key)) else { return report };
+    let Some(calibration) = report.check(crate::state::read_calibration(state_dir, &key).map_err(|e| e.to_string()))
+    else {
+        return report;
+    };
     let prediction = Prediction { flight: config.flight, scale: calibration.scale(&config.calibration) };
     if config.battery.enabled {
         let plan = BatteryPlan {

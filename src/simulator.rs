@@ -33,11 +33,6 @@ pub enum SimulatorError {
     TraceTooShort { file: String, has: usize, first: u64, last: u64, state: String },
 }
 
-/// Missions to fly: `Some(n)`, or `None` for "until stopped".
-pub fn mission_count(config: &Config) -> Option<u64> {
-    (config.agent.missions > 0).then_some(config.agent.missions)
-}
-
 /// Where the simulated payload's events come from, per the configuration.
 pub fn event_source(config: &Config, route: &Route) -> Result<EventSource, SimulatorError> {
     if let Some(path) = &config.sim.events {
@@ -74,7 +69,7 @@ pub async fn run(
     if let (EventSource::Trace(trace), Some(path)) = (&source, &config.sim.events) {
         // Missions count across runs, so a trace that was long enough last time may not be now.
         let first = agent.next_mission();
-        let last = mission_count(config).map_or(first, |n| first + n - 1);
+        let last = config.agent.mission_count().map_or(first, |n| first + n - 1);
         if trace.missions.len() < last as usize {
             return Err(SimulatorError::TraceTooShort {
                 file: path.display().to_string(),
@@ -86,7 +81,7 @@ pub async fn run(
         }
     }
     let mut flown = 0;
-    while mission_count(config).is_none_or(|n| flown < n) && shutdown.requested().is_none() {
+    while config.agent.mission_count().is_none_or(|n| flown < n) && shutdown.requested().is_none() {
         // A fresh vehicle on the ground and a clock at zero per mission: a mission's timings do
         // not depend on how many missions this run flew before it.
         let clock = VirtualClock::new();

@@ -30,15 +30,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::calibration::{Calibration, LegTime, TimeScale};
 use crate::files;
-use crate::mission::{FlightRecord, PointRecord, Progress};
+use crate::mission::{FlightRecord, MAX_MISSION, PointRecord, Progress};
 use crate::plan::Route;
 
 /// Version of the state file's envelope (the method's own state carries its own version).
 /// Version 1 had no `last_mission`: mission numbers were then the count of missions learned.
 pub const SCHEMA: u32 = 2;
-
-/// The highest mission number a state or a log may hold: a mission a minute for 1 900 years.
-pub const MAX_MISSION: u64 = 1_000_000_000;
 
 /// The state file's contents.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -81,6 +78,9 @@ pub enum StateError {
         .pid.map(|p| format!(" (PID {p})")).unwrap_or_default()
     )]
     Locked { dir: PathBuf, pid: Option<u32> },
+    /// A file is there and readable, but what it holds cannot be used.
+    #[error("{path}: {problem}")]
+    Unusable { path: PathBuf, problem: String },
 }
 
 fn io_err<'a>(path: &'a Path, action: &'static str) -> impl FnOnce(std::io::Error) -> StateError + 'a {
@@ -265,15 +265,15 @@ pub fn calibration_file(state_dir: &Path, vehicle: &str) -> PathBuf {
 
 /// Reads vehicle `vehicle`'s calibration without changing anything (`staygo-agent check`): a fresh
 /// one if there is none; an unusable one is an error naming the file.
-pub fn read_calibration(state_dir: &Path, vehicle: &str) -> Result<Calibration, String> {
+pub fn read_calibration(state_dir: &Path, vehicle: &str) -> Result<Calibration, StateError> {
     let path = calibration_file(state_dir, vehicle);
+    let unusable = |problem: String| StateError::Unusable { path: path.clone(), problem };
     match files::read_own_text(&path, files::limit::STATE) {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Calibration::new()),
-        Err(e) => Err(format!("{}: cannot read: {e}", path.display())),
+        Err(e) => Err(StateError::Io { path: path.clone(), action: "cannot read", source: e }),
         Ok(text) => {
-            let c: Calibration =
-                serde_json::from_str(&text).map_err(|e| format!("{}: unreadable: {e}", path.display()))?;
-            c.check().map_err(|e| format!("{}: {e}", path.display()))?;
+            let c: Calibration = serde_json::from_str(&text).map_err(|e| unusable(format!("unreadable: {e}")))?;
+            c.check().map_err(|e| unusable(e.to_string()))?;
             Ok(c)
         }
     }

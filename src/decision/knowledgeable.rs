@@ -7,9 +7,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::decision::go_slow::{SlowSpeed, best_of_three};
 use crate::decision::{
-    Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, Truth, check_points, load_versioned,
-    save_versioned,
+    Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, check_points, load_versioned, save_versioned,
 };
+use crate::payload::sim::Truth;
 
 const VERSION: u32 = 1;
 

@@ -4,7 +4,6 @@
 
 use std::fmt;
 use std::str::FromStr;
-use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
@@ -13,10 +12,7 @@ use crate::decision::{
     Decision, DecisionError, DecisionMethod, Geometry, MethodParams, bayes, fixed, go_slow, knowledgeable, perceptron,
     regression, regression_pooled, rl, two_bit,
 };
-
-/// The true event probability of every point for mission `k` (counted from 1), which only a
-/// simulation knows: what the knowledgeable reference is built with.
-pub type Truth = Arc<dyn Fn(u64) -> Option<Vec<f64>> + Send + Sync>;
+use crate::payload::sim::Truth;
 
 /// Every decision method.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -384,6 +380,7 @@ impl From<Method> for String {
 mod tests {
     use super::*;
     use crate::decision::test_support::line;
+    use std::sync::Arc;
 
     #[test]
     fn names_round_trip_through_text_and_serde() {

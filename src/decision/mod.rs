@@ -25,7 +25,7 @@ use crate::flight::FlightModel;
 use crate::geo::Enu;
 use crate::plan::Route;
 
-pub use method::{Method, Truth};
+pub use method::Method;
 pub use perceptron::PerceptronParams;
 pub use regression::{RegressionParams, TunedRegressionParams};
 
@@ -300,7 +300,7 @@ mod tests {
     #[test]
     fn every_method_restores_its_own_state_and_refuses_another_version() {
         let g = test_support::line(4, 50.0);
-        let truth: Truth = std::sync::Arc::new(|_| Some(vec![0.3, 0.6, 0.3, 0.6]));
+        let truth: crate::payload::sim::Truth = std::sync::Arc::new(|_| Some(vec![0.3, 0.6, 0.3, 0.6]));
         for m in Method::ALL {
             let mut a = m.build_with_truth(g.clone(), &quick(), truth.clone()).unwrap();
             test_support::fly(a.as_mut(), 1, &[true, false, true, false]);

@@ -302,7 +302,7 @@ impl Experiment {
                 for (r, events) in runs.iter().enumerate() {
                     // Each run's agents are seeded from the run, whatever else runs beside them.
                     let mut params = params.clone();
-                    params.seed = crate::payload::sim::mission_seed(self.seed ^ 0xa6e7_5eed, r as u64 + 1);
+                    params.seed = crate::seed::mission_seed(self.seed ^ 0xa6e7_5eed, r as u64 + 1);
                     let mut job = Job {
                         scenario: s,
                         run: r,

@@ -7,8 +7,9 @@
 use std::path::{Path, PathBuf};
 
 use crate::eval::scenarios::Scenario;
-use crate::payload::sim::{draw_events, mission_seed};
+use crate::payload::sim::draw_events;
 use crate::plan::fnv1a64;
+use crate::seed::mission_seed;
 use crate::trace::EventTrace;
 
 /// Draws run `run`'s events for `scenario` from `seed`: the same seed gives the same events on

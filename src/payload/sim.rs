@@ -13,7 +13,12 @@ use rand::{RngExt, SeedableRng};
 use crate::clock::VirtualClock;
 use crate::payload::{Capture, Payload, PayloadError};
 use crate::plan::{Timing, Waypoint};
+use crate::seed::mission_seed;
 use crate::trace::EventTrace;
+
+/// The true event probability of every point for mission `k` (counted from 1), which only a
+/// simulation knows: what the knowledgeable reference is built with.
+pub type Truth = Arc<dyn Fn(u64) -> Option<Vec<f64>> + Send + Sync>;
 
 /// Where simulated events come from.
 #[derive(Debug, Clone, PartialEq)]
@@ -30,7 +35,7 @@ pub enum EventSource {
 impl EventSource {
     /// The true probabilities behind the events, per mission, for the knowledgeable reference: a
     /// replayed trace has none.
-    pub fn truth(&self) -> Option<crate::decision::Truth> {
+    pub fn truth(&self) -> Option<Truth> {
         match self {
             EventSource::Probabilities { p, .. } => {
                 let p = p.clone();
@@ -43,15 +48,6 @@ impl EventSource {
             }
         }
     }
-}
-
-/// Mixes a seed and a mission index into an RNG seed (SplitMix64's finaliser), so neighbouring
-/// missions get unrelated streams.
-pub fn mission_seed(seed: u64, mission: u64) -> u64 {
-    let mut z = seed ^ mission.wrapping_mul(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
 }
 
 /// Draws one mission's events from per-point probabilities.

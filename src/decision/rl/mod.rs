@@ -27,7 +27,7 @@ use crate::check::FieldError;
 use crate::decision::{
     Decision, DecisionError, DecisionMethod, Geometry, MissionBrief, check_points, load_versioned, save_versioned,
 };
-use crate::payload::sim::mission_seed;
+use crate::seed::mission_seed;
 
 /// Action indices.
 pub const STAY: usize = 0;

@@ -7,8 +7,7 @@
 
 use std::arch::x86_64::*;
 
-use super::dispatch::{Kernels, Op};
-use super::kernels::{EXP_TAYLOR, LN2_HI, LN2_LO, Portable, ROUND, TANH_CLAMP, TANH_TAYLOR};
+use super::kernels::{EXP_TAYLOR, Kernels, LN2_HI, LN2_LO, Op, Portable, ROUND, TANH_CLAMP, TANH_TAYLOR};
 
 /// Whether this CPU can run the AVX2+FMA builds of the hot loops (same arithmetic, wider registers,
 /// hardware FMA). `STAYGO_PORTABLE=1` in the environment forces the portable loops, to check that

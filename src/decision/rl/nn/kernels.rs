@@ -1,11 +1,66 @@
-//! The portable kernels: plain Rust over 8-lane arrays, which LLVM vectorises for whatever SIMD
+//! The kernel sets' contract ([`Kernels`], and [`Op`] for a pass written once over any set) and
+//! the portable set: plain Rust over 8-lane arrays, which LLVM vectorises for whatever SIMD
 //! the target has. They are the reference: every other path ([`super::avx2`]) must give their
 //! bits exactly, element by element, and on ARM boards they are the only path that runs.
 //!
 //! Every sum has a fixed order and every product-add is one `mul_add` (a single rounding), so the
 //! bits depend on the inputs only, not on the machine or on how wide its registers are.
 
-use super::dispatch::Kernels;
+/// The inner loops a pass is made of. Each set computes the same bits: the portable set is the
+/// reference, and a SIMD set only changes how many lanes one instruction does. The methods take
+/// `self`, a zero-sized token, so that a set which needs a CPU feature can only be used once its
+/// token has been obtained from a run-time check.
+pub(super) trait Kernels: Copy {
+    /// `y += a · x`.
+    fn axpy(self, y: &mut [f32], a: f32, x: &[f32]);
+
+    /// `out += Σ_j input[j] · weights[j]` over the rows `j` in `rows` (rows of `stride`).
+    fn accumulate_rows(self, out: &mut [f32], weights: &[f32], input: &[f32], rows: &[u32], stride: usize);
+
+    /// `out[j] = weights[j] · d` for the rows `j` in `rows` (rows of `stride`).
+    fn dot_rows(self, out: &mut [f32], weights: &[f32], stride: usize, rows: &[u32], d: &[f32]);
+
+    /// [`gemm_acc`](gemm_acc): `c[r] = start[r] + Σ_t a(r, t) · b[t]`.
+    #[allow(clippy::too_many_arguments)]
+    fn gemm_acc(
+        self,
+        c: &mut [f32],
+        bias: Option<&[f32]>,
+        a: &[f32],
+        ars: usize,
+        ats: usize,
+        b: &[f32],
+        rows: usize,
+        inner: usize,
+        stride: usize,
+    );
+
+    /// [`dots`](dots): `out[b·os + j] = w[j] · d[b]`.
+    #[allow(clippy::too_many_arguments)]
+    fn dots(self, out: &mut [f32], os: usize, w: &[f32], n_rows: usize, d: &[f32], batch: usize, stride: usize);
+
+    /// [`tanh`](super::tanh) of every element.
+    fn tanh_all(self, xs: &mut [f32]);
+
+    /// `delta[j] = f'(x_j) · delta[j]` given the outputs `ys`. For ReLU, +0 where `ys[j]` is zero
+    /// (its derivative there); for tanh everywhere, zeros included (tanh′(0) = 1; the padding
+    /// lanes' deltas are +0 already, their weights being zero). See
+    /// [`Activation`](super::Activation)'s use in the backward passes.
+    fn through_nonzero(self, tanh: bool, delta: &mut [f32], ys: &[f32]);
+
+    /// [`sum_of_squares_blocks`](sum_of_squares_blocks) over the blocks of 32 in
+    /// `blocks`.
+    fn sum_of_squares_blocks(self, xs: &[f32], blocks: impl Iterator<Item = std::ops::Range<usize>>) -> f32;
+}
+
+/// A computation written once for any [`Kernels`] set. A trait rather than a closure because a
+/// closure cannot be generic over the set. `run` must be `#[inline(always)]` so that it is
+/// compiled inside the caller's target features.
+pub(super) trait Op {
+    type Output;
+
+    fn run<K: Kernels>(self, k: K) -> Self::Output;
+}
 
 /// The portable kernels as a [`Kernels`] set, for [`super::dispatch::dispatch`] to fall back on.
 #[derive(Debug, Clone, Copy)]

@@ -1,6 +1,7 @@
 //! `Σ x²` of a gradient for the global norm clip, skipping the rows a backward pass left at zero.
 
-use super::dispatch::{Kernels, Op, dispatch};
+use super::dispatch::dispatch;
+use super::kernels::{Kernels, Op};
 
 /// `Σ x²` for the gradient norm: four 8-lane accumulators over blocks of 32, combined in a fixed
 /// order, so the same bits with or without AVX2.

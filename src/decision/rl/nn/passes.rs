@@ -2,7 +2,8 @@
 //! written once over a [`Kernels`] set, which [`dispatch`] runs with the best set the CPU has, so
 //! the portable and the AVX2 builds are the same code and cannot drift apart.
 
-use super::dispatch::{Kernels, Op, dispatch};
+use super::dispatch::dispatch;
+use super::kernels::{Kernels, Op};
 use super::{Activation, Backprop, BatchBackprop, BatchTrace, Input, Layer, Mlp, Trace};
 
 impl Activation {

@@ -6,7 +6,7 @@ use rand::{RngExt, SeedableRng};
 
 #[cfg(target_arch = "x86_64")]
 use super::avx2::Avx2;
-use super::dispatch::Kernels;
+use super::kernels::Kernels;
 use super::kernels::{Portable, dot, dots, gemm_acc, sum_of_squares_blocks};
 use super::norm::dense_blocks;
 use super::*;
