@@ -61,6 +61,7 @@ def main():
     # command for a component it knows no route to itself (MISSION_START would switch it to AUTO).
     companion = False
     accepted = False
+    chunks = {}
     press_due = 0.0
     while time.time() < deadline:
         heartbeat()
@@ -81,6 +82,15 @@ def main():
             accepted = accepted or (source == 191 and msg.result == mavutil.mavlink.MAV_RESULT_ACCEPTED)
         elif kind == "STATUSTEXT" and msg.get_srcComponent() == 191:
             text = msg.text
+            # MAVLink 2 chunks (a nonzero id): the text is whole at the first chunk under 50 bytes.
+            ident = getattr(msg, "id", 0)
+            if ident:
+                parts = chunks.setdefault(ident, {})
+                parts[msg.chunk_seq] = text
+                if len(text.encode()) >= 50:
+                    continue
+                text = "".join(parts[k] for k in sorted(parts))
+                del chunks[ident]
             say(event="text", text=text, severity=int(msg.severity), signed=bool(getattr(msg, "_signed", False)))
             if " done " in text or " aborted" in text:
                 return 0

@@ -21,6 +21,7 @@ use crate::calibration::{Calibration, CalibrationParams, LegTime, Prediction};
 use crate::custody::{Custody, CustodyFile};
 use crate::decision::{DecisionError, DecisionMethod, Geometry, Method, MethodParams, MissionBrief};
 use crate::flight::FlightModel;
+use crate::logs::round;
 use crate::mission::{self, BatteryPlan, FlightRecord, Flown, MissionError, MissionReport, Progress};
 use crate::payload::Payload;
 use crate::payload::sim::Truth;
@@ -450,8 +451,8 @@ impl Agent {
                 self.calibration.drains.add(start, end, span, &self.battery);
             } else {
                 tracing::warn!(
-                    span_s = span,
-                    flight_s = f.time_s,
+                    span_s = round(span, 1),
+                    flight_s = round(f.time_s, 1),
                     "a battery span longer than its flight: not learned from"
                 );
             }
@@ -462,9 +463,9 @@ impl Agent {
         let scale = self.calibration.scale(&self.calibration_params);
         tracing::info!(
             mission,
-            drain_pct_s = self.calibration.drains.estimate(&self.battery),
-            leg_factor = scale.leg,
-            fly_back_factor = scale.ret,
+            drain_pct_s = round(self.calibration.drains.estimate(&self.battery), 4),
+            leg_factor = round(scale.leg, 3),
+            fly_back_factor = round(scale.ret, 3),
             legs = self.calibration.legs.len(),
             fly_backs = self.calibration.fly_backs.len(),
             "flight times calibrated"
@@ -522,10 +523,10 @@ impl Agent {
             flight,
             from_point = progress.points.len(),
             method = self.method.name(),
-            leg_factor = prediction.scale.leg,
-            fly_back_factor = prediction.scale.ret,
-            battery_pct = vehicle.battery(),
-            drain_pct_s = battery.map(|b| b.drain_pct_s),
+            leg_factor = round(prediction.scale.leg, 3),
+            fly_back_factor = round(prediction.scale.ret, 3),
+            battery_pct = vehicle.battery().map(|b| round(b, 1)),
+            drain_pct_s = battery.map(|b| round(b.drain_pct_s, 4)),
             "mission starting"
         );
         let flown = tokio::select! {
@@ -546,7 +547,7 @@ impl Agent {
                     flight,
                     points_done = progress.points.len(),
                     next_point = %self.route.points[progress.points.len()].id,
-                    battery_pct = progress.flights.last().and_then(|f| f.battery_end_pct),
+                    battery_pct = progress.flights.last().and_then(|f| f.battery_end_pct).map(|b| round(b, 1)),
                     "landed for the battery: the next start continues the mission at the next point"
                 );
                 self.progress = Some(progress.clone());
@@ -562,8 +563,8 @@ impl Agent {
                     mission,
                     peak_rss_mb = usage.map(|u| u.0),
                     rss_mb = usage.and_then(|u| u.1),
-                    cpu_s = usage.map(|u| u.2),
-                    time_s = report.mission_time_s,
+                    cpu_s = usage.map(|u| round(u.2, 2)),
+                    time_s = round(report.mission_time_s, 1),
                     stays = report.stays(),
                     goes = report.goes(),
                     slow_goes = report.slow_goes(),

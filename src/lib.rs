@@ -19,6 +19,7 @@ pub mod eval;
 pub mod files;
 pub mod flight;
 pub mod geo;
+pub mod logs;
 pub mod mission;
 pub mod mock;
 pub mod motion;

@@ -172,6 +172,44 @@ fn decision_word(d: Decision) -> &'static str {
     }
 }
 
+/// The log target of the one line per point: the companion's own log follows the mission as the
+/// ground station does. The simulator leaves it out unless asked (`RUST_LOG=staygo::point=info`):
+/// it flies a mission in milliseconds.
+pub const POINT_TARGET: &str = "staygo::point";
+
+/// Logs what happened at a point, for people: "r2c3: GO p=0.31: event, flew back".
+fn log_point(mission: u64, record: &PointRecord, estimate: Option<f64>) {
+    let decision = record.decision.map_or("no decision", decision_word);
+    let p = estimate.map(|p| format!(" p={p:.2}")).unwrap_or_default();
+    let mut outcome = match (record.event, &record.payload_error) {
+        (Some(true), _) => "event".to_string(),
+        (Some(false), _) => "no event".to_string(),
+        (None, Some(e)) => e.clone(),
+        (None, None) => "no outcome".to_string(),
+    };
+    if record.event.is_some()
+        && let Some(e) = &record.payload_error
+    {
+        outcome.push_str(&format!(" ({e})"));
+    }
+    if record.returned {
+        outcome.push_str(", flew back");
+    }
+    if record.battery_stay {
+        outcome.push_str(", battery low: home after it");
+    }
+    tracing::info!(
+        target: POINT_TARGET,
+        mission,
+        point = %record.id,
+        decision,
+        event = record.event.map_or("unknown", |e| if e { "yes" } else { "no" }),
+        flew_back = record.returned,
+        "{}: {decision}{p}: {outcome}",
+        record.id
+    );
+}
+
 /// A leg being flown whose arrival is to be timed.
 struct Flying {
     kind: LegKind,
@@ -455,8 +493,8 @@ where
             .unwrap_or(0.0);
         if seen > plan.drain_pct_s && !faster_said.replace(true) {
             tracing::warn!(
-                seen_pct_s = seen,
-                planned_pct_s = plan.drain_pct_s,
+                seen_pct_s = crate::logs::round(seen, 4),
+                planned_pct_s = crate::logs::round(plan.drain_pct_s, 4),
                 "the battery drains faster than planned: planning with what the readings show"
             );
         }
@@ -516,6 +554,7 @@ where
                 record.left_s = vehicle.now() - since;
                 flying = Some(Flying::leg(prediction, next, wp.enu.distance(next.enu), vehicle.now()));
                 vehicle.goto(next).await?;
+                log_point(progress.mission, &record, None);
                 progress.points.push(record);
                 if last_of_flight {
                     landed_early = true;
@@ -531,7 +570,8 @@ where
         let d = if last_of_flight { Decision::Stay } else { decided };
         record.decision = Some(d);
         record.battery_stay = last_of_flight && decided != Decision::Stay;
-        let estimate = method.estimate(i).map(|p| format!(" p={p:.2}")).unwrap_or_default();
+        let p = method.estimate(i);
+        let estimate = p.map(|p| format!(" p={p:.2}")).unwrap_or_default();
         vehicle.report(&format!("staygo: {} {}{estimate}", wp.id, decision_word(d))).await;
         if last_of_flight {
             vehicle.report(&format!("staygo: battery low: home after {}", wp.id)).await;
@@ -593,6 +633,7 @@ where
             flying = Some(Flying::leg(prediction, next, distance, vehicle.now()));
             vehicle.goto(next).await?;
         }
+        log_point(progress.mission, &record, p);
         progress.points.push(record);
         if last_of_flight {
             landed_early = true;

@@ -176,6 +176,34 @@ fn invalid_plans_fail_with_one_line_naming_file_field_and_problem() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("absent.json: cannot read"));
 }
 
+/// Under systemd, every log line starts with its syslog priority, which journald takes as the
+/// entry's: `journalctl -p warning` shows the warnings. The simulator's line per point shows only
+/// when asked for.
+#[test]
+fn under_journald_each_line_carries_its_priority() {
+    let dir = tempfile::tempdir().unwrap();
+    let plan = example("demo3x3.json");
+    fly(&plan, dir.path(), "2bit", 1);
+    let state_file = common::plan_folder(dir.path()).unwrap().join("2bit.state.json");
+    std::fs::write(&state_file, "{").unwrap();
+    let args = ["--mission", plan.to_str().unwrap(), "--method", "2bit", "--state-dir", dir.path().to_str().unwrap()];
+    let run = |env: &[(&str, &str)]| {
+        let mut cmd = Command::new(BIN);
+        cmd.args(args).env_remove("RUST_LOG").env_remove("JOURNAL_STREAM").envs(env.iter().copied());
+        String::from_utf8_lossy(&common::run_bounded(&mut cmd, Duration::from_secs(60)).stderr).to_string()
+    };
+    let err = run(&[("JOURNAL_STREAM", "8:12345")]);
+    let lines: Vec<&str> = err.lines().collect();
+    assert!(!lines.is_empty() && lines.iter().all(|l| l.starts_with("<4>") || l.starts_with("<6>")), "{err}");
+    assert!(lines.iter().any(|l| l.starts_with("<4>") && l.contains("unusable learned state moved aside")), "{err}");
+    assert!(lines.iter().any(|l| l.starts_with("<6>") && l.contains("mission starting")), "{err}");
+    assert!(!err.contains("r1c1: "), "no line per point in the simulator: {err}");
+    // Elsewhere no prefix; the points when asked for.
+    let err = run(&[("RUST_LOG", "info,staygo::point=info")]);
+    assert!(err.lines().all(|l| !l.starts_with('<')), "{err}");
+    assert!(err.lines().any(|l| l.contains("staygo::point: r1c1: ")), "{err}");
+}
+
 #[test]
 fn a_truncated_state_file_is_moved_aside_and_the_run_goes_on() {
     let dir = tempfile::tempdir().unwrap();

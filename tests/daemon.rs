@@ -627,12 +627,12 @@ async fn an_unexpected_disarm_aborts_and_the_agent_takes_no_control_back() {
 async fn a_critical_system_status_aborts_the_mission() {
     let flight = Flight::new(Flavour::Px4, "").faults(|f| f.critical.push(Faults::parse_at("40").unwrap()));
     let (flown, dir) = flight.fly().await;
-    assert!(flown.err().contains("control taken away: system status Some(MAV_STATE_CRITICAL)"), "{}", flown.said());
+    assert!(flown.err().contains("control taken away: the autopilot reports a critical state"), "{}", flown.said());
     // The next heartbeat says so (1 s).
     let noticed = armed_at(&flown.track) + 40.0 + HEARD_WITHIN_S;
     assert!(movement_after(&flown.track, noticed).is_empty(), "commanded after the critical status");
     let log = mission_log(&dir.path().join("state"), "go");
-    assert!(log[0]["reason"].as_str().unwrap().contains("MAV_STATE_CRITICAL"));
+    assert!(log[0]["reason"].as_str().unwrap().contains("critical state"));
 }
 
 #[tokio::test(start_paused = true)]

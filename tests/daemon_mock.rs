@@ -118,7 +118,7 @@ output_dir = "{out}"
 
 /// Runs the agent to the end, killing it after `limit`.
 fn agent(args: &[String], limit: Duration) -> Output {
-    let out = common::run_bounded(Command::new(AGENT).args(args), limit);
+    let out = common::run_bounded(Command::new(AGENT).args(args).env_remove("JOURNAL_STREAM"), limit);
     common::json_log_lines(&String::from_utf8_lossy(&out.stderr));
     out
 }
@@ -163,6 +163,15 @@ fn go_with_an_event_breaks_off_and_returns(flavour: &str) {
     let m = summaries(&out);
     assert_eq!(m.len(), 1);
     assert_eq!((m[0]["goes"].as_u64(), m[0]["events"].as_u64(), m[0]["returns"].as_u64()), (Some(9), Some(1), Some(1)));
+    // The companion's own log follows the mission point by point, as the ground station does.
+    let points: Vec<String> = common::json_log_lines(&String::from_utf8_lossy(&out.stderr))
+        .iter()
+        .filter(|l| l["target"] == "staygo::point")
+        .map(|l| l["fields"]["message"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(points.len(), 9, "{points:?}");
+    assert_eq!(points[0], "r1c1: GO: no event");
+    assert!(points.contains(&"r2c2: GO: event, flew back".to_string()), "{points:?}");
     let flown = track(&mock);
     assert_broke_off_flew_back_acted_and_went_on(&flown, 0.8 * ACT_S * SPEEDUP);
     let events: Vec<&str> = flown.iter().filter_map(|e| e["event"].as_str()).collect();
@@ -481,7 +490,13 @@ fn mavlink_signing_flies_with_the_shared_key() {
 
 /// Starts the agent in the background, its log in a file (a pipe nobody reads would fill up).
 fn spawn_agent(args: &[String], log: &Path) -> Child {
-    Command::new(AGENT).args(args).stdout(Stdio::null()).stderr(std::fs::File::create(log).unwrap()).spawn().unwrap()
+    Command::new(AGENT)
+        .args(args)
+        .env_remove("JOURNAL_STREAM")
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(log).unwrap())
+        .spawn()
+        .unwrap()
 }
 
 /// Waits (bounded) until the mock's track has an entry `until` says is there; returns the track.

@@ -91,16 +91,25 @@ fn flag_of(key: &str) -> String {
 }
 
 /// Logs on stderr as the configuration says: text (colours only on a terminal) or JSON.
-fn init_logs(config: &Config) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .or_else(|_| tracing_subscriber::EnvFilter::try_new(&config.log.level))
+fn init_logs(config: &Config, autopilot: Autopilot) {
+    let mut directives = std::env::var("RUST_LOG").ok().filter(|d| !d.is_empty()).unwrap_or(config.log.level.clone());
+    // The simulator flies a mission in milliseconds: its line per point only when asked for.
+    let points = staygo_agent::mission::POINT_TARGET;
+    if autopilot == Autopilot::Sim && !directives.contains(points) {
+        directives.push_str(&format!(",{points}=warn"));
+    }
+    let filter = tracing_subscriber::EnvFilter::try_new(&directives)
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     // Colours only for a person at a terminal: not in files, pipes or journald.
     let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
-    match config.log.format {
-        LogFormat::Text => builder.init(),
-        LogFormat::Json => builder.json().init(),
+    // Under systemd every line carries its priority for journald (staygo_agent::logs).
+    let journal = staygo_agent::logs::to_journal();
+    match (config.log.format, journal) {
+        (LogFormat::Text, false) => builder.init(),
+        (LogFormat::Json, false) => builder.json().init(),
+        (LogFormat::Text, true) => builder.map_event_format(staygo_agent::logs::Prioritised).init(),
+        (LogFormat::Json, true) => builder.json().map_event_format(staygo_agent::logs::Prioritised).init(),
     }
 }
 
@@ -141,7 +150,7 @@ pub fn autopilot(args: &RunArgs) -> anyhow::Result<Autopilot> {
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
     let autopilot = autopilot(&args)?;
     let config = configure(&args)?;
-    init_logs(&config);
+    init_logs(&config, autopilot);
     let plan_path = args.mission.clone().context("--mission PLAN is required")?;
     let summary = args.summary;
     let print = move |report: &MissionReport| {

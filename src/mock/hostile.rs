@@ -57,12 +57,17 @@ pub async fn junk(link: &Link, us: u8, ours: &HEARTBEAT_DATA) {
             MavMessage::STATUSTEXT(STATUSTEXT_DATA {
                 severity: MavSeverity::MAV_SEVERITY_EMERGENCY,
                 text: "junk from another system".into(),
+                ..Default::default()
             }),
         ),
     ];
     for command in [MavCmd::MAV_CMD_NAV_TAKEOFF, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, MavCmd::MAV_CMD_DO_CHANGE_SPEED]
     {
-        let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command, result: MavResult::MAV_RESULT_DENIED });
+        let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+            command,
+            result: MavResult::MAV_RESULT_DENIED,
+            ..Default::default()
+        });
         plausible.push((OTHER_SYSTEM, 1, ack));
     }
     for (sys, comp, msg) in &plausible {

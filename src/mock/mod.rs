@@ -212,7 +212,8 @@ impl Mock {
             self.track.write(line);
         }
         for (severity, text) in texts {
-            self.send(MavMessage::STATUSTEXT(STATUSTEXT_DATA { severity, text: text.into() })).await;
+            self.send(MavMessage::STATUSTEXT(STATUSTEXT_DATA { severity, text: text.into(), ..Default::default() }))
+                .await;
         }
     }
 
@@ -288,7 +289,8 @@ impl Mock {
         }
         // The STATUSTEXT explaining a refusal goes out before the refusal, as the autopilots do.
         self.publish().await;
-        self.send(MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: command.command, result })).await;
+        self.send(MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: command.command, result, ..Default::default() }))
+            .await;
         for reply in self.airframe.replies() {
             self.send(reply).await;
         }

@@ -228,6 +228,8 @@ pub struct MavlinkVehicle {
     speed_after_first_target: bool,
     /// The ground station's share of STATUSTEXTs.
     reports: RateLimit,
+    /// The id of the last chunked STATUSTEXT.
+    statustext_id: u16,
 }
 
 impl Drop for MavlinkVehicle {
@@ -345,6 +347,7 @@ impl MavlinkVehicle {
             takeoff_seen: AtomicBool::new(false),
             speed_after_first_target: false,
             reports: RateLimit::new(5.0, 2.0),
+            statustext_id: 0,
             config,
         };
         let Autopilot { system: sys, component: comp, flavour } = vehicle.find_autopilot(deadline).await?;
@@ -611,8 +614,14 @@ impl MavlinkVehicle {
             if self.bringing_down {
                 return Ok(());
             }
-            if matches!(t.system_status, Some(MavState::MAV_STATE_CRITICAL | MavState::MAV_STATE_EMERGENCY)) {
-                return Err(VehicleError::Overridden(format!("system status {:?}", t.system_status)));
+            match t.system_status {
+                Some(MavState::MAV_STATE_CRITICAL) => {
+                    return Err(VehicleError::Overridden("the autopilot reports a critical state".into()));
+                }
+                Some(MavState::MAV_STATE_EMERGENCY) => {
+                    return Err(VehicleError::Overridden("the autopilot reports an emergency".into()));
+                }
+                _ => {}
             }
             if let Some(why) = self.hold_in_takeoff(t).or_else(|| self.sent_elsewhere(t)) {
                 return Err(VehicleError::Overridden(why));
@@ -785,6 +794,33 @@ impl MavlinkVehicle {
 const ARM_LOG_EVERY: Duration = Duration::from_secs(10);
 /// The longest STATUSTEXT: MAVLink's 50 characters.
 const STATUSTEXT_LEN: usize = 50;
+
+/// `text` as STATUSTEXTs: one if it fits in 50 bytes (id 0), else MAVLink 2's chunks, all with
+/// the nonzero `id` and `chunk_seq` 0, 1, …, cut at character boundaries, the last one shorter
+/// than 50 bytes (an empty one follows a text that fills its last chunk), so that a ground station
+/// that reassembles shows the whole line and one that does not shows it in pieces.
+fn statustext_chunks(text: &str, id: u16, severity: MavSeverity) -> Vec<STATUSTEXT_DATA> {
+    let message = |part: &str, id: u16, chunk_seq: u8| STATUSTEXT_DATA { severity, text: part.into(), id, chunk_seq };
+    if text.len() <= STATUSTEXT_LEN {
+        return vec![message(text, 0, 0)];
+    }
+    let mut chunks = Vec::new();
+    let mut rest = text;
+    // At most 256 chunks (chunk_seq is a byte): 12 kB, far beyond any report.
+    while !rest.is_empty() && chunks.len() < 255 {
+        let mut cut = rest.len().min(STATUSTEXT_LEN);
+        while !rest.is_char_boundary(cut) {
+            cut -= 1;
+        }
+        let (part, tail) = rest.split_at(cut);
+        chunks.push(message(part, id, chunks.len() as u8));
+        rest = tail;
+    }
+    if chunks.last().is_some_and(|c| c.text.to_str().map_or(0, str::len) == STATUSTEXT_LEN) {
+        chunks.push(message("", id, chunks.len() as u8));
+    }
+    chunks
+}
 
 impl Vehicle for MavlinkVehicle {
     /// The autopilot's clock (its last timestamped position): at a simulator's speed-up it runs
@@ -1015,16 +1051,12 @@ impl Vehicle for MavlinkVehicle {
             tracing::debug!(text, "ground station report dropped (rate limit)");
             return;
         }
-        let mut line: String = text.chars().take(STATUSTEXT_LEN).collect();
-        while line.len() > STATUSTEXT_LEN {
-            line.pop();
-        }
-        let msg = MavMessage::STATUSTEXT(STATUSTEXT_DATA {
-            severity: MavSeverity::MAV_SEVERITY_INFO,
-            text: line.as_str().into(),
-        });
-        if let Err(e) = self.link.send(&msg).await {
-            tracing::debug!(error = %e, "ground station report not sent");
+        self.statustext_id = self.statustext_id.wrapping_add(1).max(1);
+        for chunk in statustext_chunks(text, self.statustext_id, MavSeverity::MAV_SEVERITY_INFO) {
+            if let Err(e) = self.link.send(&MavMessage::STATUSTEXT(chunk)).await {
+                tracing::debug!(error = %e, "ground station report not sent");
+                return;
+            }
         }
     }
 }
@@ -1054,5 +1086,39 @@ impl RateLimit {
         } else {
             false
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn texts(chunks: &[STATUSTEXT_DATA]) -> Vec<(String, u16, u8)> {
+        chunks.iter().map(|c| (c.text.to_str().unwrap().to_string(), c.id, c.chunk_seq)).collect()
+    }
+
+    /// A report longer than a STATUSTEXT arrives whole at a ground station that reassembles
+    /// MAVLink 2's chunks, instead of cut at 50 characters (an abort's reason was lost so).
+    #[test]
+    fn long_reports_go_out_as_chunks_and_short_ones_as_one_message() {
+        let info = MavSeverity::MAV_SEVERITY_INFO;
+        assert_eq!(
+            texts(&statustext_chunks("staygo: r1c1 GO p=0.31", 7, info)),
+            [("staygo: r1c1 GO p=0.31".into(), 0, 0)]
+        );
+        let reason = "staygo: mission 1 aborted: control taken away: flight mode changed to HOLD by someone else";
+        let chunks = texts(&statustext_chunks(reason, 7, info));
+        assert!(chunks.len() == 2 && chunks.iter().all(|c| c.1 == 7), "{chunks:?}");
+        assert_eq!(chunks.iter().map(|c| c.2).collect::<Vec<_>>(), [0, 1]);
+        assert_eq!(chunks.iter().map(|c| c.0.as_str()).collect::<String>(), reason, "nothing lost");
+        assert_eq!(chunks[0].0.len(), 50);
+        // A text that fills its last chunk is ended by an empty one; characters are never split.
+        let exact = "x".repeat(100);
+        let chunks = texts(&statustext_chunks(&exact, 9, info));
+        assert_eq!(chunks.iter().map(|c| c.0.len()).collect::<Vec<_>>(), [50, 50, 0]);
+        let wide = "é".repeat(30);
+        let chunks = texts(&statustext_chunks(&wide, 9, info));
+        assert_eq!(chunks.iter().map(|c| c.0.as_str()).collect::<String>(), wide);
+        assert!(chunks.iter().all(|c| c.0.len() <= 50));
     }
 }

@@ -73,7 +73,14 @@ pub(super) async fn answer_mission_starts(
             tracing::info!("mission start refused: not ready for one (connecting, or a mission is being flown)");
             MavResult::MAV_RESULT_TEMPORARILY_REJECTED
         };
-        let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: cmd.command, result });
+        // Addressed to the sender, as the autopilots address theirs (MAVLink 2 extension fields).
+        let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+            command: cmd.command,
+            result,
+            target_system: header.system_id as u8,
+            target_component: header.component_id,
+            ..Default::default()
+        });
         if let Err(e) = link.send(&ack).await {
             tracing::warn!(error = %e, "mission start not acknowledged");
         }

@@ -388,7 +388,11 @@ mod tests {
         assert!(tel.fix.is_none(), "another system's or a gimbal's position is not the vehicle's");
         track_telemetry(&mut tel, &from(1, 1), &at_height(5.0), 0);
         assert_eq!(tel.fix.map(|f| f.rel_alt), Some(5.0));
-        let text = STATUSTEXT_DATA { severity: MavSeverity::MAV_SEVERITY_CRITICAL, text: "Arm:\nbad".into() };
+        let text = STATUSTEXT_DATA {
+            severity: MavSeverity::MAV_SEVERITY_CRITICAL,
+            text: "Arm:\nbad".into(),
+            ..Default::default()
+        };
         track_telemetry(&mut tel, &from(1, 1), &MavMessage::STATUSTEXT(text), 0);
         assert_eq!(tel.status_texts.back().map(|t| t.2.as_str()), Some("Arm:\\nbad"), "one line");
     }
