@@ -84,6 +84,20 @@ pub async fn run<P: Payload>(
     // or an earlier run of it, may have left in the air. Nothing that is wrong on the ground may
     // stop this.
     let found = recovery::see_down(&mut vehicle, &custody, mavlink.abort_action, shutdown, "found at start").await?;
+    // Connected, and the vehicle seen to: systemd may count the service as started, and from now
+    // on restarts it if it stops answering.
+    crate::notify::say("READY=1");
+    // Fed from this runtime, which runs the mission loop: a hung runtime stops feeding it.
+    let _watchdog = crate::notify::watchdog_every().map(|every| {
+        let feeding = tokio::spawn(async move {
+            let mut tick = tokio::time::interval(every);
+            loop {
+                tick.tick().await;
+                crate::notify::say("WATCHDOG=1");
+            }
+        });
+        AbortOnDrop(feeding)
+    });
     // Fail on the ground: a payload that cannot run is found before anything is flown.
     for found in payload.ready(None).map_err(|e| DaemonError::Payload(e.to_string()))? {
         tracing::info!("{found}");
@@ -221,4 +235,13 @@ pub async fn run<P: Payload>(
         flown += 1;
     }
     Ok(())
+}
+
+/// A task that ends with the scope that started it.
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
 }

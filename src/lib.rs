@@ -23,6 +23,7 @@ pub mod logs;
 pub mod mission;
 pub mod mock;
 pub mod motion;
+pub mod notify;
 pub mod payload;
 pub mod plan;
 pub mod plan_import;

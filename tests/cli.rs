@@ -678,3 +678,13 @@ fn the_bounded_runner_takes_more_output_than_a_pipe_holds() {
     );
     assert_eq!((out.stdout.len(), out.stderr.len()), (300_000, 300_000));
 }
+
+/// `--version` names the commit the binary was built from, for an operator's problem report.
+#[test]
+fn the_version_names_the_commit() {
+    let out = agent(&["--version"]);
+    let line = String::from_utf8_lossy(&out.stdout);
+    let inside = line.trim().strip_prefix(concat!("staygo-agent ", env!("CARGO_PKG_VERSION"), " (")).expect(&line);
+    let commit = inside.strip_suffix(')').expect(&line);
+    assert!(commit == "unknown" || (commit.len() == 12 && commit.chars().all(|c| c.is_ascii_hexdigit())), "{line}");
+}

@@ -317,6 +317,30 @@ fn waiting_for_the_autopilot_is_said_at_once_and_again_while_it_lasts() {
     assert!(err.contains("no multicopter autopilot heartbeat"), "{err}");
 }
 
+/// Under systemd (`Type=notify`), the daemon says READY=1 once connected and feeds the watchdog
+/// while it flies.
+#[test]
+fn systemd_hears_ready_and_the_watchdog() {
+    let dir = tempfile::tempdir().unwrap();
+    let mock = start_mock(dir.path(), "ardupilot", &[]);
+    let config = write_config(dir.path(), "");
+    let socket = dir.path().join("notify");
+    let systemd = std::os::unix::net::UnixDatagram::bind(&socket).unwrap();
+    let args = agent_args(&mock, &config, &dir.path().join("state"), "go");
+    let mut cmd = Command::new(AGENT);
+    cmd.args(&args).env_remove("JOURNAL_STREAM").env("NOTIFY_SOCKET", &socket).env("WATCHDOG_USEC", "400000");
+    let out = common::run_bounded(&mut cmd, Duration::from_secs(120));
+    assert_eq!(summaries(&out).len(), 1);
+    systemd.set_nonblocking(true).unwrap();
+    let mut heard = Vec::new();
+    let mut buf = [0u8; 256];
+    while let Ok(n) = systemd.recv(&mut buf) {
+        heard.push(String::from_utf8_lossy(&buf[..n]).to_string());
+    }
+    assert_eq!(heard.first().map(String::as_str), Some("READY=1"), "{heard:?}");
+    assert!(heard.iter().filter(|h| *h == "WATCHDOG=1").count() >= 2, "fed while flying: {heard:?}");
+}
+
 /// The first array under `key` anywhere in `v`.
 fn find_array<'a>(v: &'a Value, key: &str) -> Option<&'a Vec<Value>> {
     match v {

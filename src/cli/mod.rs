@@ -15,10 +15,13 @@ use staygo_agent::config::LogFormat;
 use staygo_agent::vehicle::AbortAction;
 use staygo_agent::vehicle::mavlink::StartTrigger;
 
+/// `--version`: the crate's version and the commit it was built from (build.rs).
+const VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), " (", env!("STAYGO_GIT"), ")");
+
 #[derive(Debug, Parser)]
 #[command(
     name = "staygo-agent",
-    version,
+    version = VERSION,
     about = "Learns, mission after mission, whether a drone should stay or go",
     args_conflicts_with_subcommands = true,
     subcommand_negates_reqs = true
