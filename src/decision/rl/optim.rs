@@ -65,13 +65,16 @@ impl Adam {
             inv_bc2_sqrt: 1.0 / (1.0 - self.beta2.powi(t)).sqrt(),
         };
         let n = params.len().min(grads.len()).min(self.m.len()).min(self.v.len());
-        let mut done = 0;
+        // How many elements the AVX2 path did; the portable loop does the rest (all on other CPUs).
         #[cfg(target_arch = "x86_64")]
-        if crate::decision::rl::nn::has_avx2() {
+        let done = if crate::decision::rl::nn::has_avx2() {
             // SAFETY: AVX2 and FMA were detected at run time.
-            done =
-                unsafe { avx::adam(&k, scale, &mut params[..n], &mut grads[..n], &mut self.m[..n], &mut self.v[..n]) };
-        }
+            unsafe { avx::adam(&k, scale, &mut params[..n], &mut grads[..n], &mut self.m[..n], &mut self.v[..n]) }
+        } else {
+            0
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let done = 0;
         for i in done..n {
             k.apply(&mut params[i], grads[i] * scale, &mut self.m[i], &mut self.v[i]);
             grads[i] = 0.0;
@@ -144,12 +147,15 @@ impl RmsProp {
     fn dense(&mut self, params: &mut [f32], grads: &mut [f32], offset: usize, scale: f32) {
         let (lr, a, eps) = (self.lr, self.alpha, self.eps);
         let v = &mut self.square_avg[offset..offset + params.len()];
-        let mut done = 0;
         #[cfg(target_arch = "x86_64")]
-        if crate::decision::rl::nn::has_avx2() {
+        let done = if crate::decision::rl::nn::has_avx2() {
             // SAFETY: AVX2 and FMA were detected at run time.
-            done = unsafe { avx::rmsprop(lr, a, eps, scale, params, grads, v) };
-        }
+            unsafe { avx::rmsprop(lr, a, eps, scale, params, grads, v) }
+        } else {
+            0
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let done = 0;
         for i in done..params.len() {
             let (g, v) = (grads[i] * scale, &mut v[i]);
             grads[i] = 0.0;
@@ -167,12 +173,15 @@ fn decay_times(alpha: f32, v: &mut [f32], k: u32) {
     if k == 0 {
         return;
     }
-    let mut done = 0;
     #[cfg(target_arch = "x86_64")]
-    if crate::decision::rl::nn::has_avx2() {
+    let done = if crate::decision::rl::nn::has_avx2() {
         // SAFETY: AVX2 was detected at run time.
-        done = unsafe { avx::scale_times(alpha, v, k) };
-    }
+        unsafe { avx::scale_times(alpha, v, k) }
+    } else {
+        0
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let done = 0;
     for x in &mut v[done..] {
         for _ in 0..k {
             *x *= alpha;
