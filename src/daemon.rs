@@ -80,12 +80,9 @@ pub async fn run<P: Payload>(
         v = MavlinkVehicle::connect(mavlink.clone(), config.flight) => v?,
         signal = shutdown.wait() => return Err(stopped(signal, "before the autopilot was found")),
     };
-    // Before anything else (the plan's home, the learned state, the payload): a vehicle this agent,
-    // or an earlier run of it, may have left in the air. Nothing that is wrong on the ground may
-    // stop this.
-    let found = recovery::see_down(&mut vehicle, &custody, mavlink.abort_action, shutdown, "found at start").await?;
-    // Connected, and the vehicle seen to: systemd may count the service as started, and from now
-    // on restarts it if it stops answering.
+    // Connected: systemd may count the service as started, and from now on restarts it if it
+    // stops answering. Before the recovery, which may take the vehicle's whole way home: a start
+    // timeout must not kill the agent that is bringing it down.
     crate::notify::say("READY=1");
     // Fed from this runtime, which runs the mission loop: a hung runtime stops feeding it.
     let _watchdog = crate::notify::watchdog_every().map(|every| {
@@ -98,6 +95,10 @@ pub async fn run<P: Payload>(
         });
         AbortOnDrop(feeding)
     });
+    // Before anything else (the plan's home, the learned state, the payload): a vehicle this agent,
+    // or an earlier run of it, may have left in the air. Nothing that is wrong on the ground may
+    // stop this.
+    let found = recovery::see_down(&mut vehicle, &custody, mavlink.abort_action, shutdown, "found at start").await?;
     // Fail on the ground: a payload that cannot run is found before anything is flown.
     for found in payload.ready(None).map_err(|e| DaemonError::Payload(e.to_string()))? {
         tracing::info!("{found}");

@@ -1,5 +1,6 @@
 //! systemd's service notifications (`sd_notify`): `READY=1` once the daemon has connected to the
-//! autopilot and seen to the vehicle, and `WATCHDOG=1` while it runs, so that systemd restarts an
+//! autopilot (before it sees to a vehicle left in the air, which may take the vehicle's whole way
+//! home), and `WATCHDOG=1` while it runs, so that systemd restarts an
 //! agent that hangs (`Type=notify`, `WatchdogSec=`), which is safe because every start first
 //! sees to a vehicle left in the air (docs/daemon.md#never-abandoning-the-vehicle). Outside
 //! systemd (no `NOTIFY_SOCKET`) nothing is sent.
