@@ -178,9 +178,9 @@ fn decision_word(d: Decision) -> &'static str {
 pub const POINT_TARGET: &str = "staygo::point";
 
 /// Logs what happened at a point, for people: "r2c3: GO p=0.31: event, flew back".
-fn log_point(mission: u64, record: &PointRecord, estimate: Option<f64>) {
+/// `estimate` is the " p=0.31" the ground station was told, or "".
+fn log_point(mission: u64, record: &PointRecord, estimate: &str) {
     let decision = record.decision.map_or("no decision", decision_word);
-    let p = estimate.map(|p| format!(" p={p:.2}")).unwrap_or_default();
     let mut outcome = match (record.event, &record.payload_error) {
         (Some(true), _) => "event".to_string(),
         (Some(false), _) => "no event".to_string(),
@@ -205,7 +205,7 @@ fn log_point(mission: u64, record: &PointRecord, estimate: Option<f64>) {
         decision,
         event = record.event.map_or("unknown", |e| if e { "yes" } else { "no" }),
         flew_back = record.returned,
-        "{}: {decision}{p}: {outcome}",
+        "{}: {decision}{estimate}: {outcome}",
         record.id
     );
 }
@@ -554,7 +554,7 @@ where
                 record.left_s = vehicle.now() - since;
                 flying = Some(Flying::leg(prediction, next, wp.enu.distance(next.enu), vehicle.now()));
                 vehicle.goto(next).await?;
-                log_point(progress.mission, &record, None);
+                log_point(progress.mission, &record, "");
                 progress.points.push(record);
                 if last_of_flight {
                     landed_early = true;
@@ -570,8 +570,7 @@ where
         let d = if last_of_flight { Decision::Stay } else { decided };
         record.decision = Some(d);
         record.battery_stay = last_of_flight && decided != Decision::Stay;
-        let p = method.estimate(i);
-        let estimate = p.map(|p| format!(" p={p:.2}")).unwrap_or_default();
+        let estimate = method.estimate(i).map(|p| format!(" p={p:.2}")).unwrap_or_default();
         vehicle.report(&format!("staygo: {} {}{estimate}", wp.id, decision_word(d))).await;
         if last_of_flight {
             vehicle.report(&format!("staygo: battery low: home after {}", wp.id)).await;
@@ -633,7 +632,7 @@ where
             flying = Some(Flying::leg(prediction, next, distance, vehicle.now()));
             vehicle.goto(next).await?;
         }
-        log_point(progress.mission, &record, p);
+        log_point(progress.mission, &record, &estimate);
         progress.points.push(record);
         if last_of_flight {
             landed_early = true;

@@ -145,12 +145,13 @@ pub fn load(path: &Path) -> Result<PlanFile, PlanError> {
 
 /// Parses and validates plan JSON; `path` is only used in error messages.
 pub fn parse(path: &Path, text: &str) -> Result<PlanFile, PlanError> {
-    if let Some(kind) = planner_file(text) {
+    if let Some(format) = PlannerFormat::of_text(text) {
         return Err(PlanError::Syntax {
             file: path.into(),
             field: String::new(),
             problem: format!(
-                "{kind}, not a staygo plan: convert it with `staygo-agent plan import {} --out plan.json`",
+                "{}, not a staygo plan: convert it with `staygo-agent plan import {} --out plan.json`",
+                format.describe(),
                 path.display()
             ),
         });
@@ -166,14 +167,34 @@ pub fn parse(path: &Path, text: &str) -> Result<PlanFile, PlanError> {
     Ok(plan)
 }
 
-/// What a ground station's mission file is, if `text` is one: a plan file is neither.
-fn planner_file(text: &str) -> Option<&'static str> {
-    let body = text.trim_start_matches('\u{feff}').trim_start();
-    if body.starts_with("QGC WPL") {
-        return Some("a Mission Planner waypoints file");
+/// A ground station's mission file format, which `plan import` converts (crate::plan_import).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PlannerFormat {
+    /// QGroundControl's JSON plan (`"fileType": "Plan"`), usually `*.plan`.
+    QgcPlan,
+    /// The `QGC WPL 110` text format Mission Planner writes, usually `*.waypoints`.
+    Waypoints,
+}
+
+impl PlannerFormat {
+    /// The format `text` is in by its content, if it is one: any `QGC WPL` header, or JSON with
+    /// `"fileType": "Plan"`. A staygo plan is neither.
+    pub fn of_text(text: &str) -> Option<Self> {
+        let body = text.trim_start_matches('\u{feff}').trim_start();
+        if body.starts_with("QGC WPL") {
+            return Some(PlannerFormat::Waypoints);
+        }
+        let json = body.starts_with('{').then(|| serde_json::from_str::<serde_json::Value>(body).ok()).flatten()?;
+        (json.get("fileType").and_then(serde_json::Value::as_str) == Some("Plan")).then_some(PlannerFormat::QgcPlan)
     }
-    let file_type = body.starts_with('{').then(|| serde_json::from_str::<serde_json::Value>(body).ok()).flatten()?;
-    (file_type.get("fileType").and_then(serde_json::Value::as_str) == Some("Plan")).then_some("a QGroundControl plan")
+
+    /// For messages: "a QGroundControl plan".
+    pub fn describe(self) -> &'static str {
+        match self {
+            PlannerFormat::QgcPlan => "a QGroundControl plan",
+            PlannerFormat::Waypoints => "a Mission Planner waypoints file",
+        }
+    }
 }
 
 fn check_lat(lat: f64) -> Result<(), FieldError> {

@@ -12,16 +12,8 @@ use serde::Deserialize;
 use serde_json::Value;
 
 use crate::check::Validate;
+pub use crate::plan::PlannerFormat as Format;
 use crate::plan::{GeoPoint, PlanFile, PlanPoint, Timing};
-
-/// A mission file format [`import`] understands.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Format {
-    /// QGroundControl's JSON plan (`"fileType": "Plan"`), usually `*.plan`.
-    QgcPlan,
-    /// The `QGC WPL 110` text format Mission Planner writes, usually `*.waypoints`.
-    Waypoints,
-}
 
 /// A mission file that cannot be imported, and why.
 #[derive(Debug, thiserror::Error)]
@@ -58,17 +50,8 @@ pub fn import(path: &Path, name: Option<&str>) -> Result<Imported, ImportError> 
 /// people rename things, then by extension, so a truncated file still gets its own format's error.
 /// Any `QGC WPL` header counts, so an unsupported version is reported as such.
 pub fn detect(path: &Path, text: &str) -> Option<Format> {
-    let body = text.trim_start_matches('\u{feff}').trim_start();
-    if body.starts_with("QGC WPL") {
-        return Some(Format::Waypoints);
-    }
-    if body.starts_with('{') {
-        let is_plan = serde_json::from_str::<Value>(body)
-            .ok()
-            .is_some_and(|v| v.get("fileType").and_then(Value::as_str) == Some("Plan"));
-        if is_plan {
-            return Some(Format::QgcPlan);
-        }
+    if let Some(format) = Format::of_text(text) {
+        return Some(format);
     }
     let ext = path.extension()?.to_str()?.to_ascii_lowercase();
     match ext.as_str() {

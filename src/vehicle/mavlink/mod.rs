@@ -805,18 +805,18 @@ fn statustext_chunks(text: &str, id: u16, severity: MavSeverity) -> Vec<STATUSTE
         return vec![message(text, 0, 0)];
     }
     let mut chunks = Vec::new();
-    let mut rest = text;
+    let (mut rest, mut last_cut) = (text, 0);
     // At most 256 chunks (chunk_seq is a byte): 12 kB, far beyond any report.
     while !rest.is_empty() && chunks.len() < 255 {
-        let mut cut = rest.len().min(STATUSTEXT_LEN);
-        while !rest.is_char_boundary(cut) {
-            cut -= 1;
+        last_cut = rest.len().min(STATUSTEXT_LEN);
+        while !rest.is_char_boundary(last_cut) {
+            last_cut -= 1;
         }
-        let (part, tail) = rest.split_at(cut);
+        let (part, tail) = rest.split_at(last_cut);
         chunks.push(message(part, id, chunks.len() as u8));
         rest = tail;
     }
-    if chunks.last().is_some_and(|c| c.text.to_str().map_or(0, str::len) == STATUSTEXT_LEN) {
+    if last_cut == STATUSTEXT_LEN {
         chunks.push(message("", id, chunks.len() as u8));
     }
     chunks

@@ -20,7 +20,7 @@ pub(super) trait Kernels: Copy {
     /// `out[j] = weights[j] · d` for the rows `j` in `rows` (rows of `stride`).
     fn dot_rows(self, out: &mut [f32], weights: &[f32], stride: usize, rows: &[u32], d: &[f32]);
 
-    /// [`gemm_acc`](gemm_acc): `c[r] = start[r] + Σ_t a(r, t) · b[t]`.
+    /// [`gemm_acc`]: `c[r] = start[r] + Σ_t a(r, t) · b[t]`.
     #[allow(clippy::too_many_arguments)]
     fn gemm_acc(
         self,
@@ -35,7 +35,7 @@ pub(super) trait Kernels: Copy {
         stride: usize,
     );
 
-    /// [`dots`](dots): `out[b·os + j] = w[j] · d[b]`.
+    /// [`dots`]: `out[b·os + j] = w[j] · d[b]`.
     #[allow(clippy::too_many_arguments)]
     fn dots(self, out: &mut [f32], os: usize, w: &[f32], n_rows: usize, d: &[f32], batch: usize, stride: usize);
 
@@ -48,7 +48,7 @@ pub(super) trait Kernels: Copy {
     /// [`Activation`](super::Activation)'s use in the backward passes.
     fn through_nonzero(self, tanh: bool, delta: &mut [f32], ys: &[f32]);
 
-    /// [`sum_of_squares_blocks`](sum_of_squares_blocks) over the blocks of 32 in
+    /// [`sum_of_squares_blocks`] over the blocks of 32 in
     /// `blocks`.
     fn sum_of_squares_blocks(self, xs: &[f32], blocks: impl Iterator<Item = std::ops::Range<usize>>) -> f32;
 }
