@@ -17,6 +17,7 @@ use crate::plan::PlanError;
 use crate::recovery::{self, Outcome, RecoveryError};
 use crate::shutdown::Shutdown;
 use crate::state::{DirLock, StateError};
+use crate::vehicle::mavlink::tlog::{Tlog, TlogSettings};
 use crate::vehicle::mavlink::{MavlinkVehicle, StartTrigger};
 use crate::vehicle::{Vehicle, VehicleError};
 
@@ -76,8 +77,10 @@ pub async fn run<P: Payload>(
     for killed in payload.take_over(state_dir) {
         tracing::warn!("killed {killed}: a payload command the last run left running");
     }
+    let tlog = telemetry_log(config, state_dir);
+    tlog.begin("start");
     let mut vehicle = tokio::select! {
-        v = MavlinkVehicle::connect(mavlink.clone(), config.flight) => v?,
+        v = MavlinkVehicle::connect_recorded(mavlink.clone(), config.flight, tlog.clone()) => v?,
         signal = shutdown.wait() => return Err(stopped(signal, "before the autopilot was found")),
     };
     // Connected: systemd may count the service as started, and from now on restarts it if it
@@ -131,7 +134,11 @@ pub async fn run<P: Payload>(
         tracing::warn!("{what}; waiting for the ground station's start");
     }
     let mut flown = 0;
+    let mut first = true;
     while config.agent.mission_count().is_none_or(|n| flown < n) {
+        if mavlink.start == StartTrigger::MissionStart && !std::mem::take(&mut first) {
+            tlog.begin("wait");
+        }
         if mavlink.start == StartTrigger::Now
             && let Some(why) = vehicle.look().await.refusal()
         {
@@ -147,6 +154,7 @@ pub async fn run<P: Payload>(
             }
         }
         let next = agent.progress().is_none().then(|| agent.next_mission());
+        tlog.begin(&format!("mission-{}", agent.progress().map_or(agent.next_mission(), |p| p.mission)));
         if let Err(e) = payload.ready(next) {
             // Found between missions (a program removed, a full disk): nothing is flown.
             if mavlink.start == StartTrigger::Now {
@@ -236,6 +244,27 @@ pub async fn run<P: Payload>(
         flown += 1;
     }
     Ok(())
+}
+
+/// The telemetry log `mavlink.tlog` asks for, in `<state-dir>/tlog/`; off if not asked for, or
+/// if its folder cannot be made (said: the log must never keep a vehicle from being seen to).
+fn telemetry_log(config: &Config, state_dir: &Path) -> std::sync::Arc<Tlog> {
+    if !config.mavlink.tlog {
+        return Tlog::off();
+    }
+    let settings = TlogSettings {
+        dir: state_dir.join("tlog"),
+        max_bytes: config.mavlink.tlog_max_mb.saturating_mul(1_000_000),
+        keep: usize::try_from(config.mavlink.tlog_keep).unwrap_or(usize::MAX),
+        label: config.agent.method.name().to_string(),
+    };
+    Tlog::open(settings.clone()).unwrap_or_else(|e| {
+        tracing::error!(
+            "{}: cannot make the telemetry log's folder: {e}; flying without a telemetry log",
+            settings.dir.display()
+        );
+        Tlog::off()
+    })
 }
 
 /// A task that ends with the scope that started it.

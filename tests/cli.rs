@@ -355,6 +355,7 @@ fn flags_the_vehicle_would_ignore_are_refused() {
     for (flags, flag) in [
         (vec!["--start", "mission-start"], "--start"),
         (vec!["--abort-action", "land"], "--abort-action"),
+        (vec!["--tlog"], "--tlog"),
         (vec!["--autopilot", "sim", "--connect", "udpin:127.0.0.1:14550"], "--connect"),
     ] {
         let mut args = vec!["--mission", plan, "--state-dir", state];

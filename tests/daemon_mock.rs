@@ -796,3 +796,86 @@ fn check_and_a_run_fail_on_the_ground_for_a_missing_payload_program() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("payload.sense: libcamera-still: not found on PATH"));
     assert!(!track(&mock).iter().any(|e| e["event"] == "arm"), "armed with a payload that cannot run");
 }
+
+/// `--tlog` writes every frame sent and heard, one file before the first mission and one per
+/// mission, in the format pymavlink (so MAVProxy and QGC) reads: the same frames our reader sees,
+/// in time order, the companion's and the autopilot's, signed as they went over the wire.
+#[test]
+fn the_telemetry_log_is_read_back_by_pymavlink() {
+    use mavlink::dialects::ardupilotmega::MavMessage;
+    use staygo_agent::vehicle::mavlink::tlog;
+    let python = common::pymavlink_python();
+    let dir = tempfile::tempdir().unwrap();
+    let key = key_file(dir.path(), "mavlink.key", 0o600);
+    let mock = start_mock(dir.path(), "ardupilot", &["--signing-key", &key.display().to_string()]);
+    let config = write_config(dir.path(), &format!("signing_key = \"{}\"", key.display()));
+    let state = dir.path().join("state");
+    let mut args = with_plan(agent_args(&mock, &config, &state, "go"), &short_plan(dir.path(), 3));
+    args.extend(["--missions", "2", "--tlog"].map(String::from));
+    let began = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_micros() as u64;
+    let out = agent(&args, Duration::from_secs(120));
+    assert_eq!(summaries(&out).len(), 2);
+    let ended = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_micros() as u64;
+
+    let mut files: Vec<PathBuf> = std::fs::read_dir(state.join("tlog")).unwrap().map(|e| e.unwrap().path()).collect();
+    files.sort();
+    let names: Vec<String> = files.iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
+    let parts: Vec<&str> = names.iter().map(|n| n.trim_end_matches(".tlog").rsplit('.').next().unwrap()).collect();
+    assert_eq!(parts, ["start", "mission-1", "mission-2"], "{names:?}");
+
+    let mut ours = Vec::new();
+    for file in &files {
+        let frames = tlog::read(file).unwrap();
+        assert!(frames.windows(2).all(|w| w[0].0 <= w[1].0), "{}: frames out of time order", file.display());
+        assert!(frames.iter().all(|(t, _)| (began..=ended).contains(t)), "{}: a time outside the run", file.display());
+        let mut statustexts = String::new();
+        let (mut from_autopilot, mut from_companion) = (0, 0);
+        for (_, bytes) in &frames {
+            let raw = mavlink::MavlinkReader::new(&bytes[..]).read_any_raw_message::<MavMessage>().unwrap();
+            match raw.component_id() {
+                191 => from_companion += 1,
+                1 => from_autopilot += 1,
+                _ => {}
+            }
+            let message = <MavMessage as mavlink::Message>::parse(raw.version(), raw.message_id(), raw.payload());
+            if let Ok(MavMessage::STATUSTEXT(t)) = message {
+                statustexts.push_str(t.text.to_str().unwrap_or("").trim_end_matches('\0'));
+            }
+        }
+        assert!(
+            from_autopilot > 10 && from_companion > 0,
+            "{}: {from_autopilot} heard, {from_companion} sent",
+            file.display()
+        );
+        if file.to_string_lossy().ends_with("mission-2.tlog") {
+            assert!(statustexts.contains("mission 2"), "{statustexts}");
+        }
+        ours.push(frames);
+    }
+
+    let theirs = common::pymavlink_reads_tlogs(&python, &files, Some(&"a1".repeat(32)));
+    assert_eq!(theirs.len(), 3);
+    for ((file, frames), read) in files.iter().zip(&ours).zip(&theirs) {
+        let types = &read["types"];
+        assert_eq!(read["count"].as_u64(), Some(frames.len() as u64), "{}: {read}", file.display());
+        assert!(types.get("BAD_DATA").is_none(), "{}: {read}", file.display());
+        assert_eq!(read["signed"].as_u64(), Some(frames.len() as u64), "every frame signed with the key: {read}");
+        for kind in ["HEARTBEAT", "GLOBAL_POSITION_INT"] {
+            assert!(types[kind].as_u64().unwrap_or(0) > 0, "{}: no {kind}: {read}", file.display());
+        }
+        let first = (read["first"].as_f64().unwrap() * 1e6).round() as i64;
+        assert!(
+            (first - frames[0].0 as i64).abs() <= 1,
+            "{}: pymavlink's time {first} µs, ours {}",
+            file.display(),
+            frames[0].0
+        );
+    }
+    for mission in &theirs[1..] {
+        let types = &mission["types"];
+        assert!(
+            types["STATUSTEXT"].as_u64().unwrap_or(0) > 0 && types["COMMAND_LONG"].as_u64().unwrap_or(0) > 0,
+            "{mission}"
+        );
+    }
+}

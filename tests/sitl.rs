@@ -982,25 +982,12 @@ fn px4_a_ground_station_hold_during_a_stay_is_noticed() {
     gcs.wait_for(Duration::from_secs(120), "landed and disarmed", |s| !s.armed);
 }
 
-/// The venv with pymavlink from PyPI, made once under `target/`.
-fn pymavlink_python() -> PathBuf {
-    let venv = repo("target/sitl-venv");
-    let python = venv.join("bin/python");
-    if !python.exists() {
-        let made = Command::new("python3").args(["-m", "venv"]).arg(&venv).status().unwrap();
-        assert!(made.success(), "python3 -m venv failed");
-        let pip = Command::new(venv.join("bin/pip")).args(["install", "--quiet", "pymavlink"]).status().unwrap();
-        assert!(pip.success(), "pip install pymavlink failed");
-    }
-    python
-}
-
 /// A real ground station (pymavlink, not our MAVLink code) presses start; the agent flies and the
 /// ground station sees its STATUSTEXTs. On ArduPilot every link is signed: the ground station gives
 /// the autopilot the key, and the agent and the ground station sign with it.
 fn ground_station_starts_the_mission(flavour: Flavour, test: &str) {
     let Some(path) = installed(flavour, test) else { return };
-    let python = pymavlink_python();
+    let python = common::pymavlink_python();
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let sitl = start_sitl(flavour, &path, agent_port(flavour));
     let signed = flavour == Flavour::ArduPilot;
@@ -1042,8 +1029,26 @@ fn ground_station_starts_the_mission(flavour: Flavour, test: &str) {
         }
     }
     let log = setup.file("agent.log");
-    let out = run_agent(&setup.args("go", 1, &[]), &log, Duration::from_secs(400));
+    let out = run_agent(&setup.args("go", 1, &["--tlog"]), &log, Duration::from_secs(400));
     let m = summaries(&out, &log);
+    // The telemetry log of the real autopilot's traffic reads back in pymavlink, frame for frame.
+    let mut tlogs: Vec<PathBuf> =
+        std::fs::read_dir(setup.dir.path().join("state/tlog")).unwrap().map(|e| e.unwrap().path()).collect();
+    tlogs.sort();
+    let read = common::pymavlink_reads_tlogs(&python, &tlogs, signed.then_some(key_hex.as_str()));
+    println!("{test}: pymavlink read {read:?}");
+    let parts: Vec<String> =
+        tlogs.iter().map(|p| p.to_string_lossy().rsplit('.').nth(1).unwrap().to_string()).collect();
+    assert_eq!(parts, ["start", "mission-1"], "{tlogs:?}");
+    for (file, read) in tlogs.iter().zip(&read) {
+        let ours = staygo_agent::vehicle::mavlink::tlog::read(file).unwrap();
+        assert_eq!(read["count"].as_u64(), Some(ours.len() as u64), "{}: {read}", file.display());
+        assert!(read["types"].get("BAD_DATA").is_none(), "{read}");
+        if signed {
+            assert_eq!(read["signed"], read["count"], "{read}");
+        }
+    }
+    assert!(read[1]["types"]["STATUSTEXT"].as_u64().unwrap_or(0) > 5, "{:?}", read[1]);
     let deadline = Instant::now() + Duration::from_secs(30);
     while gcs.try_wait().unwrap().is_none() && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(50));

@@ -219,6 +219,9 @@ pub struct RunArgs {
     /// What the vehicle does when a mission is given up [default: rtl, or mavlink.abort_action of --config].
     #[arg(long, value_enum)]
     pub abort_action: Option<AbortAction>,
+    /// Write every MAVLink frame sent and heard to STATE_DIR/tlog/, as QGC and MAVProxy write .tlog files [default: off, or mavlink.tlog of --config].
+    #[arg(long)]
+    pub tlog: bool,
     /// Decision method (docs/methods.md): stay, go, go-slow, 2bit, regression, regression-tuned, regression-pooled, perceptron, bayes, bayes-slow, dqn, a2c, ppo, their -fresh forms, dqn-reload, each RL name with -index (dqn-index, ppo-fresh-index, …); knowledgeable and knowledgeable-slow in the simulator only [default: perceptron, or agent.method of --config].
     #[arg(long, value_name = "NAME")]
     pub method: Option<String>,
@@ -324,5 +327,6 @@ mod tests {
         }
         assert_eq!(d.mavlink.start, staygo_agent::vehicle::mavlink::StartTrigger::Now);
         assert_eq!(d.mavlink.abort_action, staygo_agent::vehicle::AbortAction::Rtl);
+        assert!(!d.mavlink.tlog && help("tlog").contains("[default: off"));
     }
 }

@@ -73,6 +73,9 @@ pub fn configure(args: &RunArgs) -> anyhow::Result<Config> {
         config.mavlink.abort_action = a;
         by_flag.push("mavlink.abort_action");
     }
+    if args.tlog {
+        config.mavlink.tlog = true;
+    }
     if let Some(f) = args.log_format {
         config.log.format = f;
         by_flag.push("log.format");
@@ -124,6 +127,7 @@ pub fn autopilot(args: &RunArgs) -> anyhow::Result<Autopilot> {
                 given("--connect", args.connect.is_some()),
                 given("--start", args.start.is_some()),
                 given("--abort-action", args.abort_action.is_some()),
+                given("--tlog", args.tlog),
             ];
             if let Some(flag) = mavlink_only.into_iter().flatten().next() {
                 anyhow::bail!("{flag}: applies to --autopilot mavlink only; the simulator flies its own vehicle");

@@ -159,3 +159,71 @@ pub fn autopilot_calibration(state: &std::path::Path) -> std::path::PathBuf {
     assert_eq!(found.len(), 1, "one autopilot's calibration in {}: {found:?}", state.display());
     found[0].clone()
 }
+
+/// A Python with pymavlink (from PyPI), in a venv made once under `target/`. Made beside its place
+/// and renamed into it, so that test binaries running at once do not make it twice into one folder.
+#[allow(dead_code)]
+pub fn pymavlink_python() -> std::path::PathBuf {
+    use std::process::Command;
+    let target = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target");
+    let venv = target.join("pymavlink-venv");
+    let python = venv.join("bin/python");
+    if python.exists() {
+        return python;
+    }
+    let making = target.join(format!("pymavlink-venv.{}", std::process::id()));
+    let made = Command::new("python3").args(["-m", "venv"]).arg(&making).status().expect("python3 runs");
+    assert!(made.success(), "python3 -m venv {} failed", making.display());
+    let pip =
+        Command::new(making.join("bin/pip")).args(["install", "--quiet", "pymavlink"]).status().expect("pip runs");
+    assert!(pip.success(), "pip install pymavlink failed (PyPI is needed once, for the venv under target/)");
+    // Another binary may have won the race: its venv is as good as ours.
+    if std::fs::rename(&making, &venv).is_err() {
+        let _ = std::fs::remove_dir_all(&making);
+    }
+    assert!(python.exists(), "no {}", python.display());
+    python
+}
+
+/// Reads every `.tlog` named on the command line with pymavlink's own reader, as MAVProxy and
+/// mavlogdump.py do, and prints, per file, the number of messages and of each type, and how many
+/// had a good signature by the key in `STAYGO_KEY` (hex), as one JSON line.
+const READ_TLOGS: &str = r#"
+import json, os, sys
+from pymavlink import mavutil
+for path in sys.argv[1:]:
+    log = mavutil.mavlink_connection(path, dialect="ardupilotmega")
+    if "STAYGO_KEY" in os.environ:
+        log.setup_signing(bytes.fromhex(os.environ["STAYGO_KEY"]), sign_outgoing=False)
+    types, signed, stamps = {}, 0, []
+    while True:
+        m = log.recv_match()
+        if m is None:
+            break
+        if m.get_type() == "BAD_DATA":
+            types["BAD_DATA"] = types.get("BAD_DATA", 0) + 1
+            continue
+        types[m.get_type()] = types.get(m.get_type(), 0) + 1
+        signed += int(bool(getattr(m, "_signed", False)))
+        stamps.append(m._timestamp)
+    print(json.dumps({"path": path, "count": sum(types.values()), "types": types, "signed": signed,
+                      "first": stamps[0] if stamps else None, "last": stamps[-1] if stamps else None}))
+"#;
+
+/// What pymavlink reads in each of `files` (one JSON object per file: `count`, `types`, `signed`,
+/// `first` and `last` time), checking signatures with `key_hex` if given.
+#[allow(dead_code)]
+pub fn pymavlink_reads_tlogs(
+    python: &std::path::Path,
+    files: &[std::path::PathBuf],
+    key_hex: Option<&str>,
+) -> Vec<serde_json::Value> {
+    let mut read = std::process::Command::new(python);
+    read.arg("-c").arg(READ_TLOGS).args(files);
+    if let Some(key) = key_hex {
+        read.env("STAYGO_KEY", key);
+    }
+    let out = read.output().expect("python runs");
+    assert!(out.status.success(), "pymavlink: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+}

@@ -19,6 +19,7 @@ use tokio::sync::broadcast;
 use tokio::task::JoinHandle;
 
 use super::memory;
+use super::tlog::Tlog;
 
 type Connection = mavlink::AsyncConnection<MavMessage>;
 
@@ -244,6 +245,8 @@ pub struct Link {
     /// Signs what is sent and checks what arrives, when keyed.
     signing: Option<Arc<mavlink::SigningData>>,
     stats: Arc<SigningStats>,
+    /// Every frame sent and heard goes here too.
+    tlog: Arc<Tlog>,
     reader: JoinHandle<()>,
 }
 
@@ -255,6 +258,18 @@ impl Link {
         system_id: u8,
         component_id: u8,
         signing_key: Option<[u8; 32]>,
+    ) -> Result<Link, LinkError> {
+        Link::open_recorded(endpoint, system_id, component_id, signing_key, Tlog::off()).await
+    }
+
+    /// [`Link::open`], writing every frame sent and heard (signed by another key, or not
+    /// understood, too) to `tlog`.
+    pub async fn open_recorded(
+        endpoint: &Endpoint,
+        system_id: u8,
+        component_id: u8,
+        signing_key: Option<[u8; 32]>,
+        tlog: Arc<Tlog>,
     ) -> Result<Link, LinkError> {
         let (transport, source, local_addr) = match endpoint {
             Endpoint::Memory(name) => {
@@ -274,7 +289,7 @@ impl Link {
         let (fan_out, _) = broadcast::channel(FAN_OUT_CAPACITY);
         let signing = signing_key.map(|key| Arc::new(mavlink::SigningData::from_config(super::signing::config(key))));
         let stats = Arc::new(SigningStats::default());
-        let reader = tokio::spawn(read_loop(source, fan_out.clone(), signing.clone(), stats.clone()));
+        let reader = tokio::spawn(read_loop(source, fan_out.clone(), signing.clone(), stats.clone(), tlog.clone()));
         Ok(Link {
             transport,
             fan_out,
@@ -284,6 +299,7 @@ impl Link {
             local_addr,
             signing,
             stats,
+            tlog,
             reader,
         })
     }
@@ -318,11 +334,8 @@ impl Link {
     pub async fn send_as(&self, system_id: u8, component_id: u8, msg: &MavMessage) -> Result<(), LinkError> {
         let sequence = self.sequence.fetch_add(1, Ordering::Relaxed);
         let header = MavHeader { system_id: u32::from(system_id), component_id, sequence };
-        if let (Transport::Net(connection), None) = (&self.transport, &self.signing) {
-            // The connection numbers its frames itself.
-            let conn = connection.read().unwrap_or_else(PoisonError::into_inner).clone();
-            return conn.send(&header, msg).await.map(|_| ()).map_err(LinkError::from);
-        }
+        // Framed here, not by the connection, so that what is signed and what is recorded are
+        // the bytes that go out.
         let mut frame = MAVLinkV2MessageRaw::new();
         match &self.signing {
             Some(signing) => {
@@ -336,17 +349,14 @@ impl Link {
 
     /// Sends a frame as it is (the mock's hostile traffic).
     pub async fn send_raw(&self, raw: &MAVLinkMessageRaw) -> Result<(), LinkError> {
+        self.tlog.frame(raw_bytes(raw));
         match &self.transport {
             Transport::Net(connection) => {
                 let conn = connection.read().unwrap_or_else(PoisonError::into_inner).clone();
                 conn.send_raw(raw).await.map(|_| ()).map_err(LinkError::from)
             }
             Transport::Memory(tx) => {
-                let bytes = match raw {
-                    MAVLinkMessageRaw::V1(frame) => frame.raw_bytes(),
-                    MAVLinkMessageRaw::V2(frame) => frame.raw_bytes(),
-                };
-                tx.send(bytes.to_vec());
+                tx.send(raw_bytes(raw).to_vec());
                 Ok(())
             }
         }
@@ -365,6 +375,14 @@ impl Link {
 impl Drop for Link {
     fn drop(&mut self) {
         self.reader.abort();
+    }
+}
+
+/// A frame's bytes as they go over the wire.
+fn raw_bytes(raw: &MAVLinkMessageRaw) -> &[u8] {
+    match raw {
+        MAVLinkMessageRaw::V1(frame) => frame.raw_bytes(),
+        MAVLinkMessageRaw::V2(frame) => frame.raw_bytes(),
     }
 }
 
@@ -420,8 +438,10 @@ async fn read_loop(
     fan_out: broadcast::Sender<(MavHeader, MavMessage)>,
     signing: Option<Arc<mavlink::SigningData>>,
     stats: Arc<SigningStats>,
+    tlog: Arc<Tlog>,
 ) {
     let deliver = |raw: &MAVLinkMessageRaw| {
+        tlog.frame(raw_bytes(raw));
         if let Some(message) = accept(raw, signing.as_deref(), &stats) {
             // No listener is not an error: nobody is waiting for anything right now.
             let _ = fan_out.send(message);

@@ -19,6 +19,7 @@ mod memory;
 pub mod signing;
 mod start;
 mod telemetry;
+pub mod tlog;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -107,6 +108,12 @@ pub struct MavlinkConfig {
     pub arrival_speed: f64,
     /// Rate of position telemetry requested from the autopilot, Hz.
     pub telemetry_hz: f64,
+    /// Write every frame sent and heard to `<state-dir>/tlog/` (`--tlog`, docs/daemon.md#telemetry-log).
+    pub tlog: bool,
+    /// A telemetry log file's largest size, MB.
+    pub tlog_max_mb: u64,
+    /// How many telemetry log files to keep.
+    pub tlog_keep: u64,
 }
 
 impl Default for MavlinkConfig {
@@ -128,6 +135,9 @@ impl Default for MavlinkConfig {
             arrival_hold_s: 1.0,
             arrival_speed: 0.5,
             telemetry_hz: 10.0,
+            tlog: false,
+            tlog_max_mb: 64,
+            tlog_keep: 20,
         }
     }
 }
@@ -148,7 +158,9 @@ impl Validate for MavlinkConfig {
         whole("command_retries", u64::from(self.command_retries), 0, 20, "")?;
         float("arrival_hold_s", self.arrival_hold_s, 0.0, 60.0, " s")?;
         float("arrival_speed", self.arrival_speed, 0.01, 10.0, " m/s")?;
-        float("telemetry_hz", self.telemetry_hz, 0.5, 100.0, " Hz")
+        float("telemetry_hz", self.telemetry_hz, 0.5, 100.0, " Hz")?;
+        whole("tlog_max_mb", self.tlog_max_mb, 1, 100_000, " MB")?;
+        whole("tlog_keep", self.tlog_keep, 1, 10_000, "")
     }
 }
 
@@ -254,6 +266,15 @@ fn heartbeat() -> MavMessage {
 impl MavlinkVehicle {
     /// Opens the link, sends the companion heartbeat, and waits for an autopilot.
     pub async fn connect(config: MavlinkConfig, flight: FlightModel) -> Result<Self, VehicleError> {
+        MavlinkVehicle::connect_recorded(config, flight, tlog::Tlog::off()).await
+    }
+
+    /// [`MavlinkVehicle::connect`], writing every frame sent and heard to `tlog` from the first.
+    pub async fn connect_recorded(
+        config: MavlinkConfig,
+        flight: FlightModel,
+        tlog: Arc<tlog::Tlog>,
+    ) -> Result<Self, VehicleError> {
         let endpoint = Endpoint::parse(&config.connect).map_err(|e| VehicleError::Link(e.to_string()))?;
         let initial_system = if config.system_id == 0 { 1 } else { config.system_id };
         let key = match &config.signing_key {
@@ -266,7 +287,7 @@ impl MavlinkVehicle {
         // connect, and must give up on time as every other wait does.
         let wait_s = config.connect_timeout_s;
         let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(wait_s);
-        let opened = Link::open(&endpoint, initial_system, COMPANION_COMPONENT, key);
+        let opened = Link::open_recorded(&endpoint, initial_system, COMPANION_COMPONENT, key, tlog);
         tokio::pin!(opened);
         let since = tokio::time::Instant::now();
         let mut say = tokio::time::interval_at(since + WAIT_REPORT, WAIT_REPORT);
