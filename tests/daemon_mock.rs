@@ -315,6 +315,42 @@ fn waiting_for_the_autopilot_is_said_at_once_and_again_while_it_lasts() {
         "{err}"
     );
     assert!(err.contains("no multicopter autopilot heartbeat"), "{err}");
+    // Hearing a ground station's heartbeats, and no autopilot's: said so while waiting, and in
+    // the last line.
+    let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    args[at] = format!("udpin:127.0.0.1:{port}");
+    let gcs = std::thread::spawn(move || {
+        use mavlink::dialects::ardupilotmega::{HEARTBEAT_DATA, MavMessage, MavType};
+        let socket = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let heartbeat = MavMessage::HEARTBEAT(HEARTBEAT_DATA { mavtype: MavType::MAV_TYPE_GCS, ..Default::default() });
+        for sequence in 0..40u8 {
+            let mut raw = mavlink::MAVLinkV2MessageRaw::new();
+            raw.serialize_message(mavlink::MavHeader { system_id: 255, component_id: 190, sequence }, &heartbeat);
+            let _ = socket.send_to(raw.raw_bytes(), ("127.0.0.1", port));
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    });
+    let out = agent(&args, Duration::from_secs(30));
+    gcs.join().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    let heard = err
+        .split(&format!("still waiting for an autopilot's heartbeat on udpin:127.0.0.1:{port}: "))
+        .nth(1)
+        .expect(&err);
+    let frames: u32 = heard.chars().take_while(char::is_ascii_digit).collect::<String>().parse().expect(&err);
+    assert!(
+        frames >= 10
+            && heard[frames.to_string().len()..]
+                .starts_with(" frames heard, none an autopilot's heartbeat (5 s of 6 s)"),
+        "{err}"
+    );
+    assert!(
+        err.contains(
+            "heard only heartbeats that are no multicopter's autopilot: system 255 component 190 (MAV_TYPE_GCS)"
+        ),
+        "{err}"
+    );
 }
 
 /// Under systemd (`Type=notify`), the daemon says READY=1 once connected and feeds the watchdog
