@@ -387,6 +387,12 @@ impl Agent {
         Ok(self.store.envelope(missions_completed, last_mission, self.method.save()?))
     }
 
+    /// Gives the state directory's lock back, for an agent of another plan in the same
+    /// directory (`--mission autopilot`, when the mission uploaded changes).
+    pub fn into_lock(self) -> DirLock {
+        self._lock
+    }
+
     pub fn route(&self) -> &Route {
         &self.route
     }

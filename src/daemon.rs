@@ -13,10 +13,11 @@ use crate::config::Config;
 use crate::custody::{Custody, CustodyFile};
 use crate::mission::{Flown, MissionError, MissionReport};
 use crate::payload::Payload;
-use crate::plan::PlanError;
+use crate::plan::{PlanError, PlanFile};
 use crate::recovery::{self, Outcome, RecoveryError};
 use crate::shutdown::Shutdown;
 use crate::state::{DirLock, StateError};
+use crate::vehicle::mavlink::download::MissionReadError;
 use crate::vehicle::mavlink::tlog::{Tlog, TlogSettings};
 use crate::vehicle::mavlink::{MavlinkVehicle, StartTrigger};
 use crate::vehicle::{Vehicle, VehicleError};
@@ -51,6 +52,9 @@ pub enum DaemonError {
     /// A mission was given up and there is nobody to say "go" again.
     #[error("mission {mission} aborted: {reason}")]
     Aborted { mission: u64, reason: String },
+    /// The mission on the autopilot (`--mission autopilot`) cannot be read or flown.
+    #[error(transparent)]
+    Mission(#[from] MissionReadError),
 }
 
 /// Flies `config.agent.missions` missions (0: until stopped) of the plan in `plan_path` (read once
@@ -107,24 +111,25 @@ pub async fn run<P: Payload>(
         tracing::info!("{found}");
     }
     // The plan too is read only now: a plan file broken meanwhile must not keep the vehicle up.
-    let plan = crate::plan::load(plan_path)?;
-    let home = match plan.home {
-        Some(_) => None,
-        None => Some(tokio::select! {
-            home = vehicle.wait_home() => home?,
-            signal = shutdown.wait() => return Err(stopped(signal, "while waiting for the vehicle's home")),
-        }),
+    let from_autopilot = crate::plan::from_autopilot(plan_path);
+    let plan = match from_autopilot {
+        true => autopilot_plan(&mut vehicle, shutdown).await?,
+        false => crate::plan::load(plan_path)?,
     };
-    let route = plan.route(home).map_err(|error| PlanError::Invalid { file: plan_path.to_path_buf(), error })?;
-    let geometry = crate::decision::Geometry::from_route(&route, config.flight);
-    let params = config.methods.clone();
-    let fresh = Box::new(move || method.build(geometry.clone(), &params));
+    let route = route_of(&plan, &mut vehicle, shutdown, plan_path).await?;
     let key = crate::state::vehicle_key(vehicle.flavour().key(), vehicle.system_id(), vehicle.uid());
-    let mut agent = Agent::open_locked(lock, route, config.flight, fresh, state_dir, &key)?;
-    agent.calibrate_with(config.calibration);
-    agent.battery_with(config.battery);
-    agent.keep_custody(custody.clone());
-    payload.outputs_for(&agent.store().plan_folder_name(), method.name());
+    let open = |lock, route: crate::plan::Route, payload: &mut P| -> Result<Agent, DaemonError> {
+        let geometry = crate::decision::Geometry::from_route(&route, config.flight);
+        let params = config.methods.clone();
+        let fresh = Box::new(move || method.build(geometry.clone(), &params));
+        let mut agent = Agent::open_locked(lock, route, config.flight, fresh, state_dir, &key)?;
+        agent.calibrate_with(config.calibration);
+        agent.battery_with(config.battery);
+        agent.keep_custody(custody.clone());
+        payload.outputs_for(&agent.store().plan_folder_name(), method.name());
+        Ok(agent)
+    };
+    let mut agent = open(lock, route, &mut payload)?;
     // Now that an interrupted mission is logged (reconciled at open): stop if the vehicle needed
     // seeing to, rather than fly again by ourselves.
     if let Some(what) = found.eventful() {
@@ -150,6 +155,36 @@ pub async fn run<P: Payload>(
                 signal = shutdown.wait() => {
                     tracing::info!(signal, "stopping between missions");
                     return Ok(());
+                }
+            }
+        }
+        if from_autopilot {
+            // Before every mission, never during one: the operator may have uploaded another.
+            match autopilot_plan(&mut vehicle, shutdown).await {
+                Ok(plan) if plan.fingerprint() == agent.route().fingerprint => {}
+                Ok(plan) => {
+                    let route = route_of(&plan, &mut vehicle, shutdown, plan_path).await?;
+                    let was = agent.route().points.len();
+                    let progress = agent.progress().map(|p| p.mission);
+                    agent = open(agent.into_lock(), route, &mut payload)?;
+                    let folder = agent.store().plan_folder_name();
+                    tracing::warn!(
+                        "the autopilot's mission changed ({} points, was {was}): a new plan, learned apart in {folder}",
+                        agent.route().points.len()
+                    );
+                    if let Some(mission) = progress {
+                        tracing::warn!(
+                            mission,
+                            "mission {mission} was flown in part before a battery swap; its plan is no longer on the autopilot, so it is not continued"
+                        );
+                    }
+                    vehicle.report(&format!("staygo: new mission: {} points", agent.route().points.len())).await;
+                }
+                Err(e) if mavlink.start == StartTrigger::Now => return Err(e),
+                Err(e) => {
+                    tracing::error!(error = %e, "not flying: the autopilot's mission cannot be used; waiting for the next mission start");
+                    vehicle.report("staygo: not flying: mission unreadable").await;
+                    continue;
                 }
             }
         }
@@ -244,6 +279,49 @@ pub async fn run<P: Payload>(
         flown += 1;
     }
     Ok(())
+}
+
+/// The mission on the autopilot, as a plan (`--mission autopilot`), its notes said.
+async fn autopilot_plan(vehicle: &mut MavlinkVehicle, shutdown: &mut Shutdown) -> Result<PlanFile, DaemonError> {
+    let imported = tokio::select! {
+        read = vehicle.read_plan(crate::plan::FROM_AUTOPILOT) => read?,
+        signal = shutdown.wait() => {
+            return Err(DaemonError::Stopped { signal, when: "while reading the autopilot's mission".into() });
+        }
+    };
+    for note in &imported.notes {
+        tracing::info!("{}: {note}", crate::plan_import::AUTOPILOT_SOURCE);
+    }
+    tracing::info!(
+        points = imported.plan.points.len(),
+        fingerprint = format!("{:016x}", imported.plan.fingerprint()),
+        "the mission read from the autopilot: {} points",
+        imported.plan.points.len()
+    );
+    Ok(imported.plan)
+}
+
+/// The route of `plan`, from the vehicle's home when the plan has none.
+async fn route_of(
+    plan: &PlanFile,
+    vehicle: &mut MavlinkVehicle,
+    shutdown: &mut Shutdown,
+    plan_path: &Path,
+) -> Result<crate::plan::Route, DaemonError> {
+    let home = match plan.home {
+        Some(_) => None,
+        None => Some(tokio::select! {
+            home = vehicle.wait_home() => home?,
+            signal = shutdown.wait() => {
+                return Err(DaemonError::Stopped { signal, when: "while waiting for the vehicle's home".into() });
+            }
+        }),
+    };
+    let file = match crate::plan::from_autopilot(plan_path) {
+        true => std::path::PathBuf::from(crate::plan_import::AUTOPILOT_SOURCE),
+        false => plan_path.to_path_buf(),
+    };
+    plan.route(home).map_err(|error| PlanError::Invalid { file, error }.into())
 }
 
 /// The telemetry log `mavlink.tlog` asks for, in `<state-dir>/tlog/`; off if not asked for, or

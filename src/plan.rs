@@ -136,6 +136,15 @@ impl Route {
     }
 }
 
+/// What `--mission` says to read the mission from the autopilot (docs/daemon.md#the-mission-from-the-autopilot).
+pub const FROM_AUTOPILOT: &str = "autopilot";
+
+/// Whether a `--mission` value means the autopilot's mission rather than a file (`./autopilot`
+/// is the file).
+pub fn from_autopilot(path: &Path) -> bool {
+    path.as_os_str() == FROM_AUTOPILOT
+}
+
 /// Reads, parses and validates a plan file.
 pub fn load(path: &Path) -> Result<PlanFile, PlanError> {
     let text = crate::files::read_text(path, crate::files::limit::PLAN)

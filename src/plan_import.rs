@@ -108,9 +108,14 @@ pub fn import_noted(path: &Path, text: &str, name: Option<&str>) -> Result<Impor
         Some(n) => n.to_string(),
         None => path.file_stem().map_or_else(|| "imported".to_string(), |s| s.to_string_lossy().into_owned()),
     };
+    finish(mission, name, path)
+}
+
+/// The plan of a mission read from `source`, checked, with its notes.
+fn finish(mission: Mission, name: String, source: &Path) -> Result<Imported, ImportError> {
     let notes = mission.notes();
-    let (plan, sources) = assemble(mission, name).map_err(|f| f.into_error(path))?;
-    plan.validate().map_err(|e| Fault::invalid(sources.locate(&e.path()), e.problem()).into_error(path))?;
+    let (plan, sources) = assemble(mission, name).map_err(|f| f.into_error(source))?;
+    plan.validate().map_err(|e| Fault::invalid(sources.locate(&e.path()), e.problem()).into_error(source))?;
     Ok(Imported { plan, notes })
 }
 
@@ -151,6 +156,8 @@ enum Loc {
     PlannedHome,
     /// A 1-based line of a `.waypoints` file.
     Line(usize),
+    /// An item of the mission downloaded from the autopilot, by its sequence number.
+    Seq(u16),
 }
 
 /// The part of an item a problem is in; `.waypoints` rows are reported by line only.
@@ -170,6 +177,7 @@ impl Loc {
     fn at(self, part: Part) -> String {
         match self {
             Loc::Line(n) => format!("line {n}"),
+            Loc::Seq(n) => format!("item {n}"),
             Loc::PlannedHome => match part {
                 Part::Lat => "mission.plannedHomePosition[0]".into(),
                 Part::Lon => "mission.plannedHomePosition[1]".into(),
@@ -438,6 +446,35 @@ impl Mission {
         notes
     }
 
+    /// One mission item after the home: refused, skipped, or read for its altitude, position and
+    /// hold time, which `number` gives (`Part::Alt`, `Part::Lat`, `Part::Lon`, `Part::Params` for
+    /// param 1) only when they are needed. The one conversion of `.plan`, `.waypoints` and the
+    /// autopilot's items.
+    fn item(
+        &mut self,
+        loc: Loc,
+        command: u32,
+        frame: impl FnOnce() -> Result<u32, Fault>,
+        mut number: impl FnMut(Part) -> Result<f64, Fault>,
+    ) -> Result<(), Fault> {
+        let role = role(command).map_err(|p| Fault::unsupported(loc.at(Part::Whole), p))?;
+        if role == Role::Skip {
+            self.skipped.push((command, loc));
+            return Ok(());
+        }
+        let frame = frame()?;
+        let alt = number(Part::Alt)?;
+        let position = match role {
+            Role::Waypoint => Some((number(Part::Lat)?, number(Part::Lon)?)),
+            _ => None,
+        };
+        self.add(role, loc, frame, position, alt)?;
+        if role == Role::Waypoint {
+            self.hold(number(Part::Params)?);
+        }
+        Ok(())
+    }
+
     /// Records a takeoff or waypoint item once its values have been read.
     fn add(&mut self, role: Role, loc: Loc, frame: u32, position: Option<(f64, f64)>, alt: f64) -> Result<(), Fault> {
         let home_amsl = self.home.as_ref().and_then(|h| h.point.alt);
@@ -561,8 +598,8 @@ fn parse_qgc_plan(text: &str) -> Result<Mission, Fault> {
                 return Err(Fault::unsupported(
                     loc.at(Part::Whole),
                     format!(
-                        "ComplexItem{kind} cannot be imported: convert it to waypoints in QGroundControl first \
-                         (upload the plan to a vehicle or simulator, download it back and save)"
+                        "ComplexItem{kind} cannot be imported: QGroundControl turns it into waypoints only when \
+                         it uploads it; upload the plan to the vehicle and fly it with --mission autopilot"
                     ),
                 ));
             }
@@ -574,37 +611,39 @@ fn parse_qgc_plan(text: &str) -> Result<Mission, Fault> {
             }
         }
         let command = item.command.ok_or_else(|| Fault::invalid(loc.at(Part::Command), "missing"))?;
-        let role = role(command).map_err(|p| Fault::unsupported(loc.at(Part::Whole), p))?;
-        if role == Role::Skip {
-            mission.skipped.push((command, loc));
-            continue;
-        }
-        let frame = item.frame.ok_or_else(|| Fault::invalid(loc.at(Part::Frame), "missing"))?;
-        let params = item.params.as_deref().ok_or_else(|| Fault::invalid(loc.at(Part::Params), "missing"))?;
-        if params.len() != 7 {
-            let problem = if params.len() == 4 && item.coordinate.is_some() {
-                "4 values and a separate coordinate: an old QGroundControl layout; open and save the file in a \
-                 current QGroundControl"
-                    .to_string()
-            } else {
-                format!("has {} values, expected 7 (p1, p2, p3, p4, latitude, longitude, altitude)", params.len())
+        let frame = || item.frame.ok_or_else(|| Fault::invalid(loc.at(Part::Frame), "missing"));
+        let mut params = None;
+        mission.item(loc, command, frame, |part| {
+            let params = match params {
+                Some(p) => p,
+                None => *params.insert(seven_params(item, loc)?),
             };
-            return Err(Fault::invalid(loc.at(Part::Params), problem));
-        }
-        let param = |part: Part, index: usize, what: &str| {
-            params.get(index).copied().flatten().ok_or_else(|| Fault::invalid(loc.at(part), format!("{what} is null")))
-        };
-        let alt = param(Part::Alt, 6, "altitude")?;
-        let position = match role {
-            Role::Waypoint => Some((param(Part::Lat, 4, "latitude")?, param(Part::Lon, 5, "longitude")?)),
-            _ => None,
-        };
-        mission.add(role, loc, frame, position, alt)?;
-        if role == Role::Waypoint {
-            mission.hold(params[0].unwrap_or(0.0));
-        }
+            let (index, what) = match part {
+                Part::Lat => (4, "latitude"),
+                Part::Lon => (5, "longitude"),
+                Part::Alt => (6, "altitude"),
+                // A hold time left null is none.
+                _ => return Ok(params[0].unwrap_or(0.0)),
+            };
+            params[index].ok_or_else(|| Fault::invalid(loc.at(part), format!("{what} is null")))
+        })?;
     }
     Ok(mission)
+}
+
+/// A `.plan` item's seven params (p1–p4, latitude, longitude, altitude), or why it has not.
+fn seven_params(item: &QgcItem, loc: Loc) -> Result<[Option<f64>; 7], Fault> {
+    let params = item.params.as_deref().ok_or_else(|| Fault::invalid(loc.at(Part::Params), "missing"))?;
+    params.try_into().map_err(|_| {
+        let problem = if params.len() == 4 && item.coordinate.is_some() {
+            "4 values and a separate coordinate: an old QGroundControl layout; open and save the file in a \
+             current QGroundControl"
+                .to_string()
+        } else {
+            format!("has {} values, expected 7 (p1, p2, p3, p4, latitude, longitude, altitude)", params.len())
+        };
+        Fault::invalid(loc.at(Part::Params), problem)
+    })
 }
 
 // --- QGC WPL 110 (.waypoints) ---------------------------------------------------------------------
@@ -695,22 +734,70 @@ fn parse_waypoints(text: &str) -> Result<Mission, Fault> {
         if index == 0 {
             return Err(Fault::invalid(row.loc.at(Part::Whole), "INDEX 0 is the home row and must come first"));
         }
-        let role = role(command).map_err(|p| Fault::unsupported(row.loc.at(Part::Whole), p))?;
-        if role == Role::Skip {
-            mission.skipped.push((command, row.loc));
-            continue;
-        }
-        let alt = row.number(10, "ALT")?;
-        let position = match role {
-            Role::Waypoint => Some((row.number(8, "LAT")?, row.number(9, "LON")?)),
-            _ => None,
-        };
-        mission.add(role, row.loc, frame, position, alt)?;
-        if role == Role::Waypoint {
-            mission.hold(row.number(4, "P1")?);
-        }
+        mission.item(
+            row.loc,
+            command,
+            || Ok(frame),
+            |part| match part {
+                Part::Lat => row.number(8, "LAT"),
+                Part::Lon => row.number(9, "LON"),
+                Part::Alt => row.number(10, "ALT"),
+                _ => row.number(4, "P1"),
+            },
+        )?;
     }
     Ok(mission)
+}
+
+// --- The autopilot's mission ----------------------------------------------------------------------
+
+/// A mission item as the autopilot holds it (`MISSION_ITEM_INT`, coordinates in degrees).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AutopilotItem {
+    pub seq: u16,
+    pub frame: u32,
+    pub command: u32,
+    /// Param 1: a waypoint's hold time, s.
+    pub param1: f64,
+    pub lat: f64,
+    pub lon: f64,
+    pub alt: f64,
+}
+
+/// What errors and notes call the mission downloaded from the autopilot.
+pub const AUTOPILOT_SOURCE: &str = "the autopilot's mission";
+
+/// Imports the mission downloaded from the autopilot as a `.waypoints` file is imported
+/// ([`import_text`]): the same items give the same plan, the same notes and the same refusals,
+/// which name the item by its sequence number (`item 3`). `home_first`: ArduPilot's item 0 is its
+/// home (altitude AMSL), not a place to fly; every item of PX4's is the mission.
+pub fn from_autopilot(items: &[AutopilotItem], home_first: bool, name: &str) -> Result<Imported, ImportError> {
+    let source = Path::new(AUTOPILOT_SOURCE);
+    let mut mission = Mission::new(None, "items");
+    for (i, item) in items.iter().enumerate() {
+        let loc = Loc::Seq(item.seq);
+        if home_first && i == 0 {
+            let amsl = (matches!(item.frame, 0 | 5) && item.alt.is_finite()).then_some(item.alt);
+            mission.home = home_at(item.lat, item.lon, amsl, loc);
+            continue;
+        }
+        let number = |part: Part| {
+            let (value, what) = match part {
+                Part::Lat => (item.lat, "latitude"),
+                Part::Lon => (item.lon, "longitude"),
+                Part::Alt => (item.alt, "altitude"),
+                // PX4 leaves unused params NaN: no hold time.
+                _ => return Ok(if item.param1.is_finite() { item.param1 } else { 0.0 }),
+            };
+            if value.is_finite() {
+                Ok(value)
+            } else {
+                Err(Fault::invalid(loc.at(part), format!("{what} is not a number")))
+            }
+        };
+        mission.item(loc, item.command, || Ok(item.frame), number).map_err(|f| f.into_error(source))?;
+    }
+    finish(mission, name.to_string(), source)
 }
 
 // --- Assembling the plan ---------------------------------------------------------------------------
@@ -922,6 +1009,62 @@ mod tests {
         assert_eq!(import_text(Path::new("m.txt"), &spaced, None).unwrap(), expected("m"));
     }
 
+    /// [`WPL`]'s rows as the autopilot's items, numbered from 0 (ArduPilot's home) or 1 (PX4's).
+    fn wpl_items(with_home: bool) -> Vec<AutopilotItem> {
+        let rows = WPL.lines().skip(if with_home { 1 } else { 2 });
+        rows.enumerate()
+            .map(|(seq, row)| {
+                let f: Vec<f64> = row.split_whitespace().map(|x| x.parse().unwrap()).collect();
+                AutopilotItem {
+                    seq: seq as u16,
+                    frame: f[2] as u32,
+                    command: f[3] as u32,
+                    param1: f[4],
+                    lat: f[8],
+                    lon: f[9],
+                    alt: f[10],
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_autopilots_items_import_as_the_waypoints_file_does() {
+        let from_file = import_noted(Path::new("m.waypoints"), WPL, Some("autopilot")).unwrap();
+        let ardupilot = from_autopilot(&wpl_items(true), true, "autopilot").unwrap();
+        assert_eq!(ardupilot.plan, expected("autopilot"));
+        assert_eq!(ardupilot.notes.len(), from_file.notes.len());
+        assert!(ardupilot.notes.iter().any(|n| n.contains("item 2")), "{:?}", ardupilot.notes);
+        // PX4 holds no home among its items: the plan takes the vehicle's.
+        let px4 = from_autopilot(&wpl_items(false), false, "autopilot").unwrap();
+        assert_eq!(px4.plan, PlanFile { home: None, ..expected("autopilot") });
+        assert_eq!(px4.plan.fingerprint(), ardupilot.plan.fingerprint(), "the same points are the same plan");
+    }
+
+    #[test]
+    fn the_autopilots_items_are_refused_by_their_number() {
+        let mut items = wpl_items(true);
+        items[4].command = 17;
+        let e = from_autopilot(&items, true, "autopilot").unwrap_err();
+        assert!(matches!(e, ImportError::Unsupported { .. }));
+        assert_eq!(
+            e.to_string(),
+            "the autopilot's mission: item 4: command 17 (NAV_LOITER_UNLIM) cannot be imported: replace it with a \
+             waypoint (16)"
+        );
+        let mut items = wpl_items(false);
+        items[2].alt = f64::NAN;
+        let e = from_autopilot(&items, false, "autopilot").unwrap_err();
+        assert_eq!(e.to_string(), "the autopilot's mission: item 2: altitude is not a number");
+        // PX4 leaves unused params NaN: no hold time, nothing refused.
+        let mut items = wpl_items(false);
+        items.iter_mut().for_each(|i| i.param1 = f64::NAN);
+        assert_eq!(from_autopilot(&items, false, "a").unwrap().plan.points.len(), 3);
+        // Only a home, or nothing: no waypoints.
+        let e = from_autopilot(&wpl_items(true)[..1], true, "a").unwrap_err();
+        assert_eq!(e.to_string(), "the autopilot's mission: items: no waypoints (MAV_CMD_NAV_WAYPOINT) to import");
+    }
+
     #[test]
     fn amsl_frames_are_converted_with_the_home_altitude() {
         let home = r#""plannedHomePosition": [52.0, 5.0, 85.0],"#;
@@ -949,8 +1092,8 @@ mod tests {
         assert!(matches!(e, ImportError::Unsupported { .. }));
         assert_eq!(
             e.to_string(),
-            "survey.plan: mission.items[3]: ComplexItem (survey) cannot be imported: convert it to waypoints in \
-             QGroundControl first (upload the plan to a vehicle or simulator, download it back and save)"
+            "survey.plan: mission.items[3]: ComplexItem (survey) cannot be imported: QGroundControl turns it into \
+             waypoints only when it uploads it; upload the plan to the vehicle and fly it with --mission autopilot"
         );
     }
 

@@ -49,7 +49,12 @@ impl Report {
 /// `config.mavlink`, without arming.
 pub async fn check<P: Payload>(config: &Config, plan_path: &Path, payload: &P) -> Report {
     let mut report = Report::default();
-    let plan = report.check(crate::plan::load(plan_path).map_err(|e| e.to_string()));
+    let from_autopilot = crate::plan::from_autopilot(plan_path);
+    // The autopilot's mission is read once the autopilot is found.
+    let mut plan = match from_autopilot {
+        true => None,
+        false => report.check(crate::plan::load(plan_path).map_err(|e| e.to_string())),
+    };
     if let Some(plan) = &plan {
         report.ok.push(format!("plan {}: {:?}, {} points", plan_path.display(), plan.name, plan.points.len()));
     }
@@ -88,6 +93,17 @@ pub async fn check<P: Payload>(config: &Config, plan_path: &Path, payload: &P) -
     match seen.refusal() {
         Some(why) => report.problems.push(why),
         None => report.ok.push(format!("vehicle: {}", seen.words())),
+    }
+    if from_autopilot {
+        match vehicle.read_plan(crate::plan::FROM_AUTOPILOT).await {
+            Ok(imported) => {
+                report.ok.push(format!("plan: the autopilot's mission, {} points", imported.plan.points.len()));
+                let source = crate::plan_import::AUTOPILOT_SOURCE;
+                report.ok.extend(imported.notes.iter().map(|n| format!("{source}: {n}")));
+                plan = Some(imported.plan);
+            }
+            Err(e) => report.problems.push(e.to_string()),
+        }
     }
     let Some(plan) = plan else { return report };
     let Ok(home) = vehicle.wait_home().await else {

@@ -88,7 +88,14 @@ struct Flight {
     /// Seconds processing takes.
     process_s: f64,
     stop: Stop,
+    /// What `--mission` names (the demo plan unless said).
+    plan: PathBuf,
+    /// Done once, while the first run flies, when the track holds a line this says yes to.
+    meanwhile: Option<(Seen, Box<dyn FnOnce() + Send>)>,
 }
+
+/// Says yes to a line of the track.
+type Seen = Arc<dyn Fn(&Value) -> bool + Send + Sync>;
 
 impl Flight {
     /// `go` everywhere on the demo plan, an event at r2c2 (route index 4), no faults, the agent's
@@ -110,7 +117,25 @@ impl Flight {
             events: vec![4],
             process_s: PROCESS_S,
             stop: Stop::Never,
+            plan: demo_plan_path(),
+            meanwhile: None,
         }
+    }
+
+    /// Flies `plan` (`autopilot`: the mission the mock holds).
+    fn plan(mut self, plan: &str) -> Flight {
+        self.plan = PathBuf::from(plan);
+        self
+    }
+
+    /// Does `action` once the track holds a line `seen` says yes to (an upload mid-mission, say).
+    fn meanwhile(
+        mut self,
+        seen: impl Fn(&Value) -> bool + Send + Sync + 'static,
+        action: impl FnOnce() + Send + 'static,
+    ) -> Flight {
+        self.meanwhile = Some((Arc::new(seen), Box::new(action)));
+        self
     }
 
     fn method(mut self, method: Method) -> Flight {
@@ -176,7 +201,17 @@ impl Flight {
         let mut config = self.config;
         config.mavlink.connect = name;
         config.agent.state_dir = state.to_path_buf();
-        let plan_path = demo_plan_path();
+        let plan_path = self.plan.clone();
+        let meanwhile = self.meanwhile.map(|(seen, action)| {
+            let track = track.clone();
+            tokio::spawn(async move {
+                // Bounded by the flight: the task is aborted when the runs end.
+                while !track.lines().iter().any(|l| seen(l)) {
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                }
+                action();
+            })
+        });
         let mut flown = Vec::new();
         for run in 0..runs {
             let (mut shutdown, trigger) = Shutdown::manual();
@@ -227,6 +262,9 @@ impl Flight {
             let done = done.lock().unwrap().clone();
             flown.push(Flown { result, reports, track: track.lines(), logs: logs.text(), done });
             logs.clear();
+        }
+        if let Some(task) = meanwhile {
+            task.abort();
         }
         let _ = stop_mock.send(());
         mock.await.expect("the mock task").expect("the mock ran");
@@ -470,6 +508,66 @@ async fn ardupilot_stays_then_learns_to_go_across_runs() {
 #[tokio::test(start_paused = true)]
 async fn px4_waits_for_mission_start_and_learns_across_runs() {
     stays_then_learns_to_go_across_runs(Flavour::Px4, true).await;
+}
+
+/// A `.waypoints` file of `n` waypoints in a row north of the mock's home, 50 m apart.
+fn waypoints(n: usize) -> String {
+    let mut text =
+        "QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t39.366\t22.928\t85\t1\n1\t0\t3\t22\t0\t0\t0\t0\t0\t0\t20\t1\n"
+            .to_string();
+    for i in 0..n {
+        let lat = 39.366 + 0.00045 * (i + 1) as f64;
+        text.push_str(&format!("{}\t0\t3\t16\t0\t0\t0\t0\t{lat:.7}\t22.928\t20\t1\n", i + 2));
+    }
+    text.push_str(&format!("{}\t0\t3\t20\t0\t0\t0\t0\t0\t0\t0\t1\n", n + 2));
+    text
+}
+
+/// `--mission autopilot` over a lossy link: the mission uploaded to the vehicle is read and flown;
+/// an upload during the first mission is said and not followed, and the second mission flies it,
+/// learned apart as a plan of its own.
+async fn flies_the_mission_read_from_the_autopilot(flavour: Flavour) {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("mission.waypoints");
+    std::fs::write(&file, waypoints(4)).unwrap();
+    let (held, upload) = (file.clone(), file.clone());
+    let config = "start = \"mission-start\"\ncommand_timeout_s = 0.2\ncommand_retries = 10\nheartbeat_timeout_s = 10";
+    let mut flight = Flight::new(flavour, config)
+        .plan("autopilot")
+        .faults(|f| f.drop = 0.1)
+        .mock(move |m| {
+            m.mission = Some(held);
+            m.mission_start_after_s = Some(0.5);
+            m.mission_start_every_s = Some(5.0);
+        })
+        .meanwhile(
+            |l| l["event"] == "arm",
+            move || {
+                std::fs::write(&upload, waypoints(3)).unwrap();
+                let later = std::time::SystemTime::now() + Duration::from_secs(2);
+                std::fs::File::options().write(true).open(&upload).unwrap().set_modified(later).unwrap();
+            },
+        );
+    flight.events = vec![];
+    flight.config.agent.missions = 2;
+    let (flown, _dir) = flight.fly().await;
+    let m = flown.ok();
+    assert_eq!(m.iter().map(|r| r.points.len()).collect::<Vec<_>>(), [4, 3], "{}", flown.logs);
+    assert!(flown.logs.contains("the mission read from the autopilot: 4 points"), "{}", flown.logs);
+    assert!(flown.logs.contains("the autopilot's mission changed ("), "the upload mid-mission is said: {}", flown.logs);
+    assert!(flown.logs.contains("a new plan, learned apart in"), "{}", flown.logs);
+    let stored = flown.track.iter().filter(|e| e["event"] == "mission_stored").count();
+    assert!(stored >= 1, "the mock saw the new file");
+}
+
+#[tokio::test(start_paused = true)]
+async fn ardupilot_flies_the_mission_read_from_the_autopilot() {
+    flies_the_mission_read_from_the_autopilot(Flavour::ArduPilot).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn px4_flies_the_mission_read_from_the_autopilot() {
+    flies_the_mission_read_from_the_autopilot(Flavour::Px4).await;
 }
 
 /// A stop request mid-flight commands `action`, which shows in the mock's track as `mode`, and

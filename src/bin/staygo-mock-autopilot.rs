@@ -35,6 +35,11 @@ struct Cli {
     /// 0: none. PX4 swaps it on disarm (as SIH does), ArduPilot on MAV_CMD_BATTERY_RESET.
     #[arg(long, default_value_t = 0.0)]
     battery_s: f64,
+    /// The mission the vehicle holds, as a Mission Planner .waypoints file (QGC WPL 110), as if a
+    /// ground station had uploaded it; read again whenever the file changes. Ground stations may
+    /// also upload one over MAVLink.
+    #[arg(long, value_name = "FILE")]
+    mission: Option<PathBuf>,
     /// Simulated seconds until the position fix and home are there (arming is refused before).
     #[arg(long, default_value_t = 2.0)]
     ready_after: f64,
@@ -166,6 +171,7 @@ fn run(cli: Cli) -> Result<(), String> {
         gcs_system_id: cli.gcs_system_id,
         signing_key: cli.signing_key,
         battery_s: cli.battery_s,
+        mission: cli.mission,
     };
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| e.to_string())?;
     runtime.block_on(async {

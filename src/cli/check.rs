@@ -5,9 +5,8 @@
 use anyhow::Context as _;
 
 use staygo_agent::payload::command::CommandPayload;
-use staygo_agent::plan;
 
-use super::run::{autopilot, configure};
+use super::run::{autopilot, configure, sim_plan};
 use super::{Autopilot, RunArgs};
 
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
@@ -16,7 +15,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     let plan_path = args.mission.clone().context("--mission PLAN is required")?;
     println!("ok: config {}", args.config.as_ref().map_or("(the defaults)".to_string(), |c| c.display().to_string()));
     if autopilot == Autopilot::Sim {
-        let plan = plan::load(&plan_path)?;
+        let plan = sim_plan(&plan_path)?;
         plan.route(None).map_err(|e| anyhow::anyhow!("{}: {e}", plan_path.display()))?;
         println!("ok: plan {}: {:?}, {} points, for the simulator", plan_path.display(), plan.name, plan.points.len());
         return Ok(());

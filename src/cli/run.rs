@@ -150,6 +150,16 @@ pub fn autopilot(args: &RunArgs) -> anyhow::Result<Autopilot> {
     Ok(autopilot)
 }
 
+/// The plan file the simulator flies: `--mission autopilot` is for a real autopilot only.
+pub fn sim_plan(plan_path: &std::path::Path) -> anyhow::Result<plan::PlanFile> {
+    if plan::from_autopilot(plan_path) {
+        anyhow::bail!(
+            "--mission autopilot: reads the mission from the autopilot, for --autopilot mavlink only (a file named autopilot: ./autopilot)"
+        );
+    }
+    Ok(plan::load(plan_path)?)
+}
+
 /// `staygo-agent --mission PLAN …`: flies the missions and prints a summary of each.
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
     let autopilot = autopilot(&args)?;
@@ -164,7 +174,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     };
     match autopilot {
         Autopilot::Sim => {
-            let plan_file = plan::load(&plan_path)?;
+            let plan_file = sim_plan(&plan_path)?;
             let route = plan_file.route(None).map_err(|e| anyhow::anyhow!("{}: {e}", plan_path.display()))?;
             let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
             runtime.block_on(async {

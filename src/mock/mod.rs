@@ -12,6 +12,7 @@ pub mod airframe;
 pub mod faults;
 pub mod gcs;
 pub mod hostile;
+pub mod mission;
 pub mod track;
 
 use std::collections::HashMap;
@@ -67,6 +68,8 @@ pub struct MockConfig {
     pub signing_key: Option<PathBuf>,
     /// Simulated seconds of flight on a full battery (0: none reported; docs/battery.md).
     pub battery_s: f64,
+    /// The mission the vehicle holds, as a `.waypoints` file (read again when it changes).
+    pub mission: Option<PathBuf>,
 }
 
 impl MockConfig {
@@ -89,6 +92,7 @@ impl MockConfig {
             gcs_system_id: GCS_SYSTEM,
             signing_key: None,
             battery_s: 0.0,
+            mission: None,
         }
     }
 
@@ -112,6 +116,8 @@ pub enum MockError {
     Key(#[from] KeyError),
     #[error("{}: {source}", path.display())]
     Track { path: PathBuf, source: std::io::Error },
+    #[error("--mission {0}")]
+    Mission(String),
 }
 
 /// The ground station the mock plays when it sends a mission start.
@@ -128,6 +134,7 @@ struct Mock {
     airframe: Airframe,
     player: FaultPlayer,
     gcs: GroundStation,
+    missions: mission::Missions,
     track: track::Writer,
     /// When each requested stream is next due (real time).
     stream_due: HashMap<u32, Instant>,
@@ -156,6 +163,10 @@ pub async fn run(
         },
         source,
     })?;
+    let missions = match &cfg.mission {
+        Some(path) => mission::Missions::from_file(cfg.flavour, cfg.home, path).map_err(MockError::Mission)?,
+        None => mission::Missions::new(cfg.flavour, cfg.home),
+    };
     on_listening(link.local_addr());
     let now = Instant::now();
     let mut mock = Mock {
@@ -163,6 +174,7 @@ pub async fn run(
             .with_battery(cfg.battery_s),
         player: FaultPlayer::new(cfg.faults.clone(), cfg.seed),
         gcs: GroundStation::new(cfg.mission_start_after_s, cfg.mission_start_every_s),
+        missions,
         track,
         link,
         started: now,
@@ -178,7 +190,7 @@ pub async fn run(
         tokio::select! {
             _ = &mut shutdown => break,
             m = messages.recv() => match m {
-                Ok((header, msg)) => mock.receive(header.component_id, msg).await,
+                Ok((header, msg)) => mock.receive(&header, msg).await,
                 Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {}
                 Err(tokio::sync::broadcast::error::RecvError::Closed) => break,
             },
@@ -217,12 +229,26 @@ impl Mock {
         }
     }
 
-    async fn receive(&mut self, from_comp: u8, msg: MavMessage) {
+    async fn receive(&mut self, header: &mavlink::MavHeader, msg: MavMessage) {
         if self.player.drops() {
             return;
         }
+        let from_comp = header.component_id;
         let now = self.now();
         let ours = |target: u8| target == self.cfg.system_id || target == 0;
+        if let Some(target) = mission_target(&msg)
+            && ours(target)
+        {
+            let from = (u8::try_from(header.system_id).unwrap_or(0), from_comp);
+            let stored = self.missions.stored;
+            for answer in self.missions.answer(Instant::now(), from, &msg) {
+                self.send(answer).await;
+            }
+            if self.missions.stored != stored {
+                self.airframe.note(now, "mission_stored", json!({"items": self.missions.items().len()}));
+            }
+            return;
+        }
         match msg {
             MavMessage::HEARTBEAT(_) if from_comp == COMPANION_COMPONENT => self.gcs.heard_companion(Instant::now()),
             MavMessage::STATUSTEXT(t) if from_comp == COMPANION_COMPONENT => {
@@ -323,6 +349,11 @@ impl Mock {
                     hostile::second_autopilot(&self.link, &heartbeat).await;
                 }
                 self.send(MavMessage::HEARTBEAT(heartbeat.clone())).await;
+                // A file standing for an upload may have changed: then MISSION_CURRENT says so.
+                if self.missions.refresh() {
+                    self.airframe.note(now, "mission_stored", json!({"items": self.missions.items().len()}));
+                }
+                self.send(self.missions.current()).await;
                 if self.player.faults().junk {
                     hostile::junk(&self.link, self.cfg.system_id, &heartbeat).await;
                 }
@@ -340,6 +371,9 @@ impl Mock {
                 self.send(msg).await;
             }
         }
+        for ask in self.missions.tick(real) {
+            self.send(ask).await;
+        }
         if now - self.last_sample >= 1.0 && !self.airframe.motion().is_grounded() {
             self.last_sample = now;
             self.airframe.note(now, "pos", json!({}));
@@ -356,5 +390,18 @@ impl Mock {
             }
             self.airframe.note(now, "mission_start_sent", json!({}));
         }
+    }
+}
+
+/// The system a mission-protocol message is for, if it is one the vehicle answers.
+#[allow(deprecated)] // MISSION_REQUEST: answered, as the autopilots still do.
+fn mission_target(msg: &MavMessage) -> Option<u8> {
+    match msg {
+        MavMessage::MISSION_REQUEST_LIST(m) => Some(m.target_system),
+        MavMessage::MISSION_REQUEST_INT(m) => Some(m.target_system),
+        MavMessage::MISSION_REQUEST(m) => Some(m.target_system),
+        MavMessage::MISSION_COUNT(m) => Some(m.target_system),
+        MavMessage::MISSION_ITEM_INT(m) => Some(m.target_system),
+        _ => None,
     }
 }

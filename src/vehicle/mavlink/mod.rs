@@ -13,6 +13,7 @@
 
 mod bring_down;
 mod command;
+pub mod download;
 pub mod flavour;
 pub mod link;
 mod memory;

@@ -110,6 +110,11 @@ pub struct Telemetry {
     pub battery_pct: Option<f64>,
     /// Whether BATTERY_STATUS was heard: it then wins over SYS_STATUS.
     battery_status_heard: bool,
+    /// The autopilot's mission as MISSION_CURRENT last gave it: its item count and `mission_id`
+    /// (PX4's checksum of it; 0 where not given).
+    pub mission_seen: Option<(u16, u32)>,
+    /// How many times the autopilot's mission was seen to change (an upload while connected).
+    pub mission_changes: u64,
     /// Messages heard from the adopted autopilot so far: orders what was heard when.
     heard: u64,
     /// The value of `heard` at the last position, and when `custom_mode` last changed: a position
@@ -252,6 +257,20 @@ pub(super) fn track_telemetry(tel: &mut Telemetry, header: &mavlink::MavHeader, 
                 tel.status_texts.pop_front();
             }
             tel.status_texts.push_back((Instant::now(), t.severity, text));
+        }
+        MavMessage::MISSION_CURRENT(m) => {
+            let now = (m.total, m.mission_id);
+            // PX4 and ArduPilot say 65535 / 0 items before a mission is known.
+            if let Some(before) = tel.mission_seen.replace(now)
+                && before != now
+            {
+                tel.mission_changes += 1;
+                tracing::warn!(
+                    "the autopilot's mission changed ({} items, was {}): an upload; it is read before the next mission, never during one",
+                    now.0,
+                    before.0
+                );
+            }
         }
         MavMessage::BATTERY_STATUS(b) if b.id == 0 => {
             tel.battery_status_heard = true;

@@ -138,4 +138,9 @@ impl Steps for ArduCopter {
     fn silent_refusal(&self) -> Option<&'static str> {
         None
     }
+
+    fn mission_home_first(&self) -> bool {
+        // Item 0 of ArduPilot's mission is home, which a ground station shows but nobody flies.
+        true
+    }
 }

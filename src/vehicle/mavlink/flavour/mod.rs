@@ -129,6 +129,9 @@ pub trait Steps: Sync {
 
     /// What to say when a command is refused with no STATUSTEXT to explain it.
     fn silent_refusal(&self) -> Option<&'static str>;
+
+    /// Whether the mission's item 0 is the vehicle's home (ArduPilot) rather than its first item.
+    fn mission_home_first(&self) -> bool;
 }
 
 impl Flavour {

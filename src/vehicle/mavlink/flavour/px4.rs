@@ -163,4 +163,8 @@ impl Steps for Px4 {
     fn silent_refusal(&self) -> Option<&'static str> {
         Some("PX4 gives its reasons as events: see the ground station")
     }
+
+    fn mission_home_first(&self) -> bool {
+        false
+    }
 }
