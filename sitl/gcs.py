@@ -5,6 +5,12 @@ component 191) until the start is accepted, then prints, as JSON lines on stdout
 the companion sends, until one says the mission is done or aborted, or the time is up.
 
     gcs.py --connect udpin:127.0.0.1:14660 [--key HEX] [--setup-signing] [--timeout 300]
+    gcs.py --connect udpin:127.0.0.1:14660 --upload mission.waypoints
+
+With --upload it only uploads the mission in a QGC WPL 110 file with pymavlink's mission protocol
+(MISSION_COUNT, answering each MISSION_REQUEST_INT or MISSION_REQUEST, until MISSION_ACK), as QGC
+does when the operator presses Upload, and exits. Row 0 (home) goes to ArduPilot as its item 0 and
+is left out for PX4, as the ground stations do.
 
 With --key, everything it sends is signed and only signed messages are read. With --setup-signing
 it first gives the autopilot the key (SETUP_SIGNING, as MAVProxy's `signing setup` does).
@@ -29,6 +35,7 @@ def main():
     p.add_argument("--setup-signing", action="store_true")
     p.add_argument("--system", type=int, default=1, help="the vehicle's system id")
     p.add_argument("--timeout", type=float, default=300.0)
+    p.add_argument("--upload", help="a .waypoints file to upload, then exit")
     args = p.parse_args()
 
     gcs = mavutil.mavlink_connection(args.connect, source_system=255, source_component=190)
@@ -42,7 +49,10 @@ def main():
             heartbeat_due = time.time() + 1.0
 
     # Until the autopilot is heard (a udpin link cannot send before).
-    while gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=1.0) is None:
+    while True:
+        hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=1.0)
+        if hb is not None and hb.get_srcComponent() == 1:
+            break
         heartbeat()
         if time.time() > deadline:
             say(error="no heartbeat")
@@ -56,6 +66,9 @@ def main():
             say(event="setup signing sent")
         gcs.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=lambda *a: False)
         say(event="signing")
+
+    if args.upload:
+        return upload(gcs, args, hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4, deadline, heartbeat)
 
     # Press start only once the companion is heard through the autopilot: ArduPilot handles a
     # command for a component it knows no route to itself (MISSION_START would switch it to AUTO).
@@ -95,6 +108,40 @@ def main():
             if " done " in text or " aborted" in text:
                 return 0
     say(error="timed out")
+    return 1
+
+
+def upload(gcs, args, px4, deadline, heartbeat):
+    """Uploads the mission in args.upload; 0 once the vehicle accepts it."""
+    from pymavlink import mavwp
+
+    loader = mavwp.MAVWPLoader()
+    loader.load(args.upload)
+    items = [loader.wp(i) for i in range(loader.count())]
+    if px4:
+        items = items[1:]
+    mission = mavutil.mavlink.MAV_MISSION_TYPE_MISSION
+    count_due = 0.0
+    started = False
+    while time.time() < deadline:
+        heartbeat()
+        if not started and time.time() >= count_due:
+            gcs.mav.mission_count_send(args.system, 1, len(items), mission)
+            count_due = time.time() + 1.5
+        msg = gcs.recv_match(type=["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], blocking=True, timeout=0.2)
+        if msg is None or msg.get_srcSystem() != args.system:
+            continue
+        if msg.get_type() == "MISSION_ACK":
+            if getattr(msg, "mission_type", mission) != mission:
+                continue
+            say(event="upload ack", result=int(msg.type), items=len(items))
+            return 0 if msg.type == mavutil.mavlink.MAV_MISSION_ACCEPTED else 1
+        started = True
+        w = items[msg.seq]
+        gcs.mav.mission_item_int_send(
+            args.system, 1, msg.seq, w.frame, w.command, 0, w.autocontinue,
+            w.param1, w.param2, w.param3, w.param4, int(round(w.x * 1e7)), int(round(w.y * 1e7)), w.z, mission)
+    say(error="upload timed out")
     return 1
 
 

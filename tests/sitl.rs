@@ -1078,6 +1078,88 @@ fn px4_ground_station_starts_the_mission() {
     ground_station_starts_the_mission(Flavour::Px4, "px4_ground_station_starts_the_mission");
 }
 
+/// `--mission autopilot` against the real autopilots: a ground station written with pymavlink
+/// uploads a mission (sitl/gcs.py --upload, the mission protocol as QGC speaks it), the agent reads
+/// it and flies it, and a second upload between the missions is read before the second one.
+fn mission_uploaded_from_the_ground_station(flavour: Flavour, test: &str) {
+    let Some(path) = installed(flavour, test) else { return };
+    let python = common::pymavlink_python();
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let sitl = start_sitl(flavour, &path, agent_port(flavour));
+    let setup = Setup::new(&agent_connect(&sitl), "start = \"mission-start\"");
+    let demo: Value = serde_json::from_str(&std::fs::read_to_string(repo("examples/demo3x3.json")).unwrap()).unwrap();
+    let points: Vec<(f64, f64)> = demo["points"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| (p["lat"].as_f64().unwrap(), p["lon"].as_f64().unwrap()))
+        .collect();
+    let waypoints = |name: &str, chosen: &[(f64, f64)]| {
+        let mut text =
+            "QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t39.366\t22.928\t85\t1\n1\t0\t3\t22\t0\t0\t0\t0\t0\t0\t20\t1\n"
+                .to_string();
+        for (i, (lat, lon)) in chosen.iter().enumerate() {
+            text.push_str(&format!("{}\t0\t3\t16\t0\t0\t0\t0\t{lat:.9}\t{lon:.9}\t20\t1\n", i + 2));
+        }
+        text.push_str(&format!("{}\t0\t3\t20\t0\t0\t0\t0\t0\t0\t0\t1\n", chosen.len() + 2));
+        let file = setup.file(name);
+        std::fs::write(&file, text).unwrap();
+        file
+    };
+    let (first, second) = (waypoints("a.waypoints", &points[..4]), waypoints("b.waypoints", &points[6..]));
+    let gcs = |more: &[&str]| -> Vec<Value> {
+        let out = Command::new(&python)
+            .arg(repo("sitl/gcs.py"))
+            .args(["--connect", &sitl.gcs, "--timeout", "300"])
+            .args(more)
+            .stderr(Stdio::inherit())
+            .output()
+            .unwrap();
+        let lines: Vec<Value> =
+            String::from_utf8_lossy(&out.stdout).lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+        println!("{test}: gcs.py {more:?}: {lines:?}");
+        assert!(out.status.success(), "gcs.py {more:?} failed: {lines:?}");
+        lines
+    };
+    let uploaded = |lines: &[Value]| lines.iter().any(|l| l["event"] == "upload ack" && l["result"] == 0);
+    assert!(uploaded(&gcs(&["--upload", first.to_str().unwrap()])));
+    let log = setup.file("agent.log");
+    let mut args = setup.args("go", 2, &[]);
+    let at = args.iter().position(|a| a == "--mission").unwrap() + 1;
+    args[at] = "autopilot".into();
+    let agent = spawn_agent(&args, &log);
+    let done = |lines: &[Value]| lines.iter().any(|l| l["text"].as_str().is_some_and(|t| t.contains(" done ")));
+    assert!(done(&gcs(&[])), "mission 1 not done: {}", std::fs::read_to_string(&log).unwrap_or_default());
+    assert!(uploaded(&gcs(&["--upload", second.to_str().unwrap()])));
+    assert!(done(&gcs(&[])), "mission 2 not done: {}", std::fs::read_to_string(&log).unwrap_or_default());
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let mut agent = agent;
+    while agent.try_wait().unwrap().is_none() {
+        assert!(Instant::now() < deadline, "the agent did not exit after its two missions");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let out = agent.wait_with_output().unwrap();
+    let m = summaries(&out, &log);
+    let flown: Vec<usize> = m.iter().map(|s| s["decisions"].as_str().unwrap().len()).collect();
+    assert_eq!(flown, [4, 3], "{}", std::fs::read_to_string(&log).unwrap_or_default());
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(text.contains("the mission read from the autopilot: 4 points"), "{text}");
+    assert!(text.contains("a new plan, learned apart in"), "{text}");
+}
+
+#[test]
+fn ardupilot_flies_the_mission_uploaded_from_the_ground_station() {
+    mission_uploaded_from_the_ground_station(
+        Flavour::ArduPilot,
+        "ardupilot_flies_the_mission_uploaded_from_the_ground_station",
+    );
+}
+
+#[test]
+fn px4_flies_the_mission_uploaded_from_the_ground_station() {
+    mission_uploaded_from_the_ground_station(Flavour::Px4, "px4_flies_the_mission_uploaded_from_the_ground_station");
+}
+
 /// A loopback proxy that drops a fraction of the datagrams each way, between an autopilot that
 /// sends to `listen` and an agent listening on `agent`.
 struct LossyProxy {
