@@ -134,6 +134,9 @@ pub struct Agent {
     /// `[battery]`, and the mission between two flights, if one is (docs/battery.md).
     battery: BatteryParams,
     progress: Option<Progress>,
+    /// What the last mission flown to the end saved against staying everywhere, s (said at the
+    /// next mission's start).
+    last_saved: Option<f64>,
     /// Who has the vehicle, kept by the daemon (docs/daemon.md#never-abandoning-the-vehicle); the
     /// simulator's vehicle needs none.
     custody: Option<CustodyFile>,
@@ -216,6 +219,7 @@ impl Agent {
             calibration_params: CalibrationParams::default(),
             battery: BatteryParams::default(),
             progress: None,
+            last_saved: None,
             custody: None,
             _lock: lock,
         };
@@ -232,6 +236,7 @@ impl Agent {
         if let Some(p) = progress {
             agent.resume(p)?;
         }
+        agent.last_saved = crate::report::last_saved(agent.store.log_file(), &agent.route, agent.flight);
         Ok(agent)
     }
 
@@ -522,6 +527,11 @@ impl Agent {
         self.store.taking_off_for(mission, flight)?;
         // The number is used from now on, whatever becomes of the mission.
         self.next_mission = self.next_mission.max(mission + 1);
+        if resumed.is_none() {
+            // For the ground station: which plan, which mission, and what the last one saved.
+            let last = self.last_saved.map(|s| format!(", last {}", crate::report::saved_words(s))).unwrap_or_default();
+            vehicle.report(&format!("staygo: {} mission {mission}{last}", self.route.name)).await;
+        }
         let progress = resumed.unwrap_or_else(|| Progress::new(mission, prediction.scale));
         let timed_before = progress.legs.len();
         tracing::info!(
@@ -562,6 +572,9 @@ impl Agent {
             Ok(Flown::Done(report)) => {
                 self.calibrate_from(mission, &report.legs[timed_before..], report.flights.last());
                 self.learn_from(&report)?;
+                let scaled = Prediction { flight: self.flight, scale: report.scale };
+                self.last_saved = crate::report::staying_s(&self.route, &scaled, &report.points)
+                    .map(|staying| staying - report.mission_time_s);
                 self.store.remove_progress()?;
                 crate::resources::release_free_memory();
                 let usage = crate::resources::usage().map(|u| u.reported());

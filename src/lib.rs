@@ -29,6 +29,7 @@ pub mod plan;
 pub mod plan_import;
 pub mod preflight;
 pub mod recovery;
+pub mod report;
 pub mod resources;
 pub mod seed;
 pub mod shutdown;

@@ -16,6 +16,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Some(Command::Check(args)) => cli::check::run(args),
+        Some(Command::Report(args)) => cli::report::run(args),
         Some(Command::Plan { action }) => cli::plan::run(action),
         Some(Command::Experiment(args)) => cli::research::experiment(args),
         Some(Command::Bench { what }) => cli::research::bench(what),

@@ -134,6 +134,22 @@ impl Route {
     pub fn fingerprint_hex(&self) -> String {
         format!("{:016x}", self.fingerprint)
     }
+
+    /// The plan of this route, home included: the same points, so the same fingerprint (kept in
+    /// the plan's state folder, where `report` finds the mission read from an autopilot).
+    pub fn plan_file(&self) -> PlanFile {
+        PlanFile {
+            name: self.name.clone(),
+            home: Some(GeoPoint { lat: self.home.lat, lon: self.home.lon, alt: self.home_amsl }),
+            altitude: self.altitude,
+            timing: self.timing,
+            points: self
+                .points
+                .iter()
+                .map(|p| PlanPoint { id: Some(p.id.clone()), lat: p.lat, lon: p.lon, alt: Some(p.alt) })
+                .collect(),
+        }
+    }
 }
 
 /// What `--mission` says to read the mission from the autopilot (docs/daemon.md#the-mission-from-the-autopilot).

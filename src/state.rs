@@ -33,6 +33,9 @@ use crate::files;
 use crate::mission::{FlightRecord, MAX_MISSION, PointRecord, Progress};
 use crate::plan::Route;
 
+/// The copy of the plan in its state folder.
+pub const PLAN_FILE: &str = "plan.json";
+
 /// Version of the state file's envelope (the method's own state carries its own version).
 /// Version 1 had no `last_mission`: mission numbers were then the count of missions learned.
 pub const SCHEMA: u32 = 2;
@@ -239,7 +242,7 @@ fn aside(path: &Path) -> PathBuf {
 }
 
 /// Keeps file names portable: letters, digits, `-` and `_`; everything else becomes `_`.
-fn file_name_part(s: &str) -> String {
+pub fn file_name_part(s: &str) -> String {
     let cleaned: String =
         s.chars().take(48).map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
     if cleaned.is_empty() { "plan".into() } else { cleaned }
@@ -342,7 +345,7 @@ impl StateStore {
         }
         fs::create_dir_all(&dir).map_err(io_err(&dir, "cannot create the state directory"))?;
         let method_part = file_name_part(method);
-        Ok(StateStore {
+        let store = StateStore {
             state_file: dir.join(format!("{method_part}.state.json")),
             log_file: dir.join(format!("{method_part}.missions.jsonl")),
             in_flight_file: dir.join(format!("{method_part}.in-flight.json")),
@@ -352,7 +355,25 @@ impl StateStore {
             method: method.to_string(),
             plan_name: route.name.clone(),
             fingerprint,
-        })
+        };
+        store.keep_plan(route);
+        Ok(store)
+    }
+
+    /// The plan's folder's `plan.json`: the plan flown, home included, written once, so that
+    /// `report` can read a mission that came from an autopilot. A failure is said, not fatal.
+    fn keep_plan(&self, route: &Route) {
+        let path = self.dir.join(PLAN_FILE);
+        if path.exists() {
+            return;
+        }
+        let written = self.write_atomically_with("plan", &path, |w| {
+            serde_json::to_writer_pretty(&mut *w, &route.plan_file()).map_err(std::io::Error::other)?;
+            w.write_all(b"\n")
+        });
+        if let Err(e) = written {
+            tracing::warn!("{e}; report needs the plan file given to it");
+        }
     }
 
     /// The folder of an earlier name of the plan with `fingerprint`, if there is one.

@@ -689,3 +689,100 @@ fn the_version_names_the_commit() {
     let commit = inside.strip_suffix(')').expect(&line);
     assert!(commit == "unknown" || (commit.len() == 12 && commit.chars().all(|c| c.is_ascii_hexdigit())), "{line}");
 }
+
+/// `report` against a log whose numbers are known by hand: three missions staying everywhere
+/// over the example event trace, flown by the simulator (whose vehicle is the model, so staying
+/// everywhere saved nothing), then mission 2's flown time edited to 100 s under staying.
+#[test]
+fn report_says_what_was_learned_and_what_it_saved() {
+    let dir = tempfile::tempdir().unwrap();
+    let state = dir.path().join("state");
+    let plan = example("demo3x3.json");
+    let trace = example("demo3x3-events.csv");
+    let flown = fly_with(&plan, &state, "stay", 3, &["--events", trace.to_str().unwrap()]);
+    assert_eq!(flown.len(), 3);
+    let (plan_s, state_s) = (plan.to_str().unwrap(), state.to_str().unwrap());
+    let report = |more: &[&str]| {
+        let mut args = vec!["report", "--mission", plan_s, "--state-dir", state_s, "--method", "stay"];
+        args.extend_from_slice(more);
+        agent(&args)
+    };
+    let json = |out: &Output| -> serde_json::Value {
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let r = json(&report(&["--json"]));
+    // The trace's first three rows, by hand: events per point, and per mission.
+    let events_per_point = [0, 1, 1, 1, 0, 0, 2, 3, 3];
+    let points = r["points"].as_array().unwrap();
+    assert_eq!(points.len(), 9);
+    for (p, events) in points.iter().zip(events_per_point) {
+        assert_eq!((p["events"].as_u64(), p["of"].as_u64()), (Some(events), Some(3)), "{p}");
+        assert_eq!((p["would"].as_str(), p["last"].as_str()), (Some("stay"), Some("stay")), "{p}");
+    }
+    let missions = r["missions"].as_array().unwrap();
+    let per_mission: Vec<(u64, u64, u64)> = missions
+        .iter()
+        .map(|m| (m["events"].as_u64().unwrap(), m["stays"].as_u64().unwrap(), m["goes"].as_u64().unwrap()))
+        .collect();
+    assert_eq!(per_mission, [(4, 9, 0), (4, 9, 0), (3, 9, 0)]);
+    for m in missions {
+        assert!(m["saved_s"].as_f64().unwrap().abs() < 1e-9, "the simulator flies the model: {m}");
+    }
+    // Mission 3 found one event fewer: one action (actT = 10 s) less to stay for.
+    let staying: Vec<f64> = missions.iter().map(|m| m["staying_s"].as_f64().unwrap()).collect();
+    assert!((staying[0] - staying[2] - 10.0).abs() < 1e-9, "{staying:?}");
+
+    // Mission 2 flown 100 s faster than staying everywhere would take.
+    let folder = common::plan_folder(&state).unwrap();
+    let log_path = folder.join("stay.missions.jsonl");
+    let edited: Vec<String> = std::fs::read_to_string(&log_path)
+        .unwrap()
+        .lines()
+        .map(|line| {
+            let mut record: serde_json::Value = serde_json::from_str(line).unwrap();
+            if record["mission"] == 2 {
+                record["mission_time_s"] = serde_json::json!(staying[1] - 100.0);
+            }
+            record.to_string()
+        })
+        .collect();
+    std::fs::write(&log_path, edited.join("\n") + "\n").unwrap();
+    let geojson = dir.path().join("learned.geojson");
+    let r = json(&report(&["--json", "--geojson", geojson.to_str().unwrap()]));
+    assert!((r["missions"][1]["saved_s"].as_f64().unwrap() - 100.0).abs() < 1e-9, "{}", r["missions"][1]);
+    assert!((r["saved_s"].as_f64().unwrap() - 100.0).abs() < 1e-9);
+
+    // GeoJSON (RFC 7946): a FeatureCollection of home, the path and the nine points, [lon, lat].
+    let g: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&geojson).unwrap()).unwrap();
+    assert_eq!(g["type"], "FeatureCollection");
+    let features = g["features"].as_array().unwrap();
+    assert_eq!(features.len(), 11);
+    for f in features {
+        assert_eq!(f["type"], "Feature");
+        assert!(f["properties"].is_object() && f["geometry"]["type"].is_string(), "{f}");
+    }
+    assert_eq!(features[0]["geometry"]["coordinates"], serde_json::json!([22.928, 39.366]));
+    let path = features[1]["geometry"]["coordinates"].as_array().unwrap();
+    assert_eq!((path.len(), &path[0], &path[10]), (11, &path[10], &serde_json::json!([22.928, 39.366])));
+    let first = &features[2];
+    assert_eq!(first["properties"]["id"], "r1c1");
+    assert_eq!(first["geometry"]["coordinates"][0].as_f64(), Some(22.928));
+    assert_eq!(first["geometry"]["coordinates"][1].as_f64(), Some(39.366450359));
+
+    // The text: one summary line, the points, the missions, rounded.
+    let out = report(&[]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.starts_with(
+            "plan \"demo3x3\", method stay: 3 missions logged, 3 learned from; saved 1 min 40 s over 3 missions"
+        ),
+        "{text}"
+    );
+    assert!(text.lines().any(|l| l.starts_with("r3c3 ") && l.contains("3/3")), "{text}");
+    // A plan never flown here is named in one line.
+    let other = example("grid9x9.json");
+    let out = agent(&["report", "--mission", other.to_str().unwrap(), "--state-dir", state_s]);
+    let err = one_line_error(&out);
+    assert!(err.contains("no state for plan") && err.contains("never flown with this state directory"), "{err}");
+}

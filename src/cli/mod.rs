@@ -4,6 +4,7 @@
 
 pub mod check;
 pub mod plan;
+pub mod report;
 pub mod research;
 pub mod run;
 
@@ -39,6 +40,9 @@ pub enum Command {
     /// the payload programs and folder, the state directory, the autopilot and its home, the
     /// battery (the shipped unit's ExecStartPre=). Takes the same flags as a run.
     Check(RunArgs),
+    /// What was learned, at a glance: per point and per mission, from the state and the mission
+    /// log, without flying (docs/cli.md#report).
+    Report(ReportArgs),
     /// Check or convert mission plans.
     Plan {
         #[command(subcommand)]
@@ -56,6 +60,31 @@ pub enum Command {
         #[command(subcommand)]
         what: SweepCommand,
     },
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ReportArgs {
+    /// The plan flown: its file, or autopilot (the mission last read from the autopilot, as kept in the state directory).
+    #[arg(long, value_name = "PLAN")]
+    pub mission: PathBuf,
+    /// Where learned state and mission logs are kept [default: staygo-state, or agent.state_dir of --config].
+    #[arg(long, value_name = "DIR")]
+    pub state_dir: Option<PathBuf>,
+    /// The decision method whose state and log to read [default: perceptron, or agent.method of --config].
+    #[arg(long, value_name = "NAME")]
+    pub method: Option<String>,
+    /// Configuration file (TOML): the flight model and the methods' parameters.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Print the report as one JSON object instead of text.
+    #[arg(long)]
+    pub json: bool,
+    /// Also write the points, home and the path as GeoJSON (for QGIS, geojson.io, any web map).
+    #[arg(long, value_name = "FILE")]
+    pub geojson: Option<PathBuf>,
+    /// Also draw the map of what was learned and the time saved per mission, as a PNG.
+    #[arg(long, value_name = "FILE")]
+    pub png: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]

@@ -300,6 +300,10 @@ impl DecisionMethod for Bayes {
         if self.slow_speeds.is_empty() { "bayes" } else { "bayes-slow" }
     }
 
+    fn estimate(&self, point: usize) -> Option<f64> {
+        self.estimates.get(point).copied()
+    }
+
     fn mission_begin(&mut self, brief: &MissionBrief) -> Result<(), DecisionError> {
         self.geometry.begin(brief);
         self.pending.fill(None);

@@ -189,3 +189,110 @@ pub fn draw(path: &Path, result: &ScenarioResult) -> Result<(), PlotError> {
     panel(&bottom_lines, &bottom_boxes, &title, "increase (%)", &increase, 100.0)?;
     root.present().map_err(e)
 }
+
+/// The map of what was learned (`report --png`): the points on the plan's local frame (east and
+/// north of home, metres), each coloured by the method's estimate of its event probability (blue
+/// 0 to red 1; grey where it keeps none) and drawn as a filled disc where it would stay now, a
+/// ring where it would go; home as a black square, the path in grey, a scale bar; below, the time
+/// each mission saved against staying everywhere.
+pub fn draw_map(path: &Path, report: &crate::report::Report) -> Result<(), PlotError> {
+    font()?;
+    let e = |e: DrawingAreaErrorKind<_>| PlotError::Drawing(e.to_string());
+    let route = &report.route;
+    let root = BitMapBackend::new(path, (900, 1100)).into_drawing_area();
+    root.fill(&WHITE).map_err(e)?;
+    let (map, saved) = root.split_vertically(820);
+    let xy: Vec<(f64, f64)> = route.points.iter().map(|p| (p.enu.east, p.enu.north)).collect();
+    let all = xy.iter().copied().chain(std::iter::once((0.0, 0.0)));
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for (x, y) in all {
+        (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+    }
+    // Square metres: the same span both ways, with a margin.
+    let span = (x1 - x0).max(y1 - y0).max(10.0) * 1.15;
+    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    let (x0, x1, y0, y1) = (cx - span / 2.0, cx + span / 2.0, cy - span / 2.0, cy + span / 2.0);
+    let title = format!("{}: what {} learned ({} missions)", report.plan, report.method, report.missions.len());
+    let mut chart = ChartBuilder::on(&map)
+        .caption(title, ("sans-serif", 22))
+        .margin(15)
+        .x_label_area_size(55)
+        .y_label_area_size(55)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(e)?;
+    chart
+        .configure_mesh()
+        .x_desc("east of home, m")
+        .y_desc("north of home, m")
+        .label_style(("sans-serif", 13))
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(e)?;
+    let mut path_xy = vec![(0.0, 0.0)];
+    path_xy.extend(&xy);
+    path_xy.push((0.0, 0.0));
+    chart.draw_series(LineSeries::new(path_xy, RGBColor(170, 170, 170).stroke_width(2))).map_err(e)?;
+    chart
+        .draw_series(std::iter::once(Rectangle::new(
+            [(-span * 0.012, -span * 0.012), (span * 0.012, span * 0.012)],
+            BLACK.filled(),
+        )))
+        .map_err(e)?;
+    chart
+        .draw_series(std::iter::once(Text::new("home", (span * 0.018, -span * 0.03), ("sans-serif", 14))))
+        .map_err(e)?;
+    for (p, &(x, y)) in report.points.iter().zip(&xy) {
+        let colour = match p.estimate {
+            Some(q) => {
+                let q = q.clamp(0.0, 1.0);
+                RGBColor((40.0 + 200.0 * q) as u8, 60, (240.0 - 200.0 * q) as u8)
+            }
+            None => RGBColor(120, 120, 120),
+        };
+        let style = if p.would == "stay" { colour.filled() } else { colour.stroke_width(4) };
+        chart.draw_series(std::iter::once(Circle::new((x, y), 11, style))).map_err(e)?;
+        let label = format!("{} {}/{}", p.id, p.events, p.of);
+        chart
+            .draw_series(std::iter::once(Text::new(label, (x + span * 0.02, y + span * 0.015), ("sans-serif", 13))))
+            .map_err(e)?;
+    }
+    // The scale bar: a round length near a fifth of the span, bottom left.
+    let target = span / 5.0;
+    let magnitude = 10f64.powf(target.log10().floor());
+    let bar = [1.0, 2.0, 5.0, 10.0].iter().map(|k| k * magnitude).rfind(|l| *l <= target).unwrap_or(magnitude);
+    let (bx, by) = (x0 + span * 0.05, y0 + span * 0.05);
+    chart.draw_series(LineSeries::new([(bx, by), (bx + bar, by)], BLACK.stroke_width(3))).map_err(e)?;
+    chart
+        .draw_series(std::iter::once(Text::new(format!("{bar:.0} m"), (bx, by + span * 0.015), ("sans-serif", 14))))
+        .map_err(e)?;
+    let key = "filled: would stay · ring: would go · colour: estimated event probability (blue 0, red 1, grey none) · n/m: events in the last missions";
+    map.draw(&Text::new(key, (20, 803), ("sans-serif", 12))).map_err(e)?;
+
+    let flown: Vec<(f64, f64)> =
+        report.missions.iter().filter_map(|m| m.saved_s.map(|s| (m.mission as f64, s))).collect();
+    let (lo, hi) = flown.iter().fold((0.0f64, 1.0f64), |(lo, hi), &(_, s)| (lo.min(s), hi.max(s)));
+    let last = report.missions.last().map_or(1.0, |m| m.mission as f64);
+    let mut chart = ChartBuilder::on(&saved)
+        .caption("time saved against staying everywhere, per mission", ("sans-serif", 16))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(55)
+        .build_cartesian_2d(0.5..last + 0.5, lo * 1.1..hi * 1.1)
+        .map_err(e)?;
+    chart
+        .configure_mesh()
+        .x_desc("mission")
+        .y_desc("saved, s")
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .label_style(("sans-serif", 12))
+        .draw()
+        .map_err(e)?;
+    chart
+        .draw_series(flown.iter().map(|&(m, s)| {
+            let c = if s >= 0.0 { RGBColor(44, 160, 44) } else { RGBColor(214, 39, 40) };
+            Rectangle::new([(m - 0.35, 0.0), (m + 0.35, s)], c.filled())
+        }))
+        .map_err(e)?;
+    root.present().map_err(e)?;
+    Ok(())
+}

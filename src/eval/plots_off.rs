@@ -16,3 +16,8 @@ pub enum PlotError {
 pub fn draw(_path: &Path, _result: &ScenarioResult) -> Result<(), PlotError> {
     Err(PlotError::Disabled)
 }
+
+/// Draws no map: this build has no plotting library.
+pub fn draw_map(_path: &Path, _report: &crate::report::Report) -> Result<(), PlotError> {
+    Err(PlotError::Disabled)
+}
