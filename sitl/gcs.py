@@ -135,7 +135,14 @@ def upload(gcs, args, px4, deadline, heartbeat):
             if getattr(msg, "mission_type", mission) != mission:
                 continue
             say(event="upload ack", result=int(msg.type), items=len(items))
-            return 0 if msg.type == mavutil.mavlink.MAV_MISSION_ACCEPTED else 1
+            if msg.type == mavutil.mavlink.MAV_MISSION_ACCEPTED:
+                return 0
+            # ArduPilot says NO_SPACE while it is still starting (its mission store not yet
+            # there), and DENIED while another upload runs: as QGC, try again.
+            time.sleep(2.0)
+            started = False
+            count_due = 0.0
+            continue
         started = True
         w = items[msg.seq]
         gcs.mav.mission_item_int_send(

@@ -570,6 +570,30 @@ async fn px4_flies_the_mission_read_from_the_autopilot() {
     flies_the_mission_read_from_the_autopilot(Flavour::Px4).await;
 }
 
+/// An autopilot that answers only the deprecated MISSION_REQUEST is asked with it, after the
+/// MISSION_REQUEST_INT requests go unanswered; a vehicle with no mission is refused on the ground.
+#[tokio::test(start_paused = true)]
+async fn an_old_autopilots_mission_is_read_and_an_empty_one_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("mission.waypoints");
+    std::fs::write(&file, waypoints(2)).unwrap();
+    let held = file.clone();
+    let mut flight = Flight::new(Flavour::ArduPilot, "").plan("autopilot").mock(move |m| {
+        m.mission = Some(held);
+        m.old_mission_requests = true;
+    });
+    flight.events = vec![];
+    let (flown, _dir) = flight.fly().await;
+    let m = flown.ok();
+    assert_eq!(m[0].points.len(), 2);
+    assert!(flown.logs.contains("no answer to MISSION_REQUEST_INT; asking with MISSION_REQUEST"), "{}", flown.logs);
+    // No mission at all: nothing is flown, and the operator is told what to do.
+    let (flown, _dir) = Flight::new(Flavour::Px4, "").plan("autopilot").fly().await;
+    let error = flown.result.unwrap_err();
+    assert!(error.contains("the autopilot holds no mission: upload one from the ground station"), "{error}");
+    assert!(!flown.track.iter().any(|e| e["event"] == "arm"), "armed for no mission");
+}
+
 /// A stop request mid-flight commands `action`, which shows in the mock's track as `mode`, and
 /// the daemon returns cleanly.
 #[tokio::test(start_paused = true)]

@@ -40,6 +40,9 @@ struct Cli {
     /// also upload one over MAVLink.
     #[arg(long, value_name = "FILE")]
     mission: Option<PathBuf>,
+    /// Answer only the deprecated MISSION_REQUEST, not MISSION_REQUEST_INT, as an old autopilot.
+    #[arg(long)]
+    old_mission_requests: bool,
     /// Simulated seconds until the position fix and home are there (arming is refused before).
     #[arg(long, default_value_t = 2.0)]
     ready_after: f64,
@@ -172,6 +175,7 @@ fn run(cli: Cli) -> Result<(), String> {
         signing_key: cli.signing_key,
         battery_s: cli.battery_s,
         mission: cli.mission,
+        old_mission_requests: cli.old_mission_requests,
     };
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| e.to_string())?;
     runtime.block_on(async {

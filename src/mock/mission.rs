@@ -68,12 +68,15 @@ pub struct Missions {
     file: Option<(PathBuf, Option<SystemTime>)>,
     /// How many missions were stored (uploads and file reads), for the track.
     pub stored: u32,
+    /// Whether `MISSION_REQUEST_INT` is answered (false: an old autopilot that knows only
+    /// `MISSION_REQUEST`).
+    pub answers_int: bool,
 }
 
 impl Missions {
     /// No mission yet (ArduPilot: its home alone).
     pub fn new(flavour: Flavour, home: GeoPoint) -> Self {
-        Missions { flavour, home, items: Vec::new(), upload: None, file: None, stored: 0 }
+        Missions { flavour, home, items: Vec::new(), upload: None, file: None, stored: 0, answers_int: true }
     }
 
     /// The mission read from `path` (a `QGC WPL 110` file), and read again whenever it changes.
@@ -148,6 +151,7 @@ impl Missions {
                     opaque_id: 0,
                 })]
             }
+            MavMessage::MISSION_REQUEST_INT(_) if !self.answers_int => Vec::new(),
             MavMessage::MISSION_REQUEST_INT(r) if r.mission_type == mission => {
                 match self.numbered().get(usize::from(r.seq)) {
                     Some(item) => vec![MavMessage::MISSION_ITEM_INT(MISSION_ITEM_INT_DATA {

@@ -70,6 +70,8 @@ pub struct MockConfig {
     pub battery_s: f64,
     /// The mission the vehicle holds, as a `.waypoints` file (read again when it changes).
     pub mission: Option<PathBuf>,
+    /// Answer only the deprecated `MISSION_REQUEST`, as an old autopilot does.
+    pub old_mission_requests: bool,
 }
 
 impl MockConfig {
@@ -93,6 +95,7 @@ impl MockConfig {
             signing_key: None,
             battery_s: 0.0,
             mission: None,
+            old_mission_requests: false,
         }
     }
 
@@ -163,10 +166,11 @@ pub async fn run(
         },
         source,
     })?;
-    let missions = match &cfg.mission {
+    let mut missions = match &cfg.mission {
         Some(path) => mission::Missions::from_file(cfg.flavour, cfg.home, path).map_err(MockError::Mission)?,
         None => mission::Missions::new(cfg.flavour, cfg.home),
     };
+    missions.answers_int = !cfg.old_mission_requests;
     on_listening(link.local_addr());
     let now = Instant::now();
     let mut mock = Mock {
