@@ -571,9 +571,10 @@ async fn px4_flies_the_mission_read_from_the_autopilot() {
 }
 
 /// An autopilot that answers only the deprecated MISSION_REQUEST is asked with it, after the
-/// MISSION_REQUEST_INT requests go unanswered; a vehicle with no mission is refused on the ground.
+/// MISSION_REQUEST_INT requests go unanswered; one whose answers come a request late (stale, out
+/// of order) is read right; a vehicle with no mission is refused on the ground.
 #[tokio::test(start_paused = true)]
-async fn an_old_autopilots_mission_is_read_and_an_empty_one_refused() {
+async fn an_old_or_late_autopilots_mission_is_read_and_an_empty_one_refused() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("mission.waypoints");
     std::fs::write(&file, waypoints(2)).unwrap();
@@ -587,6 +588,26 @@ async fn an_old_autopilots_mission_is_read_and_an_empty_one_refused() {
     let m = flown.ok();
     assert_eq!(m[0].points.len(), 2);
     assert!(flown.logs.contains("no answer to MISSION_REQUEST_INT; asking with MISSION_REQUEST"), "{}", flown.logs);
+    // Every item answered one request late: stale items are passed over, each is asked again.
+    // Waypoints only, so that an item taken for the next one would show in the plan.
+    let only: String = waypoints(3)
+        .lines()
+        .filter(|l| !l.contains("\t22\t") && !l.contains("\t20\t0"))
+        .map(|l| l.to_string() + "\n")
+        .collect();
+    std::fs::write(&file, &only).unwrap();
+    let held = file.clone();
+    let mut flight = Flight::new(Flavour::Px4, "").plan("autopilot").mock(move |m| {
+        m.mission = Some(held);
+        m.late_mission_items = true;
+    });
+    flight.events = vec![];
+    let (late, _dir) = flight.fly().await;
+    assert_eq!(late.ok()[0].points.len(), 3);
+    // The points of the file, in order: the fingerprint `plan import` gives it.
+    let fingerprint = |logs: &str| logs.split("\"fingerprint\":\"").nth(1).map(|f| f[..16].to_string());
+    let imported = staygo_agent::plan_import::import(&file, None).unwrap().plan;
+    assert_eq!(fingerprint(&late.logs), Some(format!("{:016x}", imported.fingerprint())), "{}", late.logs);
     // No mission at all: nothing is flown, and the operator is told what to do.
     let (flown, _dir) = Flight::new(Flavour::Px4, "").plan("autopilot").fly().await;
     let error = flown.result.unwrap_err();

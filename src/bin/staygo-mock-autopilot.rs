@@ -43,6 +43,9 @@ struct Cli {
     /// Answer only the deprecated MISSION_REQUEST, not MISSION_REQUEST_INT, as an old autopilot.
     #[arg(long)]
     old_mission_requests: bool,
+    /// Answer each mission item request only when the next one comes: out of order, and stale.
+    #[arg(long)]
+    late_mission_items: bool,
     /// Simulated seconds until the position fix and home are there (arming is refused before).
     #[arg(long, default_value_t = 2.0)]
     ready_after: f64,
@@ -176,6 +179,7 @@ fn run(cli: Cli) -> Result<(), String> {
         battery_s: cli.battery_s,
         mission: cli.mission,
         old_mission_requests: cli.old_mission_requests,
+        late_mission_items: cli.late_mission_items,
     };
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| e.to_string())?;
     runtime.block_on(async {

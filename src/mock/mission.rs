@@ -71,12 +71,26 @@ pub struct Missions {
     /// Whether `MISSION_REQUEST_INT` is answered (false: an old autopilot that knows only
     /// `MISSION_REQUEST`).
     pub answers_int: bool,
+    /// Answer each item request only when the next request comes: every answer one step late,
+    /// after the resend it provoked, so the requester sees stale and out-of-order items.
+    pub late: bool,
+    held: Option<MavMessage>,
 }
 
 impl Missions {
     /// No mission yet (ArduPilot: its home alone).
     pub fn new(flavour: Flavour, home: GeoPoint) -> Self {
-        Missions { flavour, home, items: Vec::new(), upload: None, file: None, stored: 0, answers_int: true }
+        Missions {
+            flavour,
+            home,
+            items: Vec::new(),
+            upload: None,
+            file: None,
+            stored: 0,
+            answers_int: true,
+            late: false,
+            held: None,
+        }
     }
 
     /// The mission read from `path` (a `QGC WPL 110` file), and read again whenever it changes.
@@ -126,8 +140,20 @@ impl Missions {
         all
     }
 
-    /// The answers to a mission-protocol message from `from` (system, component).
+    /// The answers to a mission-protocol message from `from` (system, component), one step late
+    /// for item requests with [`Missions::late`].
     pub fn answer(&mut self, now: Instant, from: (u8, u8), message: &MavMessage) -> Vec<MavMessage> {
+        let answers = self.answer_now(now, from, message);
+        let item_request = matches!(message, MavMessage::MISSION_REQUEST_INT(_) | MavMessage::MISSION_REQUEST(_));
+        if !self.late || !item_request {
+            return answers;
+        }
+        let late = self.held.take();
+        self.held = answers.into_iter().next();
+        late.into_iter().collect()
+    }
+
+    fn answer_now(&mut self, now: Instant, from: (u8, u8), message: &MavMessage) -> Vec<MavMessage> {
         let mission = MavMissionType::MAV_MISSION_TYPE_MISSION;
         let (target_system, target_component) = from;
         let ack = |result| {

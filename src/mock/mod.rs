@@ -72,6 +72,9 @@ pub struct MockConfig {
     pub mission: Option<PathBuf>,
     /// Answer only the deprecated `MISSION_REQUEST`, as an old autopilot does.
     pub old_mission_requests: bool,
+    /// Answer each mission item request one request late (the mission protocol's messages out of
+    /// order, and stale).
+    pub late_mission_items: bool,
 }
 
 impl MockConfig {
@@ -96,6 +99,7 @@ impl MockConfig {
             battery_s: 0.0,
             mission: None,
             old_mission_requests: false,
+            late_mission_items: false,
         }
     }
 
@@ -171,6 +175,7 @@ pub async fn run(
         None => mission::Missions::new(cfg.flavour, cfg.home),
     };
     missions.answers_int = !cfg.old_mission_requests;
+    missions.late = cfg.late_mission_items;
     on_listening(link.local_addr());
     let now = Instant::now();
     let mut mock = Mock {
