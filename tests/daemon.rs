@@ -519,7 +519,8 @@ fn waypoints(n: usize) -> String {
         let lat = 39.366 + 0.00045 * (i + 1) as f64;
         text.push_str(&format!("{}\t0\t3\t16\t0\t0\t0\t0\t{lat:.7}\t22.928\t20\t1\n", i + 2));
     }
-    text.push_str(&format!("{}\t0\t3\t20\t0\t0\t0\t0\t0\t0\t0\t1\n", n + 2));
+    // RTL in frame 2 (MISSION), as QGC writes it: PX4 refuses a return to launch in a global frame.
+    text.push_str(&format!("{}\t0\t2\t20\t0\t0\t0\t0\t0\t0\t0\t1\n", n + 2));
     text
 }
 

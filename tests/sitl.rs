@@ -1101,7 +1101,8 @@ fn mission_uploaded_from_the_ground_station(flavour: Flavour, test: &str) {
         for (i, (lat, lon)) in chosen.iter().enumerate() {
             text.push_str(&format!("{}\t0\t3\t16\t0\t0\t0\t0\t{lat:.9}\t{lon:.9}\t20\t1\n", i + 2));
         }
-        text.push_str(&format!("{}\t0\t3\t20\t0\t0\t0\t0\t0\t0\t0\t1\n", chosen.len() + 2));
+        // RTL in frame 2 (MISSION), as QGC writes it: PX4 refuses a return to launch in a global frame.
+        text.push_str(&format!("{}\t0\t2\t20\t0\t0\t0\t0\t0\t0\t0\t1\n", chosen.len() + 2));
         let file = setup.file(name);
         std::fs::write(&file, text).unwrap();
         file
