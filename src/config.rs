@@ -42,6 +42,10 @@ pub struct AgentConfig {
     pub missions: u64,
     /// Where learned state and mission logs live.
     pub state_dir: PathBuf,
+    /// The plan to fly (`--mission`): a plan file, or `autopilot` (the mission uploaded to the
+    /// vehicle, docs/daemon.md#the-mission-from-the-autopilot).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mission: Option<PathBuf>,
 }
 
 impl AgentConfig {
@@ -53,7 +57,7 @@ impl AgentConfig {
 
 impl Default for AgentConfig {
     fn default() -> Self {
-        AgentConfig { method: Method::Perceptron, missions: 1, state_dir: PathBuf::from("staygo-state") }
+        AgentConfig { method: Method::Perceptron, missions: 1, state_dir: PathBuf::from("staygo-state"), mission: None }
     }
 }
 

@@ -786,3 +786,24 @@ fn report_says_what_was_learned_and_what_it_saved() {
     let err = one_line_error(&out);
     assert!(err.contains("no state for plan") && err.contains("never flown with this state directory"), "{err}");
 }
+
+/// The plan may come from the config (`agent.mission`): a service's unit then names no plan; with
+/// neither, one line says what is missing.
+#[test]
+fn the_plan_may_come_from_the_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("staygo.toml");
+    let plan = example("demo3x3.json");
+    std::fs::write(&config, format!("[agent]\nmission = {:?}\n", plan.display().to_string())).unwrap();
+    let state = dir.path().join("state");
+    let (config_s, state_s) = (config.to_str().unwrap(), state.to_str().unwrap());
+    let flown = stdout_json(&agent(&["--config", config_s, "--state-dir", state_s, "--summary", "json"]));
+    assert_eq!((flown.len(), flown[0]["decisions"].as_str().map(str::len)), (1, Some(9)));
+    let err = one_line_error(&agent(&["--state-dir", state_s]));
+    assert_eq!(err, "error: --mission PLAN is required (or agent.mission in the --config file)");
+    let err = one_line_error(&agent(&["--mission", "autopilot", "--state-dir", state_s]));
+    assert!(
+        err.contains("--mission autopilot: reads the mission from the autopilot, for --autopilot mavlink only"),
+        "{err}"
+    );
+}

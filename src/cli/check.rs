@@ -2,8 +2,6 @@
 //! [`staygo_agent::preflight::check`]. One line per thing found on stdout; the first problem is the
 //! error.
 
-use anyhow::Context as _;
-
 use staygo_agent::payload::command::CommandPayload;
 
 use super::run::{autopilot, configure, sim_plan};
@@ -12,7 +10,7 @@ use super::{Autopilot, RunArgs};
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
     let autopilot = autopilot(&args)?;
     let config = configure(&args)?;
-    let plan_path = args.mission.clone().context("--mission PLAN is required")?;
+    let plan_path = super::run::plan_path(&config)?;
     println!("ok: config {}", args.config.as_ref().map_or("(the defaults)".to_string(), |c| c.display().to_string()));
     if autopilot == Autopilot::Sim {
         let plan = sim_plan(&plan_path)?;

@@ -230,8 +230,8 @@ pub enum PlanCommand {
 
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
-    /// The mission plan (JSON).
-    #[arg(long, value_name = "PLAN", required = true)]
+    /// The mission plan (JSON), or autopilot: the mission uploaded to the vehicle, read before every mission [default: agent.mission of --config].
+    #[arg(long, value_name = "PLAN")]
     pub mission: Option<PathBuf>,
     /// Configuration file (TOML); defaults are those of config/staygo.toml.
     #[arg(long, value_name = "FILE")]

@@ -43,6 +43,9 @@ pub fn configure(args: &RunArgs) -> anyhow::Result<Config> {
         config.agent.state_dir = d.clone();
         by_flag.push("agent.state_dir");
     }
+    if let Some(m) = &args.mission {
+        config.agent.mission = Some(m.clone());
+    }
     if let Some(s) = args.seed {
         config.sim.seed = s;
         by_flag.push("sim.seed");
@@ -150,6 +153,11 @@ pub fn autopilot(args: &RunArgs) -> anyhow::Result<Autopilot> {
     Ok(autopilot)
 }
 
+/// What `--mission` (or `agent.mission`) names.
+pub fn plan_path(config: &Config) -> anyhow::Result<std::path::PathBuf> {
+    config.agent.mission.clone().context("--mission PLAN is required (or agent.mission in the --config file)")
+}
+
 /// The plan file the simulator flies: `--mission autopilot` is for a real autopilot only.
 pub fn sim_plan(plan_path: &std::path::Path) -> anyhow::Result<plan::PlanFile> {
     if plan::from_autopilot(plan_path) {
@@ -165,7 +173,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     let autopilot = autopilot(&args)?;
     let config = configure(&args)?;
     init_logs(&config, autopilot);
-    let plan_path = args.mission.clone().context("--mission PLAN is required")?;
+    let plan_path = plan_path(&config)?;
     let summary = args.summary;
     let print = move |report: &MissionReport| {
         let mut stdout = std::io::stdout().lock();
