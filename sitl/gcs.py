@@ -105,7 +105,7 @@ def main():
                 text = "".join(parts[k] for k in sorted(parts))
                 del chunks[ident]
             say(event="text", text=text, severity=int(msg.severity), signed=bool(getattr(msg, "_signed", False)))
-            if " done " in text or " aborted" in text:
+            if " done:" in text or " aborted" in text:
                 return 0
     say(error="timed out")
     return 1

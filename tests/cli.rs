@@ -807,3 +807,37 @@ fn the_plan_may_come_from_the_config() {
         "{err}"
     );
 }
+
+/// `report --mission autopilot` finds the plan last read from an autopilot by its folder's copy
+/// (`autopilot-<fingerprint>/plan.json`); here a plan named as the daemon names such a mission.
+#[test]
+fn report_finds_the_mission_read_from_an_autopilot_in_the_state() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut plan: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(example("demo3x3.json")).unwrap()).unwrap();
+    plan["name"] = "autopilot".into();
+    let file = dir.path().join("read.json");
+    std::fs::write(&file, plan.to_string()).unwrap();
+    let state = dir.path().join("state");
+    fly(&file, &state, "2bit", 2);
+    let kept = common::plan_folder(&state).unwrap();
+    assert!(kept.file_name().unwrap().to_str().unwrap().starts_with("autopilot-"), "{}", kept.display());
+    assert!(kept.join("plan.json").is_file());
+    let out = agent(&[
+        "report",
+        "--mission",
+        "autopilot",
+        "--state-dir",
+        state.to_str().unwrap(),
+        "--method",
+        "2bit",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!((r["plan"].as_str(), r["missions"].as_array().map(Vec::len)), (Some("autopilot"), Some(2)));
+    // Another method never flew it: said in one line.
+    let out = agent(&["report", "--mission", "autopilot", "--state-dir", state.to_str().unwrap(), "--method", "bayes"]);
+    let err = one_line_error(&out);
+    assert!(err.contains("no mission read from an autopilot was flown here with bayes"), "{err}");
+}

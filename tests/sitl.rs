@@ -1129,7 +1129,7 @@ fn mission_uploaded_from_the_ground_station(flavour: Flavour, test: &str) {
     let at = args.iter().position(|a| a == "--mission").unwrap() + 1;
     args[at] = "autopilot".into();
     let agent = spawn_agent(&args, &log);
-    let done = |lines: &[Value]| lines.iter().any(|l| l["text"].as_str().is_some_and(|t| t.contains(" done ")));
+    let done = |lines: &[Value]| lines.iter().any(|l| l["text"].as_str().is_some_and(|t| t.contains(" done: ")));
     assert!(done(&gcs(&[])), "mission 1 not done: {}", std::fs::read_to_string(&log).unwrap_or_default());
     assert!(uploaded(&gcs(&["--upload", second.to_str().unwrap()])));
     assert!(done(&gcs(&[])), "mission 2 not done: {}", std::fs::read_to_string(&log).unwrap_or_default());

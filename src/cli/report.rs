@@ -64,7 +64,7 @@ fn autopilot_route(state_dir: &Path, method: Method) -> anyhow::Result<Route> {
         .filter_map(Result::ok)
         .filter(|e| e.file_name().to_str().is_some_and(|n| n.starts_with(&prefix)))
         .map(|e| e.path())
-        .filter(|p| p.join(PLAN_FILE).is_file())
+        .filter(|p| p.join(PLAN_FILE).is_file() && p.join(&log).is_file())
         .max_by_key(|p| std::fs::metadata(p.join(&log)).and_then(|m| m.modified()).ok());
     let folder: PathBuf = newest.with_context(|| {
         format!(
