@@ -36,9 +36,13 @@ def main():
     p.add_argument("--system", type=int, default=1, help="the vehicle's system id")
     p.add_argument("--timeout", type=float, default=300.0)
     p.add_argument("--upload", help="a .waypoints file to upload, then exit")
+    p.add_argument("--source-port", type=int,
+                   help="with udpout: send from this port (PX4 answers only the first port it heard from)")
     args = p.parse_args()
 
     gcs = mavutil.mavlink_connection(args.connect, source_system=255, source_component=190)
+    if args.source_port:
+        gcs.port.bind(("127.0.0.1", args.source_port))
     deadline = time.time() + args.timeout
     heartbeat_due = 0.0
 

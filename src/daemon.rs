@@ -218,6 +218,8 @@ pub async fn run<P: Payload>(
             }
             Err(AgentError::NotFlown { mission, reason }) if mavlink.start == StartTrigger::MissionStart => {
                 tracing::warn!(mission, %reason, "waiting for the next mission start");
+                // The pilot pressed start: say why nothing flies.
+                vehicle.report(&format!("staygo: not flying: {reason}")).await;
                 continue;
             }
             Err(AgentError::Aborted { mission, source }) => {

@@ -1281,3 +1281,28 @@ async fn a_battery_draining_faster_than_configured_still_lands_above_the_reserve
         assert!(span <= time + 1e-6, "a sample longer than its flight: {f}");
     }
 }
+
+/// With `--start mission-start`, a start the battery cannot fly is refused on the ground and the
+/// ground station is told why; the agent waits for the next start.
+#[tokio::test(start_paused = true)]
+async fn a_start_the_battery_cannot_fly_is_refused_and_the_pilot_told_why() {
+    let config = "[mavlink]\nstart = \"mission-start\"\n[battery]\nendurance_s = 20\n";
+    let flight = Flight::with_config(Flavour::Px4, config)
+        .mock(|m| {
+            m.battery_s = 600.0;
+            m.mission_start_after_s = Some(0.5);
+            m.mission_start_every_s = Some(5.0);
+        })
+        .stop_after(30.0);
+    let (flown, _dir) = flight.fly().await;
+    assert!(flown.result.is_ok(), "{:?}", flown.result);
+    assert!(!flown.track.iter().any(|e| e["event"] == "arm"), "armed with a battery that cannot fly");
+    let told: Vec<&str> = flown
+        .track
+        .iter()
+        .filter(|e| e["event"] == "companion_text")
+        .filter_map(|e| e["text"].as_str())
+        .filter(|t| t.starts_with("staygo: not flying: battery:"))
+        .collect();
+    assert!(told.len() >= 2, "each start refused, and said: {told:?}\n{}", flown.logs);
+}

@@ -1085,7 +1085,10 @@ fn mission_uploaded_from_the_ground_station(flavour: Flavour, test: &str) {
     let Some(path) = installed(flavour, test) else { return };
     let python = common::pymavlink_python();
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let sitl = start_sitl(flavour, &path, agent_port(flavour));
+    // A battery for both missions: ArduCopter SITL's default one leaves 67 % after the first,
+    // which the agent rightly refuses to take off with (a 25 % reserve at its measured drain).
+    let battery: &[(&str, f64)] = if flavour == Flavour::ArduPilot { &[("BATT_CAPACITY", 100_000.0)] } else { &[] };
+    let sitl = start_sitl_with(flavour, &path, agent_port(flavour), battery);
     let setup = Setup::new(&agent_connect(&sitl), "start = \"mission-start\"");
     let demo: Value = serde_json::from_str(&std::fs::read_to_string(repo("examples/demo3x3.json")).unwrap()).unwrap();
     let points: Vec<(f64, f64)> = demo["points"]
@@ -1108,10 +1111,14 @@ fn mission_uploaded_from_the_ground_station(flavour: Flavour, test: &str) {
         file
     };
     let (first, second) = (waypoints("a.waypoints", &points[..4]), waypoints("b.waypoints", &points[6..]));
+    // One port for every gcs.py run: PX4 answers only the first port a ground station spoke from.
+    let source_port = free_port().to_string();
+    let from: &[&str] = if sitl.gcs.starts_with("udpout:") { &["--source-port", &source_port] } else { &[] };
     let gcs = |more: &[&str]| -> Vec<Value> {
         let out = Command::new(&python)
             .arg(repo("sitl/gcs.py"))
             .args(["--connect", &sitl.gcs, "--timeout", "300"])
+            .args(from)
             .args(more)
             .stderr(Stdio::inherit())
             .output()
@@ -1119,7 +1126,8 @@ fn mission_uploaded_from_the_ground_station(flavour: Flavour, test: &str) {
         let lines: Vec<Value> =
             String::from_utf8_lossy(&out.stdout).lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
         println!("{test}: gcs.py {more:?}: {lines:?}");
-        assert!(out.status.success(), "gcs.py {more:?} failed: {lines:?}");
+        let agent_log = std::fs::read_to_string(setup.file("agent.log")).unwrap_or_default();
+        assert!(out.status.success(), "gcs.py {more:?} failed: {lines:?}\nthe agent's log:\n{agent_log}");
         lines
     };
     let uploaded = |lines: &[Value]| lines.iter().any(|l| l["event"] == "upload ack" && l["result"] == 0);
