@@ -141,7 +141,8 @@ pub async fn run<P: Payload>(
     let mut flown = 0;
     let mut first = true;
     while config.agent.mission_count().is_none_or(|n| flown < n) {
-        if mavlink.start == StartTrigger::MissionStart && !std::mem::take(&mut first) {
+        let first_iteration = std::mem::take(&mut first);
+        if mavlink.start == StartTrigger::MissionStart && !first_iteration {
             tlog.begin("wait");
         }
         if mavlink.start == StartTrigger::Now
@@ -158,8 +159,9 @@ pub async fn run<P: Payload>(
                 }
             }
         }
-        if from_autopilot {
-            // Before every mission, never during one: the operator may have uploaded another.
+        // Before every mission, never during one: the operator may have uploaded another. The
+        // first mission of `--start now` follows the read at start at once: not read twice.
+        if from_autopilot && !(first_iteration && mavlink.start == StartTrigger::Now) {
             match autopilot_plan(&mut vehicle, shutdown).await {
                 Ok(plan) if plan.fingerprint() == agent.route().fingerprint => {}
                 Ok(plan) => {
@@ -189,7 +191,7 @@ pub async fn run<P: Payload>(
             }
         }
         let next = agent.progress().is_none().then(|| agent.next_mission());
-        tlog.begin(&format!("mission-{}", agent.progress().map_or(agent.next_mission(), |p| p.mission)));
+        tlog.begin(&format!("mission-{}", agent.progress().map_or_else(|| agent.next_mission(), |p| p.mission)));
         if let Err(e) = payload.ready(next) {
             // Found between missions (a program removed, a full disk): nothing is flown.
             if mavlink.start == StartTrigger::Now {

@@ -86,18 +86,9 @@ pub enum ReportError {
     Method(String),
 }
 
-/// The plan's folder in `state_dir`: `<name>-<fingerprint>`, whatever name it was first flown under.
+/// The plan's folder in `state_dir` ([`crate::state::plan_folder`]), or why there is none.
 pub fn folder(state_dir: &Path, route: &Route) -> Result<PathBuf, ReportError> {
-    let suffix = format!("-{}", route.fingerprint_hex());
-    let mut found: Vec<PathBuf> = std::fs::read_dir(state_dir)
-        .map_err(|e| ReportError::Unreadable { file: state_dir.to_path_buf(), problem: e.to_string() })?
-        .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_str().is_some_and(|n| n.ends_with(&suffix)))
-        .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
-        .map(|e| e.path())
-        .collect();
-    found.sort();
-    found.into_iter().next().ok_or_else(|| ReportError::NoFolder {
+    crate::state::plan_folder(state_dir, route).ok_or_else(|| ReportError::NoFolder {
         dir: state_dir.to_path_buf(),
         plan: route.name.clone(),
         fingerprint: route.fingerprint_hex(),
@@ -156,7 +147,7 @@ pub fn build(config: &Config, route: Route) -> Result<Report, ReportError> {
         });
     }
 
-    let missions: Vec<MissionLine> = records.iter().map(|r| mission_line(&route, config, r)).collect();
+    let missions: Vec<MissionLine> = records.iter().map(|r| mission_line(&route, config.flight, r)).collect();
     let saved_s = missions.iter().filter_map(|m| m.saved_s).sum();
     Ok(Report {
         plan: route.name.clone(),
@@ -209,8 +200,7 @@ pub fn staying_s(route: &Route, prediction: &Prediction, points: &[crate::missio
 pub fn last_saved(path: &Path, route: &Route, flight: crate::flight::FlightModel) -> Option<f64> {
     let records = read_log(path).ok()?;
     let last = records.iter().rev().find(|r| !r.points.is_empty())?;
-    let staying = staying_s(route, &Prediction { flight, scale: last.scale }, &last.points)?;
-    Some(staying - last.mission_time_s?)
+    mission_line(route, flight, last).saved_s
 }
 
 /// `12 s`, `4 min 05 s`, for a STATUSTEXT: what a mission saved (lost when negative).
@@ -218,9 +208,9 @@ pub fn saved_words(saved_s: f64) -> String {
     if saved_s < 0.0 { format!("lost {}", duration(-saved_s)) } else { format!("saved {}", duration(saved_s)) }
 }
 
-fn mission_line(route: &Route, config: &Config, r: &MissionRecord) -> MissionLine {
+fn mission_line(route: &Route, flight: crate::flight::FlightModel, r: &MissionRecord) -> MissionLine {
     let decisions: Vec<Decision> = r.points.iter().filter_map(|p| p.decision).collect();
-    let staying_s = staying_s(route, &Prediction { flight: config.flight, scale: r.scale }, &r.points);
+    let staying_s = staying_s(route, &Prediction { flight, scale: r.scale }, &r.points);
     let flown_s = r.mission_time_s;
     MissionLine {
         mission: r.mission,
@@ -252,13 +242,16 @@ fn duration(s: f64) -> String {
     let s = if s.abs() < 0.05 { 0.0 } else { s };
     let sign = if s < 0.0 { "-" } else { "" };
     let a = s.abs();
-    if a >= 3600.0 {
-        format!("{sign}{} h {:02} min", (a / 3600.0) as u64, ((a % 3600.0) / 60.0) as u64)
-    } else if a >= 60.0 {
-        format!("{sign}{} min {:02} s", (a / 60.0) as u64, (a % 60.0).round() as u64 % 60)
-    } else {
-        format!("{sign}{a:.1} s")
+    if a < 59.95 {
+        return format!("{sign}{a:.1} s");
     }
+    // Rounded once, to the unit shown, so that 4 min 59.6 s is 5 min 00 s.
+    if a < 3599.5 {
+        let whole = a.round() as u64;
+        return format!("{sign}{} min {:02} s", whole / 60, whole % 60);
+    }
+    let minutes = (a / 60.0).round() as u64;
+    format!("{sign}{} h {:02} min", minutes / 60, minutes % 60)
 }
 
 impl Report {
@@ -368,5 +361,33 @@ fn outcome_words(o: Outcome) -> &'static str {
         Outcome::NotLearned => "not learned",
         Outcome::Aborted => "aborted",
         Outcome::Interrupted => "interrupted",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::duration;
+
+    #[test]
+    fn durations_round_once_to_the_unit_shown() {
+        let cases = [
+            (0.02, "0.0 s"),
+            (-0.03, "0.0 s"),
+            (12.34, "12.3 s"),
+            (-12.34, "-12.3 s"),
+            (59.94, "59.9 s"),
+            (59.96, "1 min 00 s"),
+            (100.0, "1 min 40 s"),
+            (299.6, "5 min 00 s"),
+            (-245.0, "-4 min 05 s"),
+            (3599.4, "59 min 59 s"),
+            (3599.6, "1 h 00 min"),
+            (3725.0, "1 h 02 min"),
+            (7169.0, "1 h 59 min"),
+            (7171.0, "2 h 00 min"),
+        ];
+        for (s, words) in cases {
+            assert_eq!(duration(s), words, "{s} s");
+        }
     }
 }

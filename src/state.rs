@@ -327,15 +327,36 @@ fn padded(note: &InFlight) -> Vec<u8> {
     bytes
 }
 
+/// The folder `route`'s state is kept in under `state_dir`, if it was flown there:
+/// `<plan name>-<fingerprint>`, or the folder of another name with the same fingerprint (the same
+/// survey renamed keeps its state), the first by name.
+pub fn plan_folder(state_dir: &Path, route: &Route) -> Option<PathBuf> {
+    let fingerprint = route.fingerprint_hex();
+    let named = state_dir.join(format!("{}-{fingerprint}", file_name_part(&route.name)));
+    if named.is_dir() {
+        return Some(named);
+    }
+    let suffix = format!("-{fingerprint}");
+    let mut found: Vec<PathBuf> = fs::read_dir(state_dir)
+        .ok()?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_str().is_some_and(|n| n.ends_with(&suffix)))
+        .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
+        .map(|e| e.path())
+        .collect();
+    found.sort();
+    let dir = found.into_iter().next()?;
+    tracing::info!(folder = %dir.display(), "the plan was flown under another name: its learned state is kept there");
+    Some(dir)
+}
+
 impl StateStore {
     /// Opens (creating if needed) the store for `method` flying `route` under `state_dir`, with the
     /// calibration of `vehicle` ([`vehicle_key`]).
     pub fn open(state_dir: &Path, route: &Route, method: &str, vehicle: &str) -> Result<Self, StateError> {
         let fingerprint = route.fingerprint_hex();
-        let named = state_dir.join(format!("{}-{fingerprint}", file_name_part(&route.name)));
-        // The same survey under another name keeps its state: its folder is found by the
-        // fingerprint, whatever name it was first flown under.
-        let dir = if named.is_dir() { named } else { Self::folder_of(state_dir, &fingerprint).unwrap_or(named) };
+        let dir = plan_folder(state_dir, route)
+            .unwrap_or_else(|| state_dir.join(format!("{}-{fingerprint}", file_name_part(&route.name))));
         if fs::symlink_metadata(&dir).is_ok_and(|m| m.file_type().is_symlink()) {
             let link = std::io::Error::new(
                 std::io::ErrorKind::InvalidInput,
@@ -374,22 +395,6 @@ impl StateStore {
         if let Err(e) = written {
             tracing::warn!("{e}; report needs the plan file given to it");
         }
-    }
-
-    /// The folder of an earlier name of the plan with `fingerprint`, if there is one.
-    fn folder_of(state_dir: &Path, fingerprint: &str) -> Option<PathBuf> {
-        let suffix = format!("-{fingerprint}");
-        let mut found: Vec<PathBuf> = fs::read_dir(state_dir)
-            .ok()?
-            .filter_map(|e| e.ok())
-            .filter(|e| e.file_name().to_str().is_some_and(|n| n.ends_with(&suffix)))
-            .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
-            .map(|e| e.path())
-            .collect();
-        found.sort();
-        let dir = found.into_iter().next()?;
-        tracing::info!(folder = %dir.display(), "the plan was flown under another name: its learned state is kept there");
-        Some(dir)
     }
 
     /// The plan's folder's name: `<plan name>-<fingerprint>`, of the name it was first flown under.

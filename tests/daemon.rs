@@ -589,6 +589,8 @@ async fn an_old_or_late_autopilots_mission_is_read_and_an_empty_one_refused() {
     let m = flown.ok();
     assert_eq!(m[0].points.len(), 2);
     assert!(flown.logs.contains("no answer to MISSION_REQUEST_INT; asking with MISSION_REQUEST"), "{}", flown.logs);
+    // With `--start now` the mission read at start is the first mission's: read once.
+    assert_eq!(flown.logs.matches("the mission read from the autopilot: 2 points").count(), 1, "{}", flown.logs);
     // Every item answered one request late: stale items are passed over, each is asked again.
     // Waypoints only, so that an item taken for the next one would show in the plan.
     let only: String = waypoints(3)

@@ -178,50 +178,8 @@ impl Missions {
                 })]
             }
             MavMessage::MISSION_REQUEST_INT(_) if !self.answers_int => Vec::new(),
-            MavMessage::MISSION_REQUEST_INT(r) if r.mission_type == mission => {
-                match self.numbered().get(usize::from(r.seq)) {
-                    Some(item) => vec![MavMessage::MISSION_ITEM_INT(MISSION_ITEM_INT_DATA {
-                        param1: item.params[0],
-                        param2: item.params[1],
-                        param3: item.params[2],
-                        param4: item.params[3],
-                        x: item.x,
-                        y: item.y,
-                        z: item.z,
-                        seq: r.seq,
-                        command: item.command,
-                        target_system,
-                        target_component,
-                        frame: item.frame,
-                        current: u8::from(r.seq == 0),
-                        autocontinue: 1,
-                        mission_type: mission,
-                    })],
-                    None => vec![ack(MavMissionResult::MAV_MISSION_INVALID_SEQUENCE)],
-                }
-            }
-            MavMessage::MISSION_REQUEST(r) if r.mission_type == mission => {
-                match self.numbered().get(usize::from(r.seq)) {
-                    Some(item) => vec![MavMessage::MISSION_ITEM(MISSION_ITEM_DATA {
-                        param1: item.params[0],
-                        param2: item.params[1],
-                        param3: item.params[2],
-                        param4: item.params[3],
-                        x: (f64::from(item.x) * 1e-7) as f32,
-                        y: (f64::from(item.y) * 1e-7) as f32,
-                        z: item.z,
-                        seq: r.seq,
-                        command: item.command,
-                        target_system,
-                        target_component,
-                        frame: item.frame,
-                        current: u8::from(r.seq == 0),
-                        autocontinue: 1,
-                        mission_type: mission,
-                    })],
-                    None => vec![ack(MavMissionResult::MAV_MISSION_INVALID_SEQUENCE)],
-                }
-            }
+            MavMessage::MISSION_REQUEST_INT(r) if r.mission_type == mission => self.item(r.seq, from, true),
+            MavMessage::MISSION_REQUEST(r) if r.mission_type == mission => self.item(r.seq, from, false),
             MavMessage::MISSION_COUNT(c) if c.mission_type == mission => {
                 if c.count == 0 {
                     self.items.clear();
@@ -290,6 +248,59 @@ impl Missions {
 
     fn ask(&self, seq: u16) -> MavMessage {
         ask(self.upload.as_ref().map_or((0, 0), |u| u.from), seq)
+    }
+
+    /// Item `seq` for `(system, component)`, as `MISSION_ITEM_INT` (`int`) or the float
+    /// `MISSION_ITEM`; `INVALID_SEQUENCE` past the end.
+    fn item(&self, seq: u16, (target_system, target_component): (u8, u8), int: bool) -> Vec<MavMessage> {
+        let mission_type = MavMissionType::MAV_MISSION_TYPE_MISSION;
+        let Some(item) = self.numbered().get(usize::from(seq)).copied() else {
+            return vec![MavMessage::MISSION_ACK(MISSION_ACK_DATA {
+                target_system,
+                target_component,
+                mavtype: MavMissionResult::MAV_MISSION_INVALID_SEQUENCE,
+                mission_type,
+                opaque_id: 0,
+            })];
+        };
+        let int_item = MISSION_ITEM_INT_DATA {
+            param1: item.params[0],
+            param2: item.params[1],
+            param3: item.params[2],
+            param4: item.params[3],
+            x: item.x,
+            y: item.y,
+            z: item.z,
+            seq,
+            command: item.command,
+            target_system,
+            target_component,
+            frame: item.frame,
+            current: u8::from(seq == 0),
+            autocontinue: 1,
+            mission_type,
+        };
+        if int {
+            return vec![MavMessage::MISSION_ITEM_INT(int_item)];
+        }
+        let i = int_item;
+        vec![MavMessage::MISSION_ITEM(MISSION_ITEM_DATA {
+            param1: i.param1,
+            param2: i.param2,
+            param3: i.param3,
+            param4: i.param4,
+            x: (f64::from(i.x) * 1e-7) as f32,
+            y: (f64::from(i.y) * 1e-7) as f32,
+            z: i.z,
+            seq,
+            command: i.command,
+            target_system,
+            target_component,
+            frame: i.frame,
+            current: i.current,
+            autocontinue: i.autocontinue,
+            mission_type,
+        })]
     }
 
     /// MISSION_CURRENT, which both autopilots stream: the item count, and PX4's `mission_id`

@@ -187,25 +187,22 @@ impl std::fmt::Display for Silence {
 /// Item `seq` of the mission, if `message` is it (in either form).
 fn item_of(message: &MavMessage, seq: u16) -> Option<AutopilotItem> {
     let mission = MavMissionType::MAV_MISSION_TYPE_MISSION;
-    match message {
-        MavMessage::MISSION_ITEM_INT(i) if i.seq == seq && i.mission_type == mission => Some(AutopilotItem {
-            seq,
-            frame: i.frame as u32,
-            command: i.command as u32,
-            param1: f64::from(i.param1),
-            lat: f64::from(i.x) * 1e-7,
-            lon: f64::from(i.y) * 1e-7,
-            alt: f64::from(i.z),
-        }),
-        MavMessage::MISSION_ITEM(i) if i.seq == seq && i.mission_type == mission => Some(AutopilotItem {
-            seq,
-            frame: i.frame as u32,
-            command: i.command as u32,
-            param1: f64::from(i.param1),
-            lat: f64::from(i.x),
-            lon: f64::from(i.y),
-            alt: f64::from(i.z),
-        }),
-        _ => None,
-    }
+    let (frame, command, param1, lat, lon, alt) = match message {
+        MavMessage::MISSION_ITEM_INT(i) if i.seq == seq && i.mission_type == mission => {
+            (i.frame, i.command, i.param1, f64::from(i.x) * 1e-7, f64::from(i.y) * 1e-7, i.z)
+        }
+        MavMessage::MISSION_ITEM(i) if i.seq == seq && i.mission_type == mission => {
+            (i.frame, i.command, i.param1, f64::from(i.x), f64::from(i.y), i.z)
+        }
+        _ => return None,
+    };
+    Some(AutopilotItem {
+        seq,
+        frame: frame as u32,
+        command: command as u32,
+        param1: f64::from(param1),
+        lat,
+        lon,
+        alt: f64::from(alt),
+    })
 }

@@ -47,6 +47,8 @@ struct Part {
     written: u64,
     /// Set once the file is full or failed: nothing more is written to it.
     closed: bool,
+    /// The record being written (time and frame), reused: a frame heard costs no allocation.
+    record: Vec<u8>,
 }
 
 impl Tlog {
@@ -81,7 +83,7 @@ impl Tlog {
         match create_new(&settings.dir, &stem) {
             Ok((file, path)) => {
                 tracing::debug!(path = %path.display(), "telemetry log started");
-                *current = Some(Part { file, path, written: 0, closed: false });
+                *current = Some(Part { file, path, written: 0, closed: false, record: Vec::with_capacity(300) });
             }
             Err(e) => tracing::warn!(
                 "{}: cannot create a telemetry log: {e}; nothing is recorded until the next part",
@@ -113,10 +115,10 @@ impl Tlog {
             );
             return;
         }
-        let mut record = Vec::with_capacity(size as usize);
-        record.extend_from_slice(&micros_since_epoch(SystemTime::now()).to_be_bytes());
-        record.extend_from_slice(bytes);
-        match part.file.write_all(&record) {
+        part.record.clear();
+        part.record.extend_from_slice(&micros_since_epoch(SystemTime::now()).to_be_bytes());
+        part.record.extend_from_slice(bytes);
+        match part.file.write_all(&part.record) {
             Ok(()) => part.written += size,
             Err(e) => {
                 part.closed = true;
